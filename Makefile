@@ -1,0 +1,42 @@
+# Two set-up commands: `make demo` and `make test`. Each creates .venv when missing and installs into it.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+# torch by a broad range. The upper bound keeps pip on a CPU build where one is on local disk instead of
+# pulling a multi-GB CUDA build; override it elsewhere, e.g. `make test TORCH_SPEC='torch>=2.3'`.
+TORCH_SPEC ?= torch>=2.3,<2.14
+PIP := $(BIN)/python -m pip install --quiet --disable-pip-version-check
+
+.PHONY: demo test install install-dev lint bench clean
+
+$(BIN)/python:
+	$(PYTHON) -m venv $(VENV)
+
+$(VENV)/.installed: pyproject.toml | $(BIN)/python
+	$(PIP) "$(TORCH_SPEC)"
+	$(PIP) -e .
+	touch $@
+
+$(VENV)/.installed-dev: pyproject.toml | $(BIN)/python
+	$(PIP) "$(TORCH_SPEC)"
+	$(PIP) -e ".[dev]"
+	touch $@ $(VENV)/.installed
+
+install: $(VENV)/.installed
+install-dev: $(VENV)/.installed-dev
+
+demo: install
+	$(BIN)/character-rl demo
+
+# pytest exits 5 when it collects no test; that is not a failure of the suite.
+test: install-dev
+	$(BIN)/python -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
+
+lint: install-dev
+	$(BIN)/ruff check character_rl tests benchmarks
+
+bench: install
+	$(BIN)/python benchmarks/sim_step.py
+
+clean:
+	rm -rf $(VENV) runs/demo

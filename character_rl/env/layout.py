@@ -1,0 +1,104 @@
+"""The fixed layouts every layer shares: the 14-number observation, the 18-number policy input, C.
+
+Observation (SPEC §3, appendix G.2), index by index::
+
+    0  v      own speed                       m/s      scaled by v_max
+    1  dv_lL  leader, left lane:  v_x - v     m/s      scaled by v_max
+    2  dv_lS  leader, same lane
+    3  dv_lR  leader, right lane
+    4  dv_fL  follower, left lane
+    5  dv_fS  follower, same lane
+    6  dv_fR  follower, right lane
+    7  dp_lL  bumper-to-bumper gap to the left-lane leader   m, >= 0   scaled by the sensing range
+    8  dp_lS
+    9  dp_lR
+    10 dp_fL
+    11 dp_fS
+    12 dp_fR
+    13 k      lane index (0 = rightmost/outermost)            scaled to [-1, 1]
+
+Policy input: ``[o (14, scaled), c scaled to [-1, 1] (3), v*/v_max (1)]`` = 18 numbers.
+Action: ``[acceleration proto-action, lane proto-action]``, both in [-1, 1].
+Reward terms, stored in that order everywhere: ``(R1, R2, R3, r_fail)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+OBS_NAMES: tuple[str, ...] = (
+    "v",
+    "dv_lL", "dv_lS", "dv_lR", "dv_fL", "dv_fS", "dv_fR",
+    "dp_lL", "dp_lS", "dp_lR", "dp_fL", "dp_fS", "dp_fR",
+    "k",
+)  # fmt: skip
+OBS_DIM = len(OBS_NAMES)
+OBS_INDEX: dict[str, int] = {name: i for i, name in enumerate(OBS_NAMES)}
+I_V = 0
+I_DV = slice(1, 7)
+I_DP = slice(7, 13)
+I_K = 13
+# Offsets inside the dv / dp blocks: leader then follower, each left, same, right.
+LEADER_LEFT, LEADER_SAME, LEADER_RIGHT, FOLLOWER_LEFT, FOLLOWER_SAME, FOLLOWER_RIGHT = range(6)
+
+POLICY_INPUT_DIM = OBS_DIM + 3 + 1
+ACTION_DIM = 2
+REWARD_TERM_NAMES: tuple[str, ...] = ("R1", "R2", "R3", "r_fail")
+N_REWARD_TERMS = len(REWARD_TERM_NAMES)
+
+
+@dataclass(frozen=True)
+class CharacterSpace:
+    """The box C of characters: c_k in [low_k, high_k] for k = 1..3 (dimensionless weights)."""
+
+    low: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    high: tuple[float, float, float] = (2.0, 2.0, 2.0)
+
+    def __post_init__(self) -> None:
+        if len(self.low) != 3 or len(self.high) != 3:
+            raise ValueError("character_space: low and high need 3 values each (c1, c2, c3)")
+        for k, (lo, hi) in enumerate(zip(self.low, self.high, strict=True), start=1):
+            if not lo < hi:
+                raise ValueError(f"character_space: c{k} needs low < high, got [{lo}, {hi}]")
+
+    @property
+    def low_array(self) -> np.ndarray:
+        return np.asarray(self.low, dtype=np.float64)
+
+    @property
+    def high_array(self) -> np.ndarray:
+        return np.asarray(self.high, dtype=np.float64)
+
+    def contains(self, c: np.ndarray, atol: float = 1e-9) -> np.ndarray:
+        """Whether each row of ``c`` ([..., 3]) lies inside C."""
+        c = np.asarray(c, dtype=np.float64)
+        return np.all((c >= self.low_array - atol) & (c <= self.high_array + atol), axis=-1)
+
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` characters drawn uniformly from C, shape [n, 3]."""
+        return rng.uniform(self.low_array, self.high_array, size=(n, 3))
+
+    def scale(self, c: np.ndarray) -> np.ndarray:
+        """Map c from C to [-1, 1] per component (the network's view of c)."""
+        lo, hi = self.low_array, self.high_array
+        return 2.0 * (np.asarray(c, dtype=np.float64) - lo) / (hi - lo) - 1.0
+
+    def unscale(self, c_scaled: np.ndarray) -> np.ndarray:
+        """Inverse of :meth:`scale`."""
+        lo, hi = self.low_array, self.high_array
+        return lo + (np.asarray(c_scaled, dtype=np.float64) + 1.0) * 0.5 * (hi - lo)
+
+
+def policy_input(
+    obs_scaled: np.ndarray, c: np.ndarray, v_target_mps: np.ndarray, v_max_mps: float, space: CharacterSpace
+) -> np.ndarray:
+    """The 18-number policy input ``[o, scaled c, v*/v_max]`` for a batch ([n, 14], [n, 3], [n]) as float32."""
+    obs_scaled = np.atleast_2d(obs_scaled)
+    n = obs_scaled.shape[0]
+    out = np.empty((n, POLICY_INPUT_DIM), dtype=np.float32)
+    out[:, :OBS_DIM] = obs_scaled
+    out[:, OBS_DIM : OBS_DIM + 3] = space.scale(np.broadcast_to(c, (n, 3)))
+    out[:, -1] = np.broadcast_to(np.asarray(v_target_mps, dtype=np.float64), (n,)) / v_max_mps
+    return out

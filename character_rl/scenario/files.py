@@ -1,0 +1,153 @@
+"""What every generated scenario folder has in common: atomic creation, the .sumocfg, scenario.json."""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import tempfile
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from character_rl.sim.binaries import sumo_version
+
+SCENARIO_FILE = "scenario.json"
+
+
+@dataclass(frozen=True)
+class ScenarioFiles:
+    """The files of one scenario folder (names relative to ``root``)."""
+
+    root: Path
+    net: str
+    routes: str
+    vehicles: str
+    sumocfg: str
+
+    @property
+    def net_path(self) -> Path:
+        return self.root / self.net
+
+    @property
+    def routes_path(self) -> Path:
+        return self.root / self.routes
+
+    @property
+    def sumocfg_path(self) -> Path:
+        return self.root / self.sumocfg
+
+
+def check_range(field: str, value: float, low: float | None = None, high: float | None = None) -> None:
+    """Raise ValueError naming ``field`` and its allowed range when ``value`` falls outside it."""
+    ok = (low is None or value >= low) and (high is None or value <= high)
+    if not ok:
+        lo = "-inf" if low is None else f"{low:g}"
+        hi = "inf" if high is None else f"{high:g}"
+        raise ValueError(f"{field}: must be in [{lo}, {hi}], got {value:g}")
+
+
+def check_positive(field: str, value: float) -> None:
+    """Raise ValueError naming ``field`` when ``value`` is not > 0."""
+    if not value > 0:
+        raise ValueError(f"{field}: must be > 0, got {value:g}")
+
+
+def _make_temp_dir(out: Path) -> Path:
+    """A fresh temporary folder beside ``out``; ValueError naming ``out`` when that is impossible."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"out: {out} exists and is not a directory")
+    try:
+        out.resolve().parent.mkdir(parents=True, exist_ok=True)
+        return Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.resolve().parent))
+    except OSError as exc:
+        raise ValueError(f"out: cannot write the scenario folder {out} ({exc.strerror})") from exc
+
+
+@contextmanager
+def atomic_directory(out: Path) -> Iterator[Path]:
+    """Yield a temporary folder beside ``out``; on success it replaces ``out``, on failure it vanishes."""
+    tmp = _make_temp_dir(out)
+    try:
+        yield tmp
+        if out.exists():
+            old = out.with_name(f".{out.name}.old")
+            shutil.rmtree(old, ignore_errors=True)
+            out.rename(old)
+            tmp.rename(out)
+            shutil.rmtree(old)
+        else:
+            tmp.rename(out)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` (UTF-8, LF)."""
+    path.write_text(text, encoding="utf-8", newline="\n")
+
+
+def write_sumocfg(root: Path, name: str, net: str, route_files: list[str], step_length_s: float) -> str:
+    """Write ``name.sumocfg`` that plain ``sumo -c`` and ``sumo-gui -c`` open; return its file name."""
+    cfg = f"{name}.sumocfg"
+    write_text(
+        root / cfg,
+        f"""<?xml version="1.0" encoding="UTF-8"?>
+<configuration>
+    <input>
+        <net-file value="{net}"/>
+        <route-files value="{",".join(route_files)}"/>
+    </input>
+    <time>
+        <step-length value="{step_length_s:g}"/>
+    </time>
+    <processing>
+        <time-to-teleport value="-1"/>
+        <collision.action value="warn"/>
+    </processing>
+</configuration>
+""",
+    )
+    return cfg
+
+
+def write_scenario_json(root: Path, params: dict[str, Any], files: dict[str, str], command: str,
+                        netconvert_args: list[str]) -> None:
+    """Record the parameters, SUMO version, files and the exact command in scenario.json."""
+    record = {
+        "params": params,
+        "files": files,
+        "sumo_version": sumo_version(),
+        "command": command,
+        "netconvert_args": netconvert_args,
+    }
+    write_text(root / SCENARIO_FILE, json.dumps(record, indent=2, sort_keys=True) + "\n")
+
+
+def read_scenario(root: Path | str) -> dict[str, Any]:
+    """Read a scenario folder's scenario.json; clear error when the folder is not a scenario."""
+    path = Path(root) / SCENARIO_FILE
+    if not path.exists():
+        raise ValueError(f"scenario: {root} has no {SCENARIO_FILE}; make one with `character-rl scenario ring ...`")
+    return json.loads(path.read_text(encoding="utf-8"))
+
+
+def build_scenario(out: Path, build: Callable[[Path], None]) -> Path:
+    """Run ``build`` into a temporary folder and move it to ``out`` only when it succeeded."""
+    with atomic_directory(out) as tmp:
+        build(tmp)
+    return out
+
+
+def node_xml(node_id: str, radius_m: float, angle_rad: float) -> str:
+    """A plain-XML `<node>` at polar coordinates (m, rad) around the origin."""
+    x, y = radius_m * math.cos(angle_rad), radius_m * math.sin(angle_rad)
+    return f'    <node id="{node_id}" x="{x:.3f}" y="{y:.3f}" type="priority"/>'
+
+
+def arc_shape(radius_m: float, a0_rad: float, a1_rad: float, points: int) -> str:
+    """A SUMO `shape` string: ``points`` segments along the arc from angle a0 to a1 (counter-clockwise)."""
+    angles = [a0_rad + (a1_rad - a0_rad) * k / points for k in range(points + 1)]
+    return " ".join(f"{radius_m * math.cos(a):.3f},{radius_m * math.sin(a):.3f}" for a in angles)

@@ -1,0 +1,209 @@
+"""Who drives: learning agents and SUMO background vehicles, their vehicle types, and their placement.
+
+A population is declarative: groups of learning agents (each with a character c, or drawn from C every
+episode, and a target velocity v*) and groups of SUMO-driven background vehicles (a vType: IDM parameters,
+speed factor, lane-change model; optionally restricted to some lanes). `place_on_ring` puts them on a ring
+at seeded random, non-overlapping positions over the allowed lanes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class VehicleType:
+    """A SUMO vType. Lengths in m, speeds in m/s, accelerations in m/s^2, tau in s."""
+
+    id: str
+    length_m: float = 5.0
+    min_gap_m: float = 2.5
+    accel_mps2: float = 1.0
+    decel_mps2: float = 4.5
+    emergency_decel_mps2: float = 9.0
+    tau_s: float = 1.0
+    sigma: float = 0.0
+    max_speed_mps: float = 10.0
+    speed_factor: float = 1.0
+    speed_dev: float = 0.0
+    car_follow_model: str = "IDM"
+    lane_change_model: str = "LC2013"
+    color: str = "1,1,0"
+
+    def __post_init__(self) -> None:
+        for name in ("length_m", "accel_mps2", "decel_mps2", "emergency_decel_mps2", "tau_s", "max_speed_mps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"vtype {self.id}: {name} must be > 0, got {getattr(self, name)}")
+        if self.min_gap_m < 0:
+            raise ValueError(f"vtype {self.id}: min_gap_m must be >= 0, got {self.min_gap_m}")
+        if not 0 <= self.sigma <= 1:
+            raise ValueError(f"vtype {self.id}: sigma must be in [0, 1], got {self.sigma}")
+
+    def to_xml(self) -> str:
+        """The `<vType>` element for a SUMO route file."""
+        attrs = {
+            "id": self.id,
+            "length": self.length_m,
+            "minGap": self.min_gap_m,
+            "accel": self.accel_mps2,
+            "decel": self.decel_mps2,
+            "emergencyDecel": self.emergency_decel_mps2,
+            "tau": self.tau_s,
+            "sigma": self.sigma,
+            "maxSpeed": self.max_speed_mps,
+            "speedFactor": self.speed_factor,
+            "speedDev": self.speed_dev,
+            "carFollowModel": self.car_follow_model,
+            "laneChangeModel": self.lane_change_model,
+            "color": self.color,
+        }
+        body = " ".join(f"{k}={quoteattr(str(v))}" for k, v in attrs.items())
+        return f"<vType {body}/>"
+
+
+AGENT_VTYPE = VehicleType(id="agent", color="1,0.2,0.2")
+"""Learning agents: accel = a_max of the action; SUMO only applies their commands (and its backstop)."""
+
+BACKGROUND_VTYPE = VehicleType(id="background", accel_mps2=1.5, sigma=0.2, color="0.6,0.6,0.6")
+"""Default SUMO-driven background vehicle: IDM, mild driver imperfection."""
+
+
+@dataclass(frozen=True)
+class AgentGroup:
+    """``count`` learning agents; ``character`` None means drawn from C every episode."""
+
+    count: int
+    character: tuple[float, float, float] | None = None
+    v_target_mps: float = 3.5
+
+    def __post_init__(self) -> None:
+        if self.count < 0:
+            raise ValueError(f"agents.count must be >= 0, got {self.count}")
+        if self.v_target_mps <= 0:
+            raise ValueError(f"agents.v_target_mps must be > 0, got {self.v_target_mps}")
+
+
+@dataclass(frozen=True)
+class BackgroundGroup:
+    """``count`` SUMO-driven vehicles of ``vtype``, placed on ``lanes`` (None: any lane)."""
+
+    count: int
+    vtype: VehicleType = BACKGROUND_VTYPE
+    lanes: tuple[int, ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.count < 0:
+            raise ValueError(f"background.count must be >= 0, got {self.count}")
+
+
+@dataclass(frozen=True)
+class Population:
+    """Everyone on the road: learning agent groups and background groups."""
+
+    agents: tuple[AgentGroup, ...] = (AgentGroup(21),)
+    background: tuple[BackgroundGroup, ...] = ()
+    agent_vtype: VehicleType = AGENT_VTYPE
+
+    @property
+    def n_agents(self) -> int:
+        return sum(g.count for g in self.agents)
+
+    @property
+    def n_background(self) -> int:
+        return sum(g.count for g in self.background)
+
+    @property
+    def n_vehicles(self) -> int:
+        return self.n_agents + self.n_background
+
+    def vtypes(self) -> list[VehicleType]:
+        """Every distinct vType used, agents' first."""
+        out = [self.agent_vtype]
+        for g in self.background:
+            if g.vtype.id not in {t.id for t in out}:
+                out.append(g.vtype)
+        return out
+
+    def validate_lanes(self, n_lanes: int) -> None:
+        """Raise ValueError when a background group names a lane the road does not have."""
+        for i, g in enumerate(self.background):
+            for lane in g.lanes or ():
+                if not 0 <= lane < n_lanes:
+                    raise ValueError(f"background[{i}].lanes: lane {lane} outside 0..{n_lanes - 1}")
+
+
+@dataclass(frozen=True)
+class Placement:
+    """Where each vehicle starts: lane index and front-bumper position along the ring (m)."""
+
+    lane: np.ndarray
+    position_m: np.ndarray
+    vehicle_ids: list[str] = field(default_factory=list)
+    type_ids: list[str] = field(default_factory=list)
+
+
+def min_spacing_m(vtype: VehicleType) -> float:
+    """Front-to-front spacing a vehicle needs at placement (m): its length, its min gap, 1 m of slack."""
+    return vtype.length_m + vtype.min_gap_m + 1.0
+
+
+def check_ring_capacity(population: Population, ring_length_m: float, n_lanes: int) -> None:
+    """Raise ValueError when the vehicles cannot fit on the ring without overlapping."""
+    spacing = max(min_spacing_m(t) for t in population.vtypes())
+    capacity = int(ring_length_m // spacing) * n_lanes
+    if population.n_vehicles > capacity:
+        raise ValueError(
+            f"length: a {ring_length_m:g} m ring with {n_lanes} lane(s) holds at most {capacity} vehicles "
+            f"({spacing:g} m each), but the population has {population.n_vehicles}; use a longer ring "
+            "or fewer vehicles"
+        )
+
+
+def _place_lane(rng: np.random.Generator, n: int, ring_length_m: float, spacing_m: float) -> np.ndarray:
+    """``n`` uniformly random positions on a circle of ``ring_length_m`` at least ``spacing_m`` apart."""
+    free = ring_length_m - n * spacing_m
+    if free < 0:
+        raise ValueError(f"length: {n} vehicles need {n * spacing_m:g} m in one lane, the ring has {ring_length_m:g} m")
+    u = np.sort(rng.uniform(0.0, free, size=n))
+    return np.mod(u + spacing_m * np.arange(n) + rng.uniform(0.0, ring_length_m), ring_length_m)
+
+
+def place_on_ring(
+    population: Population, ring_length_m: float, n_lanes: int, rng: np.random.Generator
+) -> Placement:
+    """Seeded random placement of everyone over the allowed lanes, without overlaps.
+
+    Vehicle ids: agents ``agent_0..``, background ``bg_0..`` (in group order).
+    """
+    check_ring_capacity(population, ring_length_m, n_lanes)
+    population.validate_lanes(n_lanes)
+    spacing = max(min_spacing_m(t) for t in population.vtypes())
+    per_lane = int(ring_length_m // spacing)
+    ids: list[str] = [f"agent_{i}" for i in range(population.n_agents)]
+    types: list[str] = [population.agent_vtype.id] * population.n_agents
+    allowed: list[tuple[int, ...]] = [tuple(range(n_lanes))] * population.n_agents
+    k = 0
+    for g in population.background:
+        for _ in range(g.count):
+            ids.append(f"bg_{k}")
+            types.append(g.vtype.id)
+            allowed.append(g.lanes or tuple(range(n_lanes)))
+            k += 1
+    # Restricted vehicles choose first, so lanes they need are not filled by the unrestricted ones.
+    order = sorted(range(len(ids)), key=lambda i: (len(allowed[i]), rng.random()))
+    lane = np.empty(len(ids), dtype=np.int64)
+    load = np.zeros(n_lanes, dtype=np.int64)
+    for i in order:
+        options = [ln for ln in allowed[i] if load[ln] < per_lane]
+        if not options:
+            raise ValueError(f"lanes: no room left for {ids[i]} on lanes {allowed[i]}")
+        lane[i] = options[int(rng.integers(len(options)))]
+        load[lane[i]] += 1
+    position = np.empty(len(ids), dtype=np.float64)
+    for ln in range(n_lanes):
+        members = np.flatnonzero(lane == ln)
+        position[members] = _place_lane(rng, len(members), ring_length_m, spacing)
+    return Placement(lane=lane, position_m=position, vehicle_ids=ids, type_ids=types)

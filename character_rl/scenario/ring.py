@@ -1,0 +1,222 @@
+"""The paper's closed multi-lane ring ("L-lane roundabout"), built from arc-shaped edges by netconvert.
+
+The ring is driven counter-clockwise, so lane index 0 is the outermost (rightmost) lane and "left" (+1) is
+inward. It is cut into ``n_edges`` arcs; netconvert runs without internal junction links, so a vehicle's
+position along the ring is its edge's offset plus its lane position, the same for every lane. Vehicles
+circulate forever on looping routes (SUMO's route ``repeat``), one route starting on each edge.
+"""
+
+from __future__ import annotations
+
+import math
+import shlex
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from character_rl.scenario.files import (
+    arc_shape,
+    build_scenario,
+    check_positive,
+    check_range,
+    node_xml,
+    write_scenario_json,
+    write_sumocfg,
+    write_text,
+)
+from character_rl.scenario.population import (
+    AGENT_VTYPE,
+    BACKGROUND_VTYPE,
+    AgentGroup,
+    Population,
+    check_ring_capacity,
+    place_on_ring,
+)
+from character_rl.sim.binaries import run_netconvert
+
+MAX_LANES = 6
+ROUTE_REPEAT = 1000  # laps a looping route lasts: 1000 x 300 m = 300 km, far beyond any episode
+NAME = "ring"
+
+
+@dataclass(frozen=True)
+class RingSpec:
+    """A closed ring: lane count, circumference (m), speed limit (m/s), default population size."""
+
+    lanes: int = 3
+    length_m: float = 300.0
+    speed_limit_mps: float = 10.0
+    vehicles: int = 21
+    n_edges: int = 4
+    arc_points: int = 32
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        check_range("lanes", self.lanes, 1, MAX_LANES)
+        if int(self.lanes) != self.lanes:
+            raise ValueError(f"lanes: must be an integer in [1, {MAX_LANES}], got {self.lanes}")
+        check_positive("length", self.length_m)
+        check_positive("speed_limit", self.speed_limit_mps)
+        check_range("vehicles", self.vehicles, 0, None)
+        check_range("n_edges", self.n_edges, 2, 64)
+
+    @property
+    def radius_m(self) -> float:
+        return self.length_m / (2 * math.pi)
+
+    def population(self) -> Population:
+        """The default population the .sumocfg shows: ``vehicles`` agent-type cars, driven by SUMO."""
+        return Population(agents=(AgentGroup(self.vehicles),))
+
+
+@dataclass(frozen=True)
+class RingGeometry:
+    """What the env needs to know of a built ring: edge order and offsets (m), circumference, lanes."""
+
+    edges: tuple[str, ...]
+    edge_offset_m: dict[str, float]
+    edge_length_m: dict[str, float]
+    length_m: float
+    n_lanes: int
+
+    @classmethod
+    def from_net(cls, net_file: Path | str) -> RingGeometry:
+        """Read a ring's geometry from its .net.xml; clear error when the network is not a closed ring."""
+        import sumolib
+
+        net = sumolib.net.readNet(str(net_file))
+        edges = [e for e in net.getEdges() if not e.getID().startswith(":")]
+        if not edges:
+            raise ValueError(f"net: {net_file} has no edges")
+        by_id = {e.getID(): e for e in edges}
+        order = [edges[0]]
+        while True:
+            nxt = [e for e in order[-1].getOutgoing() if e.getID() in by_id]
+            if len(nxt) != 1:
+                raise ValueError(f"net: {net_file} is not a ring (edge {order[-1].getID()} has {len(nxt)} successors)")
+            if nxt[0] is order[0]:
+                break
+            if nxt[0] in order:
+                raise ValueError(f"net: {net_file} is not a ring (the loop does not close at its first edge)")
+            order.append(nxt[0])
+        if len(order) != len(edges):
+            raise ValueError(f"net: {net_file} is not a ring ({len(edges) - len(order)} edges off the loop)")
+        lanes = {e.getLaneNumber() for e in order}
+        if len(lanes) != 1:
+            raise ValueError(f"net: {net_file} is not a ring of constant width (lane counts {sorted(lanes)})")
+        offsets, lengths, total = {}, {}, 0.0
+        for e in order:
+            offsets[e.getID()] = total
+            lengths[e.getID()] = e.getLength()
+            total += e.getLength()
+        return cls(tuple(e.getID() for e in order), offsets, lengths, total, lanes.pop())
+
+    def locate(self, position_m: float) -> tuple[str, float]:
+        """The edge and lane position (m) of a ring position."""
+        position_m = position_m % self.length_m
+        for edge in reversed(self.edges):
+            if position_m >= self.edge_offset_m[edge]:
+                return edge, min(position_m - self.edge_offset_m[edge], self.edge_length_m[edge] - 1e-3)
+        raise AssertionError("unreachable")  # pragma: no cover
+
+    def ring_position(self, edge: np.ndarray | list[str], lane_position_m: np.ndarray) -> np.ndarray:
+        """Ring positions (m) from edge ids and lane positions."""
+        offsets = np.array([self.edge_offset_m[e] for e in edge], dtype=np.float64)
+        return np.mod(offsets + np.asarray(lane_position_m, dtype=np.float64), self.length_m)
+
+
+def _plain_xml(spec: RingSpec) -> tuple[str, str]:
+    r, n = spec.radius_m, spec.n_edges
+    nodes = [node_xml(f"n{i}", r, 2 * math.pi * i / n) for i in range(n)]
+    edges = []
+    for i in range(n):
+        shape = arc_shape(r, 2 * math.pi * i / n, 2 * math.pi * (i + 1) / n, spec.arc_points)
+        edges.append(
+            f'    <edge id="e{i}" from="n{i}" to="n{(i + 1) % n}" numLanes="{spec.lanes}" '
+            f'speed="{spec.speed_limit_mps:g}" shape="{shape}"/>'
+        )
+    return (
+        "<nodes>\n" + "\n".join(nodes) + "\n</nodes>\n",
+        "<edges>\n" + "\n".join(edges) + "\n</edges>\n",
+    )
+
+
+def route_id(edge: str) -> str:
+    """The looping route that starts on ``edge``."""
+    return f"loop_{edge}"
+
+
+def _routes_xml(spec: RingSpec, population: Population) -> str:
+    n = spec.n_edges
+    vtypes = {t.id: t for t in (AGENT_VTYPE, BACKGROUND_VTYPE, *population.vtypes())}
+    lines = ["<routes>", *(f"    {t.to_xml()}" for t in vtypes.values())]
+    for i in range(n):
+        edges = " ".join(f"e{(i + k) % n}" for k in range(n))
+        lines.append(f'    <route id="{route_id(f"e{i}")}" edges="{edges}" repeat="{ROUTE_REPEAT}"/>')
+    lines.append("</routes>")
+    return "\n".join(lines) + "\n"
+
+
+def _vehicles_xml(spec: RingSpec, population: Population, geometry: RingGeometry) -> str:
+    rng = np.random.default_rng(spec.seed)
+    placement = place_on_ring(population, geometry.length_m, geometry.n_lanes, rng)
+    order = np.argsort(placement.position_m, kind="stable")
+    lines = ["<routes>"]
+    for i in order:
+        edge, pos = geometry.locate(float(placement.position_m[i]))
+        lines.append(
+            f'    <vehicle id="{placement.vehicle_ids[i]}" type="{placement.type_ids[i]}" '
+            f'route="{route_id(edge)}" depart="0" departLane="{placement.lane[i]}" departPos="{pos:.2f}" '
+            'departSpeed="0"/>'
+        )
+    lines.append("</routes>")
+    return "\n".join(lines) + "\n"
+
+
+NETCONVERT_ARGS = [
+    "--node-files", f"{NAME}.nod.xml",
+    "--edge-files", f"{NAME}.edg.xml",
+    "--output-file", f"{NAME}.net.xml",
+    "--no-turnarounds", "true",
+    "--no-internal-links", "true",
+    "--junctions.corner-detail", "0",
+    "--output.street-names", "false",
+]  # fmt: skip
+
+
+def ring_command(spec: RingSpec, out: Path | str) -> str:
+    """The CLI command that builds this ring."""
+    return shlex.join(
+        ["character-rl", "scenario", "ring", "--lanes", str(spec.lanes), "--length", f"{spec.length_m:g}",
+         "--vehicles", str(spec.vehicles), "--speed-limit", f"{spec.speed_limit_mps:g}", "--seed", str(spec.seed),
+         "--out", str(out)]
+    )  # fmt: skip
+
+
+def build_ring(spec: RingSpec, out: Path | str, step_length_s: float = 0.1) -> Path:
+    """Generate the ring scenario folder ``out`` (atomically: all files or none)."""
+    out = Path(out)
+    population = spec.population()
+    check_ring_capacity(population, spec.length_m, spec.lanes)
+
+    def build(tmp: Path) -> None:
+        nod, edg = _plain_xml(spec)
+        write_text(tmp / f"{NAME}.nod.xml", nod)
+        write_text(tmp / f"{NAME}.edg.xml", edg)
+        run_netconvert(NETCONVERT_ARGS, cwd=tmp)
+        geometry = RingGeometry.from_net(tmp / f"{NAME}.net.xml")
+        write_text(tmp / f"{NAME}.rou.xml", _routes_xml(spec, population))
+        write_text(tmp / f"{NAME}.vehicles.rou.xml", _vehicles_xml(spec, population, geometry))
+        files = {
+            "nodes": f"{NAME}.nod.xml",
+            "edges": f"{NAME}.edg.xml",
+            "net": f"{NAME}.net.xml",
+            "routes": f"{NAME}.rou.xml",
+            "vehicles": f"{NAME}.vehicles.rou.xml",
+        }
+        files["sumocfg"] = write_sumocfg(tmp, NAME, files["net"], [files["routes"], files["vehicles"]], step_length_s)
+        params = {"kind": "ring", **asdict(spec), "circumference_m": geometry.length_m}
+        write_scenario_json(tmp, params, files, ring_command(spec, out), ["netconvert", *NETCONVERT_ARGS])
+
+    return build_scenario(out, build)

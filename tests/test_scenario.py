@@ -1,0 +1,118 @@
+"""Scenario generation with netconvert: geometry read back with sumolib, files, and bad parameters."""
+
+from __future__ import annotations
+
+import json
+import re
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+import sumolib
+
+from character_rl.cli import main
+from character_rl.scenario.population import BackgroundGroup, Population, place_on_ring
+from character_rl.scenario.ring import RingGeometry, RingSpec, build_ring
+from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
+
+
+@pytest.mark.parametrize(("lanes", "length"), [(3, 300.0), (2, 500.0), (1, 120.0)])
+def test_ring_circumference_and_lane_count_match_the_request(tmp_path: Path, lanes: int, length: float) -> None:
+    out = build_ring(RingSpec(lanes=lanes, length_m=length, vehicles=5), tmp_path / "ring")
+    net = sumolib.net.readNet(str(out / "ring.net.xml"))
+    edges = [e for e in net.getEdges() if not e.getID().startswith(":")]
+    assert abs(sum(e.getLength() for e in edges) - length) / length < 0.01
+    assert {e.getLaneNumber() for e in edges} == {lanes}
+    geometry = RingGeometry.from_net(out / "ring.net.xml")
+    assert geometry.n_lanes == lanes and len(geometry.edges) == 4
+
+
+def test_ring_edges_are_arcs_and_have_no_u_turns(default_scenario: Path) -> None:
+    root = ET.parse(default_scenario / "ring.net.xml").getroot()
+    connections = root.findall("connection")
+    assert connections and all(c.get("dir") == "s" for c in connections)
+    shapes = [e.find("lane").get("shape") for e in root.findall("edge") if not e.get("id").startswith(":")]
+    assert all(len(s.split()) > 20 for s in shapes), "arc-shaped edges need many shape points"
+
+
+def test_ring_routes_loop_forever(default_scenario: Path) -> None:
+    routes = ET.parse(default_scenario / "ring.rou.xml").getroot().findall("route")
+    assert len(routes) == 4 and all(int(r.get("repeat")) >= 100 for r in routes)
+
+
+def _strip_generated(text: str) -> str:
+    return re.sub(r"<!--.*?-->", "", text, flags=re.S)
+
+
+def test_shipped_default_scenario_is_what_the_command_makes(tmp_path: Path, default_scenario: Path) -> None:
+    record = json.loads((default_scenario / "scenario.json").read_text())
+    argv = record["command"].split()[1:]
+    argv[argv.index("--out") + 1] = str(tmp_path / "rebuilt")
+    assert main(argv) == 0
+    for name in record["files"].values():
+        shipped = _strip_generated((default_scenario / name).read_text())
+        rebuilt = _strip_generated((tmp_path / "rebuilt" / name).read_text())
+        assert shipped == rebuilt, name
+    again = json.loads((tmp_path / "rebuilt" / "scenario.json").read_text())
+    assert {k: v for k, v in again.items() if k != "command"} == {k: v for k, v in record.items() if k != "command"}
+
+
+def test_roundabout_has_sumo_roundabout_element(tmp_path: Path) -> None:
+    out = build_roundabout(RoundaboutSpec(arms=4), tmp_path / "rb")
+    root = ET.parse(out / "roundabout.net.xml").getroot()
+    (element,) = root.findall("roundabout")
+    assert len(element.get("nodes").split()) == 4
+    flows = ET.parse(out / "roundabout.rou.xml").getroot().findall("flow")
+    assert len(flows) == 12
+    assert json.loads((out / "scenario.json").read_text())["params"]["kind"] == "roundabout"
+
+
+def test_placement_has_no_overlaps_and_respects_lane_restrictions() -> None:
+    pop = Population(background=(BackgroundGroup(count=8, lanes=(0,)),))
+    p = place_on_ring(pop, 300.0, 3, np.random.default_rng(3))
+    assert len(p.vehicle_ids) == 29
+    assert np.all(p.lane[21:] == 0)
+    for lane in range(3):
+        pos = np.sort(p.position_m[p.lane == lane])
+        gaps = np.diff(np.concatenate([pos, pos[:1] + 300.0]))
+        assert np.all(gaps >= 7.5)
+
+
+def test_placement_is_seeded() -> None:
+    pop = Population()
+    a = place_on_ring(pop, 300.0, 3, np.random.default_rng(1))
+    b = place_on_ring(pop, 300.0, 3, np.random.default_rng(1))
+    c = place_on_ring(pop, 300.0, 3, np.random.default_rng(2))
+    assert np.array_equal(a.position_m, b.position_m) and not np.array_equal(a.position_m, c.position_m)
+
+
+BAD = [
+    (["ring", "--lanes", "0"], "lanes"),
+    (["ring", "--lanes", "7"], "lanes"),
+    (["ring", "--length", "-5"], "length"),
+    (["ring", "--length", "50"], "length"),
+    (["roundabout", "--arms", "9"], "arms"),
+    (["roundabout", "--arms", "-1"], "arms"),
+    (["roundabout", "--radius", "0"], "radius"),
+    (["roundabout", "--arm-length", "0"], "arm_length"),
+    (["roundabout", "--lanes", "7"], "lanes"),
+]
+
+
+@pytest.mark.parametrize(("args", "field"), BAD)
+def test_bad_parameters_give_one_clear_error_and_no_output(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], args: list[str], field: str
+) -> None:
+    out = tmp_path / "out"
+    assert main(["scenario", *args, "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"error: {field}:")
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_unwritable_directory_is_a_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("not a folder")
+    assert main(["scenario", "ring", "--out", str(blocker / "ring")]) == 2
+    assert capsys.readouterr().err.startswith("error: out:")

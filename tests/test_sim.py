@@ -1,0 +1,87 @@
+"""The SUMO session on real SUMO: circulation, safety, determinism, one libsumo per process."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from character_rl.scenario.files import read_scenario
+from character_rl.scenario.population import BACKGROUND_VTYPE, BackgroundGroup, Population, place_on_ring
+from character_rl.scenario.ring import RingGeometry, route_id
+from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
+from character_rl.sim.session import SumoSession
+
+
+def _session(scenario: Path, seed: int = 0, with_vehicles: bool = True) -> SumoSession:
+    files = read_scenario(scenario)["files"]
+    routes = [scenario / files["routes"]] + ([scenario / files["vehicles"]] if with_vehicles else [])
+    return SumoSession(scenario / files["net"], routes, seed=seed)
+
+
+def test_default_ring_runs_3000_steps_without_teleport_or_collision(default_scenario: Path) -> None:
+    with _session(default_scenario) as sim:
+        sim.step()
+        for vid in sim.api.vehicle.getIDList():
+            sim.subscribe(vid)
+        collisions = teleports = 0
+        for _ in range(3000):
+            collisions += len(sim.step())
+            teleports += sim.teleport_count()
+        state = sim.read_vehicles()
+    assert len(state) == 21
+    assert collisions == 0 and teleports == 0
+    assert state.speed_mps.mean() > 1.0, "vehicles keep circulating"
+
+
+def _trajectory(scenario: Path, seed: int, steps: int = 300) -> np.ndarray:
+    geometry = RingGeometry.from_net(scenario / "ring.net.xml")
+    pop = Population(agents=(), background=(BackgroundGroup(count=21, vtype=BACKGROUND_VTYPE),))
+    placement = place_on_ring(pop, geometry.length_m, geometry.n_lanes, np.random.default_rng(seed))
+    rows = []
+    with _session(scenario, seed=seed, with_vehicles=False) as sim:
+        for vid, lane, pos in zip(placement.vehicle_ids, placement.lane, placement.position_m, strict=True):
+            edge, lane_pos = geometry.locate(float(pos))
+            sim.add_vehicle(vid, route_id(edge), BACKGROUND_VTYPE.id, int(lane), lane_pos)
+        for _ in range(steps):
+            sim.step()
+            s = sim.read_vehicles()
+            order = np.argsort(s.ids)
+            rows.append(np.concatenate([s.lane_position_m[order], s.speed_mps[order], s.lane_index[order]]))
+    return np.array(rows)
+
+
+def test_same_seed_same_trajectories_other_seed_other(default_scenario: Path) -> None:
+    a, b, c = (_trajectory(default_scenario, s) for s in (7, 7, 8))
+    assert np.array_equal(a, b)
+    assert a.shape != c.shape or not np.array_equal(a, c)
+
+
+def test_second_libsumo_session_is_refused(default_scenario: Path) -> None:
+    with _session(default_scenario), pytest.raises(RuntimeError, match="one simulation per process"):
+        _session(default_scenario).start()
+
+
+def test_traci_backend_runs_beside_libsumo(default_scenario: Path) -> None:
+    files = read_scenario(default_scenario)["files"]
+    with _session(default_scenario) as fast, SumoSession(
+        default_scenario / files["net"], [default_scenario / files["routes"], default_scenario / files["vehicles"]],
+        backend="traci",
+    ) as slow:
+        for _ in range(20):
+            fast.step()
+            slow.step()
+        assert fast.time_s == pytest.approx(slow.time_s) == pytest.approx(2.0)
+
+
+def test_roundabout_flows_get_through(tmp_path: Path) -> None:
+    out = build_roundabout(RoundaboutSpec(arms=4, demand_vph=600), tmp_path / "rb")
+    files = read_scenario(out)["files"]
+    arrived = 0
+    with SumoSession(out / files["net"], [out / files["routes"]], seed=1) as sim:
+        for _ in range(3000):
+            sim.step()
+            arrived += sim.api.simulation.getArrivedNumber()
+    # 4 arms x 600 veh/h over 300 s = 200 expected entries; most must have left again.
+    assert arrived > 100
