@@ -64,8 +64,9 @@ class VehicleType:
         return f"<vType {body}/>"
 
 
-AGENT_VTYPE = VehicleType(id="agent", color="1,0.2,0.2")
-"""Learning agents: accel = a_max of the action; SUMO only applies their commands (and its backstop)."""
+AGENT_VTYPE = VehicleType(id="agent", car_follow_model="Krauss", color="1,0.2,0.2")
+"""Learning agents: SUMO only applies their commands; its Krauss safe speed is the backstop that matches
+the safety layer (`character_rl.env.safety`)."""
 
 BACKGROUND_VTYPE = VehicleType(id="background", accel_mps2=1.5, sigma=0.2, color="0.6,0.6,0.6")
 """Default SUMO-driven background vehicle: IDM, mild driver imperfection."""

@@ -1,0 +1,266 @@
+"""The engine under both env classes: learning agents and SUMO traffic on a ring, one step at a time.
+
+Per step: proto-actions -> (acceleration, lane change) -> safety layer -> SUMO -> new state -> the
+six-neighbour observations -> the reward terms. Everything here is arrays over all agents; the PettingZoo
+and Gymnasium classes only translate to and from their dict / single-agent APIs.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from character_rl.env.action import acceleration_from_proto, post_process
+from character_rl.env.layout import ACTION_DIM, OBS_NAMES, CharacterSpace, policy_input
+from character_rl.env.observation import ring_observations, scale_observation
+from character_rl.env.reward import RewardConfig, reward_terms
+from character_rl.env.safety import SafetyConfig, apply_safety
+from character_rl.paths import default_scenario
+from character_rl.scenario.files import read_scenario
+from character_rl.scenario.population import AGENT_VTYPE, AgentGroup, BackgroundGroup, Population, place_on_ring
+from character_rl.scenario.ring import RingGeometry, route_id
+from character_rl.sim.session import SumoSession
+
+BACKSTOP_TOLERANCE_MPS2 = 0.05  # a realised acceleration further than this from the commanded one = backstop
+
+
+@dataclass(frozen=True)
+class EnvConfig:
+    """Every knob of the environment, with the SPEC's defaults (units in the names)."""
+
+    scenario: str | None = None  # scenario folder; None = the shipped default ring
+    n_agents: int = 21
+    background: tuple[BackgroundGroup, ...] = ()
+    episode_steps: int = 3000
+    step_length_s: float = 0.1
+    v_max_mps: float = 10.0
+    v_target_mps: float = 3.5
+    sensing_range_m: float | None = None  # None = the ring's circumference
+    lane_change_W: int = 1
+    character_space: CharacterSpace = field(default_factory=CharacterSpace)
+    reward: RewardConfig = field(default_factory=RewardConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+    initial_speed_mps: float = 0.0
+    backend: str = "libsumo"  # or "traci": slower, but several may run in one process
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.n_agents < 1:
+            raise ValueError(f"n_agents: must be >= 1, got {self.n_agents}")
+        if self.episode_steps < 1:
+            raise ValueError(f"episode_steps: must be >= 1, got {self.episode_steps}")
+        for name in ("step_length_s", "v_max_mps", "v_target_mps"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if self.v_target_mps > self.v_max_mps:
+            raise ValueError(f"v_target_mps: must be <= v_max_mps ({self.v_max_mps}), got {self.v_target_mps}")
+
+    def population(self) -> Population:
+        return Population(agents=(AgentGroup(self.n_agents, v_target_mps=self.v_target_mps),),
+                          background=self.background)
+
+
+@dataclass
+class StepResult:
+    """What one step produced for the agents alive before it (arrays indexed like ``agent_ids``)."""
+
+    obs_scaled: np.ndarray  # [n, 14] at t+1
+    obs_phys: np.ndarray  # [n, 14] at t+1
+    terms: np.ndarray  # [n, 4] (R1, R2, R3, r_fail)
+    reward: np.ndarray  # [n]
+    crashed: np.ndarray  # [n] bool
+    accel_commanded: np.ndarray  # [n] m/s^2 before the safety layer
+    accel_applied: np.ndarray  # [n] m/s^2 after the safety layer
+    accel_realised: np.ndarray  # [n] m/s^2 measured from the speed change
+    lane_requested: np.ndarray  # [n] in {-1, 0, 1}
+    lane_executed: np.ndarray  # [n] the lane change that happened
+    lane_refused: np.ndarray  # [n] bool, by the safety layer or a missing lane
+    accel_capped: np.ndarray  # [n] bool
+    backstop_accel: np.ndarray  # [n] bool: SUMO changed the applied acceleration
+    backstop_lane: np.ndarray  # [n] bool: SUMO refused an approved lane change
+    clipped: np.ndarray  # [n] bool: the proto-action was outside [-1, 1] and got clipped
+
+
+class RingTraffic:
+    """Learning agents (``agent_0..``) and SUMO background vehicles on a ring scenario, via one SumoSession."""
+
+    def __init__(self, config: EnvConfig, *, gui: bool = False) -> None:
+        self.config = config
+        self.scenario = Path(config.scenario) if config.scenario else default_scenario()
+        record = read_scenario(self.scenario)
+        if record["params"].get("kind") != "ring":
+            kind = record["params"].get("kind")
+            raise ValueError(f"scenario: the env drives ring scenarios; {self.scenario} is a {kind}")
+        files = record["files"]
+        self.geometry = RingGeometry.from_net(self.scenario / files["net"])
+        self.n_lanes = self.geometry.n_lanes
+        self.sensing_range_m = config.sensing_range_m or self.geometry.length_m
+        self.population = config.population()
+        self.agent_ids = [f"agent_{i}" for i in range(config.n_agents)]
+        self.sim = SumoSession(self.scenario / files["net"], [self.scenario / files["routes"]],
+                               seed=config.seed, step_length_s=config.step_length_s, gui=gui,
+                               backend="traci" if gui else config.backend)
+        self.characters = np.zeros((config.n_agents, 3))
+        self.v_target = np.full(config.n_agents, config.v_target_mps)
+        self.alive = np.ones(config.n_agents, dtype=bool)
+        self.step_count = 0
+        self._obs_phys_all = np.zeros((0, 14))
+        self._vehicle_ids: list[str] = []
+        self._lengths = np.zeros(0)
+
+    # ---- episode ----------------------------------------------------------------------------------------
+    def reset(self, seed: int, characters: np.ndarray, v_target: np.ndarray) -> None:
+        """Start an episode: SUMO reloaded with ``seed``, everyone placed at random, no overlaps."""
+        if self.sim.api is None:
+            self.sim.seed = seed
+            self.sim.start()
+        else:
+            self.sim.reload(seed)
+        self.characters = np.asarray(characters, dtype=np.float64).reshape(-1, 3).copy()
+        self.v_target = np.asarray(v_target, dtype=np.float64).reshape(-1).copy()
+        rng = np.random.default_rng(seed)
+        placement = place_on_ring(self.population, self.geometry.length_m, self.n_lanes, rng)
+        for vid, vtype, lane, pos in zip(placement.vehicle_ids, placement.type_ids, placement.lane,
+                                         placement.position_m, strict=True):
+            edge, lane_pos = self.geometry.locate(float(pos))
+            self.sim.add_vehicle(vid, route_id(edge), vtype, int(lane), lane_pos, self.config.initial_speed_mps)
+            if vtype == AGENT_VTYPE.id:
+                self.sim.control(vid)
+        self.sim.step()
+        self.alive[:] = True
+        self.step_count = 0
+        self._observe()
+        missing = [a for a in self.agent_ids if a not in self._index]
+        if missing:
+            raise RuntimeError(f"SUMO did not insert {missing}")
+
+    def _observe(self) -> None:
+        state = self.sim.read_vehicles()
+        self._vehicle_ids = state.ids
+        self._index = state.index
+        self._lengths = self.sim.vehicle_lengths(state.ids)
+        position = self.geometry.ring_position(state.edge, state.lane_position_m)
+        self._obs_phys_all = ring_observations(position, state.lane_index, state.speed_mps, self._lengths,
+                                               self.geometry.length_m, self.n_lanes, self.sensing_range_m)
+
+    def agent_rows(self) -> np.ndarray:
+        """Rows of the alive agents in the current vehicle snapshot."""
+        alive = [a for a, ok in zip(self.agent_ids, self.alive, strict=True) if ok]
+        return np.array([self._index[a] for a in alive], dtype=np.int64)
+
+    def observations(self) -> tuple[np.ndarray, np.ndarray]:
+        """(physical [n, 14], scaled [n, 14]) observations of the alive agents."""
+        phys = self._obs_phys_all[self.agent_rows()]
+        return phys, self.scale(phys)
+
+    def scale(self, obs_phys: np.ndarray) -> np.ndarray:
+        return scale_observation(obs_phys, self.config.v_max_mps, self.sensing_range_m, self.n_lanes)
+
+    def policy_inputs(self, obs_scaled: np.ndarray) -> np.ndarray:
+        """The 18-number policy inputs [n, 18] of the alive agents."""
+        return policy_input(obs_scaled, self.characters[self.alive], self.v_target[self.alive],
+                            self.config.v_max_mps, self.config.character_space)
+
+    def all_vehicle_observations(self) -> tuple[list[str], np.ndarray]:
+        """Every vehicle's id and physical observation (agents and background), for recording."""
+        return list(self._vehicle_ids), self._obs_phys_all.copy()
+
+    # ---- one step ---------------------------------------------------------------------------------------
+    def step(self, proto: np.ndarray) -> StepResult:
+        """Apply proto-actions [n_alive, 2] of the alive agents for one step of ``step_length_s``."""
+        cfg = self.config
+        dt = cfg.step_length_s
+        proto = np.asarray(proto, dtype=np.float64)
+        n = int(self.alive.sum())
+        if proto.shape != (n, ACTION_DIM):
+            raise ValueError(f"action: expected shape ({n}, {ACTION_DIM}) for the alive agents, got {proto.shape}")
+        if not np.all(np.isfinite(proto)):
+            raise ValueError("action: contains NaN or inf")
+        clipped = np.any(np.abs(proto) > 1.0, axis=1)
+        proto = np.clip(proto, -1.0, 1.0)
+        alive_ids = [a for a, ok in zip(self.agent_ids, self.alive, strict=True) if ok]
+        obs_now, _ = self.observations()
+        accel_cmd = acceleration_from_proto(proto[:, 0], cfg.reward.a_min_mps2, cfg.reward.a_max_mps2)
+        lane_req = np.asarray(post_process(proto[:, 1], cfg.lane_change_W), dtype=np.int64)
+        safe = apply_safety(obs_now, accel_cmd, lane_req, self.n_lanes, dt, cfg.safety,
+                            sensing_range_m=self.sensing_range_m)
+        v_now = obs_now[:, 0]
+        v_cmd = np.clip(v_now + safe.accel_mps2 * dt, 0.0, cfg.v_max_mps)
+        self.sim.set_speeds(alive_ids, v_cmd)
+        movers = np.flatnonzero(safe.lane_change != 0)
+        if movers.size:
+            lanes = np.rint(obs_now[movers, 13]).astype(np.int64) + safe.lane_change[movers]
+            self.sim.request_lane_changes([alive_ids[i] for i in movers], lanes)
+        collided = set(self.sim.step())
+        self.step_count += 1
+        crashed = np.array([a in collided for a in alive_ids], dtype=bool)
+        for i in np.flatnonzero(crashed):
+            self.sim.remove_vehicle(alive_ids[i])
+        self._observe()
+        obs_next = np.zeros_like(obs_now)
+        present = np.array([a in self._index for a in alive_ids], dtype=bool)
+        crashed |= ~present
+        rows = [self._index[a] for a in np.array(alive_ids)[present]]
+        obs_next[present] = self._obs_phys_all[rows]
+        obs_next[~present] = obs_now[~present]
+        accel_real = (obs_next[:, 0] - v_now) / dt
+        lane_exec = np.rint(obs_next[:, 13] - obs_now[:, 13]).astype(np.int64)
+        expected = (v_cmd - v_now) / dt
+        backstop_accel = present & (np.abs(accel_real - expected) > BACKSTOP_TOLERANCE_MPS2)
+        backstop_lane = present & (safe.lane_change != 0) & (lane_exec != safe.lane_change)
+        terms = reward_terms(obs_next, obs_now, lane_exec, safe.lane_refused, crashed,
+                             self.v_target[self.alive], self.sensing_range_m, cfg.reward)
+        reward = np.einsum("ij,ij->i", self.characters[self.alive], terms[:, :3]) + terms[:, 3]
+        result = StepResult(
+            obs_scaled=self.scale(obs_next), obs_phys=obs_next, terms=terms, reward=reward, crashed=crashed,
+            accel_commanded=accel_cmd, accel_applied=safe.accel_mps2, accel_realised=accel_real,
+            lane_requested=lane_req, lane_executed=lane_exec, lane_refused=safe.lane_refused,
+            accel_capped=safe.accel_capped, backstop_accel=backstop_accel, backstop_lane=backstop_lane,
+            clipped=clipped,
+        )
+        alive_idx = np.flatnonzero(self.alive)
+        self.alive[alive_idx[crashed]] = False
+        return result
+
+    @property
+    def truncated(self) -> bool:
+        return self.step_count >= self.config.episode_steps
+
+    def close(self) -> None:
+        self.sim.close()
+
+
+def obs_info(obs_phys_row: np.ndarray) -> dict[str, float]:
+    """The 14 physical observation values of one agent keyed by the SPEC's names (m, m/s; k as lane index)."""
+    return dict(zip(OBS_NAMES, obs_phys_row.tolist(), strict=True))
+
+
+def step_info(result: StepResult, i: int) -> dict[str, Any]:
+    """The ``info`` dict of agent row ``i`` after a step."""
+    info: dict[str, Any] = {
+        "obs_physical": obs_info(result.obs_phys[i]),
+        "accel_commanded": float(result.accel_commanded[i]),
+        "accel_applied": float(result.accel_applied[i]),
+        "accel_realised": float(result.accel_realised[i]),
+        "lane_change": {
+            "requested": int(result.lane_requested[i]),
+            "executed": int(result.lane_executed[i]),
+            "refused": bool(result.lane_refused[i]),
+        },
+        "safety_interventions": {
+            "accel_capped": bool(result.accel_capped[i]),
+            "lane_refused": bool(result.lane_refused[i] and result.lane_requested[i] != 0),
+            "backstop_accel": bool(result.backstop_accel[i]),
+            "backstop_lane": bool(result.backstop_lane[i]),
+        },
+        "reward_terms": dict(zip(("R1", "R2", "R3", "r_fail"), result.terms[i].tolist(), strict=True)),
+        "crashed": bool(result.crashed[i]),
+    }
+    if result.clipped[i]:
+        info["warning"] = "action outside [-1, 1] was clipped"
+        warnings.warn("action outside [-1, 1] was clipped to the action space", stacklevel=3)
+    return info

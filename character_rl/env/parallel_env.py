@@ -1,0 +1,139 @@
+"""`RoundaboutParallelEnv`: every learning agent at once, as a PettingZoo ParallelEnv.
+
+Observation per agent: Box(18) = [six-neighbour observation (14, scaled to [-1, 1]), c scaled to [-1, 1],
+v*/v_max]. Action per agent: Box(2) in [-1, 1] = (acceleration proto-action, lane proto-action).
+Characters and target velocities come from ``reset(options={"characters": {...}, "target_velocity": {...}})``
+or are drawn from C with the reset seed.
+"""
+
+from __future__ import annotations
+
+import warnings
+from collections.abc import Mapping
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from character_rl.env.core import EnvConfig, RingTraffic, obs_info, step_info
+from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM, policy_input
+
+AgentID = str
+
+
+def _parse_per_agent(options: Mapping[str, Any], key: str, agents: list[str], width: int) -> dict[str, np.ndarray]:
+    """``options[key]`` as {agent: array of ``width``}, with clear errors for unknown agents and bad shapes."""
+    given = options.get(key) or {}
+    if not isinstance(given, Mapping):
+        raise ValueError(f"options[{key!r}]: expected a dict {{agent_id: value}}, got {type(given).__name__}")
+    out = {}
+    for agent, value in given.items():
+        if agent not in agents:
+            raise ValueError(f"options[{key!r}]: unknown agent id {agent!r}; agents are {agents[0]}..{agents[-1]}")
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+        if arr.shape != (width,) or not np.all(np.isfinite(arr)):
+            raise ValueError(f"options[{key!r}][{agent!r}]: expected {width} finite number(s), got {value!r}")
+        out[agent] = arr
+    return out
+
+
+class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
+    """All learning agents on the ring (PettingZoo parallel API); SUMO background vehicles drive alongside."""
+
+    metadata = {"name": "character_rl_roundabout_v0", "render_modes": ["human"], "is_parallelizable": True}
+
+    def __init__(self, config: EnvConfig | None = None, render_mode: str | None = None, **overrides: Any) -> None:
+        if render_mode not in (None, "human"):
+            raise ValueError(f"render_mode: one of None, 'human'; got {render_mode!r}")
+        self.config = replace(config or EnvConfig(), **overrides)
+        self.render_mode = render_mode
+        self.core = RingTraffic(self.config, gui=render_mode == "human")
+        self.possible_agents = list(self.core.agent_ids)
+        self.agents: list[str] = []
+        self._obs_space = spaces.Box(-1.0, 1.0, shape=(POLICY_INPUT_DIM,), dtype=np.float32)
+        self._act_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
+        self._np_random = np.random.default_rng(self.config.seed)
+        self._next_seed: int | None = None
+
+    def observation_space(self, agent: AgentID) -> spaces.Box:
+        return self._obs_space
+
+    def action_space(self, agent: AgentID) -> spaces.Box:
+        return self._act_space
+
+    # ---- reset ------------------------------------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[dict, dict]:
+        """Place everyone at random; characters from ``options`` or drawn from C with the seed."""
+        if seed is not None:
+            self._np_random = np.random.default_rng(seed)
+        episode_seed = int(self._np_random.integers(2**31 - 1))
+        options = options or {}
+        unknown = set(options) - {"characters", "target_velocity"}
+        if unknown:
+            warnings.warn(f"reset options: ignoring unknown key(s) {sorted(unknown)}; known: characters, "
+                          "target_velocity", stacklevel=2)
+        space = self.config.character_space
+        chars = space.sample(self._np_random, len(self.possible_agents))
+        for agent, c in _parse_per_agent(options, "characters", self.possible_agents, 3).items():
+            if not space.contains(c):
+                raise ValueError(f"options['characters'][{agent!r}]: {c.tolist()} is outside C = "
+                                 f"[{list(space.low)}, {list(space.high)}]")
+            chars[self.possible_agents.index(agent)] = c
+        v_target = np.full(len(self.possible_agents), self.config.v_target_mps)
+        for agent, v in _parse_per_agent(options, "target_velocity", self.possible_agents, 1).items():
+            if not 0 < v[0] <= self.config.v_max_mps:
+                raise ValueError(f"options['target_velocity'][{agent!r}]: must be in (0, {self.config.v_max_mps}], "
+                                 f"got {v[0]}")
+            v_target[self.possible_agents.index(agent)] = v[0]
+        self.core.reset(episode_seed, chars, v_target)
+        self.agents = list(self.possible_agents)
+        phys, scaled = self.core.observations()
+        x = self.core.policy_inputs(scaled)
+        obs = {a: x[i] for i, a in enumerate(self.agents)}
+        infos = {a: {"obs_physical": obs_info(phys[i]), "character": chars[i].tolist(),
+                     "target_velocity": float(v_target[i])} for i, a in enumerate(self.agents)}
+        return obs, infos
+
+    # ---- step -------------------------------------------------------------------------------------------
+    def step(self, actions: dict[AgentID, np.ndarray]) -> tuple[dict, dict, dict, dict, dict]:
+        """One 0.1 s step of every alive agent; crashed agents terminate, all truncate after T steps."""
+        if not self.agents:
+            raise RuntimeError("step() called with no alive agents: call reset() first")
+        extra = set(actions) - set(self.agents)
+        if extra:
+            raise ValueError(f"actions: unknown or finished agent id(s) {sorted(extra)}")
+        missing = [a for a in self.agents if a not in actions]
+        if missing:
+            raise ValueError(f"actions: no action for agent(s) {missing}")
+        proto = np.empty((len(self.agents), ACTION_DIM))
+        for i, a in enumerate(self.agents):
+            act = np.asarray(actions[a], dtype=np.float64)
+            if act.shape != (ACTION_DIM,):
+                raise ValueError(f"actions[{a!r}]: expected shape ({ACTION_DIM},), got {act.shape}")
+            proto[i] = act
+        if not np.all(np.isfinite(proto)):
+            bad = [a for i, a in enumerate(self.agents) if not np.all(np.isfinite(proto[i]))]
+            raise ValueError(f"actions: NaN or inf in the action of {bad}")
+        before = list(self.agents)
+        result = self.core.step(proto)
+        rows = [self.possible_agents.index(a) for a in before]
+        x = policy_input(result.obs_scaled, self.core.characters[rows], self.core.v_target[rows],
+                         self.config.v_max_mps, self.config.character_space)
+        truncated = self.core.truncated
+        obs, rew, term, trunc, infos = {}, {}, {}, {}, {}
+        for i, a in enumerate(before):
+            obs[a] = x[i]
+            rew[a] = float(result.reward[i])
+            term[a] = bool(result.crashed[i])
+            trunc[a] = truncated
+            infos[a] = step_info(result, i)
+        self.agents = [a for a in before if not (term[a] or truncated)]
+        return obs, rew, term, trunc, infos
+
+    def render(self) -> None:
+        """sumo-gui shows the simulation live when ``render_mode='human'``; nothing to do per call."""
+
+    def close(self) -> None:
+        self.core.close()
