@@ -74,7 +74,7 @@ class StepResult:
     reward: np.ndarray  # [n]
     crashed: np.ndarray  # [n] bool
     accel_commanded: np.ndarray  # [n] m/s^2 before the safety layer
-    accel_applied: np.ndarray  # [n] m/s^2 after the safety layer
+    accel_applied: np.ndarray  # [n] m/s^2 after the safety layer and the speed bounds [0, v_max]
     accel_realised: np.ndarray  # [n] m/s^2 measured from the speed change
     lane_requested: np.ndarray  # [n] in {-1, 0, 1}
     lane_executed: np.ndarray  # [n] the lane change that happened
@@ -129,7 +129,7 @@ class RingTraffic:
             edge, lane_pos = self.geometry.locate(float(pos))
             self.sim.add_vehicle(vid, route_id(edge), vtype, int(lane), lane_pos, self.config.initial_speed_mps)
             if vtype == AGENT_VTYPE.id:
-                self.sim.control(vid)
+                self.sim.control(vid, backstop=self.config.safety.enabled)
         self.sim.step()
         self.alive[:] = True
         self.step_count = 0
@@ -209,15 +209,15 @@ class RingTraffic:
         obs_next[~present] = obs_now[~present]
         accel_real = (obs_next[:, 0] - v_now) / dt
         lane_exec = np.rint(obs_next[:, 13] - obs_now[:, 13]).astype(np.int64)
-        expected = (v_cmd - v_now) / dt
-        backstop_accel = present & (np.abs(accel_real - expected) > BACKSTOP_TOLERANCE_MPS2)
+        applied = (v_cmd - v_now) / dt  # the safety layer's output within the speed bounds [0, v_max]
+        backstop_accel = present & (np.abs(accel_real - applied) > BACKSTOP_TOLERANCE_MPS2)
         backstop_lane = present & (safe.lane_change != 0) & (lane_exec != safe.lane_change)
         terms = reward_terms(obs_next, obs_now, lane_exec, safe.lane_refused, crashed,
                              self.v_target[self.alive], self.sensing_range_m, cfg.reward)
         reward = np.einsum("ij,ij->i", self.characters[self.alive], terms[:, :3]) + terms[:, 3]
         result = StepResult(
             obs_scaled=self.scale(obs_next), obs_phys=obs_next, terms=terms, reward=reward, crashed=crashed,
-            accel_commanded=accel_cmd, accel_applied=safe.accel_mps2, accel_realised=accel_real,
+            accel_commanded=accel_cmd, accel_applied=applied, accel_realised=accel_real,
             lane_requested=lane_req, lane_executed=lane_exec, lane_refused=safe.lane_refused,
             accel_capped=safe.accel_capped, backstop_accel=backstop_accel, backstop_lane=backstop_lane,
             clipped=clipped,

@@ -22,10 +22,12 @@ from character_rl.sim.binaries import sumo_binary
 # Speed mode bits (SUMO's TraCI docs): 1 safe speed, 2 max accel, 4 max decel, 8 right of way, 16 red lights.
 # Agents keep SUMO's safe-speed check as a backstop, but their acceleration bounds are the env's, not the vType's.
 SPEED_MODE_AGENT = 1 | 8 | 16
+SPEED_MODE_RAW = 0  # no checks at all: the command is applied as is (collisions possible)
 SPEED_MODE_DEFAULT = 31
 # Lane-change mode: 0 in the low bits = no lane changes of SUMO's own; 512 = a requested change respects the
 # other drivers' speed and brake gaps (SUMO's backstop for the safety layer).
 LANE_CHANGE_MODE_AGENT = 512
+LANE_CHANGE_MODE_RAW = 0  # requested changes happen even into an occupied gap
 LANE_CHANGE_MODE_DEFAULT = 1621
 _SUBSCRIBED = (tc.VAR_ROAD_ID, tc.VAR_LANEPOSITION, tc.VAR_LANE_INDEX, tc.VAR_SPEED)
 
@@ -212,11 +214,21 @@ class SumoSession:
         self._require().vehicle.subscribe(vehicle_id, _SUBSCRIBED)
         self._subscribed.add(vehicle_id)
 
-    def control(self, vehicle_id: str, controlled: bool = True) -> None:
-        """Hand a vehicle's speed and lane choice to us (SUMO keeps only its safety checks) or back to SUMO."""
+    def control(self, vehicle_id: str, controlled: bool = True, backstop: bool = True) -> None:
+        """Hand a vehicle's speed and lane choice to us, or back to SUMO.
+
+        Controlled with ``backstop``, SUMO keeps its safe-speed and lane-change gap checks; without, every
+        command is applied as is.
+        """
         api = self._require()
-        api.vehicle.setSpeedMode(vehicle_id, SPEED_MODE_AGENT if controlled else SPEED_MODE_DEFAULT)
-        api.vehicle.setLaneChangeMode(vehicle_id, LANE_CHANGE_MODE_AGENT if controlled else LANE_CHANGE_MODE_DEFAULT)
+        if not controlled:
+            speed_mode, lane_mode = SPEED_MODE_DEFAULT, LANE_CHANGE_MODE_DEFAULT
+        elif backstop:
+            speed_mode, lane_mode = SPEED_MODE_AGENT, LANE_CHANGE_MODE_AGENT
+        else:
+            speed_mode, lane_mode = SPEED_MODE_RAW, LANE_CHANGE_MODE_RAW
+        api.vehicle.setSpeedMode(vehicle_id, speed_mode)
+        api.vehicle.setLaneChangeMode(vehicle_id, lane_mode)
 
     def read_vehicles(self) -> VehicleStates:
         """The state of every subscribed vehicle still in the simulation (one call, no per-vehicle queries)."""

@@ -1,0 +1,149 @@
+"""The environments on real SUMO: peer API suites, the safety layer, bad input, a real RL client."""
+
+from __future__ import annotations
+
+import gymnasium
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+import character_rl  # noqa: F401  (registers character_rl/Roundabout-v0)
+from character_rl.env import EnvConfig, RoundaboutEnv, RoundaboutParallelEnv
+from character_rl.env.core import RingTraffic
+from character_rl.env.layout import OBS_NAMES
+from character_rl.env.safety import SafetyConfig
+
+
+@pytest.mark.filterwarnings("ignore:reset options")
+def test_pettingzoo_parallel_api_suite_passes() -> None:
+    env = RoundaboutParallelEnv(episode_steps=200)
+    try:
+        parallel_api_test(env, num_cycles=300)
+    finally:
+        env.close()
+
+
+def test_pettingzoo_seed_suite_passes() -> None:
+    # Two envs live at once: libsumo allows one simulation per process, so these use TraCI.
+    parallel_seed_test(lambda: RoundaboutParallelEnv(episode_steps=100, backend="traci"), num_cycles=150)
+
+
+def test_gymnasium_env_checker_passes() -> None:
+    env = RoundaboutEnv(episode_steps=100)
+    try:
+        check_env(env, skip_render_check=True)
+    finally:
+        env.close()
+
+
+def test_gymnasium_make_finds_the_registered_env() -> None:
+    env = gymnasium.make("character_rl/Roundabout-v0", episode_steps=10)
+    try:
+        obs, _ = env.reset(seed=0)
+        assert obs.shape == (18,)
+    finally:
+        env.close()
+
+
+def test_info_carries_physical_observation_and_interventions() -> None:
+    env = RoundaboutParallelEnv(episode_steps=5)
+    try:
+        obs, infos = env.reset(seed=1, options={"characters": {"agent_3": [0.5, 1.0, 1.5]},
+                                                "target_velocity": {"agent_3": 4.0}})
+        assert np.allclose(obs["agent_3"][14:17], [-0.5, 0.0, 0.5])
+        assert obs["agent_3"][17] == pytest.approx(0.4)
+        actions = {a: np.zeros(2, dtype=np.float32) for a in env.agents}
+        _, rewards, _, _, infos = env.step(actions)
+        info = infos["agent_3"]
+        assert set(info["obs_physical"]) == set(OBS_NAMES)
+        assert set(info["reward_terms"]) == {"R1", "R2", "R3", "r_fail"}
+        assert set(info["lane_change"]) == {"requested", "executed", "refused"}
+        assert "accel_realised" in info and "safety_interventions" in info
+        terms = info["reward_terms"]
+        assert rewards["agent_3"] == pytest.approx(0.5 * terms["R1"] + terms["R2"] + 1.5 * terms["R3"] + terms["r_fail"])
+    finally:
+        env.close()
+
+
+def _random_drive(config: EnvConfig, steps: int, seed: int = 0) -> dict[str, float]:
+    core = RingTraffic(config)
+    rng = np.random.default_rng(seed)
+    try:
+        core.reset(seed, config.character_space.sample(rng, config.n_agents), np.full(config.n_agents, 3.5))
+        totals = {"agent_steps": 0, "crashed": 0, "refused": 0, "refused_with_r_fail": 0, "close": 0}
+        for _ in range(steps):
+            n = int(core.alive.sum())
+            if n == 0:
+                break
+            r = core.step(rng.uniform(-1, 1, size=(n, 2)))
+            totals["agent_steps"] += n
+            totals["crashed"] += int(r.crashed.sum())
+            asked_refused = r.lane_refused & (r.lane_requested != 0)
+            totals["refused"] += int(asked_refused.sum())
+            totals["refused_with_r_fail"] += int(np.sum(asked_refused & (r.terms[:, 3] == config.reward.r_fail)))
+            totals["close"] += int(np.sum(np.abs(r.accel_realised - r.accel_applied) <= 0.05))
+        return totals
+    finally:
+        core.close()
+
+
+def test_safety_layer_on_random_agents_never_crash_and_sumo_rarely_intervenes() -> None:
+    t = _random_drive(EnvConfig(), steps=3000)
+    assert t["agent_steps"] == 21 * 3000
+    assert t["crashed"] == 0
+    assert t["refused"] > 0 and t["refused_with_r_fail"] == t["refused"]
+    # The realised acceleration equals the safety layer's output on >= 99 % of agent-steps (SUMO's backstop idle).
+    assert t["close"] / t["agent_steps"] >= 0.99
+
+
+def test_safety_layer_off_collisions_happen_and_end_those_agents() -> None:
+    t = _random_drive(EnvConfig(safety=SafetyConfig(enabled=False)), steps=1500)
+    assert t["crashed"] > 0
+
+
+def test_bad_actions_and_options_give_clear_errors() -> None:
+    env = RoundaboutParallelEnv(episode_steps=5)
+    try:
+        env.reset(seed=0)
+        good = {a: np.zeros(2) for a in env.agents}
+        with pytest.raises(ValueError, match="expected shape"):
+            env.step({**good, "agent_0": np.zeros(3)})
+        with pytest.raises(ValueError, match="NaN or inf"):
+            env.step({**good, "agent_0": np.array([np.nan, 0.0])})
+        with pytest.raises(ValueError, match="NaN or inf"):
+            env.step({**good, "agent_0": np.array([np.inf, 0.0])})
+        with pytest.raises(ValueError, match="unknown or finished agent"):
+            env.step({**good, "agent_99": np.zeros(2)})
+        with pytest.raises(ValueError, match="outside C"):
+            env.reset(seed=0, options={"characters": {"agent_0": [3.0, 0.0, 0.0]}})
+        with pytest.raises(ValueError, match="unknown agent id"):
+            env.reset(seed=0, options={"characters": {"car_7": [1.0, 1.0, 1.0]}})
+        env.reset(seed=0)
+        with pytest.warns(UserWarning, match="clipped"):
+            _, _, _, _, infos = env.step({**good, "agent_0": np.array([2.0, 0.0])})
+        assert "clipped" in infos["agent_0"]["warning"]
+    finally:
+        env.close()
+
+
+def test_human_render_without_display_says_so(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    env = RoundaboutParallelEnv(render_mode="human", episode_steps=5)
+    with pytest.raises(RuntimeError, match="needs a display"):
+        env.reset(seed=0)
+
+
+def test_stable_baselines3_td3_trains_on_the_gymnasium_env() -> None:
+    sb3 = pytest.importorskip("stable_baselines3")
+    env = RoundaboutEnv(episode_steps=500)
+    try:
+        model = sb3.TD3("MlpPolicy", env, learning_starts=200, batch_size=64, seed=0,
+                        policy_kwargs={"net_arch": [32, 32]}, verbose=0)
+        model.learn(total_timesteps=2000)
+        assert model.num_timesteps == 2000
+        action, _ = model.predict(env.reset(seed=1)[0], deterministic=True)
+        assert action.shape == (2,)
+    finally:
+        env.close()
