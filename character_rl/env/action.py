@@ -1,0 +1,59 @@
+"""Proto-actions and the post-processor g (appendix D, SPEC §4).
+
+The actor outputs two tanh values: the acceleration proto-action in [-1, 1], mapped linearly onto
+[a_min, a_max] (m/s^2), and the lane proto-action in [-W, W], which the post-processor g turns into one of
+the 2W+1 integer lane actions -W..W (for W = 1: -1 = one lane right, 0 = keep, +1 = one lane left).
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+
+# Proto-actions this close (in bins) below a bin edge go to the upper bin: round-off in computing an edge
+# such as 1/3 must not flip the bin; real policy outputs are never that close by design.
+_EDGE_TOLERANCE = 1e-9
+
+
+def _like_input(proto: object, result: np.ndarray, kind: type) -> object:
+    """``result`` as a Python ``kind`` when ``proto`` was a scalar, else as the array."""
+    if isinstance(proto, np.ndarray) or np.ndim(proto) > 0:
+        return result
+    return kind(result)
+
+
+def post_process(proto: np.ndarray | float, W: int = 1) -> np.ndarray | int:
+    """The post-processor g(a, W) = min(floor((2W+1)/(2W) * (a + W/(2W+1))), W) on a clipped to [-W, W].
+
+    Vectorised: an array in gives an int64 array out, a scalar gives a Python int. For W = 1 the bins are
+    [-1, -1/3) -> -1, [-1/3, 1/3) -> 0 and [1/3, 1] -> +1.
+    """
+    if isinstance(W, bool) or not isinstance(W, numbers.Integral) or W < 1:
+        raise ValueError(f"W must be an integer >= 1, got {W!r}")
+    a = np.clip(np.asarray(proto, dtype=np.float64), -W, W)
+    if np.isnan(a).any():
+        raise ValueError("proto must not contain NaN")
+    bins = np.floor((2 * W + 1) / (2 * W) * (a + W / (2 * W + 1)) + _EDGE_TOLERANCE)
+    result = np.clip(bins, -W, W).astype(np.int64)
+    return _like_input(proto, result, int)
+
+
+def _check_bounds(a_min_mps2: float, a_max_mps2: float) -> None:
+    if not a_min_mps2 < a_max_mps2:
+        raise ValueError(f"a_min_mps2 must be < a_max_mps2, got [{a_min_mps2}, {a_max_mps2}]")
+
+
+def acceleration_from_proto(proto: np.ndarray | float, a_min_mps2: float, a_max_mps2: float) -> np.ndarray | float:
+    """Acceleration (m/s^2) from the proto-action: [-1, 1] -> [a_min, a_max] linearly, clipped to [-1, 1]."""
+    _check_bounds(a_min_mps2, a_max_mps2)
+    a = np.clip(np.asarray(proto, dtype=np.float64), -1.0, 1.0)
+    return _like_input(proto, a_min_mps2 + (a + 1.0) * 0.5 * (a_max_mps2 - a_min_mps2), float)
+
+
+def proto_from_acceleration(accel_mps2: np.ndarray | float, a_min_mps2: float, a_max_mps2: float) -> np.ndarray | float:
+    """Inverse of :func:`acceleration_from_proto`, not clipped: accelerations outside the bounds (the safety
+    layer braking harder) map outside [-1, 1]."""
+    _check_bounds(a_min_mps2, a_max_mps2)
+    accel = np.asarray(accel_mps2, dtype=np.float64)
+    return _like_input(accel_mps2, 2.0 * (accel - a_min_mps2) / (a_max_mps2 - a_min_mps2) - 1.0, float)

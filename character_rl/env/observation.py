@@ -1,0 +1,149 @@
+"""The 14-number observation of every vehicle on a closed multi-lane ring (SPEC §3, appendix G.2).
+
+Layout and index names come from :mod:`character_rl.env.layout`. :func:`ring_observations` returns the
+observation in physical units (m/s, metres, lane index); :func:`scale_observation` maps it to the [-1, 1]
+numbers the policy sees and :func:`unscale_observation` maps those back.
+
+Geometry: every lane of the ring has the same length ``L``, so an arc position is comparable across lanes.
+Positions are FRONT bumpers and are taken modulo ``L``. For the ego and each of its three lanes
+(left = lane + 1, same, right = lane - 1):
+
+* leader: the other vehicle of that lane with the smallest forward distance ``d = (p_x - p_ego) mod L``;
+  a vehicle exactly alongside (``d = 0``) is a leader. Gap ``= max(d - length_x, 0)``.
+* follower: the other vehicle of that lane with the smallest backward distance ``b = (p_ego - p_x) mod L``
+  among those with ``b > 0``. Gap ``= max(b - length_ego, 0)``.
+* ``dv_x = v_x - v_ego``. One vehicle alone in a lane is both leader and follower (it is a ring).
+
+Missing neighbours and missing lanes:
+
+* no vehicle in an existing lane, or its gap beyond the sensing range: gap = sensing range, dv = 0
+  (open road ahead / behind);
+* a lane that does not exist (left of the innermost lane, right of lane 0): gap = 0, dv = 0 (a wall,
+  which makes a lane change there look as bad as it is).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM
+
+# Lane offsets in the order of the layout's L/S/R blocks: left = lane + 1, same, right = lane - 1.
+_LANE_OFFSETS = np.array([1, 0, -1])
+
+
+def _check_ring_inputs(
+    arrays: tuple[np.ndarray, ...],
+    lane: np.ndarray,
+    ring_length_m: float,
+    n_lanes: int,
+    sensing_range_m: float,
+) -> None:
+    if not ring_length_m > 0:
+        raise ValueError(f"ring_length_m must be > 0, got {ring_length_m}")
+    if not sensing_range_m > 0:
+        raise ValueError(f"sensing_range_m must be > 0, got {sensing_range_m}")
+    _check_lanes(n_lanes)
+    shapes = {a.shape for a in arrays}
+    if len(shapes) != 1 or lane.ndim != 1:
+        raise ValueError(f"position_m, lane, speed_mps and length_m need one shape [N], got {sorted(shapes)}")
+    if lane.size and (lane.min() < 0 or lane.max() >= n_lanes):
+        raise ValueError(f"lane must lie in 0..{n_lanes - 1}, got {lane.min()}..{lane.max()}")
+
+
+def _check_lanes(n_lanes: int) -> None:
+    if n_lanes < 1:
+        raise ValueError(f"n_lanes must be >= 1, got {n_lanes}")
+
+
+def ring_observations(
+    position_m: np.ndarray,
+    lane: np.ndarray,
+    speed_mps: np.ndarray,
+    length_m: np.ndarray,
+    ring_length_m: float,
+    n_lanes: int,
+    sensing_range_m: float,
+) -> np.ndarray:
+    """Physical observations [N, 14] of N vehicles on a ring (front-bumper positions in m, lanes, m/s, m).
+
+    Dense [6, N, N] neighbour search (N is a few dozen vehicles).
+    """
+    p = np.asarray(position_m, dtype=np.float64)
+    v = np.asarray(speed_mps, dtype=np.float64)
+    length = np.asarray(length_m, dtype=np.float64)
+    lane = np.asarray(lane).astype(np.int64, copy=False)
+    _check_ring_inputs((p, lane, v, length), lane, ring_length_m, n_lanes, sensing_range_m)
+    n = p.shape[0]
+    if n == 0:
+        return np.empty((0, OBS_DIM), dtype=np.float64)
+
+    # forward[i, j]: distance from i's front bumper forward to j's, in [0, L); backward = the other way round.
+    p = np.mod(p, ring_length_m)
+    forward = p[None, :] - p[:, None]
+    forward[forward < 0] += ring_length_m
+    forward[forward >= ring_length_m] = 0.0  # -tiny + L rounds to L
+    backward = np.where(forward > 0, ring_length_m - forward, np.inf)
+
+    target = lane[None, :] + _LANE_OFFSETS[:, None]  # [3, N] lane looked at, per offset and ego
+    in_lane = lane[None, None, :] == target[:, :, None]  # [3, N, N]
+    in_lane[:, np.arange(n), np.arange(n)] = False  # the ego is nobody's neighbour
+
+    # [6, N, N]: distances to every candidate, leaders (lL, lS, lR) then followers (fL, fS, fR).
+    dist = np.concatenate([np.where(in_lane, forward[None], np.inf), np.where(in_lane, backward[None], np.inf)])
+    nearest = dist.argmin(axis=2)  # [6, N]
+    own_length = np.broadcast_to(length, (3, n))
+    nearest_dist = np.take_along_axis(dist, nearest[..., None], axis=2)[..., 0]
+    gap = np.maximum(nearest_dist - np.concatenate([length[nearest[:3]], own_length]), 0.0)
+    dv = v[nearest] - v[None, :]
+    out_of_range = gap > sensing_range_m  # includes inf: nobody there
+    gap[out_of_range] = sensing_range_m
+    dv[out_of_range] = 0.0
+    lane_missing = np.tile((target < 0) | (target >= n_lanes), (2, 1))
+    gap[lane_missing] = 0.0
+    dv[lane_missing] = 0.0
+
+    obs = np.empty((n, OBS_DIM), dtype=np.float64)
+    obs[:, I_V] = v
+    obs[:, I_DV] = dv.T
+    obs[:, I_DP] = gap.T
+    obs[:, I_K] = lane
+    return obs
+
+
+def _scale_factors(obs: np.ndarray, v_max_mps: float, sensing_range_m: float) -> np.ndarray:
+    """Per-index divisors of the v, dv and dp entries of ``obs`` [..., 14] (the lane index is handled apart)."""
+    if obs.shape[-1:] != (OBS_DIM,):
+        raise ValueError(f"observation must have shape [..., {OBS_DIM}], got {obs.shape}")
+    if not v_max_mps > 0:
+        raise ValueError(f"v_max_mps must be > 0, got {v_max_mps}")
+    if not sensing_range_m > 0:
+        raise ValueError(f"sensing_range_m must be > 0, got {sensing_range_m}")
+    factors = np.empty(OBS_DIM, dtype=np.float64)
+    factors[I_V] = v_max_mps
+    factors[I_DV] = v_max_mps
+    factors[I_DP] = sensing_range_m
+    factors[I_K] = 1.0
+    return factors
+
+
+def scale_observation(obs_phys: np.ndarray, v_max_mps: float, sensing_range_m: float, n_lanes: int) -> np.ndarray:
+    """Scaled observation [..., 14] as float32 in [-1, 1]: v, dv by v_max; gaps by the range; k to [-1, 1].
+
+    The lane index k maps to ``2k/(n_lanes-1) - 1`` (0 on a one-lane road). Values beyond the scale (a
+    speed above v_max) are clipped to [-1, 1].
+    """
+    _check_lanes(n_lanes)
+    obs = np.asarray(obs_phys, dtype=np.float64)
+    scaled = obs / _scale_factors(obs, v_max_mps, sensing_range_m)
+    scaled[..., I_K] = 2.0 * obs[..., I_K] / (n_lanes - 1) - 1.0 if n_lanes > 1 else 0.0
+    return np.clip(scaled, -1.0, 1.0).astype(np.float32)
+
+
+def unscale_observation(obs_scaled: np.ndarray, v_max_mps: float, sensing_range_m: float, n_lanes: int) -> np.ndarray:
+    """Inverse of :func:`scale_observation` (float64, physical units; k is not rounded to an integer)."""
+    _check_lanes(n_lanes)
+    scaled = np.asarray(obs_scaled, dtype=np.float64)
+    obs = scaled * _scale_factors(scaled, v_max_mps, sensing_range_m)
+    obs[..., I_K] = (scaled[..., I_K] + 1.0) * 0.5 * (n_lanes - 1)
+    return obs

@@ -1,0 +1,244 @@
+"""The safety layer ("ADAS", SPEC §6) as a pure function of the physical observation.
+
+The env applies it to every commanded action; the character estimator reuses it as its model of what an
+observer sees. All inputs are physical observations [n, 14] (layout in :mod:`character_rl.env.layout`).
+
+Acceleration cap — SUMO's Krauss safe speed behind the leader::
+
+    g      = max(dp_l - min_gap, 0)                      net gap, m
+    v_l    = max(v + dv_l, 0)                            leader speed, m/s
+    v_safe = -tau*b + sqrt((tau*b)^2 + v_l^2 + 2*b*g)    m/s
+    cap    = max((v_safe - v) / dt, -emergency_decel)
+
+so the speed after one step stays at or below v_safe, and the layer never asks for braking harder than the
+emergency deceleration (as v_safe >= 0, nor for a negative speed). No leader (gap at the sensing range,
+when that is given) gives ``cap = +inf``. In a step that executes a lane change the cap is the lower of
+the caps behind the same-lane leader and behind the target lane's leader.
+
+Lane change into the lane ``k + direction`` (+1 = left, -1 = right) is feasible when that lane exists and::
+
+    dp_l >= lead_gap_min   + secure_gap(v,   v_l)    (the ego behind the target lane's leader)
+    dp_f >= follow_gap_min + secure_gap(v_f, v)      (the target lane's follower behind the ego)
+
+with the Krauss secure gap ``secure_gap(v_back, v_front) = max(0, h*v_back + (v_back^2 - v_front^2)/(2b))``
+(``h = lane_change_headway_s``; with h = tau and the minimum gaps = min_gap this is exactly the Krauss
+condition v_back <= v_safe): with both gaps secure, neither the ego nor its new follower has to brake
+because of the change. ``v_f = v + dv_f``, ``v_l = v + dv_l``: a follower closing in (``dv_f > 0``)
+needs a larger gap. Refused lane changes earn r_fail (see :mod:`character_rl.env.reward`).
+
+With ``enabled=False`` there is no cap and every lane change into an existing lane is executed; a lane
+change into a missing lane is still refused (nobody drives off the road).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from character_rl.env.layout import (
+    FOLLOWER_LEFT,
+    FOLLOWER_RIGHT,
+    I_DP,
+    I_DV,
+    I_K,
+    I_V,
+    LEADER_LEFT,
+    LEADER_RIGHT,
+    LEADER_SAME,
+)
+
+_DV0 = I_DV.start
+_DP0 = I_DP.start
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Parameters of the safety layer (SUMO passenger-car defaults: tau 1 s, decel 4.5, minGap 2.5 m)."""
+
+    enabled: bool = True
+    reaction_time_s: float = 1.0  # Krauss tau
+    decel_mps2: float = 4.5  # Krauss b, the comfortable braking the safe speed assumes
+    emergency_decel_mps2: float = 9.0  # the cap never asks for harder braking than this
+    min_gap_m: float = 2.5  # bumper gap kept to the leader when stopped (SUMO minGap)
+    lead_gap_min_m: float = 2.5  # least bumper gap to the target lane's leader for a lane change
+    follow_gap_min_m: float = 2.5  # least bumper gap to the target lane's follower for a lane change
+    lane_change_headway_s: float = 1.0  # time headway h of the lane-change secure gaps
+
+    def __post_init__(self) -> None:
+        for name in ("decel_mps2", "emergency_decel_mps2"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"safety.{name} must be > 0 m/s^2, got {getattr(self, name)}")
+        for name in (
+            "reaction_time_s",
+            "min_gap_m",
+            "lead_gap_min_m",
+            "follow_gap_min_m",
+            "lane_change_headway_s",
+        ):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"safety.{name} must be >= 0, got {getattr(self, name)}")
+        if self.emergency_decel_mps2 < self.decel_mps2:
+            raise ValueError(
+                f"safety.emergency_decel_mps2 must be >= decel_mps2 ({self.decel_mps2}), "
+                f"got {self.emergency_decel_mps2}"
+            )
+
+
+@dataclass(frozen=True)
+class SafetyResult:
+    """What the safety layer let through, per vehicle ([n] arrays)."""
+
+    accel_mps2: np.ndarray  # applied acceleration, m/s^2
+    lane_change: np.ndarray  # executed lane change in {-1, 0, +1} (int)
+    accel_capped: np.ndarray  # bool: the command exceeded the cap and was lowered to it
+    lane_refused: np.ndarray  # bool: a lane change was asked for and not executed
+
+
+def _as_obs(obs_phys: np.ndarray) -> np.ndarray:
+    obs = np.atleast_2d(np.asarray(obs_phys, dtype=np.float64))
+    if obs.ndim != 2 or obs.shape[1] != I_K + 1:
+        raise ValueError(f"obs_phys must have shape [n, {I_K + 1}], got {np.shape(obs_phys)}")
+    return obs
+
+
+def _as_direction(values: np.ndarray, n: int, name: str) -> np.ndarray:
+    d = np.broadcast_to(np.asarray(values), (n,))
+    if not ((d == -1) | (d == 0) | (d == 1)).all():
+        raise ValueError(f"{name} must be -1, 0 or +1, got {np.unique(d)}")
+    return d.astype(np.int64)
+
+
+def _no_vehicle(gap_m: np.ndarray, sensing_range_m: float | None) -> np.ndarray:
+    """Where a gap at (or beyond) the sensing range stands for "nobody there"."""
+    if sensing_range_m is None:
+        return np.zeros(gap_m.shape, dtype=bool)
+    return gap_m >= sensing_range_m
+
+
+def _krauss_cap(
+    v_mps: np.ndarray,
+    gap_m: np.ndarray,
+    dv_leader_mps: np.ndarray,
+    dt_s: float,
+    config: SafetyConfig,
+    sensing_range_m: float | None = None,
+) -> np.ndarray:
+    """The largest acceleration (m/s^2) keeping the speed at or below the Krauss safe speed behind a leader.
+
+    ``gap_m`` is the bumper gap to the leader, ``dv_leader_mps`` its speed minus the ego's.
+    """
+    if not dt_s > 0:
+        raise ValueError(f"dt_s must be > 0, got {dt_s}")
+    tau_b = config.reaction_time_s * config.decel_mps2
+    g = np.maximum(gap_m - config.min_gap_m, 0.0)
+    v_l = np.maximum(v_mps + dv_leader_mps, 0.0)
+    v_safe = -tau_b + np.sqrt(tau_b**2 + v_l**2 + 2.0 * config.decel_mps2 * g)
+    cap = np.maximum((v_safe - v_mps) / dt_s, -config.emergency_decel_mps2)
+    return np.where(_no_vehicle(gap_m, sensing_range_m), np.inf, cap)
+
+
+def acceleration_cap(
+    obs_phys: np.ndarray,
+    dt_s: float,
+    config: SafetyConfig,
+    *,
+    lane_change: np.ndarray | None = None,
+    sensing_range_m: float | None = None,
+) -> np.ndarray:
+    """Acceleration cap [n] (m/s^2) behind the same-lane leader; +inf everywhere when the layer is disabled.
+
+    ``lane_change``: the executed lane changes; where nonzero, the cap behind the target lane's leader also
+    applies. With ``sensing_range_m`` given, a leader gap at the range means no leader (cap +inf); without it
+    such a gap is taken as a real leader that far away (a loose cap for any range much longer than a braking
+    distance).
+    """
+    obs = _as_obs(obs_phys)
+    if not config.enabled:
+        return np.full(obs.shape[0], np.inf)
+    v = obs[:, I_V]
+    cap = _krauss_cap(v, obs[:, _DP0 + LEADER_SAME], obs[:, _DV0 + LEADER_SAME], dt_s, config, sensing_range_m)
+    if lane_change is None:
+        return cap
+    d = _as_direction(lane_change, obs.shape[0], "lane_change")
+    gap, dv = _target_lane_neighbour(obs, d, LEADER_LEFT, LEADER_RIGHT)
+    return np.where(d != 0, np.minimum(cap, _krauss_cap(v, gap, dv, dt_s, config, sensing_range_m)), cap)
+
+
+def _target_lane_neighbour(
+    obs: np.ndarray, direction: np.ndarray, left: int, right: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(gap m, dv m/s) of the neighbour at layout offset ``left`` or ``right``, as ``direction`` points."""
+    offset = np.where(direction > 0, left, right)
+    rows = np.arange(obs.shape[0])
+    return obs[rows, _DP0 + offset], obs[rows, _DV0 + offset]
+
+
+def _secure_gap_m(v_back: np.ndarray, v_front: np.ndarray, config: SafetyConfig) -> np.ndarray:
+    """Krauss secure gap (m) of a car at ``v_back`` behind one at ``v_front`` (m/s), beyond the least gap."""
+    braking = (v_back**2 - v_front**2) / (2.0 * config.decel_mps2)
+    return np.maximum(config.lane_change_headway_s * v_back + braking, 0.0)
+
+
+def lane_change_feasible(
+    obs_phys: np.ndarray,
+    direction: np.ndarray,
+    n_lanes: int,
+    config: SafetyConfig,
+    *,
+    sensing_range_m: float | None = None,
+) -> np.ndarray:
+    """Whether each vehicle may change one lane in ``direction`` (-1 right, 0 keep, +1 left): bool [n].
+
+    0 is always feasible, a missing lane never; otherwise the target lane's leader and follower gaps must be
+    secure (module docstring). With ``sensing_range_m`` given, a gap at the range means nobody there.
+    """
+    if n_lanes < 1:
+        raise ValueError(f"n_lanes must be >= 1, got {n_lanes}")
+    obs = _as_obs(obs_phys)
+    d = _as_direction(direction, obs.shape[0], "direction")
+    target = np.rint(obs[:, I_K]).astype(np.int64) + d
+    feasible = (d == 0) | ((target >= 0) & (target < n_lanes))
+    if not config.enabled:
+        return feasible
+    v = np.maximum(obs[:, I_V], 0.0)
+    lead_gap, lead_dv = _target_lane_neighbour(obs, d, LEADER_LEFT, LEADER_RIGHT)
+    follow_gap, follow_dv = _target_lane_neighbour(obs, d, FOLLOWER_LEFT, FOLLOWER_RIGHT)
+    lead_ok = _no_vehicle(lead_gap, sensing_range_m) | (
+        lead_gap >= config.lead_gap_min_m + _secure_gap_m(v, np.maximum(v + lead_dv, 0.0), config)
+    )
+    follow_ok = _no_vehicle(follow_gap, sensing_range_m) | (
+        follow_gap >= config.follow_gap_min_m + _secure_gap_m(np.maximum(v + follow_dv, 0.0), v, config)
+    )
+    return feasible & ((d == 0) | (lead_ok & follow_ok))
+
+
+def apply_safety(
+    obs_phys: np.ndarray,
+    accel_mps2: np.ndarray,
+    lane_change: np.ndarray,
+    n_lanes: int,
+    dt_s: float,
+    config: SafetyConfig,
+    *,
+    sensing_range_m: float | None = None,
+) -> SafetyResult:
+    """Apply the layer to commanded accelerations (m/s^2) and lane changes ({-1, 0, +1}) of n vehicles.
+
+    A refused lane change keeps the lane. An executed one caps the acceleration by the same-lane leader and
+    by the target lane's leader, whichever is lower.
+    """
+    obs = _as_obs(obs_phys)
+    n = obs.shape[0]
+    asked = _as_direction(lane_change, n, "lane_change")
+    accel = np.broadcast_to(np.asarray(accel_mps2, dtype=np.float64), (n,))
+    feasible = lane_change_feasible(obs, asked, n_lanes, config, sensing_range_m=sensing_range_m)
+    executed = np.where(feasible, asked, 0)
+    cap = acceleration_cap(obs, dt_s, config, lane_change=executed, sensing_range_m=sensing_range_m)
+    capped = accel > cap
+    return SafetyResult(
+        accel_mps2=np.where(capped, cap, accel),
+        lane_change=executed,
+        accel_capped=capped,
+        lane_refused=asked != executed,
+    )
