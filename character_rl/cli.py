@@ -39,6 +39,36 @@ def _demo(args: argparse.Namespace) -> int:
     return 0
 
 
+def _train(args: argparse.Namespace) -> int:
+    from character_rl.config import load_config
+    from character_rl.rl.train import Trainer, TrainConfig
+
+    config = load_config(TrainConfig, preset=args.preset, file=args.config)
+    overrides = {k: v for k, v in (("seed", args.seed), ("workers", args.workers)) if v is not None}
+    if overrides:
+        from dataclasses import replace
+
+        config = replace(config, **overrides)
+    trainer = Trainer(config, args.out, resume=args.resume)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    print(f"run folder: {args.out}")
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train the multi-character TD3 policy against SUMO traffic")
+    p.add_argument("--preset", default="quick", help="quick (default, ~30 min on 2 cores) or paper")
+    p.add_argument("--config", default=None, help="a TOML file overriding the preset key by key")
+    p.add_argument("--out", required=True, help="run folder, e.g. runs/quick")
+    p.add_argument("--seed", type=int, default=None, help="overrides the config's seed")
+    p.add_argument("--workers", type=int, default=None, help="SUMO worker processes (0 = in-process)")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.set_defaults(func=_train)
+
+
 def _add_scenario(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("scenario", help="generate a SUMO scenario with netconvert")
     kinds = p.add_subparsers(dest="kind", required=True)
@@ -76,6 +106,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     _add_scenario(sub)
     _add_demo(sub)
+    _add_train(sub)
     return parser
 
 

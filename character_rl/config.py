@@ -8,13 +8,18 @@ clear error for an unknown key or a bad value.
 from __future__ import annotations
 
 import dataclasses
-import tomllib
+import sys
 import types
 import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
 from character_rl.paths import REPO_DIR
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 T = TypeVar("T")
 PRESET_DIR = REPO_DIR / "runners" / "configs"

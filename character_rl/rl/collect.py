@@ -1,0 +1,216 @@
+"""Experience collection: episodes of learning agents against SUMO traffic, in-process or in worker processes.
+
+`EpisodeRunner` drives one `RingTraffic` (one SUMO) through episodes; characters are drawn per agent per
+episode from C, and every episode's seed follows from (run seed, worker, episode), so a run replays exactly.
+`ProcessWorker` runs an `EpisodeRunner` in its own process (libsumo allows one SUMO per process); its whole
+interface is `collect(actor_state, n_steps)` and `close()`, small enough for a Ray actor to stand in for it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+
+from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM, policy_input
+
+ActFn = Any  # Callable[[np.ndarray [n, 18]], np.ndarray [n, 2]]
+
+
+def episode_seed(run_seed: int, worker: int, episode: int) -> int:
+    """The SUMO/placement seed of one episode, derived from the run seed."""
+    return int(np.random.SeedSequence([run_seed, worker, episode]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def explore(actions: np.ndarray, sigma: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
+    """Gaussian exploration noise per action dimension (sigma1 on acceleration, sigma2 on lane), clipped to [-1, 1]."""
+    noise = rng.normal(0.0, 1.0, size=actions.shape) * np.asarray(sigma, dtype=np.float64)
+    return np.clip(actions + noise, -1.0, 1.0)
+
+
+@dataclass
+class Transitions:
+    """Many agents' transitions (float32 arrays) plus the statistics of the episodes that ended."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    terms: np.ndarray
+    next_obs: np.ndarray
+    done: np.ndarray
+    episodes: list[dict[str, float]] = field(default_factory=list)
+
+    @classmethod
+    def concatenate(cls, parts: list[Transitions]) -> Transitions:
+        return cls(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("obs", "action", "terms", "next_obs",
+                                                                                "done")),
+                   episodes=[e for p in parts for e in p.episodes])
+
+    def __len__(self) -> int:
+        return len(self.obs)
+
+
+class EpisodeStats:
+    """Running sums over one episode; `summary` gives per-agent-step means."""
+
+    # reward, R1, R2, R3, r_fail, lane requests, refused requests, capped accelerations, crashes, speed (m/s)
+    _N = 1 + N_REWARD_TERMS + 5
+
+    def __init__(self) -> None:
+        self.n = 0
+        self.sums = np.zeros(self._N)
+
+    def add(self, reward: np.ndarray, terms: np.ndarray, requested: np.ndarray, refused: np.ndarray,
+            capped: np.ndarray, crashed: np.ndarray, speed_mps: np.ndarray) -> None:
+        self.n += len(reward)
+        self.sums += np.concatenate([[reward.sum()], terms.sum(axis=0),
+                                     [(requested != 0).sum(), (refused & (requested != 0)).sum(), capped.sum(),
+                                      crashed.sum(), speed_mps.sum()]])
+
+    def summary(self, episode: int, steps: int, n_agents: int) -> dict[str, float]:
+        m = self.sums / max(self.n, 1)
+        names = ("reward_mean", "R1_mean", "R2_mean", "R3_mean", "r_fail_mean", "lane_request_rate",
+                 "lane_refused_rate", "accel_capped_rate")
+        out: dict[str, float] = {"episode": episode, "episode_steps": steps,
+                                 "return_per_agent": float(self.sums[0] / max(n_agents, 1))}
+        out.update({k: float(v) for k, v in zip(names, m, strict=False)})
+        out["crashes"] = float(self.sums[8])
+        out["speed_mean_mps"] = float(m[9])
+        return out
+
+
+class EpisodeRunner:
+    """One SUMO simulation played episode after episode; `run` returns the transitions of ``n_steps`` steps."""
+
+    def __init__(self, config: EnvConfig, seed: int, worker: int = 0, episode_steps: int | None = None) -> None:
+        self.config = config
+        self.seed = seed
+        self.worker = worker
+        self.core = RingTraffic(config)
+        self.episode = 0
+        self.episode_steps = episode_steps or config.episode_steps
+        self._in_episode = False
+        self._stats = EpisodeStats()
+        self._obs_scaled = np.zeros((0, 14))
+
+    def start_episode(self) -> None:
+        """Reset SUMO with this episode's seed and draw every agent's character from C."""
+        seed = episode_seed(self.seed, self.worker, self.episode)
+        rng = np.random.default_rng(seed)
+        n = self.config.n_agents
+        chars = self.config.character_space.sample(rng, n)
+        self.core.reset(seed, chars, np.full(n, self.config.v_target_mps))
+        self._obs_scaled = self.core.observations()[1]
+        self._stats = EpisodeStats()
+        self._in_episode = True
+
+    def abandon_episode(self) -> None:
+        """Drop the running episode (its transitions are already out); the next `run` starts the next one."""
+        if self._in_episode:
+            self.episode += 1
+            self._in_episode = False
+
+    @property
+    def at_episode_boundary(self) -> bool:
+        return not self._in_episode
+
+    def run(self, act: ActFn, n_steps: int) -> Transitions:
+        """Play ``n_steps`` env steps with ``act`` (inputs [n, 18] -> proto-actions [n, 2])."""
+        parts: list[tuple[np.ndarray, ...]] = []
+        finished: list[dict[str, float]] = []
+        for _ in range(n_steps):
+            if not self._in_episode:
+                self.start_episode()
+            x = self.core.policy_inputs(self._obs_scaled).astype(np.float32)
+            alive = np.flatnonzero(self.core.alive)
+            proto = np.asarray(act(x), dtype=np.float64).reshape(len(x), ACTION_DIM)
+            r = self.core.step(proto)
+            x_next = policy_input(r.obs_scaled, self.core.characters[alive], self.core.v_target[alive],
+                                  self.config.v_max_mps, self.config.character_space)
+            parts.append((x, proto.astype(np.float32), r.terms.astype(np.float32), x_next,
+                          r.crashed.astype(np.float32)))
+            self._stats.add(r.reward, r.terms, r.lane_requested, r.lane_refused, r.accel_capped, r.crashed,
+                            r.obs_phys[:, 0])
+            self._obs_scaled = r.obs_scaled[~r.crashed]
+            if self.core.step_count >= self.episode_steps or not self.core.alive.any():
+                finished.append(self._stats.summary(self.episode, self.core.step_count, self.config.n_agents))
+                self.episode += 1
+                self._in_episode = False
+        if not parts:
+            empty = np.zeros((0, POLICY_INPUT_DIM), np.float32)
+            return Transitions(empty, np.zeros((0, 2), np.float32), np.zeros((0, 4), np.float32), empty,
+                               np.zeros(0, np.float32), finished)
+        cols = list(zip(*parts, strict=True))
+        return Transitions(*(np.concatenate(c) for c in cols), episodes=finished)
+
+    def close(self) -> None:
+        self.core.close()
+
+
+class Worker(Protocol):
+    """What the learner needs of a collector: run steps with given actor weights; stop."""
+
+    def collect(self, actor_state: dict[str, torch.Tensor], n_steps: int) -> Transitions: ...
+
+    def close(self) -> None: ...
+
+
+def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
+                 hidden: tuple[int, ...], episode_steps: int | None) -> None:
+    from character_rl.rl.networks import Actor
+
+    torch.set_num_threads(1)
+    runner = EpisodeRunner(config, seed, worker, episode_steps)
+    actor = Actor(hidden)
+    rng = np.random.default_rng([seed, worker, 7])
+
+    def act(x: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return explore(actor(torch.from_numpy(x)).numpy(), sigma, rng)
+
+    try:
+        while True:
+            msg = conn.recv()
+            if msg is None:
+                break
+            state, n_steps = msg
+            actor.load_state_dict(state)
+            conn.send(runner.run(act, n_steps))
+    finally:
+        runner.close()
+        conn.close()
+
+
+class ProcessWorker:
+    """An `EpisodeRunner` in a child process; `collect` is asynchronous via `submit` / `result`."""
+
+    def __init__(self, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
+                 hidden: tuple[int, ...], episode_steps: int | None = None) -> None:
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(target=_worker_main, args=(child, config, seed, worker, sigma, tuple(hidden),
+                                                            episode_steps), daemon=True)
+        self._proc.start()
+        child.close()
+
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int) -> None:
+        self._conn.send(({k: v.detach().clone() for k, v in actor_state.items()}, n_steps))
+
+    def result(self) -> Transitions:
+        return self._conn.recv()
+
+    def collect(self, actor_state: dict[str, torch.Tensor], n_steps: int) -> Transitions:
+        self.submit(actor_state, n_steps)
+        return self.result()
+
+    def close(self) -> None:
+        with contextlib.suppress(BrokenPipeError, OSError):
+            self._conn.send(None)
+        self._proc.join(timeout=10)
+        if self._proc.is_alive():
+            self._proc.kill()

@@ -1,0 +1,297 @@
+"""The training command: multi-character TD3 against SUMO traffic, with progress, metrics, checkpoints, resume.
+
+A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` (one row per episode),
+``checkpoint.pt`` (learner, optimiser, replay buffer, counters; written atomically), and at the end
+``policy.pt`` + ``provenance.json``. Checkpoints are taken at the first episode boundary after every
+``checkpoint_every`` env steps, at the end, and on SIGINT/SIGTERM. A resumed run continues from the last
+checkpoint; when that checkpoint sits on an episode boundary the resumed run is bit-identical to an
+uninterrupted one (an interrupt mid-episode keeps that episode's transitions and starts the next episode).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import platform
+import signal
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import FrameType
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from character_rl.config import to_dict
+from character_rl.env.core import EnvConfig
+from character_rl.paths import REPO_DIR
+from character_rl.rl.collect import EpisodeRunner, ProcessWorker, Transitions, explore
+from character_rl.rl.policy import Policy
+from character_rl.rl.replay import ReplayBuffer
+from character_rl.rl.td3 import TD3, TD3Config
+
+CHECKPOINT = "checkpoint.pt"
+METRICS = "metrics.csv"
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Everything a training run needs; ``env`` and ``td3`` hold their own defaults."""
+
+    env: EnvConfig = field(default_factory=EnvConfig)
+    td3: TD3Config = field(default_factory=TD3Config)
+    total_env_steps: int = 3500 * 3000  # paper: K = 3500 episodes of T = 3000 steps
+    buffer_capacity: int = 4_000_000
+    learning_starts: int = 10_000  # transitions in the buffer before the first update
+    random_env_steps: int = 0  # env steps of uniform random actions at the start
+    updates_per_env_step: float = 1.0  # gradient updates per env step (each env step = n_agents transitions)
+    checkpoint_every: int = 50_000  # env steps
+    workers: int = 0  # 0 = collect in this process; N = N SUMO worker processes
+    worker_chunk_steps: int = 50  # env steps a worker plays per round
+    torch_threads: int = 1
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("total_env_steps", "buffer_capacity", "checkpoint_every", "worker_chunk_steps", "torch_threads"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"train.{name}: must be >= 1, got {getattr(self, name)}")
+        if self.workers < 0:
+            raise ValueError(f"train.workers: must be >= 0, got {self.workers}")
+        if self.updates_per_env_step < 0:
+            raise ValueError(f"train.updates_per_env_step: must be >= 0, got {self.updates_per_env_step}")
+
+
+def _atomic_save(obj: Any, path: Path) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text, encoding="utf-8")
+    os.replace(tmp, path)
+
+
+def git_commit() -> str:
+    """The repository's current commit, or 'unknown'."""
+    try:
+        out = subprocess.run(["git", "-C", str(REPO_DIR), "rev-parse", "HEAD"], capture_output=True, text=True)
+        return out.stdout.strip() or "unknown"
+    except OSError:
+        return "unknown"
+
+
+class MetricsLog:
+    """metrics.csv, one row per episode; on resume, rows past the checkpoint are dropped."""
+
+    def __init__(self, path: Path, keep_until_step: int | None) -> None:
+        self.path = path
+        self.fields: list[str] | None = None
+        rows: list[dict[str, str]] = []
+        if keep_until_step is not None and path.exists():
+            with path.open(newline="") as f:
+                rows = [r for r in csv.DictReader(f) if float(r["env_step"]) <= keep_until_step]
+        if rows:
+            self.fields = list(rows[0])
+            with self.path.open("w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=self.fields)
+                w.writeheader()
+                w.writerows(rows)
+        elif path.exists():
+            path.unlink()
+
+    def write(self, row: dict[str, float]) -> None:
+        new = self.fields is None
+        if new:
+            self.fields = list(row)
+        with self.path.open("a", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
+            if new:
+                w.writeheader()
+            w.writerow(row)
+
+
+class Trainer:
+    """One training run in ``out``; `run()` trains until ``total_env_steps`` or an interrupt."""
+
+    def __init__(self, config: TrainConfig, out: Path | str, resume: bool = False, progress: bool = True) -> None:
+        self.config = config
+        self.out = Path(out)
+        self.progress = progress
+        self.out.mkdir(parents=True, exist_ok=True)
+        ckpt_path = self.out / CHECKPOINT
+        if resume and not ckpt_path.exists():
+            raise ValueError(f"--resume: no checkpoint in {self.out}")
+        if not resume and ckpt_path.exists():
+            raise ValueError(f"out: {self.out} already holds a run; pass --resume to continue it, or another --out")
+        torch.set_num_threads(config.torch_threads)
+        torch.manual_seed(config.seed)
+        space = config.env.character_space
+        self.td3 = TD3(config.td3, space, seed=config.seed)
+        need = ReplayBuffer.memory_bytes(config.buffer_capacity)
+        print(f"replay buffer: {config.buffer_capacity:,} transitions, {need / 2**20:,.0f} MiB")
+        self.buffer = ReplayBuffer(config.buffer_capacity, seed=config.seed)
+        self.rng = np.random.default_rng([config.seed, 99])
+        self.env_step = 0
+        self.episodes_done = 0
+        self.wall_s = 0.0
+        self.next_checkpoint = config.checkpoint_every
+        self.last_update: dict[str, float] = {}
+        self._updates_owed = 0.0
+        self._stop = False
+        runner_episode = 0
+        if resume:
+            ckpt = torch.load(ckpt_path, weights_only=False)
+            self.td3.load_state_dict(ckpt["td3"])
+            self.buffer.load_state_dict(ckpt["buffer"])
+            self.rng.bit_generator.state = ckpt["rng"]
+            self.env_step, self.episodes_done = ckpt["env_step"], ckpt["episodes_done"]
+            self.wall_s, self.next_checkpoint = ckpt["wall_s"], ckpt["next_checkpoint"]
+            self._updates_owed = ckpt["updates_owed"]
+            runner_episode = ckpt["runner_episode"]
+            print(f"resumed {self.out} at env step {self.env_step:,} (episode {self.episodes_done})")
+        else:
+            _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
+        self.metrics = MetricsLog(self.out / METRICS, self.env_step if resume else None)
+        self.runner = EpisodeRunner(config.env, config.seed) if config.workers == 0 else None
+        if self.runner is not None:
+            self.runner.episode = runner_episode
+        self.workers = [ProcessWorker(config.env, config.seed, w + 1, self._sigma, tuple(config.td3.hidden))
+                        for w in range(config.workers)]
+
+    @property
+    def _sigma(self) -> tuple[float, float]:
+        return (self.config.td3.exploration_sigma_accel, self.config.td3.exploration_sigma_lane)
+
+    # ---- acting -----------------------------------------------------------------------------------------
+    def _act(self, x: np.ndarray) -> np.ndarray:
+        if self.env_step < self.config.random_env_steps:
+            return self.rng.uniform(-1.0, 1.0, size=(len(x), 2))
+        with torch.no_grad():
+            mean = self.td3.actor(torch.from_numpy(x)).numpy()
+        return explore(mean, self._sigma, self.rng)
+
+    # ---- learning ---------------------------------------------------------------------------------------
+    def _learn(self, env_steps: int) -> None:
+        if len(self.buffer) < self.config.learning_starts:
+            return
+        self._updates_owed += env_steps * self.config.updates_per_env_step
+        n = int(self._updates_owed)
+        self._updates_owed -= n
+        for _ in range(n):
+            self.last_update = self.td3.update(self.buffer.sample(self.config.td3.batch_size))
+
+    def _absorb(self, tr: Transitions, env_steps: int, bar: tqdm | None) -> None:
+        self.buffer.add_batch(tr.obs, tr.action, tr.terms, tr.next_obs, tr.done)
+        self.env_step += env_steps
+        for ep in tr.episodes:
+            self.episodes_done += 1
+            row = {"env_step": self.env_step, "wall_s": round(self.wall_s, 2), **ep,
+                   **{k: float(v) for k, v in self.last_update.items()}}
+            self.metrics.write(row)
+            if bar is not None:
+                bar.set_postfix(ep=self.episodes_done, ret=f"{ep['return_per_agent']:.1f}",
+                                v=f"{ep['speed_mean_mps']:.2f}", lc=f"{ep['lane_request_rate']:.2f}")
+        if bar is not None:
+            bar.update(env_steps)
+
+    # ---- checkpoints ------------------------------------------------------------------------------------
+    def checkpoint(self) -> None:
+        """Write checkpoint.pt atomically (learner, buffer, counters)."""
+        runner_episode = 0
+        if self.runner is not None:
+            self.runner.abandon_episode()
+            runner_episode = self.runner.episode
+        _atomic_save({
+            "td3": self.td3.state_dict(), "buffer": self.buffer.state_dict(), "rng": self.rng.bit_generator.state,
+            "env_step": self.env_step, "episodes_done": self.episodes_done, "wall_s": self.wall_s,
+            "next_checkpoint": self.next_checkpoint, "updates_owed": self._updates_owed,
+            "runner_episode": runner_episode,
+        }, self.out / CHECKPOINT)
+
+    def _handle_signal(self, signum: int, frame: FrameType | None) -> None:
+        self._stop = True
+
+    # ---- the loop ---------------------------------------------------------------------------------------
+    def run(self) -> Policy:
+        """Train to the end (or until SIGINT/SIGTERM, after a checkpoint); return the policy so far."""
+        old = {s: signal.signal(s, self._handle_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        total = self.config.total_env_steps
+        bar = tqdm(total=total, initial=self.env_step, unit="step", desc="train", disable=not self.progress,
+                   smoothing=0.05)
+        try:
+            while self.env_step < total and not self._stop:
+                t0 = time.perf_counter()
+                if self.runner is not None:
+                    tr, steps = self.runner.run(self._act, 1), 1
+                else:
+                    tr, steps = self._collect_from_workers()
+                self._absorb(tr, steps, bar)
+                self._learn(steps)
+                self.wall_s += time.perf_counter() - t0
+                at_boundary = self.runner is None or self.runner.at_episode_boundary
+                if self.env_step >= self.next_checkpoint and at_boundary:
+                    self.next_checkpoint += self.config.checkpoint_every
+                    self.checkpoint()
+            self.checkpoint()
+        finally:
+            bar.close()
+            for s, handler in old.items():
+                signal.signal(s, handler)
+        policy = self.policy()
+        if self.env_step >= total:
+            policy.save(self.out / "policy.pt")
+            _atomic_write_text(self.out / "provenance.json", json.dumps(policy.metadata, indent=2) + "\n")
+        else:
+            print(f"stopped at env step {self.env_step:,}; continue with --resume")
+        return policy
+
+    def _collect_from_workers(self) -> tuple[Transitions, int]:
+        """One round: every worker plays ``worker_chunk_steps`` env steps with the current actor."""
+        n_steps = self.config.worker_chunk_steps
+        state = self.td3.actor.state_dict()
+        for w in self.workers:
+            w.submit(state, n_steps)
+        return Transitions.concatenate([w.result() for w in self.workers]), n_steps * len(self.workers)
+
+    def policy(self) -> Policy:
+        """The current actor as a loadable Policy with provenance."""
+        meta = {
+            "config": to_dict(self.config),
+            "seed": self.config.seed,
+            "env_steps": self.env_step,
+            "episodes": self.episodes_done,
+            "wall_s": round(self.wall_s, 1),
+            "v_max_mps": self.config.env.v_max_mps,
+            "versions": {"torch": torch.__version__, "sumo": _sumo_version(), "python": platform.python_version()},
+            "git_commit": git_commit(),
+            "final_metrics": self._final_metrics(),
+        }
+        return Policy.from_td3(self.td3, meta)
+
+    def _final_metrics(self) -> dict[str, float]:
+        path = self.out / METRICS
+        if not path.exists():
+            return {}
+        with path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        tail = rows[-10:]
+        keys = ("return_per_agent", "R1_mean", "R2_mean", "R3_mean", "lane_request_rate", "lane_refused_rate")
+        return {k: float(np.mean([float(r[k]) for r in tail])) for k in keys if tail and k in tail[0]}
+
+    def close(self) -> None:
+        if self.runner is not None:
+            self.runner.close()
+        for w in self.workers:
+            w.close()
+
+
+def _sumo_version() -> str:
+    from character_rl.sim.binaries import sumo_version
+
+    return sumo_version()
