@@ -1,0 +1,81 @@
+"""Driving a scenario with a policy and recording what every vehicle did, step by step.
+
+`drive` plays one episode: the learning agents act with a deterministic policy (proto-actions from
+[n, 18] inputs), SUMO drives the background. The `Recording` keeps every vehicle's physical observation at
+every step (NaN once a vehicle is gone) and the agents' commanded proto-actions; the behaviour figure and
+the trajectory files are computed from it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.layout import OBS_DIM
+
+ActFn = Callable[[np.ndarray], np.ndarray]
+
+
+@dataclass
+class Recording:
+    """One episode: vehicles in a fixed order, observations [T+1, V, 14] (m, m/s), proto-actions [T, V, 2]."""
+
+    vehicle_ids: list[str]
+    is_agent: np.ndarray
+    characters: np.ndarray  # [V, 3], NaN for background vehicles
+    v_target_mps: np.ndarray  # [V]
+    obs_phys: np.ndarray
+    proto: np.ndarray  # NaN for background vehicles and absent agents
+    crashed: np.ndarray  # [V] bool
+    dt_s: float
+    seed: int
+
+    @property
+    def steps(self) -> int:
+        return self.proto.shape[0]
+
+
+def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: np.ndarray, seed: int,
+          steps: int | None = None, core: RingTraffic | None = None) -> Recording:
+    """Play one episode of ``steps`` (default: the config's T) with ``act`` for the agents; record everything.
+
+    Pass an open ``core`` to reuse its SUMO session (libsumo allows one per process).
+    """
+    steps = steps or config.episode_steps
+    own = core is None
+    core = core or RingTraffic(config)
+    try:
+        core.reset(seed, characters, v_target_mps)
+        ids, obs0 = core.all_vehicle_observations()
+        order = {vid: i for i, vid in enumerate(ids)}
+        n_veh = len(ids)
+        obs = np.full((steps + 1, n_veh, OBS_DIM), np.nan)
+        proto = np.full((steps, n_veh, 2), np.nan)
+        obs[0] = obs0
+        agent_rows = np.array([order[a] for a in core.agent_ids])
+        crashed = np.zeros(n_veh, dtype=bool)
+        _, scaled = core.observations()
+        for t in range(steps):
+            if not core.alive.any():
+                break
+            alive_rows = agent_rows[core.alive]
+            a = np.asarray(act(core.policy_inputs(scaled)), dtype=np.float64).reshape(-1, 2)
+            r = core.step(a)
+            proto[t, alive_rows] = a
+            crashed[alive_rows[r.crashed]] = True
+            now_ids, now_obs = core.all_vehicle_observations()
+            obs[t + 1, [order[v] for v in now_ids]] = now_obs
+            scaled = r.obs_scaled[~r.crashed]
+        is_agent = np.zeros(n_veh, dtype=bool)
+        is_agent[agent_rows] = True
+        chars = np.full((n_veh, 3), np.nan)
+        chars[agent_rows] = core.characters
+        vt = np.full(n_veh, config.v_target_mps)
+        vt[agent_rows] = core.v_target
+        return Recording(list(ids), is_agent, chars, vt, obs, proto, crashed, config.step_length_s, seed)
+    finally:
+        if own:
+            core.close()
