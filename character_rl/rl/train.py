@@ -166,7 +166,7 @@ class Trainer:
 
     @property
     def _sigma(self) -> tuple[float, float]:
-        return (self.config.td3.exploration_sigma_accel, self.config.td3.exploration_sigma_lane)
+        return (self.config.td3.sigma_acceleration, self.config.td3.sigma_lane)
 
     # ---- acting -----------------------------------------------------------------------------------------
     def _act(self, x: np.ndarray) -> np.ndarray:
