@@ -41,7 +41,7 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from character_rl.config import load_config
-    from character_rl.rl.train import Trainer, TrainConfig
+    from character_rl.rl.train import TrainConfig, Trainer
 
     config = load_config(TrainConfig, preset=args.preset, file=args.config)
     overrides = {k: v for k, v in (("seed", args.seed), ("workers", args.workers)) if v is not None}
@@ -67,6 +67,93 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=None, help="SUMO worker processes (0 = in-process)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.set_defaults(func=_train)
+
+
+def _behaviour(args: argparse.Namespace) -> int:
+    from character_rl.analysis.behaviour import BehaviourConfig, plot, sweep, trends
+    from character_rl.pipeline import load_policy, policy_env_config, write_csv
+
+    policy = load_policy(args.policy)
+    env = policy_env_config(policy, scenario=args.scenario)
+    config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = sweep(policy.act, env, config)
+    write_csv(runs, out / "behaviour_runs.csv")
+    table = trends(runs)
+    write_csv(table, out / "behaviour_trends.csv")
+    plot(runs, out / "behaviour.png", env.v_target_mps)
+    summary = runs.groupby(["component", "value"])[["speed_mps", "follower_gap_m", "lane_changes_per_min"]]
+    print(summary.mean().round(3).to_string())
+    print(table.to_string(index=False))
+    print(f"wrote {out / 'behaviour_runs.csv'}, {out / 'behaviour_trends.csv'}, {out / 'behaviour.png'}")
+    return 0
+
+
+def _rollout(args: argparse.Namespace) -> int:
+    from character_rl.pipeline import RolloutSpec, load_policy, policy_env_config, rollout_to_file
+
+    policy = load_policy(args.policy)
+    env = policy_env_config(policy, scenario=args.scenario, n_agents=args.agents, steps=args.steps)
+    chars = None if args.characters == "random" else args.characters
+    spec = RolloutSpec(episodes=args.episodes, steps=args.steps, characters_file=chars, noise_std=args.noise,
+                       seed=args.seed)
+    path = rollout_to_file(policy, env, spec, args.out)
+    print(f"trajectories written to {path}")
+    return 0
+
+
+def _estimator_config(args: argparse.Namespace) -> object:
+    from character_rl.inference.estimator import EstimatorConfig
+
+    given = {k: getattr(args, k) for k in ("lr", "iterations", "window", "sigma", "restarts")
+             if getattr(args, k) is not None}
+    return EstimatorConfig(**given)
+
+
+def _infer(args: argparse.Namespace) -> int:
+    from character_rl.pipeline import infer_characters, load_policy, read_any_trajectories, write_csv
+
+    policy = load_policy(args.policy)
+    df, meta = read_any_trajectories(args.trajectories, net=args.net, v_target_mps=args.target_velocity)
+    table = infer_characters(policy, df, meta, _estimator_config(args))
+    path = write_csv(table, args.out)
+    print(f"characters of {len(table)} vehicle(s) written to {path}")
+    return 0
+
+
+def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
+    b = sub.add_parser("behaviour", help="behaviour against character (the paper's Figure 7)")
+    b.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
+    b.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
+    b.add_argument("--values", type=float, nargs="+", default=[0, 1 / 3, 2 / 3, 1, 4 / 3, 5 / 3, 2],
+                   help="values of c_k to sweep (>= 5)")
+    b.add_argument("--seeds", type=int, default=3, help="seeds per value (default 3)")
+    b.add_argument("--steps", type=int, default=3000, help="steps per run (default 3000)")
+    b.add_argument("--out", required=True, help="output folder")
+    b.set_defaults(func=_behaviour)
+
+    r = sub.add_parser("rollout", help="drive a scenario with a policy and record every vehicle's trajectory")
+    r.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
+    r.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
+    r.add_argument("--characters", default="random", help="CSV vehicle_id,c1,c2,c3,v_target, or 'random'")
+    r.add_argument("--agents", type=int, default=21, help="learning agents with random characters (default 21)")
+    r.add_argument("--episodes", type=int, default=1)
+    r.add_argument("--steps", type=int, default=3000)
+    r.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on the scaled observations")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--out", required=True, help="trajectory file (.parquet or .csv)")
+    r.set_defaults(func=_rollout)
+
+    i = sub.add_parser("infer", help="estimate every vehicle's character from its trajectory; write a CSV")
+    i.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
+    i.add_argument("--trajectories", required=True, help="trajectory file (.parquet/.csv) or SUMO FCD output (.xml)")
+    i.add_argument("--net", default=None, help="the ring's .net.xml (for FCD input)")
+    i.add_argument("--target-velocity", type=float, default=3.5, help="v* assumed for FCD vehicles (m/s)")
+    for name, tp in (("lr", float), ("iterations", int), ("window", int), ("sigma", float), ("restarts", int)):
+        i.add_argument(f"--{name}", type=tp, default=None, help="estimator setting (default: see docs/inference.md)")
+    i.add_argument("--out", required=True, help="output CSV, e.g. characters.csv")
+    i.set_defaults(func=_infer)
 
 
 def _add_scenario(sub: argparse._SubParsersAction) -> None:
@@ -107,6 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario(sub)
     _add_demo(sub)
     _add_train(sub)
+    _add_policy_commands(sub)
     return parser
 
 

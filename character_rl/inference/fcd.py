@@ -1,0 +1,95 @@
+"""SUMO FCD output -> the trajectory table, so that characters of SUMO-driven vehicles can be estimated.
+
+Any SUMO run on a ring scenario with ``--fcd-output FILE`` will do. From every time step's vehicles (lane,
+lane position, speed) this rebuilds the ring positions, the six-neighbour observations of every vehicle
+(:func:`character_rl.env.observation.ring_observations`), and the observed actions. The network must be a
+closed ring (checked by :class:`character_rl.scenario.ring.RingGeometry`). SUMO's FCD carries no vehicle
+lengths: all vehicles are taken to be ``vehicle_length_m`` long (SUMO's default passenger car, 5 m).
+"""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from character_rl.env.layout import CharacterSpace
+from character_rl.env.observation import ring_observations
+from character_rl.env.reward import RewardConfig
+from character_rl.env.safety import SafetyConfig
+from character_rl.inference.record import recording_frame
+from character_rl.inference.schema import TrajectoryMeta, validate_trajectories
+from character_rl.rl.rollout import Recording
+from character_rl.scenario.ring import RingGeometry
+
+
+def _parse(path: Path) -> tuple[np.ndarray, list[list[tuple[str, str, float, float]]]]:
+    """(times [T], per step the (id, lane id, lane position m, speed m/s) of every vehicle)."""
+    times: list[float] = []
+    steps: list[list[tuple[str, str, float, float]]] = []
+    try:
+        for _, elem in ET.iterparse(path, events=("end",)):
+            if elem.tag == "timestep":
+                times.append(float(elem.get("time", "nan")))
+                steps.append([(v.get("id", ""), v.get("lane", ""), float(v.get("pos", "nan")),
+                               float(v.get("speed", "nan"))) for v in elem.iter("vehicle")])
+                elem.clear()
+    except ET.ParseError as exc:
+        raise ValueError(f"fcd: {path} is not valid XML ({exc})") from exc
+    if len(times) < 2:
+        raise ValueError(f"fcd: {path} has {len(times)} time step(s); need at least 2 (is it SUMO --fcd-output?)")
+    return np.asarray(times), steps
+
+
+def _time_step(times: np.ndarray, path: Path) -> float:
+    dt = np.diff(times)
+    if not np.all(np.isfinite(dt)) or dt.min() <= 0 or np.ptp(dt) > 1e-6:
+        raise ValueError(f"fcd: {path} must have evenly spaced time steps (found steps {np.unique(dt.round(6))[:5]})")
+    return float(dt[0])
+
+
+def read_fcd(path: str | Path, net: str | Path, v_target_mps: float = 3.5, v_max_mps: float | None = None,
+             vehicle_length_m: float = 5.0, safety: SafetyConfig | None = None) -> tuple[pd.DataFrame, TrajectoryMeta]:
+    """The trajectory table (episode 0, truth unknown) and its metadata from an FCD file on ring ``net``."""
+    path, net = Path(path), Path(net)
+    for p in (path, net):
+        if not p.exists():
+            raise ValueError(f"fcd: file not found: {p}")
+    geometry = RingGeometry.from_net(net)
+    times, steps = _parse(path)
+    dt = _time_step(times, path)
+    ids = sorted({v[0] for step in steps for v in step})
+    index = {vid: i for i, vid in enumerate(ids)}
+    if v_max_mps is None:
+        import sumolib
+
+        v_max_mps = max(lane.getSpeed() for e in sumolib.net.readNet(str(net)).getEdges() for lane in e.getLanes())
+    obs = np.full((len(times), len(ids), 14), np.nan)
+    for t, step in enumerate(steps):
+        if not step:
+            continue
+        edges, lanes = zip(*(lane.rsplit("_", 1) for _, lane, _, _ in step), strict=True)
+        unknown = set(edges) - set(geometry.edges)
+        if unknown:
+            raise ValueError(f"fcd: vehicles on edges {sorted(unknown)[:3]} that are not part of the ring {net}")
+        rows = [index[v[0]] for v in step]
+        pos = geometry.ring_position(list(edges), np.array([v[2] for v in step]))
+        obs[t, rows] = ring_observations(pos, np.array(lanes, dtype=np.int64), np.array([v[3] for v in step]),
+                                         np.full(len(step), vehicle_length_m), geometry.length_m,
+                                         geometry.n_lanes, geometry.length_m)
+    safety = safety or SafetyConfig()
+    reward = RewardConfig()
+    meta = TrajectoryMeta(dt_s=dt, v_max_mps=float(v_max_mps), sensing_range_m=geometry.length_m,
+                          n_lanes=geometry.n_lanes, a_min_mps2=reward.a_min_mps2, a_max_mps2=reward.a_max_mps2,
+                          character_space=CharacterSpace(), safety=asdict(safety) if safety.enabled else None,
+                          source="fcd", scenario=str(net))
+    n = len(ids)
+    rec = Recording(vehicle_ids=ids, is_agent=np.zeros(n, dtype=bool), characters=np.full((n, 3), np.nan),
+                    v_target_mps=np.full(n, v_target_mps), obs_phys=obs, proto=np.full((len(times) - 1, n, 2), np.nan),
+                    crashed=np.zeros(n, dtype=bool), dt_s=dt, seed=0)
+    df = recording_frame(rec, 0, meta)
+    df["lane_change_observed"] = df["lane_change_observed"].clip(-1, 1)
+    return validate_trajectories(df, meta), meta

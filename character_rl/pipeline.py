@@ -1,0 +1,158 @@
+"""The user-facing jobs behind the CLI: record trajectories with a policy, infer characters, export them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from character_rl.config import from_dict
+from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.inference.estimator import EstimatorConfig, estimate_characters, samples_from_trajectories
+from character_rl.inference.export import characters_frame, summary_table
+from character_rl.inference.record import recordings_frame, trajectory_meta
+from character_rl.inference.schema import TrajectoryMeta, atomic_output, write_trajectories
+from character_rl.rl.policy import Policy
+from character_rl.rl.rollout import Recording, drive
+
+CHARACTER_FILE_COLUMNS = ("vehicle_id", "c1", "c2", "c3", "v_target")
+
+
+def load_policy(path: str | Path | None) -> Policy:
+    """The policy at ``path``, or the shipped default."""
+    return Policy.default() if path is None else Policy.load(path)
+
+
+def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agents: int | None = None,
+                      steps: int | None = None) -> EnvConfig:
+    """The env the policy was trained in (its traffic mix), optionally on another scenario or agent count."""
+    raw = policy.metadata.get("config", {}).get("env")
+    env = from_dict(EnvConfig, raw, "policy.env") if raw else EnvConfig()
+    changes: dict[str, object] = {}
+    if scenario is not None:
+        changes["scenario"] = str(scenario)
+    if n_agents is not None:
+        changes["n_agents"] = n_agents
+    if steps is not None:
+        changes["episode_steps"] = steps
+    return replace(env, **changes)
+
+
+def read_characters_file(path: str | Path, env: EnvConfig) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(vehicle ids, characters [n, 3], target velocities [n]) from a CSV with `vehicle_id, c1, c2, c3, v_target`."""
+    try:
+        df = pd.read_csv(path, dtype={"vehicle_id": str})
+    except (OSError, pd.errors.ParserError) as exc:
+        raise ValueError(f"characters: cannot read {path} ({exc})") from exc
+    missing = [c for c in CHARACTER_FILE_COLUMNS if c not in df.columns]
+    if missing:
+        raise ValueError(f"characters: {path} lacks column(s) {missing}; needs {list(CHARACTER_FILE_COLUMNS)}")
+    if df.empty or df["vehicle_id"].duplicated().any():
+        raise ValueError(f"characters: {path} needs one row per learning agent, with distinct vehicle_id values")
+    chars = df[["c1", "c2", "c3"]].to_numpy(dtype=np.float64)
+    v = df["v_target"].to_numpy(dtype=np.float64)
+    if not np.all(np.isfinite(chars)) or not np.all(env.character_space.contains(chars)):
+        space = env.character_space
+        raise ValueError(f"characters: c1..c3 must lie in C = [{list(space.low)}, {list(space.high)}]")
+    if not np.all((v > 0) & (v <= env.v_max_mps)):
+        raise ValueError(f"characters: v_target must lie in (0, {env.v_max_mps}] m/s")
+    return df["vehicle_id"].tolist(), chars, v
+
+
+@dataclass(frozen=True)
+class RolloutSpec:
+    """What to record: episodes x steps, characters (file or random), observation noise, seed."""
+
+    episodes: int = 1
+    steps: int = 3000
+    characters_file: str | None = None
+    noise_std: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.episodes < 1 or self.steps < 2:
+            raise ValueError("episodes must be >= 1 and steps >= 2")
+        if not 0 <= self.noise_std <= 1:
+            raise ValueError(f"noise: must be in [0, 1] (scaled observation units), got {self.noise_std}")
+
+
+def record_rollouts(policy: Policy, env: EnvConfig, spec: RolloutSpec,
+                    progress: bool = True) -> tuple[pd.DataFrame, TrajectoryMeta]:
+    """Drive ``spec.episodes`` episodes with the policy and return the trajectory table and its metadata."""
+    names = None
+    if spec.characters_file:
+        names, chars_fixed, v_fixed = read_characters_file(spec.characters_file, env)
+        env = replace(env, n_agents=len(names))
+    core = RingTraffic(env)
+    recs: list[Recording] = []
+    try:
+        for e in tqdm(range(spec.episodes), desc="rollout", unit="episode", disable=not progress):
+            rng = np.random.default_rng([spec.seed, e])
+            if names is None:
+                chars = env.character_space.sample(rng, env.n_agents)
+                v_target = np.full(env.n_agents, env.v_target_mps)
+            else:
+                chars, v_target = chars_fixed, v_fixed
+            rec = drive(env, policy.act, chars, v_target, int(rng.integers(2**31 - 1)), spec.steps, core=core)
+            if names is not None:
+                rename = dict(zip(core.agent_ids, names, strict=True))
+                rec.vehicle_ids = [rename.get(v, v) for v in rec.vehicle_ids]
+            recs.append(rec)
+        meta = trajectory_meta(env, core.sensing_range_m, core.n_lanes, str(core.scenario))
+    finally:
+        core.close()
+    return recordings_frame(recs, meta, spec.noise_std, spec.seed), meta
+
+
+def rollout_to_file(policy: Policy, env: EnvConfig, spec: RolloutSpec, out: str | Path,
+                    progress: bool = True) -> Path:
+    """Record and write trajectories (Parquet or CSV by suffix), atomically."""
+    df, meta = record_rollouts(policy, env, spec, progress)
+    return write_trajectories(df, meta, out)
+
+
+def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig,
+                     agents_only: bool = False, progress: bool = True) -> pd.DataFrame:
+    """Every vehicle's estimated character, episode by episode (an `episode` column when there are several)."""
+    frames = []
+    episodes = sorted(int(e) for e in pd.unique(df["episode"]))
+    for episode in episodes:
+        rows = df[df["episode"] == episode]
+        ids = list(pd.unique(rows.loc[rows["is_agent"], "vehicle_id"])) if agents_only else None
+        target = samples_from_trajectories(rows, meta, config, episode=episode, vehicle_ids=ids)
+        result = estimate_characters(policy.actor, policy.character_space, target.samples, config, progress)
+        truth = target.truth if np.isfinite(target.truth).any() else None
+        frame = characters_frame(result, target.vehicle_ids, truth)
+        if len(episodes) > 1:
+            frame.insert(0, "episode", episode)
+        frames.append(frame)
+        if progress:
+            print(summary_table(result, target.vehicle_ids, policy.character_space, truth))
+    return pd.concat(frames, ignore_index=True)
+
+
+def read_any_trajectories(path: str | Path, net: str | Path | None = None,
+                          v_target_mps: float = 3.5) -> tuple[pd.DataFrame, TrajectoryMeta]:
+    """A trajectory table from our own files (.parquet/.csv) or from SUMO FCD output (.xml, needs ``net``)."""
+    path = Path(path)
+    if not path.exists():
+        raise ValueError(f"trajectories: file not found: {path}")
+    if path.suffix.lower() == ".xml" or path.name.endswith(".xml.gz"):
+        if net is None:
+            raise ValueError("net: FCD input needs --net, the ring's .net.xml")
+        from character_rl.inference.fcd import read_fcd
+
+        return read_fcd(path, net, v_target_mps=v_target_mps)
+    from character_rl.inference.schema import read_trajectories
+
+    return read_trajectories(path)
+
+
+def write_csv(df: pd.DataFrame, path: str | Path) -> Path:
+    """Write a table to CSV atomically."""
+    with atomic_output(path) as tmp:
+        df.to_csv(tmp, index=False)
+    return Path(path)

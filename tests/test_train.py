@@ -1,0 +1,103 @@
+"""The training command on real SUMO: a tiny run learns, checkpoints, resumes bit-identically, loads back."""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from character_rl.rl.policy import Policy
+
+from character_rl.cli import main
+from character_rl.config import load_config
+from character_rl.env.core import EnvConfig
+from character_rl.rl.td3 import TD3Config
+from character_rl.rl.train import TrainConfig, Trainer
+
+
+def tiny_config(**changes: object) -> TrainConfig:
+    """Two short episodes of 6 agents; updates from the second step on."""
+    config = TrainConfig(
+        env=EnvConfig(n_agents=6, episode_steps=40),
+        td3=TD3Config(batch_size=32, hidden=(16, 16), relabel_fraction=0.5, decomposed_critic=True),
+        total_env_steps=120, buffer_capacity=5_000, learning_starts=64, random_env_steps=10,
+        updates_per_env_step=1.0, checkpoint_every=40, seed=3,
+    )
+    return replace(config, **changes)
+
+
+def _weights(policy: Policy) -> torch.Tensor:
+    return torch.cat([p.detach().flatten() for p in policy.actor.parameters()])
+
+
+def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(tmp_path: Path) -> None:
+    trainer = Trainer(tiny_config(), tmp_path / "run", progress=False)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    run = tmp_path / "run"
+    rows = list(csv.DictReader((run / "metrics.csv").open()))
+    assert len(rows) == 3 and float(rows[-1]["env_step"]) == 120
+    assert {"return_per_agent", "R1_mean", "R2_mean", "lane_request_rate", "critic_loss"} <= set(rows[-1])
+    policy = Policy.load(run / "policy.pt")
+    x = np.zeros((5, 18), dtype=np.float32)
+    assert policy.act(x).shape == (5, 2)
+    provenance = json.loads((run / "provenance.json").read_text())
+    assert provenance["seed"] == 3 and provenance["env_steps"] == 120 and "torch" in provenance["versions"]
+
+
+def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) -> None:
+    straight = Trainer(tiny_config(), tmp_path / "straight", progress=False)
+    try:
+        expected = _weights(straight.run())
+    finally:
+        straight.close()
+    first = Trainer(tiny_config(total_env_steps=80), tmp_path / "resumed", progress=False)
+    try:
+        first.run()  # stops at a checkpoint on an episode boundary, as an interrupt there would
+    finally:
+        first.close()
+    second = Trainer(tiny_config(), tmp_path / "resumed", resume=True, progress=False)
+    try:
+        got = _weights(second.run())
+    finally:
+        second.close()
+    assert torch.equal(expected, got)
+    rows = list(csv.DictReader((tmp_path / "resumed" / "metrics.csv").open()))
+    assert [float(r["env_step"]) for r in rows] == [40, 80, 120]
+
+
+def test_existing_run_without_resume_is_refused(tmp_path: Path) -> None:
+    trainer = Trainer(tiny_config(total_env_steps=40), tmp_path / "run", progress=False)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    with pytest.raises(ValueError, match="--resume"):
+        Trainer(tiny_config(), tmp_path / "run", progress=False)
+
+
+def test_presets_load_and_paper_preset_has_appendix_values() -> None:
+    paper = load_config(TrainConfig, preset="paper")
+    td3 = paper.td3
+    assert (td3.policy_delay, td3.target_noise, td3.batch_size, td3.gamma, td3.tau) == (2, 0.2, 128, 0.99, 1e-3)
+    assert (td3.sigma_acceleration, td3.sigma_lane, td3.actor_lr, td3.critic_lr) == (0.1, 0.6, 5e-4, 5e-4)
+    assert td3.hidden == (64, 64) and paper.buffer_capacity == 4_000_000
+    assert paper.total_env_steps == 3500 * 3000 and paper.env.episode_steps == 3000
+    quick = load_config(TrainConfig, preset="quick")
+    assert quick.env.background, "the quick preset trains against SUMO traffic"
+
+
+def test_bad_config_gives_one_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[td3]\nbatch_sise = 12\n")
+    assert main(["train", "--config", str(bad), "--out", str(tmp_path / "run")]) == 2
+    err = capsys.readouterr().err
+    assert "batch_sise" in err and "batch_size" in err
+    assert main(["train", "--preset", "nope", "--out", str(tmp_path / "run")]) == 2
+    assert "unknown preset" in capsys.readouterr().err
