@@ -37,6 +37,9 @@ lint: install-dev
 
 bench: install
 	$(BIN)/python benchmarks/sim_step.py
+	$(BIN)/python benchmarks/env_step.py
+	$(BIN)/python benchmarks/train_step.py
+	$(BIN)/python benchmarks/inference.py
 
 clean:
 	rm -rf $(VENV) runs/demo

@@ -7,8 +7,6 @@ import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-from character_rl.paths import DEFAULT_SCENARIO
-
 Handler = Callable[[argparse.Namespace], int]
 
 
@@ -35,7 +33,8 @@ def _scenario_roundabout(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from character_rl.demo import run_demo
 
-    run_demo(scenario=Path(args.scenario), out=Path(args.out), seed=args.seed, steps=args.steps)
+    run_demo(out=Path(args.out), scenario=Path(args.scenario) if args.scenario else None, seed=args.seed,
+             steps=args.steps)
     return 0
 
 
@@ -180,7 +179,7 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the pipeline on the shipped default scenario")
-    p.add_argument("--scenario", default=str(DEFAULT_SCENARIO), help="scenario folder")
+    p.add_argument("--scenario", default=None, help="scenario folder (default: the shipped ring)")
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, default=3000, help="steps of 0.1 s (default 3000)")

@@ -2,6 +2,12 @@
 
 from __future__ import annotations
 
+import importlib.util
+import json
+import pickle
+import sys
+from pathlib import Path
+
 import gymnasium
 import numpy as np
 import pytest
@@ -10,8 +16,8 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import character_rl  # noqa: F401  (registers character_rl/Roundabout-v0)
 from character_rl.env import EnvConfig, RoundaboutEnv, RoundaboutParallelEnv
-from character_rl.env.core import RingTraffic
-from character_rl.env.layout import OBS_NAMES
+from character_rl.env.core import RingTraffic, StepResult, step_info, step_infos
+from character_rl.env.layout import OBS_NAMES, policy_input
 from character_rl.env.safety import SafetyConfig
 
 
@@ -61,7 +67,8 @@ def test_info_carries_physical_observation_and_interventions() -> None:
         assert set(info["lane_change"]) == {"requested", "executed", "refused"}
         assert "accel_realised" in info and "safety_interventions" in info
         terms = info["reward_terms"]
-        assert rewards["agent_3"] == pytest.approx(0.5 * terms["R1"] + terms["R2"] + 1.5 * terms["R3"] + terms["r_fail"])
+        expected = 0.5 * terms["R1"] + terms["R2"] + 1.5 * terms["R3"] + terms["r_fail"]
+        assert rewards["agent_3"] == pytest.approx(expected)
     finally:
         env.close()
 
@@ -147,3 +154,72 @@ def test_stable_baselines3_td3_trains_on_the_gymnasium_env() -> None:
         assert action.shape == (2,)
     finally:
         env.close()
+
+
+def _two_agent_result(clipped: bool = False) -> StepResult:
+    """A hand-made step of two agents: agent row 0 asked left, was refused and capped; row 1 kept its lane."""
+    return StepResult(
+        obs_scaled=np.zeros((2, 14), dtype=np.float32), obs_phys=np.arange(28.0).reshape(2, 14),
+        terms=np.array([[1.0, -0.5, 0.0, -0.1], [0.5, 0.0, 0.0, 0.0]]), reward=np.array([0.4, 0.5]),
+        crashed=np.array([False, False]), accel_commanded=np.array([0.5, -1.0]),
+        accel_applied=np.array([0.25, -1.0]), accel_realised=np.array([0.2, -1.0]),
+        lane_requested=np.array([1, 0]), lane_executed=np.array([0, 0]), lane_refused=np.array([True, False]),
+        accel_capped=np.array([True, False]), backstop_accel=np.array([False, False]),
+        backstop_lane=np.array([False, False]), clipped=np.array([clipped, False]),
+    )
+
+
+def test_step_infos_read_write_and_compare_as_the_plain_dicts() -> None:
+    result = _two_agent_result()
+    infos = step_infos(result, ["a", "b"])
+    info = infos["a"]
+    assert info == step_info(result, 0) and dict(infos["b"]) == step_info(result, 1)
+    assert info["obs_physical"]["k"] == 13.0 and infos["b"]["obs_physical"]["v"] == 14.0
+    assert info["lane_change"] == {"requested": 1, "executed": 0, "refused": True}
+    assert info["safety_interventions"]["lane_refused"] and info["safety_interventions"]["accel_capped"]
+    assert not infos["b"]["safety_interventions"]["lane_refused"]
+    assert info["reward_terms"] == {"R1": 1.0, "R2": -0.5, "R3": 0.0, "r_fail": -0.1}
+    assert "warning" not in info and len(info) == 8
+    info["episode"] = {"r": 1.0}  # wrappers write into infos
+    plain = pickle.loads(pickle.dumps(info))
+    assert type(plain) is dict and plain["episode"] == {"r": 1.0} and plain == dict(info)
+    assert json.loads(json.dumps(dict(info)))["accel_realised"] == 0.2
+
+
+def test_step_infos_warn_and_mark_clipped_actions() -> None:
+    with pytest.warns(UserWarning, match="clipped"):
+        infos = step_infos(_two_agent_result(clipped=True), ["a", "b"])
+    assert "clipped" in infos["a"]["warning"] and "warning" not in infos["b"]
+
+
+def test_policy_inputs_of_given_agents_use_their_character_and_target_velocity() -> None:
+    config = EnvConfig(n_agents=3)
+    core = RingTraffic(config)
+    try:
+        chars = np.array([[0.0, 0.5, 1.0], [1.0, 1.0, 1.0], [2.0, 1.5, 0.5]])
+        core.reset(0, chars, np.array([3.0, 3.5, 4.0]))
+        phys, scaled = core.observations()
+        np.testing.assert_array_equal(phys, core.all_vehicle_observations()[1][core.agent_rows()])
+        some = np.array([2, 0])
+        expected = policy_input(scaled[some], chars[some], np.array([4.0, 3.0]), config.v_max_mps,
+                                config.character_space)
+        np.testing.assert_array_equal(core.policy_inputs(scaled[some], some), expected)
+        np.testing.assert_array_equal(core.policy_inputs(scaled)[some], expected)
+    finally:
+        core.close()
+
+
+def test_benchmark_replay_drives_the_same_trajectories_as_the_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    spec = importlib.util.spec_from_file_location("env_step", Path(__file__).parents[1] / "benchmarks" / "env_step.py")
+    assert spec is not None and spec.loader is not None
+    bench = importlib.util.module_from_spec(spec)
+    monkeypatch.setitem(sys.modules, "env_step", bench)  # its dataclasses look their module up there
+    spec.loader.exec_module(bench)
+    env = RoundaboutParallelEnv()
+    try:
+        _, log, env_final = bench.run_env(env, 60, seed=0)
+        _, raw_final = bench.run_raw(env, log)
+    finally:
+        env.close()
+    assert len(log.speeds) == 60 and any(movers for movers, _ in log.lane_changes)
+    assert bench.same_states(env_final, raw_final)

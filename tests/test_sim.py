@@ -85,3 +85,19 @@ def test_roundabout_flows_get_through(tmp_path: Path) -> None:
             arrived += sim.api.simulation.getArrivedNumber()
     # 4 arms x 600 veh/h over 300 s = 200 expected entries; most must have left again.
     assert arrived > 100
+
+
+def test_read_vehicles_gives_typed_columns_and_a_row_index(default_scenario: Path) -> None:
+    with _session(default_scenario) as sim:
+        sim.step()
+        empty = sim.read_vehicles()  # nobody subscribed yet
+        for vid in sim.api.vehicle.getIDList():
+            sim.subscribe(vid)
+        sim.step()
+        state = sim.read_vehicles()
+        speed_of_first = sim.api.vehicle.getSpeed(state.ids[0])
+    assert len(empty) == 0 and empty.lane_index.dtype == np.int64 and empty.index == {}
+    assert len(state) == 21 and len(state.edge) == 21
+    assert state.lane_position_m.dtype == state.speed_mps.dtype == np.float64 and state.lane_index.dtype == np.int64
+    assert state.index == {vid: i for i, vid in enumerate(state.ids)}
+    assert state.speed_mps[0] == speed_of_first

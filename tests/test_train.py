@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from character_rl.rl.policy import Policy
 
 from character_rl.cli import main
 from character_rl.config import load_config
 from character_rl.env.core import EnvConfig
+from character_rl.rl.policy import Policy
 from character_rl.rl.td3 import TD3Config
 from character_rl.rl.train import TrainConfig, Trainer
 

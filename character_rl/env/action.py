@@ -16,6 +16,11 @@ import numpy as np
 _EDGE_TOLERANCE = 1e-9
 
 
+def _clip(x: np.ndarray, low: float, high: float) -> np.ndarray:
+    """``np.clip`` without its Python-level dispatch, which costs more than clipping a few dozen numbers."""
+    return np.minimum(np.maximum(x, low), high)
+
+
 def _like_input(proto: object, result: np.ndarray, kind: type) -> object:
     """``result`` as a Python ``kind`` when ``proto`` was a scalar, else as the array."""
     if isinstance(proto, np.ndarray) or np.ndim(proto) > 0:
@@ -31,11 +36,11 @@ def post_process(proto: np.ndarray | float, W: int = 1) -> np.ndarray | int:
     """
     if isinstance(W, bool) or not isinstance(W, numbers.Integral) or W < 1:
         raise ValueError(f"W must be an integer >= 1, got {W!r}")
-    a = np.clip(np.asarray(proto, dtype=np.float64), -W, W)
+    a = _clip(np.asarray(proto, dtype=np.float64), -W, W)
     if np.isnan(a).any():
         raise ValueError("proto must not contain NaN")
     bins = np.floor((2 * W + 1) / (2 * W) * (a + W / (2 * W + 1)) + _EDGE_TOLERANCE)
-    result = np.clip(bins, -W, W).astype(np.int64)
+    result = _clip(bins, -W, W).astype(np.int64)
     return _like_input(proto, result, int)
 
 
@@ -47,7 +52,7 @@ def _check_bounds(a_min_mps2: float, a_max_mps2: float) -> None:
 def acceleration_from_proto(proto: np.ndarray | float, a_min_mps2: float, a_max_mps2: float) -> np.ndarray | float:
     """Acceleration (m/s^2) from the proto-action: [-1, 1] -> [a_min, a_max] linearly, clipped to [-1, 1]."""
     _check_bounds(a_min_mps2, a_max_mps2)
-    a = np.clip(np.asarray(proto, dtype=np.float64), -1.0, 1.0)
+    a = _clip(np.asarray(proto, dtype=np.float64), -1.0, 1.0)
     return _like_input(proto, a_min_mps2 + (a + 1.0) * 0.5 * (a_max_mps2 - a_min_mps2), float)
 
 

@@ -1,13 +1,17 @@
 """The engine under both env classes: learning agents and SUMO traffic on a ring, one step at a time.
 
 Per step: proto-actions -> (acceleration, lane change) -> safety layer -> SUMO -> new state -> the
-six-neighbour observations -> the reward terms. Everything here is arrays over all agents; the PettingZoo
-and Gymnasium classes only translate to and from their dict / single-agent APIs.
+six-neighbour observations -> the reward terms. Everything here is arrays over all agents, with no
+per-agent Python loop on the way of a step; what changes only when an agent leaves or the set of vehicles
+changes (the alive agents' ids and rows, vehicle lengths, the c and v* part of the policy inputs) is kept
+between steps. The PettingZoo and Gymnasium classes only translate to and from their dict / single-agent
+APIs. ``benchmarks/env_step.py`` measures a step against raw libsumo doing the same SUMO work.
 """
 
 from __future__ import annotations
 
 import warnings
+from collections.abc import Iterator, MutableMapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -15,7 +19,17 @@ from typing import Any
 import numpy as np
 
 from character_rl.env.action import acceleration_from_proto, post_process
-from character_rl.env.layout import ACTION_DIM, OBS_NAMES, CharacterSpace, policy_input
+from character_rl.env.layout import (
+    ACTION_DIM,
+    I_K,
+    I_V,
+    OBS_DIM,
+    OBS_NAMES,
+    POLICY_INPUT_DIM,
+    REWARD_TERM_NAMES,
+    CharacterSpace,
+    policy_input,
+)
 from character_rl.env.observation import ring_observations, scale_observation
 from character_rl.env.reward import RewardConfig, reward_terms
 from character_rl.env.safety import SafetyConfig, apply_safety
@@ -86,7 +100,11 @@ class StepResult:
 
 
 class RingTraffic:
-    """Learning agents (``agent_0..``) and SUMO background vehicles on a ring scenario, via one SumoSession."""
+    """Learning agents (``agent_0..``) and SUMO background vehicles on a ring scenario, via one SumoSession.
+
+    ``characters`` [n_agents, 3] and ``v_target`` [n_agents] (m/s) are set by :meth:`reset` and fixed for the
+    episode; ``alive`` [n_agents] says who is still driving.
+    """
 
     def __init__(self, config: EnvConfig, *, gui: bool = False) -> None:
         self.config = config
@@ -108,9 +126,17 @@ class RingTraffic:
         self.v_target = np.full(config.n_agents, config.v_target_mps)
         self.alive = np.ones(config.n_agents, dtype=bool)
         self.step_count = 0
-        self._obs_phys_all = np.zeros((0, 14))
+        self._obs_phys_all = np.zeros((0, OBS_DIM))
         self._vehicle_ids: list[str] = []
+        self._index: dict[str, int] = {}
         self._lengths = np.zeros(0)
+        # Known between steps, refreshed only when an agent leaves or the vehicle snapshot changes:
+        self._alive_idx = np.arange(config.n_agents)  # indices into agent_ids of the alive agents
+        self._alive_ids = list(self.agent_ids)
+        self._agent_rows = np.zeros(0, dtype=np.int64)  # their rows in the vehicle snapshot
+        self._inputs = np.zeros((config.n_agents, POLICY_INPUT_DIM), dtype=np.float32)  # c and v* columns
+        self._alive_characters = self.characters
+        self._alive_v_target = self.v_target
 
     # ---- episode ----------------------------------------------------------------------------------------
     def reset(self, seed: int, characters: np.ndarray, v_target: np.ndarray) -> None:
@@ -122,6 +148,8 @@ class RingTraffic:
             self.sim.reload(seed)
         self.characters = np.asarray(characters, dtype=np.float64).reshape(-1, 3).copy()
         self.v_target = np.asarray(v_target, dtype=np.float64).reshape(-1).copy()
+        for vtype in self.population.vtypes():
+            self.sim.define_vtype(vtype)
         rng = np.random.default_rng(seed)
         placement = place_on_ring(self.population, self.geometry.length_m, self.n_lanes, rng)
         for vid, vtype, lane, pos in zip(placement.vehicle_ids, placement.type_ids, placement.lane,
@@ -133,37 +161,53 @@ class RingTraffic:
         self.sim.step()
         self.alive[:] = True
         self.step_count = 0
+        self._inputs = policy_input(np.zeros((len(self.agent_ids), OBS_DIM)), self.characters, self.v_target,
+                                    self.config.v_max_mps, self.config.character_space)
+        self._vehicle_ids, self._index = [], {}  # a new episode's snapshot: nothing carried over
         self._observe()
         missing = [a for a in self.agent_ids if a not in self._index]
         if missing:
             raise RuntimeError(f"SUMO did not insert {missing}")
+        self._refresh_agents()
 
-    def _observe(self) -> None:
+    def _observe(self) -> bool:
+        """Read every vehicle and compute all observations; True when the set of vehicles changed."""
         state = self.sim.read_vehicles()
-        self._vehicle_ids = state.ids
-        self._index = state.index
-        self._lengths = self.sim.vehicle_lengths(state.ids)
+        changed = state.ids != self._vehicle_ids
+        if changed:
+            self._vehicle_ids, self._index = state.ids, state.index
+            self._lengths = self.sim.vehicle_lengths(state.ids)
         position = self.geometry.ring_position(state.edge, state.lane_position_m)
         self._obs_phys_all = ring_observations(position, state.lane_index, state.speed_mps, self._lengths,
                                                self.geometry.length_m, self.n_lanes, self.sensing_range_m)
+        return changed
+
+    def _refresh_agents(self) -> None:
+        """Recompute what depends on who is alive and on the snapshot's row order."""
+        self._alive_idx = self.alive.nonzero()[0]
+        self._alive_ids = [self.agent_ids[i] for i in self._alive_idx]
+        self._agent_rows = np.array([self._index[a] for a in self._alive_ids], dtype=np.int64)
+        self._alive_characters = self.characters[self._alive_idx]
+        self._alive_v_target = self.v_target[self._alive_idx]
 
     def agent_rows(self) -> np.ndarray:
         """Rows of the alive agents in the current vehicle snapshot."""
-        alive = [a for a, ok in zip(self.agent_ids, self.alive, strict=True) if ok]
-        return np.array([self._index[a] for a in alive], dtype=np.int64)
+        return self._agent_rows.copy()
 
     def observations(self) -> tuple[np.ndarray, np.ndarray]:
         """(physical [n, 14], scaled [n, 14]) observations of the alive agents."""
-        phys = self._obs_phys_all[self.agent_rows()]
+        phys = self._obs_phys_all[self._agent_rows]
         return phys, self.scale(phys)
 
     def scale(self, obs_phys: np.ndarray) -> np.ndarray:
         return scale_observation(obs_phys, self.config.v_max_mps, self.sensing_range_m, self.n_lanes)
 
-    def policy_inputs(self, obs_scaled: np.ndarray) -> np.ndarray:
-        """The 18-number policy inputs [n, 18] of the alive agents."""
-        return policy_input(obs_scaled, self.characters[self.alive], self.v_target[self.alive],
-                            self.config.v_max_mps, self.config.character_space)
+    def policy_inputs(self, obs_scaled: np.ndarray, agents: np.ndarray | None = None) -> np.ndarray:
+        """The 18-number policy inputs [n, 18] (float32) of the alive agents, or of ``agents`` (indices into
+        ``agent_ids``, e.g. those alive before a step in which some crashed). c and v* are the reset's."""
+        x = self._inputs[self._alive_idx if agents is None else agents]
+        x[:, :OBS_DIM] = obs_scaled
+        return x
 
     def all_vehicle_observations(self) -> tuple[list[str], np.ndarray]:
         """Every vehicle's id and physical observation (agents and background), for recording."""
@@ -174,47 +218,28 @@ class RingTraffic:
         """Apply proto-actions [n_alive, 2] of the alive agents for one step of ``step_length_s``."""
         cfg = self.config
         dt = cfg.step_length_s
-        proto = np.asarray(proto, dtype=np.float64)
-        n = int(self.alive.sum())
-        if proto.shape != (n, ACTION_DIM):
-            raise ValueError(f"action: expected shape ({n}, {ACTION_DIM}) for the alive agents, got {proto.shape}")
-        if not np.all(np.isfinite(proto)):
-            raise ValueError("action: contains NaN or inf")
-        clipped = np.any(np.abs(proto) > 1.0, axis=1)
-        proto = np.clip(proto, -1.0, 1.0)
-        alive_ids = [a for a, ok in zip(self.agent_ids, self.alive, strict=True) if ok]
-        obs_now, _ = self.observations()
+        proto, clipped = self._check_proto(proto)
+        obs_now = self._obs_phys_all[self._agent_rows]
         accel_cmd = acceleration_from_proto(proto[:, 0], cfg.reward.a_min_mps2, cfg.reward.a_max_mps2)
-        lane_req = np.asarray(post_process(proto[:, 1], cfg.lane_change_W), dtype=np.int64)
+        lane_req = post_process(proto[:, 1], cfg.lane_change_W)
         safe = apply_safety(obs_now, accel_cmd, lane_req, self.n_lanes, dt, cfg.safety,
                             sensing_range_m=self.sensing_range_m)
-        v_now = obs_now[:, 0]
-        v_cmd = np.clip(v_now + safe.accel_mps2 * dt, 0.0, cfg.v_max_mps)
-        self.sim.set_speeds(alive_ids, v_cmd)
-        movers = np.flatnonzero(safe.lane_change != 0)
-        if movers.size:
-            lanes = np.rint(obs_now[movers, 13]).astype(np.int64) + safe.lane_change[movers]
-            self.sim.request_lane_changes([alive_ids[i] for i in movers], lanes)
-        collided = set(self.sim.step())
+        v_now = obs_now[:, I_V]
+        v_cmd = np.minimum(np.maximum(v_now + safe.accel_mps2 * dt, 0.0), cfg.v_max_mps)
+        self._command(v_cmd, safe.lane_change, obs_now[:, I_K])
+        crashed = self._collided(self.sim.step())
         self.step_count += 1
-        crashed = np.array([a in collided for a in alive_ids], dtype=bool)
-        for i in np.flatnonzero(crashed):
-            self.sim.remove_vehicle(alive_ids[i])
-        self._observe()
-        obs_next = np.zeros_like(obs_now)
-        present = np.array([a in self._index for a in alive_ids], dtype=bool)
+        changed = self._observe()
+        obs_next, present = self._agents_after(obs_now, changed)
         crashed |= ~present
-        rows = [self._index[a] for a in np.array(alive_ids)[present]]
-        obs_next[present] = self._obs_phys_all[rows]
-        obs_next[~present] = obs_now[~present]
-        accel_real = (obs_next[:, 0] - v_now) / dt
-        lane_exec = np.rint(obs_next[:, 13] - obs_now[:, 13]).astype(np.int64)
+        accel_real = (obs_next[:, I_V] - v_now) / dt
+        lane_exec = (obs_next[:, I_K] - obs_now[:, I_K]).astype(np.int64)  # lane indices are exact
         applied = (v_cmd - v_now) / dt  # the safety layer's output within the speed bounds [0, v_max]
         backstop_accel = present & (np.abs(accel_real - applied) > BACKSTOP_TOLERANCE_MPS2)
         backstop_lane = present & (safe.lane_change != 0) & (lane_exec != safe.lane_change)
-        terms = reward_terms(obs_next, obs_now, lane_exec, safe.lane_refused, crashed,
-                             self.v_target[self.alive], self.sensing_range_m, cfg.reward)
-        reward = np.einsum("ij,ij->i", self.characters[self.alive], terms[:, :3]) + terms[:, 3]
+        terms = reward_terms(obs_next, obs_now, lane_exec, safe.lane_refused, crashed, self._alive_v_target,
+                             self.sensing_range_m, cfg.reward)
+        reward = np.einsum("ij,ij->i", self._alive_characters, terms[:, :3]) + terms[:, 3]
         result = StepResult(
             obs_scaled=self.scale(obs_next), obs_phys=obs_next, terms=terms, reward=reward, crashed=crashed,
             accel_commanded=accel_cmd, accel_applied=applied, accel_realised=accel_real,
@@ -222,9 +247,51 @@ class RingTraffic:
             accel_capped=safe.accel_capped, backstop_accel=backstop_accel, backstop_lane=backstop_lane,
             clipped=clipped,
         )
-        alive_idx = np.flatnonzero(self.alive)
-        self.alive[alive_idx[crashed]] = False
+        if changed or crashed.any():
+            self.alive[self._alive_idx[crashed]] = False
+            self._refresh_agents()
         return result
+
+    def _check_proto(self, proto: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The proto-actions [n_alive, 2] clipped to [-1, 1], and which rows needed clipping."""
+        proto = np.asarray(proto, dtype=np.float64)
+        n = len(self._alive_ids)
+        if proto.shape != (n, ACTION_DIM):
+            raise ValueError(f"action: expected shape ({n}, {ACTION_DIM}) for the alive agents, got {proto.shape}")
+        if not np.isfinite(proto).all():
+            finite = np.isfinite(proto).all(axis=1).tolist()
+            bad = [a for a, ok in zip(self._alive_ids, finite, strict=True) if not ok]
+            raise ValueError(f"action: NaN or inf in the action of {bad}")
+        clipped = (np.abs(proto) > 1.0).any(axis=1)
+        return np.minimum(np.maximum(proto, -1.0), 1.0), clipped
+
+    def _command(self, v_cmd: np.ndarray, lane_change: np.ndarray, lane_now: np.ndarray) -> None:
+        """Send the alive agents' speeds (m/s) and their approved lane changes to SUMO for the next step."""
+        self.sim.set_speeds(self._alive_ids, v_cmd)
+        movers = lane_change.nonzero()[0]
+        if movers.size:
+            lanes = lane_now[movers].astype(np.int64) + lane_change[movers]
+            self.sim.request_lane_changes([self._alive_ids[i] for i in movers], lanes)
+
+    def _collided(self, collided: list[str]) -> np.ndarray:
+        """Which alive agents collided in the last step (bool [n_alive]); they are taken off the road."""
+        crashed = np.zeros(len(self._alive_ids), dtype=bool)
+        if collided:
+            hit = set(collided)
+            crashed[:] = [a in hit for a in self._alive_ids]
+            for i in np.flatnonzero(crashed):
+                self.sim.remove_vehicle(self._alive_ids[i])
+        return crashed
+
+    def _agents_after(self, obs_before: np.ndarray, changed: bool) -> tuple[np.ndarray, np.ndarray]:
+        """(physical observations [n_alive, 14], still on the road [n_alive]) of the agents alive before the
+        step; one that left keeps its last observation."""
+        if not changed:
+            return self._obs_phys_all[self._agent_rows], np.ones(len(self._alive_ids), dtype=bool)
+        present = np.array([a in self._index for a in self._alive_ids], dtype=bool)
+        obs = obs_before.copy()
+        obs[present] = self._obs_phys_all[[self._index[a] for a in self._alive_ids if a in self._index]]
+        return obs, present
 
     @property
     def truncated(self) -> bool:
@@ -257,10 +324,58 @@ def step_info(result: StepResult, i: int) -> dict[str, Any]:
             "backstop_accel": bool(result.backstop_accel[i]),
             "backstop_lane": bool(result.backstop_lane[i]),
         },
-        "reward_terms": dict(zip(("R1", "R2", "R3", "r_fail"), result.terms[i].tolist(), strict=True)),
+        "reward_terms": dict(zip(REWARD_TERM_NAMES, result.terms[i].tolist(), strict=True)),
         "crashed": bool(result.crashed[i]),
     }
     if result.clipped[i]:
         info["warning"] = "action outside [-1, 1] was clipped"
-        warnings.warn("action outside [-1, 1] was clipped to the action space", stacklevel=3)
     return info
+
+
+class StepInfo(MutableMapping[str, Any]):
+    """One agent's ``info`` after a step (the dict of :func:`step_info`), built on first use.
+
+    Building 21 nested info dicts costs more than a SUMO step, and most training loops never read them, so
+    each agent gets this stand-in: it reads, writes, iterates and compares as that dict; ``dict(info)`` is
+    a plain dict, and pickling or copying it gives one.
+    """
+
+    __slots__ = ("_data", "_result", "_row")
+
+    def __init__(self, result: StepResult, row: int) -> None:
+        self._result = result
+        self._row = row
+        self._data: dict[str, Any] | None = None
+
+    def _dict(self) -> dict[str, Any]:
+        if self._data is None:
+            self._data = step_info(self._result, self._row)
+        return self._data
+
+    def __getitem__(self, key: str) -> Any:
+        return self._dict()[key]
+
+    def __setitem__(self, key: str, value: Any) -> None:
+        self._dict()[key] = value
+
+    def __delitem__(self, key: str) -> None:
+        del self._dict()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._dict())
+
+    def __len__(self) -> int:
+        return len(self._dict())
+
+    def __repr__(self) -> str:
+        return repr(self._dict())
+
+    def __reduce__(self) -> tuple[type, tuple[dict[str, Any]]]:
+        return dict, (self._dict(),)
+
+
+def step_infos(result: StepResult, agents: list[str]) -> dict[str, StepInfo]:
+    """Every agent's ``info`` after a step (``agents`` in the rows' order); warns when an action was clipped."""
+    if result.clipped.any():
+        warnings.warn("action outside [-1, 1] was clipped to the action space", stacklevel=3)
+    return {agent: StepInfo(result, i) for i, agent in enumerate(agents)}

@@ -71,7 +71,7 @@ class RoundaboutEnv(gym.Env[np.ndarray, np.ndarray]):
             actions.update(zip(others, chosen, strict=True))
         obs, rew, term, trunc, infos = self.parallel.step(actions)
         self._obs = {a: obs[a] for a in self.parallel.agents}
-        return obs[EGO], rew[EGO], term[EGO], trunc[EGO], infos[EGO]
+        return obs[EGO], rew[EGO], term[EGO], trunc[EGO], dict(infos[EGO])
 
     def render(self) -> None:
         self.parallel.render()

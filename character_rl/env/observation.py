@@ -24,12 +24,15 @@ Missing neighbours and missing lanes:
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM
 
 # Lane offsets in the order of the layout's L/S/R blocks: left = lane + 1, same, right = lane - 1.
 _LANE_OFFSETS = np.array([1, 0, -1])
+_IS_LEADER = np.array([True, False])[:, None, None]  # the [leaders, followers] axis of the neighbour blocks
 
 
 def _check_ring_inputs(
@@ -51,6 +54,15 @@ def _check_ring_inputs(
         raise ValueError(f"lane must lie in 0..{n_lanes - 1}, got {lane.min()}..{lane.max()}")
 
 
+@functools.cache
+def _missing_lanes(n_lanes: int) -> np.ndarray:
+    """[3, n_lanes] bool: whether the lane at each offset (left, same, right) of each lane is off the road."""
+    target = np.arange(n_lanes)[None, :] + _LANE_OFFSETS[:, None]
+    missing = (target < 0) | (target >= n_lanes)
+    missing.flags.writeable = False  # shared by every call
+    return missing
+
+
 def _check_lanes(n_lanes: int) -> None:
     if n_lanes < 1:
         raise ValueError(f"n_lanes must be >= 1, got {n_lanes}")
@@ -67,7 +79,8 @@ def ring_observations(
 ) -> np.ndarray:
     """Physical observations [N, 14] of N vehicles on a ring (front-bumper positions in m, lanes, m/s, m).
 
-    Dense [6, N, N] neighbour search (N is a few dozen vehicles).
+    Dense [2, 3, N, N] neighbour search: N is a few dozen vehicles, so numpy's per-call cost dominates and
+    the search is kept to a few dozen array operations.
     """
     p = np.asarray(position_m, dtype=np.float64)
     v = np.asarray(speed_mps, dtype=np.float64)
@@ -81,32 +94,29 @@ def ring_observations(
     # forward[i, j]: distance from i's front bumper forward to j's, in [0, L); backward = the other way round.
     p = np.mod(p, ring_length_m)
     forward = p[None, :] - p[:, None]
-    forward[forward < 0] += ring_length_m
-    forward[forward >= ring_length_m] = 0.0  # -tiny + L rounds to L
-    backward = np.where(forward > 0, ring_length_m - forward, np.inf)
+    forward = np.where(forward < 0, forward + ring_length_m, forward)
+    forward[forward >= ring_length_m] = 0.0  # -tiny mod L rounds to L
+    backward = np.where(forward > 0, ring_length_m - forward, np.inf)  # the ego and cars alongside: inf
+    forward.flat[:: n + 1] = np.inf  # the ego is nobody's leader
 
-    target = lane[None, :] + _LANE_OFFSETS[:, None]  # [3, N] lane looked at, per offset and ego
-    in_lane = lane[None, None, :] == target[:, :, None]  # [3, N, N]
-    in_lane[:, np.arange(n), np.arange(n)] = False  # the ego is nobody's neighbour
-
-    # [6, N, N]: distances to every candidate, leaders (lL, lS, lR) then followers (fL, fS, fR).
-    dist = np.concatenate([np.where(in_lane, forward[None], np.inf), np.where(in_lane, backward[None], np.inf)])
-    nearest = dist.argmin(axis=2)  # [6, N]
-    own_length = np.broadcast_to(length, (3, n))
-    nearest_dist = np.take_along_axis(dist, nearest[..., None], axis=2)[..., 0]
-    gap = np.maximum(nearest_dist - np.concatenate([length[nearest[:3]], own_length]), 0.0)
-    dv = v[nearest] - v[None, :]
-    out_of_range = gap > sensing_range_m  # includes inf: nobody there
-    gap[out_of_range] = sensing_range_m
-    dv[out_of_range] = 0.0
-    lane_missing = np.tile((target < 0) | (target >= n_lanes), (2, 1))
-    gap[lane_missing] = 0.0
-    dv[lane_missing] = 0.0
+    # [2, 3, N, N]: distances to every candidate in the lane looked at; leaders then followers, each L/S/R.
+    in_lane = (lane[None, :] - lane[:, None]) == _LANE_OFFSETS[:, None, None]
+    dist = np.where(in_lane, np.array((forward, backward))[:, None], np.inf)
+    nearest = dist.argmin(axis=3)  # [2, 3, N]
+    flat = dist.reshape(-1, n)
+    nearest_dist = flat[np.arange(flat.shape[0]), nearest.ravel()].reshape(nearest.shape)
+    # leader gap: minus the leader's length; follower gap: minus the ego's own length.
+    gap = np.maximum(nearest_dist - np.where(_IS_LEADER, length[nearest], length), 0.0)
+    dv = v[nearest] - v
+    lane_missing = _missing_lanes(n_lanes)[:, lane]  # [3, N]
+    blank = lane_missing | (gap > sensing_range_m)  # a wall, or nobody there (inf) / beyond the range
+    gap = np.where(lane_missing, 0.0, np.minimum(gap, sensing_range_m))
+    dv[blank] = 0.0
 
     obs = np.empty((n, OBS_DIM), dtype=np.float64)
     obs[:, I_V] = v
-    obs[:, I_DV] = dv.T
-    obs[:, I_DP] = gap.T
+    obs[:, I_DV] = dv.reshape(6, n).T
+    obs[:, I_DP] = gap.reshape(6, n).T
     obs[:, I_K] = lane
     return obs
 
@@ -115,15 +125,19 @@ def _scale_factors(obs: np.ndarray, v_max_mps: float, sensing_range_m: float) ->
     """Per-index divisors of the v, dv and dp entries of ``obs`` [..., 14] (the lane index is handled apart)."""
     if obs.shape[-1:] != (OBS_DIM,):
         raise ValueError(f"observation must have shape [..., {OBS_DIM}], got {obs.shape}")
+    return _divisors(v_max_mps, sensing_range_m)
+
+
+@functools.cache
+def _divisors(v_max_mps: float, sensing_range_m: float) -> np.ndarray:
     if not v_max_mps > 0:
         raise ValueError(f"v_max_mps must be > 0, got {v_max_mps}")
     if not sensing_range_m > 0:
         raise ValueError(f"sensing_range_m must be > 0, got {sensing_range_m}")
-    factors = np.empty(OBS_DIM, dtype=np.float64)
-    factors[I_V] = v_max_mps
-    factors[I_DV] = v_max_mps
-    factors[I_DP] = sensing_range_m
+    factors = np.full(OBS_DIM, sensing_range_m, dtype=np.float64)  # the dp block
+    factors[I_V] = factors[I_DV] = v_max_mps
     factors[I_K] = 1.0
+    factors.flags.writeable = False  # shared by every call with these scales
     return factors
 
 
@@ -137,7 +151,7 @@ def scale_observation(obs_phys: np.ndarray, v_max_mps: float, sensing_range_m: f
     obs = np.asarray(obs_phys, dtype=np.float64)
     scaled = obs / _scale_factors(obs, v_max_mps, sensing_range_m)
     scaled[..., I_K] = 2.0 * obs[..., I_K] / (n_lanes - 1) - 1.0 if n_lanes > 1 else 0.0
-    return np.clip(scaled, -1.0, 1.0).astype(np.float32)
+    return np.minimum(np.maximum(scaled, -1.0), 1.0).astype(np.float32)  # np.clip, without its overhead
 
 
 def unscale_observation(obs_scaled: np.ndarray, v_max_mps: float, sensing_range_m: float, n_lanes: int) -> np.ndarray:

@@ -17,8 +17,8 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from character_rl.env.core import EnvConfig, RingTraffic, obs_info, step_info
-from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM, policy_input
+from character_rl.env.core import EnvConfig, RingTraffic, obs_info, step_infos
+from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM
 
 AgentID = str
 
@@ -101,36 +101,40 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         """One 0.1 s step of every alive agent; crashed agents terminate, all truncate after T steps."""
         if not self.agents:
             raise RuntimeError("step() called with no alive agents: call reset() first")
-        extra = set(actions) - set(self.agents)
-        if extra:
-            raise ValueError(f"actions: unknown or finished agent id(s) {sorted(extra)}")
-        missing = [a for a in self.agents if a not in actions]
-        if missing:
-            raise ValueError(f"actions: no action for agent(s) {missing}")
-        proto = np.empty((len(self.agents), ACTION_DIM))
-        for i, a in enumerate(self.agents):
-            act = np.asarray(actions[a], dtype=np.float64)
-            if act.shape != (ACTION_DIM,):
-                raise ValueError(f"actions[{a!r}]: expected shape ({ACTION_DIM},), got {act.shape}")
-            proto[i] = act
-        if not np.all(np.isfinite(proto)):
-            bad = [a for i, a in enumerate(self.agents) if not np.all(np.isfinite(proto[i]))]
-            raise ValueError(f"actions: NaN or inf in the action of {bad}")
-        before = list(self.agents)
+        before = self.agents
+        proto = self._proto_actions(actions)
+        rows = self.core.alive.nonzero()[0]
         result = self.core.step(proto)
-        rows = [self.possible_agents.index(a) for a in before]
-        x = policy_input(result.obs_scaled, self.core.characters[rows], self.core.v_target[rows],
-                         self.config.v_max_mps, self.config.character_space)
+        x = self.core.policy_inputs(result.obs_scaled, rows)
         truncated = self.core.truncated
-        obs, rew, term, trunc, infos = {}, {}, {}, {}, {}
-        for i, a in enumerate(before):
-            obs[a] = x[i]
-            rew[a] = float(result.reward[i])
-            term[a] = bool(result.crashed[i])
-            trunc[a] = truncated
-            infos[a] = step_info(result, i)
-        self.agents = [a for a in before if not (term[a] or truncated)]
+        obs = dict(zip(before, x, strict=True))
+        rew = dict(zip(before, result.reward.tolist(), strict=True))
+        term = dict(zip(before, result.crashed.tolist(), strict=True))
+        trunc = dict.fromkeys(before, truncated)
+        infos = step_infos(result, before)
+        if truncated:
+            self.agents = []
+        elif result.crashed.any():
+            self.agents = [a for a in before if not term[a]]
         return obs, rew, term, trunc, infos
+
+    def _proto_actions(self, actions: dict[AgentID, np.ndarray]) -> np.ndarray:
+        """The alive agents' actions as one [n, 2] array, with a clear error naming any bad agent."""
+        if actions.keys() != set(self.agents):
+            extra = set(actions) - set(self.agents)
+            if extra:
+                raise ValueError(f"actions: unknown or finished agent id(s) {sorted(extra)}")
+            raise ValueError(f"actions: no action for agent(s) {[a for a in self.agents if a not in actions]}")
+        try:
+            proto = np.array([actions[a] for a in self.agents], dtype=np.float64)
+        except ValueError:  # ragged shapes: found and named below
+            proto = np.empty(0)
+        if proto.shape != (len(self.agents), ACTION_DIM):
+            for a in self.agents:
+                act = np.asarray(actions[a], dtype=np.float64)
+                if act.shape != (ACTION_DIM,):
+                    raise ValueError(f"actions[{a!r}]: expected shape ({ACTION_DIM},), got {act.shape}")
+        return proto  # RingTraffic.step rejects NaN and inf, naming the agents
 
     def render(self) -> None:
         """sumo-gui shows the simulation live when ``render_mode='human'``; nothing to do per call."""

@@ -8,6 +8,7 @@ any other character.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,7 +66,7 @@ def follower_safety_term(
     gap = np.asarray(gap_next, dtype=np.float64)
     v_f = np.asarray(v_follower_next, dtype=np.float64)
     braking = np.asarray(dv_follower_next, dtype=np.float64) / (
-        2.0 * np.sqrt(abs(config.a_min_mps2 * config.a_max_mps2))
+        2.0 * math.sqrt(abs(config.a_min_mps2 * config.a_max_mps2))
     )
     s_star = config.s0_m + np.maximum(0.0, v_f * (config.t_star_s + braking))
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):

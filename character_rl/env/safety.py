@@ -52,6 +52,22 @@ _DV0 = I_DV.start
 _DP0 = I_DP.start
 
 
+def _gather_plan() -> np.ndarray:
+    """Observation columns [3, 2, 3] read by :func:`_neighbours`: for the same-lane leader, the target lane's
+    leader and its follower (axis 0), their (gap, dv) (axis 1), for a lane change d = -1, 0, +1 (axis 2;
+    d = 0 reads the right lane, whose values are then unused)."""
+    plan = np.empty((3, 2, 3), dtype=np.intp)
+    for d, (leader, follower) in ((-1, (LEADER_RIGHT, FOLLOWER_RIGHT)), (0, (LEADER_RIGHT, FOLLOWER_RIGHT)),
+                                  (1, (LEADER_LEFT, FOLLOWER_LEFT))):
+        for k, neighbour in enumerate((LEADER_SAME, leader, follower)):
+            plan[k, :, d + 1] = (_DP0 + neighbour, _DV0 + neighbour)
+    return plan
+
+
+_GATHER_PLAN = _gather_plan()
+_IS_EGO_BEHIND = np.array([True, False])[:, None]  # [new leader, new follower]: who is the car behind
+
+
 @dataclass(frozen=True)
 class SafetyConfig:
     """Parameters of the safety layer (SUMO passenger-car defaults: tau 1 s, decel 4.5, minGap 2.5 m)."""
@@ -102,11 +118,18 @@ def _as_obs(obs_phys: np.ndarray) -> np.ndarray:
     return obs
 
 
+def _check_lanes(n_lanes: int) -> None:
+    if n_lanes < 1:
+        raise ValueError(f"n_lanes must be >= 1, got {n_lanes}")
+
+
 def _as_direction(values: np.ndarray, n: int, name: str) -> np.ndarray:
-    d = np.broadcast_to(np.asarray(values), (n,))
+    d = np.asarray(values)
+    if d.shape != (n,):
+        d = np.broadcast_to(d, (n,))
     if not ((d == -1) | (d == 0) | (d == 1)).all():
         raise ValueError(f"{name} must be -1, 0 or +1, got {np.unique(d)}")
-    return d.astype(np.int64)
+    return d.astype(np.int64, copy=False)
 
 
 def _no_vehicle(gap_m: np.ndarray, sensing_range_m: float | None) -> np.ndarray:
@@ -126,7 +149,8 @@ def _krauss_cap(
 ) -> np.ndarray:
     """The largest acceleration (m/s^2) keeping the speed at or below the Krauss safe speed behind a leader.
 
-    ``gap_m`` is the bumper gap to the leader, ``dv_leader_mps`` its speed minus the ego's.
+    ``gap_m`` is the bumper gap to the leader, ``dv_leader_mps`` its speed minus the ego's (any shape that
+    broadcasts against ``v_mps``).
     """
     if not dt_s > 0:
         raise ValueError(f"dt_s must be > 0, got {dt_s}")
@@ -136,6 +160,22 @@ def _krauss_cap(
     v_safe = -tau_b + np.sqrt(tau_b**2 + v_l**2 + 2.0 * config.decel_mps2 * g)
     cap = np.maximum((v_safe - v_mps) / dt_s, -config.emergency_decel_mps2)
     return np.where(_no_vehicle(gap_m, sensing_range_m), np.inf, cap)
+
+
+def _neighbours(obs: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """[3, 2, n]: (gap m, dv m/s) of the same-lane leader, then of the leader and the follower in the lane
+    ``direction`` points to (the right lane where it is 0), in one gather."""
+    return obs[np.arange(obs.shape[0]), _GATHER_PLAN[:, :, direction + 1]]
+
+
+def _cap(obs: np.ndarray, executed: np.ndarray, leaders: np.ndarray, dt_s: float, config: SafetyConfig,
+         sensing_range_m: float | None) -> np.ndarray:
+    """Acceleration cap [n] behind the same-lane leader and, where ``executed`` != 0, the target lane's leader
+    (``leaders``: rows 0 and 1 of :func:`_neighbours`)."""
+    if not config.enabled:
+        return np.full(obs.shape[0], np.inf)
+    cap = _krauss_cap(obs[:, I_V], leaders[:, 0], leaders[:, 1], dt_s, config, sensing_range_m)
+    return np.where(executed != 0, np.minimum(cap[0], cap[1]), cap[0])
 
 
 def acceleration_cap(
@@ -154,30 +194,36 @@ def acceleration_cap(
     distance).
     """
     obs = _as_obs(obs_phys)
-    if not config.enabled:
-        return np.full(obs.shape[0], np.inf)
-    v = obs[:, I_V]
-    cap = _krauss_cap(v, obs[:, _DP0 + LEADER_SAME], obs[:, _DV0 + LEADER_SAME], dt_s, config, sensing_range_m)
-    if lane_change is None:
-        return cap
-    d = _as_direction(lane_change, obs.shape[0], "lane_change")
-    gap, dv = _target_lane_neighbour(obs, d, LEADER_LEFT, LEADER_RIGHT)
-    return np.where(d != 0, np.minimum(cap, _krauss_cap(v, gap, dv, dt_s, config, sensing_range_m)), cap)
-
-
-def _target_lane_neighbour(
-    obs: np.ndarray, direction: np.ndarray, left: int, right: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """(gap m, dv m/s) of the neighbour at layout offset ``left`` or ``right``, as ``direction`` points."""
-    offset = np.where(direction > 0, left, right)
-    rows = np.arange(obs.shape[0])
-    return obs[rows, _DP0 + offset], obs[rows, _DV0 + offset]
+    n = obs.shape[0]
+    d = np.zeros(n, dtype=np.int64) if lane_change is None else _as_direction(lane_change, n, "lane_change")
+    return _cap(obs, d, _neighbours(obs, d)[:2], dt_s, config, sensing_range_m)
 
 
 def _secure_gap_m(v_back: np.ndarray, v_front: np.ndarray, config: SafetyConfig) -> np.ndarray:
     """Krauss secure gap (m) of a car at ``v_back`` behind one at ``v_front`` (m/s), beyond the least gap."""
     braking = (v_back**2 - v_front**2) / (2.0 * config.decel_mps2)
     return np.maximum(config.lane_change_headway_s * v_back + braking, 0.0)
+
+
+def _feasible(obs: np.ndarray, d: np.ndarray, n_lanes: int, target_lane: np.ndarray, config: SafetyConfig,
+              sensing_range_m: float | None) -> np.ndarray:
+    """Lane-change feasibility [n] given ``target_lane``: rows 1 and 2 of :func:`_neighbours`."""
+    target = np.rint(obs[:, I_K]) + d
+    keep = d == 0
+    feasible = keep | ((target >= 0) & (target < n_lanes))
+    if not config.enabled:
+        return feasible
+    v = np.maximum(obs[:, I_V], 0.0)
+    gap = target_lane[:, 0]  # [2, n]: the new leader's gap ahead of the ego, the ego's ahead of the new follower
+    v_other = np.maximum(v + target_lane[:, 1], 0.0)  # the new leader's and the new follower's speeds
+    v_back = np.where(_IS_EGO_BEHIND, v, v_other)
+    v_front = np.where(_IS_EGO_BEHIND, v_other, v)
+    least = np.array([[config.lead_gap_min_m], [config.follow_gap_min_m]])
+    need = least + _secure_gap_m(v_back, v_front, config)
+    if sensing_range_m is not None:
+        need = np.minimum(need, sensing_range_m)  # a gap at the range: nobody there
+    ok = gap >= need
+    return feasible & (keep | (ok[0] & ok[1]))
 
 
 def lane_change_feasible(
@@ -193,24 +239,10 @@ def lane_change_feasible(
     0 is always feasible, a missing lane never; otherwise the target lane's leader and follower gaps must be
     secure (module docstring). With ``sensing_range_m`` given, a gap at the range means nobody there.
     """
-    if n_lanes < 1:
-        raise ValueError(f"n_lanes must be >= 1, got {n_lanes}")
+    _check_lanes(n_lanes)
     obs = _as_obs(obs_phys)
     d = _as_direction(direction, obs.shape[0], "direction")
-    target = np.rint(obs[:, I_K]).astype(np.int64) + d
-    feasible = (d == 0) | ((target >= 0) & (target < n_lanes))
-    if not config.enabled:
-        return feasible
-    v = np.maximum(obs[:, I_V], 0.0)
-    lead_gap, lead_dv = _target_lane_neighbour(obs, d, LEADER_LEFT, LEADER_RIGHT)
-    follow_gap, follow_dv = _target_lane_neighbour(obs, d, FOLLOWER_LEFT, FOLLOWER_RIGHT)
-    lead_ok = _no_vehicle(lead_gap, sensing_range_m) | (
-        lead_gap >= config.lead_gap_min_m + _secure_gap_m(v, np.maximum(v + lead_dv, 0.0), config)
-    )
-    follow_ok = _no_vehicle(follow_gap, sensing_range_m) | (
-        follow_gap >= config.follow_gap_min_m + _secure_gap_m(np.maximum(v + follow_dv, 0.0), v, config)
-    )
-    return feasible & ((d == 0) | (lead_ok & follow_ok))
+    return _feasible(obs, d, n_lanes, _neighbours(obs, d)[1:], config, sensing_range_m)
 
 
 def apply_safety(
@@ -226,15 +258,19 @@ def apply_safety(
     """Apply the layer to commanded accelerations (m/s^2) and lane changes ({-1, 0, +1}) of n vehicles.
 
     A refused lane change keeps the lane. An executed one caps the acceleration by the same-lane leader and
-    by the target lane's leader, whichever is lower.
+    by the target lane's leader, whichever is lower. The neighbours are gathered once for both checks.
     """
+    _check_lanes(n_lanes)
     obs = _as_obs(obs_phys)
     n = obs.shape[0]
     asked = _as_direction(lane_change, n, "lane_change")
-    accel = np.broadcast_to(np.asarray(accel_mps2, dtype=np.float64), (n,))
-    feasible = lane_change_feasible(obs, asked, n_lanes, config, sensing_range_m=sensing_range_m)
+    accel = np.asarray(accel_mps2, dtype=np.float64)
+    if accel.shape != (n,):
+        accel = np.broadcast_to(accel, (n,))
+    neighbours = _neighbours(obs, asked)
+    feasible = _feasible(obs, asked, n_lanes, neighbours[1:], config, sensing_range_m)
     executed = np.where(feasible, asked, 0)
-    cap = acceleration_cap(obs, dt_s, config, lane_change=executed, sensing_range_m=sensing_range_m)
+    cap = _cap(obs, executed, neighbours[:2], dt_s, config, sensing_range_m)
     capped = accel > cap
     return SafetyResult(
         accel_mps2=np.where(capped, cap, accel),

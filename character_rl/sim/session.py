@@ -7,16 +7,19 @@ module-level API, so the session holds whichever one it uses as ``self.api``.
 
 from __future__ import annotations
 
+import operator
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import Enum
+from functools import cached_property
 from pathlib import Path
 from types import ModuleType, TracebackType
 
 import numpy as np
 import traci.constants as tc
 
+from character_rl.scenario.population import AGENT_VTYPE, BACKGROUND_VTYPE, VehicleType
 from character_rl.sim.binaries import sumo_binary
 
 # Speed mode bits (SUMO's TraCI docs): 1 safe speed, 2 max accel, 4 max decel, 8 right of way, 16 red lights.
@@ -30,6 +33,7 @@ LANE_CHANGE_MODE_AGENT = 512
 LANE_CHANGE_MODE_RAW = 0  # requested changes happen even into an occupied gap
 LANE_CHANGE_MODE_DEFAULT = 1621
 _SUBSCRIBED = (tc.VAR_ROAD_ID, tc.VAR_LANEPOSITION, tc.VAR_LANE_INDEX, tc.VAR_SPEED)
+_read_subscription = operator.itemgetter(*_SUBSCRIBED)  # one vehicle's results -> (edge, pos, lane, speed)
 
 _libsumo_owner: SumoSession | None = None
 
@@ -50,10 +54,11 @@ class VehicleStates:
     lane_position_m: np.ndarray
     lane_index: np.ndarray
     speed_mps: np.ndarray
-    index: dict[str, int] = field(default_factory=dict)
 
-    def __post_init__(self) -> None:
-        self.index = {vid: i for i, vid in enumerate(self.ids)}
+    @cached_property
+    def index(self) -> dict[str, int]:
+        """Row of each vehicle id."""
+        return {vid: i for i, vid in enumerate(self.ids)}
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -233,17 +238,11 @@ class SumoSession:
     def read_vehicles(self) -> VehicleStates:
         """The state of every subscribed vehicle still in the simulation (one call, no per-vehicle queries)."""
         results = self._require().vehicle.getAllSubscriptionResults()
-        ids = list(results)
-        n = len(ids)
-        pos, lane, speed = np.empty(n), np.empty(n, dtype=np.int64), np.empty(n)
-        edge: list[str] = []
-        for i, vid in enumerate(ids):
-            r = results[vid]
-            edge.append(r[tc.VAR_ROAD_ID])
-            pos[i] = r[tc.VAR_LANEPOSITION]
-            lane[i] = r[tc.VAR_LANE_INDEX]
-            speed[i] = r[tc.VAR_SPEED]
-        return VehicleStates(ids, edge, pos, lane, speed)
+        if not results:
+            return VehicleStates([], [], np.empty(0), np.empty(0, dtype=np.int64), np.empty(0))
+        edge, pos, lane, speed = zip(*map(_read_subscription, results.values()), strict=True)
+        return VehicleStates(list(results), list(edge), np.array(pos, dtype=np.float64),
+                             np.array(lane, dtype=np.int64), np.array(speed, dtype=np.float64))
 
     def vehicle_lengths(self, ids: Sequence[str]) -> np.ndarray:
         """Vehicle lengths (m), cached per vehicle."""
@@ -271,3 +270,27 @@ class SumoSession:
         if vehicle_id in api.vehicle.getIDList():
             api.vehicle.remove(vehicle_id)
         self._subscribed.discard(vehicle_id)
+
+    def define_vtype(self, vtype: VehicleType) -> None:
+        """Make ``vtype`` known to the running simulation (copied from a route-file type of its car-following model)."""
+        api = self._require()
+        if vtype.id in api.vehicletype.getIDList():
+            return
+        base = {"IDM": BACKGROUND_VTYPE.id, "Krauss": AGENT_VTYPE.id}.get(vtype.car_follow_model)
+        if base is None:
+            raise ValueError(f"vtype {vtype.id}: car_follow_model must be IDM or Krauss, "
+                             f"got {vtype.car_follow_model!r}")
+        vt = api.vehicletype
+        vt.copy(base, vtype.id)
+        vt.setLength(vtype.id, vtype.length_m)
+        vt.setMinGap(vtype.id, vtype.min_gap_m)
+        vt.setAccel(vtype.id, vtype.accel_mps2)
+        vt.setDecel(vtype.id, vtype.decel_mps2)
+        vt.setEmergencyDecel(vtype.id, vtype.emergency_decel_mps2)
+        vt.setTau(vtype.id, vtype.tau_s)
+        vt.setImperfection(vtype.id, vtype.sigma)
+        vt.setMaxSpeed(vtype.id, vtype.max_speed_mps)
+        vt.setSpeedFactor(vtype.id, vtype.speed_factor)
+        vt.setSpeedDeviation(vtype.id, vtype.speed_dev)
+        r, g, b = (int(255 * float(x)) for x in vtype.color.split(","))
+        vt.setColor(vtype.id, (r, g, b, 255))

@@ -1,0 +1,137 @@
+"""Steps per second of the env against raw libsumo doing the same SUMO work, and their ratio (goal: >= 0.5).
+
+Env: ``RoundaboutParallelEnv()``, the default scenario (21 learning agents on the shipped 3-lane ring, the
+safety layer on), every agent acting uniformly at random in [-1, 1]^2. Only ``env.step`` is timed (drawing
+the random actions and building their dict is not); the info dicts are not read.
+
+Raw: the same SUMO session reloaded with the same seed through ``RingTraffic.reset``, so the same 21 cars
+are inserted at the same places with the same speed modes, lane-change modes and subscriptions. Then each
+step replays exactly the commands the env sent in that step, straight through libsumo: ``vehicle.setSpeed``
+for each of the 21 agents with the speed the env commanded, ``vehicle.changeLane`` for each lane change the
+safety layer approved, then ``simulationStep()``. Nothing is read back (reading the subscribed states is
+the env's work, as is recording its commands for the replay, a few us a step counted against the env). SUMO
+is deterministic, so the replay drives the very same trajectories; the script checks that both runs end in
+the same vehicle states.
+
+Wall-clock rates. The speed of a shared machine drifts by up to 2x within seconds, so short env and raw
+runs alternate ``--repeats`` times; each env run is compared with the raw run right after it, and the
+medians are reported.
+Run: .venv/bin/python benchmarks/env_step.py [--steps 1000] [--repeats 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from character_rl.env import RoundaboutParallelEnv
+from character_rl.sim.session import SumoSession, VehicleStates
+
+
+@dataclass
+class CommandLog:
+    """The speed (m/s) and lane-change commands a SumoSession sent, one entry per step."""
+
+    speeds: list[tuple[list[str], list[float]]] = field(default_factory=list)
+    lane_changes: list[tuple[list[str], list[int]]] = field(default_factory=list)
+
+    def attach(self, sim: SumoSession) -> None:
+        """Record every ``set_speeds`` / ``request_lane_changes`` of ``sim`` (still sending them on)."""
+        set_speeds, request_lane_changes = sim.set_speeds, sim.request_lane_changes
+
+        def record_speeds(ids: list[str], speed_mps: np.ndarray) -> None:
+            self.speeds.append((list(ids), np.asarray(speed_mps, dtype=np.float64).tolist()))
+            self.lane_changes.append(([], []))
+            set_speeds(ids, speed_mps)
+
+        def record_lane_changes(ids: list[str], lane_index: np.ndarray) -> None:
+            self.lane_changes[-1] = (list(ids), np.asarray(lane_index).tolist())
+            request_lane_changes(ids, lane_index)
+
+        sim.set_speeds, sim.request_lane_changes = record_speeds, record_lane_changes  # type: ignore[method-assign]
+
+    @staticmethod
+    def detach(sim: SumoSession) -> None:
+        """Stop recording: ``sim`` uses its own methods again."""
+        del sim.set_speeds, sim.request_lane_changes
+
+
+def run_env(env: RoundaboutParallelEnv, steps: int, seed: int) -> tuple[float, CommandLog, VehicleStates]:
+    """Seconds inside ``env.step`` over ``steps`` random steps; the commands sent; the final vehicle states."""
+    rng = np.random.default_rng(seed)
+    env.reset(seed=seed)
+    log = CommandLog()
+    log.attach(env.core.sim)
+    elapsed = 0.0
+    try:
+        for _ in range(steps):
+            actions = dict(zip(env.agents, rng.uniform(-1.0, 1.0, (len(env.agents), 2)).astype(np.float32),
+                               strict=True))
+            start = time.perf_counter()
+            env.step(actions)
+            elapsed += time.perf_counter() - start
+    finally:
+        CommandLog.detach(env.core.sim)
+    return elapsed, log, env.core.sim.read_vehicles()
+
+
+def run_raw(env: RoundaboutParallelEnv, log: CommandLog) -> tuple[float, VehicleStates]:
+    """Seconds of replaying ``log`` through libsumo on the episode the env just ran; the final vehicle states."""
+    core = env.core
+    core.reset(core.sim.seed, core.characters, core.v_target)
+    api = core.sim.api
+    set_speed, change_lane, simulation_step = api.vehicle.setSpeed, api.vehicle.changeLane, api.simulationStep
+    duration_s = core.sim.step_length_s
+    start = time.perf_counter()
+    for (ids, speeds), (movers, lanes) in zip(log.speeds, log.lane_changes, strict=True):
+        for vid, v in zip(ids, speeds, strict=True):
+            set_speed(vid, v)
+        for vid, lane in zip(movers, lanes, strict=True):
+            change_lane(vid, lane, duration_s)
+        simulation_step()
+    elapsed = time.perf_counter() - start
+    return elapsed, core.sim.read_vehicles()
+
+
+def same_states(a: VehicleStates, b: VehicleStates) -> bool:
+    return (a.ids == b.ids and a.edge == b.edge and np.array_equal(a.lane_position_m, b.lane_position_m)
+            and np.array_equal(a.lane_index, b.lane_index) and np.array_equal(a.speed_mps, b.speed_mps))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=int, default=1000, help="steps per run, at most one episode (3000)")
+    parser.add_argument("--repeats", type=int, default=5, help="alternating env / raw runs")
+    args = parser.parse_args()
+    env = RoundaboutParallelEnv()
+    if not 1 <= args.steps <= env.config.episode_steps:
+        raise SystemExit(f"--steps: must be in [1, {env.config.episode_steps}], got {args.steps}")
+    if args.repeats < 1:
+        raise SystemExit(f"--repeats: must be >= 1, got {args.repeats}")
+    env_rates, raw_rates, identical = [], [], True
+    try:
+        for seed in range(args.repeats):
+            env_s, log, env_final = run_env(env, args.steps, seed)
+            raw_s, raw_final = run_raw(env, log)
+            env_rates.append(args.steps / env_s)
+            raw_rates.append(args.steps / raw_s)
+            identical &= same_states(env_final, raw_final)
+            print(f"run {seed}: env {env_rates[-1]:6.0f} steps/s   raw {raw_rates[-1]:6.0f} steps/s   "
+                  f"ratio {env_rates[-1] / raw_rates[-1]:.2f}")
+    finally:
+        env.close()
+    ratio = statistics.median(e / r for e, r in zip(env_rates, raw_rates, strict=True))
+    env_rate, raw_rate = statistics.median(env_rates), statistics.median(raw_rates)
+    print(f"env  RoundaboutParallelEnv(), {len(env.possible_agents)} agents  {env_rate:7.0f} steps/s  "
+          f"({1e6 / env_rate:5.0f} us/step)")
+    print(f"raw  libsumo, the same commands         {raw_rate:7.0f} steps/s  ({1e6 / raw_rate:5.0f} us/step)")
+    print(f"ratio env / raw (median of the runs)    {ratio:7.2f}   (goal >= 0.5)")
+    print(f"raw replay reproduced the env's final states: {'yes' if identical else 'NO'}")
+
+
+if __name__ == "__main__":
+    main()

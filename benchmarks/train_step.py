@@ -1,0 +1,146 @@
+"""Gradient updates per second of the multi-character TD3 learner on one torch thread.
+
+Each timed update is a full learner step: sample a batch from a filled replay buffer, then ``TD3.update``
+(critics every step, actor and soft target updates every ``policy_delay`` steps), for the plain learner, with
+character relabelling, with the decomposed critic, and with both. The machine is shared with other work, so
+every variant is timed in many short rounds; the best round (the learner's own speed) and the median round
+are reported, and, as a yardstick measured in the same conditions, a textbook autograd TD3 update (CleanRL
+style: nn.Linear networks, two separate critics, torch.optim.Adam). Goal (SPEC §7): >= 1000 updates/s at
+batch 512.
+
+Run: .venv/bin/python benchmarks/train_step.py [--updates 100] [--rounds 15]
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import itertools
+import time
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from torch import nn
+
+from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM, CharacterSpace
+from character_rl.rl.replay import Batch, ReplayBuffer
+from character_rl.rl.td3 import TD3, TD3Config
+
+GOAL_UPDATES_PER_S = 1000.0
+GOAL_BATCH = 512
+VARIANTS: dict[str, dict[str, object]] = {
+    "plain": {},
+    "relabelled (70 %)": {"relabel_fraction": 0.7},
+    "decomposed": {"decomposed_critic": True},
+    "relabelled + decomposed": {"relabel_fraction": 0.7, "decomposed_critic": True},
+}
+
+
+def filled_buffer(rows: int, seed: int = 0) -> ReplayBuffer:
+    """A buffer of ``rows`` random transitions (the learner's speed does not depend on their values)."""
+    rng = np.random.default_rng(seed)
+    buffer = ReplayBuffer(rows, seed=seed)
+    buffer.add_batch(
+        rng.uniform(-1, 1, (rows, POLICY_INPUT_DIM)),
+        rng.uniform(-1, 1, (rows, ACTION_DIM)),
+        rng.normal(size=(rows, N_REWARD_TERMS)),
+        rng.uniform(-1, 1, (rows, POLICY_INPUT_DIM)),
+        rng.random(rows) < 0.001,
+    )
+    return buffer
+
+
+def _mlp(sizes: tuple[int, ...], out: nn.Module | None = None) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(itertools.pairwise(sizes)):
+        layers += [nn.Linear(a, b), nn.ReLU()] if i < len(sizes) - 2 else [nn.Linear(a, b)]
+    return nn.Sequential(*layers, *([out] if out else []))
+
+
+class TextbookTD3:
+    """The yardstick: a straightforward autograd TD3 update (plain critic, paper hyperparameters)."""
+
+    def __init__(self, config: TD3Config, space: CharacterSpace) -> None:
+        self.cfg = config
+        self.actor = _mlp((POLICY_INPUT_DIM, *config.hidden, ACTION_DIM), nn.Tanh())
+        self.q1, self.q2 = (_mlp((POLICY_INPUT_DIM + ACTION_DIM, *config.hidden, 1)) for _ in range(2))
+        self.targets = [copy.deepcopy(m).requires_grad_(False) for m in (self.actor, self.q1, self.q2)]
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
+        self.critic_opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=config.critic_lr)
+        self.mid = torch.tensor((space.low_array + space.high_array) / 2, dtype=torch.float32)
+        self.half = torch.tensor((space.high_array - space.low_array) / 2, dtype=torch.float32)
+        self.n = 0
+
+    def update(self, b: Batch) -> None:
+        cfg, (actor_t, q1_t, q2_t) = self.cfg, self.targets
+        c = self.mid + b.obs[:, 14:17] * self.half
+        with torch.no_grad():
+            noise = (torch.randn_like(b.action) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
+            xa = torch.cat([b.next_obs, (actor_t(b.next_obs) + noise).clamp(-1.0, 1.0)], 1)
+            r = (c * b.reward_terms[:, :3]).sum(1, keepdim=True) + b.reward_terms[:, 3:]
+            y = r + cfg.gamma * (1 - b.done) * torch.min(q1_t(xa), q2_t(xa))
+        xa = torch.cat([b.obs, b.action], 1)
+        loss = nn.functional.mse_loss(self.q1(xa), y) + nn.functional.mse_loss(self.q2(xa), y)
+        self.critic_opt.zero_grad()
+        loss.backward()
+        self.critic_opt.step()
+        self.n += 1
+        if self.n % cfg.policy_delay == 0:
+            actor_loss = -self.q1(torch.cat([b.obs, self.actor(b.obs)], 1)).mean()
+            self.actor_opt.zero_grad()
+            actor_loss.backward()
+            self.actor_opt.step()
+            with torch.no_grad():
+                for online, target in zip((self.actor, self.q1, self.q2), self.targets, strict=True):
+                    for p, tp in zip(online.parameters(), target.parameters(), strict=True):
+                        tp.lerp_(p, cfg.tau)
+
+
+def updates_per_second(
+    update: Callable[[Batch], object], batch_size: int, buffer: ReplayBuffer, updates: int, rounds: int
+) -> tuple[float, float]:
+    """(best, median) over ``rounds`` of the rate of sample + ``update`` at ``batch_size``, updates/s."""
+    for _ in range(200):  # warm-up: buffers allocated, caches and allocator settled
+        update(buffer.sample(batch_size))
+    rates = []
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(updates):
+            update(buffer.sample(batch_size))
+        rates.append(updates / (time.perf_counter() - start))
+    return max(rates), float(np.median(rates))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--updates", type=int, default=100, help="updates per timed round")
+    parser.add_argument("--rounds", type=int, default=15)
+    parser.add_argument("--buffer-rows", type=int, default=200_000)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    buffer = filled_buffer(args.buffer_rows)
+    print(f"TD3 learner, 1 torch thread, hidden (64, 64), buffer of {args.buffer_rows} transitions")
+    print(f"{'variant':30s} {'batch':>5s} {'best/s':>8s} {'ms':>7s} {'median/s':>9s}")
+    goal_rates = []
+    for name, overrides in {"textbook autograd (yardstick)": None, **VARIANTS}.items():
+        for batch in (GOAL_BATCH, 128):
+            config = TD3Config(batch_size=batch, **(overrides or {}))  # type: ignore[arg-type]
+            learner = (
+                TD3(config, CharacterSpace(), seed=0)
+                if overrides is not None
+                else TextbookTD3(config, CharacterSpace())
+            )
+            best, median = updates_per_second(learner.update, batch, buffer, args.updates, args.rounds)
+            print(f"{name:30s} {batch:5d} {best:8.0f} {1e3 / best:7.3f} {median:9.0f}")
+            if batch == GOAL_BATCH and overrides is not None:
+                goal_rates.append(best)
+    met = all(rate >= GOAL_UPDATES_PER_S for rate in goal_rates)
+    print(
+        f"goal: >= {GOAL_UPDATES_PER_S:.0f} updates/s at batch {GOAL_BATCH} (best round, every variant): "
+        f"{'met' if met else 'NOT met'} (slowest variant {min(goal_rates):.0f}/s)"
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,421 @@
+"""Batched maximum-likelihood estimate of every target vehicle's character (SPEC §8, Algorithm 2).
+
+All targets and all restarts are optimised together: the free variable is ``u`` [restarts, V, 3], the
+character in the network's scaled coordinates ([-1, 1] per component, ``c = CharacterSpace.unscale(u)``),
+kept inside C by clamping after each Adam step. The actor is frozen. Every (restart, vehicle) row has its
+own step size (a per-row multiplier on Adam's step): when the row's best NLL per sample has improved by less
+than ``tol`` for ``patience`` iterations in a row (an NLL that oscillates, as the piecewise-constant lane
+term makes it, is no progress), the row goes back to its best iterate and its step size shrinks by
+``lr_decay``; once it is below ``lr_final`` the row is converged and frozen. The run stops when every row
+is, or after ``iterations``. Each vehicle keeps the restart with the lowest NLL seen.
+
+Standard errors come from the curvature of the continuous (Gaussian/censored) part of the NLL in c at the
+estimate: ``se_k = sqrt((H^-1)_kk)``. The discrete part is a piecewise-linear penalty, not a density, and
+carries no curvature information. Directions in which H is flat or not positive (a ridge, an estimate on
+the boundary of C) give ``se = inf`` for every component they involve and ``hessian_ok = False``; a
+non-finite H gives NaN.
+
+Defaults were measured on the synthetic setup of ``tests/test_estimator.py`` (``synthetic_trajectories``:
+iid observations driven through the real safety layer, which caps about 20 % of the accelerations) with a
+random 18-64-64-2 ReLU/tanh actor, 21 vehicles x 500 noise-free samples, 3 seeds, accuracy as in SPEC §8;
+"rugged" amplifies the actor's c inputs 12x instead of 4x:
+
+=====================================================  ==============  ==============
+setting                                                smooth          rugged
+=====================================================  ==============  ==============
+paper: lr 1e-3, 200 iterations, 1 start                69.0-71.6 %     67.0-70.0 %
+[code]: lr 1e-2, 2000 iterations, 1 start              99.4-99.6 %     97.9-99.8 %
+defaults but 1 restart                                 98.9-99.6 %     95.4-99.7 %
+defaults (4 restarts), ~120-150 iterations             99.5-99.6 %     99.8 %
+defaults with tol 1e-6, patience 50 (~290 iterations)  99.5-99.6 %     99.8 %
+defaults with sigma 0.1                                99.9 %          99.97 %
+=====================================================  ==============  ==============
+
+The error left at the defaults is the bias of sigma = 0.4 on noise-free data (censored samples pull the
+mean up against a broad density; the NLL at the estimate is below the NLL at the truth), not the optimiser.
+With Gaussian noise of std 0.2 / 0.4 on the observed accelerations: 93.6-96.2 % / 86.9-92.5 %, and the truth
+fell within +-2 se for 100 % / 94-100 % of the components (calibrated when sigma matches the noise,
+conservative when it exceeds it). Time on one CPU thread: about 2.6 us per Adam step and (restart x vehicle
+x sample), so about 0.65 s per step at the paper's size (21 vehicles x 3000 samples, 4 restarts); one run
+at that size reached 99.68 % (best restarts: 153 steps on average) in 325 s on a shared, loaded 2-core
+machine.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import warnings
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+from character_rl.env.action import proto_from_acceleration
+from character_rl.env.layout import I_V, CharacterSpace
+from character_rl.env.safety import SafetyConfig, acceleration_cap, lane_change_feasible
+from character_rl.inference.likelihood import InferenceSamples, negative_log_likelihood
+from character_rl.inference.schema import (
+    CHARACTER_COLUMNS,
+    OBS_PHYS_COLUMNS,
+    OBS_SCALED_COLUMNS,
+    TrajectoryMeta,
+)
+
+Smoother = Callable[[pd.DataFrame, TrajectoryMeta], pd.DataFrame]
+"""Hook for noisy observations (SPEC §8, errors in variables): a function returning the trajectory table
+with its ``o_*``, ``s_*`` and observed-action columns replaced by smoothed estimates. Not yet provided."""
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Knobs of the estimate. ``lr`` is in scaled character units (C maps to [-1, 1] per component).
+
+    Each restart of each vehicle starts with step size ``lr``, multiplied by ``lr_decay`` after every
+    ``patience`` iterations without an improvement of the NLL per sample larger than ``tol``; it has
+    converged when its step size falls below ``lr_final``. ``iterations`` caps the Adam steps.
+    ``window``: use the last N samples of each vehicle (all if fewer); fewer than ``min_samples`` is an
+    error. ``sigma`` and ``cap_tol`` are in scaled acceleration units. ``tol`` is the change of the NLL per
+    sample that counts as no improvement.
+
+    Defaults chosen by measurement: see the module docstring.
+    """
+
+    lr: float = 0.05
+    lr_final: float = 1e-3
+    lr_decay: float = 0.3
+    iterations: int = 1000
+    window: int = 3000
+    min_samples: int = 50
+    sigma: float = 0.4
+    cap_tol: float = 1e-3
+    restarts: int = 4
+    tol: float = 1e-5
+    patience: int = 20
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        positive = ("lr", "lr_final", "sigma", "tol")
+        at_least_one = ("iterations", "window", "min_samples", "restarts", "patience")
+        for name in positive:
+            if not getattr(self, name) > 0:
+                raise ValueError(f"estimator.{name} must be > 0, got {getattr(self, name)}")
+        for name in at_least_one:
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ValueError(f"estimator.{name} must be an integer >= 1, got {value}")
+        if not 0 < self.lr_decay < 1:
+            raise ValueError(f"estimator.lr_decay must lie in (0, 1), got {self.lr_decay}")
+        if not self.cap_tol >= 0:
+            raise ValueError(f"estimator.cap_tol must be >= 0, got {self.cap_tol}")
+        if self.min_samples > self.window:
+            raise ValueError(
+                f"estimator.min_samples ({self.min_samples}) must not exceed estimator.window ({self.window})"
+            )
+
+
+@dataclass(frozen=True)
+class EstimateResult:
+    """Per-vehicle estimates ([V] or [V, 3] arrays); ``restart_*`` hold every restart ([R, V, ...])."""
+
+    c_hat: np.ndarray  # [V, 3] best estimate inside C
+    se: np.ndarray  # [V, 3] curvature standard errors (inf: flat direction, NaN: non-finite curvature)
+    nll_per_sample: np.ndarray  # [V] NLL of the best restart / n_samples
+    n_samples: np.ndarray  # [V] int
+    iterations: np.ndarray  # [V] int, Adam steps the best restart took
+    converged: np.ndarray  # [V] bool, the best restart met the stopping rule
+    restarts: int
+    hessian_ok: np.ndarray  # [V] bool, the curvature was finite and positive definite
+    restart_c: np.ndarray  # [R, V, 3]
+    restart_nll_per_sample: np.ndarray  # [R, V]
+
+
+@dataclass(frozen=True)
+class TargetSamples:
+    """The samples of the target vehicles of one episode, in ``vehicle_ids`` order; ``truth`` [V, 3] (NaN
+    where unknown)."""
+
+    episode: int
+    vehicle_ids: list[str]
+    samples: InferenceSamples
+    truth: np.ndarray
+
+
+@dataclass
+class _Trace:
+    """Optimisation state per (restart, vehicle) row."""
+
+    best_u: torch.Tensor  # [R, V, 3]
+    best: torch.Tensor  # [R, V] lowest NLL per sample seen
+    streak: torch.Tensor  # [R, V] int, iterations in a row that improved the best by less than tol
+    step_scale: torch.Tensor  # [R, V] the row's step size as a fraction of lr
+    steps: torch.Tensor  # [R, V] int, Adam steps taken
+
+    @classmethod
+    def start(cls, u: torch.Tensor) -> _Trace:
+        shape = u.shape[:-1]
+        return cls(u.detach().clone(), torch.full(shape, torch.inf), torch.zeros(shape, dtype=torch.long),
+                   torch.ones(shape), torch.zeros(shape, dtype=torch.long))  # fmt: skip
+
+    def active(self, config: EstimatorConfig) -> torch.Tensor:
+        """Rows still stepping: their step size has not decayed below ``lr_final``, [R, V] bool."""
+        return self.step_scale * config.lr >= config.lr_final
+
+    def record(self, u: torch.Tensor, per_sample: torch.Tensor, config: EstimatorConfig) -> torch.Tensor:
+        """Keep the best iterate; a row without real improvement for ``patience`` iterations has its step
+        size multiplied by ``lr_decay``. Returns the rows that decayed now, [R, V] bool."""
+        stalled = per_sample > self.best - config.tol
+        improved = per_sample < self.best
+        self.best = torch.where(improved, per_sample, self.best)
+        self.best_u = torch.where(improved.unsqueeze(-1), u, self.best_u)
+        self.streak = torch.where(stalled, self.streak + 1, torch.zeros_like(self.streak))
+        plateau = self.streak >= config.patience
+        self.step_scale = torch.where(plateau, self.step_scale * config.lr_decay, self.step_scale)
+        self.streak = torch.where(plateau, torch.zeros_like(self.streak), self.streak)
+        return plateau
+
+
+@contextlib.contextmanager
+def _frozen(actor: nn.Module) -> Iterator[None]:
+    """Evaluate ``actor`` with every parameter's ``requires_grad`` off; restore flags and mode afterwards."""
+    flags = [p.requires_grad for p in actor.parameters()]
+    was_training = actor.training
+    actor.requires_grad_(False)
+    actor.eval()
+    try:
+        yield
+    finally:
+        for p, flag in zip(actor.parameters(), flags, strict=True):
+            p.requires_grad_(flag)
+        actor.train(was_training)
+
+
+def _unscale(u: torch.Tensor, space: CharacterSpace) -> torch.Tensor:
+    low = torch.as_tensor(space.low, dtype=u.dtype)
+    high = torch.as_tensor(space.high, dtype=u.dtype)
+    return low + (u + 1.0) * 0.5 * (high - low)
+
+
+def _optimise(
+    actor: nn.Module, space: CharacterSpace, samples: InferenceSamples, config: EstimatorConfig, progress: bool
+) -> _Trace:
+    """Adam on u [R, V, 3] from uniform random starts in C, each row with its own decaying step size."""
+    generator = torch.Generator().manual_seed(config.seed)
+    u = (2.0 * torch.rand(config.restarts, samples.n_vehicles, 3, generator=generator) - 1.0).requires_grad_(True)
+    optimizer = torch.optim.Adam([u], lr=config.lr)
+    n = samples.n_samples.to(u.dtype)
+    trace = _Trace.start(u)
+    bar = tqdm(total=config.iterations, desc="character inference", unit="it", disable=not progress)
+    for step in range(config.iterations + 1):
+        nll = negative_log_likelihood(actor, _unscale(u, space), samples, space, config.sigma, config.cap_tol)
+        plateau = trace.record(u.detach(), nll.detach() / n, config)
+        active = trace.active(config)
+        if step == config.iterations or not active.any():
+            break
+        optimizer.zero_grad(set_to_none=True)
+        (nll * active).sum().backward()
+        with torch.no_grad():
+            u.copy_(torch.where(plateau.unsqueeze(-1), trace.best_u, u))  # a decayed row restarts from its best
+            held = u.clone()
+            optimizer.step()
+            scale = (trace.step_scale * active).unsqueeze(-1)
+            u.copy_((held + scale * (u - held)).clamp(-1.0, 1.0))
+        trace.steps += active
+        bar.update()
+        bar.set_postfix(nll=f"{trace.best.min(0).values.mean().item():.4f}",
+                        converged=f"{int((~active).sum())}/{active.numel()}")  # fmt: skip
+    bar.close()
+    return trace
+
+
+def _hessians(
+    actor: nn.Module, c_hat: np.ndarray, samples: InferenceSamples, space: CharacterSpace, config: EstimatorConfig
+) -> np.ndarray:
+    """The 3x3 Hessians [V, 3, 3] of each vehicle's continuous NLL in c at ``c_hat``, in float64."""
+    actor64 = copy.deepcopy(actor).to(torch.float64)
+    samples64 = samples.to(torch.float64)
+    c = torch.as_tensor(c_hat, dtype=torch.float64).clone().requires_grad_(True)
+    total = negative_log_likelihood(
+        actor64, c, samples64, space, config.sigma, config.cap_tol, include_discrete=False
+    ).sum()
+    (grad,) = torch.autograd.grad(total, c, create_graph=True)
+    if not grad.requires_grad:  # the NLL is linear in c: no curvature at all
+        return np.zeros((c.shape[0], 3, 3))
+    rows = [torch.autograd.grad(grad[:, k].sum(), c, retain_graph=True, allow_unused=True)[0] for k in range(3)]
+    rows = [torch.zeros_like(c) if r is None else r for r in rows]
+    return torch.stack(rows, dim=1).detach().numpy()
+
+
+def standard_errors(hessians: np.ndarray, rel_tol: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
+    """(se [V, 3], ok [V]) from NLL Hessians [V, 3, 3]: ``sqrt(diag(H^-1))`` on the well-curved eigenspace.
+
+    An eigenvalue below ``rel_tol`` times the largest |eigenvalue| is a flat (or negative) direction: every
+    component with a share in it gets ``inf``. A non-finite Hessian gives NaN. ``ok`` is False in both cases.
+    """
+    h = np.asarray(hessians, dtype=np.float64)
+    finite = np.isfinite(h).all(axis=(1, 2))
+    h = np.where(finite[:, None, None], 0.5 * (h + np.swapaxes(h, 1, 2)), np.eye(3))
+    eigenvalues, vectors = np.linalg.eigh(h)
+    scale = np.maximum(np.abs(eigenvalues).max(axis=1, keepdims=True), np.finfo(np.float64).tiny)
+    curved = eigenvalues > rel_tol * scale  # [V, 3]
+    variance = np.einsum("vkj,vj->vk", vectors**2, np.where(curved, 1.0 / np.where(curved, eigenvalues, 1.0), 0.0))
+    flat_share = np.einsum("vkj,vj->vk", vectors**2, (~curved).astype(np.float64)) > 1e-12
+    se = np.where(flat_share, np.inf, np.sqrt(variance))
+    se[~finite] = np.nan
+    return se, finite & curved.all(axis=1)
+
+
+def estimate_characters(
+    actor: nn.Module,
+    character_space: CharacterSpace,
+    samples: InferenceSamples,
+    config: EstimatorConfig | None = None,
+    progress: bool = True,
+) -> EstimateResult:
+    """Maximum-likelihood characters of every vehicle in ``samples``, one batched optimisation (module doc)."""
+    config = config or EstimatorConfig()
+    if samples.n_vehicles == 0:
+        raise ValueError("samples: no vehicles to estimate")
+    with _frozen(actor):
+        trace = _optimise(actor, character_space, samples, config, progress)
+        best = trace.best.argmin(dim=0)  # [V]
+        cols = torch.arange(samples.n_vehicles)
+        c_hat = _unscale(trace.best_u[best, cols], character_space).numpy().astype(np.float64)
+        se, ok = standard_errors(_hessians(actor, c_hat, samples, character_space, config))
+    if (n_bad := int((~ok).sum())) > 0:
+        warnings.warn(
+            f"character inference: the curvature of {n_bad} of {ok.size} vehicle(s) is flat, not positive or "
+            "not finite; their standard errors are inf/NaN (hessian_ok False)",
+            stacklevel=2,
+        )
+    return EstimateResult(
+        c_hat=c_hat,
+        se=se,
+        nll_per_sample=trace.best[best, cols].numpy().astype(np.float64),
+        n_samples=samples.n_samples.numpy().astype(np.int64),
+        iterations=trace.steps[best, cols].numpy().astype(np.int64),
+        converged=(~trace.active(config)[best, cols]).numpy(),
+        restarts=config.restarts,
+        hessian_ok=ok,
+        restart_c=_unscale(trace.best_u, character_space).numpy().astype(np.float64),
+        restart_nll_per_sample=trace.best.numpy().astype(np.float64),
+    )
+
+
+# --------------------------------------------------------------------------------------------------------
+# From a trajectory table to per-vehicle samples
+
+
+def _safety_config(meta: TrajectoryMeta) -> SafetyConfig:
+    if meta.safety is None:
+        return SafetyConfig(enabled=False)
+    try:
+        return SafetyConfig(**meta.safety)
+    except TypeError as err:
+        raise ValueError(f"meta.safety does not match SafetyConfig: {err}") from None
+
+
+def _choose_episode(df: pd.DataFrame, episode: int | None) -> int:
+    episodes = sorted(int(e) for e in pd.unique(df["episode"]))
+    if episode is None:
+        if len(episodes) != 1:
+            raise ValueError(f"episode: the table holds episodes {episodes}; choose one")
+        return episodes[0]
+    if episode not in episodes:
+        raise ValueError(f"episode: {episode} is not in the table; it holds {episodes}")
+    return episode
+
+
+def _choose_rows(
+    rows: pd.DataFrame, vehicle_ids: Sequence[str] | None, config: EstimatorConfig
+) -> tuple[list[str], pd.DataFrame]:
+    """The last ``window`` rows of each target vehicle (sorted by step), with the target order."""
+    present = list(pd.unique(rows["vehicle_id"]))
+    ids = present if vehicle_ids is None else [str(v) for v in vehicle_ids]
+    if unknown := sorted(set(ids) - set(present)):
+        raise ValueError(f"vehicle_ids: {unknown} not in the episode")
+    rows = rows[rows["vehicle_id"].isin(ids)].sort_values(["vehicle_id", "step"])
+    rows = rows.groupby("vehicle_id", sort=False).tail(config.window)
+    counts = rows["vehicle_id"].value_counts()
+    if (short := counts[counts < config.min_samples]).size > 0:
+        raise ValueError(
+            f"trajectory too short: vehicle(s) { ({k: int(v) for k, v in short.items()}) } have fewer than "
+            f"estimator.min_samples = "
+            f"{config.min_samples} samples"
+        )
+    return ids, rows
+
+
+def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta) -> tuple[np.ndarray, ...]:
+    """Scaled (upper, lower) bounds of the executed acceleration and lane feasibility (right, left) [n, 2].
+
+    Upper: the safety cap given the executed lane change, and the speed limit; lower: the deceleration
+    that stops the car within one step.
+    """
+    obs = rows[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64)
+    lane_change = rows["lane_change_observed"].to_numpy()
+    safety = _safety_config(meta)
+    cap = acceleration_cap(obs, meta.dt_s, safety, lane_change=lane_change, sensing_range_m=meta.sensing_range_m)
+    v = obs[:, I_V]
+    upper = np.minimum(cap, (meta.v_max_mps - v) / meta.dt_s)
+    lower = -np.maximum(v, 0.0) / meta.dt_s
+    feasible = np.stack(
+        [lane_change_feasible(obs, d, meta.n_lanes, safety, sensing_range_m=meta.sensing_range_m) for d in (-1, 1)],
+        axis=1,
+    )
+    to_proto = (proto_from_acceleration(x, meta.a_min_mps2, meta.a_max_mps2) for x in (upper, lower))
+    return (*to_proto, feasible)
+
+
+def _padder(vehicle: np.ndarray, position: np.ndarray, n_vehicles: int) -> Callable[[np.ndarray, object], torch.Tensor]:
+    """A function scattering per-row values [n, ...] into a padded tensor [V, N_max, ...] (``fill`` elsewhere)."""
+    shape = (n_vehicles, int(position.max()) + 1)
+
+    def pad(values: np.ndarray, fill: object) -> torch.Tensor:
+        out = np.full((*shape, *values.shape[1:]), fill, dtype=values.dtype)
+        out[vehicle, position] = values
+        return torch.from_numpy(out)
+
+    return pad
+
+
+def samples_from_trajectories(
+    df: pd.DataFrame,
+    meta: TrajectoryMeta,
+    config: EstimatorConfig | None = None,
+    *,
+    episode: int | None = None,
+    vehicle_ids: Sequence[str] | None = None,
+    smoother: Smoother | None = None,
+) -> TargetSamples:
+    """Per-vehicle samples of one episode's target vehicles (default: every vehicle in it), float32.
+
+    ``episode`` is required when the table holds more than one. The observer model (cap, feasibility) is
+    the safety layer of ``meta.safety`` applied to the physical observations.
+    """
+    config = config or EstimatorConfig()
+    if smoother is not None:
+        df = smoother(df, meta)
+    chosen = _choose_episode(df, episode)
+    ids, rows = _choose_rows(df[df["episode"] == chosen], vehicle_ids, config)
+    vehicle = pd.Categorical(rows["vehicle_id"], categories=ids).codes
+    pad = _padder(vehicle, rows.groupby("vehicle_id", sort=False).cumcount().to_numpy(), len(ids))
+    upper, lower, feasible = _observer_bounds(rows, meta)
+    accel = proto_from_acceleration(rows["accel_observed_mps2"].to_numpy(), meta.a_min_mps2, meta.a_max_mps2)
+    f32 = np.float32
+    samples = InferenceSamples(
+        obs_scaled=pad(rows[list(OBS_SCALED_COLUMNS)].to_numpy(dtype=f32), 0.0),
+        v_target_scaled=pad((rows["v_target_mps"].to_numpy() / meta.v_max_mps).astype(f32), 0.0),
+        accel_observed=pad(accel.astype(f32), 0.0),
+        accel_upper=pad(upper.astype(f32), np.inf),
+        accel_lower=pad(lower.astype(f32), -np.inf),
+        lane_observed=pad(rows["lane_change_observed"].to_numpy().astype(f32), 0.0),
+        lane_feasible=pad(feasible, False),
+        mask=pad(np.ones(len(rows), dtype=bool), False),
+    )
+    truth = rows.groupby("vehicle_id", sort=False)[list(CHARACTER_COLUMNS)].last().reindex(ids).to_numpy()
+    return TargetSamples(episode=chosen, vehicle_ids=ids, samples=samples, truth=truth.astype(np.float64))

@@ -1,0 +1,145 @@
+"""Per-vehicle character estimates out: ``characters.csv`` and a one-screen summary (SPEC §8).
+
+Accuracy, as SPEC §8 defines it: ``100 * (1 - mean |c_hat - c| / (c_max - c_min))`` over vehicles and
+components, each component normalised by its own width of C; the MAE is reported per component beside it,
+and the direction error (the angle between c_hat and c) for the scale ridge of SPEC §8.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from character_rl.env.layout import CharacterSpace
+from character_rl.inference.estimator import EstimateResult
+from character_rl.inference.schema import CHARACTER_COLUMNS, atomic_output
+
+ESTIMATE_COLUMNS: tuple[str, ...] = (
+    "vehicle_id",
+    *CHARACTER_COLUMNS,
+    *(f"{c}_se" for c in CHARACTER_COLUMNS),
+    "nll_per_sample",
+    "n_samples",
+    "iterations",
+    "converged",
+    "restarts",
+)
+TRUTH_COLUMNS: tuple[str, ...] = (
+    *(f"true_{c}" for c in CHARACTER_COLUMNS),
+    *(f"abs_err_{c}" for c in CHARACTER_COLUMNS),
+)
+_SUMMARY_ROWS = 20
+
+
+def _check_lengths(result: EstimateResult, vehicle_ids: Sequence[str], truth: np.ndarray | None) -> None:
+    n = result.c_hat.shape[0]
+    if len(vehicle_ids) != n:
+        raise ValueError(f"vehicle_ids: need one id per estimate ({n}), got {len(vehicle_ids)}")
+    if truth is not None and np.shape(truth) != (n, 3):
+        raise ValueError(f"truth: need shape ({n}, 3), got {np.shape(truth)}")
+
+
+def characters_frame(
+    result: EstimateResult, vehicle_ids: Sequence[str], truth: np.ndarray | None = None
+) -> pd.DataFrame:
+    """The estimates as a table with :data:`ESTIMATE_COLUMNS` (and :data:`TRUTH_COLUMNS` given the truth)."""
+    _check_lengths(result, vehicle_ids, truth)
+    frame = pd.DataFrame({"vehicle_id": [str(v) for v in vehicle_ids]})
+    frame[list(CHARACTER_COLUMNS)] = result.c_hat
+    frame[[f"{c}_se" for c in CHARACTER_COLUMNS]] = result.se
+    frame = frame.assign(
+        nll_per_sample=result.nll_per_sample,
+        n_samples=result.n_samples,
+        iterations=result.iterations,
+        converged=result.converged,
+        restarts=result.restarts,
+    )
+    if truth is not None:
+        true = np.asarray(truth, dtype=np.float64)
+        frame[[f"true_{c}" for c in CHARACTER_COLUMNS]] = true
+        frame[[f"abs_err_{c}" for c in CHARACTER_COLUMNS]] = np.abs(result.c_hat - true)
+    return frame
+
+
+def write_characters_csv(
+    result: EstimateResult,
+    vehicle_ids: Sequence[str],
+    path: str | os.PathLike[str],
+    truth: np.ndarray | None = None,
+) -> Path:
+    """Write ``characters.csv`` (one row per vehicle, :func:`characters_frame`) atomically; returns the path."""
+    frame = characters_frame(result, vehicle_ids, truth)
+    target = Path(path)
+    with atomic_output(target) as tmp:
+        frame.to_csv(tmp, index=False)
+    return target
+
+
+def accuracy_percent(c_hat: np.ndarray, truth: np.ndarray, space: CharacterSpace) -> float:
+    """SPEC §8 accuracy in percent; rows whose truth holds NaN are left out (NaN if none is left)."""
+    known = np.isfinite(truth).all(axis=1)
+    if not known.any():
+        return float("nan")
+    width = space.high_array - space.low_array
+    return float(100.0 * (1.0 - np.mean(np.abs(c_hat[known] - truth[known]) / width)))
+
+
+def direction_error_deg(c_hat: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """Angle (degrees) between c_hat and c per vehicle [V]; NaN where either is the zero vector or unknown."""
+    norms = np.linalg.norm(c_hat, axis=1) * np.linalg.norm(truth, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cosine = np.einsum("vk,vk->v", c_hat, truth) / norms
+    return np.where(norms > 0, np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0))), np.nan)
+
+
+def _format_row(values: Sequence[object]) -> str:
+    return " ".join(f"{v:>8.3f}" if isinstance(v, float) else f"{v!s:>8}" for v in values)
+
+
+def summary_table(
+    result: EstimateResult,
+    vehicle_ids: Sequence[str],
+    space: CharacterSpace,
+    truth: np.ndarray | None = None,
+    max_rows: int = _SUMMARY_ROWS,
+) -> str:
+    """A one-screen text table: estimates (and the truth when known) per vehicle, then accuracy and MAE."""
+    _check_lengths(result, vehicle_ids, truth)
+    header = ["vehicle", "c1", "c2", "c3", "se1", "se2", "se3"]
+    if truth is not None:
+        header += ["true1", "true2", "true3"]
+    lines = [_format_row(header)]
+    for j, vid in enumerate(vehicle_ids[:max_rows]):
+        true = [] if truth is None else [float(x) for x in truth[j]]
+        lines.append(_format_row([str(vid)[:8], *map(float, result.c_hat[j]), *map(float, result.se[j]), *true]))
+    if len(vehicle_ids) > max_rows:
+        lines.append(f"... {len(vehicle_ids) - max_rows} more vehicle(s)")
+    n_bad = int((~result.hessian_ok).sum())
+    lines.append(
+        f"{len(vehicle_ids)} vehicle(s), converged {int(result.converged.sum())}, "
+        f"mean NLL/sample {np.mean(result.nll_per_sample):.4f}, singular curvature {n_bad}"
+    )
+    if truth is not None:
+        lines.append(_truth_line(result, np.asarray(truth, dtype=np.float64), space))
+    return "\n".join(lines)
+
+
+def _truth_line(result: EstimateResult, truth: np.ndarray, space: CharacterSpace) -> str:
+    """Accuracy, MAE per component, direction error and +-2 se coverage over the vehicles with a known truth."""
+    known = np.isfinite(truth).all(axis=1)
+    if not known.any():
+        return "truth unknown for every vehicle"
+    err = np.abs(result.c_hat[known] - truth[known])
+    mae = err.mean(axis=0)
+    angles = direction_error_deg(result.c_hat[known], truth[known])
+    angle = float(np.nanmean(angles)) if np.isfinite(angles).any() else float("nan")
+    covered = float(np.mean(err <= 2.0 * result.se[known])) * 100.0
+    return (
+        f"accuracy {accuracy_percent(result.c_hat, truth, space):.2f} %   "
+        f"MAE c1 {mae[0]:.3f}  c2 {mae[1]:.3f}  c3 {mae[2]:.3f}   direction error {angle:.2f} deg   "
+        f"truth within 2 se {covered:.0f} %"
+    )

@@ -1,0 +1,163 @@
+"""The negative log-likelihood of a character given observed behaviour (SPEC §8, appendix E/F), in torch.
+
+Batched over vehicles: samples are padded to ``[V, N]`` with a mask, characters are ``[..., V, 3]``
+(leading dimensions, e.g. restarts, broadcast). Per sample ``t`` of vehicle ``j``, with the policy's
+proto-actions ``(mu, a_bar^d) = actor([o_t, c scaled, v*/v_max])``:
+
+Continuous part (scaled acceleration units, sigma = 0.4 by default). The observer model is the safety
+layer and the road: the executed acceleration is ``clamp(mu, lower, upper)`` where ``upper`` is the
+safety cap (+inf without a leader) and ``lower`` the deceleration that stops the car (speeds stay >= 0).
+
+* observed at the upper bound (within ``tol``) where ``upper < 1`` (the policy could have asked for more):
+  censored, ``-log P(a >= upper) = -log_ndtr((mu - upper) / sigma)``;
+* observed at the lower bound (within ``tol``) where ``lower > -1``: ``-log P(a <= lower)``, likewise;
+* otherwise the Gaussian density ``0.5 ln(2 pi sigma^2) + (a - m)^2 / (2 sigma^2)`` with the model mean
+  ``m = clamp(mu, lower, upper)``.
+
+Discrete part (appendix F with the signs fixed and the safety layer added): with ``d = g(a_bar^d)`` the
+requested lane change, the observation ``a^d*`` is consistent when ``d == a^d*``, or when ``a^d* = 0`` and
+the requested direction ``d != 0`` was infeasible (the layer refused it: "requested or kept"). An
+inconsistent sample costs ``|a^d* - a_bar^d|``; the indicator is piecewise constant in c, so the
+gradient comes from the distance alone.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from character_rl.env.action import post_process
+from character_rl.env.layout import OBS_DIM, POLICY_INPUT_DIM, CharacterSpace
+
+Actor = Callable[[torch.Tensor], torch.Tensor]
+"""A frozen actor: policy inputs [B, 18] -> tanh proto-actions [B, 2] (acceleration, lane)."""
+
+SIGMA_DEFAULT = 0.4  # scaled action units [code]
+
+
+@dataclass(frozen=True)
+class InferenceSamples:
+    """Per-vehicle samples, padded to [V, N]; accelerations in scaled action units ([-1, 1] = [a_min, a_max]).
+
+    ``lane_feasible[..., 0]`` is the right change (-1), ``[..., 1]`` the left one (+1).
+    """
+
+    obs_scaled: torch.Tensor  # [V, N, 14] the policy's view of the observation
+    v_target_scaled: torch.Tensor  # [V, N] v*/v_max
+    accel_observed: torch.Tensor  # [V, N]
+    accel_upper: torch.Tensor  # [V, N] cap on the executed acceleration (+inf: none)
+    accel_lower: torch.Tensor  # [V, N] floor of the executed acceleration (-inf: none)
+    lane_observed: torch.Tensor  # [V, N] observed lane change in {-1, 0, +1}
+    lane_feasible: torch.Tensor  # [V, N, 2] bool
+    mask: torch.Tensor  # [V, N] bool: a real sample (False: padding)
+
+    def __post_init__(self) -> None:
+        shape = tuple(self.mask.shape)
+        if len(shape) != 2:
+            raise ValueError(f"samples.mask must be [V, N], got {shape}")
+        expected = {
+            "obs_scaled": (*shape, OBS_DIM),
+            "lane_feasible": (*shape, 2),
+            **{
+                name: shape
+                for name in ("v_target_scaled", "accel_observed", "accel_upper", "accel_lower", "lane_observed")
+            },
+        }
+        for name, want in expected.items():
+            if tuple(getattr(self, name).shape) != want:
+                raise ValueError(f"samples.{name} must have shape {want}, got {tuple(getattr(self, name).shape)}")
+
+    @property
+    def n_vehicles(self) -> int:
+        return int(self.mask.shape[0])
+
+    @property
+    def n_samples(self) -> torch.Tensor:
+        """Real samples per vehicle, [V] int64."""
+        return self.mask.sum(dim=1)
+
+    def to(self, dtype: torch.dtype) -> InferenceSamples:
+        """A copy with the floating-point tensors in ``dtype`` (masks and feasibility stay bool)."""
+        fields = {name: getattr(self, name) for name in self.__dataclass_fields__}
+        return InferenceSamples(**{k: v.to(dtype) if v.is_floating_point() else v for k, v in fields.items()})
+
+
+def scale_character(c: torch.Tensor, space: CharacterSpace) -> torch.Tensor:
+    """c [..., 3] from C to [-1, 1] per component (torch twin of ``CharacterSpace.scale``)."""
+    low = torch.as_tensor(space.low, dtype=c.dtype)
+    high = torch.as_tensor(space.high, dtype=c.dtype)
+    return 2.0 * (c - low) / (high - low) - 1.0
+
+
+def proto_actions(
+    actor: Actor, c: torch.Tensor, samples: InferenceSamples, space: CharacterSpace
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The actor's (acceleration, lane) proto-actions [..., V, N] for characters c [..., V, 3]."""
+    obs = samples.obs_scaled
+    lead = c.shape[:-2]
+    n = obs.shape[1]
+    c_in = scale_character(c, space).unsqueeze(-2).expand(*lead, -1, n, -1)
+    x = torch.cat(
+        (obs.expand(*lead, -1, -1, -1), c_in, samples.v_target_scaled.unsqueeze(-1).expand(*lead, -1, -1, 1)),
+        dim=-1,
+    )
+    out = actor(x.reshape(-1, POLICY_INPUT_DIM)).reshape(*x.shape[:-1], 2)
+    return out[..., 0], out[..., 1]
+
+
+def continuous_nll(
+    mu: torch.Tensor,
+    samples: InferenceSamples,
+    sigma: float = SIGMA_DEFAULT,
+    tol: float = 1e-3,
+) -> torch.Tensor:
+    """Per-sample NLL [..., V, N] of the observed scaled accelerations given the policy's means ``mu``.
+
+    ``tol`` (scaled units): how close to a bound an observation must be to count as sitting at it.
+    """
+    a = samples.accel_observed
+    upper, lower = samples.accel_upper, samples.accel_lower
+    at_upper = (upper < 1.0) & (a >= upper - tol)
+    at_lower = (lower > -1.0) & (a <= lower + tol) & ~at_upper
+    mean = torch.minimum(torch.maximum(mu, lower), upper)
+    density = 0.5 * math.log(2.0 * math.pi * sigma**2) + (a - mean) ** 2 / (2.0 * sigma**2)
+    # Unselected branches are evaluated at a finite bound so that their (discarded) gradient stays finite.
+    upper_safe = torch.where(at_upper, upper, torch.zeros_like(upper))
+    lower_safe = torch.where(at_lower, lower, torch.zeros_like(lower))
+    censored_upper = -torch.special.log_ndtr((mu - upper_safe) / sigma)
+    censored_lower = -torch.special.log_ndtr((lower_safe - mu) / sigma)
+    return torch.where(at_upper, censored_upper, torch.where(at_lower, censored_lower, density))
+
+
+def discrete_nll(lane_proto: torch.Tensor, samples: InferenceSamples) -> torch.Tensor:
+    """Per-sample loss [..., V, N] of the observed lane changes given the lane proto-actions ``a_bar^d``."""
+    requested = torch.as_tensor(post_process(lane_proto.detach().cpu().numpy()), dtype=lane_proto.dtype)
+    observed = samples.lane_observed
+    feasible_requested = torch.where(requested > 0, samples.lane_feasible[..., 1], samples.lane_feasible[..., 0])
+    refused_and_kept = (observed == 0) & (requested != 0) & ~feasible_requested
+    consistent = (requested == observed) | refused_and_kept
+    return torch.where(consistent, torch.zeros_like(lane_proto), (observed - lane_proto).abs())
+
+
+def negative_log_likelihood(
+    actor: Actor,
+    c: torch.Tensor,
+    samples: InferenceSamples,
+    space: CharacterSpace,
+    sigma: float = SIGMA_DEFAULT,
+    tol: float = 1e-3,
+    *,
+    include_discrete: bool = True,
+) -> torch.Tensor:
+    """Summed NLL per vehicle [..., V] of characters c [..., V, 3] (padding masked out).
+
+    ``include_discrete=False`` gives the continuous (Gaussian/censored) part alone, the part with curvature.
+    """
+    mu, lane_proto = proto_actions(actor, c, samples, space)
+    per_sample = continuous_nll(mu, samples, sigma, tol)
+    if include_discrete:
+        per_sample = per_sample + discrete_nll(lane_proto, samples)
+    return torch.where(samples.mask, per_sample, torch.zeros_like(per_sample)).sum(dim=-1)

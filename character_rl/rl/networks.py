@@ -1,0 +1,226 @@
+"""The multi-character actor pi(x) and the fused twin critics Q(x, a) (SPEC §7, appendix C.1).
+
+``x`` is the 18-number policy input of :mod:`character_rl.env.layout` (observation, scaled character,
+v*/v_max); ``a`` is the 2-number proto-action.
+
+Both networks are a :class:`StackedMLP`: ``S`` ReLU MLPs of identical shape evaluated together by one
+batched matrix product per layer on weights stacked along a leading axis (S = 1 for the actor, S = 2 for
+the twin critics). A layer's parameters are one matrix ``[S, fan_out, 1 + fan_in]`` whose first column is
+the bias, and all layers of a network sit in one flat tensor (one Adam update, one soft-update kernel).
+
+Two ways through a StackedMLP:
+
+- ``forward`` — ordinary autograd, batch-major ([B, features]): the shipped
+  :class:`~character_rl.rl.policy.Policy`, the character estimator differentiating w.r.t. c, tests;
+- :class:`TracedPass` — the learner's hand-written forward and backward, feature-major ([S, features, B]):
+  no autograd, every activation and gradient written into buffers of a :class:`Trace` that are reused from
+  one update to the next, each layer input carrying a first row of ones so that a layer is a single
+  ``bmm`` with its bias included. On a CPU the small-network update is bound by memory traffic and per-op
+  overhead rather than arithmetic; with it the TD3 update runs about 3x faster than a textbook autograd one
+  (``benchmarks/train_step.py``). Tests pin it to autograd.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM
+
+N_CRITICS = 2
+Layers = list[torch.Tensor]
+"""Per layer a view ``[S, fan_out, 1 + fan_in]`` (the bias column, then the weights) into one flat tensor."""
+
+
+def _validated_sizes(input_dim: int, hidden: Sequence[int], output_dim: int) -> tuple[int, ...]:
+    if len(hidden) == 0 or any(int(h) != h or h < 1 for h in hidden):
+        raise ValueError(f"hidden: need one or more layer widths, each an integer >= 1; got {tuple(hidden)}")
+    return (input_dim, *(int(h) for h in hidden), output_dim)
+
+
+class StackedMLP(nn.Module):
+    """``n_stack`` ReLU MLPs with the layer sizes ``sizes`` (input, hidden..., output); linear output.
+
+    Initialised like ``nn.Linear`` (weights and biases uniform in +-1/sqrt(fan_in)).
+    """
+
+    def __init__(self, n_stack: int, sizes: Sequence[int], generator: torch.Generator | None = None) -> None:
+        super().__init__()
+        self.n_stack = n_stack
+        self.sizes = tuple(sizes)
+        numel = sum(n_stack * o * (1 + i) for i, o in zip(self.sizes[:-1], self.sizes[1:], strict=True))
+        self.flat = nn.Parameter(torch.empty(numel))
+        with torch.no_grad():
+            for layer in self.layers(self.flat):
+                bound = 1.0 / math.sqrt(layer.shape[2] - 1)
+                layer.uniform_(-bound, bound, generator=generator)
+
+    def layers(self, flat: torch.Tensor) -> Layers:
+        """Views of ``flat`` (this network's parameters, their gradient, a target copy) as layers."""
+        views: Layers = []
+        offset = 0
+        for fan_in, fan_out in zip(self.sizes[:-1], self.sizes[1:], strict=True):
+            numel = self.n_stack * fan_out * (1 + fan_in)
+            views.append(flat[offset : offset + numel].view(self.n_stack, fan_out, 1 + fan_in))
+            offset += numel
+        return views
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Autograd pass: x [B, input] -> [S, B, output]."""
+        h = x.unsqueeze(0).expand(self.n_stack, *x.shape)
+        layers = self.layers(self.flat)
+        for k, layer in enumerate(layers):
+            h = torch.baddbmm(layer[:, None, :, 0], h, layer[:, :, 1:].transpose(1, 2))
+            if k < len(layers) - 1:
+                h = torch.relu(h)
+        return h
+
+
+def select_members(layers: Layers, members: slice) -> Layers:
+    """The same layers restricted to some of the stacked networks (e.g. critic 1 only)."""
+    return [layer[members] for layer in layers]
+
+
+class Trace:
+    """Reusable float32 buffers for traced passes of networks shaped like ``layers`` at batch size ``batch``.
+
+    Feature-major: ``inputs[k]`` is the input of layer k, ``[S, 1 + fan_in, B]`` with a first row of ones;
+    layer 0 reads one matrix ``x`` [1 + fan_in, B] for all S networks (pass ``x`` to share it with another
+    trace: a view of its first rows). ``output`` is the last layer's ``[S, out, B]``. A backward pass
+    computes each hidden gradient in ``scratch`` and leaves it, ReLU-masked, in the activation it belongs
+    to; traces may share ``scratch`` (one backward at a time). Every view the passes need is made once, here.
+    """
+
+    def __init__(
+        self,
+        layers: Layers,
+        batch: int,
+        x: torch.Tensor | None = None,
+        scratch: torch.Tensor | None = None,
+    ) -> None:
+        n_stack = layers[0].shape[0]
+        self.x = torch.ones(layers[0].shape[2], batch) if x is None else x
+        if self.x.shape != (layers[0].shape[2], batch) or not bool((self.x[0] == 1).all()):
+            raise ValueError(f"x: expected [{layers[0].shape[2]}, {batch}] with a first row of ones")
+        inputs = [self.x.unsqueeze(0).expand(n_stack, *self.x.shape)]
+        inputs += [torch.ones(n_stack, layer.shape[2], batch) for layer in layers[1:]]
+        widest = max(layer.shape[1] for layer in layers)
+        self.scratch = torch.empty(n_stack * widest * batch) if scratch is None else scratch
+        self._bind(inputs, torch.empty(n_stack, layers[-1].shape[1], batch))
+
+    def _bind(self, inputs: list[torch.Tensor], output: torch.Tensor) -> None:
+        self.inputs, self.output = inputs, output
+        self.inputs_t = [x.transpose(1, 2) for x in inputs]
+        self.activations = [x[:, 1:] for x in inputs[1:]]  # ReLU outputs of the hidden layers
+        self.unmasked_grads = [self.scratch[: a.numel()].view(a.shape) for a in self.activations]
+
+    def select(self, members: slice) -> Trace:
+        """The same buffers seen by some of the stacked networks (see :func:`select_members`)."""
+        view = copy.copy(self)
+        view._bind([x[members] for x in self.inputs], self.output[members])
+        return view
+
+
+class TracedPass:
+    """A network's parameters ``layers`` bound to the buffers of ``trace``: the hand-written passes.
+
+    The caller writes the input into ``trace.x[1:]`` (row 0 stays ones) before :meth:`forward`.
+    """
+
+    def __init__(self, layers: Layers, trace: Trace) -> None:
+        self.layers, self.trace = layers, trace
+        self._weights_t = [layer[:, :, 1:].transpose(1, 2) for layer in layers]
+
+    def forward(self) -> torch.Tensor:
+        """No-autograd pass of the input in ``trace.x``; returns the output buffer [S, output, B]."""
+        trace = self.trace
+        for k, activation in enumerate(trace.activations):
+            torch.bmm(self.layers[k], trace.inputs[k], out=activation).relu_()
+        return torch.bmm(self.layers[-1], trace.inputs[-1], out=trace.output)
+
+    def backward(
+        self, grad_output: torch.Tensor, grad_layers: Layers | None = None, input_rows: slice | None = None
+    ) -> torch.Tensor | None:
+        """Backpropagate ``grad_output`` [S, output, B] through the last :meth:`forward` of this trace.
+
+        Writes the parameter gradient into ``grad_layers`` when given (every element is overwritten);
+        returns the gradient w.r.t. the input features ``input_rows`` (rows of ``trace.x[1:]``), [S, n, B].
+        The hidden activations are overwritten by their gradients: run :meth:`forward` again before reuse.
+        """
+        trace, g = self.trace, grad_output
+        for k in range(len(self.layers) - 1, 0, -1):
+            if grad_layers is not None:
+                torch.bmm(g, trace.inputs_t[k], out=grad_layers[k])
+            unmasked = torch.bmm(self._weights_t[k], g, out=trace.unmasked_grads[k - 1])
+            # ReLU backward: the activation is positive exactly where the ReLU's input was.
+            g = trace.activations[k - 1]
+            torch.ops.aten.threshold_backward.grad_input(unmasked, g, 0, grad_input=g)
+        if grad_layers is not None:
+            torch.bmm(g, trace.inputs_t[0], out=grad_layers[0])
+        if input_rows is None:
+            return None
+        return torch.bmm(self._weights_t[0][:, input_rows], g)
+
+
+class Actor(nn.Module):
+    """Deterministic multi-character actor: policy input [B, 18] -> tanh proto-actions [B, 2].
+
+    Output columns: (acceleration proto-action, lane proto-action), each in [-1, 1].
+    """
+
+    def __init__(
+        self,
+        hidden: Sequence[int] = (64, 64),
+        generator: torch.Generator | None = None,
+        input_dim: int = POLICY_INPUT_DIM,
+        action_dim: int = ACTION_DIM,
+    ) -> None:
+        super().__init__()
+        sizes = _validated_sizes(input_dim, hidden, action_dim)
+        self.hidden = sizes[1:-1]
+        self.mlp = StackedMLP(1, sizes, generator)
+
+    def preactivation(self, x: torch.Tensor) -> torch.Tensor:
+        """The output layer before tanh, [B, 2]."""
+        return self.mlp(x)[0]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Proto-actions in [-1, 1], [B, 2]."""
+        return torch.tanh(self.preactivation(x))
+
+
+class TwinCritic(nn.Module):
+    """Both critics of TD3: (x [B, 18], a [B, 2]) -> [2, B, m], linear output.
+
+    ``m = 1`` for the plain critic Q; ``m = 4`` for the decomposed critic Psi, one discounted sum per
+    reward term (R1, R2, R3, r_fail).
+    """
+
+    def __init__(
+        self,
+        hidden: Sequence[int] = (64, 64),
+        output_dim: int = 1,
+        generator: torch.Generator | None = None,
+        input_dim: int = POLICY_INPUT_DIM,
+        action_dim: int = ACTION_DIM,
+    ) -> None:
+        super().__init__()
+        self.mlp = StackedMLP(N_CRITICS, _validated_sizes(input_dim + action_dim, hidden, output_dim), generator)
+
+    def forward(self, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        """Both critics' outputs, [2, B, m]."""
+        return self.mlp(torch.cat((x, a), dim=1))
+
+
+def as_policy_input(x: np.ndarray | torch.Tensor, field: str = "obs") -> tuple[torch.Tensor, bool]:
+    """``x`` ([B, 18] or [18]) as a float32 tensor [B, 18]; the flag says whether it was one row."""
+    t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.asarray(x, dtype=np.float32))
+    if t.ndim not in (1, 2) or t.shape[-1] != POLICY_INPUT_DIM:
+        dim = POLICY_INPUT_DIM
+        raise ValueError(f"{field}: expected shape [B, {dim}] or [{dim}], got {tuple(t.shape)}")
+    return t.to(torch.float32).reshape(-1, POLICY_INPUT_DIM), t.ndim == 1

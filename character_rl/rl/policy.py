@@ -1,0 +1,151 @@
+"""The frozen, deterministic multi-character actor that users load: :class:`Policy` and its file format.
+
+A policy file is a ``torch.save``-d dict of tensors and plain data, read back with
+``torch.load(weights_only=True)`` (no code is unpickled)::
+
+    format          "character-rl-policy"
+    format_version  1
+    hidden          hidden layer widths of the actor, e.g. [64, 64]
+    actor           the Actor's state dict (one flat float32 tensor)
+    character_space {"low": [c1, c2, c3], "high": [c1, c2, c3]}
+    metadata        JSON-like provenance: TD3 config, seed, versions, v_max, ...
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+import torch
+
+from character_rl import __version__
+from character_rl.env.layout import CharacterSpace
+from character_rl.paths import DEFAULT_POLICY
+from character_rl.rl.networks import Actor, as_policy_input
+from character_rl.rl.td3 import character_space_from_state, character_space_state
+
+if TYPE_CHECKING:
+    from character_rl.rl.td3 import TD3
+
+FORMAT_NAME = "character-rl-policy"
+FORMAT_VERSION = 1
+TRAIN_HINT = "character-rl train --preset quick --out runs/quick"
+
+
+def save_atomic(obj: object, path: str | os.PathLike[str]) -> None:
+    """``torch.save(obj, path)`` via a temporary file in the same folder and ``os.replace``: a reader sees
+    the old file or the new one, never a half-written one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def _plain_metadata(metadata: dict[str, Any]) -> dict[str, Any]:
+    """``metadata`` as plain JSON data (tuples become lists), so that the file needs no pickled classes."""
+    try:
+        return json.loads(json.dumps(metadata))
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"metadata: must be plain JSON-like data (str, numbers, bools, lists, dicts): {exc}") from exc
+
+
+class Policy:
+    """A trained actor, frozen: policy input [B, 18] -> deterministic proto-actions [B, 2] in [-1, 1].
+
+    ``actor`` is the torch module itself (parameters frozen, autograd still flows to its input, e.g. to
+    the character c); ``character_space`` is the C the actor was trained on (its input sees c scaled to
+    [-1, 1] over that box); ``metadata`` holds the provenance.
+    """
+
+    def __init__(self, actor: Actor, character_space: CharacterSpace, metadata: dict[str, Any] | None = None) -> None:
+        self.actor = actor.eval().requires_grad_(False)
+        self.character_space = character_space
+        self.metadata = _plain_metadata(metadata or {})
+
+    @torch.no_grad()
+    def act(self, obs: np.ndarray) -> np.ndarray:
+        """Proto-actions (acceleration, lane) for policy inputs ``obs`` [B, 18] -> [B, 2] (or [18] -> [2])."""
+        x, single = as_policy_input(obs)
+        out = self.actor(x).numpy()
+        return out[0] if single else out
+
+    def save(self, path: str | os.PathLike[str]) -> None:
+        """Write the policy file atomically (see the module docstring for its contents)."""
+        save_atomic(
+            {
+                "format": FORMAT_NAME,
+                "format_version": FORMAT_VERSION,
+                "hidden": list(self.actor.hidden),
+                "actor": self.actor.state_dict(),
+                "character_space": character_space_state(self.character_space),
+                "metadata": self.metadata,
+            },
+            path,
+        )
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Policy:
+        """Read a policy file written by :meth:`save`; a clear ValueError for anything else."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"policy file not found: {path}")
+        state = _read_policy_file(path)
+        try:
+            actor = Actor(tuple(state["hidden"]))
+            actor.load_state_dict(state["actor"])
+            space = character_space_from_state(state["character_space"])
+        except (KeyError, TypeError, RuntimeError, ValueError) as exc:
+            raise ValueError(f"{path}: a damaged character-rl policy file ({type(exc).__name__}: {exc})") from exc
+        return cls(actor, space, state.get("metadata", {}))
+
+    @classmethod
+    def from_td3(cls, td3: TD3, metadata: dict[str, Any] | None = None) -> Policy:
+        """A frozen copy of a learner's actor. ``metadata`` is added to the provenance recorded here
+        (TD3 config, number of updates, package versions); its keys win."""
+        actor = Actor(td3.config.hidden)
+        actor.load_state_dict(td3.actor.state_dict())
+        provenance = {
+            "td3_config": dataclasses.asdict(td3.config),
+            "n_updates": td3.n_updates,
+            "versions": {"character_rl": __version__, "torch": torch.__version__, "numpy": np.__version__},
+        }
+        return cls(actor, td3.character_space, {**provenance, **(metadata or {})})
+
+    @classmethod
+    def default(cls) -> Policy:
+        """The pretrained policy shipped with the package (``character_rl/assets/policy.pt``)."""
+        if not DEFAULT_POLICY.is_file():
+            raise FileNotFoundError(
+                f"no pretrained policy is shipped at {DEFAULT_POLICY}; train one with `{TRAIN_HINT}` "
+                "and load the policy file it writes with Policy.load(path)"
+            )
+        return cls.load(DEFAULT_POLICY)
+
+
+def _read_policy_file(path: Path) -> dict[str, Any]:
+    """The dict in a policy file, after checking its format tag and version."""
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for files that are not its own
+        raise ValueError(f"{path} is not a character-rl policy file (unreadable as one: {exc})") from exc
+    if not isinstance(state, dict) or state.get("format") != FORMAT_NAME:
+        raise ValueError(f"{path} is not a character-rl policy file: no '{FORMAT_NAME}' format tag")
+    if state.get("format_version") != FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: policy format version {state.get('format_version')!r}; this character-rl "
+            f"({__version__}) reads version {FORMAT_VERSION}"
+        )
+    return state

@@ -1,0 +1,377 @@
+"""Multi-character TD3 (SPEC §7, appendix C.1, Algorithm 1): one actor and one twin critic for every character.
+
+The reward is rebuilt from the stored terms, R = c . (R1, R2, R3) + r_fail, with c read from the policy input
+(columns 14:17, scaled to [-1, 1]) and unscaled with the character space. Beside the paper's plain form:
+
+- **character relabelling** (``relabel_fraction``): part of every batch gets characters c' drawn uniformly
+  from C (in both x and x'), and its reward is recomputed from the terms with c';
+- **decomposed critic** (``decomposed_critic``): each critic predicts Psi(x, a) in R^4, the discounted sum of
+  every term, with Q = c . Psi[:3] + Psi[3] and one TD target per term.
+
+TD3 as in Fujimoto et al. (2018): twin critics with the smaller target, target policy smoothing, and every
+``policy_delay`` critic updates one actor update followed by a soft update (rate tau) of both targets.
+The update runs the hand-written pass of :mod:`character_rl.rl.networks` on reused buffers.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, OBS_DIM, POLICY_INPUT_DIM, CharacterSpace
+from character_rl.rl.networks import (
+    Actor,
+    StackedMLP,
+    Trace,
+    TracedPass,
+    TwinCritic,
+    as_policy_input,
+    select_members,
+)
+from character_rl.rl.replay import Batch
+
+CHARACTER_COLUMNS = slice(OBS_DIM, OBS_DIM + 3)
+"""Columns of the scaled character c in the policy input."""
+_ACTION_ROWS = slice(POLICY_INPUT_DIM, POLICY_INPUT_DIM + ACTION_DIM)  # of the critic's input [x, a]
+_ACTION_LOW = torch.full((ACTION_DIM, 1), -1.0)  # per-dimension proto-action bounds (acceleration, lane)
+_ACTION_HIGH = torch.full((ACTION_DIM, 1), 1.0)
+
+
+def _require(ok: bool, name: str, allowed: str, value: object) -> None:
+    if not ok:
+        raise ValueError(f"{name}: expected {allowed}, got {value!r}")
+
+
+@dataclass(frozen=True)
+class TD3Config:
+    """TD3 hyperparameters; defaults are the paper's (appendix C.1). Proto-actions are in [-1, 1]."""
+
+    gamma: float = 0.99  # discount factor
+    tau: float = 1e-3  # soft update rate of the target networks
+    policy_delay: int = 2  # critic updates per actor (and target) update
+    target_noise: float = 0.2  # std of the target policy smoothing noise
+    target_noise_clip: float = 0.5  # that noise is clipped to +-this
+    batch_size: int = 128  # transitions per gradient update
+    actor_lr: float = 5e-4
+    critic_lr: float = 5e-4
+    hidden: tuple[int, ...] = (64, 64)  # hidden layer widths of actor and critics (ReLU)
+    sigma_acceleration: float = 0.1  # exploration noise std on the acceleration proto-action (sigma1)
+    sigma_lane: float = 0.6  # exploration noise std on the lane proto-action (sigma2)
+    relabel_fraction: float = 0.0  # share of each batch given fresh characters c' ~ U(C)
+    decomposed_critic: bool = False  # critic predicts one value per reward term
+    actor_preactivation_penalty: float = 0.0  # weight of mean(pre-tanh actor output^2) in the actor loss
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "hidden", tuple(self.hidden))
+        _require(0.0 <= self.gamma < 1.0, "gamma", "a number in [0, 1)", self.gamma)
+        _require(0.0 < self.tau <= 1.0, "tau", "a number in (0, 1]", self.tau)
+        for name in ("policy_delay", "batch_size"):
+            value = getattr(self, name)
+            _require(isinstance(value, int) and value >= 1, name, "an integer >= 1", value)
+        for name in ("target_noise", "target_noise_clip", "sigma_acceleration", "sigma_lane"):
+            _require(getattr(self, name) >= 0.0, name, "a number >= 0", getattr(self, name))
+        for name in ("actor_lr", "critic_lr"):
+            _require(getattr(self, name) > 0.0, name, "a number > 0", getattr(self, name))
+        ok_hidden = len(self.hidden) > 0 and all(isinstance(h, int) and h >= 1 for h in self.hidden)
+        _require(ok_hidden, "hidden", "one or more layer widths, each an integer >= 1", self.hidden)
+        _require(0.0 <= self.relabel_fraction <= 1.0, "relabel_fraction", "a number in [0, 1]", self.relabel_fraction)
+        _require(isinstance(self.decomposed_critic, bool), "decomposed_critic", "true or false", self.decomposed_critic)
+        penalty = self.actor_preactivation_penalty
+        _require(penalty >= 0.0, "actor_preactivation_penalty", "a number >= 0", penalty)
+
+
+class FlatAdam:
+    """Adam (Kingma & Ba 2015, PyTorch's defaults) on one flat parameter tensor, in five in-place ops.
+
+    Written out rather than ``torch.optim.Adam``: with one tensor per network the optimiser's per-step
+    Python bookkeeping costs several times the arithmetic.
+    """
+
+    def __init__(
+        self, param: torch.Tensor, lr: float, betas: tuple[float, float] = (0.9, 0.999), eps: float = 1e-8
+    ) -> None:
+        self.param, self.lr, self.betas, self.eps = param, lr, betas, eps
+        self.exp_avg = torch.zeros_like(param)
+        self.exp_avg_sq = torch.zeros_like(param)
+        self.steps = 0
+
+    def step(self, grad: torch.Tensor) -> None:
+        """One update of ``param`` along ``grad`` (same shape; overwritten as scratch)."""
+        beta1, beta2 = self.betas
+        self.steps += 1
+        self.exp_avg.lerp_(grad, 1.0 - beta1)
+        self.exp_avg_sq.mul_(beta2).addcmul_(grad, grad, value=1.0 - beta2)
+        # param -= lr / bc1 * m / (sqrt(v / bc2) + eps), with the bias corrections bc folded into scalars.
+        bc2_sqrt = math.sqrt(1.0 - beta2**self.steps)
+        denom = torch.sqrt(self.exp_avg_sq, out=grad).add_(self.eps * bc2_sqrt)  # grad is spent: reuse it
+        self.param.addcdiv_(self.exp_avg, denom, value=-self.lr * bc2_sqrt / (1.0 - beta1**self.steps))
+
+    def state_dict(self) -> dict[str, object]:
+        return {"exp_avg": self.exp_avg, "exp_avg_sq": self.exp_avg_sq, "steps": self.steps}
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        self.exp_avg.copy_(state["exp_avg"])  # type: ignore[arg-type]
+        self.exp_avg_sq.copy_(state["exp_avg_sq"])  # type: ignore[arg-type]
+        self.steps = int(state["steps"])  # type: ignore[call-overload]
+
+
+class _Learned:
+    """One network being learned: online and target copies, Adam, gradient buffer, cached layer views."""
+
+    def __init__(self, online: StackedMLP, target: StackedMLP, lr: float) -> None:
+        # Views stay valid: Adam steps, soft updates and load_state_dict all write in place.
+        flat, target_flat = online.flat.detach(), target.flat.detach()
+        self.optimizer = FlatAdam(flat, lr)
+        self.grad = torch.zeros_like(flat)
+        self.layers = online.layers(flat)
+        self.target_layers = target.layers(target_flat)
+        self.grad_layers = online.layers(self.grad)
+        self._flat, self._target_flat = flat, target_flat
+
+    def step(self) -> None:
+        """Adam step on the gradient the traced backward wrote into ``self.grad``."""
+        self.optimizer.step(self.grad)
+
+    def soft_update(self, tau: float) -> None:
+        """target <- target + tau * (online - target)."""
+        self._target_flat.lerp_(self._flat, tau)
+
+
+class _Passes:
+    """The traced passes of one batch size, sharing buffers wherever they do not overlap in time.
+
+    All passes read one input matrix: row 0 ones, then the policy input x (18 rows, the actor's whole
+    input), then the proto-action a (2 rows, the critics' last inputs).
+    """
+
+    def __init__(self, actor: _Learned, critic: _Learned, batch: int) -> None:
+        critic_trace = Trace(critic.layers, batch)
+        x = critic_trace.x
+        self.policy_input, self.action = x[1 : 1 + POLICY_INPUT_DIM], x[1 + POLICY_INPUT_DIM :]
+        actor_trace = Trace(actor.layers, batch, x[: 1 + POLICY_INPUT_DIM], critic_trace.scratch)
+        self.actor_target = TracedPass(actor.target_layers, actor_trace)  # on x'
+        self.critic_target = TracedPass(critic.target_layers, critic_trace)  # on (x', a')
+        self.critic = TracedPass(critic.layers, critic_trace)  # on (x, a)
+        self.actor = TracedPass(actor.layers, actor_trace)  # on x
+        members = slice(0, 1)  # critic 1 on (x, pi(x))
+        self.critic1 = TracedPass(select_members(critic.layers, members), critic_trace.select(members))
+
+
+def _generator(seed: int) -> torch.Generator:
+    return torch.Generator().manual_seed(int(seed))
+
+
+class TD3:
+    """The multi-character TD3 learner: ``act`` for collection, ``update`` for one gradient update."""
+
+    def __init__(self, config: TD3Config, character_space: CharacterSpace, seed: int = 0) -> None:
+        self.config = config
+        self.character_space = character_space
+        init_seed, update_seed, explore_seed = np.random.SeedSequence(seed).generate_state(3)
+        init = _generator(init_seed)
+        n_outputs = N_REWARD_TERMS if config.decomposed_critic else 1
+        self.actor = Actor(config.hidden, init)
+        self.critic = TwinCritic(config.hidden, n_outputs, init)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self._actor = _Learned(self.actor.mlp, self.actor_target.mlp, config.actor_lr)
+        self._critic = _Learned(self.critic.mlp, self.critic_target.mlp, config.critic_lr)
+        self._update_generator = _generator(update_seed)
+        self._explore_generator = _generator(explore_seed)
+        self._sigma = torch.tensor((config.sigma_acceleration, config.sigma_lane))
+        low, high = character_space.low_array[:, None], character_space.high_array[:, None]
+        self._c_mid = torch.tensor((low + high) / 2, dtype=torch.float32)  # [3, 1]
+        self._c_half = torch.tensor((high - low) / 2, dtype=torch.float32)
+        self._passes: dict[int, _Passes] = {}
+        self.n_updates = 0
+
+    # ----- acting -------------------------------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, x: np.ndarray, explore: bool) -> np.ndarray:
+        """Proto-actions [B, 2] for policy inputs ``x`` [B, 18] (or [2] for [18]), in [-1, 1] per dimension.
+
+        With ``explore``, Gaussian noise of std (sigma_acceleration, sigma_lane) is added and the result
+        clipped to each dimension's bounds.
+        """
+        obs, single = as_policy_input(x, "x")
+        action = self.actor(obs)
+        if explore:
+            noise = torch.randn(action.shape, generator=self._explore_generator).mul_(self._sigma)
+            action = torch.clamp(action + noise, _ACTION_LOW.t(), _ACTION_HIGH.t())
+        out = action.numpy()
+        return out[0] if single else out
+
+    # ----- rewards and characters ---------------------------------------------------------------------
+    def term_weights(self, obs: torch.Tensor) -> torch.Tensor:
+        """Weights (c1, c2, c3, 1) of the reward terms, [B, 4], with c unscaled from ``obs[:, 14:17]``."""
+        return self._term_weights(obs.t()).t()
+
+    def _term_weights(self, obs_t: torch.Tensor) -> torch.Tensor:
+        """Feature-major :meth:`term_weights`: obs_t [18, B] -> [4, B]."""
+        weights = torch.ones(N_REWARD_TERMS, obs_t.shape[1])
+        torch.addcmul(self._c_mid, obs_t[CHARACTER_COLUMNS], self._c_half, out=weights[:3])
+        return weights
+
+    def rewards(self, batch: Batch) -> torch.Tensor:
+        """R = c . (R1, R2, R3) + r_fail of every transition, [B, 1]."""
+        return (batch.reward_terms * self.term_weights(batch.obs)).sum(1, keepdim=True)
+
+    def relabel(self, batch: Batch) -> Batch:
+        """A copy of ``batch`` whose first round(relabel_fraction * B) rows have characters c' ~ U(C).
+
+        c' replaces the scaled character in both x and x' (uniform in C is uniform in [-1, 1] after scaling);
+        the reward follows, since it is always recomputed from the terms. Rows are in random order already.
+        """
+        n = round(self.config.relabel_fraction * len(batch))
+        if n == 0:
+            return batch
+        c_scaled = torch.rand(n, 3, generator=self._update_generator).mul_(2.0).sub_(1.0)
+        obs, next_obs = batch.obs.clone(), batch.next_obs.clone()
+        obs[:n, CHARACTER_COLUMNS] = c_scaled
+        next_obs[:n, CHARACTER_COLUMNS] = c_scaled
+        return dataclasses.replace(batch, obs=obs, next_obs=next_obs)
+
+    @torch.no_grad()
+    def q_values(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Both critics' Q(x, a), [2, B, 1] (for the decomposed critic, c . Psi[:3] + Psi[3])."""
+        out = self.critic(obs, action)
+        if self.config.decomposed_critic:
+            return (out * self.term_weights(obs)).sum(-1, keepdim=True)
+        return out
+
+    # ----- learning (feature-major inside: [features, B]) ----------------------------------------------
+    @torch.no_grad()
+    def update(self, batch: Batch) -> dict[str, float]:
+        """One gradient update of the critics (and, every ``policy_delay`` calls, of the actor and targets).
+
+        Returns ``critic_loss`` (sum over both critics of the mean squared TD error, per term for the
+        decomposed critic), ``q_mean`` (mean Q of both critics on the batch) and, when the actor was
+        updated, ``actor_loss`` (-mean Q1(x, pi(x)) plus the pre-activation penalty).
+        """
+        batch = self.relabel(batch)
+        passes = self._passes_for(len(batch))
+        weights = self._term_weights(batch.obs.t())
+        y = self._td_target(batch, weights, passes)
+        metrics = self._update_critic(batch, y, weights, passes)
+        self.n_updates += 1
+        if self.n_updates % self.config.policy_delay == 0:
+            metrics["actor_loss"] = self._update_actor(weights, passes)
+            self._actor.soft_update(self.config.tau)
+            self._critic.soft_update(self.config.tau)
+        return metrics
+
+    def _passes_for(self, batch_size: int) -> _Passes:
+        if batch_size not in self._passes:
+            self._passes[batch_size] = _Passes(self._actor, self._critic, batch_size)
+        return self._passes[batch_size]
+
+    def _td_target(self, batch: Batch, weights: torch.Tensor, passes: _Passes) -> torch.Tensor:
+        """y = r + gamma (1 - done) Q_target(x', a' + clipped noise), [m, B] (m = 4 per term if decomposed)."""
+        cfg = self.config
+        noise = torch.randn(ACTION_DIM, len(batch), generator=self._update_generator)
+        noise.mul_(cfg.target_noise).clamp_(-cfg.target_noise_clip, cfg.target_noise_clip)
+        passes.policy_input.copy_(batch.next_obs.t())
+        pre = passes.actor_target.forward()[0]
+        torch.clamp(torch.tanh(pre).add_(noise), _ACTION_LOW, _ACTION_HIGH, out=passes.action)
+        q_next = passes.critic_target.forward()
+        discount = (1.0 - batch.done.t()).mul_(cfg.gamma)
+        terms = batch.reward_terms.t()
+        if cfg.decomposed_critic:
+            # The twin with the smaller Q = c . Psi supplies the whole vector Psi of the target.
+            q_sum = _weighted_sum(q_next, weights)
+            smaller = torch.where(q_sum[0] <= q_sum[1], q_next[0], q_next[1])
+            return torch.addcmul(terms, discount, smaller)
+        return torch.addcmul(_weighted_sum(terms, weights), discount, q_next.amin(0))
+
+    def _update_critic(self, batch: Batch, y: torch.Tensor, weights: torch.Tensor, passes: _Passes) -> dict[str, float]:
+        """Step both critics along the gradient of their summed mean squared TD errors against ``y``."""
+        passes.policy_input.copy_(batch.obs.t())
+        passes.action.copy_(batch.action.t())
+        q = passes.critic.forward()
+        q_mean = float((_weighted_sum(q, weights) if self.config.decomposed_critic else q).mean())
+        error = (q - y).view(-1)
+        per_critic = error.numel() // q.shape[0]
+        loss = float(error.dot(error)) / per_critic
+        passes.critic.backward(error.mul_(2.0 / per_critic).view(q.shape), self._critic.grad_layers)
+        self._critic.step()
+        return {"critic_loss": loss, "q_mean": q_mean}
+
+    def _update_actor(self, weights: torch.Tensor, passes: _Passes) -> float:
+        """Step the actor along grad of -mean Q1(x, pi(x)) (+ penalty * mean pre^2); returns that loss.
+
+        Runs on the policy input the critic update left in the passes' input matrix.
+        """
+        n = weights.shape[1]
+        pre = passes.actor.forward()[0]
+        action = torch.tanh(pre, out=passes.action)
+        q1 = passes.critic1.forward()
+        if self.config.decomposed_critic:
+            q1_value, grad_q1 = _weighted_sum(q1, weights), weights.mul(-1.0 / n).unsqueeze(0)
+        else:
+            q1_value, grad_q1 = q1, torch.full_like(q1, -1.0 / n)
+        grad_action = passes.critic1.backward(grad_q1, input_rows=_ACTION_ROWS)
+        grad_pre = grad_action[0].mul_(1.0 - action.square())  # type: ignore[index]
+        loss = -float(q1_value.mean())
+        penalty = self.config.actor_preactivation_penalty
+        if penalty > 0.0:
+            grad_pre.add_(pre, alpha=penalty / n)  # d/dpre of penalty * mean over 2 x B entries of pre^2
+            loss += penalty * float(pre.square().mean())
+        passes.actor.backward(grad_pre.unsqueeze(0), self._actor.grad_layers)
+        self._actor.step()
+        return loss
+
+    # ----- checkpoints --------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, object]:
+        """Networks, targets, optimisers, generator states and update counter (``torch.save``-able;
+        tensors share memory with the learner, so save before the next update)."""
+        return {
+            "config": dataclasses.asdict(self.config),
+            "character_space": character_space_state(self.character_space),
+            "actor": self.actor.state_dict(),
+            "actor_target": self.actor_target.state_dict(),
+            "critic": self.critic.state_dict(),
+            "critic_target": self.critic_target.state_dict(),
+            "actor_optimizer": self._actor.optimizer.state_dict(),
+            "critic_optimizer": self._critic.optimizer.state_dict(),
+            "update_generator": self._update_generator.get_state(),
+            "explore_generator": self._explore_generator.get_state(),
+            "n_updates": self.n_updates,
+        }
+
+    def load_state_dict(self, state: dict[str, object]) -> None:
+        """Resume exactly from :meth:`state_dict` of a learner with the same config and character space."""
+        saved = TD3Config(**state["config"])  # type: ignore[arg-type]
+        fields = [f.name for f in dataclasses.fields(TD3Config)]
+        changed = [name for name in fields if getattr(saved, name) != getattr(self.config, name)]
+        if changed:
+            raise ValueError(f"config: the checkpoint differs from this learner in {', '.join(changed)}")
+        saved_space, space = state["character_space"], character_space_state(self.character_space)
+        if saved_space != space:
+            raise ValueError(f"character_space: the checkpoint has {saved_space}, this learner {space}")
+        for name in ("actor", "actor_target", "critic", "critic_target"):
+            getattr(self, name).load_state_dict(state[name])
+        self._actor.optimizer.load_state_dict(state["actor_optimizer"])  # type: ignore[arg-type]
+        self._critic.optimizer.load_state_dict(state["critic_optimizer"])  # type: ignore[arg-type]
+        self._update_generator.set_state(state["update_generator"])  # type: ignore[arg-type]
+        self._explore_generator.set_state(state["explore_generator"])  # type: ignore[arg-type]
+        self.n_updates = int(state["n_updates"])  # type: ignore[call-overload]
+
+
+def character_space_state(space: CharacterSpace) -> dict[str, list[float]]:
+    """The bounds of C as plain data, ``{"low": [...], "high": [...]}`` (for checkpoints and policy files)."""
+    return {"low": [float(v) for v in space.low], "high": [float(v) for v in space.high]}
+
+
+def character_space_from_state(state: dict[str, list[float]]) -> CharacterSpace:
+    """Inverse of :func:`character_space_state`."""
+    return CharacterSpace(low=tuple(state["low"]), high=tuple(state["high"]))  # type: ignore[arg-type]
+
+
+def _weighted_sum(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """Feature-major sum_k values[..., k, :] * weights[k, :]: [..., 4, B] x [4, B] -> [..., 1, B]."""
+    return (values * weights).sum(-2, keepdim=True)

@@ -1,0 +1,234 @@
+"""The batched character estimator: recovery of known characters, samples from a table, standard errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+from torch import nn
+
+from character_rl.env.action import acceleration_from_proto, post_process
+from character_rl.env.layout import (
+    I_DP,
+    I_DV,
+    I_K,
+    I_V,
+    OBS_DIM,
+    OBS_NAMES,
+    POLICY_INPUT_DIM,
+    CharacterSpace,
+    policy_input,
+)
+from character_rl.env.observation import scale_observation
+from character_rl.env.safety import SafetyConfig, apply_safety
+from character_rl.inference.estimator import (
+    EstimateResult,
+    EstimatorConfig,
+    estimate_characters,
+    samples_from_trajectories,
+    standard_errors,
+)
+from character_rl.inference.export import (
+    ESTIMATE_COLUMNS,
+    TRUTH_COLUMNS,
+    accuracy_percent,
+    summary_table,
+    write_characters_csv,
+)
+from character_rl.inference.schema import TrajectoryMeta
+
+SPACE = CharacterSpace()
+META = TrajectoryMeta(
+    dt_s=0.1,
+    v_max_mps=10.0,
+    sensing_range_m=300.0,
+    n_lanes=3,
+    a_min_mps2=-1.0,
+    a_max_mps2=1.0,
+    character_space=SPACE,
+    safety={},
+    source="rollout",
+    scenario="synthetic",
+)
+
+
+def random_actor(seed: int, hidden: int = 32, c_gain: float = 4.0, obs_gain: float = 8.0) -> nn.Module:
+    """A seeded random actor 18 -> hidden -> 2 (tanh) whose observation and c inputs are amplified
+    (the scaled observations vary little: gaps are divided by a 300 m range)."""
+    torch.manual_seed(seed)
+    actor = nn.Sequential(nn.Linear(POLICY_INPUT_DIM, hidden), nn.ReLU(), nn.Linear(hidden, 2), nn.Tanh())
+    with torch.no_grad():
+        actor[0].weight[:, :OBS_DIM] *= obs_gain
+        actor[0].weight[:, OBS_DIM : OBS_DIM + 3] *= c_gain
+    return actor
+
+
+def random_observations(rng: np.random.Generator, n: int, meta: TrajectoryMeta) -> np.ndarray:
+    """Physical observations [n, 14] with close leaders often enough that the safety cap binds."""
+    obs = np.zeros((n, OBS_DIM))
+    obs[:, I_V] = rng.uniform(0.0, 8.0, n)
+    obs[:, I_DV] = rng.uniform(-2.0, 2.0, (n, 6))
+    obs[:, I_DP] = np.where(rng.random((n, 6)) < 0.2, meta.sensing_range_m, rng.uniform(0.0, 25.0, (n, 6)))
+    obs[:, I_K] = rng.integers(0, meta.n_lanes, n)
+    for lane, blocks in ((0, (2, 5)), (meta.n_lanes - 1, (0, 3))):  # right / left blocks of a missing lane
+        missing = obs[:, I_K] == lane
+        for b in blocks:
+            obs[missing, I_DV.start + b] = 0.0
+            obs[missing, I_DP.start + b] = 0.0
+    return obs
+
+
+def synthetic_trajectories(
+    actor: nn.Module, truth: np.ndarray, n_steps: int, seed: int, meta: TrajectoryMeta = META
+) -> pd.DataFrame:
+    """A trajectory table of len(truth) vehicles driven by ``actor`` with characters ``truth`` [V, 3]
+    through the safety layer and the road (speed in [0, v_max]); iid observations, noise-free."""
+    rng = np.random.default_rng(seed)
+    frames = []
+    for j, c in enumerate(truth):
+        obs = random_observations(rng, n_steps, meta)
+        scaled = scale_observation(obs, meta.v_max_mps, meta.sensing_range_m, meta.n_lanes)
+        with torch.no_grad():
+            proto = actor(torch.from_numpy(policy_input(scaled, c, 3.5, meta.v_max_mps, SPACE))).numpy()
+        accel = acceleration_from_proto(proto[:, 0], meta.a_min_mps2, meta.a_max_mps2)
+        safe = apply_safety(
+            obs, accel, post_process(proto[:, 1]), meta.n_lanes, meta.dt_s, SafetyConfig(),
+            sensing_range_m=meta.sensing_range_m,
+        )  # fmt: skip
+        v_next = np.clip(obs[:, I_V] + safe.accel_mps2 * meta.dt_s, 0.0, meta.v_max_mps)
+        frame = pd.DataFrame({f"o_{name}": obs[:, i] for i, name in enumerate(OBS_NAMES)})
+        frame[[f"s_{name}" for name in OBS_NAMES]] = scaled
+        frame = frame.assign(
+            episode=0, step=np.arange(n_steps), time_s=np.arange(n_steps) * meta.dt_s, vehicle_id=f"agent{j}",
+            is_agent=True, accel_observed_mps2=(v_next - obs[:, I_V]) / meta.dt_s,
+            lane_change_observed=safe.lane_change, accel_proto_commanded=proto[:, 0],
+            lane_proto_commanded=proto[:, 1], v_target_mps=3.5, c1=c[0], c2=c[1], c3=c[2],
+            capped=safe.accel_capped,
+        )  # fmt: skip
+        frames.append(frame)
+    return pd.concat(frames, ignore_index=True)
+
+
+def test_recovers_known_characters_from_short_synthetic_trajectories() -> None:
+    """Noise-free: every component within 0.1 of the truth (5 % of the width of C) from 400 samples."""
+    actor = random_actor(seed=1)
+    truth = np.array([[0.3, 1.6, 0.8], [1.5, 0.4, 1.2], [1.0, 1.0, 0.2]])
+    df = synthetic_trajectories(actor, truth, n_steps=400, seed=2)
+    assert 0.15 < df["capped"].mean() < 0.6  # the cap matters in this setup
+    target = samples_from_trajectories(df, META, EstimatorConfig())
+    result = estimate_characters(actor, SPACE, target.samples, EstimatorConfig(), progress=False)
+    np.testing.assert_allclose(target.truth, truth)
+    np.testing.assert_array_less(np.abs(result.c_hat - truth), 0.1)
+    assert result.converged.all()
+    assert (result.n_samples == 400).all()
+
+
+def test_window_keeps_the_last_samples_and_rejects_short_trajectories() -> None:
+    actor = random_actor(seed=1)
+    df = synthetic_trajectories(actor, np.array([[1.0, 1.0, 1.0]]), n_steps=120, seed=3)
+    target = samples_from_trajectories(df, META, EstimatorConfig(window=100, min_samples=10))
+    last = df[df["step"] >= 20]
+    np.testing.assert_allclose(target.samples.obs_scaled[0, :, I_V].numpy(), last["s_v"].to_numpy(), rtol=1e-6)
+    with pytest.raises(ValueError, match="min_samples = 200"):
+        samples_from_trajectories(df, META, EstimatorConfig(window=300, min_samples=200))
+
+
+def test_padding_of_vehicles_with_fewer_samples() -> None:
+    actor = random_actor(seed=1)
+    df = synthetic_trajectories(actor, np.array([[1.0, 1.0, 1.0], [0.5, 0.5, 0.5]]), n_steps=60, seed=4)
+    df = df[~((df["vehicle_id"] == "agent1") & (df["step"] < 20))]
+    target = samples_from_trajectories(df, META, EstimatorConfig(min_samples=10))
+    assert target.samples.n_samples.tolist() == [60, 40]
+    assert not target.samples.mask[1, 40:].any()
+
+
+def test_several_episodes_need_a_choice() -> None:
+    actor = random_actor(seed=1)
+    df = synthetic_trajectories(actor, np.array([[1.0, 1.0, 1.0]]), n_steps=60, seed=5)
+    both = pd.concat([df, df.assign(episode=1)], ignore_index=True)
+    with pytest.raises(ValueError, match=r"episodes \[0, 1\]; choose one"):
+        samples_from_trajectories(both, META, EstimatorConfig(min_samples=10))
+    assert samples_from_trajectories(both, META, EstimatorConfig(min_samples=10), episode=1).episode == 1
+    with pytest.raises(ValueError, match="not in the episode"):
+        samples_from_trajectories(df, META, EstimatorConfig(min_samples=10), vehicle_ids=["nobody"])
+
+
+def test_standard_errors_invert_a_positive_definite_hessian() -> None:
+    h = np.array([[[4.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.25]]])
+    se, ok = standard_errors(h)
+    np.testing.assert_allclose(se, [[0.5, 1.0, 2.0]])
+    assert ok.all()
+
+
+def test_standard_errors_of_a_flat_direction_are_inf_only_where_it_reaches() -> None:
+    flat_c3 = np.diag([4.0, 1.0, 0.0])[None]
+    ridge_c1_c2 = np.array([[[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], [0.0, 0.0, 4.0]]])  # flat along (1, -1, 0)
+    nan = np.full((1, 3, 3), np.nan)
+    se, ok = standard_errors(np.concatenate([flat_c3, ridge_c1_c2, nan]))
+    np.testing.assert_allclose(se[0], [0.5, 1.0, np.inf])
+    np.testing.assert_allclose(se[1], [np.inf, np.inf, 0.5])
+    assert np.isnan(se[2]).all()
+    assert not ok.any()
+
+
+def test_estimator_leaves_the_actor_as_it_was_and_rejects_bad_config() -> None:
+    actor = random_actor(seed=1)
+    df = synthetic_trajectories(actor, np.array([[1.0, 1.0, 1.0]]), n_steps=60, seed=6)
+    target = samples_from_trajectories(df, META, EstimatorConfig(min_samples=10))
+    estimate_characters(actor, SPACE, target.samples, EstimatorConfig(iterations=3, restarts=2), progress=False)
+    assert all(p.requires_grad for p in actor.parameters())
+    with pytest.raises(ValueError, match=r"estimator\.restarts"):
+        EstimatorConfig(restarts=0)
+    with pytest.raises(ValueError, match=r"estimator\.lr"):
+        EstimatorConfig(lr=-1.0)
+
+
+def test_a_character_the_actor_ignores_gets_infinite_standard_error_and_a_warning() -> None:
+    actor = random_actor(seed=1)
+    with torch.no_grad():
+        actor[0].weight[:, OBS_DIM + 2] = 0.0  # c3 has no effect at all
+    df = synthetic_trajectories(actor, np.array([[1.0, 0.5, 1.0]]), n_steps=100, seed=7)
+    target = samples_from_trajectories(df, META, EstimatorConfig(min_samples=10))
+    with pytest.warns(UserWarning, match="standard errors are inf/NaN"):
+        result = estimate_characters(actor, SPACE, target.samples, EstimatorConfig(iterations=50), progress=False)
+    assert np.isinf(result.se[0, 2]) and np.isfinite(result.se[0, :2]).all()
+    assert not result.hessian_ok[0]
+
+
+def hand_result() -> EstimateResult:
+    return EstimateResult(
+        c_hat=np.array([[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]]), se=np.array([[0.1, 0.1, 0.1], [0.3, 0.3, np.inf]]),
+        nll_per_sample=np.array([0.5, 0.7]), n_samples=np.array([300, 200]), iterations=np.array([40, 60]),
+        converged=np.array([True, False]), restarts=4, hessian_ok=np.array([True, False]),
+        restart_c=np.zeros((4, 2, 3)), restart_nll_per_sample=np.zeros((4, 2)),
+    )  # fmt: skip
+
+
+TRUTH = np.array([[1.2, 1.0, 1.0], [0.0, 0.0, 0.4]])
+
+
+def test_characters_csv_has_exactly_the_documented_columns(tmp_path: Path) -> None:
+    plain = pd.read_csv(write_characters_csv(hand_result(), ["a", "b"], tmp_path / "plain.csv"))
+    assert tuple(plain.columns) == ESTIMATE_COLUMNS
+    with_truth = pd.read_csv(write_characters_csv(hand_result(), ["a", "b"], tmp_path / "truth.csv", truth=TRUTH))
+    assert tuple(with_truth.columns) == (*ESTIMATE_COLUMNS, *TRUTH_COLUMNS)
+    np.testing.assert_allclose(with_truth[["abs_err_c1", "abs_err_c3"]], [[0.2, 0.0], [0.0, 0.4]])
+    assert np.isinf(with_truth.loc[1, "c3_se"]) and with_truth["converged"].tolist() == [True, False]
+
+
+def test_characters_csv_rejects_mismatched_ids_and_writes_nothing(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"vehicle_ids: need one id per estimate \(2\), got 1"):
+        write_characters_csv(hand_result(), ["a"], tmp_path / "out.csv")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_accuracy_is_one_minus_the_mean_error_over_the_width_of_c() -> None:
+    # mean |err| / width = (0.2 + 0.4) / 6 / 2 = 0.05
+    assert accuracy_percent(hand_result().c_hat, TRUTH, SPACE) == pytest.approx(95.0)
+    text = summary_table(hand_result(), ["a", "b"], SPACE, truth=TRUTH)
+    assert "accuracy 95.00 %" in text and "MAE c1 0.100  c2 0.000  c3 0.200" in text
+    assert "singular curvature 1" in text
+    assert len(text.splitlines()) == 5

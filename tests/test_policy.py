@@ -1,0 +1,124 @@
+"""The Policy file format: round trip, atomic save, clear errors for anything that is not a policy file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import character_rl.rl.policy as policy_module
+from character_rl.env.layout import CharacterSpace
+from character_rl.rl.networks import Actor
+from character_rl.rl.policy import FORMAT_VERSION, Policy
+from character_rl.rl.td3 import TD3, TD3Config
+
+SPACE = CharacterSpace(low=(0.5, 0.0, 0.0), high=(1.5, 1.0, 2.0))
+OBS = np.random.default_rng(0).uniform(-1, 1, (5, 18)).astype(np.float32)
+
+
+def trained_policy(metadata: dict | None = None) -> Policy:
+    td3 = TD3(TD3Config(hidden=(8, 8)), SPACE, seed=3)
+    return Policy.from_td3(td3, metadata or {"seed": 3, "v_max_mps": 10.0})
+
+
+def test_save_load_round_trip_keeps_actions_space_and_metadata(tmp_path) -> None:
+    policy = trained_policy()
+    policy.save(tmp_path / "policy.pt")
+    loaded = Policy.load(tmp_path / "policy.pt")
+    np.testing.assert_array_equal(loaded.act(OBS), policy.act(OBS))
+    assert loaded.character_space == SPACE
+    assert loaded.metadata == policy.metadata
+    assert loaded.metadata["v_max_mps"] == 10.0 and loaded.metadata["td3_config"]["hidden"] == [8, 8]
+
+
+def test_act_is_deterministic_and_takes_one_row_or_a_batch() -> None:
+    policy = trained_policy()
+    actions = policy.act(OBS)
+    assert actions.shape == (5, 2) and actions.dtype == np.float32 and np.abs(actions).max() <= 1.0
+    np.testing.assert_array_equal(policy.act(OBS), actions)
+    np.testing.assert_array_equal(policy.act(OBS[2]), actions[2])
+    with pytest.raises(ValueError, match="obs"):
+        policy.act(np.zeros((5, 17)))
+
+
+def test_actor_is_frozen_but_differentiable_with_respect_to_the_character() -> None:
+    policy = trained_policy()
+    x = torch.as_tensor(OBS).requires_grad_(True)
+    policy.actor(x).sum().backward()
+    assert x.grad is not None and x.grad[:, 14:17].abs().sum() > 0
+    assert all(not p.requires_grad for p in policy.actor.parameters())
+
+
+def test_from_td3_records_provenance_and_copies_the_weights() -> None:
+    td3 = TD3(TD3Config(hidden=(8, 8)), SPACE, seed=3)
+    policy = Policy.from_td3(td3, {"n_updates": -1, "seed": 3})
+    assert policy.metadata["seed"] == 3 and policy.metadata["n_updates"] == -1  # the caller's keys win
+    assert set(policy.metadata["versions"]) == {"character_rl", "torch", "numpy"}
+    before = policy.act(OBS)
+    with torch.no_grad():
+        td3.actor.mlp.flat.add_(1.0)
+    np.testing.assert_array_equal(policy.act(OBS), before)
+
+
+def test_save_is_atomic_and_leaves_no_temporary_file(tmp_path, monkeypatch) -> None:
+    path = tmp_path / "policy.pt"
+    old = trained_policy({"run": "old"})
+    old.save(path)
+
+    def failing_save(obj: object, f: object) -> None:
+        f.write(b"half a file")  # type: ignore[attr-defined]
+        raise OSError("disk full")
+
+    monkeypatch.setattr(policy_module.torch, "save", failing_save)
+    with pytest.raises(OSError, match="disk full"):
+        trained_policy({"run": "new"}).save(path)
+    monkeypatch.undo()
+    assert Policy.load(path).metadata["run"] == "old"
+    assert [p.name for p in tmp_path.iterdir()] == ["policy.pt"]
+
+
+def test_load_rejects_a_file_that_is_not_a_policy(tmp_path) -> None:
+    garbage = tmp_path / "notes.pt"
+    garbage.write_text("not a torch file")
+    with pytest.raises(ValueError, match="not a character-rl policy file"):
+        Policy.load(garbage)
+    checkpoint = tmp_path / "td3.pt"
+    torch.save(TD3(TD3Config(hidden=(8, 8)), SPACE).state_dict(), checkpoint)
+    with pytest.raises(ValueError, match="not a character-rl policy file"):
+        Policy.load(checkpoint)
+
+
+def test_load_rejects_another_format_version(tmp_path) -> None:
+    path = tmp_path / "policy.pt"
+    trained_policy().save(path)
+    state = torch.load(path, weights_only=True)
+    state["format_version"] = FORMAT_VERSION + 1
+    torch.save(state, path)
+    with pytest.raises(ValueError, match="format version"):
+        Policy.load(path)
+
+
+def test_load_rejects_a_damaged_policy_file(tmp_path) -> None:
+    path = tmp_path / "policy.pt"
+    trained_policy().save(path)
+    state = torch.load(path, weights_only=True)
+    state["hidden"] = [16, 16]  # weights no longer fit
+    torch.save(state, path)
+    with pytest.raises(ValueError, match="damaged"):
+        Policy.load(path)
+
+
+def test_load_of_a_missing_file_names_it(tmp_path) -> None:
+    with pytest.raises(FileNotFoundError, match=r"missing\.pt"):
+        Policy.load(tmp_path / "missing.pt")
+
+
+def test_metadata_must_be_plain_data() -> None:
+    with pytest.raises(ValueError, match="metadata"):
+        Policy(Actor((8, 8)), SPACE, {"config": object()})
+
+
+def test_default_without_a_shipped_policy_says_how_to_train_one(tmp_path, monkeypatch) -> None:
+    monkeypatch.setattr(policy_module, "DEFAULT_POLICY", tmp_path / "policy.pt")
+    with pytest.raises(FileNotFoundError, match="character-rl train --preset quick --out runs/quick"):
+        Policy.default()

@@ -1,0 +1,169 @@
+"""The trajectory table: round trips through Parquet and CSV, validation, atomic writes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
+import pytest
+
+from character_rl.env.layout import CharacterSpace
+from character_rl.inference.schema import (
+    META_KEY,
+    OBS_PHYS_COLUMNS,
+    OBS_SCALED_COLUMNS,
+    SCHEMA_VERSION,
+    TRAJECTORY_COLUMNS,
+    TrajectoryMeta,
+    add_observed_actions,
+    read_trajectories,
+    write_trajectories,
+)
+
+META = TrajectoryMeta(
+    dt_s=0.1,
+    v_max_mps=10.0,
+    sensing_range_m=300.0,
+    n_lanes=3,
+    a_min_mps2=-1.0,
+    a_max_mps2=1.0,
+    character_space=CharacterSpace(low=(0.0, 0.1, 0.1), high=(2.0, 0.5, 0.5)),
+    safety={"enabled": True, "reaction_time_s": 1.0},
+    source="rollout",
+    scenario={"name": "ring", "lanes": 3, "circumference_m": 300.0},
+)
+
+
+def small_table(n_steps: int = 4) -> pd.DataFrame:
+    """Two vehicles (an agent and a SUMO car, whose commanded actions and character are NaN)."""
+    rng = np.random.default_rng(0)
+    rows = []
+    for vid, agent in (("7", True), ("flow.0", False)):
+        for step in range(n_steps):
+            row = {"episode": 3, "step": step, "time_s": step * 0.1, "vehicle_id": vid, "is_agent": agent}
+            row |= dict(zip(OBS_PHYS_COLUMNS, rng.uniform(0, 30, 14), strict=True))
+            row |= dict(zip(OBS_SCALED_COLUMNS, rng.uniform(-1, 1, 14), strict=True))
+            row |= {"o_k": step % 3, "accel_observed_mps2": rng.normal(), "lane_change_observed": (-1, 0, 1)[step % 3]}
+            row |= {"accel_proto_commanded": rng.uniform(-1, 1) if agent else np.nan}
+            row |= {"lane_proto_commanded": rng.uniform(-1, 1) if agent else np.nan, "v_target_mps": 3.5}
+            row |= dict(zip(("c1", "c2", "c3"), (1.2, 0.3, 0.4) if agent else (np.nan,) * 3, strict=True))
+            rows.append(row)
+    return pd.DataFrame(rows).assign(lane_id=lambda d: "ring_" + d["o_k"].astype(str))  # an extra column
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv"])
+def test_round_trip_keeps_table_and_metadata(tmp_path: Path, suffix: str) -> None:
+    df = small_table()
+    path = write_trajectories(df, META, tmp_path / f"traj{suffix}")
+    back, meta = read_trajectories(path)
+    assert meta == META
+    assert list(back.columns) == [*TRAJECTORY_COLUMNS, "lane_id"]
+    pd.testing.assert_frame_equal(back, df[list(back.columns)], check_dtype=False, check_exact=True)
+    assert back["vehicle_id"].tolist()[0] == "7"  # an id that looks like a number stays a string
+    assert back["is_agent"].dtype == bool and back["o_k"].dtype == np.int64
+
+
+def test_csv_starts_with_the_metadata_comment_and_reads_with_plain_pandas(tmp_path: Path) -> None:
+    path = write_trajectories(small_table(), META, tmp_path / "traj.csv")
+    first = path.read_text().splitlines()[0]
+    assert first.startswith(f"# {META_KEY} ")
+    assert json.loads(first.split(" ", 2)[2])["schema_version"] == SCHEMA_VERSION
+    assert len(pd.read_csv(path, comment="#")) == 8
+
+
+def test_parquet_holds_the_metadata_under_its_key(tmp_path: Path) -> None:
+    path = write_trajectories(small_table(), META, tmp_path / "traj.parquet")
+    stored = json.loads(pq.read_schema(path).metadata[META_KEY.encode()])
+    assert stored["dt_s"] == 0.1 and stored["source"] == "rollout"
+    assert stored["character_space"] == {"low": [0.0, 0.1, 0.1], "high": [2.0, 0.5, 0.5]}
+
+
+def assert_nothing_written(directory: Path) -> None:
+    assert list(directory.iterdir()) == []
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv"])
+def test_missing_column_is_named_and_nothing_is_written(tmp_path: Path, suffix: str) -> None:
+    with pytest.raises(ValueError, match=r"missing column\(s\) \['o_dp_lS'\]"):
+        write_trajectories(small_table().drop(columns="o_dp_lS"), META, tmp_path / f"traj{suffix}")
+    assert_nothing_written(tmp_path)
+
+
+@pytest.mark.parametrize("column", ["o_v", "s_dv_fS", "accel_observed_mps2", "lane_change_observed"])
+def test_nan_in_an_observation_or_action_column_is_named(tmp_path: Path, column: str) -> None:
+    df = small_table()
+    df.loc[2, column] = np.nan
+    with pytest.raises(ValueError, match=f"column '{column}' holds 1 NaN"):
+        write_trajectories(df, META, tmp_path / "traj.parquet")
+    assert_nothing_written(tmp_path)
+
+
+def test_unknown_suffix_is_named(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"suffix must be one of \('.parquet', '.csv'\), got '.json'"):
+        write_trajectories(small_table(), META, tmp_path / "traj.json")
+    assert_nothing_written(tmp_path)
+    with pytest.raises(ValueError, match=r"got '\.txt'"):
+        read_trajectories(tmp_path / "traj.txt")
+
+
+def test_lane_change_outside_minus_one_one_is_rejected(tmp_path: Path) -> None:
+    df = small_table()
+    df.loc[0, "lane_change_observed"] = 2
+    with pytest.raises(ValueError, match=r"'lane_change_observed' must hold integers in -1..1, got 2"):
+        write_trajectories(df, META, tmp_path / "traj.csv")
+    assert_nothing_written(tmp_path)
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv"])
+def test_wrong_schema_version_is_named(tmp_path: Path, suffix: str) -> None:
+    path = write_trajectories(small_table(), META, tmp_path / f"traj{suffix}")
+    future = META.to_json().replace(f'"schema_version": {SCHEMA_VERSION}', '"schema_version": 99')
+    if suffix == ".csv":
+        lines = path.read_text().splitlines(keepends=True)
+        path.write_text(f"# {META_KEY} {future}\n" + "".join(lines[1:]))
+    else:
+        table = pq.read_table(path)
+        pq.write_table(table.replace_schema_metadata({META_KEY: future}), path)
+    with pytest.raises(ValueError, match="schema_version: this reader knows version 1, the file has 99"):
+        read_trajectories(path)
+
+
+def test_duplicated_rows_are_rejected(tmp_path: Path) -> None:
+    df = small_table()
+    with pytest.raises(ValueError, match=r"duplicated \(episode, vehicle_id, step\)"):
+        write_trajectories(pd.concat([df, df.iloc[[0]]]), META, tmp_path / "traj.csv")
+    assert_nothing_written(tmp_path)
+
+
+def test_a_failed_write_leaves_the_previous_file_intact(tmp_path: Path) -> None:
+    path = write_trajectories(small_table(), META, tmp_path / "traj.parquet")
+    before = path.read_bytes()
+    with pytest.raises(ValueError, match="missing column"):
+        write_trajectories(small_table().drop(columns="c1"), META, path)
+    assert path.read_bytes() == before
+    assert [p.name for p in tmp_path.iterdir()] == ["traj.parquet"]
+
+
+def test_bad_metadata_is_named() -> None:
+    with pytest.raises(ValueError, match=r"meta.source must be one of \('rollout', 'fcd'\)"):
+        TrajectoryMeta(0.1, 10.0, 300.0, 3, -1.0, 1.0, source="sim")
+    with pytest.raises(ValueError, match=r"meta\.dt_s must be > 0"):
+        TrajectoryMeta(0.0, 10.0, 300.0, 3, -1.0, 1.0)
+    with pytest.raises(ValueError, match=r"unknown fields \['colour'\]"):
+        TrajectoryMeta.from_json(json.dumps({**json.loads(META.to_json()), "colour": "red"}))
+    with pytest.raises(ValueError, match=r"trajectory metadata: .*'dt_s'"):
+        TrajectoryMeta.from_json(json.dumps({"schema_version": SCHEMA_VERSION}))
+
+
+def test_observed_actions_come_from_the_next_step_of_the_same_vehicle() -> None:
+    df = pd.DataFrame(
+        {"episode": 0, "vehicle_id": ["a", "a", "a", "b"], "step": [0, 1, 2, 0],
+         "o_v": [1.0, 1.2, 1.1, 5.0], "o_k": [0, 1, 1, 2]}
+    )  # fmt: skip
+    out = add_observed_actions(df, dt_s=0.1)
+    assert out["step"].tolist() == [0, 1]  # a's last step and b's only step have no successor
+    np.testing.assert_allclose(out["accel_observed_mps2"], [2.0, -1.0])
+    assert out["lane_change_observed"].tolist() == [1, 0]
