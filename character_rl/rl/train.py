@@ -36,6 +36,7 @@ from character_rl.rl.td3 import TD3, TD3Config
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.csv"
+LEARNER_METRICS = ("critic_loss", "actor_loss", "q_mean")  # the latest update's, NaN before learning starts
 
 
 @dataclass(frozen=True)
@@ -53,6 +54,7 @@ class TrainConfig:
     workers: int = 0  # 0 = collect in this process; N = N SUMO worker processes
     worker_chunk_steps: int = 50  # env steps a worker plays per round
     torch_threads: int = 1
+    max_wall_minutes: float | None = None  # stop (and save the policy) at the first episode end after this
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -191,8 +193,9 @@ class Trainer:
         self.env_step += env_steps
         for ep in tr.episodes:
             self.episodes_done += 1
-            row = {"env_step": self.env_step, "wall_s": round(self.wall_s, 2), **ep,
-                   **{k: float(v) for k, v in self.last_update.items()}}
+            learner = {k: float(self.last_update.get(k, float("nan"))) for k in LEARNER_METRICS}
+            row = {"env_step": self.env_step, "wall_s": round(self.wall_s, 2), **ep, **learner,
+                   "updates": self.td3.n_updates}
             self.metrics.write(row)
             if bar is not None:
                 bar.set_postfix(ep=self.episodes_done, ret=f"{ep['return_per_agent']:.1f}",
@@ -238,18 +241,25 @@ class Trainer:
                 if self.env_step >= self.next_checkpoint and at_boundary:
                     self.next_checkpoint += self.config.checkpoint_every
                     self.checkpoint()
+                if self._out_of_time and at_boundary:
+                    break
             self.checkpoint()
         finally:
             bar.close()
             for s, handler in old.items():
                 signal.signal(s, handler)
         policy = self.policy()
-        if self.env_step >= total:
+        if self.env_step >= total or self._out_of_time:
             policy.save(self.out / "policy.pt")
             _atomic_write_text(self.out / "provenance.json", json.dumps(policy.metadata, indent=2) + "\n")
         else:
             print(f"stopped at env step {self.env_step:,}; continue with --resume")
         return policy
+
+    @property
+    def _out_of_time(self) -> bool:
+        limit = self.config.max_wall_minutes
+        return limit is not None and self.wall_s >= 60.0 * limit
 
     def _collect_from_workers(self) -> tuple[Transitions, int]:
         """One round: every worker plays ``worker_chunk_steps`` env steps with the current actor."""
