@@ -1,0 +1,126 @@
+"""The rollout -> infer pipeline through the CLI, SUMO FCD input, and every bad input's clear error."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from character_rl.cli import main
+from character_rl.env.layout import CharacterSpace
+from character_rl.inference.fcd import read_fcd
+from character_rl.inference.schema import read_trajectories, write_trajectories
+from character_rl.rl.networks import Actor
+from character_rl.rl.policy import Policy
+from character_rl.scenario.files import read_scenario
+from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
+from character_rl.sim.session import SumoSession
+
+ESTIMATE_COLUMNS = ["vehicle_id", "c1", "c2", "c3", "c1_se", "c2_se", "c3_se", "nll_per_sample", "n_samples",
+                    "iterations", "converged", "restarts"]
+FAST = ["--iterations", "60", "--restarts", "1"]
+
+
+@pytest.fixture(scope="module")
+def policy_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    actor = Actor((16, 16), generator=torch.Generator().manual_seed(0))
+    path = tmp_path_factory.mktemp("policy") / "policy.pt"
+    Policy(actor, CharacterSpace(), {"config": {"env": {"n_agents": 6, "episode_steps": 200}}}).save(path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def trajectories(policy_file: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("traj") / "traj.parquet"
+    assert main(["rollout", "--policy", str(policy_file), "--agents", "6", "--steps", "200", "--seed", "1",
+                 "--out", str(out)]) == 0
+    return out
+
+
+def test_rollout_records_every_vehicle_with_the_truth(trajectories: Path) -> None:
+    df, meta = read_trajectories(trajectories)
+    assert df["vehicle_id"].nunique() == 6 and len(df) == 6 * 200
+    assert df[["c1", "c2", "c3"]].notna().all().all()
+    assert meta.dt_s == pytest.approx(0.1) and meta.n_lanes == 3
+
+
+def test_infer_writes_one_row_per_vehicle_with_truth_and_errors(trajectories: Path, policy_file: Path,
+                                                                 tmp_path: Path) -> None:
+    out = tmp_path / "characters.csv"
+    assert main(["infer", "--policy", str(policy_file), "--trajectories", str(trajectories), *FAST,
+                 "--out", str(out)]) == 0
+    table = pd.read_csv(out)
+    assert list(table.columns[:12]) == ESTIMATE_COLUMNS
+    assert {"true_c1", "abs_err_c3"} <= set(table.columns) and len(table) == 6
+    assert table[["c1", "c2", "c3"]].apply(lambda c: c.between(0, 2)).all().all()
+
+
+def test_fcd_from_a_real_sumo_run_gives_every_vehicle_an_estimate(default_scenario: Path, policy_file: Path,
+                                                                   tmp_path: Path) -> None:
+    files = read_scenario(default_scenario)["files"]
+    fcd = tmp_path / "fcd.xml"
+    with SumoSession(default_scenario / files["net"],
+                     [default_scenario / files["routes"], default_scenario / files["vehicles"]],
+                     extra_args=["--fcd-output", str(fcd)]) as sim:
+        for _ in range(150):
+            sim.step()
+    df, meta = read_fcd(fcd, default_scenario / files["net"])
+    assert df["vehicle_id"].nunique() == 21 and meta.source == "fcd"
+    out = tmp_path / "characters.csv"
+    assert main(["infer", "--policy", str(policy_file), "--trajectories", str(fcd), "--net",
+                 str(default_scenario / files["net"]), *FAST, "--out", str(out)]) == 0
+    assert len(pd.read_csv(out)) == 21
+
+
+def _expect_error(capsys: pytest.CaptureFixture[str], argv: list[str], out: Path, needle: str) -> None:
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert needle in err, err
+    assert not out.exists()
+
+
+def test_bad_inputs_give_clear_errors_and_no_csv(trajectories: Path, policy_file: Path, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str],
+                                                 default_scenario: Path) -> None:
+    out = tmp_path / "characters.csv"
+    base = ["infer", "--policy", str(policy_file), *FAST, "--out", str(out)]
+    df, meta = read_trajectories(trajectories)
+    # a missing column
+    broken = tmp_path / "missing.csv"
+    write_trajectories(df, meta, broken)
+    text = broken.read_text().splitlines()
+    header = text[1].split(",")
+    drop = header.index("o_dp_fS")
+    broken.write_text("\n".join([text[0], *(",".join(c for i, c in enumerate(row.split(",")) if i != drop)
+                                            for row in text[1:])]) + "\n")
+    _expect_error(capsys, [*base, "--trajectories", str(broken)], out, "o_dp_fS")
+    # a wrong schema version
+    wrong = tmp_path / "wrong.csv"
+    write_trajectories(df, meta, wrong)
+    wrong.write_text(wrong.read_text().replace('"schema_version": 1', '"schema_version": 99', 1))
+    _expect_error(capsys, [*base, "--trajectories", str(wrong)], out, "schema_version")
+    # NaN values
+    nan = tmp_path / "nan.csv"
+    bad = df.copy()
+    bad.loc[3, "o_v"] = np.nan
+    bad.to_csv(nan, index=False)
+    nan.write_text(wrong.read_text().splitlines()[0].replace("99", "1") + "\n" + nan.read_text())
+    _expect_error(capsys, [*base, "--trajectories", str(nan)], out, "NaN")
+    # a trajectory shorter than the estimator needs
+    short = tmp_path / "short.parquet"
+    write_trajectories(df[df["step"] < 20], meta, short)
+    _expect_error(capsys, [*base, "--trajectories", str(short)], out, "too short")
+    # an FCD file from a network that is not a ring
+    roundabout = build_roundabout(RoundaboutSpec(), tmp_path / "rb")
+    fcd = tmp_path / "fcd.xml"
+    fcd.write_text('<fcd-export><timestep time="0.0"/><timestep time="0.1"/></fcd-export>\n')
+    _expect_error(capsys, [*base, "--trajectories", str(fcd), "--net", str(roundabout / "roundabout.net.xml")], out,
+                  "not a ring")
+    # a policy file that is not one
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a policy")
+    _expect_error(capsys, ["infer", "--policy", str(junk), "--trajectories", str(trajectories), "--out", str(out)],
+                  out, "policy")
