@@ -8,7 +8,10 @@ are reported, and, as a yardstick measured in the same conditions, a textbook au
 style: nn.Linear networks, two separate critics, torch.optim.Adam). Goal (SPEC §7): >= 1000 updates/s at
 batch 512.
 
-Run: .venv/bin/python benchmarks/train_step.py [--updates 100] [--rounds 15]
+Last, a real training run of ``--train-steps`` env steps with the quick preset (SUMO traffic, collection and
+learning in one process) gives agent-steps per second and gradient updates per second end to end.
+
+Run: .venv/bin/python benchmarks/train_step.py [--updates 100] [--rounds 15] [--train-steps 2000]
 """
 
 from __future__ import annotations
@@ -112,11 +115,33 @@ def updates_per_second(
     return max(rates), float(np.median(rates))
 
 
+def training_throughput(env_steps: int) -> tuple[float, float, int]:
+    """(agent-steps/s, gradient updates/s, agents) of a real training run with the quick preset (SUMO + learner)."""
+    import tempfile
+    from dataclasses import replace
+
+    from character_rl.config import load_config
+    from character_rl.rl.train import TrainConfig, Trainer
+
+    config = load_config(TrainConfig, preset="quick")
+    config = replace(config, total_env_steps=env_steps, learning_starts=0, random_env_steps=0,
+                     checkpoint_every=10 * env_steps, buffer_capacity=max(50_000, 30 * env_steps))
+    with tempfile.TemporaryDirectory() as out:
+        trainer = Trainer(config, out, progress=False)
+        try:
+            trainer.run()
+        finally:
+            trainer.close()
+        wall = trainer.wall_s
+    return env_steps * config.env.n_agents / wall, trainer.td3.n_updates / wall, config.env.n_agents
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--updates", type=int, default=100, help="updates per timed round")
     parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--buffer-rows", type=int, default=200_000)
+    parser.add_argument("--train-steps", type=int, default=2000, help="env steps of the end-to-end training run")
     args = parser.parse_args()
     torch.set_num_threads(1)
     buffer = filled_buffer(args.buffer_rows)
@@ -140,6 +165,9 @@ def main() -> None:
         f"goal: >= {GOAL_UPDATES_PER_S:.0f} updates/s at batch {GOAL_BATCH} (best round, every variant): "
         f"{'met' if met else 'NOT met'} (slowest variant {min(goal_rates):.0f}/s)"
     )
+    agent_steps, updates, agents = training_throughput(args.train_steps)
+    print(f"training (quick preset, {agents} agents + SUMO traffic, in-process): {agent_steps:.0f} agent-steps/s, "
+          f"{updates:.0f} gradient updates/s")
 
 
 if __name__ == "__main__":
