@@ -121,7 +121,8 @@ class ReferenceTD3:
             return
         pre = self.actor.preactivation(b.obs)
         q1 = self.q(self.critic(b.obs, torch.tanh(pre)), w)[0]
-        actor_loss = -q1.mean() + cfg.actor_preactivation_penalty * (pre**2).mean()
+        w_pre = torch.tensor(cfg.actor_penalty_weights)
+        actor_loss = -q1.mean() + cfg.actor_preactivation_penalty * (w_pre * pre**2).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
@@ -133,8 +134,9 @@ class ReferenceTD3:
 
 @pytest.mark.parametrize(
     "options",
-    [{}, {"decomposed_critic": True, "actor_preactivation_penalty": 0.1}],
-    ids=["plain", "decomposed+penalty"],
+    [{}, {"decomposed_critic": True, "actor_preactivation_penalty": 0.1},
+     {"actor_preactivation_penalty": 0.5, "actor_penalty_weights": (1.0, 0.0)}],
+    ids=["plain", "decomposed+penalty", "acceleration-only-penalty"],
 )
 def test_update_equals_an_autograd_reference(options: dict) -> None:
     config = TD3Config(hidden=(16, 16), target_noise=0.0, tau=0.05, **options)

@@ -65,6 +65,9 @@ class TD3Config:
     relabel_fraction: float = 0.0  # share of each batch given fresh characters c' ~ U(C)
     decomposed_critic: bool = False  # critic predicts one value per reward term
     actor_preactivation_penalty: float = 0.0  # weight of mean(pre-tanh actor output^2) in the actor loss
+    # Per output (acceleration, lane) multipliers of that penalty: (1, 0) pulls only an indifferent driver's
+    # acceleration toward zero and leaves its lane choice to the critic.
+    actor_penalty_weights: tuple[float, float] = (1.0, 1.0)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(self.hidden))
@@ -83,6 +86,9 @@ class TD3Config:
         _require(isinstance(self.decomposed_critic, bool), "decomposed_critic", "true or false", self.decomposed_critic)
         penalty = self.actor_preactivation_penalty
         _require(penalty >= 0.0, "actor_preactivation_penalty", "a number >= 0", penalty)
+        object.__setattr__(self, "actor_penalty_weights", tuple(float(w) for w in self.actor_penalty_weights))
+        ok_weights = len(self.actor_penalty_weights) == 2 and min(self.actor_penalty_weights) >= 0.0
+        _require(ok_weights, "actor_penalty_weights", "two numbers >= 0", self.actor_penalty_weights)
 
 
 class FlatAdam:
@@ -184,6 +190,7 @@ class TD3:
         self._update_generator = _generator(update_seed)
         self._explore_generator = _generator(explore_seed)
         self._sigma = torch.tensor((config.sigma_acceleration, config.sigma_lane))
+        self._penalty_weights = torch.tensor(config.actor_penalty_weights, dtype=torch.float32).unsqueeze(1)
         low, high = character_space.low_array[:, None], character_space.high_array[:, None]
         self._c_mid = torch.tensor((low + high) / 2, dtype=torch.float32)  # [3, 1]
         self._c_half = torch.tensor((high - low) / 2, dtype=torch.float32)
@@ -319,8 +326,10 @@ class TD3:
         loss = -float(q1_value.mean())
         penalty = self.config.actor_preactivation_penalty
         if penalty > 0.0:
-            grad_pre.add_(pre, alpha=penalty / n)  # d/dpre of penalty * mean over 2 x B entries of pre^2
-            loss += penalty * float(pre.square().mean())
+            # d/dpre of penalty * mean over the 2 x B entries of w_d pre^2 (pre is [2, B], one row per output)
+            w = self._penalty_weights
+            grad_pre.addcmul_(w, pre, value=penalty / n)
+            loss += penalty * float((w * pre.square()).mean())
         passes.actor.backward(grad_pre.unsqueeze(0), self._actor.grad_layers)
         self._actor.step()
         return loss
