@@ -5,17 +5,21 @@ safety layer on), every agent acting uniformly at random in [-1, 1]^2. Only ``en
 the random actions and building their dict is not); the info dicts are not read.
 
 Raw: the same SUMO session reloaded with the same seed through ``RingTraffic.reset``, so the same 21 cars
-are inserted at the same places with the same speed modes, lane-change modes and subscriptions. Then each
+are inserted at the same places with the same speed modes and lane-change modes (and no subscriptions:
+on libsumo the env reads the states by direct queries, ``SumoSession.poll_vehicles``). Then each
 step replays exactly the commands the env sent in that step, straight through libsumo: ``vehicle.setSpeed``
 for each of the 21 agents with the speed the env commanded, ``vehicle.changeLane`` for each lane change the
-safety layer approved, then ``simulationStep()``. Nothing is read back (reading the subscribed states is
-the env's work, as is recording its commands for the replay, a few us a step counted against the env). SUMO
+safety layer approved, then ``simulationStep()``. Nothing is read back (reading the states is the env's
+work, as is recording its commands for the replay, a few us a step counted against the env). SUMO
 is deterministic, so the replay drives the very same trajectories; the script checks that both runs end in
 the same vehicle states.
 
-Wall-clock rates. The speed of a shared machine drifts by up to 2x within seconds, so short env and raw
-runs alternate ``--repeats`` times; each env run is compared with the raw run right after it, and the
-medians are reported.
+Wall-clock rates, and the same ratio in CPU time of this thread (which a busy machine's scheduler
+disturbs less: time spent waiting for a core is not counted). The speed of a shared machine drifts by up
+to 2x within seconds, so short env and raw runs alternate ``--repeats`` times; each env run is compared
+with the raw run right after it, and the medians are reported. Before the runs, one reset and one step
+are timed apart: the compiled kernels of ``character_rl.env.kernel`` are loaded from numba's cache there,
+or compiled on the first run after an install or an edit of that file.
 Run: .venv/bin/python benchmarks/env_step.py [--steps 1000] [--repeats 5]
 """
 
@@ -60,41 +64,61 @@ class CommandLog:
         del sim.set_speeds, sim.request_lane_changes
 
 
-def run_env(env: RoundaboutParallelEnv, steps: int, seed: int) -> tuple[float, CommandLog, VehicleStates]:
-    """Seconds inside ``env.step`` over ``steps`` random steps; the commands sent; the final vehicle states."""
+@dataclass
+class Seconds:
+    """Time spent in the measured code: wall clock and this thread's CPU time (s)."""
+
+    wall: float = 0.0
+    cpu: float = 0.0
+
+
+def random_actions(env: RoundaboutParallelEnv, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    return dict(zip(env.agents, rng.uniform(-1.0, 1.0, (len(env.agents), 2)).astype(np.float32), strict=True))
+
+
+def first_calls(env: RoundaboutParallelEnv) -> float:
+    """Seconds of the first reset and step of a fresh env (numba's cache load or compile included)."""
+    start = time.perf_counter()
+    env.reset(seed=0)
+    env.step(random_actions(env, np.random.default_rng(0)))
+    return time.perf_counter() - start
+
+
+def run_env(env: RoundaboutParallelEnv, steps: int, seed: int) -> tuple[Seconds, CommandLog, VehicleStates]:
+    """Time inside ``env.step`` over ``steps`` random steps; the commands sent; the final vehicle states."""
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
     log = CommandLog()
     log.attach(env.core.sim)
-    elapsed = 0.0
+    elapsed = Seconds()
     try:
         for _ in range(steps):
-            actions = dict(zip(env.agents, rng.uniform(-1.0, 1.0, (len(env.agents), 2)).astype(np.float32),
-                               strict=True))
-            start = time.perf_counter()
+            actions = random_actions(env, rng)
+            wall, cpu = time.perf_counter(), time.thread_time()
             env.step(actions)
-            elapsed += time.perf_counter() - start
+            elapsed.cpu += time.thread_time() - cpu
+            elapsed.wall += time.perf_counter() - wall
     finally:
         CommandLog.detach(env.core.sim)
-    return elapsed, log, env.core.sim.read_vehicles()
+    return elapsed, log, env.core.sim.poll_vehicles()
 
 
-def run_raw(env: RoundaboutParallelEnv, log: CommandLog) -> tuple[float, VehicleStates]:
-    """Seconds of replaying ``log`` through libsumo on the episode the env just ran; the final vehicle states."""
+def run_raw(env: RoundaboutParallelEnv, log: CommandLog) -> tuple[Seconds, VehicleStates]:
+    """Time of replaying ``log`` through libsumo on the episode the env just ran; the final vehicle states."""
     core = env.core
     core.reset(core.sim.seed, core.characters, core.v_target)
     api = core.sim.api
     set_speed, change_lane, simulation_step = api.vehicle.setSpeed, api.vehicle.changeLane, api.simulationStep
     duration_s = core.sim.step_length_s
-    start = time.perf_counter()
+    wall, cpu = time.perf_counter(), time.thread_time()
     for (ids, speeds), (movers, lanes) in zip(log.speeds, log.lane_changes, strict=True):
         for vid, v in zip(ids, speeds, strict=True):
             set_speed(vid, v)
         for vid, lane in zip(movers, lanes, strict=True):
             change_lane(vid, lane, duration_s)
         simulation_step()
-    elapsed = time.perf_counter() - start
-    return elapsed, core.sim.read_vehicles()
+    elapsed = Seconds(cpu=time.thread_time() - cpu, wall=time.perf_counter() - wall)
+    return elapsed, core.sim.poll_vehicles()
 
 
 def same_states(a: VehicleStates, b: VehicleStates) -> bool:
@@ -112,24 +136,29 @@ def main() -> None:
         raise SystemExit(f"--steps: must be in [1, {env.config.episode_steps}], got {args.steps}")
     if args.repeats < 1:
         raise SystemExit(f"--repeats: must be >= 1, got {args.repeats}")
-    env_rates, raw_rates, identical = [], [], True
+    env_runs, raw_runs, identical = [], [], True
     try:
+        first_s = first_calls(env)
         for seed in range(args.repeats):
             env_s, log, env_final = run_env(env, args.steps, seed)
             raw_s, raw_final = run_raw(env, log)
-            env_rates.append(args.steps / env_s)
-            raw_rates.append(args.steps / raw_s)
+            env_runs.append(env_s)
+            raw_runs.append(raw_s)
             identical &= same_states(env_final, raw_final)
-            print(f"run {seed}: env {env_rates[-1]:6.0f} steps/s   raw {raw_rates[-1]:6.0f} steps/s   "
-                  f"ratio {env_rates[-1] / raw_rates[-1]:.2f}")
+            print(f"run {seed}: env {args.steps / env_s.wall:6.0f} steps/s   raw {args.steps / raw_s.wall:6.0f} steps/s"
+                  f"   ratio {raw_s.wall / env_s.wall:.2f}   (CPU time: {raw_s.cpu / env_s.cpu:.2f})")
     finally:
         env.close()
-    ratio = statistics.median(e / r for e, r in zip(env_rates, raw_rates, strict=True))
-    env_rate, raw_rate = statistics.median(env_rates), statistics.median(raw_rates)
-    print(f"env  RoundaboutParallelEnv(), {len(env.possible_agents)} agents  {env_rate:7.0f} steps/s  "
-          f"({1e6 / env_rate:5.0f} us/step)")
-    print(f"raw  libsumo, the same commands         {raw_rate:7.0f} steps/s  ({1e6 / raw_rate:5.0f} us/step)")
+    ratio = statistics.median(r.wall / e.wall for e, r in zip(env_runs, raw_runs, strict=True))
+    cpu_ratio = statistics.median(r.cpu / e.cpu for e, r in zip(env_runs, raw_runs, strict=True))
+    env_us = statistics.median(1e6 * e.wall / args.steps for e in env_runs)
+    raw_us = statistics.median(1e6 * r.wall / args.steps for r in raw_runs)
+    print(f"first reset + step (kernels loaded or compiled): {first_s:.2f} s")
+    print(f"env  RoundaboutParallelEnv(), {len(env.possible_agents)} agents  {1e6 / env_us:7.0f} steps/s  "
+          f"({env_us:5.0f} us/step)")
+    print(f"raw  libsumo, the same commands         {1e6 / raw_us:7.0f} steps/s  ({raw_us:5.0f} us/step)")
     print(f"ratio env / raw (median of the runs)    {ratio:7.2f}   (goal >= 0.5)")
+    print(f"ratio in CPU time (median of the runs)  {cpu_ratio:7.2f}")
     print(f"raw replay reproduced the env's final states: {'yes' if identical else 'NO'}")
 
 

@@ -6,6 +6,10 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from character_rl.inference.estimator import EstimatorConfig
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -102,7 +106,7 @@ def _rollout(args: argparse.Namespace) -> int:
     return 0
 
 
-def _estimator_config(args: argparse.Namespace) -> object:
+def _estimator_config(args: argparse.Namespace) -> EstimatorConfig:
     from character_rl.inference.estimator import EstimatorConfig
 
     given = {k: getattr(args, k) for k in ("lr", "iterations", "window", "sigma", "restarts")
@@ -119,6 +123,26 @@ def _infer(args: argparse.Namespace) -> int:
     path = write_csv(table, args.out)
     print(f"characters of {len(table)} vehicle(s) written to {path}")
     return 0
+
+
+def _accuracy(args: argparse.Namespace) -> int:
+    from character_rl.analysis.accuracy import AccuracyConfig, run_accuracy
+    from character_rl.pipeline import load_policy, policy_env_config
+
+    policy = load_policy(args.policy)
+    env = policy_env_config(policy, scenario=args.scenario)
+    config = AccuracyConfig(episodes=args.episodes, noise_episodes=min(args.noise_episodes, args.episodes),
+                            steps=args.steps, noise_levels=tuple(args.noise), seed=args.seed,
+                            estimator=_estimator_config(args))
+    result = run_accuracy(policy, env, config, out=args.out)
+    print(result["text"])
+    print("wrote " + ", ".join(str(p) for p in result["files"].values()))
+    return 0
+
+
+def _add_estimator_options(p: argparse.ArgumentParser) -> None:
+    for name, tp in (("lr", float), ("iterations", int), ("window", int), ("sigma", float), ("restarts", int)):
+        p.add_argument(f"--{name}", type=tp, default=None, help="estimator setting (default: see docs/inference.md)")
 
 
 def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
@@ -149,10 +173,22 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     i.add_argument("--trajectories", required=True, help="trajectory file (.parquet/.csv) or SUMO FCD output (.xml)")
     i.add_argument("--net", default=None, help="the ring's .net.xml (for FCD input)")
     i.add_argument("--target-velocity", type=float, default=3.5, help="v* assumed for FCD vehicles (m/s)")
-    for name, tp in (("lr", float), ("iterations", int), ("window", int), ("sigma", float), ("restarts", int)):
-        i.add_argument(f"--{name}", type=tp, default=None, help="estimator setting (default: see docs/inference.md)")
+    _add_estimator_options(i)
     i.add_argument("--out", required=True, help="output CSV, e.g. characters.csv")
     i.set_defaults(func=_infer)
+
+    a = sub.add_parser("accuracy", help="inference accuracy: contours, estimated vs true, table vs noise (Fig. 8)")
+    a.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
+    a.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
+    a.add_argument("--episodes", type=int, default=10, help="episodes with random characters (default 10)")
+    a.add_argument("--noise-episodes", type=int, default=3, help="of those, how many enter the noise table")
+    a.add_argument("--steps", type=int, default=1000, help="steps per episode (default 1000)")
+    a.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.01, 0.05, 0.1, 0.2, 0.3],
+                   help="observation-noise std levels (scaled units)")
+    a.add_argument("--seed", type=int, default=0)
+    _add_estimator_options(a)
+    a.add_argument("--out", required=True, help="output folder")
+    a.set_defaults(func=_accuracy)
 
 
 def _add_scenario(sub: argparse._SubParsersAction) -> None:

@@ -19,6 +19,7 @@ from character_rl.env import EnvConfig, RoundaboutEnv, RoundaboutParallelEnv
 from character_rl.env.core import RingTraffic, StepResult, step_info, step_infos
 from character_rl.env.layout import OBS_NAMES, policy_input
 from character_rl.env.safety import SafetyConfig
+from character_rl.scenario.population import BackgroundGroup
 
 
 @pytest.mark.filterwarnings("ignore:reset options")
@@ -222,4 +223,35 @@ def test_benchmark_replay_drives_the_same_trajectories_as_the_env(monkeypatch: p
     finally:
         env.close()
     assert len(log.speeds) == 60 and any(movers for movers, _ in log.lane_changes)
-    assert bench.same_states(env_final, raw_final)
+    assert len(env_final) == 21 and bench.same_states(env_final, raw_final)
+
+
+def test_ring_traffic_on_libsumo_polls_the_states_a_subscription_would_give() -> None:
+    core = RingTraffic(EnvConfig(n_agents=5, background=(BackgroundGroup(3),)))
+    try:
+        core.reset(0, np.ones((5, 3)), np.full(5, 3.5))
+        assert len(core.sim.read_vehicles()) == 0  # nothing subscribed: SUMO builds no results each step
+        for vid in core.sim.poll_vehicles().ids:
+            core.sim.subscribe(vid)
+        core.step(np.zeros((5, 2)))
+        polled, subscribed = core.sim.poll_vehicles(), core.sim.read_vehicles()
+    finally:
+        core.close()
+    assert polled.ids == subscribed.ids == sorted(polled.ids) and len(polled) == 8
+    assert polled.edge == subscribed.edge
+    for column in ("lane_position_m", "lane_index", "speed_mps"):
+        got, expected = getattr(polled, column), getattr(subscribed, column)
+        assert got.dtype == expected.dtype and np.array_equal(got, expected), column
+
+
+def test_reset_names_characters_or_target_velocities_of_the_wrong_shape_or_sign() -> None:
+    core = RingTraffic(EnvConfig(n_agents=3))
+    try:
+        with pytest.raises(ValueError, match=r"characters: expected shape \(3, 3\)"):
+            core.reset(0, np.ones((2, 3)), np.full(3, 3.5))
+        with pytest.raises(ValueError, match="v_target: expected 3 speeds > 0"):
+            core.reset(0, np.ones((3, 3)), np.array([3.5, 0.0, 3.5]))
+        with pytest.raises(ValueError, match="v_target: expected 3 speeds > 0"):
+            core.reset(0, np.ones((3, 3)), np.full(4, 3.5))
+    finally:
+        core.close()

@@ -1,11 +1,13 @@
 """The engine under both env classes: learning agents and SUMO traffic on a ring, one step at a time.
 
 Per step: proto-actions -> (acceleration, lane change) -> safety layer -> SUMO -> new state -> the
-six-neighbour observations -> the reward terms. Everything here is arrays over all agents, with no
-per-agent Python loop on the way of a step; what changes only when an agent leaves or the set of vehicles
-changes (the alive agents' ids and rows, vehicle lengths, the c and v* part of the policy inputs) is kept
-between steps. The PettingZoo and Gymnasium classes only translate to and from their dict / single-agent
-APIs. ``benchmarks/env_step.py`` measures a step against raw libsumo doing the same SUMO work.
+six-neighbour observations -> the reward terms. The math is that of the numpy functions in action.py,
+observation.py, safety.py and reward.py, computed by the compiled kernels of :mod:`character_rl.env.kernel`
+(one call before SUMO's step, two after it, instead of a few hundred numpy calls of ~1 us each on a few
+dozen numbers). What changes only when an agent leaves or the set of vehicles changes (the alive agents'
+ids and rows, vehicle lengths, the c and v* part of the policy inputs) is kept between steps. The
+PettingZoo and Gymnasium classes only translate to and from their dict / single-agent APIs.
+``benchmarks/env_step.py`` measures a step against raw libsumo doing the same SUMO work.
 """
 
 from __future__ import annotations
@@ -18,11 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from character_rl.env.action import acceleration_from_proto, post_process
+from character_rl.env import kernel
 from character_rl.env.layout import (
     ACTION_DIM,
     I_K,
-    I_V,
     OBS_DIM,
     OBS_NAMES,
     POLICY_INPUT_DIM,
@@ -30,14 +31,14 @@ from character_rl.env.layout import (
     CharacterSpace,
     policy_input,
 )
-from character_rl.env.observation import ring_observations, scale_observation
-from character_rl.env.reward import RewardConfig, reward_terms
-from character_rl.env.safety import SafetyConfig, apply_safety
+from character_rl.env.observation import scale_observation
+from character_rl.env.reward import RewardConfig
+from character_rl.env.safety import SafetyConfig
 from character_rl.paths import default_scenario
 from character_rl.scenario.files import read_scenario
 from character_rl.scenario.population import AGENT_VTYPE, AgentGroup, BackgroundGroup, Population, place_on_ring
 from character_rl.scenario.ring import RingGeometry, route_id
-from character_rl.sim.session import SumoSession
+from character_rl.sim.session import Backend, SumoSession
 
 BACKSTOP_TOLERANCE_MPS2 = 0.05  # a realised acceleration further than this from the commanded one = backstop
 
@@ -116,16 +117,22 @@ class RingTraffic:
         files = record["files"]
         self.geometry = RingGeometry.from_net(self.scenario / files["net"])
         self.n_lanes = self.geometry.n_lanes
-        self.sensing_range_m = config.sensing_range_m or self.geometry.length_m
+        self.sensing_range_m = float(config.sensing_range_m or self.geometry.length_m)
         self.population = config.population()
         self.agent_ids = [f"agent_{i}" for i in range(config.n_agents)]
         self.sim = SumoSession(self.scenario / files["net"], [self.scenario / files["routes"]],
                                seed=config.seed, step_length_s=config.step_length_s, gui=gui,
                                backend="traci" if gui else config.backend)
+        # libsumo: read by direct queries (cheaper than subscriptions); TraCI: by subscription (one round trip)
+        self._poll = self.sim.backend is Backend.LIBSUMO
         self.characters = np.zeros((config.n_agents, 3))
         self.v_target = np.full(config.n_agents, config.v_target_mps)
         self.alive = np.ones(config.n_agents, dtype=bool)
         self.step_count = 0
+        self._constants = kernel.pack_constants(
+            config.reward, config.safety, dt_s=config.step_length_s, v_max_mps=config.v_max_mps,
+            lane_change_W=config.lane_change_W, n_lanes=self.n_lanes, sensing_range_m=self.sensing_range_m,
+            backstop_tolerance_mps2=BACKSTOP_TOLERANCE_MPS2)
         self._obs_phys_all = np.zeros((0, OBS_DIM))
         self._vehicle_ids: list[str] = []
         self._index: dict[str, int] = {}
@@ -140,14 +147,23 @@ class RingTraffic:
 
     # ---- episode ----------------------------------------------------------------------------------------
     def reset(self, seed: int, characters: np.ndarray, v_target: np.ndarray) -> None:
-        """Start an episode: SUMO reloaded with ``seed``, everyone placed at random, no overlaps."""
+        """Start an episode: SUMO reloaded with ``seed``, everyone placed at random, no overlaps.
+
+        ``characters`` [n_agents, 3], ``v_target`` [n_agents] (m/s, > 0).
+        """
+        n = len(self.agent_ids)
+        characters = np.array(characters, dtype=np.float64)
+        v_target = np.array(v_target, dtype=np.float64)
+        if characters.shape != (n, 3):
+            raise ValueError(f"characters: expected shape ({n}, 3), got {characters.shape}")
+        if v_target.shape != (n,) or not (v_target > 0).all():
+            raise ValueError(f"v_target: expected {n} speeds > 0 m/s, got {v_target.tolist()}")
         if self.sim.api is None:
             self.sim.seed = seed
             self.sim.start()
         else:
             self.sim.reload(seed)
-        self.characters = np.asarray(characters, dtype=np.float64).reshape(-1, 3).copy()
-        self.v_target = np.asarray(v_target, dtype=np.float64).reshape(-1).copy()
+        self.characters, self.v_target = characters, v_target
         for vtype in self.population.vtypes():
             self.sim.define_vtype(vtype)
         rng = np.random.default_rng(seed)
@@ -155,7 +171,8 @@ class RingTraffic:
         for vid, vtype, lane, pos in zip(placement.vehicle_ids, placement.type_ids, placement.lane,
                                          placement.position_m, strict=True):
             edge, lane_pos = self.geometry.locate(float(pos))
-            self.sim.add_vehicle(vid, route_id(edge), vtype, int(lane), lane_pos, self.config.initial_speed_mps)
+            self.sim.add_vehicle(vid, route_id(edge), vtype, int(lane), lane_pos, self.config.initial_speed_mps,
+                                 subscribe=not self._poll)
             if vtype == AGENT_VTYPE.id:
                 self.sim.control(vid, backstop=self.config.safety.enabled)
         self.sim.step()
@@ -172,14 +189,14 @@ class RingTraffic:
 
     def _observe(self) -> bool:
         """Read every vehicle and compute all observations; True when the set of vehicles changed."""
-        state = self.sim.read_vehicles()
+        state = self.sim.poll_vehicles() if self._poll else self.sim.read_vehicles()
         changed = state.ids != self._vehicle_ids
         if changed:
             self._vehicle_ids, self._index = state.ids, state.index
             self._lengths = self.sim.vehicle_lengths(state.ids)
         position = self.geometry.ring_position(state.edge, state.lane_position_m)
-        self._obs_phys_all = ring_observations(position, state.lane_index, state.speed_mps, self._lengths,
-                                               self.geometry.length_m, self.n_lanes, self.sensing_range_m)
+        self._obs_phys_all = kernel.ring_observations(position, state.lane_index, state.speed_mps, self._lengths,
+                                                      self.geometry.length_m, self.n_lanes, self.sensing_range_m)
         return changed
 
     def _refresh_agents(self) -> None:
@@ -216,35 +233,23 @@ class RingTraffic:
     # ---- one step ---------------------------------------------------------------------------------------
     def step(self, proto: np.ndarray) -> StepResult:
         """Apply proto-actions [n_alive, 2] of the alive agents for one step of ``step_length_s``."""
-        cfg = self.config
-        dt = cfg.step_length_s
-        proto, clipped = self._check_proto(proto)
+        proto = self._check_proto(proto)
         obs_now = self._obs_phys_all[self._agent_rows]
-        accel_cmd = acceleration_from_proto(proto[:, 0], cfg.reward.a_min_mps2, cfg.reward.a_max_mps2)
-        lane_req = post_process(proto[:, 1], cfg.lane_change_W)
-        safe = apply_safety(obs_now, accel_cmd, lane_req, self.n_lanes, dt, cfg.safety,
-                            sensing_range_m=self.sensing_range_m)
-        v_now = obs_now[:, I_V]
-        v_cmd = np.minimum(np.maximum(v_now + safe.accel_mps2 * dt, 0.0), cfg.v_max_mps)
-        self._command(v_cmd, safe.lane_change, obs_now[:, I_K])
-        crashed = self._collided(self.sim.step())
+        accel_cmd, lane_req, capped, lane_change, refused, clipped, v_cmd, applied = kernel.command(
+            obs_now, proto, self._constants)
+        self._command(v_cmd, lane_change, obs_now[:, I_K])
+        collided = self._collided(self.sim.step())
         self.step_count += 1
         changed = self._observe()
-        obs_next, present = self._agents_after(obs_now, changed)
-        crashed |= ~present
-        accel_real = (obs_next[:, I_V] - v_now) / dt
-        lane_exec = (obs_next[:, I_K] - obs_now[:, I_K]).astype(np.int64)  # lane indices are exact
-        applied = (v_cmd - v_now) / dt  # the safety layer's output within the speed bounds [0, v_max]
-        backstop_accel = present & (np.abs(accel_real - applied) > BACKSTOP_TOLERANCE_MPS2)
-        backstop_lane = present & (safe.lane_change != 0) & (lane_exec != safe.lane_change)
-        terms = reward_terms(obs_next, obs_now, lane_exec, safe.lane_refused, crashed, self._alive_v_target,
-                             self.sensing_range_m, cfg.reward)
-        reward = np.einsum("ij,ij->i", self._alive_characters, terms[:, :3]) + terms[:, 3]
+        rows = self._rows_after() if changed else self._agent_rows
+        obs_next, obs_scaled, terms, reward, crashed, accel_real, lane_exec, backstop_accel, backstop_lane = (
+            kernel.outcome(self._obs_phys_all, rows, obs_now, applied, lane_change, refused, collided,
+                           self._alive_characters, self._alive_v_target, self._constants))
         result = StepResult(
-            obs_scaled=self.scale(obs_next), obs_phys=obs_next, terms=terms, reward=reward, crashed=crashed,
+            obs_scaled=obs_scaled, obs_phys=obs_next, terms=terms, reward=reward, crashed=crashed,
             accel_commanded=accel_cmd, accel_applied=applied, accel_realised=accel_real,
-            lane_requested=lane_req, lane_executed=lane_exec, lane_refused=safe.lane_refused,
-            accel_capped=safe.accel_capped, backstop_accel=backstop_accel, backstop_lane=backstop_lane,
+            lane_requested=lane_req, lane_executed=lane_exec, lane_refused=refused,
+            accel_capped=capped, backstop_accel=backstop_accel, backstop_lane=backstop_lane,
             clipped=clipped,
         )
         if changed or crashed.any():
@@ -252,9 +257,9 @@ class RingTraffic:
             self._refresh_agents()
         return result
 
-    def _check_proto(self, proto: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The proto-actions [n_alive, 2] clipped to [-1, 1], and which rows needed clipping."""
-        proto = np.asarray(proto, dtype=np.float64)
+    def _check_proto(self, proto: np.ndarray) -> np.ndarray:
+        """The proto-actions [n_alive, 2] as a float64 array, checked for shape and NaN / inf."""
+        proto = np.ascontiguousarray(proto, dtype=np.float64)
         n = len(self._alive_ids)
         if proto.shape != (n, ACTION_DIM):
             raise ValueError(f"action: expected shape ({n}, {ACTION_DIM}) for the alive agents, got {proto.shape}")
@@ -262,8 +267,7 @@ class RingTraffic:
             finite = np.isfinite(proto).all(axis=1).tolist()
             bad = [a for a, ok in zip(self._alive_ids, finite, strict=True) if not ok]
             raise ValueError(f"action: NaN or inf in the action of {bad}")
-        clipped = (np.abs(proto) > 1.0).any(axis=1)
-        return np.minimum(np.maximum(proto, -1.0), 1.0), clipped
+        return proto
 
     def _command(self, v_cmd: np.ndarray, lane_change: np.ndarray, lane_now: np.ndarray) -> None:
         """Send the alive agents' speeds (m/s) and their approved lane changes to SUMO for the next step."""
@@ -283,15 +287,9 @@ class RingTraffic:
                 self.sim.remove_vehicle(self._alive_ids[i])
         return crashed
 
-    def _agents_after(self, obs_before: np.ndarray, changed: bool) -> tuple[np.ndarray, np.ndarray]:
-        """(physical observations [n_alive, 14], still on the road [n_alive]) of the agents alive before the
-        step; one that left keeps its last observation."""
-        if not changed:
-            return self._obs_phys_all[self._agent_rows], np.ones(len(self._alive_ids), dtype=bool)
-        present = np.array([a in self._index for a in self._alive_ids], dtype=bool)
-        obs = obs_before.copy()
-        obs[present] = self._obs_phys_all[[self._index[a] for a in self._alive_ids if a in self._index]]
-        return obs, present
+    def _rows_after(self) -> np.ndarray:
+        """Rows in the new vehicle snapshot of the agents alive before the step; -1 for one that left."""
+        return np.array([self._index.get(a, -1) for a in self._alive_ids], dtype=np.int64)
 
     @property
     def truncated(self) -> bool:

@@ -20,6 +20,10 @@ Missing neighbours and missing lanes:
   (open road ahead / behind);
 * a lane that does not exist (left of the innermost lane, right of lane 0): gap = 0, dv = 0 (a wall,
   which makes a lane change there look as bad as it is).
+
+``RingTraffic`` computes the observations with the compiled twins of :func:`ring_observations` and
+:func:`scale_observation` in :mod:`character_rl.env.kernel`; ``tests/test_kernel.py`` checks they agree
+bit for bit, so a change to the math here needs the same change there.
 """
 
 from __future__ import annotations

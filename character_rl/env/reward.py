@@ -4,6 +4,9 @@ All terms are vectorised numpy functions. ``reward_terms`` computes the four sto
 ``(R1, R2, R3, r_fail)`` of n vehicles from their physical observations at t and t+1; ``total_reward``
 weights them with the characters. The terms do not depend on c, so a transition can be relabelled with
 any other character.
+
+``RingTraffic.step`` computes the same terms with the compiled twin in :mod:`character_rl.env.kernel`;
+``tests/test_kernel.py`` checks the two agree, so a change to the math here needs the same change there.
 """
 
 from __future__ import annotations

@@ -28,6 +28,9 @@ needs a larger gap. Refused lane changes earn r_fail (see :mod:`character_rl.env
 
 With ``enabled=False`` there is no cap and every lane change into an existing lane is executed; a lane
 change into a missing lane is still refused (nobody drives off the road).
+
+``RingTraffic.step`` applies the layer through the compiled twin in :mod:`character_rl.env.kernel`;
+``tests/test_kernel.py`` checks the two agree, so a change to the math here needs the same change there.
 """
 
 from __future__ import annotations

@@ -1,0 +1,104 @@
+"""Wall time of the character estimator at the paper's size: 21 vehicles x 3000 samples.
+
+Data: one real rollout of ``--steps`` steps (default 3000) with the given policy (default ``/tmp/p1.pt``,
+else the shipped one) in the env it was trained in; the first ``--vehicles`` vehicles of the episode
+(learning agents first, then SUMO background vehicles: the estimator treats both alike) are the targets.
+SUMO is closed before any timing.
+
+Two timed runs on ``--threads`` torch threads (1 by default: on this shared 2-core machine the estimator
+ran several times faster on one thread than on two):
+
+* paper budget: lr 1e-3, 200 Adam iterations, 1 restart, with ``lr_final`` so small that no row stops
+  early, so exactly 200 steps are timed. Goal < 5 s.
+* the default ``EstimatorConfig`` (restarts, adaptive step sizes, early stop). Goal < 30 s.
+
+Each prints the wall time, the Adam steps of the longest best restart, the cost per (restart x vehicle x
+sample) and step (exact for the fixed 200 steps; an upper bound for the default, whose loop may run a few
+steps past its best restarts), the accuracy against the agents' true characters, and whether its goal is met.
+
+Run: .venv/bin/python benchmarks/inference.py [--policy P] [--steps 3000] [--vehicles 21] [--threads 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+import warnings
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from character_rl.inference.estimator import (
+    EstimatorConfig,
+    TargetSamples,
+    estimate_characters,
+    samples_from_trajectories,
+)
+from character_rl.inference.export import accuracy_percent
+from character_rl.pipeline import RolloutSpec, load_policy, policy_env_config, record_rollouts
+from character_rl.rl.policy import Policy
+
+DEFAULT_POLICY = Path("/tmp/p1.pt")
+PAPER_BUDGET = EstimatorConfig(lr=1e-3, iterations=200, restarts=1, lr_final=1e-12)
+GOALS_S = {
+    "paper budget (200 it x 1 restart)": (PAPER_BUDGET, 5.0),
+    "default EstimatorConfig": (EstimatorConfig(), 30.0),
+}
+
+
+def choose_policy(path: Path | None) -> Policy:
+    """The policy at ``path``; ``/tmp/p1.pt`` if it exists; else the shipped default."""
+    if path is None and DEFAULT_POLICY.is_file():
+        path = DEFAULT_POLICY
+    return load_policy(path)
+
+
+def rollout_targets(policy: Policy, steps: int, vehicles: int) -> TargetSamples:
+    """Samples of the first ``vehicles`` vehicles (agents first) of one rollout of ``steps`` steps."""
+    env = policy_env_config(policy, steps=steps)
+    background = sum(group.count for group in env.background)
+    if env.n_agents + background < vehicles:
+        env = replace(env, n_agents=vehicles - background)
+    df, meta = record_rollouts(policy, env, RolloutSpec(episodes=1, steps=steps), progress=False)
+    ids = list(pd.unique(df.sort_values("is_agent", ascending=False, kind="stable")["vehicle_id"]))[:vehicles]
+    return samples_from_trajectories(df, meta, replace(EstimatorConfig(), window=steps), vehicle_ids=ids)
+
+
+def time_estimate(policy: Policy, target: TargetSamples, config: EstimatorConfig) -> dict[str, float]:
+    """Wall time (s), Adam steps, cost per row-sample-step (us) and accuracy (%, agents) of one estimate."""
+    started = time.perf_counter()
+    with warnings.catch_warnings():  # flat-curvature notices: irrelevant to the timing
+        warnings.simplefilter("ignore", UserWarning)
+        result = estimate_characters(policy.actor, policy.character_space, target.samples, config, progress=False)
+    seconds = time.perf_counter() - started
+    steps = int(result.iterations.max())
+    rows = config.restarts * target.samples.mask.numel()
+    return {"seconds": seconds, "steps": steps, "us_per_row_step": 1e6 * seconds / max(steps, 1) / rows,
+            "accuracy_pct": accuracy_percent(result.c_hat, target.truth, policy.character_space)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", type=Path, default=None, help="policy file (default /tmp/p1.pt, else shipped)")
+    parser.add_argument("--steps", type=int, default=3000, help="rollout steps = samples per vehicle")
+    parser.add_argument("--vehicles", type=int, default=21)
+    parser.add_argument("--threads", type=int, default=1, help="torch threads while estimating")
+    args = parser.parse_args()
+    policy = choose_policy(args.policy)
+    target = rollout_targets(policy, args.steps, args.vehicles)
+    torch.set_num_threads(args.threads)
+    n = target.samples.n_samples.numpy()
+    print(f"{target.samples.n_vehicles} vehicles x {int(np.median(n))} samples (min {n.min()}), "
+          f"{args.threads} torch thread(s)")
+    for name, (config, goal_s) in GOALS_S.items():
+        r = time_estimate(policy, target, config)
+        verdict = "met" if r["seconds"] < goal_s else "NOT met"
+        print(f"{name:<36} {r['seconds']:7.1f} s  {r['steps']:4d} steps  {r['us_per_row_step']:.2f} us/row-step  "
+              f"accuracy {r['accuracy_pct']:.1f} %  goal < {goal_s:.0f} s: {verdict}")
+
+
+if __name__ == "__main__":
+    main()

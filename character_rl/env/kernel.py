@@ -1,0 +1,292 @@
+"""Compiled twins of the per-step math of :class:`~character_rl.env.core.RingTraffic` (numba).
+
+The numpy functions of :mod:`~character_rl.env.observation`, :mod:`~character_rl.env.safety`,
+:mod:`~character_rl.env.reward` and :mod:`~character_rl.env.action` are the documented reference. On a
+ring of a few dozen vehicles each of their numpy calls costs its fixed ~1 us whatever the size, and one
+step makes a few hundred of them; these kernels do the same math in plain loops, one call per phase:
+
+* :func:`ring_observations` -- every vehicle's physical observation [N, 14];
+* :func:`command` -- proto-actions -> commanded acceleration and lane change -> safety layer -> the speed
+  sent to SUMO;
+* :func:`outcome` -- what the step did: realised acceleration, executed lane change, SUMO's backstops,
+  the reward terms and rewards, the scaled observations.
+
+They perform the same floating-point operations in the same order as the reference, so their results
+are bit-identical to it, except the character-weighted reward sum (equal within 1e-12; numpy's einsum
+may sum in another order). ``tests/test_kernel.py`` checks this on random rings and on SUMO traffic.
+
+Compiled once per machine (``cache=True``, into ``__pycache__`` beside this file, or numba's user cache
+when that is read-only): the first call after an install or an edit of this file compiles for ~5 s, later
+processes load the cached machine code in ~0.3 s.
+
+The configuration reaches the kernels as one float vector, built by :func:`pack_constants`, whose slots
+are the module constants below.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+from character_rl.env.action import _EDGE_TOLERANCE
+from character_rl.env.layout import (
+    FOLLOWER_LEFT,
+    FOLLOWER_RIGHT,
+    FOLLOWER_SAME,
+    I_DP,
+    I_DV,
+    I_K,
+    I_V,
+    LEADER_LEFT,
+    LEADER_RIGHT,
+    LEADER_SAME,
+    N_REWARD_TERMS,
+    OBS_DIM,
+)
+from character_rl.env.reward import RewardConfig
+from character_rl.env.safety import SafetyConfig
+
+_DV = I_DV.start
+_DP = I_DP.start
+
+# Slots of the constants vector (see pack_constants).
+(DT_S, V_MAX, A_MIN, A_MAX, LANE_BIN_SCALE, LANE_BIN_SHIFT, LANE_W, N_LANES, SENSING_M, SAFETY_ON, TAU_B,
+ TAU_B_SQ, TWO_B, EMERGENCY_DECEL, MIN_GAP_M, LEAD_GAP_MIN_M, FOLLOW_GAP_MIN_M, HEADWAY_S, S0_M, T_STAR_S,
+ IDM_BRAKING_DIVISOR, R2_FLOOR, R3_SCALE, R_FAIL, CRASH_PENALTY, BACKSTOP_TOLERANCE, N_CONSTANTS) = range(27)
+
+
+def pack_constants(
+    reward: RewardConfig,
+    safety: SafetyConfig,
+    *,
+    dt_s: float,
+    v_max_mps: float,
+    lane_change_W: int,
+    n_lanes: int,
+    sensing_range_m: float,
+    backstop_tolerance_mps2: float,
+) -> np.ndarray:
+    """The float64 constants vector of :func:`command` and :func:`outcome`. Derived constants are computed
+    exactly as the reference computes them, so the kernels round like it."""
+    c = np.zeros(N_CONSTANTS)
+    W = lane_change_W
+    c[DT_S], c[V_MAX], c[A_MIN], c[A_MAX] = dt_s, v_max_mps, reward.a_min_mps2, reward.a_max_mps2
+    c[LANE_BIN_SCALE], c[LANE_BIN_SHIFT], c[LANE_W] = (2 * W + 1) / (2 * W), W / (2 * W + 1), W
+    c[N_LANES], c[SENSING_M], c[SAFETY_ON] = n_lanes, sensing_range_m, safety.enabled
+    tau_b = safety.reaction_time_s * safety.decel_mps2
+    c[TAU_B], c[TAU_B_SQ], c[TWO_B] = tau_b, tau_b**2, 2.0 * safety.decel_mps2
+    c[EMERGENCY_DECEL], c[MIN_GAP_M] = safety.emergency_decel_mps2, safety.min_gap_m
+    c[LEAD_GAP_MIN_M], c[FOLLOW_GAP_MIN_M] = safety.lead_gap_min_m, safety.follow_gap_min_m
+    c[HEADWAY_S], c[S0_M], c[T_STAR_S] = safety.lane_change_headway_s, reward.s0_m, reward.t_star_s
+    c[IDM_BRAKING_DIVISOR] = 2.0 * math.sqrt(abs(reward.a_min_mps2 * reward.a_max_mps2))
+    c[R2_FLOOR], c[R3_SCALE], c[R_FAIL] = reward.r2_floor, reward.r3_scale, reward.r_fail
+    c[CRASH_PENALTY], c[BACKSTOP_TOLERANCE] = reward.crash_penalty, backstop_tolerance_mps2
+    c.flags.writeable = False
+    return c
+
+
+# ---- observation ----------------------------------------------------------------------------------------
+@njit(cache=True)
+def _by_lane(lane: np.ndarray, n_lanes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows grouped by lane, each group in ascending row order; start [n_lanes + 1] of each group)."""
+    start = np.zeros(n_lanes + 1, dtype=np.int64)
+    for k in lane:
+        start[k + 1] += 1
+    for k in range(n_lanes):
+        start[k + 1] += start[k]
+    rows, filled = np.empty(lane.shape[0], dtype=np.int64), start[:-1].copy()
+    for j, k in enumerate(lane):
+        rows[filled[k]] = j
+        filled[k] += 1
+    return rows, start
+
+
+@njit(cache=True)
+def ring_observations(position_m: np.ndarray, lane: np.ndarray, speed_mps: np.ndarray, length_m: np.ndarray,
+                      ring_length_m: float, n_lanes: int, sensing_range_m: float) -> np.ndarray:
+    """:func:`character_rl.env.observation.ring_observations` (inputs already checked): [N, 14] in m, m/s.
+
+    Each vehicle scans the vehicles of its three lanes in ascending row order, so that of several at the
+    same distance the first is taken, as numpy's argmin does; the scan is written with conditional
+    assignments rather than branches, which random positions would mispredict.
+    """
+    n = position_m.shape[0]
+    ring = ring_length_m
+    p = np.empty(n)
+    for i in range(n):
+        p[i] = np.mod(position_m[i], ring)
+    rows, start = _by_lane(lane, n_lanes)
+    obs = np.empty((n, OBS_DIM))
+    for i in range(n):
+        obs[i, I_V] = speed_mps[i]
+        obs[i, I_K] = lane[i]
+        for side in range(3):  # the L/S/R blocks: lane + 1, lane, lane - 1
+            target = lane[i] + 1 - side
+            missing = target < 0 or target >= n_lanes
+            lead_d, lead, follow_d, follow = np.inf, 0, np.inf, 0  # nobody: an infinite distance
+            group = (start[target], start[target + 1]) if not missing else (0, 0)
+            for j in rows[group[0]:group[1]]:
+                forward = p[j] - p[i]
+                forward = forward + ring if forward < 0 else forward
+                forward = 0.0 if forward >= ring else forward  # -tiny mod L rounds to L
+                if j == i:  # the ego is nobody's neighbour
+                    continue
+                closer = forward < lead_d  # a car alongside (0) leads
+                lead_d, lead = (forward, j) if closer else (lead_d, lead)
+                backward = ring - forward if forward > 0 else np.inf
+                closer = backward < follow_d
+                follow_d, follow = (backward, j) if closer else (follow_d, follow)
+            for col, d, other, own_length in ((side, lead_d, lead, False), (3 + side, follow_d, follow, True)):
+                gap = max(d - (length_m[i] if own_length else length_m[other]), 0.0)
+                blank = missing or gap > sensing_range_m
+                obs[i, _DP + col] = 0.0 if missing else min(gap, sensing_range_m)
+                obs[i, _DV + col] = 0.0 if blank else speed_mps[other] - speed_mps[i]
+    return obs
+
+
+# ---- safety layer ---------------------------------------------------------------------------------------
+@njit(cache=True)
+def _krauss_cap(v: float, gap: float, dv_leader: float, c: np.ndarray) -> float:
+    """:func:`character_rl.env.safety._krauss_cap` of one vehicle, with the sensing range given (m/s^2)."""
+    if gap >= c[SENSING_M]:
+        return np.inf
+    g = max(gap - c[MIN_GAP_M], 0.0)
+    v_l = max(v + dv_leader, 0.0)
+    v_safe = -c[TAU_B] + math.sqrt(c[TAU_B_SQ] + v_l * v_l + c[TWO_B] * g)
+    return max((v_safe - v) / c[DT_S], -c[EMERGENCY_DECEL])
+
+
+@njit(cache=True)
+def _secure(gap: float, least: float, v_back: float, v_front: float, c: np.ndarray) -> bool:
+    """Whether ``gap`` (m) is at least the least gap plus the Krauss secure gap, capped at the sensing range."""
+    braking = (v_back * v_back - v_front * v_front) / c[TWO_B]
+    need = least + max(c[HEADWAY_S] * v_back + braking, 0.0)
+    return gap >= min(need, c[SENSING_M])
+
+
+@njit(cache=True)
+def _feasible(o: np.ndarray, d: int, leader: int, follower: int, c: np.ndarray) -> bool:
+    """:func:`character_rl.env.safety._feasible` of one vehicle's observation ``o`` and lane change ``d``."""
+    if d == 0:
+        return True
+    target = np.rint(o[I_K]) + d
+    if target < 0 or target >= c[N_LANES]:
+        return False
+    if not c[SAFETY_ON]:
+        return True
+    v = max(o[I_V], 0.0)
+    v_l = max(v + o[_DV + leader], 0.0)
+    v_f = max(v + o[_DV + follower], 0.0)
+    return (_secure(o[_DP + leader], c[LEAD_GAP_MIN_M], v, v_l, c)
+            and _secure(o[_DP + follower], c[FOLLOW_GAP_MIN_M], v_f, v, c))
+
+
+@njit(cache=True)
+def _lane_bin(a: float, c: np.ndarray) -> int:
+    """:func:`character_rl.env.action.post_process` of one proto-action already in [-1, 1]."""
+    w = c[LANE_W]
+    a = min(max(a, -w), w)
+    return int(min(max(np.floor(c[LANE_BIN_SCALE] * (a + c[LANE_BIN_SHIFT]) + _EDGE_TOLERANCE), -w), w))
+
+
+@njit(cache=True)
+def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Proto-actions [n, 2] of n vehicles observing ``obs`` [n, 14] -> (accel_commanded, lane_requested,
+    accel_capped, lane_change, lane_refused, clipped, v_command, accel_applied), each [n].
+
+    The proto-actions are clipped to [-1, 1] (``clipped``: a value was outside); the safety layer
+    (:func:`character_rl.env.safety.apply_safety`) acts on the commands and lets ``lane_change`` through;
+    ``v_command`` is the speed (m/s) to send, the speed after the capped acceleration within [0, v_max],
+    and ``accel_applied`` its acceleration (m/s^2).
+    """
+    n = obs.shape[0]
+    accel_cmd, v_cmd, applied = np.empty(n), np.empty(n), np.empty(n)
+    asked, executed = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
+    capped, refused, clipped = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_), np.empty(n, np.bool_)
+    dt = c[DT_S]
+    for i in range(n):
+        o = obs[i]
+        a, b = proto[i, 0], proto[i, 1]
+        clipped[i] = abs(a) > 1.0 or abs(b) > 1.0
+        a, b = min(max(a, -1.0), 1.0), min(max(b, -1.0), 1.0)
+        accel_cmd[i] = c[A_MIN] + (a + 1.0) * 0.5 * (c[A_MAX] - c[A_MIN])
+        d = _lane_bin(b, c)
+        leader, follower = (LEADER_LEFT, FOLLOWER_LEFT) if d == 1 else (LEADER_RIGHT, FOLLOWER_RIGHT)
+        executed[i] = d if _feasible(o, d, leader, follower, c) else 0
+        asked[i], refused[i] = d, d != executed[i]
+        cap = np.inf
+        if c[SAFETY_ON]:
+            cap = _krauss_cap(o[I_V], o[_DP + LEADER_SAME], o[_DV + LEADER_SAME], c)
+            if executed[i] != 0:
+                cap = min(cap, _krauss_cap(o[I_V], o[_DP + leader], o[_DV + leader], c))
+        capped[i] = accel_cmd[i] > cap
+        v_cmd[i] = min(max(o[I_V] + (cap if capped[i] else accel_cmd[i]) * dt, 0.0), c[V_MAX])
+        applied[i] = (v_cmd[i] - o[I_V]) / dt
+    return accel_cmd, asked, capped, executed, refused, clipped, v_cmd, applied
+
+
+# ---- outcome --------------------------------------------------------------------------------------------
+@njit(cache=True)
+def _reward_terms(now: np.ndarray, nxt: np.ndarray, lane_exec: int, failed: bool, crashed: bool,
+                  v_target: float, c: np.ndarray, out: np.ndarray) -> None:
+    """:func:`character_rl.env.reward.reward_terms` of one vehicle, written into ``out`` [4]."""
+    sensing = c[SENSING_M]
+    v_next = nxt[I_V]
+    out[0] = 1.0 - abs(v_next - v_target) / v_target
+    gap = np.inf if nxt[_DP + FOLLOWER_SAME] >= sensing else nxt[_DP + FOLLOWER_SAME]
+    dv_f = nxt[_DV + FOLLOWER_SAME]
+    s_star = c[S0_M] + max(0.0, (v_next + dv_f) * (c[T_STAR_S] + dv_f / c[IDM_BRAKING_DIVISOR]))
+    ratio = s_star / gap if gap > 0 else 0.0
+    out[1] = max(c[R2_FLOOR], min(0.0, 1.0 - ratio * ratio)) if gap > 0 else c[R2_FLOOR]
+    lead_now, lead_next = now[_DP + LEADER_SAME] / sensing, nxt[_DP + LEADER_SAME] / sensing
+    out[2] = c[R3_SCALE] * abs(float(lane_exec)) * lead_now * min(0.0, lead_next - lead_now)
+    out[3] = c[R_FAIL] * (1.0 if failed else 0.0) + c[CRASH_PENALTY] * (1.0 if crashed else 0.0)
+
+
+@njit(cache=True)
+def _scale_into(o: np.ndarray, c: np.ndarray, out: np.ndarray) -> None:
+    """:func:`character_rl.env.observation.scale_observation` of one observation, written into ``out``."""
+    n_lanes = c[N_LANES]
+    for k in range(OBS_DIM):
+        if k == I_K:
+            x = 2.0 * o[k] / (n_lanes - 1) - 1.0 if n_lanes > 1 else 0.0
+        else:
+            x = o[k] / (c[V_MAX] if k < _DP else c[SENSING_M])
+        out[k] = min(max(x, -1.0), 1.0)
+
+
+@njit(cache=True)
+def outcome(obs_all: np.ndarray, rows: np.ndarray, obs_now: np.ndarray, applied: np.ndarray,
+            lane_change: np.ndarray, refused: np.ndarray, collided: np.ndarray, characters: np.ndarray,
+            v_target: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, ...]:
+    """What one step did to n agents -> (obs_phys, obs_scaled, terms, reward, crashed, accel_realised,
+    lane_executed, backstop_accel, backstop_lane).
+
+    ``rows``: their rows in ``obs_all`` after the step, -1 for one no longer on the road (it keeps its
+    observation ``obs_now`` and counts as crashed, like one in ``collided``). ``applied``, ``lane_change``,
+    ``refused``: :func:`command`'s accel_applied, lane_change, lane_refused; ``characters`` [n, 3],
+    ``v_target`` [n] (m/s). ``lane_executed`` is the lane change that happened; the reward is
+    c . (R1, R2, R3) + the r_fail term.
+    """
+    n = rows.shape[0]
+    obs = np.empty((n, OBS_DIM))
+    scaled = np.empty((n, OBS_DIM), dtype=np.float32)
+    terms, reward = np.empty((n, N_REWARD_TERMS)), np.empty(n)
+    crashed, accel_real = np.empty(n, dtype=np.bool_), np.empty(n)
+    lane_exec = np.empty(n, dtype=np.int64)
+    backstop_accel, backstop_lane = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
+    for i in range(n):
+        present = rows[i] >= 0
+        obs[i] = obs_all[rows[i]] if present else obs_now[i]
+        crashed[i] = collided[i] or not present
+        accel_real[i] = (obs[i, I_V] - obs_now[i, I_V]) / c[DT_S]
+        lane_exec[i] = int(obs[i, I_K] - obs_now[i, I_K])
+        backstop_accel[i] = present and abs(accel_real[i] - applied[i]) > c[BACKSTOP_TOLERANCE]
+        backstop_lane[i] = present and lane_change[i] != 0 and lane_exec[i] != lane_change[i]
+        _reward_terms(obs_now[i], obs[i], lane_exec[i], refused[i], crashed[i], v_target[i], c, terms[i])
+        ch = characters[i]
+        reward[i] = ch[0] * terms[i, 0] + ch[1] * terms[i, 1] + ch[2] * terms[i, 2] + terms[i, 3]
+        _scale_into(obs[i], c, scaled[i])
+    return obs, scaled, terms, reward, crashed, accel_real, lane_exec, backstop_accel, backstop_lane

@@ -1,0 +1,218 @@
+"""The accuracy analysis (Figure 8, Table 1): hand-computed metrics, geometry of the ridge, and one tiny run."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from character_rl.analysis.accuracy import (
+    FILES,
+    PAPER_TABLE1,
+    AccuracyConfig,
+    accuracy_metrics,
+    binned_vs_truth,
+    coverage_percent,
+    direction_accuracy_percent,
+    noise_table,
+    record_episodes,
+    ridge_directions,
+    run_accuracy,
+    segment_in_box,
+    start_points,
+)
+from character_rl.env.core import EnvConfig
+from character_rl.env.layout import CharacterSpace
+from character_rl.inference.estimator import EstimatorConfig
+from character_rl.inference.record import recordings_frame
+from character_rl.pipeline import RolloutSpec, record_rollouts
+from character_rl.rl.networks import Actor
+from character_rl.rl.policy import Policy
+
+SPACE = CharacterSpace()
+# Three vehicles: the first estimate points 45 degrees away from its truth, the other two are parallel to it.
+TRUTH = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 1.0], [0.4, 1.6, 0.2]])
+C_HAT = np.array([[2.0, 0.0, 0.0], [0.5, 0.5, 0.5], [0.3, 1.2, 0.15]])
+SE = np.array([[0.25, 0.25, np.inf], [0.25, 0.25, 0.25], [0.1, 0.1, np.nan]])
+
+
+def test_metrics_match_hand_computed_values() -> None:
+    m = accuracy_metrics(C_HAT, TRUTH, SE, SPACE, weak_c2_from=1.2)
+    # |errors|: (1, 1, 0), (0.5, 0.5, 0.5), (0.1, 0.4, 0.05): 4.05 in all, over 9 components of width 2.
+    assert m["accuracy_pct"] == pytest.approx(100 * (1 - 4.05 / 18))
+    assert m["mae"] == pytest.approx(0.45)
+    assert [m["mae_c1"], m["mae_c2"], m["mae_c3"]] == pytest.approx([1.6 / 3, 1.9 / 3, 0.55 / 3])
+    # Unit vectors: (1, 0, 0) vs (1, 1, 0)/sqrt 2 differ by 1 - 1/sqrt 2 + 1/sqrt 2 = 1; the others by 0.
+    assert m["direction_accuracy_pct"] == pytest.approx(100 * (1 - 1 / 9))
+    assert m["direction_error_deg"] == pytest.approx(15.0)
+    # Only the third vehicle has c2 >= 1.2.
+    assert m["n_c2_high"] == 1
+    assert m["accuracy_c2_high_pct"] == pytest.approx(100 * (1 - 0.55 / 6))
+    assert m["mae_c2_high"] == pytest.approx(0.4)
+    # Finite se: 7 components; within 2 se: the three of vehicle 2 and c1 of vehicle 3.
+    assert m["coverage_2se_pct"] == pytest.approx(100 * 4 / 7)
+    assert m["se_finite_pct"] == pytest.approx(100 * 7 / 9)
+
+
+def test_weak_region_metrics_are_nan_when_no_truth_reaches_it() -> None:
+    m = accuracy_metrics(C_HAT[:2], TRUTH[:2], SE[:2], SPACE, weak_c2_from=1.2)
+    assert m["n_c2_high"] == 0
+    assert math.isnan(m["accuracy_c2_high_pct"]) and math.isnan(m["mae_c2_high"])
+
+
+def test_direction_width_is_two_where_the_box_straddles_zero() -> None:
+    space = CharacterSpace(low=(-1.0, 0.0, 0.0), high=(1.0, 2.0, 2.0))
+    # u_hat = (-1, 0, 0), u = (1, 0, 0): error 2 in c1 (width 2), 0 elsewhere -> mean 1/3.
+    acc = direction_accuracy_percent(np.array([[-1.0, 0.0, 0.0]]), np.array([[1.0, 0.0, 0.0]]), space)
+    assert acc == pytest.approx(100 * (1 - 1 / 3))
+
+
+def test_direction_accuracy_leaves_out_zero_vectors() -> None:
+    acc = direction_accuracy_percent(np.array([[0.0, 0.0, 0.0], [1.0, 1.0, 1.0]]), np.array([[1.0, 0, 0], [2, 2, 2]]),
+                                     SPACE)
+    assert acc == pytest.approx(100.0)
+    assert math.isnan(direction_accuracy_percent(np.zeros((1, 3)), np.ones((1, 3)), SPACE))
+
+
+def test_coverage_is_nan_without_any_finite_standard_error() -> None:
+    assert math.isnan(coverage_percent(np.ones((2, 3)), np.full((2, 3), np.inf)))
+
+
+def _estimates(truth: np.ndarray, c_hat: np.ndarray, **columns: Any) -> pd.DataFrame:
+    frame = pd.DataFrame(c_hat, columns=["c1", "c2", "c3"])
+    frame[["true_c1", "true_c2", "true_c3"]] = truth
+    frame[["c1_se", "c2_se", "c3_se"]] = 0.1
+    return frame.assign(**columns)
+
+
+def test_binned_vs_truth_gives_count_means_and_sample_std_per_bin() -> None:
+    true = np.array([0.2, 0.8, 1.5, 2.0])  # 2.0 sits on the last edge: it belongs to the last bin
+    est = np.array([0.4, 0.6, 1.0, 2.0])
+    binned = binned_vs_truth(_estimates(np.tile(true, (3, 1)).T, np.tile(est, (3, 1)).T), SPACE, bins=2)
+    c1 = binned[binned["component"] == "c1"].reset_index(drop=True)
+    assert c1["n"].tolist() == [2, 2]
+    assert c1[["bin_low", "bin_high"]].to_numpy().tolist() == [[0.0, 1.0], [1.0, 2.0]]
+    assert c1["true_mean"].tolist() == pytest.approx([0.5, 1.75])
+    assert c1["est_mean"].tolist() == pytest.approx([0.5, 1.5])
+    assert c1["est_std"].tolist() == pytest.approx([math.sqrt(0.02), math.sqrt(0.5)])
+    assert set(binned["component"]) == {"c1", "c2", "c3"}
+
+
+def test_noise_table_uses_the_first_noise_episodes_and_the_papers_values() -> None:
+    frames = [
+        _estimates(TRUTH[:1], TRUTH[:1] + 0.2, noise_std=0.0, episode=0),
+        _estimates(TRUTH[:1], TRUTH[:1] + 1.0, noise_std=0.0, episode=1),  # left out: noise_episodes = 1
+        _estimates(TRUTH[:1], TRUTH[:1] + 0.4, noise_std=0.05, episode=0),
+    ]
+    table = noise_table(pd.concat(frames), SPACE, AccuracyConfig(episodes=2, noise_episodes=1))
+    assert table["noise_std"].tolist() == [0.0, 0.05]
+    assert table["n_vehicles"].tolist() == [1, 1]
+    assert table["accuracy_pct"].tolist() == pytest.approx([90.0, 80.0])
+    assert math.isnan(table["paper_accuracy_pct"][0])
+    assert table["paper_accuracy_pct"][1] == PAPER_TABLE1[0.05] == 98.3
+
+
+def test_segment_in_box_is_the_part_of_the_line_inside_c() -> None:
+    assert segment_in_box(np.array([1.0, 0.5, 2.0]), np.array([1.0, 0.0, 0.0]), SPACE) == pytest.approx((-1.0, 1.0))
+    diagonal = np.ones(3) / math.sqrt(3)
+    t = segment_in_box(np.full(3, 0.5), diagonal, SPACE)
+    assert t == pytest.approx((-0.5 * math.sqrt(3), 1.5 * math.sqrt(3)))
+
+
+def test_ridge_directions_are_the_scale_direction_and_two_orthonormal_ones() -> None:
+    c = np.array([1.2, 0.3, 0.6])
+    d = ridge_directions(c)
+    np.testing.assert_allclose(d[0], c / np.linalg.norm(c))
+    np.testing.assert_allclose(d @ d.T, np.eye(3), atol=1e-12)
+    with pytest.raises(ValueError, match="scale direction"):
+        ridge_directions(np.zeros(3))
+
+
+def test_start_points_are_the_inset_corners_then_random_inside() -> None:
+    points = start_points(6, seed=0)
+    assert points[:4].tolist() == [[0.1, 0.1], [0.9, 0.9], [0.1, 0.9], [0.9, 0.1]]
+    assert points.shape == (6, 2) and np.all((points[4:] > 0.05) & (points[4:] < 0.95))
+    assert start_points(2, seed=0).tolist() == [[0.1, 0.1], [0.9, 0.9]]
+
+
+@pytest.mark.parametrize(
+    ("changes", "field"),
+    [({"noise_episodes": 11}, "noise_episodes"), ({"noise_levels": (0.0, 1.5)}, "noise_levels"),
+     ({"noise_levels": (0.1, 0.1)}, "noise_levels"), ({"noise_levels": ()}, "noise_levels"),
+     ({"episodes": 0}, "episodes"), ({"path_lr": 0.0}, "path_lr"), ({"contour_grid": 2}, "contour_grid")],
+)
+def test_config_names_the_bad_field(changes: dict[str, object], field: str) -> None:
+    with pytest.raises(ValueError, match=re.escape(f"accuracy.{field}")):
+        AccuracyConfig(**changes)
+
+
+# --------------------------------------------------------------------------------------------------------
+# End to end on a tiny setting (real SUMO, a random actor)
+
+ENV = EnvConfig(n_agents=6, episode_steps=300)
+TINY = AccuracyConfig(
+    episodes=2, noise_episodes=1, steps=300, noise_levels=(0.1, 0.0), contour_grid=7, path_starts=2,
+    path_iterations=5, estimator=EstimatorConfig(iterations=15, restarts=1, window=300),
+)
+
+
+def random_policy() -> Policy:
+    return Policy(Actor((16, 16), generator=torch.Generator().manual_seed(0)), CharacterSpace(), {"test": True})
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
+    out = tmp_path_factory.mktemp("accuracy")
+    return run_accuracy(random_policy(), ENV, TINY, out, progress=False), out
+
+
+def test_run_writes_every_file_and_nothing_else(tiny_run: tuple[dict[str, Any], Path]) -> None:
+    result, out = tiny_run
+    assert sorted(p.name for p in out.iterdir()) == sorted(FILES.values())
+    assert {k: p.name for k, p in result["files"].items()} == FILES
+
+
+def test_run_tables_have_their_columns_and_rows(tiny_run: tuple[dict[str, Any], Path]) -> None:
+    _, out = tiny_run
+    estimates = pd.read_csv(out / FILES["estimates"])
+    assert {"noise_std", "episode", "vehicle_id", "c1", "true_c1", "c1_se", "direction_error_deg"} <= set(estimates)
+    # The lowest level on both episodes, the other on the first only; 6 agents each.
+    assert estimates.groupby("noise_std").size().to_dict() == {0.0: 12, 0.1: 6}
+    table = pd.read_csv(out / FILES["table"])
+    assert table["noise_std"].tolist() == [0.0, 0.1]
+    assert {"accuracy_pct", "paper_accuracy_pct", "mae_c2", "direction_accuracy_pct", "accuracy_c2_high_pct",
+            "coverage_2se_pct"} <= set(table)
+    assert set(pd.read_csv(out / FILES["paths"])["iteration"]) == set(range(TINY.path_iterations + 1))
+    assert len(pd.read_csv(out / FILES["contours"])) == 3 * TINY.contour_grid**2
+    assert set(pd.read_csv(out / FILES["ridge"])["direction"]) == {"scale", "across 1", "across 2"}
+    assert set(pd.read_csv(out / FILES["vs_truth"])["component"]) == {"c1", "c2", "c3"}
+
+
+def test_run_accuracies_are_finite_percentages(tiny_run: tuple[dict[str, Any], Path]) -> None:
+    result, _ = tiny_run
+    values = [row[k] for row in result["table"] for k in ("accuracy_pct", "direction_accuracy_pct")]
+    values += [result["all_episodes"]["accuracy_pct"]]
+    assert all(np.isfinite(v) and 0 <= v <= 100 for v in values)
+    assert result["all_episodes"]["n_vehicles"] == 12
+    assert result["contour_vehicle"] == "agent_0"
+    assert "paper %" in result["text"]
+
+
+def test_recorded_episodes_are_those_of_record_rollouts_with_the_same_seed() -> None:
+    config = AccuracyConfig(episodes=1, noise_episodes=1, steps=50, seed=3)
+    policy = random_policy()
+    recs, meta = record_episodes(policy, ENV, config, progress=False)
+    ours = recordings_frame(recs, meta)
+    theirs, _ = record_rollouts(policy, ENV, RolloutSpec(episodes=1, steps=50, seed=3), progress=False)
+    pd.testing.assert_frame_equal(ours, theirs)
+
+
+def test_contour_agent_beyond_the_agents_is_refused_before_any_work(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"accuracy\.contour_agent"):
+        run_accuracy(random_policy(), ENV, AccuracyConfig(contour_agent=6), tmp_path, progress=False)
