@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import torch
 from tqdm import tqdm
 
 from character_rl.config import from_dict
@@ -79,9 +82,9 @@ class RolloutSpec:
             raise ValueError(f"noise: must be in [0, 1] (scaled observation units), got {self.noise_std}")
 
 
-def record_rollouts(policy: Policy, env: EnvConfig, spec: RolloutSpec,
-                    progress: bool = True) -> tuple[pd.DataFrame, TrajectoryMeta]:
-    """Drive ``spec.episodes`` episodes with the policy and return the trajectory table and its metadata."""
+def record_recordings(policy: Policy, env: EnvConfig, spec: RolloutSpec,
+                      progress: bool = True) -> tuple[list[Recording], TrajectoryMeta]:
+    """Drive ``spec.episodes`` noise-free episodes with the policy; characters from the file or drawn per episode."""
     names = None
     if spec.characters_file:
         names, chars_fixed, v_fixed = read_characters_file(spec.characters_file, env)
@@ -104,6 +107,13 @@ def record_rollouts(policy: Policy, env: EnvConfig, spec: RolloutSpec,
         meta = trajectory_meta(env, core.sensing_range_m, core.n_lanes, str(core.scenario))
     finally:
         core.close()
+    return recs, meta
+
+
+def record_rollouts(policy: Policy, env: EnvConfig, spec: RolloutSpec,
+                    progress: bool = True) -> tuple[pd.DataFrame, TrajectoryMeta]:
+    """The trajectory table (with ``spec.noise_std`` on the observations) of :func:`record_recordings`."""
+    recs, meta = record_recordings(policy, env, spec, progress)
     return recordings_frame(recs, meta, spec.noise_std, spec.seed), meta
 
 
@@ -114,9 +124,30 @@ def rollout_to_file(policy: Policy, env: EnvConfig, spec: RolloutSpec, out: str 
     return write_trajectories(df, meta, out)
 
 
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads; restore the previous count afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig,
                      agents_only: bool = False, progress: bool = True) -> pd.DataFrame:
-    """Every vehicle's estimated character, episode by episode (an `episode` column when there are several)."""
+    """Every vehicle's estimated character, episode by episode (an `episode` column when there are several).
+
+    Runs on one torch thread: the batched estimate is many small kernels, and on 2 shared cores one thread
+    was 7x faster than two (66 s -> 9.4 s, 12 vehicles x 300 samples, 4 restarts).
+    """
+    with torch_threads(1):
+        return _infer_characters(policy, df, meta, config, agents_only, progress)
+
+
+def _infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig,
+                      agents_only: bool, progress: bool) -> pd.DataFrame:
     frames = []
     episodes = sorted(int(e) for e in pd.unique(df["episode"]))
     for episode in episodes:

@@ -28,10 +28,9 @@ with a finite se, whose truth lies within +-2 se of the estimate.
 
 from __future__ import annotations
 
-import contextlib
 import time
 import warnings
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -41,16 +40,16 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig, TargetSamples, samples_from_trajectories
 from character_rl.inference.export import accuracy_percent, direction_error_deg
 from character_rl.inference.likelihood import negative_log_likelihood
-from character_rl.inference.record import recordings_frame, trajectory_meta
+from character_rl.inference.record import recordings_frame
 from character_rl.inference.schema import CHARACTER_COLUMNS, TrajectoryMeta, atomic_output
-from character_rl.pipeline import infer_characters, write_csv
+from character_rl.pipeline import RolloutSpec, infer_characters, record_recordings, torch_threads, write_csv
 from character_rl.rl.policy import Policy
-from character_rl.rl.rollout import Recording, drive
+from character_rl.rl.rollout import Recording
 
 PAPER_TABLE1: dict[float, float] = {0.01: 99.6, 0.05: 98.3, 0.1: 91.8, 0.2: 81.1, 0.3: 69.5}
 """The paper's Table 1: inference accuracy (%) against the observation-noise std."""
@@ -125,36 +124,15 @@ class AccuracyConfig:
         return tuple(sorted(self.noise_levels))
 
 
-@contextlib.contextmanager
-def torch_threads(n: int) -> Iterator[None]:
-    """Run the block with ``n`` torch intra-op threads; restore the previous count afterwards."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
-
-
 # --------------------------------------------------------------------------------------------------------
 # Rollouts and estimates
 
 
 def record_episodes(policy: Policy, env: EnvConfig, config: AccuracyConfig,
                     progress: bool = True) -> tuple[list[Recording], TrajectoryMeta]:
-    """Drive ``config.episodes`` noise-free episodes with random characters (as ``record_rollouts`` does)."""
-    core = RingTraffic(env)
-    recs: list[Recording] = []
-    try:
-        for e in tqdm(range(config.episodes), desc="rollout", unit="episode", disable=not progress):
-            rng = np.random.default_rng([config.seed, e])
-            chars = env.character_space.sample(rng, env.n_agents)
-            v_target = np.full(env.n_agents, env.v_target_mps)
-            recs.append(drive(env, policy.act, chars, v_target, int(rng.integers(2**31 - 1)), config.steps, core=core))
-        meta = trajectory_meta(env, core.sensing_range_m, core.n_lanes, str(core.scenario))
-    finally:
-        core.close()
-    return recs, meta
+    """Drive ``config.episodes`` noise-free episodes with random characters."""
+    spec = RolloutSpec(episodes=config.episodes, steps=config.steps, seed=config.seed)
+    return record_recordings(policy, env, spec, progress)
 
 
 def _estimate_episode(policy: Policy, frame: pd.DataFrame, meta: TrajectoryMeta, episode: int,
