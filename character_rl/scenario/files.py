@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from character_rl.sim.binaries import sumo_version
+from character_rl.sim.binaries import run_netconvert, sumo_version
 
 SCENARIO_FILE = "scenario.json"
 
@@ -132,6 +132,26 @@ def read_scenario(root: Path | str) -> dict[str, Any]:
     if not path.exists():
         raise ValueError(f"scenario: {root} has no {SCENARIO_FILE}; make one with `character-rl scenario ring ...`")
     return json.loads(path.read_text(encoding="utf-8"))
+
+
+def write_network(root: Path, name: str, nodes_xml: str, edges_xml: str,
+                  extra_args: list[str]) -> tuple[dict[str, str], list[str]]:
+    """Write the plain-XML nodes and edges, run netconvert on them; return (files, the netconvert command)."""
+    files = {"nodes": f"{name}.nod.xml", "edges": f"{name}.edg.xml", "net": f"{name}.net.xml"}
+    write_text(root / files["nodes"], nodes_xml)
+    write_text(root / files["edges"], edges_xml)
+    args = ["--node-files", files["nodes"], "--edge-files", files["edges"], "--output-file", files["net"],
+            "--no-turnarounds", "true", "--output.street-names", "false", *extra_args]
+    run_netconvert(args, cwd=root)
+    return files, ["netconvert", *args]
+
+
+def finish_scenario(root: Path, name: str, files: dict[str, str], route_keys: list[str], step_length_s: float,
+                    params: dict[str, Any], command: str, netconvert_command: list[str]) -> None:
+    """Write the .sumocfg (net + the route files named by ``route_keys``) and scenario.json."""
+    routes = [files[k] for k in route_keys]
+    files["sumocfg"] = write_sumocfg(root, name, files["net"], routes, step_length_s)
+    write_scenario_json(root, params, files, command, netconvert_command)
 
 
 def build_scenario(out: Path, build: Callable[[Path], None]) -> Path:

@@ -20,9 +20,9 @@ from character_rl.scenario.files import (
     build_scenario,
     check_positive,
     check_range,
+    finish_scenario,
     node_xml,
-    write_scenario_json,
-    write_sumocfg,
+    write_network,
     write_text,
 )
 from character_rl.scenario.population import (
@@ -33,7 +33,6 @@ from character_rl.scenario.population import (
     check_ring_capacity,
     place_on_ring,
 )
-from character_rl.sim.binaries import run_netconvert
 
 MAX_LANES = 6
 ROUTE_REPEAT = 1000  # laps a looping route lasts: 1000 x 300 m = 300 km, far beyond any episode
@@ -174,15 +173,8 @@ def _vehicles_xml(spec: RingSpec, population: Population, geometry: RingGeometry
     return "\n".join(lines) + "\n"
 
 
-NETCONVERT_ARGS = [
-    "--node-files", f"{NAME}.nod.xml",
-    "--edge-files", f"{NAME}.edg.xml",
-    "--output-file", f"{NAME}.net.xml",
-    "--no-turnarounds", "true",
-    "--no-internal-links", "true",
-    "--junctions.corner-detail", "0",
-    "--output.street-names", "false",
-]  # fmt: skip
+NETCONVERT_ARGS = ["--no-internal-links", "true", "--junctions.corner-detail", "0"]
+"""Beyond the common arguments: no junction-internal lanes, so the ring position is the same on every lane."""
 
 
 def ring_command(spec: RingSpec, out: Path | str) -> str:
@@ -201,22 +193,13 @@ def build_ring(spec: RingSpec, out: Path | str, step_length_s: float = 0.1) -> P
     check_ring_capacity(population, spec.length_m, spec.lanes)
 
     def build(tmp: Path) -> None:
-        nod, edg = _plain_xml(spec)
-        write_text(tmp / f"{NAME}.nod.xml", nod)
-        write_text(tmp / f"{NAME}.edg.xml", edg)
-        run_netconvert(NETCONVERT_ARGS, cwd=tmp)
-        geometry = RingGeometry.from_net(tmp / f"{NAME}.net.xml")
-        write_text(tmp / f"{NAME}.rou.xml", _routes_xml(spec, population))
-        write_text(tmp / f"{NAME}.vehicles.rou.xml", _vehicles_xml(spec, population, geometry))
-        files = {
-            "nodes": f"{NAME}.nod.xml",
-            "edges": f"{NAME}.edg.xml",
-            "net": f"{NAME}.net.xml",
-            "routes": f"{NAME}.rou.xml",
-            "vehicles": f"{NAME}.vehicles.rou.xml",
-        }
-        files["sumocfg"] = write_sumocfg(tmp, NAME, files["net"], [files["routes"], files["vehicles"]], step_length_s)
+        files, netconvert = write_network(tmp, NAME, *_plain_xml(spec), NETCONVERT_ARGS)
+        geometry = RingGeometry.from_net(tmp / files["net"])
+        files["routes"], files["vehicles"] = f"{NAME}.rou.xml", f"{NAME}.vehicles.rou.xml"
+        write_text(tmp / files["routes"], _routes_xml(spec, population))
+        write_text(tmp / files["vehicles"], _vehicles_xml(spec, population, geometry))
         params = {"kind": "ring", **asdict(spec), "circumference_m": geometry.length_m}
-        write_scenario_json(tmp, params, files, ring_command(spec, out), ["netconvert", *NETCONVERT_ARGS])
+        finish_scenario(tmp, NAME, files, ["routes", "vehicles"], step_length_s, params, ring_command(spec, out),
+                        netconvert)
 
     return build_scenario(out, build)

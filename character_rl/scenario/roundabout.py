@@ -18,14 +18,13 @@ from character_rl.scenario.files import (
     build_scenario,
     check_positive,
     check_range,
+    finish_scenario,
     node_xml,
-    write_scenario_json,
-    write_sumocfg,
+    write_network,
     write_text,
 )
 from character_rl.scenario.population import BACKGROUND_VTYPE
 from character_rl.scenario.ring import MAX_LANES
-from character_rl.sim.binaries import run_netconvert
 
 MAX_ARMS = 8
 LANE_WIDTH_M = 3.2
@@ -121,15 +120,6 @@ def _routes_xml(spec: RoundaboutSpec) -> str:
     return "\n".join(lines) + "\n"
 
 
-NETCONVERT_ARGS = [
-    "--node-files", f"{NAME}.nod.xml",
-    "--edge-files", f"{NAME}.edg.xml",
-    "--output-file", f"{NAME}.net.xml",
-    "--no-turnarounds", "true",
-    "--output.street-names", "false",
-]  # fmt: skip
-
-
 def roundabout_command(spec: RoundaboutSpec, out: Path | str) -> str:
     """The CLI command that builds this roundabout."""
     return shlex.join(
@@ -144,19 +134,10 @@ def build_roundabout(spec: RoundaboutSpec, out: Path | str, step_length_s: float
     out = Path(out)
 
     def build(tmp: Path) -> None:
-        nod, edg = _plain_xml(spec)
-        write_text(tmp / f"{NAME}.nod.xml", nod)
-        write_text(tmp / f"{NAME}.edg.xml", edg)
-        run_netconvert(NETCONVERT_ARGS, cwd=tmp)
-        write_text(tmp / f"{NAME}.rou.xml", _routes_xml(spec))
-        files = {
-            "nodes": f"{NAME}.nod.xml",
-            "edges": f"{NAME}.edg.xml",
-            "net": f"{NAME}.net.xml",
-            "routes": f"{NAME}.rou.xml",
-        }
-        files["sumocfg"] = write_sumocfg(tmp, NAME, files["net"], [files["routes"]], step_length_s)
-        write_scenario_json(tmp, {"kind": "roundabout", **asdict(spec)}, files, roundabout_command(spec, out),
-                            ["netconvert", *NETCONVERT_ARGS])
+        files, netconvert = write_network(tmp, NAME, *_plain_xml(spec), [])
+        files["routes"] = f"{NAME}.rou.xml"
+        write_text(tmp / files["routes"], _routes_xml(spec))
+        finish_scenario(tmp, NAME, files, ["routes"], step_length_s, {"kind": "roundabout", **asdict(spec)},
+                        roundabout_command(spec, out), netconvert)
 
     return build_scenario(out, build)
