@@ -70,6 +70,12 @@ def _reference_command(obs: np.ndarray, proto: np.ndarray, safety: SafetyConfig,
             (v_cmd - obs[:, I_V]) / DT)
 
 
+def _command_fields(packed: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, ...]:
+    """kernel.command's packed rows in _reference_command's order."""
+    (accel, v_cmd, applied), (asked, lane_change), (capped, refused, clipped) = packed
+    return accel, asked, capped, lane_change, refused, clipped, v_cmd, applied
+
+
 def _random_proto(rng: np.random.Generator, n: int) -> np.ndarray:
     """Proto-actions in [-1.3, 1.3]^2, some exactly on the lane bins' edges and on the bounds."""
     proto = rng.uniform(-1.3, 1.3, (n, 2))
@@ -86,7 +92,7 @@ def test_command_equals_the_reference_action_and_safety_layer(seed: int, safety:
     obs_all = ring_observations(*ring, ring_m, n_lanes, sensing_m)
     rows = rng.permutation(len(obs_all))[: rng.integers(1, len(obs_all) + 1)]
     proto = _random_proto(rng, len(rows))
-    got = kernel.command(obs_all[rows], proto, _constants(safety, n_lanes, sensing_m))
+    got = _command_fields(kernel.command(obs_all[rows], proto, _constants(safety, n_lanes, sensing_m)))
     expected = _reference_command(obs_all[rows], proto, safety, n_lanes, sensing_m)
     for g, e in zip(got, expected, strict=True):
         assert g.dtype.kind == e.dtype.kind and np.array_equal(g, e)
@@ -103,7 +109,7 @@ def test_command_equals_the_reference_on_values_that_tie_at_the_thresholds(safet
     obs[:, 7:13] = rng.integers(0, 11, (n, 6)) * 0.5  # up to the sensing range
     obs[:, I_K] = rng.integers(0, n_lanes, n)
     proto = _random_proto(rng, n)
-    got = kernel.command(obs, proto, _constants(safety, n_lanes, sensing_m))
+    got = _command_fields(kernel.command(obs, proto, _constants(safety, n_lanes, sensing_m)))
     expected = _reference_command(obs, proto, safety, n_lanes, sensing_m)
     for g, e in zip(got, expected, strict=True):
         assert np.array_equal(g, e)
@@ -128,6 +134,13 @@ def _reference_outcome(obs_all: np.ndarray, rows: np.ndarray, obs_now: np.ndarra
     return obs, scaled, terms, total, crashed, accel_real, lane_exec, backstop_accel, backstop_lane
 
 
+def _outcome_fields(packed: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """kernel.outcome's packed arrays in _reference_outcome's order."""
+    real, scaled, lane_exec, (crashed, backstop_accel, backstop_lane) = packed
+    obs, terms = real[:, :14], real[:, 14:18]
+    return obs, scaled, terms, real[:, 18], crashed, real[:, 19], lane_exec, backstop_accel, backstop_lane
+
+
 @pytest.mark.parametrize("seed", range(60))
 def test_outcome_equals_the_reference_rewards_and_scaled_observations(seed: int) -> None:
     (position, lane, speed, length), ring_m, n_lanes, sensing_m = _ring_case(seed)
@@ -142,7 +155,7 @@ def test_outcome_equals_the_reference_rewards_and_scaled_observations(seed: int)
     rows = np.where(rng.random(n) < 0.1, -1, rng.permutation(n))  # some left the road
     args = (obs_all, rows, obs_before, rng.uniform(-2.0, 2.0, n), rng.integers(-1, 2, n), rng.random(n) < 0.3,
             rng.random(n) < 0.05, rng.uniform(0.0, 2.0, (n, 3)), rng.uniform(0.5, V_MAX, n))
-    got = kernel.outcome(*args, _constants(SafetyConfig(), n_lanes, sensing_m, reward))
+    got = _outcome_fields(kernel.outcome(*args, _constants(SafetyConfig(), n_lanes, sensing_m, reward)))
     expected = _reference_outcome(*args, n_lanes, sensing_m, reward)
     names = ("obs_phys", "obs_scaled", "terms", "reward", "crashed", "accel_realised", "lane_executed",
              "backstop_accel", "backstop_lane")

@@ -235,22 +235,22 @@ class RingTraffic:
         """Apply proto-actions [n_alive, 2] of the alive agents for one step of ``step_length_s``."""
         proto = self._check_proto(proto)
         obs_now = self._obs_phys_all[self._agent_rows]
-        accel_cmd, lane_req, capped, lane_change, refused, clipped, v_cmd, applied = kernel.command(
+        (accel_cmd, v_cmd, applied), (lane_req, lane_change), (capped, refused, clipped) = kernel.command(
             obs_now, proto, self._constants)
         self._command(v_cmd, lane_change, obs_now[:, I_K])
         collided = self._collided(self.sim.step())
         self.step_count += 1
         changed = self._observe()
         rows = self._rows_after() if changed else self._agent_rows
-        obs_next, obs_scaled, terms, reward, crashed, accel_real, lane_exec, backstop_accel, backstop_lane = (
-            kernel.outcome(self._obs_phys_all, rows, obs_now, applied, lane_change, refused, collided,
-                           self._alive_characters, self._alive_v_target, self._constants))
+        real, obs_scaled, lane_exec, (crashed, backstop_accel, backstop_lane) = kernel.outcome(
+            self._obs_phys_all, rows, obs_now, applied, lane_change, refused, collided, self._alive_characters,
+            self._alive_v_target, self._constants)
         result = StepResult(
-            obs_scaled=obs_scaled, obs_phys=obs_next, terms=terms, reward=reward, crashed=crashed,
-            accel_commanded=accel_cmd, accel_applied=applied, accel_realised=accel_real,
-            lane_requested=lane_req, lane_executed=lane_exec, lane_refused=refused,
-            accel_capped=capped, backstop_accel=backstop_accel, backstop_lane=backstop_lane,
-            clipped=clipped,
+            obs_scaled=obs_scaled, obs_phys=real[:, :OBS_DIM], terms=real[:, OBS_DIM:kernel.REWARD_COLUMN],
+            reward=real[:, kernel.REWARD_COLUMN], crashed=crashed, accel_commanded=accel_cmd,
+            accel_applied=applied, accel_realised=real[:, kernel.ACCEL_REALISED_COLUMN], lane_requested=lane_req,
+            lane_executed=lane_exec, lane_refused=refused, accel_capped=capped, backstop_accel=backstop_accel,
+            backstop_lane=backstop_lane, clipped=clipped,
         )
         if changed or crashed.any():
             self.alive[self._alive_idx[crashed]] = False

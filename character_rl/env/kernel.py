@@ -11,6 +11,9 @@ step makes a few hundred of them; these kernels do the same math in plain loops,
 * :func:`outcome` -- what the step did: realised acceleration, executed lane change, SUMO's backstops,
   the reward terms and rewards, the scaled observations.
 
+Handing an array back to Python costs ~0.5 us, so :func:`command` and :func:`outcome` pack their results
+into one array per dtype, one row or column per quantity, which the caller slices into views.
+
 They perform the same floating-point operations in the same order as the reference, so their results
 are bit-identical to it, except the character-weighted reward sum (equal within 1e-12; numpy's einsum
 may sum in another order). ``tests/test_kernel.py`` checks this on random rings and on SUMO traffic.
@@ -50,6 +53,10 @@ from character_rl.env.safety import SafetyConfig
 
 _DV = I_DV.start
 _DP = I_DP.start
+# Columns of outcome's float64 array after the observation's: the reward terms, the reward, accel_realised.
+REWARD_COLUMN = OBS_DIM + N_REWARD_TERMS
+ACCEL_REALISED_COLUMN = REWARD_COLUMN + 1
+OUTCOME_COLUMNS = ACCEL_REALISED_COLUMN + 1
 
 # Slots of the constants vector (see pack_constants).
 (DT_S, V_MAX, A_MIN, A_MAX, LANE_BIN_SCALE, LANE_BIN_SHIFT, LANE_W, N_LANES, SENSING_M, SAFETY_ON, TAU_B,
@@ -192,9 +199,11 @@ def _lane_bin(a: float, c: np.ndarray) -> int:
 
 
 @njit(cache=True)
-def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Proto-actions [n, 2] of n vehicles observing ``obs`` [n, 14] -> (accel_commanded, lane_requested,
-    accel_capped, lane_change, lane_refused, clipped, v_command, accel_applied), each [n].
+def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Proto-actions [n, 2] of n vehicles observing ``obs`` [n, 14] -> three packed arrays, one row per
+    quantity (one array each per dtype, as each returned array costs ~0.5 us to hand back to Python):
+    ``real`` [3, n] float64 (accel_commanded, v_command, accel_applied), ``lanes`` [2, n] int64
+    (lane_requested, lane_change), ``flags`` [3, n] bool (accel_capped, lane_refused, clipped).
 
     The proto-actions are clipped to [-1, 1] (``clipped``: a value was outside); the safety layer
     (:func:`character_rl.env.safety.apply_safety`) acts on the commands and lets ``lane_change`` through;
@@ -202,9 +211,10 @@ def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray) -> tuple[np.ndarr
     and ``accel_applied`` its acceleration (m/s^2).
     """
     n = obs.shape[0]
-    accel_cmd, v_cmd, applied = np.empty(n), np.empty(n), np.empty(n)
-    asked, executed = np.empty(n, dtype=np.int64), np.empty(n, dtype=np.int64)
-    capped, refused, clipped = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_), np.empty(n, np.bool_)
+    real, lanes, flags = np.empty((3, n)), np.empty((2, n), dtype=np.int64), np.empty((3, n), dtype=np.bool_)
+    accel_cmd, v_cmd, applied = real[0], real[1], real[2]
+    asked, executed = lanes[0], lanes[1]
+    capped, refused, clipped = flags[0], flags[1], flags[2]
     dt = c[DT_S]
     for i in range(n):
         o = obs[i]
@@ -224,7 +234,7 @@ def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray) -> tuple[np.ndarr
         capped[i] = accel_cmd[i] > cap
         v_cmd[i] = min(max(o[I_V] + (cap if capped[i] else accel_cmd[i]) * dt, 0.0), c[V_MAX])
         applied[i] = (v_cmd[i] - o[I_V]) / dt
-    return accel_cmd, asked, capped, executed, refused, clipped, v_cmd, applied
+    return real, lanes, flags
 
 
 # ---- outcome --------------------------------------------------------------------------------------------
@@ -260,9 +270,11 @@ def _scale_into(o: np.ndarray, c: np.ndarray, out: np.ndarray) -> None:
 @njit(cache=True)
 def outcome(obs_all: np.ndarray, rows: np.ndarray, obs_now: np.ndarray, applied: np.ndarray,
             lane_change: np.ndarray, refused: np.ndarray, collided: np.ndarray, characters: np.ndarray,
-            v_target: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, ...]:
-    """What one step did to n agents -> (obs_phys, obs_scaled, terms, reward, crashed, accel_realised,
-    lane_executed, backstop_accel, backstop_lane).
+            v_target: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What one step did to n agents -> four packed arrays (one per dtype, see :func:`command`):
+    ``real`` [n, 20] float64 (columns: obs_phys 0-13, terms (R1, R2, R3, r_fail) 14-17, reward 18,
+    accel_realised 19), ``obs_scaled`` [n, 14] float32, ``lane_executed`` [n] int64, ``flags`` [3, n] bool
+    (crashed, backstop_accel, backstop_lane).
 
     ``rows``: their rows in ``obs_all`` after the step, -1 for one no longer on the road (it keeps its
     observation ``obs_now`` and counts as crashed, like one in ``collided``). ``applied``, ``lane_change``,
@@ -271,12 +283,13 @@ def outcome(obs_all: np.ndarray, rows: np.ndarray, obs_now: np.ndarray, applied:
     c . (R1, R2, R3) + the r_fail term.
     """
     n = rows.shape[0]
-    obs = np.empty((n, OBS_DIM))
+    real = np.empty((n, OUTCOME_COLUMNS))
+    obs, terms = real[:, :OBS_DIM], real[:, OBS_DIM:REWARD_COLUMN]
+    reward, accel_real = real[:, REWARD_COLUMN], real[:, ACCEL_REALISED_COLUMN]
     scaled = np.empty((n, OBS_DIM), dtype=np.float32)
-    terms, reward = np.empty((n, N_REWARD_TERMS)), np.empty(n)
-    crashed, accel_real = np.empty(n, dtype=np.bool_), np.empty(n)
     lane_exec = np.empty(n, dtype=np.int64)
-    backstop_accel, backstop_lane = np.empty(n, dtype=np.bool_), np.empty(n, dtype=np.bool_)
+    flags = np.empty((3, n), dtype=np.bool_)
+    crashed, backstop_accel, backstop_lane = flags[0], flags[1], flags[2]
     for i in range(n):
         present = rows[i] >= 0
         obs[i] = obs_all[rows[i]] if present else obs_now[i]
@@ -289,4 +302,4 @@ def outcome(obs_all: np.ndarray, rows: np.ndarray, obs_now: np.ndarray, applied:
         ch = characters[i]
         reward[i] = ch[0] * terms[i, 0] + ch[1] * terms[i, 1] + ch[2] * terms[i, 2] + terms[i, 3]
         _scale_into(obs[i], c, scaled[i])
-    return obs, scaled, terms, reward, crashed, accel_real, lane_exec, backstop_accel, backstop_lane
+    return real, scaled, lane_exec, flags

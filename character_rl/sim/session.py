@@ -38,6 +38,20 @@ _read_subscription = operator.itemgetter(*_SUBSCRIBED)  # one vehicle's results 
 _libsumo_owner: SumoSession | None = None
 
 
+class _LaneIds(dict[str, tuple[str, int]]):
+    """Lane id -> (edge id, lane index), parsed on first sight: SUMO names lane k of edge e ``e_k``; a
+    vehicle on no lane has lane id "" and, like ``getRoadID`` / ``getLaneIndex`` say, edge "" and an
+    invalid index."""
+
+    def __init__(self) -> None:
+        super().__init__({"": ("", tc.INVALID_INT_VALUE)})
+
+    def __missing__(self, lane_id: str) -> tuple[str, int]:
+        edge, _, index = lane_id.rpartition("_")
+        self[lane_id] = parsed = (edge, int(index))
+        return parsed
+
+
 class Backend(str, Enum):
     """How SUMO is driven."""
 
@@ -107,6 +121,7 @@ class SumoSession:
         self.extra_args = list(extra_args)
         self.api: ModuleType | None = None
         self._lengths: dict[str, float] = {}
+        self._lane_ids = _LaneIds()
         self._subscribed: set[str] = set()
         self.collisions: list[str] = []
 
@@ -253,7 +268,8 @@ class SumoSession:
         return _states(list(results), list(edge), pos, lane, speed)
 
     def poll_vehicles(self) -> VehicleStates:
-        """The state of every vehicle in the simulation, ids sorted, by direct queries (4 per vehicle).
+        """The state of every vehicle in the simulation, ids sorted, by direct queries (3 per vehicle: lane
+        id, lane position, speed; the edge and lane index are parsed from the lane id).
 
         On libsumo this is cheaper than subscriptions, whose results SUMO assembles in every step whether
         read or not (~14 us a step less for 21 vehicles, read included); over TraCI each query is a round
@@ -261,8 +277,11 @@ class SumoSession:
         """
         vehicle = self._require().vehicle
         ids = sorted(vehicle.getIDList())
-        return _states(ids, list(map(vehicle.getRoadID, ids)), list(map(vehicle.getLanePosition, ids)),
-                       list(map(vehicle.getLaneIndex, ids)), list(map(vehicle.getSpeed, ids)))
+        if not ids:
+            return _states([], [], [], [], [])
+        edge, lane = zip(*map(self._lane_ids.__getitem__, map(vehicle.getLaneID, ids)), strict=True)
+        return _states(ids, list(edge), list(map(vehicle.getLanePosition, ids)), lane,
+                       list(map(vehicle.getSpeed, ids)))
 
     def vehicle_lengths(self, ids: Sequence[str]) -> np.ndarray:
         """Vehicle lengths (m), cached per vehicle."""
