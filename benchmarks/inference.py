@@ -1,7 +1,7 @@
 """Wall time of the character estimator at the paper's size: 21 vehicles x 3000 samples.
 
-Data: one real rollout of ``--steps`` steps (default 3000) with the given policy (default ``/tmp/p1.pt``,
-else the shipped one) in the env it was trained in; the first ``--vehicles`` vehicles of the episode
+Data: one real rollout of ``--steps`` steps (default 3000) with the given policy (default: the shipped one)
+in the env it was trained in; the first ``--vehicles`` vehicles of the episode
 (learning agents first, then SUMO background vehicles: the estimator treats both alike) are the targets.
 SUMO is closed before any timing.
 
@@ -41,7 +41,6 @@ from character_rl.inference.export import accuracy_percent
 from character_rl.pipeline import RolloutSpec, load_policy, policy_env_config, record_rollouts
 from character_rl.rl.policy import Policy
 
-DEFAULT_POLICY = Path("/tmp/p1.pt")
 PAPER_BUDGET = EstimatorConfig(lr=1e-3, iterations=200, restarts=1, lr_final=1e-12)
 GOALS_S = {
     "paper budget (200 it x 1 restart)": (PAPER_BUDGET, 5.0),
@@ -50,9 +49,7 @@ GOALS_S = {
 
 
 def choose_policy(path: Path | None) -> Policy:
-    """The policy at ``path``; ``/tmp/p1.pt`` if it exists; else the shipped default."""
-    if path is None and DEFAULT_POLICY.is_file():
-        path = DEFAULT_POLICY
+    """The policy at ``path``, else the shipped default."""
     return load_policy(path)
 
 
@@ -82,7 +79,7 @@ def time_estimate(policy: Policy, target: TargetSamples, config: EstimatorConfig
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--policy", type=Path, default=None, help="policy file (default /tmp/p1.pt, else shipped)")
+    parser.add_argument("--policy", type=Path, default=None, help="policy file (default: the shipped policy)")
     parser.add_argument("--steps", type=int, default=3000, help="rollout steps = samples per vehicle")
     parser.add_argument("--vehicles", type=int, default=21)
     parser.add_argument("--threads", type=int, default=1, help="torch threads while estimating")
