@@ -20,7 +20,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import Any
 
 import numpy as np
 import torch
@@ -30,7 +29,7 @@ from character_rl.config import to_dict
 from character_rl.env.core import EnvConfig
 from character_rl.paths import REPO_DIR
 from character_rl.rl.collect import EpisodeRunner, ProcessWorker, Transitions, explore
-from character_rl.rl.policy import Policy
+from character_rl.rl.policy import Policy, save_atomic
 from character_rl.rl.replay import ReplayBuffer
 from character_rl.rl.td3 import TD3, TD3Config
 
@@ -65,12 +64,6 @@ class TrainConfig:
             raise ValueError(f"train.workers: must be >= 0, got {self.workers}")
         if self.updates_per_env_step < 0:
             raise ValueError(f"train.updates_per_env_step: must be >= 0, got {self.updates_per_env_step}")
-
-
-def _atomic_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -210,7 +203,7 @@ class Trainer:
         if self.runner is not None:
             self.runner.abandon_episode()
             runner_episode = self.runner.episode
-        _atomic_save({
+        save_atomic({
             "td3": self.td3.state_dict(), "buffer": self.buffer.state_dict(), "rng": self.rng.bit_generator.state,
             "env_step": self.env_step, "episodes_done": self.episodes_done, "wall_s": self.wall_s,
             "next_checkpoint": self.next_checkpoint, "updates_owed": self._updates_owed,

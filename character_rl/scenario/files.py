@@ -8,36 +8,12 @@ import shutil
 import tempfile
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from character_rl.sim.binaries import run_netconvert, sumo_version
 
 SCENARIO_FILE = "scenario.json"
-
-
-@dataclass(frozen=True)
-class ScenarioFiles:
-    """The files of one scenario folder (names relative to ``root``)."""
-
-    root: Path
-    net: str
-    routes: str
-    vehicles: str
-    sumocfg: str
-
-    @property
-    def net_path(self) -> Path:
-        return self.root / self.net
-
-    @property
-    def routes_path(self) -> Path:
-        return self.root / self.routes
-
-    @property
-    def sumocfg_path(self) -> Path:
-        return self.root / self.sumocfg
 
 
 def check_range(field: str, value: float, low: float | None = None, high: float | None = None) -> None:
