@@ -47,6 +47,7 @@ from character_rl.inference.export import accuracy_percent, direction_error_deg
 from character_rl.inference.likelihood import negative_log_likelihood
 from character_rl.inference.record import recordings_frame
 from character_rl.inference.schema import CHARACTER_COLUMNS, TrajectoryMeta, atomic_output
+from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.pipeline import RolloutSpec, infer_characters, record_recordings, torch_threads, write_csv
 from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording
@@ -81,6 +82,8 @@ class AccuracyConfig:
     ``path_iterations`` steps, learning rate ``path_lr`` (character units) on a cosine schedule.
     ``torch_threads`` while estimating: 1 by default, because on this shared 2-core machine the estimator
     ran 7x faster on one thread than on two (66 s -> 9.4 s, 12 vehicles x 300 samples, 4 restarts).
+    ``smoother``: if set, every noise level's table goes through
+    :func:`character_rl.inference.smoothing.smooth_trajectories` before the estimate (None: raw observations).
 
     Cost: the estimator's time grows with agents x ``steps`` x (``episodes`` + ``noise_episodes`` x the
     other levels). The defaults took 11.3 minutes (678 s) with the default estimator for a policy with 12
@@ -101,6 +104,7 @@ class AccuracyConfig:
     torch_threads: int = 1
     seed: int = 0
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    smoother: SmootherConfig | None = None
 
     def __post_init__(self) -> None:
         minimum = {"episodes": 1, "noise_episodes": 1, "steps": 2, "bins": 1, "contour_agent": 0,
@@ -153,6 +157,8 @@ def estimate_noise_levels(policy: Policy, recs: Sequence[Recording], meta: Traje
     with tqdm(total=sum(counts), desc="character inference", unit="episode", disable=not progress) as bar:
         for noise_std, count in zip(levels, counts, strict=True):
             table = recordings_frame(recs[:count], meta, noise_std, config.seed)
+            if config.smoother is not None:
+                table = smooth_trajectories(table, meta, config.smoother)
             for episode in range(count):
                 bar.set_postfix(noise=noise_std, episode=episode)
                 est = _estimate_episode(policy, table, meta, episode, config.estimator)

@@ -1,0 +1,479 @@
+"""State smoothing of noisy trajectories before character inference (SPEC §8, errors in variables).
+
+The noisy observation is also the actor's input, so noise on it biases the estimate; the states behind
+it are smooth in time. :func:`smooth_trajectories` estimates them per (episode, vehicle) over the whole
+trajectory and rebuilds the 13 continuous observation values in ``o_*`` and ``s_*``; it fits the
+estimator's hook (``samples_from_trajectories(..., smoother=smooth_trajectories)``). Trusted as exact,
+as the recorder's noise model has them (:mod:`character_rl.inference.record`) and as the estimator
+itself does: the lane index ``o_k`` and the observed actions, above all
+``accel_observed_mps2 = (v_{t+1} - v_t) / dt``.
+
+Own speed (m/s): ``v_t = v_0 + dt * sum_{tau < t} a_tau``, the integrated observed acceleration; the one
+unknown ``v_0`` per series is the mean residual ``v_obs - integral`` over the samples whose observation
+cannot have been clipped at +-v_max (more than 3 noise std inside), or their median if there are none,
+then moved into the range that keeps ``0 <= v_t <= v_max`` at every step (a series that starts at rest,
+as the env's episodes do, pins it from below).
+
+Neighbour slots: per slot a Kalman filter and Rauch-Tung-Striebel smoother on the state ``(g, r, alpha)``:
+the gap ``g`` (m), ``r = s dv`` (m/s) and ``alpha = s a_x`` (m/s^2, the neighbour's acceleration), with
+``s = +1`` for leaders and ``-1`` for followers, so that (SUMO moves with the new speed)::
+
+    g_{t+1} = g_t + r_{t+1} dt,   r_{t+1} = r_t + (alpha_t - s a_t) dt,   alpha_{t+1} = alpha_t + w_t
+
+with the ego's observed acceleration ``a_t`` as known input and ``w`` the neighbour's change of
+acceleration per step (std from ``jerk_grid_mps2``, the likeliest for the data). ``g`` and ``r`` are
+observed with white noise; the gap borrows precision from the relative speed, observed 30x more finely
+in scaled units.
+
+Segments (new neighbour identity): each series starts one; the ego's lane changes start one in every
+slot (all neighbours change); so does a jump of the gap or speed, found two ways: online, where the
+forward innovation's squared Mahalanobis distance exceeds ``jump_sigma**2``, and two-sided, where the
+forward prediction from the past and a backward filter's estimate from the present and future differ by
+more than that (the largest within ``jump_window`` steps; ``jump_rounds`` times), which finds jumps of a
+few noise std that the online test misses. The model is time-invariant, so covariances and gains depend
+only on the steps since a segment began: they are tabulated once (Joseph-form updates), and every pass
+over time is vectorised over all series.
+
+Estimated from the data: the observation noise variance per group (own speed, relative speeds, gaps)
+from the median absolute third difference inside segments with the known input removed (robust to
+jumps; ``noise_std`` in scaled units overrides it; at least ``_NOISE_FLOOR``), and the jerk std by the
+pooled likelihood of the innovations (a jump counting as ``jump_sigma**2``) over the first
+``_SELECTION_STEPS`` steps. Known exactly: a slot whose lane does not exist (the ego in an edge lane) is
+a wall, gap 0 and dv 0. Nobody in range: the recorder's noise clips a gap at the sensing range (scaled
+1), so a segment whose observed gaps sit at the range in at least ``empty_share`` of its rows (for a
+segment of one or two rows, an outlier's: of the rows within ``_EMPTY_HALF_WIDTH`` steps) gets gap =
+the sensing range and dv 0.
+
+Measured with the shipped policy (12 agents + 9 background cars, 3 x 2 episodes x 1000 steps, agents
+only, estimator with 2 restarts x 400 iterations), accuracy (%) at noise std 0.01 / 0.05 / 0.1 / 0.2 /
+0.3: raw 63.6 / 56.2 / 56.3 / 57.7 / 59.7, smoothed 92.5 / 84.2 / 79.2 / 73.5 / 68.1, noise-free 97.5
+either way (paper: 99.6 / 98.3 / 91.8 / 81.1 / 69.5). What is left at 0.05 is mostly the gaps (the true
+gaps in place of the smoothed ones gave +7 points, the true own speed +2, the true dv +1): each
+segment's gap level rests on its own samples. The policy is very sensitive to its own speed: a constant
+offset of std 0.0016 (scaled; std / sqrt(1000) at 0.05) alone cost 12 points on noise-free data. About
+0.6 s for 21 vehicles x 3000 steps.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from character_rl.env.layout import (
+    FOLLOWER_LEFT,
+    FOLLOWER_RIGHT,
+    I_DP,
+    I_DV,
+    I_K,
+    I_V,
+    LEADER_LEFT,
+    LEADER_RIGHT,
+    LEADER_SAME,
+    OBS_DIM,
+)
+from character_rl.env.observation import scale_observation
+from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, TrajectoryMeta
+
+_SLOT_SIGN = np.where(np.isin(np.arange(6), (LEADER_LEFT, LEADER_SAME, LEADER_RIGHT)), 1.0, -1.0)
+_SLOT_LEFT = np.isin(np.arange(6), (LEADER_LEFT, FOLLOWER_LEFT))
+_SLOT_RIGHT = np.isin(np.arange(6), (LEADER_RIGHT, FOLLOWER_RIGHT))
+_CONTINUOUS = [i for i in range(OBS_DIM) if i != I_K]  # the 13 values the smoother estimates
+_NOISE_FLOOR = 1e-6  # least observation noise std (scaled units): keeps the covariances well conditioned
+_MAD_TO_STD = 1.482602218505602  # std of a normal over its median absolute deviation
+_CLIP_MARGIN = 3.0  # noise std between an own-speed sample and a clip bound for it to count as unclipped
+_SELECTION_STEPS = 500  # steps of every series that choose the jerk std
+_EMPTY_HALF_WIDTH = 25  # steps either side that decide whether a gap at the range means nobody ...
+_SHORT_SEGMENT = 2  # ... in a segment this short or shorter
+_NEEDED = ("episode", "step", "vehicle_id", *OBS_PHYS_COLUMNS, "accel_observed_mps2")
+
+
+@dataclass(frozen=True)
+class SmootherConfig:
+    """Knobs of :func:`smooth_trajectories`.
+
+    ``jerk_grid_mps2``: candidate std of a neighbour's change of acceleration per step (m/s^2), the
+    likeliest is used. ``jump_sigma``: innovation size (Mahalanobis, in its own std) that starts a new
+    segment; ``jump_window``: steps within which a two-sided jump must be the largest; ``jump_rounds``:
+    passes of the two-sided test. ``noise_std``: the observation noise std in scaled units, None to
+    estimate it. ``empty_share``: share of a segment's gaps at the sensing range that means nobody is in
+    range.
+
+    ``jump_sigma = 3.5`` by measurement (inference accuracy, shipped policy, two recording sets): it beat
+    3, 4, 4.5, 5 and 6 by 1-2 points at noise 0.05-0.2 and tied at 0.01; more segments than the Gaussian
+    model asks for help because the model misses some jumps. Two rounds with a 30-step window were within
+    the run-to-run spread (about +-1.5 points on 24 agents).
+    """
+
+    jerk_grid_mps2: tuple[float, ...] = (1e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3)
+    jump_sigma: float = 3.5
+    jump_window: int = 5
+    jump_rounds: int = 1
+    noise_std: float | None = None
+    empty_share: float = 0.3
+
+    def __post_init__(self) -> None:
+        grid = self.jerk_grid_mps2
+        if not grid or not all(a > 0 for a in grid):
+            raise ValueError(f"smoother.jerk_grid_mps2 needs one or more values > 0, got {grid}")
+        if not self.jump_sigma > 0:
+            raise ValueError(f"smoother.jump_sigma must be > 0, got {self.jump_sigma}")
+        for name in ("jump_window", "jump_rounds"):
+            value = getattr(self, name)
+            if int(value) != value or value < 1:
+                raise ValueError(f"smoother.{name} must be an integer >= 1, got {value}")
+        if self.noise_std is not None and not self.noise_std >= 0:
+            raise ValueError(f"smoother.noise_std must be >= 0 or None, got {self.noise_std}")
+        if not 0 < self.empty_share <= 1:
+            raise ValueError(f"smoother.empty_share must lie in (0, 1], got {self.empty_share}")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Kalman filter and RTS smoother, covariances and gains tabulated by the steps since a segment start
+
+
+@dataclass(frozen=True)
+class _Model:
+    """``x_{t+1} = F x_t + b_{t+1} + loading w``, ``w ~ N(0, q)``; the first ``m`` components observed,
+    ``y_t = x_t[:m] + e``, ``e ~ N(0, diag(r))``; a segment starts at ``[y, 0]`` with variances
+    ``[r, prior]`` (``prior``: the unobserved components' variances)."""
+
+    transition: np.ndarray  # F [n, n]
+    loading: np.ndarray  # [n]
+    prior: np.ndarray  # [n - m]
+
+    def reversed(self) -> _Model:
+        """The same process run backward in time: ``x_t = F^-1 x_{t+1} - F^-1 b_{t+1} - F^-1 loading w``."""
+        inverse = np.linalg.inv(self.transition)
+        return _Model(inverse, inverse @ self.loading, self.prior)
+
+
+@dataclass(frozen=True)
+class _Gains:
+    """Per process-noise candidate and steps k since a segment start (the last k stands for all later
+    ones): filter gain [G, K, n, m] (unused at k = 0), the covariances of the prediction that leads to k
+    and of the filtered state at k [G, K, n, n], the innovation precision [G, K, m, m] and its
+    log-determinant [G, K] (the innovation's, negated), and the RTS gain from k to k + 1 [G, K, n, n]."""
+
+    gain: np.ndarray
+    predicted: np.ndarray
+    filtered: np.ndarray
+    precision: np.ndarray
+    log_det: np.ndarray
+    rts: np.ndarray
+
+    @property
+    def last(self) -> int:
+        return self.gain.shape[1] - 1
+
+    def pick(self, g: int) -> _Gains:
+        """The tables of candidate ``g`` alone (as candidate 0)."""
+        return _Gains(*(getattr(self, name)[g : g + 1] for name in self.__dataclass_fields__))
+
+
+def _gains(models: tuple[_Model, ...], q: np.ndarray, r: np.ndarray, steps: int, rtol: float = 1e-5) -> _Gains:
+    """Tabulate the covariance recursion of ``models[g]`` (one, or one per g) with process-noise variance
+    ``q[g]`` [G] for ``steps`` steps, or until every filtered variance has settled to ``rtol``."""
+    f = np.stack([model.transition for model in models])
+    loading = np.stack([model.loading for model in models])
+    f_t, m, n = np.swapaxes(f, 1, 2), len(r), f.shape[1]
+    process = q[:, None, None] * loading[:, :, None] * loading[:, None, :]
+    eye, noise = np.eye(n), np.diag(r)
+    start = np.broadcast_to(np.diag(np.concatenate([r, models[0].prior])), process.shape)
+    filtered, predicted = [start], [start]
+    gain, precision, rts = [np.zeros((*q.shape, n, m))], [np.broadcast_to(np.eye(m), (*q.shape, m, m))], []
+    for _ in range(1, max(steps, 2)):
+        predicted.append(f @ filtered[-1] @ f_t + process)
+        rts.append(filtered[-1] @ f_t @ np.linalg.inv(predicted[-1]))
+        precision.append(np.linalg.inv(predicted[-1][:, :m, :m] + noise))
+        gain.append(predicted[-1][:, :, :m] @ precision[-1])
+        keep = eye - np.concatenate([gain[-1], np.zeros((*q.shape, n, n - m))], axis=2)  # I - K H
+        filtered.append(keep @ predicted[-1] @ np.swapaxes(keep, 1, 2) + gain[-1] @ noise @ np.swapaxes(gain[-1], 1, 2))
+        variance, before = (np.diagonal(p, axis1=1, axis2=2) for p in filtered[-2:][::-1])
+        if np.all(np.abs(variance - before) <= rtol * variance):
+            break
+    rts.append(rts[-1])
+    precision_table = np.stack(precision, axis=1)
+    return _Gains(np.stack(gain, axis=1), np.stack(predicted, axis=1), np.stack(filtered, axis=1), precision_table,
+                  -np.linalg.slogdet(precision_table)[1], np.stack(rts, axis=1))
+
+
+@dataclass(frozen=True)
+class _Pass:
+    """A forward filter pass: filtered and predicted states [T, S, n], steps since the segment start
+    [T, S], robust negative log-likelihood of the innovations per series [S] (up to constants)."""
+
+    filtered: np.ndarray
+    predicted: np.ndarray
+    since: np.ndarray
+    nll: np.ndarray
+
+
+def _forward(model: _Model, gains: _Gains, choice: np.ndarray, y: np.ndarray, b: np.ndarray, start: np.ndarray,
+             jump_d2: float, score: bool = False) -> _Pass:
+    """Kalman filter over observations ``y`` [T, S, m] with inputs ``b`` [T, S, n] (``b[t]`` leads from
+    t - 1 to t), forced segment starts ``start`` [T, S] and candidate ``choice`` [S] of each series; an
+    innovation beyond ``jump_d2`` (squared Mahalanobis) starts a segment as well. ``score``: sum the
+    robust NLL (else it stays 0)."""
+    n_steps, n_series, m = y.shape
+    f_t = model.transition.T
+    base = choice * (gains.last + 1)  # each series' row 0 in the flattened [G * K] tables
+    cap = base + gains.last
+    gain, precision = (table.reshape(-1, *table.shape[2:]) for table in (gains.gain, gains.precision))
+    log_det = gains.log_det.ravel()
+    fresh_state = np.concatenate([y, np.zeros((*y.shape[:2], len(f_t) - m))], axis=-1)
+    x = np.zeros((n_series, len(f_t)))
+    row = base.copy()
+    filtered, predicted = np.empty((n_steps, *x.shape)), np.empty((n_steps, *x.shape))
+    rows, nll = np.empty((n_steps, n_series), dtype=np.intp), np.zeros(n_series)
+    for t in range(n_steps):
+        row = np.minimum(row + 1, cap)
+        predicted[t] = x @ f_t + b[t]
+        innovation = y[t] - predicted[t, :, :m]
+        d2 = np.einsum("si,sij,sj->s", innovation, precision[row], innovation)
+        if score:
+            nll += np.where(start[t], 0.0, np.minimum(d2, jump_d2) + log_det[row])
+        fresh = start[t] | (d2 > jump_d2)
+        x = np.where(fresh[:, None], fresh_state[t], predicted[t] + np.einsum("sij,sj->si", gain[row], innovation))
+        row = np.where(fresh, base, row)
+        filtered[t], rows[t] = x, row
+    since = rows - base
+    return _Pass(filtered, predicted, since, nll)
+
+
+def _backward(gains: _Gains, run: _Pass) -> np.ndarray:
+    """RTS pass (the first candidate's gains): smoothed states [T, S, n] from a forward pass, by segment."""
+    smoothed = run.filtered.copy()
+    rts = gains.rts[0]
+    for t in range(len(smoothed) - 2, -1, -1):
+        correction = np.einsum("sij,sj->si", rts[run.since[t]], smoothed[t + 1] - run.predicted[t + 1])
+        smoothed[t] = np.where((run.since[t + 1] != 0)[:, None], run.filtered[t] + correction, run.filtered[t])
+    return smoothed
+
+
+def _sliding_max(values: np.ndarray, half_width: int) -> np.ndarray:
+    """The maximum of ``values`` [T, ...] over steps t - half_width .. t + half_width (within the array)."""
+    out = values.copy()
+    for shift in range(1, half_width + 1):
+        np.maximum(out[shift:], values[:-shift], out=out[shift:])
+        np.maximum(out[:-shift], values[shift:], out=out[:-shift])
+    return out
+
+
+def _two_sided_jumps(model: _Model, gains: tuple[_Gains, _Gains], y: np.ndarray, b: np.ndarray, start: np.ndarray,
+                     run: _Pass, jump_d2: float, window: int) -> np.ndarray:
+    """[T, S] bool: steps where the forward prediction from the past (``run``) and the backward filter's
+    estimate from the present and future differ (squared Mahalanobis on the observed components) by more
+    than ``jump_d2``, the largest within ``window`` steps either side. ``gains``: (forward, backward)."""
+    ahead_gains, back_gains = gains
+    choice = np.zeros(y.shape[1], dtype=np.intp)
+    back_start = np.concatenate([start[1:], np.ones_like(start[:1])])[::-1]
+    back_input = -(b @ np.linalg.inv(model.transition).T)[::-1]
+    back_input = np.concatenate([np.zeros_like(back_input[:1]), back_input[:-1]])
+    back = _forward(model.reversed(), back_gains, choice, y[::-1], back_input, back_start, jump_d2)
+    ahead = np.minimum(np.concatenate([np.zeros_like(run.since[:1]), run.since[:-1]]) + 1, ahead_gains.last)
+    (a, c), (_, d) = (ahead_gains.predicted[0, :, :2, :2][ahead] + back_gains.filtered[0, :, :2, :2][back.since[::-1]]
+                      ).transpose(2, 3, 0, 1)
+    gap, rate = (run.predicted - back.filtered[::-1]).transpose(2, 0, 1)[:2]
+    d2 = np.where(start, 0.0, (d * gap**2 - 2.0 * c * gap * rate + a * rate**2) / (a * d - c * c))
+    return (d2 > jump_d2) & (d2 >= _sliding_max(d2, window))
+
+
+def _likeliest(model: _Model, y: np.ndarray, b: np.ndarray, start: np.ndarray, r: np.ndarray, q: np.ndarray,
+               jump_d2: float) -> float:
+    """The process-noise variance of ``q`` [G] with the best robust likelihood of all series' innovations
+    over their first ``_SELECTION_STEPS`` steps."""
+    steps = min(len(y), _SELECTION_STEPS)
+    gains = _gains((model,) * len(q), q, r, steps)
+    head = [np.tile(a[:steps], (1, len(q), *([1] * (a.ndim - 2)))) for a in (y, b, start)]
+    nll = _forward(model, gains, np.repeat(np.arange(len(q)), y.shape[1]), *head, jump_d2, score=True).nll
+    return float(q[nll.reshape(len(q), -1).sum(axis=1).argmin()])
+
+
+def _smooth(model: _Model, y: np.ndarray, b: np.ndarray, start: np.ndarray, r: np.ndarray, q: np.ndarray,
+            config: SmootherConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Smoothed states [T, S, n] and steps since the segment start [T, S] from observations ``y``
+    [T, S, m], inputs ``b`` [T, S, n] and forced segment starts ``start`` [T, S], with the likeliest
+    process noise of ``q`` [G]."""
+    jump_d2 = config.jump_sigma**2
+    best = np.array([_likeliest(model, y, b, start, r, q, jump_d2)])
+    both = _gains((model, model.reversed()), np.repeat(best, 2), r, len(y))
+    gains = (both.pick(0), both.pick(1))
+    choice = np.zeros(y.shape[1], dtype=np.intp)
+    run = _forward(model, gains[0], choice, y, b, start, jump_d2)
+    for _ in range(config.jump_rounds):
+        start = start | _two_sided_jumps(model, gains, y, b, start, run, jump_d2, config.jump_window)
+        run = _forward(model, gains[0], choice, y, b, start, jump_d2)
+    return _backward(gains[0], run), run.since
+
+
+def _noise_variance(y: np.ndarray, start: np.ndarray, floor: float) -> float:
+    """Observation noise variance shared by the series ``y`` [T, S] (known input removed): from the median
+    absolute third difference inside segments (white noise: var = 20 var(e); a signal whose acceleration
+    changes smoothly leaves almost nothing in it); at least ``floor``."""
+    third = np.diff(y, n=3, axis=0)
+    inside = ~(start[1:-2] | start[2:-1] | start[3:])
+    if not inside.any():
+        return floor
+    return max(float((_MAD_TO_STD * np.median(np.abs(third[inside]))) ** 2 / 20.0), floor)
+
+
+# --------------------------------------------------------------------------------------------------------
+# From the trajectory table to padded series and back
+
+
+@dataclass(frozen=True)
+class _Series:
+    """The table's rows as padded series [T, S] (one column per contiguous run of one vehicle's steps):
+    row ``order[i]`` sits at step ``pos[i]`` of series ``series[i]``; ``valid`` [T, S] marks real rows,
+    ``first`` [T, S] each series' first row and the padding."""
+
+    order: np.ndarray
+    series: np.ndarray
+    pos: np.ndarray
+    valid: np.ndarray
+
+    @classmethod
+    def of(cls, df: pd.DataFrame) -> _Series:
+        vehicle = pd.factorize(df["vehicle_id"])[0]
+        episode, step = df["episode"].to_numpy(), df["step"].to_numpy()
+        order = np.lexsort((step, vehicle, episode))
+        episode, vehicle, step = episode[order], vehicle[order], step[order]
+        new = np.ones(len(order), dtype=bool)
+        new[1:] = (episode[1:] != episode[:-1]) | (vehicle[1:] != vehicle[:-1]) | (step[1:] != step[:-1] + 1)
+        series = np.cumsum(new) - 1
+        pos = np.arange(len(order)) - np.flatnonzero(new)[series]
+        valid = np.zeros((int(pos.max()) + 1, int(series.max()) + 1), dtype=bool)
+        valid[pos, series] = True
+        return cls(order, series, pos, valid)
+
+    @property
+    def first(self) -> np.ndarray:
+        first = ~self.valid
+        first[0] = True
+        return first
+
+    def pad(self, values: np.ndarray) -> np.ndarray:
+        """Per-row values [rows, ...] in table order -> [T, S, ...] (zeros in the padding)."""
+        out = np.zeros((*self.valid.shape, *values.shape[1:]), dtype=values.dtype)
+        out[self.pos, self.series] = values[self.order]
+        return out
+
+    def unpad(self, padded: np.ndarray, into: np.ndarray) -> None:
+        """Write ``padded`` [T, S, ...] back into the per-row array ``into`` [rows, ...] in table order."""
+        into[self.order] = padded[self.pos, self.series]
+
+
+def _check_table(df: pd.DataFrame) -> None:
+    missing = [c for c in _NEEDED if c not in df.columns]
+    if missing:
+        raise ValueError(f"trajectories: the smoother needs column(s) {missing}")
+    values = df[[*OBS_PHYS_COLUMNS, "accel_observed_mps2"]].to_numpy(dtype=np.float64)
+    if not np.isfinite(values).all():
+        raise ValueError("trajectories: o_* and accel_observed_mps2 must be finite for smoothing")
+
+
+def _given_std(config: SmootherConfig, scale: float) -> float | None:
+    """The noise std in physical units of a channel scaled by ``scale``, if ``config.noise_std`` is given."""
+    return None if config.noise_std is None else config.noise_std * scale
+
+
+def _smooth_speed(obs: np.ndarray, accel: np.ndarray, rows: _Series, meta: TrajectoryMeta,
+                  config: SmootherConfig) -> np.ndarray:
+    """Own speed [T, S] (m/s): the integrated acceleration [T, S] (m/s^2) plus the offset of each series."""
+    integral = np.zeros_like(accel)
+    integral[1:] = np.cumsum(accel[:-1] * meta.dt_s, axis=0)
+    residual = np.where(rows.valid, obs[..., I_V] - integral, np.nan)
+    std = _given_std(config, meta.v_max_mps)
+    if std is None:
+        std = np.sqrt(_noise_variance(np.nan_to_num(residual), rows.first, 0.0))
+    median = np.nanmedian(residual, axis=0)
+    unclipped = rows.valid & (np.abs(integral + median) < meta.v_max_mps - _CLIP_MARGIN * std)
+    count = unclipped.sum(axis=0)
+    mean = np.where(unclipped, residual, 0.0).sum(axis=0) / np.maximum(count, 1)
+    offset = np.where(count > 0, mean, median)
+    lowest = np.where(rows.valid, -integral, -np.inf).max(axis=0)  # v >= 0 at every step
+    highest = np.where(rows.valid, meta.v_max_mps - integral, np.inf).min(axis=0)  # v <= v_max at every step
+    offset = np.where(lowest <= highest, np.clip(offset, lowest, highest), offset)
+    return np.maximum(integral + offset, 0.0)
+
+
+def _slot_noise(y: np.ndarray, b: np.ndarray, start: np.ndarray, meta: TrajectoryMeta,
+                config: SmootherConfig) -> np.ndarray:
+    """Noise variances (m^2, (m/s)^2) of the slots' observed gaps and s * dv, [2]."""
+    scales = (meta.sensing_range_m, meta.v_max_mps)
+    given = [_given_std(config, scale) for scale in scales]
+    if given[0] is not None:
+        variances = [std**2 for std in given]
+    else:
+        free = y - np.cumsum(b[..., : y.shape[-1]], axis=0)
+        variances = [_noise_variance(free[..., j], start, 0.0) for j in range(y.shape[-1])]
+    return np.maximum(np.array(variances), (_NOISE_FLOOR * np.asarray(scales)) ** 2)
+
+
+def _smooth_slots(obs: np.ndarray, accel: np.ndarray, first: np.ndarray, meta: TrajectoryMeta,
+                  config: SmootherConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gaps (m), s * dv (m/s) and steps since the segment start, each [T, S, 6], of the six neighbour
+    slots; a lane change of the ego starts a new segment in every slot."""
+    dt, n_steps = meta.dt_s, len(obs)
+    lane = obs[..., I_K]
+    start = first.copy()
+    start[1:] |= lane[1:] != lane[:-1]
+    start = np.repeat(start[..., None], 6, axis=-1).reshape(n_steps, -1)
+    y = np.stack([obs[..., I_DP], obs[..., I_DV] * _SLOT_SIGN], axis=-1).reshape(n_steps, -1, 2)
+    b = np.zeros((*y.shape[:-1], 3))
+    b[1:] = -(_SLOT_SIGN * accel[:-1, :, None] * dt).reshape(n_steps - 1, -1, 1) * np.array([dt, 1.0, 0.0])
+    model = _Model(np.array([[1.0, dt, dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]]), np.array([0.0, 0.0, 1.0]),
+                   np.array([max(abs(meta.a_min_mps2), abs(meta.a_max_mps2)) ** 2]))
+    r = _slot_noise(y, b, start, meta, config)
+    x, since = _smooth(model, y, b, start, r, np.asarray(config.jerk_grid_mps2) ** 2, config)
+    shape = obs[..., I_DP].shape
+    return x[..., 0].reshape(shape), x[..., 1].reshape(shape), since.reshape(shape)
+
+
+def _nobody_in_range(observed_gap: np.ndarray, since: np.ndarray, range_m: float, share: float) -> np.ndarray:
+    """[T, ...] bool: rows whose segment (``since``: steps since its start, [T, ...]) has its observed gaps
+    [T, ...] at the sensing range in at least ``share`` of its rows; in a segment of at most
+    ``_SHORT_SEGMENT`` rows (an outlier that started one) the share over ``_EMPTY_HALF_WIDTH`` steps either
+    side decides. A gap at the range is nobody there, and the recorder's noise clips at the range."""
+    at_range = (observed_gap >= range_m * (1.0 - 1e-9)).reshape(len(since), -1)
+    segment = np.cumsum(since == 0, axis=0).reshape(at_range.shape)
+    ids = np.unique(segment + segment.max() * np.arange(segment.shape[1]), return_inverse=True)[1].reshape(
+        segment.shape)
+    length = np.bincount(ids.ravel())[ids]
+    by_segment = np.bincount(ids.ravel(), weights=at_range.ravel())[ids] >= share * length
+    total = np.cumsum(np.concatenate([np.zeros_like(at_range[:1], dtype=np.intp), at_range]), axis=0)
+    steps = np.arange(len(since))
+    high, low = np.minimum(steps + _EMPTY_HALF_WIDTH + 1, len(since)), np.maximum(steps - _EMPTY_HALF_WIDTH, 0)
+    by_window = total[high] - total[low] >= share * (high - low)[:, None]
+    return np.where(length <= _SHORT_SEGMENT, by_window, by_segment).reshape(since.shape)
+
+
+def smooth_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, config: SmootherConfig | None = None) -> pd.DataFrame:
+    """A copy of the trajectory table with the own speed, relative speeds and gaps (``o_*`` and ``s_*``)
+    replaced by smoothed estimates (module docstring); lane index, actions and row order unchanged."""
+    config = config or SmootherConfig()
+    _check_table(df)
+    out = df.copy()
+    if df.empty:
+        return out
+    rows = _Series.of(df)
+    obs = rows.pad(df[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64))
+    accel = rows.pad(df["accel_observed_mps2"].to_numpy(dtype=np.float64))
+    speed = _smooth_speed(obs, accel, rows, meta, config)
+    gap, rate, since = _smooth_slots(obs, accel, rows.first, meta, config)
+    lane = obs[..., I_K, None]
+    wall = (_SLOT_LEFT & (lane >= meta.n_lanes - 1)) | (_SLOT_RIGHT & (lane <= 0))
+    empty = _nobody_in_range(obs[..., I_DP], since, meta.sensing_range_m, config.empty_share) & ~wall
+    smoothed = obs.copy()
+    smoothed[..., I_V] = speed
+    smoothed[..., I_DP] = np.where(wall, 0.0, np.where(empty, meta.sensing_range_m,
+                                                       np.clip(gap, 0.0, meta.sensing_range_m)))
+    smoothed[..., I_DV] = np.where(wall | empty, 0.0, np.maximum(rate * _SLOT_SIGN, -speed[..., None]))
+    phys = df[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64, copy=True)
+    rows.unpad(smoothed, phys)
+    scaled = scale_observation(phys, meta.v_max_mps, meta.sensing_range_m, meta.n_lanes).astype(np.float64)
+    out[[OBS_PHYS_COLUMNS[i] for i in _CONTINUOUS]] = phys[:, _CONTINUOUS]
+    out[[OBS_SCALED_COLUMNS[i] for i in _CONTINUOUS]] = scaled[:, _CONTINUOUS]
+    return out

@@ -1,0 +1,221 @@
+"""The state smoother for noisy trajectories: own speed, the Kalman/RTS math, segments, walls, a noisy ring."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM, OBS_NAMES, CharacterSpace
+from character_rl.env.observation import ring_observations, scale_observation
+from character_rl.inference.estimator import samples_from_trajectories
+from character_rl.inference.record import recordings_frame
+from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, TrajectoryMeta
+from character_rl.inference.smoothing import (
+    SmootherConfig,
+    _backward,
+    _forward,
+    _gains,
+    _Model,
+    _noise_variance,
+    smooth_trajectories,
+)
+from character_rl.rl.rollout import Recording
+
+DT = 0.1
+RING_M = 300.0
+META = TrajectoryMeta(dt_s=DT, v_max_mps=10.0, sensing_range_m=RING_M, n_lanes=3, a_min_mps2=-1.0, a_max_mps2=1.0,
+                      character_space=CharacterSpace(), safety={}, source="rollout", scenario="synthetic")
+ONE_LANE = TrajectoryMeta(**{**META.__dict__, "n_lanes": 1})
+SLOT_MODEL = _Model(np.array([[1.0, DT, DT * DT], [0.0, 1.0, DT], [0.0, 0.0, 1.0]]), np.array([0.0, 0.0, 1.0]),
+                    np.array([1.0]))
+CONTINUOUS = [n for n in OBS_NAMES if n != "k"]
+
+
+def single_lane_table(v_obs: np.ndarray, accel: np.ndarray, gap_m: float = RING_M) -> pd.DataFrame:
+    """One vehicle alone on a one-lane road: observed speeds, accelerations; no neighbour in range."""
+    obs = np.zeros((len(v_obs), OBS_DIM))
+    obs[:, I_V] = v_obs
+    obs[:, I_DP.start + 1] = obs[:, I_DP.start + 4] = gap_m  # same-lane leader and follower at the range
+    df = pd.DataFrame({f"o_{n}": obs[:, i] for i, n in enumerate(OBS_NAMES)})
+    df[list(OBS_SCALED_COLUMNS)] = scale_observation(obs, 10.0, RING_M, 1)
+    return df.assign(episode=0, step=np.arange(len(v_obs)), vehicle_id="car", accel_observed_mps2=accel)
+
+
+def test_own_speed_is_the_integrated_acceleration_plus_the_mean_residual() -> None:
+    v_true = np.array([1.0, 1.1, 1.3, 1.3])  # accelerations 1, 2, 0 m/s^2 over dt = 0.1 s
+    noise = np.array([0.2, 0.0, 0.1, -0.1])  # mean 0.05
+    out = smooth_trajectories(single_lane_table(v_true + noise, np.array([1.0, 2.0, 0.0, 0.0])), ONE_LANE)
+    np.testing.assert_allclose(out["o_v"], v_true + 0.05, atol=1e-12)
+    np.testing.assert_allclose(out["s_v"], (v_true + 0.05) / 10.0, atol=1e-7)
+
+
+def test_own_speed_offset_keeps_every_speed_non_negative() -> None:
+    v_true = np.array([0.0, 0.1, 0.2, 0.3])  # starting at rest, 1 m/s^2
+    noise = np.array([-0.2, 0.0, -0.1, 0.1])  # mean -0.05 would put the first speed below 0
+    out = smooth_trajectories(single_lane_table(v_true + noise, np.ones(4)), ONE_LANE)
+    np.testing.assert_allclose(out["o_v"], v_true, atol=1e-12)
+
+
+def test_walls_and_empty_lanes_are_exact_and_other_columns_untouched() -> None:
+    rng = np.random.default_rng(0)
+    table = single_lane_table(np.full(50, 3.0), np.zeros(50))
+    noisy = table.copy()
+    dv, dp = [f"o_{n}" for n in CONTINUOUS if n.startswith("dv")], [f"o_{n}" for n in CONTINUOUS if n.startswith("dp")]
+    noisy[dv] += rng.normal(0.0, 0.5, (50, 6))  # the recorder's noise: std 0.05 scaled, clipped at the range
+    noisy[dp] = np.minimum(RING_M, noisy[dp] + rng.normal(0.0, 15.0, (50, 6)))
+    noisy.index = noisy.index[::-1]  # any index survives
+    out = smooth_trajectories(noisy, ONE_LANE)
+    assert (out.index == noisy.index).all()
+    for side in ("lL", "lR", "fL", "fR"):  # a one-lane road: walls on both sides
+        assert (out[f"o_dp_{side}"] == 0.0).all() and (out[f"o_dv_{side}"] == 0.0).all()
+    assert (out[["o_dp_lS", "o_dp_fS"]] == RING_M).all().all()  # nobody in range: the range, dv 0
+    assert (out[["o_dv_lS", "o_dv_fS"]] == 0.0).all().all()
+    pd.testing.assert_series_equal(out["accel_observed_mps2"], noisy["accel_observed_mps2"])
+    pd.testing.assert_series_equal(out["o_k"], noisy["o_k"])
+
+
+def test_kalman_rts_smoother_equals_the_batch_least_squares_estimate() -> None:
+    """Without jumps the RTS pass is the posterior mean: minimise the observation residuals weighted by
+    1/r, the jerks w_t by 1/q and the initial acceleration by 1/prior over (x_0, w_0..w_{T-2})."""
+    rng = np.random.default_rng(1)
+    steps, q, r = 6, np.array([0.3]), np.array([4.0, 0.25])
+    y = rng.normal(size=(steps, 1, 2)) * np.sqrt(r)
+    b = rng.normal(size=(steps, 1, 3)) * 0.1
+    b[0] = 0.0
+    start = np.zeros((steps, 1), dtype=bool)
+    start[0] = True
+    gains = _gains((SLOT_MODEL,), q, r, steps, rtol=0.0)
+    run = _forward(SLOT_MODEL, gains, np.zeros(1, dtype=np.intp), y, b, start, jump_d2=np.inf)
+    smoothed = _backward(gains, run)[:, 0]
+
+    f, load = SLOT_MODEL.transition, SLOT_MODEL.loading
+    n_free = 3 + steps - 1
+    design, offset = [np.eye(3, n_free)], [np.zeros(3)]  # x_t = design_t @ z + offset_t, z = (x_0, w)
+    for t in range(1, steps):
+        step_in = np.zeros((3, n_free))
+        step_in[:, 3 + t - 1] = load
+        design.append(f @ design[-1] + step_in)
+        offset.append(f @ offset[-1] + b[t, 0])
+    rows = [np.diag(1 / np.sqrt(r)) @ d[:2] for d in design]
+    target = [np.diag(1 / np.sqrt(r)) @ (y[t, 0] - offset[t][:2]) for t in range(steps)]
+    prior = np.zeros((1, n_free))
+    prior[0, 2] = 1.0 / np.sqrt(SLOT_MODEL.prior[0])
+    jerk = np.hstack([np.zeros((steps - 1, 3)), np.eye(steps - 1) / np.sqrt(q[0])])
+    z = np.linalg.lstsq(np.vstack([*rows, prior, jerk]), np.concatenate([*target, [0.0], np.zeros(steps - 1)]),
+                        rcond=None)[0]
+    np.testing.assert_allclose(smoothed, np.array([d @ z + o for d, o in zip(design, offset, strict=True)]),
+                               atol=1e-9)
+
+
+def test_a_jump_of_the_gap_starts_a_new_segment() -> None:
+    """A leader 20 m ahead is replaced by one 60 m ahead (same speed): neither side is smeared."""
+    gap = np.where(np.arange(200) < 100, 20.0, 60.0)
+    out = smooth_trajectories(_slot_table(gap, np.random.default_rng(2)), META)
+    assert np.abs(out["o_dp_lS"] - gap).max() < 1.5
+    assert np.abs(out["o_dp_lS"] - gap).mean() < 0.5
+    exact = _slot_table(gap, np.random.default_rng(2), noise=0.0)  # noise-free: the jump stays where it is
+    out = smooth_trajectories(exact, META)
+    np.testing.assert_allclose(out[list(OBS_PHYS_COLUMNS)], exact[list(OBS_PHYS_COLUMNS)], atol=1e-6)
+
+
+def _slot_table(leader_gap_m: np.ndarray, rng: np.random.Generator, noise: float = 1.0) -> pd.DataFrame:
+    """A vehicle in the middle lane at a steady 5 m/s, its same-lane leader ``leader_gap_m`` [T] ahead, the
+    other neighbours 150 m away, all at its speed; gaps observed with noise std 2 m, dv with 0.05 m/s
+    (times ``noise``)."""
+    steps = len(leader_gap_m)
+    obs = np.zeros((steps, OBS_DIM))
+    obs[:, I_V] = 5.0
+    obs[:, I_DP] = 150.0 + noise * rng.normal(0.0, 2.0, (steps, 6))
+    obs[:, I_DP.start + 1] += leader_gap_m - 150.0
+    obs[:, I_DV] = noise * rng.normal(0.0, 0.05, (steps, 6))
+    obs[:, I_K] = 1
+    df = pd.DataFrame({f"o_{n}": obs[:, i] for i, n in enumerate(OBS_NAMES)})
+    df[list(OBS_SCALED_COLUMNS)] = scale_observation(obs, 10.0, RING_M, 3)
+    return df.assign(episode=0, step=np.arange(steps), vehicle_id="car", accel_observed_mps2=0.0)
+
+
+def test_noise_variance_comes_from_second_differences_inside_segments() -> None:
+    rng = np.random.default_rng(3)
+    t = np.arange(2000)[:, None] * DT
+    smooth = 3.0 * np.sin(0.05 * t) + np.where(t > 100, 40.0, 0.0)  # slow drift and one jump
+    start = np.zeros((2000, 1), dtype=bool)
+    start[0] = True
+    estimate = _noise_variance(smooth + rng.normal(0.0, 0.5, (2000, 1)), start, 0.0)
+    assert np.sqrt(estimate) == pytest.approx(0.5, rel=0.05)
+    assert _noise_variance(np.zeros((2, 1)), start[:2], 1e-6) == 1e-6  # too short: the floor
+
+
+def ring_recording(steps: int = 400, seed: int = 0) -> Recording:
+    """Nine cars on a 3-lane 300 m ring (SUMO kinematics: move with the new speed): smooth accelerations,
+    three lanes of different pace, four lane changes; observations from the env's own ``ring_observations``."""
+    rng = np.random.default_rng(seed)
+    n = 9
+    lane = np.repeat([0, 1, 2], 3)
+    position = rng.permutation(np.linspace(0.0, RING_M, n, endpoint=False)) + rng.uniform(0, 5, n)
+    speed = 2.0 + 1.5 * lane + rng.uniform(0.0, 0.5, n)
+    phase, period = rng.uniform(0, 2 * np.pi, n), rng.uniform(8.0, 20.0, n)
+    changes = {80: (0, 1), 150: (4, -1), 230: (8, -1), 300: (1, 1)}  # step: (car, direction)
+    obs = []
+    for step in range(steps + 1):
+        obs.append(ring_observations(position, lane, speed, np.full(n, 5.0), RING_M, 3, RING_M))
+        accel = 0.4 * np.sin(2 * np.pi * step * DT / period + phase)
+        speed = np.clip(speed + accel * DT, 0.0, 10.0)
+        position = np.mod(position + speed * DT, RING_M)
+        if step in changes:
+            car, direction = changes[step]
+            lane[car] += direction
+    return Recording(vehicle_ids=[f"car{i}" for i in range(n)], is_agent=np.ones(n, dtype=bool),
+                     characters=np.full((n, 3), np.nan), v_target_mps=np.full(n, 3.5), obs_phys=np.array(obs),
+                     proto=np.full((steps, n, 2), np.nan), crashed=np.zeros(n, dtype=bool), dt_s=DT, seed=seed)
+
+
+def _rms(a: pd.DataFrame, b: pd.DataFrame, names: list[str]) -> float:
+    return float(np.sqrt(np.mean((a[names].to_numpy() - b[names].to_numpy()) ** 2)))
+
+
+def test_smoothing_a_noise_free_ring_changes_nothing_that_matters() -> None:
+    clean = recordings_frame([ring_recording()], META)
+    out = smooth_trajectories(clean, META)  # within 1 mm and 1 mm/s (a gap held at 0 alongside: < 1 mm)
+    np.testing.assert_allclose(out[list(OBS_PHYS_COLUMNS)], clean[list(OBS_PHYS_COLUMNS)], atol=1e-3)
+
+
+def test_smoothing_a_noisy_ring_recovers_the_states() -> None:
+    recording = ring_recording()
+    clean = recordings_frame([recording], META)
+    noisy = recordings_frame([recording], META, noise_std=0.05, seed=4)
+    out = smooth_trajectories(noisy, META)
+    speed, dv, dp = ["s_v"], [f"s_{n}" for n in CONTINUOUS if n.startswith("dv")], [f"s_{n}" for n in CONTINUOUS
+                                                                                     if n.startswith("dp")]
+    for names, gain in ((speed, 10.0), (dv, 2.0), (dp, 3.0)):
+        assert _rms(out, clean, names) < _rms(noisy, clean, names) / gain, names
+    given = smooth_trajectories(noisy, META, SmootherConfig(noise_std=0.05))
+    assert _rms(given, clean, dp) < _rms(noisy, clean, dp) / 3.0
+
+
+def test_the_smoother_fits_the_estimators_hook() -> None:
+    noisy = recordings_frame([ring_recording(steps=120)], META, noise_std=0.05, seed=5)
+    target = samples_from_trajectories(noisy, META, smoother=smooth_trajectories, vehicle_ids=["car0"])
+    assert target.samples.obs_scaled.shape == (1, 120, OBS_DIM)
+    expected = smooth_trajectories(noisy, META).query("vehicle_id == 'car0'").sort_values("step")
+    np.testing.assert_allclose(target.samples.obs_scaled[0].numpy(), expected[list(OBS_SCALED_COLUMNS)], atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("changes", "message"),
+    [({"jerk_grid_mps2": ()}, "jerk_grid_mps2"), ({"jump_sigma": 0.0}, "jump_sigma"),
+     ({"jump_window": 0}, "jump_window"), ({"jump_rounds": 1.5}, "jump_rounds"), ({"noise_std": -0.1}, "noise_std"),
+     ({"empty_share": 0.0}, "empty_share")],
+)
+def test_bad_config_names_the_field(changes: dict[str, object], message: str) -> None:
+    with pytest.raises(ValueError, match=f"smoother.{message}"):
+        SmootherConfig(**changes)  # type: ignore[arg-type]
+
+
+def test_missing_or_non_finite_columns_are_rejected() -> None:
+    table = single_lane_table(np.ones(5), np.zeros(5))
+    with pytest.raises(ValueError, match="accel_observed_mps2"):
+        smooth_trajectories(table.drop(columns="accel_observed_mps2"), ONE_LANE)
+    table.loc[2, "o_v"] = np.nan
+    with pytest.raises(ValueError, match="finite"):
+        smooth_trajectories(table, ONE_LANE)
