@@ -119,7 +119,12 @@ def _infer(args: argparse.Namespace) -> int:
 
     policy = load_policy(args.policy)
     df, meta = read_any_trajectories(args.trajectories, net=args.net, v_target_mps=args.target_velocity)
-    table = infer_characters(policy, df, meta, _estimator_config(args))
+    smoother = None
+    if args.smooth:
+        from character_rl.inference.smoothing import smooth_trajectories
+
+        smoother = smooth_trajectories
+    table = infer_characters(policy, df, meta, _estimator_config(args), smoother=smoother)
     path = write_csv(table, args.out)
     print(f"characters of {len(table)} vehicle(s) written to {path}")
     return 0
@@ -174,6 +179,8 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     i.add_argument("--net", default=None, help="the ring's .net.xml (for FCD input)")
     i.add_argument("--target-velocity", type=float, default=3.5, help="v* assumed for FCD vehicles (m/s)")
     _add_estimator_options(i)
+    i.add_argument("--smooth", action="store_true",
+                   help="estimate the states with a Kalman/RTS smoother first (for noisy observations)")
     i.add_argument("--out", required=True, help="output CSV, e.g. characters.csv")
     i.set_defaults(func=_infer)
 

@@ -14,7 +14,12 @@ from tqdm import tqdm
 
 from character_rl.config import from_dict
 from character_rl.env.core import EnvConfig, RingTraffic
-from character_rl.inference.estimator import EstimatorConfig, estimate_characters, samples_from_trajectories
+from character_rl.inference.estimator import (
+    EstimatorConfig,
+    Smoother,
+    estimate_characters,
+    samples_from_trajectories,
+)
 from character_rl.inference.export import characters_frame, summary_table
 from character_rl.inference.record import recordings_frame, trajectory_meta
 from character_rl.inference.schema import TrajectoryMeta, atomic_output, write_trajectories
@@ -136,24 +141,25 @@ def torch_threads(n: int) -> Iterator[None]:
 
 
 def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig,
-                     agents_only: bool = False, progress: bool = True) -> pd.DataFrame:
+                     agents_only: bool = False, progress: bool = True,
+                     smoother: Smoother | None = None) -> pd.DataFrame:
     """Every vehicle's estimated character, episode by episode (an `episode` column when there are several).
 
     Runs on one torch thread: the batched estimate is many small kernels, and on 2 shared cores one thread
     was 7x faster than two (66 s -> 9.4 s, 12 vehicles x 300 samples, 4 restarts).
     """
     with torch_threads(1):
-        return _infer_characters(policy, df, meta, config, agents_only, progress)
+        return _infer_characters(policy, df, meta, config, agents_only, progress, smoother)
 
 
 def _infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig,
-                      agents_only: bool, progress: bool) -> pd.DataFrame:
+                      agents_only: bool, progress: bool, smoother: Smoother | None) -> pd.DataFrame:
     frames = []
     episodes = sorted(int(e) for e in pd.unique(df["episode"]))
     for episode in episodes:
         rows = df[df["episode"] == episode]
         ids = list(pd.unique(rows.loc[rows["is_agent"], "vehicle_id"])) if agents_only else None
-        target = samples_from_trajectories(rows, meta, config, episode=episode, vehicle_ids=ids)
+        target = samples_from_trajectories(rows, meta, config, episode=episode, vehicle_ids=ids, smoother=smoother)
         result = estimate_characters(policy.actor, policy.character_space, target.samples, config, progress)
         truth = target.truth if np.isfinite(target.truth).any() else None
         frame = characters_frame(result, target.vehicle_ids, truth)

@@ -56,6 +56,10 @@ def test_infer_writes_one_row_per_vehicle_with_truth_and_errors(trajectories: Pa
     assert list(table.columns[:12]) == ESTIMATE_COLUMNS
     assert {"true_c1", "abs_err_c3"} <= set(table.columns) and len(table) == 6
     assert table[["c1", "c2", "c3"]].apply(lambda c: c.between(0, 2)).all().all()
+    smoothed = tmp_path / "smoothed.csv"
+    assert main(["infer", "--policy", str(policy_file), "--trajectories", str(trajectories), *FAST, "--smooth",
+                 "--out", str(smoothed)]) == 0
+    assert len(pd.read_csv(smoothed)) == 6
 
 
 def test_fcd_from_a_real_sumo_run_gives_every_vehicle_an_estimate(default_scenario: Path, policy_file: Path,
