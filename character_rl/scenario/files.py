@@ -16,13 +16,16 @@ from character_rl.sim.binaries import run_netconvert, sumo_version
 SCENARIO_FILE = "scenario.json"
 
 
-def check_range(field: str, value: float, low: float | None = None, high: float | None = None) -> None:
-    """Raise ValueError naming ``field`` and its allowed range when ``value`` falls outside it."""
-    ok = (low is None or value >= low) and (high is None or value <= high)
+def check_range(field: str, value: float, low: float | None = None, high: float | None = None,
+                integer: bool = False) -> None:
+    """Raise ValueError naming ``field`` and its allowed range when ``value`` falls outside it (or, with
+    ``integer``, is not a whole number)."""
+    ok = (low is None or value >= low) and (high is None or value <= high) and (not integer or int(value) == value)
     if not ok:
         lo = "-inf" if low is None else f"{low:g}"
         hi = "inf" if high is None else f"{high:g}"
-        raise ValueError(f"{field}: must be in [{lo}, {hi}], got {value:g}")
+        kind = "an integer" if integer else "a number"
+        raise ValueError(f"{field}: must be {kind} in [{lo}, {hi}], got {value:g}")
 
 
 def check_positive(field: str, value: float) -> None:

@@ -52,13 +52,11 @@ class RingSpec:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        check_range("lanes", self.lanes, 1, MAX_LANES)
-        if int(self.lanes) != self.lanes:
-            raise ValueError(f"lanes: must be an integer in [1, {MAX_LANES}], got {self.lanes}")
+        check_range("lanes", self.lanes, 1, MAX_LANES, integer=True)
         check_positive("length", self.length_m)
         check_positive("speed_limit", self.speed_limit_mps)
-        check_range("vehicles", self.vehicles, 0, None)
-        check_range("n_edges", self.n_edges, 2, 64)
+        check_range("vehicles", self.vehicles, 0, None, integer=True)
+        check_range("n_edges", self.n_edges, 2, 64, integer=True)
 
     @property
     def radius_m(self) -> float:

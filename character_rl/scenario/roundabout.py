@@ -47,12 +47,10 @@ class RoundaboutSpec:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        check_range("lanes", self.lanes, 1, MAX_LANES)
-        check_range("arm_lanes", self.arm_lanes, 1, MAX_LANES)
-        if int(self.lanes) != self.lanes or int(self.arms) != self.arms:
-            raise ValueError("lanes and arms: must be integers")
+        check_range("lanes", self.lanes, 1, MAX_LANES, integer=True)
+        check_range("arm_lanes", self.arm_lanes, 1, MAX_LANES, integer=True)
         check_positive("radius", self.radius_m)
-        check_range("arms", self.arms, 0, MAX_ARMS)
+        check_range("arms", self.arms, 0, MAX_ARMS, integer=True)
         check_positive("arm_length", self.arm_length_m)
         check_range("demand", self.demand_vph, 0, None)
         check_positive("speed_limit", self.speed_limit_mps)
