@@ -159,14 +159,18 @@ def test_stable_baselines3_td3_trains_on_the_gymnasium_env() -> None:
 
 def _two_agent_result(clipped: bool = False) -> StepResult:
     """A hand-made step of two agents: agent row 0 asked left, was refused and capped; row 1 kept its lane."""
+    accel_commanded, v_command, accel_applied = [0.5, -1.0], [3.0, 2.0], [0.25, -1.0]
+    lane_requested, lane_change = [1, 0], [0, 0]
+    accel_capped, lane_refused = [True, False], [True, False]
+    obs_phys = np.arange(28.0).reshape(2, 14)
+    terms, reward, accel_realised = [[1.0, -0.5, 0.0, -0.1], [0.5, 0.0, 0.0, 0.0]], [0.4, 0.5], [0.2, -1.0]
+    crashed, backstop_accel, backstop_lane = [False, False], [False, False], [False, False]
     return StepResult(
-        obs_scaled=np.zeros((2, 14), dtype=np.float32), obs_phys=np.arange(28.0).reshape(2, 14),
-        terms=np.array([[1.0, -0.5, 0.0, -0.1], [0.5, 0.0, 0.0, 0.0]]), reward=np.array([0.4, 0.5]),
-        crashed=np.array([False, False]), accel_commanded=np.array([0.5, -1.0]),
-        accel_applied=np.array([0.25, -1.0]), accel_realised=np.array([0.2, -1.0]),
-        lane_requested=np.array([1, 0]), lane_executed=np.array([0, 0]), lane_refused=np.array([True, False]),
-        accel_capped=np.array([True, False]), backstop_accel=np.array([False, False]),
-        backstop_lane=np.array([False, False]), clipped=np.array([clipped, False]),
+        np.zeros((2, 18), dtype=np.float32), 0,
+        np.array([accel_commanded, v_command, accel_applied]), np.array([lane_requested, lane_change]),
+        np.array([accel_capped, lane_refused, [clipped, False]]),
+        np.column_stack([obs_phys, terms, reward, accel_realised]), np.array([0, 0]),
+        np.array([crashed, backstop_accel, backstop_lane]),
     )
 
 

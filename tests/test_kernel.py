@@ -56,6 +56,21 @@ def test_ring_observations_of_an_empty_road_have_no_rows() -> None:
     assert kernel.ring_observations(empty, np.zeros(0, dtype=np.int64), empty, empty, 100.0, 2, 50.0).shape == (0, 14)
 
 
+@pytest.mark.parametrize("seed", range(20))
+def test_lane_observations_place_vehicles_by_lane_code_as_ring_position_does(seed: int) -> None:
+    (position, lane, speed, length), ring_m, n_lanes, sensing_m = _ring_case(seed)
+    offsets = np.array([0.0, ring_m / 3, 2 * ring_m / 3])  # three edges, n_lanes lanes each, code 0 = no lane
+    code_offset = np.concatenate([[np.nan], np.repeat(offsets, n_lanes)])
+    code_lane = np.concatenate([[-1], np.tile(np.arange(n_lanes), 3)])
+    p = np.mod(position, ring_m)
+    edge = np.minimum(p // (ring_m / 3), 2).astype(np.int64)
+    code, lane_pos = 1 + edge * n_lanes + lane, p - offsets[edge]
+    got = kernel.lane_observations(code, lane_pos, speed, length, code_offset, code_lane, ring_m, n_lanes, sensing_m)
+    expected = ring_observations(np.mod(offsets[edge] + lane_pos, ring_m), lane, speed, length, ring_m, n_lanes,
+                                 sensing_m)
+    assert np.array_equal(got, expected)
+
+
 def _reference_command(obs: np.ndarray, proto: np.ndarray, safety: SafetyConfig, n_lanes: int,
                        sensing_m: float) -> tuple[np.ndarray, ...]:
     """What RingTraffic.step computed with the numpy functions before SUMO, in kernel.command's order."""
@@ -70,9 +85,10 @@ def _reference_command(obs: np.ndarray, proto: np.ndarray, safety: SafetyConfig,
             (v_cmd - obs[:, I_V]) / DT)
 
 
-def _command_fields(packed: tuple[np.ndarray, np.ndarray, np.ndarray]) -> tuple[np.ndarray, ...]:
-    """kernel.command's packed rows in _reference_command's order."""
-    (accel, v_cmd, applied), (asked, lane_change), (capped, refused, clipped) = packed
+def _command_fields(packed: tuple[np.ndarray, np.ndarray, np.ndarray, int]) -> tuple[np.ndarray, ...]:
+    """kernel.command's packed rows in _reference_command's order (no NaN or inf among the proto-actions)."""
+    (accel, v_cmd, applied), (asked, lane_change), (capped, refused, clipped), n_bad = packed
+    assert n_bad == 0
     return accel, asked, capped, lane_change, refused, clipped, v_cmd, applied
 
 
@@ -115,6 +131,20 @@ def test_command_equals_the_reference_on_values_that_tie_at_the_thresholds(safet
         assert np.array_equal(g, e)
 
 
+def test_command_counts_proto_actions_with_nan_or_inf_and_zeroes_their_rows() -> None:
+    ring, ring_m, n_lanes, sensing_m = _ring_case(3)
+    obs = ring_observations(*ring, ring_m, n_lanes, sensing_m)[:4]
+    proto = _random_proto(np.random.default_rng(0), 4)
+    proto[1, 0], proto[3, 1] = np.nan, -np.inf
+    constants = _constants(SafetyConfig(), n_lanes, sensing_m)
+    real, lanes, flags, n_bad = kernel.command(obs, proto, constants)
+    assert n_bad == 2
+    assert (real[:, [1, 3]] == 0).all() and (lanes[:, [1, 3]] == 0).all() and not flags[:, [1, 3]].any()
+    fine = _command_fields(kernel.command(obs[[0, 2]], proto[[0, 2]], constants))
+    for got, expected in zip(_command_fields((real, lanes, flags, 0)), fine, strict=True):
+        assert np.array_equal(got[[0, 2]], expected)
+
+
 def _reference_outcome(obs_all: np.ndarray, rows: np.ndarray, obs_now: np.ndarray, applied: np.ndarray,
                        lane_change: np.ndarray, refused: np.ndarray, collided: np.ndarray, characters: np.ndarray,
                        v_target: np.ndarray, n_lanes: int, sensing_m: float, reward: RewardConfig
@@ -134,9 +164,14 @@ def _reference_outcome(obs_all: np.ndarray, rows: np.ndarray, obs_now: np.ndarra
     return obs, scaled, terms, total, crashed, accel_real, lane_exec, backstop_accel, backstop_lane
 
 
-def _outcome_fields(packed: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
-    """kernel.outcome's packed arrays in _reference_outcome's order."""
-    real, scaled, lane_exec, (crashed, backstop_accel, backstop_lane) = packed
+def _outcome(*args: np.ndarray | float) -> tuple[np.ndarray, ...]:
+    """kernel.outcome's packed arrays in _reference_outcome's order; the policy inputs' columns after the
+    scaled observation are filled beforehand and must stay as they were."""
+    n = len(args[1])  # rows
+    inputs = np.full((n, 18), 7.0, dtype=np.float32)
+    real, lane_exec, (crashed, backstop_accel, backstop_lane), n_crashed = kernel.outcome(*args, inputs)
+    assert n_crashed == crashed.sum() and (inputs[:, 14:] == 7.0).all()
+    scaled = inputs[:, :14]
     obs, terms = real[:, :14], real[:, 14:18]
     return obs, scaled, terms, real[:, 18], crashed, real[:, 19], lane_exec, backstop_accel, backstop_lane
 
@@ -155,7 +190,7 @@ def test_outcome_equals_the_reference_rewards_and_scaled_observations(seed: int)
     rows = np.where(rng.random(n) < 0.1, -1, rng.permutation(n))  # some left the road
     args = (obs_all, rows, obs_before, rng.uniform(-2.0, 2.0, n), rng.integers(-1, 2, n), rng.random(n) < 0.3,
             rng.random(n) < 0.05, rng.uniform(0.0, 2.0, (n, 3)), rng.uniform(0.5, V_MAX, n))
-    got = _outcome_fields(kernel.outcome(*args, _constants(SafetyConfig(), n_lanes, sensing_m, reward)))
+    got = _outcome(*args, _constants(SafetyConfig(), n_lanes, sensing_m, reward))
     expected = _reference_outcome(*args, n_lanes, sensing_m, reward)
     names = ("obs_phys", "obs_scaled", "terms", "reward", "crashed", "accel_realised", "lane_executed",
              "backstop_accel", "backstop_lane")

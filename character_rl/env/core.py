@@ -38,7 +38,7 @@ from character_rl.paths import default_scenario
 from character_rl.scenario.files import read_scenario
 from character_rl.scenario.population import AGENT_VTYPE, AgentGroup, BackgroundGroup, Population, place_on_ring
 from character_rl.scenario.ring import RingGeometry, route_id
-from character_rl.sim.session import Backend, SumoSession
+from character_rl.sim.session import Backend, LaneTable, SumoSession
 
 BACKSTOP_TOLERANCE_MPS2 = 0.05  # a realised acceleration further than this from the commanded one = backstop
 
@@ -79,25 +79,98 @@ class EnvConfig:
                           background=self.background)
 
 
-@dataclass
 class StepResult:
-    """What one step produced for the agents alive before it (arrays indexed like ``agent_ids``)."""
+    """What one step produced for the n agents alive before it (arrays indexed like them).
 
-    obs_scaled: np.ndarray  # [n, 14] at t+1
-    obs_phys: np.ndarray  # [n, 14] at t+1
-    terms: np.ndarray  # [n, 4] (R1, R2, R3, r_fail)
-    reward: np.ndarray  # [n]
-    crashed: np.ndarray  # [n] bool
-    accel_commanded: np.ndarray  # [n] m/s^2 before the safety layer
-    accel_applied: np.ndarray  # [n] m/s^2 after the safety layer and the speed bounds [0, v_max]
-    accel_realised: np.ndarray  # [n] m/s^2 measured from the speed change
-    lane_requested: np.ndarray  # [n] in {-1, 0, 1}
-    lane_executed: np.ndarray  # [n] the lane change that happened
-    lane_refused: np.ndarray  # [n] bool, by the safety layer or a missing lane
-    accel_capped: np.ndarray  # [n] bool
-    backstop_accel: np.ndarray  # [n] bool: SUMO changed the applied acceleration
-    backstop_lane: np.ndarray  # [n] bool: SUMO refused an approved lane change
-    clipped: np.ndarray  # [n] bool: the proto-action was outside [-1, 1] and got clipped
+    Holds the kernels' packed arrays (:func:`~character_rl.env.kernel.command` and
+    :func:`~character_rl.env.kernel.outcome`); each field is a view into them, made when read.
+    """
+
+    __slots__ = ("_command_flags", "_command_lanes", "_command_real", "_lane_executed", "_outcome_flags",
+                 "_outcome_real", "inputs", "n_crashed")
+
+    def __init__(self, inputs: np.ndarray, n_crashed: int, command_real: np.ndarray, command_lanes: np.ndarray,
+                 command_flags: np.ndarray, outcome_real: np.ndarray, lane_executed: np.ndarray,
+                 outcome_flags: np.ndarray) -> None:
+        self.inputs = inputs  # [n, 18] float32 policy inputs at t+1 (scaled observation, the reset's c and v*)
+        self.n_crashed = n_crashed
+        self._command_real, self._command_lanes, self._command_flags = command_real, command_lanes, command_flags
+        self._outcome_real, self._lane_executed, self._outcome_flags = outcome_real, lane_executed, outcome_flags
+
+    @property
+    def obs_scaled(self) -> np.ndarray:
+        """[n, 14] float32 at t+1."""
+        return self.inputs[:, :OBS_DIM]
+
+    @property
+    def obs_phys(self) -> np.ndarray:
+        """[n, 14] at t+1 (m, m/s, lane index)."""
+        return self._outcome_real[:, :OBS_DIM]
+
+    @property
+    def terms(self) -> np.ndarray:
+        """[n, 4] reward terms (R1, R2, R3, r_fail)."""
+        return self._outcome_real[:, OBS_DIM:kernel.REWARD_COLUMN]
+
+    @property
+    def reward(self) -> np.ndarray:
+        """[n] c . (R1, R2, R3) + r_fail."""
+        return self._outcome_real[:, kernel.REWARD_COLUMN]
+
+    @property
+    def accel_realised(self) -> np.ndarray:
+        """[n] m/s^2 measured from the speed change."""
+        return self._outcome_real[:, kernel.ACCEL_REALISED_COLUMN]
+
+    @property
+    def crashed(self) -> np.ndarray:
+        """[n] bool: collided, or left the road."""
+        return self._outcome_flags[0]
+
+    @property
+    def backstop_accel(self) -> np.ndarray:
+        """[n] bool: SUMO changed the applied acceleration."""
+        return self._outcome_flags[1]
+
+    @property
+    def backstop_lane(self) -> np.ndarray:
+        """[n] bool: SUMO refused an approved lane change."""
+        return self._outcome_flags[2]
+
+    @property
+    def lane_executed(self) -> np.ndarray:
+        """[n] the lane change that happened (-1, 0, 1)."""
+        return self._lane_executed
+
+    @property
+    def accel_commanded(self) -> np.ndarray:
+        """[n] m/s^2 before the safety layer."""
+        return self._command_real[0]
+
+    @property
+    def accel_applied(self) -> np.ndarray:
+        """[n] m/s^2 after the safety layer and the speed bounds [0, v_max]."""
+        return self._command_real[2]
+
+    @property
+    def lane_requested(self) -> np.ndarray:
+        """[n] in {-1, 0, 1}."""
+        return self._command_lanes[0]
+
+    @property
+    def accel_capped(self) -> np.ndarray:
+        """[n] bool: the safety layer lowered the acceleration."""
+        return self._command_flags[0]
+
+    @property
+    def lane_refused(self) -> np.ndarray:
+        """[n] bool: the requested lane change was refused, by the safety layer or a missing lane."""
+        return self._command_flags[1]
+
+    @property
+    def clipped(self) -> np.ndarray:
+        """[n] bool: the proto-action was outside [-1, 1] and got clipped."""
+        return self._command_flags[2]
 
 
 class RingTraffic:
@@ -137,6 +210,7 @@ class RingTraffic:
         self._vehicle_ids: list[str] = []
         self._index: dict[str, int] = {}
         self._lengths = np.zeros(0)
+        self._code_offset_m, self._code_lane = np.zeros(0), np.zeros(0, dtype=np.int64)  # per lane code
         # Known between steps, refreshed only when an agent leaves or the vehicle snapshot changes:
         self._alive_idx = np.arange(config.n_agents)  # indices into agent_ids of the alive agents
         self._alive_ids = list(self.agent_ids)
@@ -144,6 +218,8 @@ class RingTraffic:
         self._inputs = np.zeros((config.n_agents, POLICY_INPUT_DIM), dtype=np.float32)  # c and v* columns
         self._alive_characters = self.characters
         self._alive_v_target = self.v_target
+        self._alive_inputs = self._inputs
+        self._nobody = np.zeros(config.n_agents, dtype=bool)
 
     # ---- episode ----------------------------------------------------------------------------------------
     def reset(self, seed: int, characters: np.ndarray, v_target: np.ndarray) -> None:
@@ -194,10 +270,20 @@ class RingTraffic:
         if changed:
             self._vehicle_ids, self._index = state.ids, state.index
             self._lengths = self.sim.vehicle_lengths(state.ids)
-        position = self.geometry.ring_position(state.edge, state.lane_position_m)
-        self._obs_phys_all = kernel.ring_observations(position, state.lane_index, state.speed_mps, self._lengths,
-                                                      self.geometry.length_m, self.n_lanes, self.sensing_range_m)
+        if len(state.lanes.edge) != len(self._code_lane):  # lanes seen for the first time
+            self._learn_lanes(state.lanes)
+        self._obs_phys_all = kernel.lane_observations(
+            state.lane_code, state.lane_position_m, state.speed_mps, self._lengths, self._code_offset_m,
+            self._code_lane, self.geometry.length_m, self.n_lanes, self.sensing_range_m)
         return changed
+
+    def _learn_lanes(self, lanes: LaneTable) -> None:
+        """Ring offset (m) and lane index of every lane code (code 0, no lane, has no position: NaN)."""
+        off_ring = sorted(set(lanes.edge[1:]) - set(self.geometry.edge_offset_m))
+        if off_ring:
+            raise RuntimeError(f"vehicles on edge(s) {off_ring}, which are not part of the ring of {self.scenario}")
+        self._code_offset_m = np.array([np.nan] + [self.geometry.edge_offset_m[e] for e in lanes.edge[1:]])
+        self._code_lane = np.array(lanes.index, dtype=np.int64)
 
     def _refresh_agents(self) -> None:
         """Recompute what depends on who is alive and on the snapshot's row order."""
@@ -206,6 +292,8 @@ class RingTraffic:
         self._agent_rows = np.array([self._index[a] for a in self._alive_ids], dtype=np.int64)
         self._alive_characters = self.characters[self._alive_idx]
         self._alive_v_target = self.v_target[self._alive_idx]
+        self._alive_inputs = self._inputs[self._alive_idx]
+        self._nobody = np.zeros(len(self._alive_idx), dtype=bool)  # collided, in a step without collisions
 
     def agent_rows(self) -> np.ndarray:
         """Rows of the alive agents in the current vehicle snapshot."""
@@ -233,40 +321,37 @@ class RingTraffic:
     # ---- one step ---------------------------------------------------------------------------------------
     def step(self, proto: np.ndarray) -> StepResult:
         """Apply proto-actions [n_alive, 2] of the alive agents for one step of ``step_length_s``."""
-        proto = self._check_proto(proto)
+        proto = self._check_shape(proto)
         obs_now = self._obs_phys_all[self._agent_rows]
-        (accel_cmd, v_cmd, applied), (lane_req, lane_change), (capped, refused, clipped) = kernel.command(
-            obs_now, proto, self._constants)
-        self._command(v_cmd, lane_change, obs_now[:, I_K])
-        collided = self._collided(self.sim.step())
-        self.step_count += 1
-        changed = self._observe()
-        rows = self._rows_after() if changed else self._agent_rows
-        real, obs_scaled, lane_exec, (crashed, backstop_accel, backstop_lane) = kernel.outcome(
-            self._obs_phys_all, rows, obs_now, applied, lane_change, refused, collided, self._alive_characters,
-            self._alive_v_target, self._constants)
-        result = StepResult(
-            obs_scaled=obs_scaled, obs_phys=real[:, :OBS_DIM], terms=real[:, OBS_DIM:kernel.REWARD_COLUMN],
-            reward=real[:, kernel.REWARD_COLUMN], crashed=crashed, accel_commanded=accel_cmd,
-            accel_applied=applied, accel_realised=real[:, kernel.ACCEL_REALISED_COLUMN], lane_requested=lane_req,
-            lane_executed=lane_exec, lane_refused=refused, accel_capped=capped, backstop_accel=backstop_accel,
-            backstop_lane=backstop_lane, clipped=clipped,
-        )
-        if changed or crashed.any():
-            self.alive[self._alive_idx[crashed]] = False
-            self._refresh_agents()
-        return result
-
-    def _check_proto(self, proto: np.ndarray) -> np.ndarray:
-        """The proto-actions [n_alive, 2] as a float64 array, checked for shape and NaN / inf."""
-        proto = np.ascontiguousarray(proto, dtype=np.float64)
-        n = len(self._alive_ids)
-        if proto.shape != (n, ACTION_DIM):
-            raise ValueError(f"action: expected shape ({n}, {ACTION_DIM}) for the alive agents, got {proto.shape}")
-        if not np.isfinite(proto).all():
+        command_real, command_lanes, command_flags, n_bad = kernel.command(obs_now, proto, self._constants)
+        if n_bad:
             finite = np.isfinite(proto).all(axis=1).tolist()
             bad = [a for a, ok in zip(self._alive_ids, finite, strict=True) if not ok]
             raise ValueError(f"action: NaN or inf in the action of {bad}")
+        lane_change = command_lanes[1]
+        self._command(command_real[1], lane_change, obs_now[:, I_K])
+        collided = self.sim.step()
+        crashed_now = self._collided(collided) if collided else self._nobody
+        self.step_count += 1
+        changed = self._observe()
+        rows = self._rows_after() if changed else self._agent_rows
+        inputs = self._alive_inputs.copy()
+        outcome_real, lane_executed, outcome_flags, n_crashed = kernel.outcome(
+            self._obs_phys_all, rows, obs_now, command_real[2], lane_change, command_flags[1], crashed_now,
+            self._alive_characters, self._alive_v_target, self._constants, inputs)
+        result = StepResult(inputs, n_crashed, command_real, command_lanes, command_flags, outcome_real,
+                            lane_executed, outcome_flags)
+        if changed or n_crashed:
+            self.alive[self._alive_idx[result.crashed]] = False
+            self._refresh_agents()
+        return result
+
+    def _check_shape(self, proto: np.ndarray) -> np.ndarray:
+        """The proto-actions [n_alive, 2] as a float64 array, checked for shape (the kernel finds NaN / inf)."""
+        proto = np.ascontiguousarray(proto, dtype=np.float64)
+        if proto.shape != (len(self._alive_ids), ACTION_DIM):
+            raise ValueError(f"action: expected shape ({len(self._alive_ids)}, {ACTION_DIM}) for the alive agents, "
+                             f"got {proto.shape}")
         return proto
 
     def _command(self, v_cmd: np.ndarray, lane_change: np.ndarray, lane_now: np.ndarray) -> None:
@@ -278,13 +363,11 @@ class RingTraffic:
             self.sim.request_lane_changes([self._alive_ids[i] for i in movers], lanes)
 
     def _collided(self, collided: list[str]) -> np.ndarray:
-        """Which alive agents collided in the last step (bool [n_alive]); they are taken off the road."""
-        crashed = np.zeros(len(self._alive_ids), dtype=bool)
-        if collided:
-            hit = set(collided)
-            crashed[:] = [a in hit for a in self._alive_ids]
-            for i in np.flatnonzero(crashed):
-                self.sim.remove_vehicle(self._alive_ids[i])
+        """Which alive agents are among the ``collided`` vehicles (bool [n_alive]); they are taken off the road."""
+        hit = set(collided)
+        crashed = np.array([a in hit for a in self._alive_ids], dtype=bool)
+        for i in np.flatnonzero(crashed):
+            self.sim.remove_vehicle(self._alive_ids[i])
         return crashed
 
     def _rows_after(self) -> np.ndarray:

@@ -5,14 +5,17 @@ The numpy functions of :mod:`~character_rl.env.observation`, :mod:`~character_rl
 ring of a few dozen vehicles each of their numpy calls costs its fixed ~1 us whatever the size, and one
 step makes a few hundred of them; these kernels do the same math in plain loops, one call per phase:
 
-* :func:`ring_observations` -- every vehicle's physical observation [N, 14];
+* :func:`ring_observations` -- every vehicle's physical observation [N, 14] (:func:`lane_observations`:
+  the same from SUMO's lane codes and lane positions);
 * :func:`command` -- proto-actions -> commanded acceleration and lane change -> safety layer -> the speed
   sent to SUMO;
 * :func:`outcome` -- what the step did: realised acceleration, executed lane change, SUMO's backstops,
   the reward terms and rewards, the scaled observations.
 
-Handing an array back to Python costs ~0.5 us, so :func:`command` and :func:`outcome` pack their results
-into one array per dtype, one row or column per quantity, which the caller slices into views.
+Each is a thin Python function that allocates the output arrays and passes them to its compiled
+``_..._into`` twin: numba hands an array it returns back to Python at ~0.5 us each, one passed in at
+~0.1 us. For the same reason :func:`command` and :func:`outcome` pack their results into one array per
+dtype, one row or column per quantity, which the caller slices into views.
 
 They perform the same floating-point operations in the same order as the reference, so their results
 are bit-identical to it, except the character-weighted reward sum (equal within 1e-12; numpy's einsum
@@ -110,10 +113,18 @@ def _by_lane(lane: np.ndarray, n_lanes: int) -> tuple[np.ndarray, np.ndarray]:
     return rows, start
 
 
-@njit(cache=True)
 def ring_observations(position_m: np.ndarray, lane: np.ndarray, speed_mps: np.ndarray, length_m: np.ndarray,
                       ring_length_m: float, n_lanes: int, sensing_range_m: float) -> np.ndarray:
-    """:func:`character_rl.env.observation.ring_observations` (inputs already checked): [N, 14] in m, m/s.
+    """:func:`character_rl.env.observation.ring_observations` (inputs already checked): [N, 14] in m, m/s."""
+    obs = np.empty((position_m.shape[0], OBS_DIM))
+    _ring_observations_into(position_m, lane, speed_mps, length_m, ring_length_m, n_lanes, sensing_range_m, obs)
+    return obs
+
+
+@njit(cache=True)
+def _ring_observations_into(position_m: np.ndarray, lane: np.ndarray, speed_mps: np.ndarray, length_m: np.ndarray,
+                            ring_length_m: float, n_lanes: int, sensing_range_m: float, obs: np.ndarray) -> None:
+    """:func:`ring_observations`, written into ``obs``.
 
     Each vehicle scans the vehicles of its three lanes in ascending row order, so that of several at the
     same distance the first is taken, as numpy's argmin does; the scan is written with conditional
@@ -125,7 +136,6 @@ def ring_observations(position_m: np.ndarray, lane: np.ndarray, speed_mps: np.nd
     for i in range(n):
         p[i] = np.mod(position_m[i], ring)
     rows, start = _by_lane(lane, n_lanes)
-    obs = np.empty((n, OBS_DIM))
     for i in range(n):
         obs[i, I_V] = speed_mps[i]
         obs[i, I_K] = lane[i]
@@ -150,7 +160,32 @@ def ring_observations(position_m: np.ndarray, lane: np.ndarray, speed_mps: np.nd
                 blank = missing or gap > sensing_range_m
                 obs[i, _DP + col] = 0.0 if missing else min(gap, sensing_range_m)
                 obs[i, _DV + col] = 0.0 if blank else speed_mps[other] - speed_mps[i]
+
+
+def lane_observations(lane_code: np.ndarray, lane_position_m: np.ndarray, speed_mps: np.ndarray,
+                      length_m: np.ndarray, code_offset_m: np.ndarray, code_lane: np.ndarray, ring_length_m: float,
+                      n_lanes: int, sensing_range_m: float) -> np.ndarray:
+    """:func:`ring_observations` [N, 14] of vehicles given by lane (a code, as SUMO reads come) and lane
+    position (m): ``code_offset_m[code]`` is the ring position (m) where that lane's edge starts,
+    ``code_lane[code]`` its lane index, as :meth:`~character_rl.scenario.ring.RingGeometry.ring_position`
+    has them."""
+    obs = np.empty((lane_code.shape[0], OBS_DIM))
+    _lane_observations_into(lane_code, lane_position_m, speed_mps, length_m, code_offset_m, code_lane,
+                            ring_length_m, n_lanes, sensing_range_m, obs)
     return obs
+
+
+@njit(cache=True)
+def _lane_observations_into(lane_code: np.ndarray, lane_position_m: np.ndarray, speed_mps: np.ndarray,
+                            length_m: np.ndarray, code_offset_m: np.ndarray, code_lane: np.ndarray,
+                            ring_length_m: float, n_lanes: int, sensing_range_m: float, obs: np.ndarray) -> None:
+    """:func:`lane_observations`, written into ``obs`` (see :func:`_command_into`)."""
+    n = lane_code.shape[0]
+    position, lane = np.empty(n), np.empty(n, dtype=np.int64)
+    for i in range(n):
+        position[i] = np.mod(code_offset_m[lane_code[i]] + lane_position_m[i], ring_length_m)
+        lane[i] = code_lane[lane_code[i]]
+    _ring_observations_into(position, lane, speed_mps, length_m, ring_length_m, n_lanes, sensing_range_m, obs)
 
 
 # ---- safety layer ---------------------------------------------------------------------------------------
@@ -198,27 +233,41 @@ def _lane_bin(a: float, c: np.ndarray) -> int:
     return int(min(max(np.floor(c[LANE_BIN_SCALE] * (a + c[LANE_BIN_SHIFT]) + _EDGE_TOLERANCE), -w), w))
 
 
-@njit(cache=True)
-def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Proto-actions [n, 2] of n vehicles observing ``obs`` [n, 14] -> three packed arrays, one row per
-    quantity (one array each per dtype, as each returned array costs ~0.5 us to hand back to Python):
-    ``real`` [3, n] float64 (accel_commanded, v_command, accel_applied), ``lanes`` [2, n] int64
-    (lane_requested, lane_change), ``flags`` [3, n] bool (accel_capped, lane_refused, clipped).
+    quantity (one array each per dtype), and the number of proto-actions with a NaN or inf: ``real``
+    [3, n] float64 (accel_commanded, v_command, accel_applied), ``lanes`` [2, n] int64 (lane_requested,
+    lane_change), ``flags`` [3, n] bool (accel_capped, lane_refused, clipped).
 
     The proto-actions are clipped to [-1, 1] (``clipped``: a value was outside); the safety layer
     (:func:`character_rl.env.safety.apply_safety`) acts on the commands and lets ``lane_change`` through;
     ``v_command`` is the speed (m/s) to send, the speed after the capped acceleration within [0, v_max],
-    and ``accel_applied`` its acceleration (m/s^2).
+    and ``accel_applied`` its acceleration (m/s^2). A row with a NaN or inf gets zeros (and no lane change).
     """
     n = obs.shape[0]
     real, lanes, flags = np.empty((3, n)), np.empty((2, n), dtype=np.int64), np.empty((3, n), dtype=np.bool_)
+    return real, lanes, flags, _command_into(obs, proto, c, real, lanes, flags)
+
+
+@njit(cache=True)
+def _command_into(obs: np.ndarray, proto: np.ndarray, c: np.ndarray, real: np.ndarray, lanes: np.ndarray,
+                  flags: np.ndarray) -> int:
+    """:func:`command`, written into the arrays given (numba hands a returned array back to Python at
+    ~0.5 us each, a passed one at ~0.1 us); returns the number of rows with a NaN or inf."""
     accel_cmd, v_cmd, applied = real[0], real[1], real[2]
     asked, executed = lanes[0], lanes[1]
     capped, refused, clipped = flags[0], flags[1], flags[2]
     dt = c[DT_S]
-    for i in range(n):
+    bad = 0
+    for i in range(obs.shape[0]):
         o = obs[i]
         a, b = proto[i, 0], proto[i, 1]
+        if not (math.isfinite(a) and math.isfinite(b)):
+            bad += 1
+            accel_cmd[i] = v_cmd[i] = applied[i] = 0.0
+            asked[i] = executed[i] = 0
+            capped[i] = refused[i] = clipped[i] = False
+            continue
         clipped[i] = abs(a) > 1.0 or abs(b) > 1.0
         a, b = min(max(a, -1.0), 1.0), min(max(b, -1.0), 1.0)
         accel_cmd[i] = c[A_MIN] + (a + 1.0) * 0.5 * (c[A_MAX] - c[A_MIN])
@@ -234,7 +283,7 @@ def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray) -> tuple[np.ndarr
         capped[i] = accel_cmd[i] > cap
         v_cmd[i] = min(max(o[I_V] + (cap if capped[i] else accel_cmd[i]) * dt, 0.0), c[V_MAX])
         applied[i] = (v_cmd[i] - o[I_V]) / dt
-    return real, lanes, flags
+    return bad
 
 
 # ---- outcome --------------------------------------------------------------------------------------------
@@ -267,14 +316,14 @@ def _scale_into(o: np.ndarray, c: np.ndarray, out: np.ndarray) -> None:
         out[k] = min(max(x, -1.0), 1.0)
 
 
-@njit(cache=True)
 def outcome(obs_all: np.ndarray, rows: np.ndarray, obs_now: np.ndarray, applied: np.ndarray,
             lane_change: np.ndarray, refused: np.ndarray, collided: np.ndarray, characters: np.ndarray,
-            v_target: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """What one step did to n agents -> four packed arrays (one per dtype, see :func:`command`):
-    ``real`` [n, 20] float64 (columns: obs_phys 0-13, terms (R1, R2, R3, r_fail) 14-17, reward 18,
-    accel_realised 19), ``obs_scaled`` [n, 14] float32, ``lane_executed`` [n] int64, ``flags`` [3, n] bool
-    (crashed, backstop_accel, backstop_lane).
+            v_target: np.ndarray, c: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+    """What one step did to n agents -> three packed arrays (one per dtype, see :func:`command`) and the
+    number that crashed: ``real`` [n, 20] float64 (columns: obs_phys 0-13, terms (R1, R2, R3, r_fail)
+    14-17, reward 18, accel_realised 19), ``lane_executed`` [n] int64, ``flags`` [3, n] bool (crashed,
+    backstop_accel, backstop_lane). The scaled observations (float32) go into the first 14 columns of
+    ``inputs`` [n, >= 14], the agents' policy inputs, whose other columns the caller has filled.
 
     ``rows``: their rows in ``obs_all`` after the step, -1 for one no longer on the road (it keeps its
     observation ``obs_now`` and counts as crashed, like one in ``collided``). ``applied``, ``lane_change``,
@@ -283,17 +332,27 @@ def outcome(obs_all: np.ndarray, rows: np.ndarray, obs_now: np.ndarray, applied:
     c . (R1, R2, R3) + the r_fail term.
     """
     n = rows.shape[0]
-    real = np.empty((n, OUTCOME_COLUMNS))
+    real, lane_exec, flags = np.empty((n, OUTCOME_COLUMNS)), np.empty(n, dtype=np.int64), np.empty((3, n), np.bool_)
+    crashed = _outcome_into(obs_all, rows, obs_now, applied, lane_change, refused, collided, characters, v_target,
+                            c, real, inputs, lane_exec, flags)
+    return real, lane_exec, flags, crashed
+
+
+@njit(cache=True)
+def _outcome_into(obs_all: np.ndarray, rows: np.ndarray, obs_now: np.ndarray, applied: np.ndarray,
+                  lane_change: np.ndarray, refused: np.ndarray, collided: np.ndarray, characters: np.ndarray,
+                  v_target: np.ndarray, c: np.ndarray, real: np.ndarray, inputs: np.ndarray, lane_exec: np.ndarray,
+                  flags: np.ndarray) -> int:
+    """:func:`outcome`, written into the arrays given (see :func:`_command_into`); returns the crash count."""
     obs, terms = real[:, :OBS_DIM], real[:, OBS_DIM:REWARD_COLUMN]
     reward, accel_real = real[:, REWARD_COLUMN], real[:, ACCEL_REALISED_COLUMN]
-    scaled = np.empty((n, OBS_DIM), dtype=np.float32)
-    lane_exec = np.empty(n, dtype=np.int64)
-    flags = np.empty((3, n), dtype=np.bool_)
     crashed, backstop_accel, backstop_lane = flags[0], flags[1], flags[2]
-    for i in range(n):
+    n_crashed = 0
+    for i in range(rows.shape[0]):
         present = rows[i] >= 0
         obs[i] = obs_all[rows[i]] if present else obs_now[i]
         crashed[i] = collided[i] or not present
+        n_crashed += crashed[i]
         accel_real[i] = (obs[i, I_V] - obs_now[i, I_V]) / c[DT_S]
         lane_exec[i] = int(obs[i, I_K] - obs_now[i, I_K])
         backstop_accel[i] = present and abs(accel_real[i] - applied[i]) > c[BACKSTOP_TOLERANCE]
@@ -301,5 +360,5 @@ def outcome(obs_all: np.ndarray, rows: np.ndarray, obs_now: np.ndarray, applied:
         _reward_terms(obs_now[i], obs[i], lane_exec[i], refused[i], crashed[i], v_target[i], c, terms[i])
         ch = characters[i]
         reward[i] = ch[0] * terms[i, 0] + ch[1] * terms[i, 1] + ch[2] * terms[i, 2] + terms[i, 3]
-        _scale_into(obs[i], c, scaled[i])
-    return real, scaled, lane_exec, flags
+        _scale_into(obs[i], c, inputs[i])
+    return n_crashed

@@ -52,6 +52,7 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         self.core = RingTraffic(self.config, gui=render_mode == "human")
         self.possible_agents = list(self.core.agent_ids)
         self.agents: list[str] = []
+        self._agent_set: frozenset[str] = frozenset()  # of agents, to check an action dict's keys quickly
         self._obs_space = spaces.Box(-1.0, 1.0, shape=(POLICY_INPUT_DIM,), dtype=np.float32)
         self._act_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
         self._np_random = np.random.default_rng(self.config.seed)
@@ -88,7 +89,7 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
                                  f"got {v[0]}")
             v_target[self.possible_agents.index(agent)] = v[0]
         self.core.reset(episode_seed, chars, v_target)
-        self.agents = list(self.possible_agents)
+        self._set_agents(list(self.possible_agents))
         phys, scaled = self.core.observations()
         x = self.core.policy_inputs(scaled)
         obs = {a: x[i] for i, a in enumerate(self.agents)}
@@ -102,31 +103,31 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         if not self.agents:
             raise RuntimeError("step() called with no alive agents: call reset() first")
         before = self.agents
-        proto = self._proto_actions(actions)
-        rows = self.core.alive.nonzero()[0]
-        result = self.core.step(proto)
-        x = self.core.policy_inputs(result.obs_scaled, rows)
+        result = self.core.step(self._proto_actions(actions))
         truncated = self.core.truncated
-        obs = dict(zip(before, x, strict=True))
+        obs = dict(zip(before, result.inputs, strict=True))
         rew = dict(zip(before, result.reward.tolist(), strict=True))
         term = dict(zip(before, result.crashed.tolist(), strict=True))
         trunc = dict.fromkeys(before, truncated)
         infos = step_infos(result, before)
         if truncated:
-            self.agents = []
-        elif result.crashed.any():
-            self.agents = [a for a in before if not term[a]]
+            self._set_agents([])
+        elif result.n_crashed:
+            self._set_agents([a for a in before if not term[a]])
         return obs, rew, term, trunc, infos
+
+    def _set_agents(self, agents: list[AgentID]) -> None:
+        self.agents, self._agent_set = agents, frozenset(agents)
 
     def _proto_actions(self, actions: dict[AgentID, np.ndarray]) -> np.ndarray:
         """The alive agents' actions as one [n, 2] array, with a clear error naming any bad agent."""
-        if actions.keys() != set(self.agents):
+        if actions.keys() != self._agent_set:
             extra = set(actions) - set(self.agents)
             if extra:
                 raise ValueError(f"actions: unknown or finished agent id(s) {sorted(extra)}")
             raise ValueError(f"actions: no action for agent(s) {[a for a in self.agents if a not in actions]}")
         try:
-            proto = np.array([actions[a] for a in self.agents], dtype=np.float64)
+            proto = np.array(list(map(actions.__getitem__, self.agents)), dtype=np.float64)
         except ValueError:  # ragged shapes: found and named below
             proto = np.empty(0)
         if proto.shape != (len(self.agents), ACTION_DIM):

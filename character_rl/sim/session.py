@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import operator
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from enum import Enum
 from functools import cached_property
@@ -32,24 +32,71 @@ SPEED_MODE_DEFAULT = 31
 LANE_CHANGE_MODE_AGENT = 512
 LANE_CHANGE_MODE_RAW = 0  # requested changes happen even into an occupied gap
 LANE_CHANGE_MODE_DEFAULT = 1621
-_SUBSCRIBED = (tc.VAR_ROAD_ID, tc.VAR_LANEPOSITION, tc.VAR_LANE_INDEX, tc.VAR_SPEED)
-_read_subscription = operator.itemgetter(*_SUBSCRIBED)  # one vehicle's results -> (edge, pos, lane, speed)
+# A subscription reports these per vehicle: lane id (-> edge and lane index), lane position, speed.
+_SUBSCRIBED = (tc.VAR_LANE_ID, tc.VAR_LANEPOSITION, tc.VAR_SPEED)
+_read_subscription = operator.itemgetter(*_SUBSCRIBED)  # one vehicle's results -> (lane id, pos, speed)
 
 _libsumo_owner: SumoSession | None = None
 
 
-class _LaneIds(dict[str, tuple[str, int]]):
-    """Lane id -> (edge id, lane index), parsed on first sight: SUMO names lane k of edge e ``e_k``; a
-    vehicle on no lane has lane id "" and, like ``getRoadID`` / ``getLaneIndex`` say, edge "" and an
-    invalid index."""
+class LaneTable(dict[str, int]):
+    """Lane id -> a small integer code, numbered in order of first sight and never renumbered; ``edge[code]``
+    and ``index[code]`` are that lane's edge id and lane index (SUMO names lane k of edge e ``e_k``). Code 0
+    is a vehicle on no lane (lane id ""): edge "" and, as ``getLaneIndex`` says then, an invalid index."""
 
     def __init__(self) -> None:
-        super().__init__({"": ("", tc.INVALID_INT_VALUE)})
+        super().__init__({"": 0})
+        self.edge: list[str] = [""]
+        self.index: list[int] = [tc.INVALID_INT_VALUE]
 
-    def __missing__(self, lane_id: str) -> tuple[str, int]:
+    def __missing__(self, lane_id: str) -> int:
         edge, _, index = lane_id.rpartition("_")
-        self[lane_id] = parsed = (edge, int(index))
-        return parsed
+        self[lane_id] = code = len(self.edge)
+        self.edge.append(edge)
+        self.index.append(int(index))
+        return code
+
+
+@dataclass(frozen=True)
+class _VehicleCalls:
+    """The per-step SUMO calls: the per-vehicle ones of a read and of a command, the collisions of the step
+    and whether it may have changed the set of vehicles. On libsumo these are its compiled functions
+    themselves (``libsumo._libsumo``), skipping the Python wrapper libsumo puts around each (~0.1 us a
+    call, a few hundred calls a step); over TraCI, the connection's methods (and, as each call is a round
+    trip there, no cheap checks: the set of vehicles is read anew every time)."""
+
+    id_list: Callable[[], tuple[str, ...]]
+    lane_id: Callable[[str], str]
+    lane_position: Callable[[str], float]
+    speed: Callable[[str], float]
+    set_speed: Callable[[str, float], None]
+    change_lane: Callable[[str, int, float], None]
+    collided: Callable[[], list[str]]
+    roster_moved: Callable[[], bool]  # did vehicles depart, arrive or teleport in the last step?
+
+    @classmethod
+    def of(cls, api: ModuleType, backend: Backend) -> _VehicleCalls:
+        if backend is Backend.LIBSUMO:
+            import libsumo._libsumo as compiled
+
+            colliding, colliding_ids = (compiled.simulation_getCollidingVehiclesNumber,
+                                        compiled.simulation_getCollidingVehiclesIDList)
+            departed, arrived, teleported = (compiled.simulation_getDepartedNumber,
+                                             compiled.simulation_getArrivedNumber,
+                                             compiled.simulation_getStartingTeleportNumber)
+
+            def collided() -> list[str]:
+                return list(colliding_ids()) if colliding() else []
+
+            def roster_moved() -> bool:
+                return bool(departed() or arrived() or teleported())
+
+            return cls(compiled.vehicle_getIDList, compiled.vehicle_getLaneID, compiled.vehicle_getLanePosition,
+                       compiled.vehicle_getSpeed, compiled.vehicle_setSpeed, compiled.vehicle_changeLane, collided,
+                       roster_moved)
+        v, sim = api.vehicle, api.simulation
+        return cls(v.getIDList, v.getLaneID, v.getLanePosition, v.getSpeed, v.setSpeed, v.changeLane,
+                   lambda: list(sim.getCollidingVehiclesIDList()), lambda: True)
 
 
 class Backend(str, Enum):
@@ -61,28 +108,32 @@ class Backend(str, Enum):
 
 @dataclass
 class VehicleStates:
-    """A snapshot of every vehicle: ids, edge, lane position (m, front bumper), lane index, speed (m/s)."""
+    """A snapshot of every vehicle: ids, lane (a code of ``lanes``), lane position (m, front bumper), speed
+    (m/s); the edge and lane index of each vehicle follow from its lane code."""
 
     ids: list[str]
-    edge: list[str]
+    lane_code: np.ndarray
     lane_position_m: np.ndarray
-    lane_index: np.ndarray
     speed_mps: np.ndarray
+    lanes: LaneTable
 
     @cached_property
     def index(self) -> dict[str, int]:
         """Row of each vehicle id."""
         return {vid: i for i, vid in enumerate(self.ids)}
 
+    @cached_property
+    def edge(self) -> list[str]:
+        """Edge id of each vehicle."""
+        return [self.lanes.edge[code] for code in self.lane_code.tolist()]
+
+    @cached_property
+    def lane_index(self) -> np.ndarray:
+        """Lane index of each vehicle (int64)."""
+        return np.array(self.lanes.index, dtype=np.int64)[self.lane_code]
+
     def __len__(self) -> int:
         return len(self.ids)
-
-
-def _states(ids: list[str], edge: list[str], lane_position_m: Sequence[float], lane_index: Sequence[int],
-            speed_mps: Sequence[float]) -> VehicleStates:
-    """A VehicleStates from its columns, with the numeric ones as float64 / int64 arrays."""
-    return VehicleStates(ids, edge, np.array(lane_position_m, dtype=np.float64),
-                         np.array(lane_index, dtype=np.int64), np.array(speed_mps, dtype=np.float64))
 
 
 class SumoSession:
@@ -121,7 +172,9 @@ class SumoSession:
         self.extra_args = list(extra_args)
         self.api: ModuleType | None = None
         self._lengths: dict[str, float] = {}
-        self._lane_ids = _LaneIds()
+        self.lanes = LaneTable()
+        self._calls: _VehicleCalls | None = None
+        self._roster: list[str] | None = None  # the sorted vehicle ids, while no step can have changed them
         self._subscribed: set[str] = set()
         self.collisions: list[str] = []
 
@@ -171,6 +224,7 @@ class SumoSession:
             label = f"character_rl_{id(self)}"
             traci.start(self.command(), label=label)
             self.api = traci.getConnection(label)
+        self._calls = _VehicleCalls.of(self.api, self.backend)
         self._reset_bookkeeping()
         return self
 
@@ -192,7 +246,7 @@ class SumoSession:
         finally:
             if _libsumo_owner is self:
                 _libsumo_owner = None
-            self.api = None
+            self.api = self._calls = None
 
     def __enter__(self) -> SumoSession:
         return self.start()
@@ -206,7 +260,13 @@ class SumoSession:
             raise RuntimeError("the SUMO session is not running: call start() or use it as a context manager")
         return self.api
 
+    def _vehicle_calls(self) -> _VehicleCalls:
+        self._require()
+        assert self._calls is not None  # set whenever api is
+        return self._calls
+
     def _reset_bookkeeping(self) -> None:
+        self._roster = None
         self._lengths.clear()
         self._subscribed.clear()
         self.collisions = []
@@ -218,9 +278,11 @@ class SumoSession:
 
     def step(self) -> list[str]:
         """Advance one step; return the ids of vehicles that collided during it."""
-        api = self._require()
+        api, calls = self._require(), self._vehicle_calls()
         api.simulationStep()
-        self.collisions = list(api.simulation.getCollidingVehiclesIDList())
+        self.collisions = calls.collided()
+        if self.collisions or calls.roster_moved():
+            self._roster = None
         return self.collisions
 
     def teleport_count(self) -> int:
@@ -234,6 +296,7 @@ class SumoSession:
         api = self._require()
         api.vehicle.add(vehicle_id, route_id, typeID=type_id, depart="now", departLane=str(int(lane)),
                         departPos=f"{lane_position_m:.3f}", departSpeed=f"{speed_mps:.3f}")
+        self._roster = None
         if subscribe:
             self.subscribe(vehicle_id)
 
@@ -262,26 +325,34 @@ class SumoSession:
         """The state of every subscribed vehicle still in the simulation, ids sorted (one call, no per-vehicle
         queries: the way to read many vehicles over TraCI)."""
         results = self._require().vehicle.getAllSubscriptionResults()
-        if not results:
-            return _states([], [], [], [], [])
-        edge, pos, lane, speed = zip(*map(_read_subscription, results.values()), strict=True)
-        return _states(list(results), list(edge), pos, lane, speed)
+        ids = sorted(results)
+        lane, pos, speed = zip(*map(_read_subscription, map(results.__getitem__, ids)), strict=True) if ids \
+            else ((), (), ())
+        return self._states(ids, lane, pos, speed)
 
     def poll_vehicles(self) -> VehicleStates:
         """The state of every vehicle in the simulation, ids sorted, by direct queries (3 per vehicle: lane
-        id, lane position, speed; the edge and lane index are parsed from the lane id).
+        id, lane position, speed). The ids are SUMO's list read again only after a step in which vehicles
+        departed, arrived, teleported or collided (or one was added or removed here); until then every
+        poll shares that one list, which is not to be modified.
 
         On libsumo this is cheaper than subscriptions, whose results SUMO assembles in every step whether
         read or not (~14 us a step less for 21 vehicles, read included); over TraCI each query is a round
         trip, so use subscriptions and :meth:`read_vehicles` there.
         """
-        vehicle = self._require().vehicle
-        ids = sorted(vehicle.getIDList())
-        if not ids:
-            return _states([], [], [], [], [])
-        edge, lane = zip(*map(self._lane_ids.__getitem__, map(vehicle.getLaneID, ids)), strict=True)
-        return _states(ids, list(edge), list(map(vehicle.getLanePosition, ids)), lane,
-                       list(map(vehicle.getSpeed, ids)))
+        calls = self._vehicle_calls()
+        if self._roster is None:
+            self._roster = sorted(calls.id_list())
+        ids = self._roster
+        return self._states(ids, map(calls.lane_id, ids), map(calls.lane_position, ids), map(calls.speed, ids))
+
+    def _states(self, ids: list[str], lane_id: Iterable[str], lane_position_m: Iterable[float],
+                speed_mps: Iterable[float]) -> VehicleStates:
+        """A VehicleStates from its columns (lane codes int64, the others float64)."""
+        n = len(ids)
+        return VehicleStates(ids, np.fromiter(map(self.lanes.__getitem__, lane_id), np.int64, n),
+                             np.fromiter(lane_position_m, np.float64, n), np.fromiter(speed_mps, np.float64, n),
+                             self.lanes)
 
     def vehicle_lengths(self, ids: Sequence[str]) -> np.ndarray:
         """Vehicle lengths (m), cached per vehicle."""
@@ -293,21 +364,22 @@ class SumoSession:
 
     def set_speeds(self, ids: Sequence[str], speed_mps: np.ndarray) -> None:
         """Command each vehicle's speed for the next step (m/s); SUMO's safe-speed check still applies."""
-        set_speed = self._require().vehicle.setSpeed
+        set_speed = self._vehicle_calls().set_speed
         for vid, v in zip(ids, np.asarray(speed_mps, dtype=np.float64).tolist(), strict=True):
             set_speed(vid, v)
 
     def request_lane_changes(self, ids: Sequence[str], lane_index: np.ndarray) -> None:
         """Ask each vehicle to move to ``lane_index`` during the next step (SUMO refuses unsafe ones)."""
-        change = self._require().vehicle.changeLane
-        for vid, lane in zip(ids, np.asarray(lane_index).tolist(), strict=True):
-            change(vid, int(lane), self.step_length_s)
+        change, duration_s = self._vehicle_calls().change_lane, self.step_length_s
+        for vid, lane in zip(ids, np.asarray(lane_index, dtype=np.int64).tolist(), strict=True):
+            change(vid, lane, duration_s)
 
     def remove_vehicle(self, vehicle_id: str) -> None:
         """Take a vehicle off the road."""
         api = self._require()
         if vehicle_id in api.vehicle.getIDList():
             api.vehicle.remove(vehicle_id)
+        self._roster = None
         self._subscribed.discard(vehicle_id)
 
     def define_vtype(self, vtype: VehicleType) -> None:
