@@ -10,9 +10,9 @@ on libsumo the env reads the states by direct queries, ``SumoSession.poll_vehicl
 step replays exactly the commands the env sent in that step, straight through libsumo: ``vehicle.setSpeed``
 for each of the 21 agents with the speed the env commanded, ``vehicle.changeLane`` for each lane change the
 safety layer approved, then ``simulationStep()``. Nothing is read back (reading the states is the env's
-work, as is recording its commands for the replay, a few us a step counted against the env). SUMO
-is deterministic, so the replay drives the very same trajectories; the script checks that both runs end in
-the same vehicle states.
+work). The commands are recorded in an untimed env run of the same seed just before the timed one: SUMO
+is deterministic, so the recorded run, the timed run and the replay drive the very same trajectories; the
+script checks that all three end in the same vehicle states.
 
 Wall-clock rates, and the same ratio in CPU time of this thread (which a busy machine's scheduler
 disturbs less: time spent waiting for a core is not counted). The speed of a shared machine drifts by up
@@ -44,24 +44,22 @@ class CommandLog:
     lane_changes: list[tuple[list[str], list[int]]] = field(default_factory=list)
 
     def attach(self, sim: SumoSession) -> None:
-        """Record every ``set_speeds`` / ``request_lane_changes`` of ``sim`` (still sending them on)."""
-        set_speeds, request_lane_changes = sim.set_speeds, sim.request_lane_changes
+        """Record every ``drive`` of ``sim`` (still sending it on)."""
+        drive = sim.drive
 
-        def record_speeds(ids: list[str], speed_mps: np.ndarray) -> None:
+        def record(ids: list[str], speed_mps: np.ndarray, lane_index: np.ndarray) -> None:
+            lanes = np.asarray(lane_index).tolist()
             self.speeds.append((list(ids), np.asarray(speed_mps, dtype=np.float64).tolist()))
-            self.lane_changes.append(([], []))
-            set_speeds(ids, speed_mps)
+            self.lane_changes.append(([v for v, k in zip(ids, lanes, strict=True) if k >= 0],
+                                      [k for k in lanes if k >= 0]))
+            drive(ids, speed_mps, lane_index)
 
-        def record_lane_changes(ids: list[str], lane_index: np.ndarray) -> None:
-            self.lane_changes[-1] = (list(ids), np.asarray(lane_index).tolist())
-            request_lane_changes(ids, lane_index)
-
-        sim.set_speeds, sim.request_lane_changes = record_speeds, record_lane_changes  # type: ignore[method-assign]
+        sim.drive = record  # type: ignore[method-assign]
 
     @staticmethod
     def detach(sim: SumoSession) -> None:
-        """Stop recording: ``sim`` uses its own methods again."""
-        del sim.set_speeds, sim.request_lane_changes
+        """Stop recording: ``sim`` uses its own method again."""
+        del sim.drive
 
 
 @dataclass
@@ -84,12 +82,14 @@ def first_calls(env: RoundaboutParallelEnv) -> float:
     return time.perf_counter() - start
 
 
-def run_env(env: RoundaboutParallelEnv, steps: int, seed: int) -> tuple[Seconds, CommandLog, VehicleStates]:
-    """Time inside ``env.step`` over ``steps`` random steps; the commands sent; the final vehicle states."""
+def run_env(env: RoundaboutParallelEnv, steps: int, seed: int, log: CommandLog | None = None
+            ) -> tuple[Seconds, VehicleStates]:
+    """Time inside ``env.step`` over ``steps`` random steps; the final vehicle states. Given a ``log``, the
+    commands sent go into it (the recording then counts in the time)."""
     rng = np.random.default_rng(seed)
     env.reset(seed=seed)
-    log = CommandLog()
-    log.attach(env.core.sim)
+    if log is not None:
+        log.attach(env.core.sim)
     elapsed = Seconds()
     try:
         for _ in range(steps):
@@ -99,8 +99,9 @@ def run_env(env: RoundaboutParallelEnv, steps: int, seed: int) -> tuple[Seconds,
             elapsed.cpu += time.thread_time() - cpu
             elapsed.wall += time.perf_counter() - wall
     finally:
-        CommandLog.detach(env.core.sim)
-    return elapsed, log, env.core.sim.poll_vehicles()
+        if log is not None:
+            CommandLog.detach(env.core.sim)
+    return elapsed, env.core.sim.poll_vehicles()
 
 
 def run_raw(env: RoundaboutParallelEnv, log: CommandLog) -> tuple[Seconds, VehicleStates]:
@@ -140,11 +141,13 @@ def main() -> None:
     try:
         first_s = first_calls(env)
         for seed in range(args.repeats):
-            env_s, log, env_final = run_env(env, args.steps, seed)
+            log = CommandLog()
+            _, logged_final = run_env(env, args.steps, seed, log)
+            env_s, env_final = run_env(env, args.steps, seed)
             raw_s, raw_final = run_raw(env, log)
             env_runs.append(env_s)
             raw_runs.append(raw_s)
-            identical &= same_states(env_final, raw_final)
+            identical &= same_states(env_final, logged_final) and same_states(env_final, raw_final)
             print(f"run {seed}: env {args.steps / env_s.wall:6.0f} steps/s   raw {args.steps / raw_s.wall:6.0f} steps/s"
                   f"   ratio {raw_s.wall / env_s.wall:.2f}   (CPU time: {raw_s.cpu / env_s.cpu:.2f})")
     finally:

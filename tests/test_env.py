@@ -166,8 +166,8 @@ def _two_agent_result(clipped: bool = False) -> StepResult:
     terms, reward, accel_realised = [[1.0, -0.5, 0.0, -0.1], [0.5, 0.0, 0.0, 0.0]], [0.4, 0.5], [0.2, -1.0]
     crashed, backstop_accel, backstop_lane = [False, False], [False, False], [False, False]
     return StepResult(
-        np.zeros((2, 18), dtype=np.float32), 0,
-        np.array([accel_commanded, v_command, accel_applied]), np.array([lane_requested, lane_change]),
+        np.zeros((2, 18), dtype=np.float32), 0, int(clipped),
+        np.array([accel_commanded, v_command, accel_applied]), np.array([lane_requested, lane_change, [-1, -1]]),
         np.array([accel_capped, lane_refused, [clipped, False]]),
         np.column_stack([obs_phys, terms, reward, accel_realised]), np.array([0, 0]),
         np.array([crashed, backstop_accel, backstop_lane]),
@@ -222,12 +222,15 @@ def test_benchmark_replay_drives_the_same_trajectories_as_the_env(monkeypatch: p
     spec.loader.exec_module(bench)
     env = RoundaboutParallelEnv()
     try:
-        _, log, env_final = bench.run_env(env, 60, seed=0)
+        log = bench.CommandLog()
+        _, logged_final = bench.run_env(env, 60, seed=0, log=log)
+        _, env_final = bench.run_env(env, 60, seed=0)
         _, raw_final = bench.run_raw(env, log)
     finally:
         env.close()
     assert len(log.speeds) == 60 and any(movers for movers, _ in log.lane_changes)
     assert len(env_final) == 21 and bench.same_states(env_final, raw_final)
+    assert bench.same_states(env_final, logged_final)
 
 
 def test_ring_traffic_on_libsumo_polls_the_states_a_subscription_would_give() -> None:

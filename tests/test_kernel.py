@@ -85,10 +85,14 @@ def _reference_command(obs: np.ndarray, proto: np.ndarray, safety: SafetyConfig,
             (v_cmd - obs[:, I_V]) / DT)
 
 
-def _command_fields(packed: tuple[np.ndarray, np.ndarray, np.ndarray, int]) -> tuple[np.ndarray, ...]:
-    """kernel.command's packed rows in _reference_command's order (no NaN or inf among the proto-actions)."""
-    (accel, v_cmd, applied), (asked, lane_change), (capped, refused, clipped), n_bad = packed
-    assert n_bad == 0
+def _command_fields(packed: tuple[np.ndarray, np.ndarray, np.ndarray, int, int],
+                    obs: np.ndarray | None = None) -> tuple[np.ndarray, ...]:
+    """kernel.command's packed rows in _reference_command's order (no NaN or inf among the proto-actions);
+    checks the counts and, given the observations, the target lanes."""
+    (accel, v_cmd, applied), (asked, lane_change, target), (capped, refused, clipped), n_bad, n_clipped = packed
+    assert n_bad == 0 and n_clipped == clipped.sum()
+    if obs is not None:
+        assert np.array_equal(target, np.where(lane_change != 0, obs[:, I_K].astype(np.int64) + lane_change, -1))
     return accel, asked, capped, lane_change, refused, clipped, v_cmd, applied
 
 
@@ -108,7 +112,8 @@ def test_command_equals_the_reference_action_and_safety_layer(seed: int, safety:
     obs_all = ring_observations(*ring, ring_m, n_lanes, sensing_m)
     rows = rng.permutation(len(obs_all))[: rng.integers(1, len(obs_all) + 1)]
     proto = _random_proto(rng, len(rows))
-    got = _command_fields(kernel.command(obs_all[rows], proto, _constants(safety, n_lanes, sensing_m)))
+    got = _command_fields(kernel.command(obs_all[rows], proto, _constants(safety, n_lanes, sensing_m)),
+                          obs_all[rows])
     expected = _reference_command(obs_all[rows], proto, safety, n_lanes, sensing_m)
     for g, e in zip(got, expected, strict=True):
         assert g.dtype.kind == e.dtype.kind and np.array_equal(g, e)
@@ -125,7 +130,7 @@ def test_command_equals_the_reference_on_values_that_tie_at_the_thresholds(safet
     obs[:, 7:13] = rng.integers(0, 11, (n, 6)) * 0.5  # up to the sensing range
     obs[:, I_K] = rng.integers(0, n_lanes, n)
     proto = _random_proto(rng, n)
-    got = _command_fields(kernel.command(obs, proto, _constants(safety, n_lanes, sensing_m)))
+    got = _command_fields(kernel.command(obs, proto, _constants(safety, n_lanes, sensing_m)), obs)
     expected = _reference_command(obs, proto, safety, n_lanes, sensing_m)
     for g, e in zip(got, expected, strict=True):
         assert np.array_equal(g, e)
@@ -137,11 +142,12 @@ def test_command_counts_proto_actions_with_nan_or_inf_and_zeroes_their_rows() ->
     proto = _random_proto(np.random.default_rng(0), 4)
     proto[1, 0], proto[3, 1] = np.nan, -np.inf
     constants = _constants(SafetyConfig(), n_lanes, sensing_m)
-    real, lanes, flags, n_bad = kernel.command(obs, proto, constants)
-    assert n_bad == 2
-    assert (real[:, [1, 3]] == 0).all() and (lanes[:, [1, 3]] == 0).all() and not flags[:, [1, 3]].any()
+    real, lanes, flags, n_bad, n_clipped = kernel.command(obs, proto, constants)
+    assert n_bad == 2 and n_clipped == flags[2].sum()
+    assert (real[:, [1, 3]] == 0).all() and (lanes[:2, [1, 3]] == 0).all() and (lanes[2, [1, 3]] == -1).all()
+    assert not flags[:, [1, 3]].any()
     fine = _command_fields(kernel.command(obs[[0, 2]], proto[[0, 2]], constants))
-    for got, expected in zip(_command_fields((real, lanes, flags, 0)), fine, strict=True):
+    for got, expected in zip(_command_fields((real, lanes, flags, 0, n_clipped)), fine, strict=True):
         assert np.array_equal(got[[0, 2]], expected)
 
 

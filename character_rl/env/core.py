@@ -23,7 +23,6 @@ import numpy as np
 from character_rl.env import kernel
 from character_rl.env.layout import (
     ACTION_DIM,
-    I_K,
     OBS_DIM,
     OBS_NAMES,
     POLICY_INPUT_DIM,
@@ -87,13 +86,13 @@ class StepResult:
     """
 
     __slots__ = ("_command_flags", "_command_lanes", "_command_real", "_lane_executed", "_outcome_flags",
-                 "_outcome_real", "inputs", "n_crashed")
+                 "_outcome_real", "inputs", "n_clipped", "n_crashed")
 
-    def __init__(self, inputs: np.ndarray, n_crashed: int, command_real: np.ndarray, command_lanes: np.ndarray,
-                 command_flags: np.ndarray, outcome_real: np.ndarray, lane_executed: np.ndarray,
-                 outcome_flags: np.ndarray) -> None:
+    def __init__(self, inputs: np.ndarray, n_crashed: int, n_clipped: int, command_real: np.ndarray,
+                 command_lanes: np.ndarray, command_flags: np.ndarray, outcome_real: np.ndarray,
+                 lane_executed: np.ndarray, outcome_flags: np.ndarray) -> None:
         self.inputs = inputs  # [n, 18] float32 policy inputs at t+1 (scaled observation, the reset's c and v*)
-        self.n_crashed = n_crashed
+        self.n_crashed, self.n_clipped = n_crashed, n_clipped
         self._command_real, self._command_lanes, self._command_flags = command_real, command_lanes, command_flags
         self._outcome_real, self._lane_executed, self._outcome_flags = outcome_real, lane_executed, outcome_flags
 
@@ -323,13 +322,14 @@ class RingTraffic:
         """Apply proto-actions [n_alive, 2] of the alive agents for one step of ``step_length_s``."""
         proto = self._check_shape(proto)
         obs_now = self._obs_phys_all[self._agent_rows]
-        command_real, command_lanes, command_flags, n_bad = kernel.command(obs_now, proto, self._constants)
+        command_real, command_lanes, command_flags, n_bad, n_clipped = kernel.command(
+            obs_now, proto, self._constants)
         if n_bad:
             finite = np.isfinite(proto).all(axis=1).tolist()
             bad = [a for a, ok in zip(self._alive_ids, finite, strict=True) if not ok]
             raise ValueError(f"action: NaN or inf in the action of {bad}")
         lane_change = command_lanes[1]
-        self._command(command_real[1], lane_change, obs_now[:, I_K])
+        self.sim.drive(self._alive_ids, command_real[1], command_lanes[2])
         collided = self.sim.step()
         crashed_now = self._collided(collided) if collided else self._nobody
         self.step_count += 1
@@ -339,7 +339,7 @@ class RingTraffic:
         outcome_real, lane_executed, outcome_flags, n_crashed = kernel.outcome(
             self._obs_phys_all, rows, obs_now, command_real[2], lane_change, command_flags[1], crashed_now,
             self._alive_characters, self._alive_v_target, self._constants, inputs)
-        result = StepResult(inputs, n_crashed, command_real, command_lanes, command_flags, outcome_real,
+        result = StepResult(inputs, n_crashed, n_clipped, command_real, command_lanes, command_flags, outcome_real,
                             lane_executed, outcome_flags)
         if changed or n_crashed:
             self.alive[self._alive_idx[result.crashed]] = False
@@ -353,14 +353,6 @@ class RingTraffic:
             raise ValueError(f"action: expected shape ({len(self._alive_ids)}, {ACTION_DIM}) for the alive agents, "
                              f"got {proto.shape}")
         return proto
-
-    def _command(self, v_cmd: np.ndarray, lane_change: np.ndarray, lane_now: np.ndarray) -> None:
-        """Send the alive agents' speeds (m/s) and their approved lane changes to SUMO for the next step."""
-        self.sim.set_speeds(self._alive_ids, v_cmd)
-        movers = lane_change.nonzero()[0]
-        if movers.size:
-            lanes = lane_now[movers].astype(np.int64) + lane_change[movers]
-            self.sim.request_lane_changes([self._alive_ids[i] for i in movers], lanes)
 
     def _collided(self, collided: list[str]) -> np.ndarray:
         """Which alive agents are among the ``collided`` vehicles (bool [n_alive]); they are taken off the road."""
@@ -457,6 +449,6 @@ class StepInfo(MutableMapping[str, Any]):
 
 def step_infos(result: StepResult, agents: list[str]) -> dict[str, StepInfo]:
     """Every agent's ``info`` after a step (``agents`` in the rows' order); warns when an action was clipped."""
-    if result.clipped.any():
+    if result.n_clipped:
         warnings.warn("action outside [-1, 1] was clipped to the action space", stacklevel=3)
     return {agent: StepInfo(result, i) for i, agent in enumerate(agents)}

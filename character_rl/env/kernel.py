@@ -233,48 +233,54 @@ def _lane_bin(a: float, c: np.ndarray) -> int:
     return int(min(max(np.floor(c[LANE_BIN_SCALE] * (a + c[LANE_BIN_SHIFT]) + _EDGE_TOLERANCE), -w), w))
 
 
-def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
     """Proto-actions [n, 2] of n vehicles observing ``obs`` [n, 14] -> three packed arrays, one row per
-    quantity (one array each per dtype), and the number of proto-actions with a NaN or inf: ``real``
-    [3, n] float64 (accel_commanded, v_command, accel_applied), ``lanes`` [2, n] int64 (lane_requested,
-    lane_change), ``flags`` [3, n] bool (accel_capped, lane_refused, clipped).
+    quantity (one array each per dtype), the number of proto-actions with a NaN or inf and the number
+    clipped: ``real`` [3, n] float64 (accel_commanded, v_command, accel_applied), ``lanes`` [3, n] int64
+    (lane_requested, lane_change, target_lane), ``flags`` [3, n] bool (accel_capped, lane_refused, clipped).
 
     The proto-actions are clipped to [-1, 1] (``clipped``: a value was outside); the safety layer
     (:func:`character_rl.env.safety.apply_safety`) acts on the commands and lets ``lane_change`` through;
     ``v_command`` is the speed (m/s) to send, the speed after the capped acceleration within [0, v_max],
-    and ``accel_applied`` its acceleration (m/s^2). A row with a NaN or inf gets zeros (and no lane change).
+    and ``accel_applied`` its acceleration (m/s^2); ``target_lane`` the lane index to ask SUMO for, -1 for
+    none. A row with a NaN or inf gets zeros (and no lane change).
     """
     n = obs.shape[0]
-    real, lanes, flags = np.empty((3, n)), np.empty((2, n), dtype=np.int64), np.empty((3, n), dtype=np.bool_)
-    return real, lanes, flags, _command_into(obs, proto, c, real, lanes, flags)
+    real, lanes, flags = np.empty((3, n)), np.empty((3, n), dtype=np.int64), np.empty((3, n), dtype=np.bool_)
+    n_bad, n_clipped = _command_into(obs, proto, c, real, lanes, flags)
+    return real, lanes, flags, n_bad, n_clipped
 
 
 @njit(cache=True)
 def _command_into(obs: np.ndarray, proto: np.ndarray, c: np.ndarray, real: np.ndarray, lanes: np.ndarray,
-                  flags: np.ndarray) -> int:
+                  flags: np.ndarray) -> tuple[int, int]:
     """:func:`command`, written into the arrays given (numba hands a returned array back to Python at
-    ~0.5 us each, a passed one at ~0.1 us); returns the number of rows with a NaN or inf."""
+    ~0.5 us each, a passed one at ~0.1 us); returns the numbers of rows with a NaN or inf and clipped."""
     accel_cmd, v_cmd, applied = real[0], real[1], real[2]
-    asked, executed = lanes[0], lanes[1]
+    asked, executed, target = lanes[0], lanes[1], lanes[2]
     capped, refused, clipped = flags[0], flags[1], flags[2]
     dt = c[DT_S]
-    bad = 0
+    n_bad = n_clipped = 0
     for i in range(obs.shape[0]):
         o = obs[i]
         a, b = proto[i, 0], proto[i, 1]
         if not (math.isfinite(a) and math.isfinite(b)):
-            bad += 1
+            n_bad += 1
             accel_cmd[i] = v_cmd[i] = applied[i] = 0.0
             asked[i] = executed[i] = 0
+            target[i] = -1
             capped[i] = refused[i] = clipped[i] = False
             continue
         clipped[i] = abs(a) > 1.0 or abs(b) > 1.0
+        n_clipped += clipped[i]
         a, b = min(max(a, -1.0), 1.0), min(max(b, -1.0), 1.0)
         accel_cmd[i] = c[A_MIN] + (a + 1.0) * 0.5 * (c[A_MAX] - c[A_MIN])
         d = _lane_bin(b, c)
         leader, follower = (LEADER_LEFT, FOLLOWER_LEFT) if d == 1 else (LEADER_RIGHT, FOLLOWER_RIGHT)
         executed[i] = d if _feasible(o, d, leader, follower, c) else 0
         asked[i], refused[i] = d, d != executed[i]
+        target[i] = int(o[I_K]) + executed[i] if executed[i] != 0 else -1
         cap = np.inf
         if c[SAFETY_ON]:
             cap = _krauss_cap(o[I_V], o[_DP + LEADER_SAME], o[_DV + LEADER_SAME], c)
@@ -283,7 +289,7 @@ def _command_into(obs: np.ndarray, proto: np.ndarray, c: np.ndarray, real: np.nd
         capped[i] = accel_cmd[i] > cap
         v_cmd[i] = min(max(o[I_V] + (cap if capped[i] else accel_cmd[i]) * dt, 0.0), c[V_MAX])
         applied[i] = (v_cmd[i] - o[I_V]) / dt
-    return bad
+    return n_bad, n_clipped
 
 
 # ---- outcome --------------------------------------------------------------------------------------------

@@ -362,17 +362,16 @@ class SumoSession:
                 self._lengths[vid] = float(api.vehicle.getLength(vid))
         return np.array([self._lengths[v] for v in ids])
 
-    def set_speeds(self, ids: Sequence[str], speed_mps: np.ndarray) -> None:
-        """Command each vehicle's speed for the next step (m/s); SUMO's safe-speed check still applies."""
-        set_speed = self._vehicle_calls().set_speed
-        for vid, v in zip(ids, np.asarray(speed_mps, dtype=np.float64).tolist(), strict=True):
+    def drive(self, ids: Sequence[str], speed_mps: np.ndarray, lane_index: np.ndarray) -> None:
+        """Command each vehicle's speed (m/s) for the next step and ask it to move to lane ``lane_index``
+        during that step (-1: no lane change). SUMO's backstops (speed and lane-change modes) still apply."""
+        calls = self._vehicle_calls()
+        set_speed, change_lane, duration_s = calls.set_speed, calls.change_lane, self.step_length_s
+        for vid, v, lane in zip(ids, np.asarray(speed_mps, dtype=np.float64).tolist(),
+                                np.asarray(lane_index, dtype=np.int64).tolist(), strict=True):
             set_speed(vid, v)
-
-    def request_lane_changes(self, ids: Sequence[str], lane_index: np.ndarray) -> None:
-        """Ask each vehicle to move to ``lane_index`` during the next step (SUMO refuses unsafe ones)."""
-        change, duration_s = self._vehicle_calls().change_lane, self.step_length_s
-        for vid, lane in zip(ids, np.asarray(lane_index, dtype=np.int64).tolist(), strict=True):
-            change(vid, lane, duration_s)
+            if lane >= 0:
+                change_lane(vid, lane, duration_s)
 
     def remove_vehicle(self, vehicle_id: str) -> None:
         """Take a vehicle off the road."""
