@@ -58,6 +58,7 @@ from tqdm.auto import tqdm
 from character_rl.env.action import proto_from_acceleration
 from character_rl.env.layout import I_V, CharacterSpace
 from character_rl.env.safety import SafetyConfig, acceleration_cap, lane_change_feasible
+from character_rl.inference.fast_nll import ActorNLL
 from character_rl.inference.likelihood import InferenceSamples, negative_log_likelihood
 from character_rl.inference.schema import (
     CHARACTER_COLUMNS,
@@ -65,6 +66,7 @@ from character_rl.inference.schema import (
     OBS_SCALED_COLUMNS,
     TrajectoryMeta,
 )
+from character_rl.rl.networks import Actor
 
 Smoother = Callable[[pd.DataFrame, TrajectoryMeta], pd.DataFrame]
 """Hook for noisy observations (SPEC §8, errors in variables): a function returning the trajectory table
@@ -200,25 +202,46 @@ def _unscale(u: torch.Tensor, space: CharacterSpace) -> torch.Tensor:
     return low + (u + 1.0) * 0.5 * (high - low)
 
 
+def _objective(actor: nn.Module, space: CharacterSpace, samples: InferenceSamples, config: EstimatorConfig
+               ) -> Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
+    """(u [R, V, 3], active [R, V]) -> (NLL [R, V], its gradient in u) of the active rows. The toolkit's own
+    actor gets the hand-differentiated :class:`~character_rl.inference.fast_nll.ActorNLL`; any other
+    module, autograd through :func:`negative_log_likelihood` (inactive rows evaluated too, not stepped)."""
+    if isinstance(actor, Actor):
+        return ActorNLL(actor, samples, config.sigma, config.cap_tol)
+
+    def autograd_objective(u: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        u = u.detach().requires_grad_(True)
+        with torch.enable_grad():
+            nll = negative_log_likelihood(actor, _unscale(u, space), samples, space, config.sigma, config.cap_tol)
+            (grad,) = torch.autograd.grad((nll * active).sum(), u)
+        return nll.detach(), grad
+
+    return autograd_objective
+
+
 def _optimise(
     actor: nn.Module, space: CharacterSpace, samples: InferenceSamples, config: EstimatorConfig, progress: bool
 ) -> _Trace:
-    """Adam on u [R, V, 3] from uniform random starts in C, each row with its own decaying step size."""
+    """Adam on u [R, V, 3] from uniform random starts in C, each row with its own decaying step size; rows
+    that have converged are no longer evaluated."""
     generator = torch.Generator().manual_seed(config.seed)
     u = (2.0 * torch.rand(config.restarts, samples.n_vehicles, 3, generator=generator) - 1.0).requires_grad_(True)
     optimizer = torch.optim.Adam([u], lr=config.lr)
+    objective = _objective(actor, space, samples, config)
     n = samples.n_samples.to(u.dtype)
     trace = _Trace.start(u)
+    active = trace.active(config)
     bar = tqdm(total=config.iterations, desc="character inference", unit="it", disable=not progress)
     for step in range(config.iterations + 1):
-        nll = negative_log_likelihood(actor, _unscale(u, space), samples, space, config.sigma, config.cap_tol)
-        plateau = trace.record(u.detach(), nll.detach() / n, config)
+        nll, grad = objective(u.detach(), active)
+        per_sample = torch.where(active, nll / n, trace.best)  # a converged row stays at its best
+        plateau = trace.record(u.detach(), per_sample, config)
         active = trace.active(config)
         if step == config.iterations or not active.any():
             break
-        optimizer.zero_grad(set_to_none=True)
-        (nll * active).sum().backward()
         with torch.no_grad():
+            u.grad = grad * active.unsqueeze(-1)
             u.copy_(torch.where(plateau.unsqueeze(-1), trace.best_u, u))  # a decayed row restarts from its best
             held = u.clone()
             optimizer.step()

@@ -1,0 +1,117 @@
+"""The NLL of :mod:`~character_rl.inference.likelihood` and its gradient in c, for the toolkit's own actor,
+without autograd through the network: the estimator's inner loop.
+
+The estimate evaluates one frozen ReLU MLP on every (restart, vehicle, sample) row hundreds of times, with
+only the three character inputs changing. So:
+
+* the first layer's response to the parts of the input that never change (the observation, v*, the
+  bias) is computed once, ``P = W_obs o + W_v v* + b`` [V, N, H]; an iteration adds ``W_c u`` per
+  (restart, vehicle) row, ``u`` the character in the network's scaled coordinates;
+* the backward pass runs by hand, only for the gradient in ``u`` (no weight gradients), into buffers
+  reused from one iteration to the next (a large tensor freshly allocated each time costs page faults);
+  the ReLU backward is one fused ``threshold_backward``;
+* the per-sample NLL is the very function the reference uses (:func:`continuous_nll`,
+  :func:`discrete_nll`), differentiated by autograd in the network's two outputs only, a few floats a row;
+* only the rows still optimising (``pairs``) are evaluated, in chunks that bound the buffers' memory.
+
+``tests/test_fast_nll.py`` checks values and gradients against autograd through
+:func:`~character_rl.inference.likelihood.negative_log_likelihood`.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from character_rl.env.layout import OBS_DIM
+from character_rl.inference.likelihood import InferenceSamples, continuous_nll, discrete_nll
+from character_rl.rl.networks import Actor
+
+# Columns of a first-layer weight [H, 1 + 18]: bias, observation, scaled c, v*/v_max (layout.policy_input).
+_BIAS, _OBS, _C, _V = 0, slice(1, 1 + OBS_DIM), slice(1 + OBS_DIM, 4 + OBS_DIM), 4 + OBS_DIM
+MAX_BUFFER_ROWS = 1 << 20  # (row x sample) entries per chunk: 3 buffers of 2^20 x 64 float32 = 768 MB
+
+
+class ActorNLL:
+    """Summed NLL per (restart, vehicle) row of an :class:`~character_rl.rl.networks.Actor` and its gradient
+    in the scaled character ``u`` [R, V, 3] (``u = CharacterSpace.scale(c)``), for fixed ``samples``."""
+
+    def __init__(self, actor: Actor, samples: InferenceSamples, sigma: float, tol: float,
+                 max_buffer_rows: int = MAX_BUFFER_ROWS) -> None:
+        layers = [layer[0] for layer in actor.mlp.layers(actor.mlp.flat.detach())]  # each [out, 1 + in]
+        first, dtype = layers[0], layers[0].dtype
+        obs, v = samples.obs_scaled.to(dtype), samples.v_target_scaled.to(dtype)
+        self.fixed = torch.addmm(first[:, _BIAS], obs.reshape(-1, OBS_DIM), first[:, _OBS].T).view(
+            *obs.shape[:2], -1).addcmul_(v.unsqueeze(-1), first[:, _V])  # [V, N, H]
+        self.w_c = first[:, _C].contiguous()  # [H, 3]
+        self.layers = [(layer[:, 1:].contiguous(), layer[:, 0].contiguous()) for layer in layers[1:]]
+        self.samples, self.sigma, self.tol = samples, sigma, tol
+        self.n_samples = samples.mask.shape[1]
+        self.chunk = max(1, max_buffer_rows // max(self.n_samples, 1))
+        self._buffers: list[torch.Tensor] = []
+        self._rows_cache: dict[tuple[int, ...], InferenceSamples] = {}
+
+    def __call__(self, u: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(NLL [R, V], gradient [R, V, 3]) at ``u`` [R, V, 3] for the rows where ``active`` [R, V] is True;
+        the other rows get NLL NaN and gradient 0."""
+        nll = torch.full(u.shape[:-1], torch.nan, dtype=u.dtype)
+        grad = torch.zeros_like(u)
+        restart, vehicle = active.nonzero(as_tuple=True)
+        for start in range(0, restart.numel(), self.chunk):
+            r, v = restart[start:start + self.chunk], vehicle[start:start + self.chunk]
+            nll[r, v], grad[r, v] = self._rows(u[r, v], v)
+        return nll, grad
+
+    def _buffer(self, index: int, rows: int, width: int) -> torch.Tensor:
+        """Reusable buffer ``index``, viewed as [rows x N, width] (grown to a whole chunk when too small)."""
+        while len(self._buffers) <= index:
+            self._buffers.append(torch.empty(0, dtype=self.fixed.dtype))
+        need = rows * self.n_samples * width
+        if self._buffers[index].numel() < need:
+            self._buffers[index] = torch.empty(max(need, self.chunk * self.n_samples * width), dtype=self.fixed.dtype)
+        return self._buffers[index][:need].view(rows * self.n_samples, width)
+
+    def _rows(self, u: torch.Tensor, vehicle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """NLL [K] and gradient [K, 3] of K rows: characters ``u`` [K, 3] of the vehicles ``vehicle`` [K]."""
+        k, n = u.shape[0], self.n_samples
+        first = self._buffer(0, k, self.w_c.shape[0])
+        torch.index_select(self.fixed, 0, vehicle, out=first.view(k, n, -1))
+        first.view(k, n, -1).add_((u @ self.w_c.T).unsqueeze(1)).relu_()
+        activations = [first]  # each [K x N, width]
+        for i, (w, b) in enumerate(self.layers[:-1], start=1):
+            out = torch.addmm(b, activations[-1], w.T, out=self._buffer(i, k, w.shape[0]))
+            activations.append(out.relu_())
+        w_out, b_out = self.layers[-1]
+        proto = torch.tanh(torch.addmm(b_out, activations[-1], w_out.T)).view(k, n, -1)
+        nll, g_proto = self._per_sample(proto, vehicle)
+        # Backward, for the gradient in u alone: the gradient of each activation is ReLU-masked in place into
+        # the pre-activation's, and the next one down goes into the buffer of the activation just used up.
+        g = torch.mm(g_proto.view(k * n, -1), w_out, out=self._buffer(len(activations), k, w_out.shape[1]))
+        for i in range(len(activations) - 1, 0, -1):
+            torch.ops.aten.threshold_backward.grad_input(g, activations[i], 0.0, grad_input=g)
+            g = torch.mm(g, self.layers[i - 1][0], out=activations[i] if activations[i].shape[1] ==
+                         self.layers[i - 1][0].shape[1] else None)
+        torch.ops.aten.threshold_backward.grad_input(g, activations[0], 0.0, grad_input=g)
+        return nll, g.view(k, n, -1).sum(dim=1) @ self.w_c
+
+    def _per_sample(self, proto: torch.Tensor, vehicle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(summed NLL [K], its gradient [K, N, 2] in the network's pre-tanh outputs) from the proto-actions
+        ``proto`` [K, N, 2] (acceleration, lane) of the vehicles ``vehicle`` [K]."""
+        rows = self._rows_of(vehicle)
+        mu = proto[..., 0].detach().requires_grad_(True)
+        lane = proto[..., 1].detach().requires_grad_(True)
+        with torch.enable_grad():
+            per_sample = continuous_nll(mu, rows, self.sigma, self.tol) + discrete_nll(lane, rows)
+            total = torch.where(rows.mask, per_sample, torch.zeros_like(per_sample)).sum(dim=-1)
+            g_mu, g_lane = torch.autograd.grad(total.sum(), (mu, lane))
+        return total.detach(), torch.stack((g_mu, g_lane), dim=-1).mul_(1.0 - proto * proto)  # through tanh
+
+    def _rows_of(self, vehicle: torch.Tensor) -> InferenceSamples:
+        """The samples of the vehicles ``vehicle`` [K] (kept while the same rows are asked for)."""
+        key = tuple(vehicle.tolist())
+        if key not in self._rows_cache:
+            if len(self._rows_cache) >= 16:  # the rows still optimising changed: forget the older sets
+                self._rows_cache.clear()
+            s = self.samples
+            self._rows_cache[key] = InferenceSamples(**{name: getattr(s, name).index_select(0, vehicle)
+                                                        for name in s.__dataclass_fields__})
+        return self._rows_cache[key]

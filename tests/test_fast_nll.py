@@ -1,0 +1,68 @@
+"""The estimator's hand-differentiated NLL against autograd through the reference NLL."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from character_rl.env.layout import OBS_DIM, CharacterSpace
+from character_rl.inference.fast_nll import ActorNLL
+from character_rl.inference.likelihood import InferenceSamples, negative_log_likelihood
+from character_rl.rl.networks import Actor
+
+SPACE = CharacterSpace()
+
+
+def random_samples(n_vehicles: int, n_samples: int, seed: int) -> InferenceSamples:
+    """Samples with every case: capped (censored) and floored accelerations, lane changes observed, refused
+    and infeasible, and padding."""
+    g = torch.Generator().manual_seed(seed)
+    shape = (n_vehicles, n_samples)
+    accel = torch.rand(shape, generator=g) * 2 - 1
+    upper = torch.where(torch.rand(shape, generator=g) < 0.3, accel, torch.tensor(torch.inf))
+    lower = torch.where(torch.rand(shape, generator=g) < 0.1, accel, torch.tensor(-torch.inf))
+    mask = torch.rand(shape, generator=g) < 0.9
+    mask[:, :5] = True
+    return InferenceSamples(
+        obs_scaled=torch.rand(*shape, OBS_DIM, generator=g) * 2 - 1,
+        v_target_scaled=torch.rand(shape, generator=g),
+        accel_observed=accel, accel_upper=upper, accel_lower=torch.where(upper < torch.inf, -torch.inf, lower),
+        lane_observed=torch.randint(-1, 2, shape, generator=g).float(),
+        lane_feasible=torch.rand(*shape, 2, generator=g) < 0.7, mask=mask,
+    )
+
+
+def reference(actor: Actor, u: torch.Tensor, samples: InferenceSamples) -> tuple[torch.Tensor, torch.Tensor]:
+    """NLL [R, V] and its gradient in u by autograd through negative_log_likelihood (c = unscale(u))."""
+    u = u.clone().requires_grad_(True)
+    low, high = torch.as_tensor(SPACE.low), torch.as_tensor(SPACE.high)
+    nll = negative_log_likelihood(actor, low + (u + 1) * 0.5 * (high - low), samples, SPACE, 0.4, 1e-3)
+    (grad,) = torch.autograd.grad(nll.sum(), u)
+    return nll.detach(), grad
+
+
+@pytest.mark.parametrize("hidden", [(16,), (32, 32), (24, 16, 8)])
+def test_nll_and_gradient_equal_autograd_through_the_reference(hidden: tuple[int, ...]) -> None:
+    actor = Actor(hidden, generator=torch.Generator().manual_seed(1)).requires_grad_(False)
+    samples = random_samples(5, 40, seed=2)
+    u = torch.rand(3, 5, 3, generator=torch.Generator().manual_seed(3)) * 2 - 1
+    nll, grad = ActorNLL(actor, samples, 0.4, 1e-3)(u, torch.ones(3, 5, dtype=torch.bool))
+    expected_nll, expected_grad = reference(actor, u, samples)
+    torch.testing.assert_close(nll, expected_nll, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(grad, expected_grad, rtol=1e-4, atol=1e-3)
+    assert grad.abs().max() > 0.1  # the comparison is not between zeros
+
+
+def test_only_active_rows_are_evaluated_in_chunks_of_bounded_size() -> None:
+    actor = Actor((16, 16), generator=torch.Generator().manual_seed(4)).requires_grad_(False)
+    samples = random_samples(4, 30, seed=5)
+    u = torch.rand(2, 4, 3, generator=torch.Generator().manual_seed(6)) * 2 - 1
+    active = torch.tensor([[True, False, True, True], [False, True, True, False]])
+    fn = ActorNLL(actor, samples, 0.4, 1e-3, max_buffer_rows=2 * 30)  # two rows per chunk: three chunks
+    nll, grad = fn(u, active)
+    expected_nll, expected_grad = reference(actor, u, samples)
+    torch.testing.assert_close(nll[active], expected_nll[active], rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(grad[active], expected_grad[active], rtol=1e-4, atol=1e-3)
+    assert nll[~active].isnan().all() and (grad[~active] == 0).all()
+    again, _ = fn(u, active)  # reused buffers and cached rows give the same numbers
+    torch.testing.assert_close(again, nll, equal_nan=True)
