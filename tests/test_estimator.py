@@ -232,3 +232,18 @@ def test_accuracy_is_one_minus_the_mean_error_over_the_width_of_c() -> None:
     assert "accuracy 95.00 %" in text and "MAE c1 0.100  c2 0.000  c3 0.200" in text
     assert "singular curvature 1" in text
     assert len(text.splitlines()) == 5
+
+
+def test_the_written_out_adam_steps_exactly_as_torch_adam() -> None:
+    from character_rl.inference.estimator import _Adam
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.rand(2, 5, 3, generator=g)
+    mine, theirs = x.clone(), x.clone().requires_grad_(True)
+    adam, reference = _Adam(mine, 0.05), torch.optim.Adam([theirs], lr=0.05)
+    for _ in range(7):
+        grad = torch.randn(2, 5, 3, generator=g)
+        adam.step(mine, grad)
+        theirs.grad = grad.clone()
+        reference.step()
+    torch.testing.assert_close(mine, theirs.detach(), rtol=0, atol=1e-7)

@@ -45,6 +45,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import math
 import warnings
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -220,33 +221,52 @@ def _objective(actor: nn.Module, space: CharacterSpace, samples: InferenceSample
     return autograd_objective
 
 
+class _Adam:
+    """Adam on one tensor, with torch.optim.Adam's defaults and arithmetic (betas 0.9, 0.999, eps 1e-8),
+    written out because building a torch optimizer first imports torch's compiler (~1.5 s a process)."""
+
+    betas = (0.9, 0.999)
+    eps = 1e-8
+
+    def __init__(self, like: torch.Tensor, lr: float) -> None:
+        self.lr, self.t = lr, 0
+        self.m, self.v = torch.zeros_like(like), torch.zeros_like(like)
+
+    def step(self, x: torch.Tensor, grad: torch.Tensor) -> None:
+        """One Adam step of ``x`` (in place) along ``grad``."""
+        b1, b2 = self.betas
+        self.t += 1
+        self.m.lerp_(grad, 1.0 - b1)
+        self.v.mul_(b2).addcmul_(grad, grad, value=1.0 - b2)
+        denom = (self.v.sqrt() / math.sqrt(1.0 - b2**self.t)).add_(self.eps)
+        x.addcdiv_(self.m, denom, value=-self.lr / (1.0 - b1**self.t))
+
+
 def _optimise(
     actor: nn.Module, space: CharacterSpace, samples: InferenceSamples, config: EstimatorConfig, progress: bool
 ) -> _Trace:
     """Adam on u [R, V, 3] from uniform random starts in C, each row with its own decaying step size; rows
     that have converged are no longer evaluated."""
     generator = torch.Generator().manual_seed(config.seed)
-    u = (2.0 * torch.rand(config.restarts, samples.n_vehicles, 3, generator=generator) - 1.0).requires_grad_(True)
-    optimizer = torch.optim.Adam([u], lr=config.lr)
+    u = 2.0 * torch.rand(config.restarts, samples.n_vehicles, 3, generator=generator) - 1.0
+    adam = _Adam(u, config.lr)
     objective = _objective(actor, space, samples, config)
     n = samples.n_samples.to(u.dtype)
     trace = _Trace.start(u)
     active = trace.active(config)
     bar = tqdm(total=config.iterations, desc="character inference", unit="it", disable=not progress)
     for step in range(config.iterations + 1):
-        nll, grad = objective(u.detach(), active)
+        nll, grad = objective(u, active)
         per_sample = torch.where(active, nll / n, trace.best)  # a converged row stays at its best
-        plateau = trace.record(u.detach(), per_sample, config)
+        plateau = trace.record(u, per_sample, config)
         active = trace.active(config)
         if step == config.iterations or not active.any():
             break
-        with torch.no_grad():
-            u.grad = grad * active.unsqueeze(-1)
-            u.copy_(torch.where(plateau.unsqueeze(-1), trace.best_u, u))  # a decayed row restarts from its best
-            held = u.clone()
-            optimizer.step()
-            scale = (trace.step_scale * active).unsqueeze(-1)
-            u.copy_((held + scale * (u - held)).clamp(-1.0, 1.0))
+        u.copy_(torch.where(plateau.unsqueeze(-1), trace.best_u, u))  # a decayed row restarts from its best
+        held = u.clone()
+        adam.step(u, grad * active.unsqueeze(-1))
+        scale = (trace.step_scale * active).unsqueeze(-1)
+        u.copy_((held + scale * (u - held)).clamp(-1.0, 1.0))
         trace.steps += active
         bar.update()
         bar.set_postfix(nll=f"{trace.best.min(0).values.mean().item():.4f}",

@@ -10,8 +10,9 @@ only the three character inputs changing. So:
 * the backward pass runs by hand, only for the gradient in ``u`` (no weight gradients), into buffers
   reused from one iteration to the next (a large tensor freshly allocated each time costs page faults);
   the ReLU backward is one fused ``threshold_backward``;
-* the per-sample NLL is the very function the reference uses (:func:`continuous_nll`,
-  :func:`discrete_nll`), differentiated by autograd in the network's two outputs only, a few floats a row;
+* the per-sample NLL of :func:`~character_rl.inference.likelihood.continuous_nll` and
+  :func:`~character_rl.inference.likelihood.discrete_nll` is differentiated by hand too, with their
+  censoring and lane-consistency rules (the same functions) and what depends on the samples alone kept;
 * only the rows still optimising (``pairs``) are evaluated, in chunks that bound the buffers' memory.
 
 ``tests/test_fast_nll.py`` checks values and gradients against autograd through
@@ -20,14 +21,23 @@ only the three character inputs changing. So:
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import torch
 
 from character_rl.env.layout import OBS_DIM
-from character_rl.inference.likelihood import InferenceSamples, continuous_nll, discrete_nll
+from character_rl.inference.likelihood import (
+    InferenceSamples,
+    censoring,
+    lane_consistent,
+    requested_lane_change,
+)
 from character_rl.rl.networks import Actor
 
 # Columns of a first-layer weight [H, 1 + 18]: bias, observation, scaled c, v*/v_max (layout.policy_input).
 _BIAS, _OBS, _C, _V = 0, slice(1, 1 + OBS_DIM), slice(1 + OBS_DIM, 4 + OBS_DIM), 4 + OBS_DIM
+_HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 MAX_BUFFER_ROWS = 1 << 20  # (row x sample) entries per chunk: 3 buffers of 2^20 x 64 float32 = 768 MB
 
 
@@ -48,7 +58,8 @@ class ActorNLL:
         self.n_samples = samples.mask.shape[1]
         self.chunk = max(1, max_buffer_rows // max(self.n_samples, 1))
         self._buffers: list[torch.Tensor] = []
-        self._rows_cache: dict[tuple[int, ...], InferenceSamples] = {}
+        self._rows_cache: dict[tuple[int, ...], _Rows] = {}
+        self._log_norm = 0.5 * math.log(2.0 * math.pi * sigma**2)
 
     def __call__(self, u: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(NLL [R, V], gradient [R, V, 3]) at ``u`` [R, V, 3] for the rows where ``active`` [R, V] is True;
@@ -95,23 +106,59 @@ class ActorNLL:
 
     def _per_sample(self, proto: torch.Tensor, vehicle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(summed NLL [K], its gradient [K, N, 2] in the network's pre-tanh outputs) from the proto-actions
-        ``proto`` [K, N, 2] (acceleration, lane) of the vehicles ``vehicle`` [K]."""
-        rows = self._rows_of(vehicle)
-        mu = proto[..., 0].detach().requires_grad_(True)
-        lane = proto[..., 1].detach().requires_grad_(True)
-        with torch.enable_grad():
-            per_sample = continuous_nll(mu, rows, self.sigma, self.tol) + discrete_nll(lane, rows)
-            total = torch.where(rows.mask, per_sample, torch.zeros_like(per_sample)).sum(dim=-1)
-            g_mu, g_lane = torch.autograd.grad(total.sum(), (mu, lane))
-        return total.detach(), torch.stack((g_mu, g_lane), dim=-1).mul_(1.0 - proto * proto)  # through tanh
+        ``proto`` [K, N, 2] (acceleration, lane) of the vehicles ``vehicle`` [K]: the NLL of
+        :func:`continuous_nll` + :func:`discrete_nll`, differentiated by hand."""
+        rows, sigma = self._rows_of(vehicle), self.sigma
+        mu, lane = proto[..., 0], proto[..., 1]
+        # Censored samples: -log Phi(z), whose derivative in z is -phi(z) / Phi(z).
+        z_upper, z_lower = (mu - rows.upper_safe) / sigma, (rows.lower_safe - mu) / sigma
+        log_upper, log_lower = torch.special.log_ndtr(z_upper), torch.special.log_ndtr(z_lower)
+        hazard_upper = torch.exp(-0.5 * z_upper * z_upper - _HALF_LOG_2PI - log_upper)
+        hazard_lower = torch.exp(-0.5 * z_lower * z_lower - _HALF_LOG_2PI - log_lower)
+        # The Gaussian density around the mean clamp(mu, lower, upper).
+        s = rows.samples
+        residual = torch.minimum(torch.maximum(mu, s.accel_lower), s.accel_upper) - s.accel_observed
+        inside = (mu > s.accel_lower) & (mu < s.accel_upper)
+        density = self._log_norm + residual * residual / (2.0 * sigma**2)
+        nll = torch.where(rows.at_upper, -log_upper, torch.where(rows.at_lower, -log_lower, density))
+        g_mu = torch.where(rows.at_upper, -hazard_upper / sigma, torch.where(
+            rows.at_lower, hazard_lower / sigma, residual * inside / sigma**2))
+        # Lane changes: |observed - a_bar^d| where inconsistent.
+        consistent = lane_consistent(requested_lane_change(lane), s)
+        miss = s.lane_observed - lane
+        nll = nll + torch.where(consistent, torch.zeros_like(miss), miss.abs())
+        g_lane = torch.where(consistent, torch.zeros_like(miss), -torch.sign(miss))
+        nll = torch.where(s.mask, nll, torch.zeros_like(nll))
+        g = torch.stack((g_mu, g_lane), dim=-1).mul_(s.mask.unsqueeze(-1)).mul_(1.0 - proto * proto)  # tanh
+        return nll.sum(dim=-1), g
 
-    def _rows_of(self, vehicle: torch.Tensor) -> InferenceSamples:
-        """The samples of the vehicles ``vehicle`` [K] (kept while the same rows are asked for)."""
+    def _rows_of(self, vehicle: torch.Tensor) -> _Rows:
+        """The samples of the vehicles ``vehicle`` [K] and what follows from them alone (kept while the same
+        rows are asked for)."""
         key = tuple(vehicle.tolist())
         if key not in self._rows_cache:
             if len(self._rows_cache) >= 16:  # the rows still optimising changed: forget the older sets
                 self._rows_cache.clear()
             s = self.samples
-            self._rows_cache[key] = InferenceSamples(**{name: getattr(s, name).index_select(0, vehicle)
-                                                        for name in s.__dataclass_fields__})
+            self._rows_cache[key] = _Rows.of(InferenceSamples(**{
+                name: getattr(s, name).index_select(0, vehicle) for name in s.__dataclass_fields__}), self.tol)
         return self._rows_cache[key]
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """Samples of some vehicles with their censoring (:func:`censoring`) and the finite bounds the censored
+    branches are evaluated at (the others' are discarded, but must not overflow)."""
+
+    samples: InferenceSamples
+    at_upper: torch.Tensor
+    at_lower: torch.Tensor
+    upper_safe: torch.Tensor
+    lower_safe: torch.Tensor
+
+    @classmethod
+    def of(cls, samples: InferenceSamples, tol: float) -> _Rows:
+        at_upper, at_lower = censoring(samples, tol)
+        zero = torch.zeros_like(samples.accel_upper)
+        return cls(samples, at_upper, at_lower, torch.where(at_upper, samples.accel_upper, zero),
+                   torch.where(at_lower, samples.accel_lower, zero))

@@ -108,6 +108,16 @@ def proto_actions(
     return out[..., 0], out[..., 1]
 
 
+def censoring(samples: InferenceSamples, tol: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which samples [V, N] sit at the upper bound and which at the lower one (see the module docstring):
+    ``tol`` (scaled units) is how close to a bound an observation must be to count as sitting at it."""
+    a = samples.accel_observed
+    upper, lower = samples.accel_upper, samples.accel_lower
+    at_upper = (upper < 1.0) & (a >= upper - tol)
+    at_lower = (lower > -1.0) & (a <= lower + tol) & ~at_upper
+    return at_upper, at_lower
+
+
 def continuous_nll(
     mu: torch.Tensor,
     samples: InferenceSamples,
@@ -120,8 +130,7 @@ def continuous_nll(
     """
     a = samples.accel_observed
     upper, lower = samples.accel_upper, samples.accel_lower
-    at_upper = (upper < 1.0) & (a >= upper - tol)
-    at_lower = (lower > -1.0) & (a <= lower + tol) & ~at_upper
+    at_upper, at_lower = censoring(samples, tol)
     mean = torch.minimum(torch.maximum(mu, lower), upper)
     density = 0.5 * math.log(2.0 * math.pi * sigma**2) + (a - mean) ** 2 / (2.0 * sigma**2)
     # Unselected branches are evaluated at a finite bound so that their (discarded) gradient stays finite.
@@ -132,14 +141,25 @@ def continuous_nll(
     return torch.where(at_upper, censored_upper, torch.where(at_lower, censored_lower, density))
 
 
-def discrete_nll(lane_proto: torch.Tensor, samples: InferenceSamples) -> torch.Tensor:
-    """Per-sample loss [..., V, N] of the observed lane changes given the lane proto-actions ``a_bar^d``."""
-    requested = torch.as_tensor(post_process(lane_proto.detach().cpu().numpy()), dtype=lane_proto.dtype)
+def lane_consistent(requested: torch.Tensor, samples: InferenceSamples) -> torch.Tensor:
+    """Whether each observed lane change agrees with the ``requested`` one g(a_bar^d) [..., V, N]: equal, or
+    kept where the requested direction was infeasible (refused by the safety layer)."""
     observed = samples.lane_observed
     feasible_requested = torch.where(requested > 0, samples.lane_feasible[..., 1], samples.lane_feasible[..., 0])
     refused_and_kept = (observed == 0) & (requested != 0) & ~feasible_requested
-    consistent = (requested == observed) | refused_and_kept
-    return torch.where(consistent, torch.zeros_like(lane_proto), (observed - lane_proto).abs())
+    return (requested == observed) | refused_and_kept
+
+
+def requested_lane_change(lane_proto: torch.Tensor) -> torch.Tensor:
+    """g(a_bar^d) with W = 1, as a tensor of ``lane_proto``'s dtype (the post-processor is piecewise constant:
+    no gradient)."""
+    return torch.as_tensor(post_process(lane_proto.detach().cpu().numpy()), dtype=lane_proto.dtype)
+
+
+def discrete_nll(lane_proto: torch.Tensor, samples: InferenceSamples) -> torch.Tensor:
+    """Per-sample loss [..., V, N] of the observed lane changes given the lane proto-actions ``a_bar^d``."""
+    consistent = lane_consistent(requested_lane_change(lane_proto), samples)
+    return torch.where(consistent, torch.zeros_like(lane_proto), (samples.lane_observed - lane_proto).abs())
 
 
 def negative_log_likelihood(
