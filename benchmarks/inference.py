@@ -5,8 +5,8 @@ in the env it was trained in; the first ``--vehicles`` vehicles of the episode
 (learning agents first, then SUMO background vehicles: the estimator treats both alike) are the targets.
 SUMO is closed before any timing.
 
-Two timed runs on ``--threads`` torch threads (1 by default: on this shared 2-core machine the estimator
-ran several times faster on one thread than on two):
+Two timed runs on ``--threads`` torch threads (default: torch's, one per core; the estimate's large matrix
+products use them all):
 
 * paper budget: lr 1e-3, 200 Adam iterations, 1 restart, with ``lr_final`` so small that no row stops
   early, so exactly 200 steps are timed. Goal < 5 s.
@@ -16,7 +16,7 @@ Each prints the wall time, the Adam steps of the longest best restart, the cost 
 sample) and step (exact for the fixed 200 steps; an upper bound for the default, whose loop may run a few
 steps past its best restarts), the accuracy against the agents' true characters, and whether its goal is met.
 
-Run: .venv/bin/python benchmarks/inference.py [--policy P] [--steps 3000] [--vehicles 21] [--threads 1]
+Run: .venv/bin/python benchmarks/inference.py [--policy P] [--steps 3000] [--vehicles 21] [--threads N]
 """
 
 from __future__ import annotations
@@ -82,7 +82,8 @@ def main() -> None:
     parser.add_argument("--policy", type=Path, default=None, help="policy file (default: the shipped policy)")
     parser.add_argument("--steps", type=int, default=3000, help="rollout steps = samples per vehicle")
     parser.add_argument("--vehicles", type=int, default=21)
-    parser.add_argument("--threads", type=int, default=1, help="torch threads while estimating")
+    parser.add_argument("--threads", type=int, default=torch.get_num_threads(),
+                        help="torch threads while estimating (default: one per core)")
     args = parser.parse_args()
     policy = choose_policy(args.policy)
     target = rollout_targets(policy, args.steps, args.vehicles)

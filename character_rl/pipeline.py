@@ -145,11 +145,10 @@ def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, con
                      smoother: Smoother | None = None) -> pd.DataFrame:
     """Every vehicle's estimated character, episode by episode (an `episode` column when there are several).
 
-    Runs on one torch thread: the batched estimate is many small kernels, and on 2 shared cores one thread
-    was 7x faster than two (66 s -> 9.4 s, 12 vehicles x 300 samples, 4 restarts).
+    Runs on torch's threads (one per core by default): the estimate's large matrix products use them all
+    (21 vehicles x 3000 samples, 200 iterations: 3.7 s on 2 threads, 6.5 s on 1; ``benchmarks/inference.py``).
     """
-    with torch_threads(1):
-        return _infer_characters(policy, df, meta, config, agents_only, progress, smoother)
+    return _infer_characters(policy, df, meta, config, agents_only, progress, smoother)
 
 
 def _infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig,

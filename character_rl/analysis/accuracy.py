@@ -80,8 +80,7 @@ class AccuracyConfig:
     value per component in figure B. ``contour_agent``: which learning agent of episode 0 figure A shows
     (position among the agents); ``contour_grid`` points per axis; ``path_starts`` Adam paths per panel of
     ``path_iterations`` steps, learning rate ``path_lr`` (character units) on a cosine schedule.
-    ``torch_threads`` while estimating: 1 by default, because on this shared 2-core machine the estimator
-    ran 7x faster on one thread than on two (66 s -> 9.4 s, 12 vehicles x 300 samples, 4 restarts).
+    ``torch_threads`` while estimating: None = torch's default, one per core.
     ``smoother``: if set, every noise level's table goes through
     :func:`character_rl.inference.smoothing.smooth_trajectories` before the estimate (None: raw observations).
 
@@ -101,7 +100,7 @@ class AccuracyConfig:
     path_starts: int = 4
     path_iterations: int = 300
     path_lr: float = 0.05
-    torch_threads: int = 1
+    torch_threads: int | None = None
     seed: int = 0
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     smoother: SmootherConfig | None = None
@@ -111,6 +110,8 @@ class AccuracyConfig:
                    "contour_grid": 3, "path_starts": 1, "path_iterations": 1, "torch_threads": 1}
         for name, low in minimum.items():
             value = getattr(self, name)
+            if value is None and name == "torch_threads":
+                continue
             if int(value) != value or value < low:
                 raise ValueError(f"accuracy.{name} must be an integer >= {low}, got {value}")
         if self.noise_episodes > self.episodes:
@@ -570,7 +571,7 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     space = policy.character_space
-    with torch_threads(config.torch_threads):
+    with torch_threads(config.torch_threads or torch.get_num_threads()):
         recs, meta = record_episodes(policy, env, config, progress)
         estimates = estimate_noise_levels(policy, recs, meta, config, progress)
         land = likelihood_landscape(policy, recs[0], meta, config, progress)
