@@ -136,9 +136,14 @@ def _accuracy(args: argparse.Namespace) -> int:
 
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
+    smoother = None
+    if args.smooth:
+        from character_rl.inference.smoothing import SmootherConfig
+
+        smoother = SmootherConfig()
     config = AccuracyConfig(episodes=args.episodes, noise_episodes=min(args.noise_episodes, args.episodes),
                             steps=args.steps, noise_levels=tuple(args.noise), seed=args.seed,
-                            estimator=_estimator_config(args))
+                            estimator=_estimator_config(args), smoother=smoother)
     result = run_accuracy(policy, env, config, out=args.out)
     print(result["text"])
     print("wrote " + ", ".join(str(p) for p in result["files"].values()))
@@ -193,6 +198,8 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.01, 0.05, 0.1, 0.2, 0.3],
                    help="observation-noise std levels (scaled units)")
     a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--smooth", action="store_true",
+                   help="the noise table on Kalman/RTS-smoothed states (as infer --smooth)")
     _add_estimator_options(a)
     a.add_argument("--out", required=True, help="output folder")
     a.set_defaults(func=_accuracy)

@@ -35,10 +35,10 @@ The error left at the defaults is the bias of sigma = 0.4 on noise-free data (ce
 mean up against a broad density; the NLL at the estimate is below the NLL at the truth), not the optimiser.
 With Gaussian noise of std 0.2 / 0.4 on the observed accelerations: 93.6-96.2 % / 86.9-92.5 %, and the truth
 fell within +-2 se for 100 % / 94-100 % of the components (calibrated when sigma matches the noise,
-conservative when it exceeds it). Time on one CPU thread: about 2.6 us per Adam step and (restart x vehicle
-x sample), so about 0.65 s per step at the paper's size (21 vehicles x 3000 samples, 4 restarts); one run
-at that size reached 99.68 % (best restarts: 153 steps on average) in 325 s on a shared, loaded 2-core
-machine.
+conservative when it exceeds it). Time, with the toolkit's actor (:mod:`~character_rl.inference.fast_nll`): about
+0.26-0.29 us per Adam step and (restart x vehicle x sample) on the 2 cores here; 21 vehicles x 3000 samples take
+3.7 s for 200 steps of 1 restart and 13.1 s with the defaults (``benchmarks/inference.py``). Other actor modules
+go through autograd, about 10x slower.
 """
 
 from __future__ import annotations
