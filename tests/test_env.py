@@ -197,19 +197,20 @@ def test_step_infos_warn_and_mark_clipped_actions() -> None:
     assert "clipped" in infos["a"]["warning"] and "warning" not in infos["b"]
 
 
-def test_policy_inputs_of_given_agents_use_their_character_and_target_velocity() -> None:
+def test_policy_inputs_of_the_agents_use_their_character_and_target_velocity() -> None:
     config = EnvConfig(n_agents=3)
     core = RingTraffic(config)
     try:
         chars = np.array([[0.0, 0.5, 1.0], [1.0, 1.0, 1.0], [2.0, 1.5, 0.5]])
-        core.reset(0, chars, np.array([3.0, 3.5, 4.0]))
+        v_target = np.array([3.0, 3.5, 4.0])
+        core.reset(0, chars, v_target)
         phys, scaled = core.observations()
         np.testing.assert_array_equal(phys, core.all_vehicle_observations()[1][core.agent_rows()])
-        some = np.array([2, 0])
-        expected = policy_input(scaled[some], chars[some], np.array([4.0, 3.0]), config.v_max_mps,
-                                config.character_space)
-        np.testing.assert_array_equal(core.policy_inputs(scaled[some], some), expected)
-        np.testing.assert_array_equal(core.policy_inputs(scaled)[some], expected)
+        expected = policy_input(scaled, chars, v_target, config.v_max_mps, config.character_space)
+        np.testing.assert_array_equal(core.policy_inputs(scaled), expected)
+        result = core.step(np.zeros((3, 2)))  # the step hands back the next inputs, same c and v*
+        np.testing.assert_array_equal(
+            result.inputs, policy_input(result.obs_scaled, chars, v_target, config.v_max_mps, config.character_space))
     finally:
         core.close()
 

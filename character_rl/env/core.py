@@ -306,10 +306,10 @@ class RingTraffic:
     def scale(self, obs_phys: np.ndarray) -> np.ndarray:
         return scale_observation(obs_phys, self.config.v_max_mps, self.sensing_range_m, self.n_lanes)
 
-    def policy_inputs(self, obs_scaled: np.ndarray, agents: np.ndarray | None = None) -> np.ndarray:
-        """The 18-number policy inputs [n, 18] (float32) of the alive agents, or of ``agents`` (indices into
-        ``agent_ids``, e.g. those alive before a step in which some crashed). c and v* are the reset's."""
-        x = self._inputs[self._alive_idx if agents is None else agents]
+    def policy_inputs(self, obs_scaled: np.ndarray) -> np.ndarray:
+        """The 18-number policy inputs [n, 18] (float32) of the alive agents for their scaled observations
+        [n, 14]; c and v* are the reset's. (After a step, :attr:`StepResult.inputs` holds them.)"""
+        x = self._alive_inputs.copy()
         x[:, :OBS_DIM] = obs_scaled
         return x
 

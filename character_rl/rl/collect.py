@@ -18,7 +18,7 @@ import numpy as np
 import torch
 
 from character_rl.env.core import EnvConfig, RingTraffic
-from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM, policy_input
+from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM
 
 ActFn = Any  # Callable[[np.ndarray [n, 18]], np.ndarray [n, 2]]
 
@@ -96,7 +96,7 @@ class EpisodeRunner:
         self.episode_steps = episode_steps or config.episode_steps
         self._in_episode = False
         self._stats = EpisodeStats()
-        self._obs_scaled = np.zeros((0, 14))
+        self._inputs = np.zeros((0, POLICY_INPUT_DIM), dtype=np.float32)  # the alive agents' policy inputs
 
     def start_episode(self) -> None:
         """Reset SUMO with this episode's seed and draw every agent's character from C."""
@@ -105,7 +105,7 @@ class EpisodeRunner:
         n = self.config.n_agents
         chars = self.config.character_space.sample(rng, n)
         self.core.reset(seed, chars, np.full(n, self.config.v_target_mps))
-        self._obs_scaled = self.core.observations()[1]
+        self._inputs = self.core.policy_inputs(self.core.observations()[1])
         self._stats = EpisodeStats()
         self._in_episode = True
 
@@ -126,17 +126,14 @@ class EpisodeRunner:
         for _ in range(n_steps):
             if not self._in_episode:
                 self.start_episode()
-            x = self.core.policy_inputs(self._obs_scaled).astype(np.float32)
-            alive = np.flatnonzero(self.core.alive)
+            x = self._inputs
             proto = np.asarray(act(x), dtype=np.float64).reshape(len(x), ACTION_DIM)
             r = self.core.step(proto)
-            x_next = policy_input(r.obs_scaled, self.core.characters[alive], self.core.v_target[alive],
-                                  self.config.v_max_mps, self.config.character_space)
-            parts.append((x, proto.astype(np.float32), r.terms.astype(np.float32), x_next,
+            parts.append((x, proto.astype(np.float32), r.terms.astype(np.float32), r.inputs,
                           r.crashed.astype(np.float32)))
             self._stats.add(r.reward, r.terms, r.lane_requested, r.lane_refused, r.accel_capped, r.crashed,
                             r.obs_phys[:, 0])
-            self._obs_scaled = r.obs_scaled[~r.crashed]
+            self._inputs = r.inputs[~r.crashed]
             if self.core.step_count >= self.episode_steps or not self.core.alive.any():
                 finished.append(self._stats.summary(self.episode, self.core.step_count, self.config.n_agents))
                 self.episode += 1

@@ -57,18 +57,18 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
         obs[0] = obs0
         agent_rows = np.array([order[a] for a in core.agent_ids])
         crashed = np.zeros(n_veh, dtype=bool)
-        _, scaled = core.observations()
+        x = core.policy_inputs(core.observations()[1])
         for t in range(steps):
             if not core.alive.any():
                 break
             alive_rows = agent_rows[core.alive]
-            a = np.asarray(act(core.policy_inputs(scaled)), dtype=np.float64).reshape(-1, 2)
+            a = np.asarray(act(x), dtype=np.float64).reshape(-1, 2)
             r = core.step(a)
             proto[t, alive_rows] = a
             crashed[alive_rows[r.crashed]] = True
             now_ids, now_obs = core.all_vehicle_observations()
             obs[t + 1, [order[v] for v in now_ids]] = now_obs
-            scaled = r.obs_scaled[~r.crashed]
+            x = r.inputs[~r.crashed]
         is_agent = np.zeros(n_veh, dtype=bool)
         is_agent[agent_rows] = True
         chars = np.full((n_veh, 3), np.nan)
