@@ -229,6 +229,27 @@ def test_relabelled_characters_cover_the_character_space() -> None:
     np.testing.assert_allclose(c.mean(axis=0), [1.0, 1.0, 1.0], atol=0.05)
 
 
+def test_edge_share_puts_that_share_of_components_at_the_lower_bound_in_draws_and_relabels() -> None:
+    space = CharacterSpace(low=(0.5, 0.0, 0.0), high=(1.5, 1.0, 2.0), edge_share=0.3)
+    drawn = space.sample(np.random.default_rng(0), 20_000)
+    td3 = TD3(TD3Config(**TINY, relabel_fraction=1.0), space, seed=0)
+    relabelled = space.unscale(td3.relabel(random_batch(20_000)).obs[:, 14:17].numpy())
+    for c in (drawn, relabelled):
+        assert space.contains(c).all()
+        at_low = np.isclose(c, space.low_array)
+        np.testing.assert_allclose(at_low.mean(axis=0), [0.3, 0.3, 0.3], atol=0.015)
+        inside = c[:, 2][~at_low[:, 2]]  # the rest stays uniform on [0, 2]: mean 1
+        assert abs(inside.mean() - 1.0) < 0.03
+        assert np.isclose(at_low.all(axis=1).mean(), 0.3**3, atol=0.01)  # components drawn independently
+
+
+def test_uniform_draws_are_unchanged_by_the_edge_share_field() -> None:
+    rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)
+    np.testing.assert_array_equal(CharacterSpace().sample(rng_a, 7), rng_b.uniform(0.0, 2.0, size=(7, 3)))
+    with pytest.raises(ValueError, match="edge_share"):
+        CharacterSpace(edge_share=1.5)
+
+
 def test_decomposed_critic_q_is_character_weighted_psi_plus_psi_fail() -> None:
     td3 = TD3(TD3Config(**TINY, decomposed_critic=True), SPACE, seed=0)
     batch = random_batch(16)

@@ -51,10 +51,17 @@ N_REWARD_TERMS = len(REWARD_TERM_NAMES)
 
 @dataclass(frozen=True)
 class CharacterSpace:
-    """The box C of characters: c_k in [low_k, high_k] for k = 1..3 (dimensionless weights)."""
+    """The box C of characters: c_k in [low_k, high_k] for k = 1..3 (dimensionless weights).
+
+    ``edge_share`` shapes the draws of :meth:`sample` (training and random episodes): each component sits
+    at its lower bound with this probability, else it is uniform. With the default 0 the draws are
+    uniform in C, which puts no mass on the faces and axes of C, where Figure 7's sweeps drive
+    (c = value * e_k).
+    """
 
     low: tuple[float, float, float] = (0.0, 0.0, 0.0)
     high: tuple[float, float, float] = (2.0, 2.0, 2.0)
+    edge_share: float = 0.0
 
     def __post_init__(self) -> None:
         if len(self.low) != 3 or len(self.high) != 3:
@@ -62,6 +69,8 @@ class CharacterSpace:
         for k, (lo, hi) in enumerate(zip(self.low, self.high, strict=True), start=1):
             if not lo < hi:
                 raise ValueError(f"character_space: c{k} needs low < high, got [{lo}, {hi}]")
+        if not 0.0 <= self.edge_share <= 1.0:
+            raise ValueError(f"character_space.edge_share: must be a number in [0, 1], got {self.edge_share}")
 
     @property
     def low_array(self) -> np.ndarray:
@@ -77,8 +86,12 @@ class CharacterSpace:
         return np.all((c >= self.low_array - atol) & (c <= self.high_array + atol), axis=-1)
 
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """``n`` characters drawn uniformly from C, shape [n, 3]."""
-        return rng.uniform(self.low_array, self.high_array, size=(n, 3))
+        """``n`` characters drawn from C, shape [n, 3]: uniform, each component at its lower bound with
+        probability ``edge_share``."""
+        c = rng.uniform(self.low_array, self.high_array, size=(n, 3))
+        if self.edge_share > 0.0:
+            c = np.where(rng.random((n, 3)) < self.edge_share, self.low_array, c)
+        return c
 
     def scale(self, c: np.ndarray) -> np.ndarray:
         """Map c from C to [-1, 1] per component (the network's view of c)."""

@@ -102,7 +102,9 @@ class TrajectoryMeta:
 
     def to_json(self) -> str:
         """The metadata as one line of JSON (the character space as ``{"low": [...], "high": [...]}``)."""
-        return json.dumps(asdict(self), sort_keys=True)
+        raw = asdict(self)
+        raw["character_space"] = {"low": list(self.character_space.low), "high": list(self.character_space.high)}
+        return json.dumps(raw, sort_keys=True)
 
     @classmethod
     def from_json(cls, text: str) -> TrajectoryMeta:

@@ -62,7 +62,7 @@ class TD3Config:
     hidden: tuple[int, ...] = (64, 64)  # hidden layer widths of actor and critics (ReLU)
     sigma_acceleration: float = 0.1  # exploration noise std on the acceleration proto-action (sigma1)
     sigma_lane: float = 0.6  # exploration noise std on the lane proto-action (sigma2)
-    relabel_fraction: float = 0.0  # share of each batch given fresh characters c' ~ U(C)
+    relabel_fraction: float = 0.0  # share of each batch given fresh characters c' (drawn like C.sample)
     decomposed_critic: bool = False  # critic predicts one value per reward term
     actor_preactivation_penalty: float = 0.0  # weight of mean(pre-tanh actor output^2) in the actor loss
     # Per output (acceleration, lane) multipliers of that penalty: (1, 0) pulls only an indifferent driver's
@@ -229,15 +229,20 @@ class TD3:
         return (batch.reward_terms * self.term_weights(batch.obs)).sum(1, keepdim=True)
 
     def relabel(self, batch: Batch) -> Batch:
-        """A copy of ``batch`` whose first round(relabel_fraction * B) rows have characters c' ~ U(C).
+        """A copy of ``batch`` whose first round(relabel_fraction * B) rows have fresh characters c'.
 
-        c' replaces the scaled character in both x and x' (uniform in C is uniform in [-1, 1] after scaling);
-        the reward follows, since it is always recomputed from the terms. Rows are in random order already.
+        c' is drawn like :meth:`CharacterSpace.sample` draws (uniform in C is uniform in [-1, 1] after
+        scaling; a component at its lower bound with probability ``edge_share``, -1 scaled) and replaces
+        the scaled character in both x and x'; the reward follows, since it is always recomputed from the
+        terms. Rows are in random order already.
         """
         n = round(self.config.relabel_fraction * len(batch))
         if n == 0:
             return batch
         c_scaled = torch.rand(n, 3, generator=self._update_generator).mul_(2.0).sub_(1.0)
+        if self.character_space.edge_share > 0.0:
+            at_edge = torch.rand(n, 3, generator=self._update_generator) < self.character_space.edge_share
+            c_scaled.masked_fill_(at_edge, -1.0)
         obs, next_obs = batch.obs.clone(), batch.next_obs.clone()
         obs[:n, CHARACTER_COLUMNS] = c_scaled
         next_obs[:n, CHARACTER_COLUMNS] = c_scaled
