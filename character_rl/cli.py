@@ -73,7 +73,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _behaviour(args: argparse.Namespace) -> int:
-    from character_rl.analysis.behaviour import BehaviourConfig, plot, sweep, trends
+    from character_rl.analysis.behaviour import METRICS, BehaviourConfig, plot, sweep, sweep_along, trends
     from character_rl.pipeline import load_policy, policy_env_config, write_csv
 
     policy = load_policy(args.policy)
@@ -81,6 +81,13 @@ def _behaviour(args: argparse.Namespace) -> int:
     config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.along is not None:
+        runs = sweep_along(policy.act, env, args.along, config)
+        write_csv(runs, out / "behaviour_along_runs.csv")
+        plot(runs, out / "behaviour_along.png", env.v_target_mps, direction=args.along)
+        print(runs.groupby("value")[list(METRICS)].agg(["mean", "std"]).round(3).to_string())
+        print(f"wrote {out / 'behaviour_along_runs.csv'}, {out / 'behaviour_along.png'}")
+        return 0
     runs = sweep(policy.act, env, config)
     write_csv(runs, out / "behaviour_runs.csv")
     table = trends(runs)
@@ -163,6 +170,8 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
                    help="values of c_k to sweep (>= 5)")
     b.add_argument("--seeds", type=int, default=3, help="seeds per value (default 3)")
     b.add_argument("--steps", type=int, default=3000, help="steps per run (default 3000)")
+    b.add_argument("--along", type=float, nargs=3, default=None, metavar=("D1", "D2", "D3"),
+                   help="sweep c = value * (D1, D2, D3) instead of each axis (a ray through C)")
     b.add_argument("--out", required=True, help="output folder")
     b.set_defaults(func=_behaviour)
 

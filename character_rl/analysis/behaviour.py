@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -23,6 +24,7 @@ from character_rl.rl.rollout import ActFn, Recording, drive
 METRICS = ("speed_mps", "follower_gap_m", "lane_changes_per_min")
 TRENDS = {1: ("speed_error_mps", -1), 2: ("follower_gap_m", +1), 3: ("lane_changes_per_min", -1)}
 """The paper's trend per component: (metric, expected sign of its Spearman correlation with c_k)."""
+RHO_NEEDED = 0.9  # |Spearman rho| a trend needs (issue #4); compared with a rounding tolerance
 
 
 @dataclass(frozen=True)
@@ -62,23 +64,43 @@ def summarise_run(rec: Recording, sensing_range_m: float, warmup_steps: int) -> 
     }
 
 
-def sweep(act: ActFn, env: EnvConfig, config: BehaviourConfig, progress: bool = True) -> pd.DataFrame:
-    """One row per (component, value, seed) with the run's summary."""
+def _run(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[tuple[dict[str, float], np.ndarray, int]],
+         progress: bool) -> pd.DataFrame:
+    """One row per job ``(labels, c [3], seed)``: the labels and the summary of one episode in which every
+    learning agent has the character c."""
     env = replace(env, episode_steps=config.steps)
     core = RingTraffic(env)
     rows = []
-    jobs = [(k, v, s) for k in (1, 2, 3) for v in config.values for s in config.seeds]
     try:
-        for k, value, seed in tqdm(jobs, desc="behaviour sweep", unit="run", disable=not progress):
-            c = np.zeros(3)
-            c[k - 1] = value
+        for labels, c, seed in tqdm(jobs, desc="behaviour sweep", unit="run", disable=not progress):
             chars = np.tile(c, (env.n_agents, 1))
             rec = drive(env, act, chars, np.full(env.n_agents, env.v_target_mps), seed, config.steps, core=core)
-            rows.append({"component": k, "value": value, "seed": seed,
-                         **summarise_run(rec, core.sensing_range_m, config.warmup_steps)})
+            rows.append({**labels, "seed": seed, **summarise_run(rec, core.sensing_range_m, config.warmup_steps)})
     finally:
         core.close()
     return pd.DataFrame(rows)
+
+
+def sweep(act: ActFn, env: EnvConfig, config: BehaviourConfig, progress: bool = True) -> pd.DataFrame:
+    """One row per (component, value, seed) with the run's summary (c = value * e_k)."""
+    jobs = [({"component": k, "value": v}, v * np.eye(3)[k - 1], s)
+            for k in (1, 2, 3) for v in config.values for s in config.seeds]
+    return _run(act, env, config, jobs, progress)
+
+
+def sweep_along(act: ActFn, env: EnvConfig, direction: Sequence[float], config: BehaviourConfig,
+                progress: bool = True) -> pd.DataFrame:
+    """One row per (value, seed) with the run's summary, for c = value * ``direction`` (a ray through C).
+
+    Along a ray the reward changes only by its scale, R(alpha c) = alpha (c . R_terms) + r_fail, so the
+    best behaviour changes only as much as the weight of r_fail relative to the rest does (SPEC §8).
+    """
+    d = np.asarray(direction, dtype=np.float64)
+    if d.shape != (3,) or not np.all(np.isfinite(d)) or np.any(d < 0) or not d.any():
+        raise ValueError(f"direction: need 3 finite weights >= 0, not all 0, got {list(direction)}")
+    jobs = [({"value": v, "c1": v * d[0], "c2": v * d[1], "c3": v * d[2]}, v * d, s)
+            for v in config.values for s in config.seeds]
+    return _run(act, env, config, jobs, progress)
 
 
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
@@ -96,32 +118,44 @@ def trends(runs: pd.DataFrame) -> pd.DataFrame:
         means = runs[runs.component == k].groupby("value")[metric].mean()
         rho = spearman(means.index.to_list(), means.to_list())
         out.append({"component": k, "metric": metric, "expected_sign": sign, "spearman_rho": rho,
-                    "holds": bool(np.isfinite(rho) and sign * rho >= 0.9)})
+                    "holds": bool(np.isfinite(rho) and sign * rho >= RHO_NEEDED - 1e-9)})
     return pd.DataFrame(out)
 
 
-def plot(runs: pd.DataFrame, path: Path, v_target_mps: float) -> None:
-    """The three-panel figure: mean over seeds with a band of two standard deviations."""
+_PANELS = (("speed_mps", "mean speed (m/s)"), ("follower_gap_m", "gap to follower (m)"),
+           ("lane_changes_per_min", "lane changes / vehicle-minute"))
+
+
+def _panel(ax: Any, runs: pd.DataFrame, metric: str, label: str, xlabel: str) -> None:
+    """Mean of ``metric`` over seeds against ``value``, with a band of two standard deviations."""
+    g = runs.groupby("value")[metric]
+    mean, std = g.mean(), g.std().fillna(0.0)
+    ax.plot(mean.index, mean.values, "o-", color="tab:blue")
+    ax.fill_between(mean.index, mean - 2 * std, mean + 2 * std, color="tab:blue", alpha=0.2)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(label)
+    ax.grid(alpha=0.3)
+
+
+def plot(runs: pd.DataFrame, path: Path, v_target_mps: float, direction: Sequence[float] | None = None) -> None:
+    """The three-panel figure, mean over seeds with a band of two standard deviations: each metric against
+    its own c_k (the runs of :func:`sweep`), or every metric against the value along ``direction`` (the
+    runs of :func:`sweep_along`)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = [(1, "speed_mps", "mean speed (m/s)"), (2, "follower_gap_m", "gap to follower (m)"),
-              (3, "lane_changes_per_min", "lane changes / vehicle-minute")]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    for ax, (k, metric, label) in zip(axes, panels, strict=True):
-        g = runs[runs.component == k].groupby("value")[metric]
-        mean, std = g.mean(), g.std().fillna(0.0)
-        ax.plot(mean.index, mean.values, "o-", color="tab:blue")
-        ax.fill_between(mean.index, mean - 2 * std, mean + 2 * std, color="tab:blue", alpha=0.2)
-        others = [f"c{j}" for j in (1, 2, 3) if j != k]
-        ax.set_xlabel(f"c{k} ({others[0]} = {others[1]} = 0)")
-        ax.set_ylabel(label)
+    for k, (ax, (metric, label)) in enumerate(zip(axes, _PANELS, strict=True), start=1):
+        if direction is None:
+            others = [f"c{j}" for j in (1, 2, 3) if j != k]
+            _panel(ax, runs[runs.component == k], metric, label, f"c{k} ({others[0]} = {others[1]} = 0)")
+        else:
+            _panel(ax, runs, metric, label, f"alpha (c = alpha * ({', '.join(f'{d:g}' for d in direction)}))")
         if k == 1:
             ax.axhline(v_target_mps, color="tab:orange", ls="--", label="v*")
             ax.legend()
-        ax.grid(alpha=0.3)
     fig.suptitle("Behaviour against character (mean, band = 2 std over seeds)")
     fig.tight_layout()
     tmp = path.with_name(f".{path.name}.tmp.png")

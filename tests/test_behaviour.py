@@ -1,0 +1,76 @@
+"""Behaviour against character (Figure 7): the run summary and the trend test by hand, a real sweep along a ray."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from character_rl.analysis.behaviour import BehaviourConfig, spearman, summarise_run, sweep_along, trends
+from character_rl.env.core import EnvConfig
+from character_rl.env.layout import OBS_DIM, OBS_INDEX
+from character_rl.rl.rollout import Recording
+
+
+def recording(speed: np.ndarray, follower_gap: np.ndarray, lane: np.ndarray) -> Recording:
+    """A hand-made episode of one agent and one background car; arrays are the agent's [T + 1]."""
+    steps = len(speed) - 1
+    obs = np.zeros((steps + 1, 2, OBS_DIM))
+    obs[:, 0, OBS_INDEX["v"]] = speed
+    obs[:, 0, OBS_INDEX["dp_fS"]] = follower_gap
+    obs[:, 0, OBS_INDEX["k"]] = lane
+    obs[:, 1] = 99.0  # the background car must not count
+    return Recording(vehicle_ids=["agent_0", "bg_0"], is_agent=np.array([True, False]),
+                     characters=np.array([[1.0, 0.0, 0.0], [np.nan] * 3]), v_target_mps=np.array([3.5, np.nan]),
+                     obs_phys=obs, proto=np.zeros((steps, 2, 2)), crashed=np.zeros(2, dtype=bool), dt_s=0.1, seed=0)
+
+
+def test_summary_of_a_hand_made_run() -> None:
+    # 601 observations = 600 steps of 0.1 s = 1 vehicle-minute after a warm-up of 1 step.
+    speed = np.r_[9.0, np.full(600, 3.0)]
+    gap = np.r_[1.0, np.tile([10.0, 30.0, 300.0], 200)]  # 300 m = the sensing range: no follower
+    lane = np.r_[0.0, np.repeat([0.0, 1.0, 0.0], 200)]  # two lane changes
+    out = summarise_run(recording(speed, gap, lane), sensing_range_m=300.0, warmup_steps=1)
+    assert out["speed_mps"] == pytest.approx(3.0)
+    assert out["speed_error_mps"] == pytest.approx(0.5)
+    assert out["follower_gap_m"] == pytest.approx(20.0)  # mean of 10 and 30; the 300 m steps are left out
+    assert out["lane_changes_per_min"] == pytest.approx(2.0 * 600 / 599)  # 2 changes over 599 step pairs
+
+
+def test_spearman_and_trends_by_hand() -> None:
+    assert spearman([0, 1, 2, 3], [1.0, 2.0, 5.0, 9.0]) == pytest.approx(1.0)
+    assert spearman([0, 1, 2, 3], [4.0, 3.0, 2.0, 1.0]) == pytest.approx(-1.0)
+    assert spearman([0, 1, 2], [1.0, 3.0, 2.0]) == pytest.approx(0.5)
+    assert np.isnan(spearman([0, 1, 2], [1.0, 1.0, 1.0]))
+    values = [0.0, 0.5, 1.0, 1.5, 2.0]
+    rows = []
+    for v in values:
+        rows += [{"component": 1, "value": v, "speed_error_mps": 1.0 - v / 2},  # falls: holds
+                 {"component": 2, "value": v, "follower_gap_m": 30.0 - v},  # falls, should grow: fails
+                 {"component": 3, "value": v, "lane_changes_per_min": [3.0, 1.0, 2.0, 0.5, 0.2][values.index(v)]}]
+    table = trends(pd.DataFrame(rows)).set_index("component")
+    assert table.loc[1, "holds"] and table.loc[1, "spearman_rho"] == pytest.approx(-1.0)
+    assert not table.loc[2, "holds"]
+    assert table.loc[3, "spearman_rho"] == pytest.approx(-0.9) and table.loc[3, "holds"]
+
+
+def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scenario) -> None:
+    env = replace(EnvConfig(), n_agents=4)
+    config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0,), steps=30, warmup_steps=5)
+    seen: list[np.ndarray] = []
+
+    def act(x: np.ndarray) -> np.ndarray:
+        seen.append(x[:, 14:17].copy())
+        return np.zeros((len(x), 2))
+
+    runs = sweep_along(act, env, (1.0, 0.5, 0.0), config, progress=False)
+    assert list(runs["value"]) == list(config.values)
+    np.testing.assert_allclose(runs[["c1", "c2", "c3"]].to_numpy(), np.outer(config.values, [1.0, 0.5, 0.0]))
+    assert np.all(np.isfinite(runs["speed_mps"])) and np.all(runs["lane_changes_per_min"] == 0.0)
+    # The policy saw each run's character, scaled to [-1, 1] (C = [0, 2]^3): value 1 -> (0, -0.5, -1).
+    scaled = np.unique(np.concatenate(seen).round(6), axis=0)
+    assert [0.0, -0.5, -1.0] in scaled.tolist() and len(scaled) == len(config.values)
+    with pytest.raises(ValueError, match="direction"):
+        sweep_along(act, env, (0.0, 0.0, 0.0), config, progress=False)
