@@ -108,6 +108,7 @@ class SmootherConfig:
 
     jerk_grid_mps2: tuple[float, ...] = (1e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3)
     jump_sigma: float = 3.5
+    online_jump_sigma: float | None = None
     jump_window: int = 5
     jump_rounds: int = 1
     noise_std: float | None = None
@@ -167,9 +168,18 @@ class _Gains:
     def last(self) -> int:
         return self.gain.shape[1] - 1
 
-    def pick(self, g: int) -> _Gains:
-        """The tables of candidate ``g`` alone (as candidate 0)."""
-        return _Gains(*(getattr(self, name)[g : g + 1] for name in self.__dataclass_fields__))
+    def pick(self, members: slice) -> _Gains:
+        """The tables of the candidates ``members`` alone."""
+        return _Gains(*(getattr(self, name)[members] for name in self.__dataclass_fields__))
+
+    def rows(self, choice: np.ndarray, since: np.ndarray) -> np.ndarray:
+        """Rows of the flattened [G * K] tables for candidate ``choice`` [S] at ``since`` [..., S] steps."""
+        return choice * (self.last + 1) + np.minimum(since, self.last)
+
+    def flat(self, name: str) -> np.ndarray:
+        """Table ``name`` with its (candidate, step) axes flattened, indexable by :meth:`rows`."""
+        table = getattr(self, name)
+        return table.reshape(-1, *table.shape[2:])
 
 
 def _gains(models: tuple[_Model, ...], q: np.ndarray, r: np.ndarray, steps: int, rtol: float = 1e-5) -> _Gains:
@@ -218,10 +228,9 @@ def _forward(model: _Model, gains: _Gains, choice: np.ndarray, y: np.ndarray, b:
     robust NLL (else it stays 0)."""
     n_steps, n_series, m = y.shape
     f_t = model.transition.T
-    base = choice * (gains.last + 1)  # each series' row 0 in the flattened [G * K] tables
+    base = gains.rows(choice, 0)  # each series' row 0 in the flattened [G * K] tables
     cap = base + gains.last
-    gain, precision = (table.reshape(-1, *table.shape[2:]) for table in (gains.gain, gains.precision))
-    log_det = gains.log_det.ravel()
+    gain, precision, log_det = (gains.flat(name) for name in ("gain", "precision", "log_det"))
     fresh_state = np.concatenate([y, np.zeros((*y.shape[:2], len(f_t) - m))], axis=-1)
     x = np.zeros((n_series, len(f_t)))
     row = base.copy()
@@ -242,12 +251,13 @@ def _forward(model: _Model, gains: _Gains, choice: np.ndarray, y: np.ndarray, b:
     return _Pass(filtered, predicted, since, nll)
 
 
-def _backward(gains: _Gains, run: _Pass) -> np.ndarray:
-    """RTS pass (the first candidate's gains): smoothed states [T, S, n] from a forward pass, by segment."""
+def _backward(gains: _Gains, choice: np.ndarray, run: _Pass) -> np.ndarray:
+    """RTS pass (candidate ``choice`` [S] of each series): smoothed states [T, S, n] from a forward pass, by
+    segment."""
     smoothed = run.filtered.copy()
-    rts = gains.rts[0]
+    rts = gains.flat("rts")
     for t in range(len(smoothed) - 2, -1, -1):
-        correction = np.einsum("sij,sj->si", rts[run.since[t]], smoothed[t + 1] - run.predicted[t + 1])
+        correction = np.einsum("sij,sj->si", rts[gains.rows(choice, run.since[t])], smoothed[t + 1] - run.predicted[t + 1])
         smoothed[t] = np.where((run.since[t + 1] != 0)[:, None], run.filtered[t] + correction, run.filtered[t])
     return smoothed
 
@@ -261,51 +271,51 @@ def _sliding_max(values: np.ndarray, half_width: int) -> np.ndarray:
     return out
 
 
-def _two_sided_jumps(model: _Model, gains: tuple[_Gains, _Gains], y: np.ndarray, b: np.ndarray, start: np.ndarray,
-                     run: _Pass, jump_d2: float, window: int) -> np.ndarray:
+def _two_sided_jumps(model: _Model, gains: tuple[_Gains, _Gains], choice: np.ndarray, y: np.ndarray, b: np.ndarray,
+                     start: np.ndarray, run: _Pass, jump_d2: float, window: int) -> np.ndarray:
     """[T, S] bool: steps where the forward prediction from the past (``run``) and the backward filter's
     estimate from the present and future differ (squared Mahalanobis on the observed components) by more
-    than ``jump_d2``, the largest within ``window`` steps either side. ``gains``: (forward, backward)."""
+    than ``jump_d2``, the largest within ``window`` steps either side. ``gains``: (forward, backward);
+    ``choice`` [S]: each series' candidate."""
     ahead_gains, back_gains = gains
-    choice = np.zeros(y.shape[1], dtype=np.intp)
     back_start = np.concatenate([start[1:], np.ones_like(start[:1])])[::-1]
     back_input = -(b @ np.linalg.inv(model.transition).T)[::-1]
     back_input = np.concatenate([np.zeros_like(back_input[:1]), back_input[:-1]])
     back = _forward(model.reversed(), back_gains, choice, y[::-1], back_input, back_start, jump_d2)
-    ahead = np.minimum(np.concatenate([np.zeros_like(run.since[:1]), run.since[:-1]]) + 1, ahead_gains.last)
-    (a, c), (_, d) = (ahead_gains.predicted[0, :, :2, :2][ahead] + back_gains.filtered[0, :, :2, :2][back.since[::-1]]
-                      ).transpose(2, 3, 0, 1)
+    ahead = np.concatenate([np.zeros_like(run.since[:1]), run.since[:-1]]) + 1
+    predicted = ahead_gains.flat("predicted")[ahead_gains.rows(choice, ahead)]
+    filtered = back_gains.flat("filtered")[back_gains.rows(choice, back.since[::-1])]
+    (a, c), (_, d) = (predicted[..., :2, :2] + filtered[..., :2, :2]).transpose(2, 3, 0, 1)
     gap, rate = (run.predicted - back.filtered[::-1]).transpose(2, 0, 1)[:2]
     d2 = np.where(start, 0.0, (d * gap**2 - 2.0 * c * gap * rate + a * rate**2) / (a * d - c * c))
     return (d2 > jump_d2) & (d2 >= _sliding_max(d2, window))
 
 
-def _likeliest(model: _Model, y: np.ndarray, b: np.ndarray, start: np.ndarray, r: np.ndarray, q: np.ndarray,
-               jump_d2: float) -> float:
-    """The process-noise variance of ``q`` [G] with the best robust likelihood of all series' innovations
-    over their first ``_SELECTION_STEPS`` steps."""
-    steps = min(len(y), _SELECTION_STEPS)
-    gains = _gains((model,) * len(q), q, r, steps)
-    head = [np.tile(a[:steps], (1, len(q), *([1] * (a.ndim - 2)))) for a in (y, b, start)]
-    nll = _forward(model, gains, np.repeat(np.arange(len(q)), y.shape[1]), *head, jump_d2, score=True).nll
-    return float(q[nll.reshape(len(q), -1).sum(axis=1).argmin()])
+def _likeliest(model: _Model, gains: _Gains, y: np.ndarray, b: np.ndarray, start: np.ndarray,
+               jump_d2: float) -> np.ndarray:
+    """Per series [S], the process-noise candidate of ``gains`` (one per variance) with the best robust
+    likelihood of the series' innovations."""
+    n_candidates = gains.gain.shape[0]
+    tiled = [np.tile(a, (1, n_candidates, *([1] * (a.ndim - 2)))) for a in (y, b, start)]
+    nll = _forward(model, gains, np.repeat(np.arange(n_candidates), y.shape[1]), *tiled, jump_d2, score=True).nll
+    return nll.reshape(n_candidates, -1).argmin(axis=0)
 
 
 def _smooth(model: _Model, y: np.ndarray, b: np.ndarray, start: np.ndarray, r: np.ndarray, q: np.ndarray,
             config: SmootherConfig) -> tuple[np.ndarray, np.ndarray]:
     """Smoothed states [T, S, n] and steps since the segment start [T, S] from observations ``y``
-    [T, S, m], inputs ``b`` [T, S, n] and forced segment starts ``start`` [T, S], with the likeliest
-    process noise of ``q`` [G]."""
+    [T, S, m], inputs ``b`` [T, S, n] and forced segment starts ``start`` [T, S], each series with its
+    likeliest process noise of ``q`` [G]."""
     jump_d2 = config.jump_sigma**2
-    best = np.array([_likeliest(model, y, b, start, r, q, jump_d2)])
-    both = _gains((model, model.reversed()), np.repeat(best, 2), r, len(y))
-    gains = (both.pick(0), both.pick(1))
-    choice = np.zeros(y.shape[1], dtype=np.intp)
-    run = _forward(model, gains[0], choice, y, b, start, jump_d2)
+    online_d2 = (config.online_jump_sigma or config.jump_sigma) ** 2
+    both = _gains((model,) * len(q) + (model.reversed(),) * len(q), np.tile(q, 2), r, len(y))
+    gains = (both.pick(slice(0, len(q))), both.pick(slice(len(q), None)))
+    choice = _likeliest(model, gains[0], y, b, start, online_d2)
+    run = _forward(model, gains[0], choice, y, b, start, online_d2)
     for _ in range(config.jump_rounds):
-        start = start | _two_sided_jumps(model, gains, y, b, start, run, jump_d2, config.jump_window)
-        run = _forward(model, gains[0], choice, y, b, start, jump_d2)
-    return _backward(gains[0], run), run.since
+        start = start | _two_sided_jumps(model, gains, choice, y, b, start, run, jump_d2, config.jump_window)
+        run = _forward(model, gains[0], choice, y, b, start, online_d2)
+    return _backward(gains[0], choice, run), run.since
 
 
 def _noise_variance(y: np.ndarray, start: np.ndarray, floor: float) -> float:
