@@ -21,28 +21,31 @@ the gap ``g`` (m), ``r = s dv`` (m/s) and ``alpha = s a_x`` (m/s^2, the neighbou
     g_{t+1} = g_t + r_{t+1} dt,   r_{t+1} = r_t + (alpha_t - s a_t) dt,   alpha_{t+1} = alpha_t + w_t
 
 with the ego's observed acceleration ``a_t`` as known input and ``w`` the neighbour's change of
-acceleration per step (std from ``jerk_grid_mps2``, the likeliest for the data). ``g`` and ``r`` are
+acceleration per step (std from ``jerk_grid_mps2``, per series the likeliest for it). ``g`` and ``r`` are
 observed with white noise; the gap borrows precision from the relative speed, observed 30x more finely
 in scaled units.
 
 Segments (new neighbour identity): each series starts one; the ego's lane changes start one in every
 slot (all neighbours change); so does a jump of the gap or speed, found two ways: online, where the
-forward innovation's squared Mahalanobis distance exceeds ``jump_sigma**2``, and two-sided, where the
-forward prediction from the past and a backward filter's estimate from the present and future differ by
-more than that (the largest within ``jump_window`` steps; ``jump_rounds`` times), which finds jumps of a
-few noise std that the online test misses. The model is time-invariant, so covariances and gains depend
+forward innovation's squared Mahalanobis distance exceeds ``online_jump_sigma**2``, and two-sided, where
+the forward prediction from the past and a backward filter's estimate from the present and future differ
+by more than ``jump_sigma**2`` (the largest within ``jump_window`` steps; ``jump_rounds`` times), which
+finds jumps of a few noise std with the evidence of both sides. The online test is the looser one: one
+step's innovation beyond 3.5 std is as often noise as a new neighbour, and each false segment start
+throws away the gap level learnt so far (at noise 0.01 the online test at 3.5 std started twice as many
+segments as there are neighbour changes). The model is time-invariant, so covariances and gains depend
 only on the steps since a segment began: they are tabulated once (Joseph-form updates), and every pass
 over time is vectorised over all series.
 
-Estimated from the data: the observation noise variance per group (own speed, relative speeds, gaps)
-from the median absolute third difference inside segments with the known input removed (robust to
-jumps; ``noise_std`` in scaled units overrides it; at least ``_NOISE_FLOOR``), and the jerk std by the
-pooled likelihood of the innovations (a jump counting as ``jump_sigma**2``) over the first
-``_SELECTION_STEPS`` steps. Known exactly: a slot whose lane does not exist (the ego in an edge lane) is
-a wall, gap 0 and dv 0. Nobody in range: the recorder's noise clips a gap at the sensing range (scaled
-1), so a segment whose observed gaps sit at the range in at least ``empty_share`` of its rows (for a
-segment of one or two rows, an outlier's: of the rows within ``_EMPTY_HALF_WIDTH`` steps) gets gap =
-the sensing range and dv 0.
+Estimated from the data: the observation noise variance per group (own speed, relative speeds, gaps) from
+the median absolute third difference inside segments with the known input removed (robust to jumps;
+``noise_std`` in scaled units overrides it; at least ``_NOISE_FLOOR``), and the jerk std of each series (one
+vehicle's slot over its trajectory: agents drive smoothly, SUMO's IDM cars dawdle) by the robust likelihood
+of its innovations (a jump counting as ``online_jump_sigma**2``). Known exactly: a slot whose lane does not
+exist (the ego in an edge lane) is a wall, gap 0 and dv 0. Nobody in range: the recorder's noise clips a gap
+at the sensing range (scaled 1), so a segment whose observed gaps sit at the range in at least
+``empty_share`` of its rows (for a segment of one or two rows, an outlier's: of the rows within
+``_EMPTY_HALF_WIDTH`` steps) gets gap = the sensing range and dv 0.
 
 Measured with the shipped policy (12 agents + 9 background cars, 3 x 2 episodes x 1000 steps, agents
 only, estimator with 2 restarts x 400 iterations), accuracy (%) at noise std 0.01 / 0.05 / 0.1 / 0.2 /
@@ -83,7 +86,6 @@ _CONTINUOUS = [i for i in range(OBS_DIM) if i != I_K]  # the 13 values the smoot
 _NOISE_FLOOR = 1e-6  # least observation noise std (scaled units): keeps the covariances well conditioned
 _MAD_TO_STD = 1.482602218505602  # std of a normal over its median absolute deviation
 _CLIP_MARGIN = 3.0  # noise std between an own-speed sample and a clip bound for it to count as unclipped
-_SELECTION_STEPS = 500  # steps of every series that choose the jerk std
 _EMPTY_HALF_WIDTH = 25  # steps either side that decide whether a gap at the range means nobody ...
 _SHORT_SEGMENT = 2  # ... in a segment this short or shorter
 _NEEDED = ("episode", "step", "vehicle_id", *OBS_PHYS_COLUMNS, "accel_observed_mps2")
@@ -94,8 +96,9 @@ class SmootherConfig:
     """Knobs of :func:`smooth_trajectories`.
 
     ``jerk_grid_mps2``: candidate std of a neighbour's change of acceleration per step (m/s^2), the
-    likeliest is used. ``jump_sigma``: innovation size (Mahalanobis, in its own std) that starts a new
-    segment; ``jump_window``: steps within which a two-sided jump must be the largest; ``jump_rounds``:
+    likeliest for each series is used. ``jump_sigma``: the two-sided difference (Mahalanobis, in its own
+    std) that starts a new segment; ``online_jump_sigma``: the same for one step's innovation in the
+    forward filter; ``jump_window``: steps within which a two-sided jump must be the largest; ``jump_rounds``:
     passes of the two-sided test. ``noise_std``: the observation noise std in scaled units, None to
     estimate it. ``empty_share``: share of a segment's gaps at the sensing range that means nobody is in
     range.
@@ -104,11 +107,16 @@ class SmootherConfig:
     3, 4, 4.5, 5 and 6 by 1-2 points at noise 0.05-0.2 and tied at 0.01; more segments than the Gaussian
     model asks for help because the model misses some jumps. Two rounds with a 30-step window were within
     the run-to-run spread (about +-1.5 points on 24 agents).
+
+    ``online_jump_sigma = 5`` with the jerk std chosen per series, by measurement (shipped policy, 72
+    agents at noise 0.01 and 0.05, 36 at 0.1 and 0.2, the default estimator): accuracy 92.4 / 83.9 /
+    85.2 / 76.8 % against 91.7 / 82.5 / 82.1 / 77.6 % with one pooled jerk std and the online test at 3.5
+    std; the per-series choice alone gave 91.9 / 83.2 / 82.8 / 77.6 %.
     """
 
     jerk_grid_mps2: tuple[float, ...] = (1e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3)
     jump_sigma: float = 3.5
-    online_jump_sigma: float | None = None
+    online_jump_sigma: float = 5.0
     jump_window: int = 5
     jump_rounds: int = 1
     noise_std: float | None = None
@@ -118,8 +126,9 @@ class SmootherConfig:
         grid = self.jerk_grid_mps2
         if not grid or not all(a > 0 for a in grid):
             raise ValueError(f"smoother.jerk_grid_mps2 needs one or more values > 0, got {grid}")
-        if not self.jump_sigma > 0:
-            raise ValueError(f"smoother.jump_sigma must be > 0, got {self.jump_sigma}")
+        for name in ("jump_sigma", "online_jump_sigma"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"smoother.{name} must be > 0, got {getattr(self, name)}")
         for name in ("jump_window", "jump_rounds"):
             value = getattr(self, name)
             if int(value) != value or value < 1:
@@ -257,7 +266,8 @@ def _backward(gains: _Gains, choice: np.ndarray, run: _Pass) -> np.ndarray:
     smoothed = run.filtered.copy()
     rts = gains.flat("rts")
     for t in range(len(smoothed) - 2, -1, -1):
-        correction = np.einsum("sij,sj->si", rts[gains.rows(choice, run.since[t])], smoothed[t + 1] - run.predicted[t + 1])
+        gain = rts[gains.rows(choice, run.since[t])]
+        correction = np.einsum("sij,sj->si", gain, smoothed[t + 1] - run.predicted[t + 1])
         smoothed[t] = np.where((run.since[t + 1] != 0)[:, None], run.filtered[t] + correction, run.filtered[t])
     return smoothed
 
@@ -307,7 +317,7 @@ def _smooth(model: _Model, y: np.ndarray, b: np.ndarray, start: np.ndarray, r: n
     [T, S, m], inputs ``b`` [T, S, n] and forced segment starts ``start`` [T, S], each series with its
     likeliest process noise of ``q`` [G]."""
     jump_d2 = config.jump_sigma**2
-    online_d2 = (config.online_jump_sigma or config.jump_sigma) ** 2
+    online_d2 = config.online_jump_sigma**2
     both = _gains((model,) * len(q) + (model.reversed(),) * len(q), np.tile(q, 2), r, len(y))
     gains = (both.pick(slice(0, len(q))), both.pick(slice(len(q), None)))
     choice = _likeliest(model, gains[0], y, b, start, online_d2)
