@@ -47,14 +47,14 @@ at the sensing range (scaled 1), so a segment whose observed gaps sit at the ran
 ``empty_share`` of its rows (for a segment of one or two rows, an outlier's: of the rows within
 ``_EMPTY_HALF_WIDTH`` steps) gets gap = the sensing range and dv 0.
 
-Measured with the shipped policy (12 agents + 9 background cars, 3 x 2 episodes x 1000 steps, agents
-only, estimator with 2 restarts x 400 iterations), accuracy (%) at noise std 0.01 / 0.05 / 0.1 / 0.2 /
-0.3: raw 63.6 / 56.2 / 56.3 / 57.7 / 59.7, smoothed 92.5 / 84.2 / 79.2 / 73.5 / 68.1, noise-free 97.5
-either way (paper: 99.6 / 98.3 / 91.8 / 81.1 / 69.5). What is left at 0.05 is mostly the gaps (the true
-gaps in place of the smoothed ones gave +7 points, the true own speed +2, the true dv +1): each
-segment's gap level rests on its own samples. The policy is very sensitive to its own speed: a constant
-offset of std 0.0016 (scaled; std / sqrt(1000) at 0.05) alone cost 12 points on noise-free data. About
-0.6 s for 21 vehicles x 3000 steps.
+Measured with the shipped policy (12 agents + 9 background cars, 6 episodes x 1000 steps, 72 agents per
+level, default estimator; ``character-rl accuracy --smooth --noise-episodes 6``), accuracy (%) at noise std
+0.01 / 0.05 / 0.1 / 0.2 / 0.3: smoothed 92.4 / 83.9 / 79.5 / 72.1 / 69.4, raw (36 agents) 66.5 / 57.1 / 56.2 /
+59.0 / 58.0, noise-free 97.6 (paper: 99.6 / 98.3 / 91.8 / 81.1 / 69.5). What is left is mostly the gaps, also
+through the safety cap the observer model computes from them (``docs/results.md``). The policy is very
+sensitive to its own speed: a constant offset of std 0.0016 (scaled; std / sqrt(1000) at 0.05) alone cost 12
+points on noise-free data. Measured: 0.9 s for 63,000 rows (3 episodes x 21 vehicles x 1000 steps), 4.2 s for
+126,000.
 """
 
 from __future__ import annotations
