@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import replace
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
 import pytest
 
-from character_rl.analysis.behaviour import BehaviourConfig, spearman, summarise_run, sweep_along, trends
+from character_rl.analysis.behaviour import BehaviourConfig, plot, spearman, summarise_run, sweep_along, trends
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import OBS_DIM, OBS_INDEX
 from character_rl.rl.rollout import Recording
@@ -56,7 +57,7 @@ def test_spearman_and_trends_by_hand() -> None:
     assert table.loc[3, "spearman_rho"] == pytest.approx(-0.9) and table.loc[3, "holds"]
 
 
-def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scenario) -> None:
+def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scenario: Path, tmp_path: Path) -> None:
     env = replace(EnvConfig(), n_agents=4)
     config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0,), steps=30, warmup_steps=5)
     seen: list[np.ndarray] = []
@@ -72,5 +73,9 @@ def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scena
     # The policy saw each run's character, scaled to [-1, 1] (C = [0, 2]^3): value 1 -> (0, -0.5, -1).
     scaled = np.unique(np.concatenate(seen).round(6), axis=0)
     assert [0.0, -0.5, -1.0] in scaled.tolist() and len(scaled) == len(config.values)
+    plot(runs, tmp_path / "along.png", env.v_target_mps, direction=(1.0, 0.5, 0.0))
+    assert (tmp_path / "along.png").stat().st_size > 10_000
     with pytest.raises(ValueError, match="direction"):
         sweep_along(act, env, (0.0, 0.0, 0.0), config, progress=False)
+    with pytest.raises(ValueError, match="inside C"):  # 2 x 1.5 = 3 > 2
+        sweep_along(act, env, (1.5, 0.0, 0.0), config, progress=False)

@@ -96,10 +96,15 @@ def sweep_along(act: ActFn, env: EnvConfig, direction: Sequence[float], config: 
     best behaviour changes only as much as the weight of r_fail relative to the rest does (SPEC §8).
     """
     d = np.asarray(direction, dtype=np.float64)
-    if d.shape != (3,) or not np.all(np.isfinite(d)) or np.any(d < 0) or not d.any():
-        raise ValueError(f"direction: need 3 finite weights >= 0, not all 0, got {list(direction)}")
-    jobs = [({"value": v, "c1": v * d[0], "c2": v * d[1], "c3": v * d[2]}, v * d, s)
-            for v in config.values for s in config.seeds]
+    if d.shape != (3,) or not np.all(np.isfinite(d)) or not d.any():
+        raise ValueError(f"direction: need 3 finite weights, not all 0, got {list(direction)}")
+    chars = np.outer(config.values, d)
+    if not env.character_space.contains(chars).all():
+        space = env.character_space
+        raise ValueError(f"direction: value * direction must stay inside C = [{list(space.low)}, {list(space.high)}]; "
+                         f"{list(direction)} x {max(config.values, key=abs):g} does not")
+    jobs = [({"value": v, "c1": c[0], "c2": c[1], "c3": c[2]}, c, s)
+            for v, c in zip(config.values, chars, strict=True) for s in config.seeds]
     return _run(act, env, config, jobs, progress)
 
 
