@@ -215,6 +215,41 @@ def test_policy_inputs_of_the_agents_use_their_character_and_target_velocity() -
         core.close()
 
 
+def _drive(config: EnvConfig, steps: int) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """(policy inputs, true scaled observations, rewards) of ``steps`` steps of one lane change and then zeros."""
+    core = RingTraffic(config)
+    try:
+        core.reset(3, np.full((4, 3), 1.0), np.full(4, 3.5))
+        inputs, truth, rewards = [core.policy_inputs(core.observations()[1])], [core.observations()[1]], []
+        for t in range(steps):
+            r = core.step(np.tile([0.5, 0.8 if t == 0 else 0.0], (4, 1)))
+            inputs.append(r.inputs.copy())
+            truth.append(core.scale(r.obs_phys))
+            rewards.append(r.reward.copy())
+        return inputs, truth, rewards
+    finally:
+        core.close()
+
+
+def test_sensor_noise_touches_the_agents_inputs_only() -> None:
+    clean = _drive(EnvConfig(n_agents=4), 40)
+    noisy = _drive(EnvConfig(n_agents=4, observation_noise_std=0.05), 40)
+    again = _drive(EnvConfig(n_agents=4, observation_noise_std=0.05), 40)
+    for a, b in zip(noisy[0], again[0], strict=True):  # the same seed, the same noise
+        np.testing.assert_array_equal(a, b)
+    for x, x_clean, truth in zip(noisy[0], clean[0], clean[1], strict=True):
+        np.testing.assert_array_equal(x[:, 13], truth[:, 13])  # the lane index is exact
+        np.testing.assert_array_equal(x[:, 14:], x_clean[:, 14:])  # c and v* are not observations
+        assert np.all(np.abs(x[:, :14]) <= 1.0)
+    error = np.concatenate([x[:, :13] - truth[:, :13] for x, truth in zip(noisy[0], clean[1], strict=True)])
+    unclipped = np.abs(np.concatenate([t[:, :13] for t in clean[1]])) < 0.8
+    assert abs(error[unclipped].std() - 0.05) < 0.005 and abs(error[unclipped].mean()) < 0.005
+    for r, r_clean in zip(noisy[2], clean[2], strict=True):  # the actions act on the true states: same rewards
+        np.testing.assert_array_equal(r, r_clean)
+    with pytest.raises(ValueError, match="observation_noise_std"):
+        EnvConfig(observation_noise_std=-0.1)
+
+
 def test_benchmark_replay_drives_the_same_trajectories_as_the_env(monkeypatch: pytest.MonkeyPatch) -> None:
     spec = importlib.util.spec_from_file_location("env_step", Path(__file__).parents[1] / "benchmarks" / "env_step.py")
     assert spec is not None and spec.loader is not None

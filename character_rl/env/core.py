@@ -23,6 +23,7 @@ import numpy as np
 from character_rl.env import kernel
 from character_rl.env.layout import (
     ACTION_DIM,
+    I_K,
     OBS_DIM,
     OBS_NAMES,
     POLICY_INPUT_DIM,
@@ -40,6 +41,7 @@ from character_rl.scenario.ring import RingGeometry, route_id
 from character_rl.sim.session import Backend, LaneTable, SumoSession
 
 BACKSTOP_TOLERANCE_MPS2 = 0.05  # a realised acceleration further than this from the commanded one = backstop
+_NOISY_COLUMNS = [i for i in range(OBS_DIM) if i != I_K]  # what sensor noise touches: all but the lane index
 
 
 @dataclass(frozen=True)
@@ -59,6 +61,7 @@ class EnvConfig:
     reward: RewardConfig = field(default_factory=RewardConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     initial_speed_mps: float = 0.0
+    observation_noise_std: float = 0.0  # sensor noise on the agents' scaled observations (see RingTraffic)
     backend: str = "libsumo"  # or "traci": slower, but several may run in one process
     seed: int = 0
 
@@ -70,6 +73,8 @@ class EnvConfig:
         for name in ("step_length_s", "v_max_mps", "v_target_mps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
+        if not self.observation_noise_std >= 0:
+            raise ValueError(f"observation_noise_std: must be >= 0, got {self.observation_noise_std}")
         if self.v_target_mps > self.v_max_mps:
             raise ValueError(f"v_target_mps: must be <= v_max_mps ({self.v_max_mps}), got {self.v_target_mps}")
 
@@ -177,6 +182,11 @@ class RingTraffic:
 
     ``characters`` [n_agents, 3] and ``v_target`` [n_agents] (m/s) are set by :meth:`reset` and fixed for the
     episode; ``alive`` [n_agents] says who is still driving.
+
+    With ``config.observation_noise_std`` > 0 the agents perceive with sensor noise: Gaussian noise of that std
+    on the 13 continuous scaled observation values of their policy inputs (and so of the envs' observations),
+    clipped to [-1, 1], drawn afresh every step from the reset's seed; the lane index stays exact, and the
+    reward, the safety layer and ``info`` use the true states.
     """
 
     def __init__(self, config: EnvConfig, *, gui: bool = False) -> None:
@@ -198,6 +208,7 @@ class RingTraffic:
         # libsumo: read by direct queries (cheaper than subscriptions); TraCI: by subscription (one round trip)
         self._poll = self.sim.backend is Backend.LIBSUMO
         self.characters = np.zeros((config.n_agents, 3))
+        self._perception_rng = np.random.default_rng(config.seed)  # re-seeded by every reset
         self.v_target = np.full(config.n_agents, config.v_target_mps)
         self.alive = np.ones(config.n_agents, dtype=bool)
         self.step_count = 0
@@ -255,6 +266,7 @@ class RingTraffic:
         self.step_count = 0
         self._inputs = policy_input(np.zeros((len(self.agent_ids), OBS_DIM)), self.characters, self.v_target,
                                     self.config.v_max_mps, self.config.character_space)
+        self._perception_rng = np.random.default_rng([seed, 31])
         self._vehicle_ids, self._index = [], {}  # a new episode's snapshot: nothing carried over
         self._observe()
         missing = [a for a in self.agent_ids if a not in self._index]
@@ -311,7 +323,17 @@ class RingTraffic:
         [n, 14]; c and v* are the reset's. (After a step, :attr:`StepResult.inputs` holds them.)"""
         x = self._alive_inputs.copy()
         x[:, :OBS_DIM] = obs_scaled
+        self._perceive(x)
         return x
+
+    def _perceive(self, inputs: np.ndarray) -> None:
+        """Add the configured sensor noise to the 13 continuous observation columns of ``inputs`` [n, 18], in
+        place, clipped to [-1, 1] (the lane index stays exact, as in the recorder's noise model)."""
+        std = self.config.observation_noise_std
+        if std > 0:
+            obs = inputs[:, _NOISY_COLUMNS]
+            noisy = obs + self._perception_rng.normal(0.0, std, size=obs.shape)
+            inputs[:, _NOISY_COLUMNS] = np.clip(noisy, -1.0, 1.0)
 
     def all_vehicle_observations(self) -> tuple[list[str], np.ndarray]:
         """Every vehicle's id and physical observation (agents and background), for recording."""
@@ -339,6 +361,7 @@ class RingTraffic:
         outcome_real, lane_executed, outcome_flags, n_crashed = kernel.outcome(
             self._obs_phys_all, rows, obs_now, command_real[2], lane_change, command_flags[1], crashed_now,
             self._alive_characters, self._alive_v_target, self._constants, inputs)
+        self._perceive(inputs)
         result = StepResult(inputs, n_crashed, n_clipped, command_real, command_lanes, command_flags, outcome_real,
                             lane_executed, outcome_flags)
         if changed or n_crashed:
