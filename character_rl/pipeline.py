@@ -36,10 +36,15 @@ def load_policy(path: str | Path | None) -> Policy:
 
 def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agents: int | None = None,
                       steps: int | None = None) -> EnvConfig:
-    """The env the policy was trained in (its traffic mix), optionally on another scenario or agent count."""
+    """The env the policy was trained in (its traffic mix), optionally on another scenario or agent count.
+
+    Training-only devices are switched off: sensor noise (the agents perceive the true states; add noise to
+    recordings with ``--noise`` instead) and edge-heavy character draws (random characters are uniform in C).
+    """
     raw = policy.metadata.get("config", {}).get("env")
     env = from_dict(EnvConfig, raw, "policy.env") if raw else EnvConfig()
-    changes: dict[str, object] = {}
+    changes: dict[str, object] = {"observation_noise_std": 0.0,
+                                  "character_space": replace(env.character_space, edge_share=0.0)}
     if scenario is not None:
         changes["scenario"] = str(scenario)
     if n_agents is not None:

@@ -13,6 +13,7 @@ from character_rl.cli import main
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.fcd import read_fcd
 from character_rl.inference.schema import read_trajectories, write_trajectories
+from character_rl.pipeline import policy_env_config
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
 from character_rl.scenario.files import read_scenario
@@ -128,3 +129,12 @@ def test_bad_inputs_give_clear_errors_and_no_csv(trajectories: Path, policy_file
     junk.write_bytes(b"not a policy")
     _expect_error(capsys, ["infer", "--policy", str(junk), "--trajectories", str(trajectories), "--out", str(out)],
                   out, "policy")
+
+
+def test_the_policy_env_keeps_the_traffic_mix_but_not_training_devices() -> None:
+    trained = {"n_agents": 6, "observation_noise_std": 0.01, "character_space": {"edge_share": 0.3},
+               "background": [{"count": 2, "lanes": [0]}]}
+    policy = Policy(Actor((8,)), CharacterSpace(), {"config": {"env": trained}})
+    env = policy_env_config(policy, n_agents=4)
+    assert env.n_agents == 4 and len(env.background) == 1 and env.background[0].count == 2
+    assert env.observation_noise_std == 0.0 and env.character_space.edge_share == 0.0
