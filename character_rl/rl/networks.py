@@ -10,12 +10,12 @@ the bias, and all layers of a network sit in one flat tensor (one Adam update, o
 
 Two ways through a StackedMLP:
 
-- ``forward`` — ordinary autograd, batch-major ([B, features]): the shipped
-  :class:`~character_rl.rl.policy.Policy`, the character estimator differentiating w.r.t. c, tests;
-- :class:`TracedPass` — the learner's hand-written forward and backward, feature-major ([S, features, B]):
-  no autograd, every activation and gradient written into buffers of a :class:`Trace` that are reused from
-  one update to the next, each layer input carrying a first row of ones so that a layer is a single
-  ``bmm`` with its bias included. On a CPU the small-network update is bound by memory traffic and per-op
+- ``forward`` — ordinary autograd ([B, features]): the shipped :class:`~character_rl.rl.policy.Policy`,
+  the character estimator differentiating w.r.t. c, tests;
+- :class:`TracedPass` — the learner's hand-written forward and backward ([S, B, features]): no autograd,
+  every activation and gradient written into buffers of a :class:`Trace` that are reused from one update
+  to the next, each layer input carrying a first column of ones so that a layer is a single ``bmm`` with
+  its bias included. On a CPU the small-network update is bound by memory traffic and per-op
   overhead rather than arithmetic; with it the TD3 update runs about 3x faster than a textbook autograd one
   (``benchmarks/train_step.py``). Tests pin it to autograd.
 """
@@ -89,9 +89,9 @@ def select_members(layers: Layers, members: slice) -> Layers:
 class Trace:
     """Reusable float32 buffers for traced passes of networks shaped like ``layers`` at batch size ``batch``.
 
-    Feature-major: ``inputs[k]`` is the input of layer k, ``[S, 1 + fan_in, B]`` with a first row of ones;
-    layer 0 reads one matrix ``x`` [1 + fan_in, B] for all S networks (pass ``x`` to share it with another
-    trace: a view of its first rows). ``output`` is the last layer's ``[S, out, B]``. A backward pass
+    Batch-major: ``inputs[k]`` is the input of layer k, ``[S, B, 1 + fan_in]`` with a first column of ones;
+    layer 0 reads one matrix ``x`` [B, 1 + fan_in] for all S networks (pass ``x`` to share it with another
+    trace: a view of its first columns). ``output`` is the last layer's ``[S, B, out]``. A backward pass
     computes each hidden gradient in ``scratch`` and leaves it, ReLU-masked, in the activation it belongs
     to; traces may share ``scratch`` (one backward at a time). Every view the passes need is made once, here.
     """
@@ -104,19 +104,18 @@ class Trace:
         scratch: torch.Tensor | None = None,
     ) -> None:
         n_stack = layers[0].shape[0]
-        self.x = torch.ones(layers[0].shape[2], batch) if x is None else x
-        if self.x.shape != (layers[0].shape[2], batch) or not bool((self.x[0] == 1).all()):
-            raise ValueError(f"x: expected [{layers[0].shape[2]}, {batch}] with a first row of ones")
+        self.x = torch.ones(batch, layers[0].shape[2]) if x is None else x
+        if self.x.shape != (batch, layers[0].shape[2]) or not bool((self.x[:, 0] == 1).all()):
+            raise ValueError(f"x: expected [{batch}, {layers[0].shape[2]}] with a first column of ones")
         inputs = [self.x.unsqueeze(0).expand(n_stack, *self.x.shape)]
-        inputs += [torch.ones(n_stack, layer.shape[2], batch) for layer in layers[1:]]
+        inputs += [torch.ones(n_stack, batch, layer.shape[2]) for layer in layers[1:]]
         widest = max(layer.shape[1] for layer in layers)
         self.scratch = torch.empty(n_stack * widest * batch) if scratch is None else scratch
-        self._bind(inputs, torch.empty(n_stack, layers[-1].shape[1], batch))
+        self._bind(inputs, torch.empty(n_stack, batch, layers[-1].shape[1]))
 
     def _bind(self, inputs: list[torch.Tensor], output: torch.Tensor) -> None:
         self.inputs, self.output = inputs, output
-        self.inputs_t = [x.transpose(1, 2) for x in inputs]
-        self.activations = [x[:, 1:] for x in inputs[1:]]  # ReLU outputs of the hidden layers
+        self.activations = [x[:, :, 1:] for x in inputs[1:]]  # ReLU outputs of the hidden layers
         self.unmasked_grads = [self.scratch[: a.numel()].view(a.shape) for a in self.activations]
 
     def select(self, members: slice) -> Trace:
@@ -129,42 +128,45 @@ class Trace:
 class TracedPass:
     """A network's parameters ``layers`` bound to the buffers of ``trace``: the hand-written passes.
 
-    The caller writes the input into ``trace.x[1:]`` (row 0 stays ones) before :meth:`forward`.
+    The caller writes the input into ``trace.x[:, 1:]`` (column 0 stays ones) before :meth:`forward`.
     """
 
     def __init__(self, layers: Layers, trace: Trace) -> None:
         self.layers, self.trace = layers, trace
-        self._weights_t = [layer[:, :, 1:].transpose(1, 2) for layer in layers]
+        self._weights_t = [layer.transpose(1, 2) for layer in layers]  # [S, 1 + fan_in, fan_out]
+        self._weights = [layer[:, :, 1:] for layer in layers]  # without the bias column
 
     def forward(self) -> torch.Tensor:
-        """No-autograd pass of the input in ``trace.x``; returns the output buffer [S, output, B]."""
+        """No-autograd pass of the input in ``trace.x``; returns the output buffer [S, B, output]."""
         trace = self.trace
         for k, activation in enumerate(trace.activations):
-            torch.bmm(self.layers[k], trace.inputs[k], out=activation).relu_()
-        return torch.bmm(self.layers[-1], trace.inputs[-1], out=trace.output)
+            torch.bmm(trace.inputs[k], self._weights_t[k], out=activation).relu_()
+        return torch.bmm(trace.inputs[-1], self._weights_t[-1], out=trace.output)
 
     def backward(
-        self, grad_output: torch.Tensor, grad_layers: Layers | None = None, input_rows: slice | None = None
+        self, grad_output: torch.Tensor, grad_layers: Layers | None = None, input_columns: slice | None = None
     ) -> torch.Tensor | None:
-        """Backpropagate ``grad_output`` [S, output, B] through the last :meth:`forward` of this trace.
+        """Backpropagate ``grad_output`` [S, B, output] through the last :meth:`forward` of this trace.
 
         Writes the parameter gradient into ``grad_layers`` when given (every element is overwritten);
-        returns the gradient w.r.t. the input features ``input_rows`` (rows of ``trace.x[1:]``), [S, n, B].
-        The hidden activations are overwritten by their gradients: run :meth:`forward` again before reuse.
+        returns the gradient w.r.t. the input features ``input_columns`` (columns of ``trace.x[:, 1:]``),
+        [S, B, n]. The hidden activations are overwritten by their gradients: run :meth:`forward` again
+        before reuse. (The weight gradient g^T x reads both operands batch-major, the fast layout for a
+        product that sums over the batch.)
         """
         trace, g = self.trace, grad_output
         for k in range(len(self.layers) - 1, 0, -1):
             if grad_layers is not None:
-                torch.bmm(g, trace.inputs_t[k], out=grad_layers[k])
-            unmasked = torch.bmm(self._weights_t[k], g, out=trace.unmasked_grads[k - 1])
+                torch.bmm(g.transpose(1, 2), trace.inputs[k], out=grad_layers[k])
+            unmasked = torch.bmm(g, self._weights[k], out=trace.unmasked_grads[k - 1])
             # ReLU backward: the activation is positive exactly where the ReLU's input was.
             g = trace.activations[k - 1]
             torch.ops.aten.threshold_backward.grad_input(unmasked, g, 0, grad_input=g)
         if grad_layers is not None:
-            torch.bmm(g, trace.inputs_t[0], out=grad_layers[0])
-        if input_rows is None:
+            torch.bmm(g.transpose(1, 2), trace.inputs[0], out=grad_layers[0])
+        if input_columns is None:
             return None
-        return torch.bmm(self._weights_t[0][:, input_rows], g)
+        return torch.bmm(g, self._weights[0][:, :, input_columns])
 
 
 class Actor(nn.Module):

@@ -37,9 +37,9 @@ from character_rl.rl.replay import Batch
 
 CHARACTER_COLUMNS = slice(OBS_DIM, OBS_DIM + 3)
 """Columns of the scaled character c in the policy input."""
-_ACTION_ROWS = slice(POLICY_INPUT_DIM, POLICY_INPUT_DIM + ACTION_DIM)  # of the critic's input [x, a]
-_ACTION_LOW = torch.full((ACTION_DIM, 1), -1.0)  # per-dimension proto-action bounds (acceleration, lane)
-_ACTION_HIGH = torch.full((ACTION_DIM, 1), 1.0)
+_ACTION_COLUMNS = slice(POLICY_INPUT_DIM, POLICY_INPUT_DIM + ACTION_DIM)  # of the critic's input [x, a]
+_ACTION_LOW = torch.full((1, ACTION_DIM), -1.0)  # per-dimension proto-action bounds (acceleration, lane)
+_ACTION_HIGH = torch.full((1, ACTION_DIM), 1.0)
 
 
 def _require(ok: bool, name: str, allowed: str, value: object) -> None:
@@ -151,15 +151,15 @@ class _Learned:
 class _Passes:
     """The traced passes of one batch size, sharing buffers wherever they do not overlap in time.
 
-    All passes read one input matrix: row 0 ones, then the policy input x (18 rows, the actor's whole
-    input), then the proto-action a (2 rows, the critics' last inputs).
+    All passes read one input matrix [B, 21]: column 0 ones, then the policy input x (18 columns, the
+    actor's whole input), then the proto-action a (2 columns, the critics' last inputs).
     """
 
     def __init__(self, actor: _Learned, critic: _Learned, batch: int) -> None:
         critic_trace = Trace(critic.layers, batch)
         x = critic_trace.x
-        self.policy_input, self.action = x[1 : 1 + POLICY_INPUT_DIM], x[1 + POLICY_INPUT_DIM :]
-        actor_trace = Trace(actor.layers, batch, x[: 1 + POLICY_INPUT_DIM], critic_trace.scratch)
+        self.policy_input, self.action = x[:, 1 : 1 + POLICY_INPUT_DIM], x[:, 1 + POLICY_INPUT_DIM :]
+        actor_trace = Trace(actor.layers, batch, x[:, : 1 + POLICY_INPUT_DIM], critic_trace.scratch)
         self.actor_target = TracedPass(actor.target_layers, actor_trace)  # on x'
         self.critic_target = TracedPass(critic.target_layers, critic_trace)  # on (x', a')
         self.critic = TracedPass(critic.layers, critic_trace)  # on (x, a)
@@ -190,9 +190,9 @@ class TD3:
         self._update_generator = _generator(update_seed)
         self._explore_generator = _generator(explore_seed)
         self._sigma = torch.tensor((config.sigma_acceleration, config.sigma_lane))
-        self._penalty_weights = torch.tensor(config.actor_penalty_weights, dtype=torch.float32).unsqueeze(1)
-        low, high = character_space.low_array[:, None], character_space.high_array[:, None]
-        self._c_mid = torch.tensor((low + high) / 2, dtype=torch.float32)  # [3, 1]
+        self._penalty_weights = torch.tensor(config.actor_penalty_weights, dtype=torch.float32).unsqueeze(0)
+        low, high = character_space.low_array[None], character_space.high_array[None]
+        self._c_mid = torch.tensor((low + high) / 2, dtype=torch.float32)  # [1, 3]
         self._c_half = torch.tensor((high - low) / 2, dtype=torch.float32)
         self._passes: dict[int, _Passes] = {}
         self.n_updates = 0
@@ -209,19 +209,15 @@ class TD3:
         action = self.actor(obs)
         if explore:
             noise = torch.randn(action.shape, generator=self._explore_generator).mul_(self._sigma)
-            action = torch.clamp(action + noise, _ACTION_LOW.t(), _ACTION_HIGH.t())
+            action = torch.clamp(action + noise, _ACTION_LOW, _ACTION_HIGH)
         out = action.numpy()
         return out[0] if single else out
 
     # ----- rewards and characters ---------------------------------------------------------------------
     def term_weights(self, obs: torch.Tensor) -> torch.Tensor:
         """Weights (c1, c2, c3, 1) of the reward terms, [B, 4], with c unscaled from ``obs[:, 14:17]``."""
-        return self._term_weights(obs.t()).t()
-
-    def _term_weights(self, obs_t: torch.Tensor) -> torch.Tensor:
-        """Feature-major :meth:`term_weights`: obs_t [18, B] -> [4, B]."""
-        weights = torch.ones(N_REWARD_TERMS, obs_t.shape[1])
-        torch.addcmul(self._c_mid, obs_t[CHARACTER_COLUMNS], self._c_half, out=weights[:3])
+        weights = torch.ones(obs.shape[0], N_REWARD_TERMS)
+        torch.addcmul(self._c_mid, obs[:, CHARACTER_COLUMNS], self._c_half, out=weights[:, :3])
         return weights
 
     def rewards(self, batch: Batch) -> torch.Tensor:
@@ -256,7 +252,7 @@ class TD3:
             return (out * self.term_weights(obs)).sum(-1, keepdim=True)
         return out
 
-    # ----- learning (feature-major inside: [features, B]) ----------------------------------------------
+    # ----- learning ---------------------------------------------------------------------------------------
     @torch.no_grad()
     def update(self, batch: Batch) -> dict[str, float]:
         """One gradient update of the critics (and, every ``policy_delay`` calls, of the actor and targets).
@@ -267,7 +263,7 @@ class TD3:
         """
         batch = self.relabel(batch)
         passes = self._passes_for(len(batch))
-        weights = self._term_weights(batch.obs.t())
+        weights = self.term_weights(batch.obs)
         y = self._td_target(batch, weights, passes)
         metrics = self._update_critic(batch, y, weights, passes)
         self.n_updates += 1
@@ -283,16 +279,16 @@ class TD3:
         return self._passes[batch_size]
 
     def _td_target(self, batch: Batch, weights: torch.Tensor, passes: _Passes) -> torch.Tensor:
-        """y = r + gamma (1 - done) Q_target(x', a' + clipped noise), [m, B] (m = 4 per term if decomposed)."""
+        """y = r + gamma (1 - done) Q_target(x', a' + clipped noise), [B, m] (m = 4 per term if decomposed)."""
         cfg = self.config
-        noise = torch.randn(ACTION_DIM, len(batch), generator=self._update_generator)
+        noise = torch.randn(len(batch), ACTION_DIM, generator=self._update_generator)
         noise.mul_(cfg.target_noise).clamp_(-cfg.target_noise_clip, cfg.target_noise_clip)
-        passes.policy_input.copy_(batch.next_obs.t())
+        passes.policy_input.copy_(batch.next_obs)
         pre = passes.actor_target.forward()[0]
         torch.clamp(torch.tanh(pre).add_(noise), _ACTION_LOW, _ACTION_HIGH, out=passes.action)
         q_next = passes.critic_target.forward()
-        discount = (1.0 - batch.done.t()).mul_(cfg.gamma)
-        terms = batch.reward_terms.t()
+        discount = (1.0 - batch.done).mul_(cfg.gamma)
+        terms = batch.reward_terms
         if cfg.decomposed_critic:
             # The twin with the smaller Q = c . Psi supplies the whole vector Psi of the target.
             q_sum = _weighted_sum(q_next, weights)
@@ -302,8 +298,8 @@ class TD3:
 
     def _update_critic(self, batch: Batch, y: torch.Tensor, weights: torch.Tensor, passes: _Passes) -> dict[str, float]:
         """Step both critics along the gradient of their summed mean squared TD errors against ``y``."""
-        passes.policy_input.copy_(batch.obs.t())
-        passes.action.copy_(batch.action.t())
+        passes.policy_input.copy_(batch.obs)
+        passes.action.copy_(batch.action)
         q = passes.critic.forward()
         q_mean = float((_weighted_sum(q, weights) if self.config.decomposed_critic else q).mean())
         error = (q - y).view(-1)
@@ -318,7 +314,7 @@ class TD3:
 
         Runs on the policy input the critic update left in the passes' input matrix.
         """
-        n = weights.shape[1]
+        n = weights.shape[0]
         pre = passes.actor.forward()[0]
         action = torch.tanh(pre, out=passes.action)
         q1 = passes.critic1.forward()
@@ -326,12 +322,12 @@ class TD3:
             q1_value, grad_q1 = _weighted_sum(q1, weights), weights.mul(-1.0 / n).unsqueeze(0)
         else:
             q1_value, grad_q1 = q1, torch.full_like(q1, -1.0 / n)
-        grad_action = passes.critic1.backward(grad_q1, input_rows=_ACTION_ROWS)
+        grad_action = passes.critic1.backward(grad_q1, input_columns=_ACTION_COLUMNS)
         grad_pre = grad_action[0].mul_(1.0 - action.square())  # type: ignore[index]
         loss = -float(q1_value.mean())
         penalty = self.config.actor_preactivation_penalty
         if penalty > 0.0:
-            # d/dpre of penalty * mean over the 2 x B entries of w_d pre^2 (pre is [2, B], one row per output)
+            # d/dpre of penalty * mean over the B x 2 entries of w_d pre^2 (pre is [B, 2], one column per output)
             w = self._penalty_weights
             grad_pre.addcmul_(w, pre, value=penalty / n)
             loss += penalty * float((w * pre.square()).mean())
@@ -387,5 +383,5 @@ def character_space_from_state(state: dict[str, list[float]]) -> CharacterSpace:
 
 
 def _weighted_sum(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """Feature-major sum_k values[..., k, :] * weights[k, :]: [..., 4, B] x [4, B] -> [..., 1, B]."""
-    return (values * weights).sum(-2, keepdim=True)
+    """sum_k values[..., k] * weights[:, k]: [..., B, 4] x [B, 4] -> [..., B, 1]."""
+    return (values * weights).sum(-1, keepdim=True)
