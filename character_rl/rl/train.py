@@ -139,6 +139,7 @@ class Trainer:
         self.last_update: dict[str, float] = {}
         self._updates_owed = 0.0
         self._stop = False
+        self._git_commit = git_commit()  # the code this process runs, whatever is committed meanwhile
         runner_episode = 0
         if resume:
             ckpt = torch.load(ckpt_path, weights_only=False)
@@ -272,7 +273,7 @@ class Trainer:
             "wall_s": round(self.wall_s, 1),
             "v_max_mps": self.config.env.v_max_mps,
             "versions": {"torch": torch.__version__, "sumo": _sumo_version(), "python": platform.python_version()},
-            "git_commit": git_commit(),
+            "git_commit": self._git_commit,
             "final_metrics": self._final_metrics(),
         }
         return Policy.from_td3(self.td3, meta)
