@@ -49,9 +49,9 @@ at the sensing range (scaled 1), so a segment whose observed gaps sit at the ran
 
 Measured with the shipped policy (12 agents + 9 background cars, 6 episodes x 1000 steps, 72 agents per
 level, default estimator; ``character-rl accuracy --smooth --noise-episodes 6``), accuracy (%) at noise std
-0.01 / 0.05 / 0.1 / 0.2 / 0.3: smoothed 92.4 / 83.9 / 79.5 / 72.1 / 69.4, raw (36 agents) 66.5 / 57.1 / 56.2 /
-59.0 / 58.0, noise-free 97.6 (paper: 99.6 / 98.3 / 91.8 / 81.1 / 69.5). What is left is mostly the gaps, also
-through the safety cap the observer model computes from them (``docs/results.md``). The policy is very
+0.01 / 0.05 / 0.1 / 0.2 / 0.3: smoothed 94.2 / 88.6 / 80.2 / 75.2 / 67.1, raw (36 agents) 77.4 / 55.7 / 55.5 /
+54.4 / 53.2, noise-free 96.2 (paper: 99.6 / 98.3 / 91.8 / 81.1 / 69.5). What is left is mostly the gaps, also
+through the safety cap the observer model computes from them (``docs/results.md``). The earlier policy was very
 sensitive to its own speed: a constant offset of std 0.0016 (scaled; std / sqrt(1000) at 0.05) alone cost 12
 points on noise-free data. Measured: 0.9 s for 63,000 rows (3 episodes x 21 vehicles x 1000 steps), 4.2 s for
 126,000.
@@ -103,12 +103,12 @@ class SmootherConfig:
     estimate it. ``empty_share``: share of a segment's gaps at the sensing range that means nobody is in
     range.
 
-    ``jump_sigma = 3.5`` by measurement (inference accuracy, shipped policy, two recording sets): it beat
-    3, 4, 4.5, 5 and 6 by 1-2 points at noise 0.05-0.2 and tied at 0.01; more segments than the Gaussian
-    model asks for help because the model misses some jumps. Two rounds with a 30-step window were within
-    the run-to-run spread (about +-1.5 points on 24 agents).
+    ``jump_sigma = 3.5`` by measurement (inference accuracy, the earlier policy trained without sensor
+    noise, two recording sets): it beat 3, 4, 4.5, 5 and 6 by 1-2 points at noise 0.05-0.2 and tied at
+    0.01; more segments than the Gaussian model asks for help because the model misses some jumps. Two
+    rounds with a 30-step window were within the run-to-run spread (about +-1.5 points on 24 agents).
 
-    ``online_jump_sigma = 5`` with the jerk std chosen per series, by measurement (shipped policy, 72
+    ``online_jump_sigma = 5`` with the jerk std chosen per series, by measurement (the earlier policy, 72
     agents at noise 0.01 and 0.05, 36 at 0.1 and 0.2, the default estimator): accuracy 92.4 / 83.9 /
     85.2 / 76.8 % against 91.7 / 82.5 / 82.1 / 77.6 % with one pooled jerk std and the online test at 3.5
     std; the per-series choice alone gave 91.9 / 83.2 / 82.8 / 77.6 %.
