@@ -34,8 +34,12 @@ def _weights(policy: Policy) -> torch.Tensor:
     return torch.cat([p.detach().flatten() for p in policy.actor.parameters()])
 
 
-def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(tmp_path: Path) -> None:
+def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "commit-at-start")
     trainer = Trainer(tiny_config(), tmp_path / "run", progress=False)
+    monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "committed-while-training")
     try:
         trainer.run()
     finally:
@@ -49,6 +53,7 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(tmp_path: Path
     assert policy.act(x).shape == (5, 2)
     provenance = json.loads((run / "provenance.json").read_text())
     assert provenance["seed"] == 3 and provenance["env_steps"] == 120 and "torch" in provenance["versions"]
+    assert provenance["git_commit"] == "commit-at-start"  # the code the run started from
 
 
 def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) -> None:
