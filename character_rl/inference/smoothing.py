@@ -52,10 +52,9 @@ level, default estimator; ``character-rl accuracy --smooth --noise-episodes 6``)
 0.01 / 0.05 / 0.1 / 0.2 / 0.3: smoothed 94.2 (89.9 on other episodes) / 88.6 / 80.2 / 75.2 / 67.1, raw
 (36 agents) 77.4 / 55.7 / 55.5 / 54.4 / 53.2, noise-free 96.2 (paper: 99.6 / 98.3 / 91.8 / 81.1 / 69.5).
 What is left is mostly the gaps, also through the safety cap the observer model computes from them
-(``docs/results.md``). The earlier policy was very
-sensitive to its own speed: a constant offset of std 0.0016 (scaled; std / sqrt(1000) at 0.05) alone cost 12
-points on noise-free data. Measured: 0.9 s for 63,000 rows (3 episodes x 21 vehicles x 1000 steps), 4.2 s for
-126,000.
+(``docs/results.md``). The earlier policy was very sensitive to its own speed: a constant offset of std
+0.0016 (scaled; std / sqrt(1000) at 0.05) alone cost 12 points on noise-free data. Measured: 0.9 s for
+63,000 rows (3 episodes x 21 vehicles x 1000 steps), 4.2 s for 126,000.
 """
 
 from __future__ import annotations
