@@ -57,7 +57,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from character_rl.env.action import proto_from_acceleration
-from character_rl.env.layout import I_V, CharacterSpace
+from character_rl.env.layout import I_DP, I_DV, I_V, LEADER_LEFT, LEADER_RIGHT, LEADER_SAME, CharacterSpace
 from character_rl.env.safety import SafetyConfig, acceleration_cap, lane_change_feasible
 from character_rl.inference.fast_nll import ActorNLL
 from character_rl.inference.likelihood import InferenceSamples, negative_log_likelihood
@@ -65,13 +65,15 @@ from character_rl.inference.schema import (
     CHARACTER_COLUMNS,
     OBS_PHYS_COLUMNS,
     OBS_SCALED_COLUMNS,
+    STATE_STD_COLUMNS,
     TrajectoryMeta,
 )
 from character_rl.rl.networks import Actor
 
 Smoother = Callable[[pd.DataFrame, TrajectoryMeta], pd.DataFrame]
 """Hook for noisy observations (SPEC §8, errors in variables): a function returning the trajectory table
-with its ``o_*``, ``s_*`` and observed-action columns replaced by smoothed estimates. Not yet provided."""
+with its ``o_*`` and ``s_*`` columns replaced by smoothed estimates, and optionally their std in
+``STATE_STD_COLUMNS`` (:func:`character_rl.inference.smoothing.smooth_trajectories` is one)."""
 
 
 @dataclass(frozen=True)
@@ -83,7 +85,12 @@ class EstimatorConfig:
     converged when its step size falls below ``lr_final``. ``iterations`` caps the Adam steps.
     ``window``: use the last N samples of each vehicle (all if fewer); fewer than ``min_samples`` is an
     error. ``sigma`` and ``cap_tol`` are in scaled acceleration units. ``tol`` is the change of the NLL per
-    sample that counts as no improvement.
+    sample that counts as no improvement. ``start_grid``: the restarts start from the best points (lowest
+    NLL) of a grid of that many points per component over C (cell centres); 0 for uniform random starts.
+    ``cap_margin_std``: for trajectories whose states carry a std
+    (``sd_*`` columns, from the smoother), an observed acceleration at or above the cap computed with the
+    leaders' gaps and relative speeds that many std below their estimates may have been capped: it counts as
+    censored at its own value (the policy asked for at least that much).
 
     Defaults chosen by measurement: see the module docstring.
     """
@@ -99,11 +106,15 @@ class EstimatorConfig:
     restarts: int = 4
     tol: float = 1e-5
     patience: int = 20
+    start_grid: int = 4
+    cap_margin_std: float = 2.0
     seed: int = 0
 
     def __post_init__(self) -> None:
         positive = ("lr", "lr_final", "sigma", "tol")
         at_least_one = ("iterations", "window", "min_samples", "restarts", "patience")
+        if int(self.start_grid) != self.start_grid or self.start_grid < 0:
+            raise ValueError(f"estimator.start_grid must be an integer >= 0, got {self.start_grid}")
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ValueError(f"estimator.{name} must be > 0, got {getattr(self, name)}")
@@ -113,8 +124,9 @@ class EstimatorConfig:
                 raise ValueError(f"estimator.{name} must be an integer >= 1, got {value}")
         if not 0 < self.lr_decay < 1:
             raise ValueError(f"estimator.lr_decay must lie in (0, 1), got {self.lr_decay}")
-        if not self.cap_tol >= 0:
-            raise ValueError(f"estimator.cap_tol must be >= 0, got {self.cap_tol}")
+        for name in ("cap_tol", "cap_margin_std"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"estimator.{name} must be >= 0, got {getattr(self, name)}")
         if self.min_samples > self.window:
             raise ValueError(
                 f"estimator.min_samples ({self.min_samples}) must not exceed estimator.window ({self.window})"
@@ -242,15 +254,31 @@ class _Adam:
         x.addcdiv_(self.m, denom, value=-self.lr / (1.0 - b1**self.t))
 
 
+def _starts(objective: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]],
+            n_vehicles: int, config: EstimatorConfig) -> torch.Tensor:
+    """Starting points u [R, V, 3]: per vehicle the R grid points with the lowest NLL (``start_grid``), then
+    uniform random ones for restarts beyond the grid's size."""
+    generator = torch.Generator().manual_seed(config.seed)
+    u = 2.0 * torch.rand(config.restarts, n_vehicles, 3, generator=generator) - 1.0
+    if config.start_grid == 0:
+        return u
+    centres = (torch.arange(config.start_grid, dtype=u.dtype) + 0.5) * (2.0 / config.start_grid) - 1.0
+    grid = torch.cartesian_prod(centres, centres, centres)  # [G, 3]
+    points = grid.unsqueeze(1).expand(-1, n_vehicles, -1).contiguous()  # [G, V, 3]
+    nll, _ = objective(points, torch.ones(points.shape[:2], dtype=torch.bool))
+    best = nll.argsort(dim=0)[: config.restarts]  # [min(R, G), V]
+    u[: len(best)] = grid[best]
+    return u
+
+
 def _optimise(
     actor: nn.Module, space: CharacterSpace, samples: InferenceSamples, config: EstimatorConfig, progress: bool
 ) -> _Trace:
-    """Adam on u [R, V, 3] from uniform random starts in C, each row with its own decaying step size; rows
+    """Adam on u [R, V, 3] from the starts of :func:`_starts`, each row with its own decaying step size; rows
     that have converged are no longer evaluated."""
-    generator = torch.Generator().manual_seed(config.seed)
-    u = 2.0 * torch.rand(config.restarts, samples.n_vehicles, 3, generator=generator) - 1.0
-    adam = _Adam(u, config.lr)
     objective = _objective(actor, space, samples, config)
+    u = _starts(objective, samples.n_vehicles, config)
+    adam = _Adam(u, config.lr)
     n = samples.n_samples.to(u.dtype)
     trace = _Trace.start(u)
     active = trace.active(config)
@@ -393,18 +421,33 @@ def _choose_rows(
     return ids, rows
 
 
-def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta) -> tuple[np.ndarray, ...]:
+def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig) -> tuple[np.ndarray, ...]:
     """Scaled (upper, lower) bounds of the executed acceleration and lane feasibility (right, left) [n, 2].
 
     Upper: the safety cap given the executed lane change, and the speed limit; lower: the deceleration
-    that stops the car within one step.
+    that stops the car within one step. With state std columns, an observation that may have been capped
+    (``EstimatorConfig.cap_margin_std``) gets its own value as the upper bound.
     """
     obs = rows[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64)
     lane_change = rows["lane_change_observed"].to_numpy()
     safety = _safety_config(meta)
-    cap = acceleration_cap(obs, meta.dt_s, safety, lane_change=lane_change, sensing_range_m=meta.sensing_range_m)
     v = obs[:, I_V]
-    upper = np.minimum(cap, (meta.v_max_mps - v) / meta.dt_s)
+
+    def upper_bound(states: np.ndarray) -> np.ndarray:
+        cap = acceleration_cap(states, meta.dt_s, safety, lane_change=lane_change,
+                               sensing_range_m=meta.sensing_range_m)
+        return np.minimum(cap, (meta.v_max_mps - v) / meta.dt_s)
+
+    upper = upper_bound(obs)
+    if set(STATE_STD_COLUMNS) <= set(rows.columns) and config.cap_margin_std > 0:
+        low = obs.copy()
+        std = config.cap_margin_std * rows[list(STATE_STD_COLUMNS)].to_numpy(dtype=np.float64)
+        leaders = np.array([LEADER_LEFT, LEADER_SAME, LEADER_RIGHT])
+        low[:, I_DP.start + leaders] = np.maximum(obs[:, I_DP.start + leaders] - std[:, leaders], 0.0)
+        low[:, I_DV.start + leaders] = obs[:, I_DV.start + leaders] - std[:, 6 + leaders]
+        accel = rows["accel_observed_mps2"].to_numpy(dtype=np.float64)
+        maybe_capped = (accel >= upper_bound(low)) & (accel < upper)
+        upper = np.where(maybe_capped, accel, upper)
     lower = -np.maximum(v, 0.0) / meta.dt_s
     feasible = np.stack(
         [lane_change_feasible(obs, d, meta.n_lanes, safety, sensing_range_m=meta.sensing_range_m) for d in (-1, 1)],
@@ -447,7 +490,7 @@ def samples_from_trajectories(
     ids, rows = _choose_rows(df[df["episode"] == chosen], vehicle_ids, config)
     vehicle = pd.Categorical(rows["vehicle_id"], categories=ids).codes
     pad = _padder(vehicle, rows.groupby("vehicle_id", sort=False).cumcount().to_numpy(), len(ids))
-    upper, lower, feasible = _observer_bounds(rows, meta)
+    upper, lower, feasible = _observer_bounds(rows, meta, config)
     accel = proto_from_acceleration(rows["accel_observed_mps2"].to_numpy(), meta.a_min_mps2, meta.a_max_mps2)
     f32 = np.float32
     samples = InferenceSamples(

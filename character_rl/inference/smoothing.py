@@ -77,7 +77,7 @@ from character_rl.env.layout import (
     OBS_DIM,
 )
 from character_rl.env.observation import scale_observation
-from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, TrajectoryMeta
+from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, STATE_STD_COLUMNS, TrajectoryMeta
 
 _SLOT_SIGN = np.where(np.isin(np.arange(6), (LEADER_LEFT, LEADER_SAME, LEADER_RIGHT)), 1.0, -1.0)
 _SLOT_LEFT = np.isin(np.arange(6), (LEADER_LEFT, FOLLOWER_LEFT))
@@ -260,16 +260,25 @@ def _forward(model: _Model, gains: _Gains, choice: np.ndarray, y: np.ndarray, b:
     return _Pass(filtered, predicted, since, nll)
 
 
-def _backward(gains: _Gains, choice: np.ndarray, run: _Pass) -> np.ndarray:
-    """RTS pass (candidate ``choice`` [S] of each series): smoothed states [T, S, n] from a forward pass, by
-    segment."""
+def _backward(gains: _Gains, choice: np.ndarray, run: _Pass) -> tuple[np.ndarray, np.ndarray]:
+    """RTS pass (candidate ``choice`` [S] of each series), by segment: smoothed states [T, S, n] from a
+    forward pass, and the smoothed variances of the observed components [T, S, m]."""
     smoothed = run.filtered.copy()
-    rts = gains.flat("rts")
+    m = gains.precision.shape[-1]
+    filtered, predicted, rts = (gains.flat(name) for name in ("filtered", "predicted", "rts"))
+    covariance = filtered[gains.rows(choice, run.since[-1])]
+    variances = np.empty((*smoothed.shape[:2], m))
+    variances[-1] = np.diagonal(covariance, axis1=1, axis2=2)[:, :m]
     for t in range(len(smoothed) - 2, -1, -1):
+        inside = (run.since[t + 1] != 0)[:, None]
         gain = rts[gains.rows(choice, run.since[t])]
         correction = np.einsum("sij,sj->si", gain, smoothed[t + 1] - run.predicted[t + 1])
-        smoothed[t] = np.where((run.since[t + 1] != 0)[:, None], run.filtered[t] + correction, run.filtered[t])
-    return smoothed
+        smoothed[t] = np.where(inside, run.filtered[t] + correction, run.filtered[t])
+        own = filtered[gains.rows(choice, run.since[t])]
+        spread = covariance - predicted[gains.rows(choice, run.since[t + 1])]
+        covariance = np.where(inside[..., None], own + gain @ spread @ np.swapaxes(gain, 1, 2), own)
+        variances[t] = np.diagonal(covariance, axis1=1, axis2=2)[:, :m]
+    return smoothed, variances
 
 
 def _sliding_max(values: np.ndarray, half_width: int) -> np.ndarray:
@@ -312,8 +321,9 @@ def _likeliest(model: _Model, gains: _Gains, y: np.ndarray, b: np.ndarray, start
 
 
 def _smooth(model: _Model, y: np.ndarray, b: np.ndarray, start: np.ndarray, r: np.ndarray, q: np.ndarray,
-            config: SmootherConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Smoothed states [T, S, n] and steps since the segment start [T, S] from observations ``y``
+            config: SmootherConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Smoothed states [T, S, n], their observed components' variances [T, S, m] and steps since the
+    segment start [T, S] from observations ``y``
     [T, S, m], inputs ``b`` [T, S, n] and forced segment starts ``start`` [T, S], each series with its
     likeliest process noise of ``q`` [G]."""
     jump_d2 = config.jump_sigma**2
@@ -325,7 +335,7 @@ def _smooth(model: _Model, y: np.ndarray, b: np.ndarray, start: np.ndarray, r: n
     for _ in range(config.jump_rounds):
         start = start | _two_sided_jumps(model, gains, choice, y, b, start, run, jump_d2, config.jump_window)
         run = _forward(model, gains[0], choice, y, b, start, online_d2)
-    return _backward(gains[0], choice, run), run.since
+    return (*_backward(gains[0], choice, run), run.since)
 
 
 def _noise_variance(y: np.ndarray, start: np.ndarray, floor: float) -> float:
@@ -433,9 +443,9 @@ def _slot_noise(y: np.ndarray, b: np.ndarray, start: np.ndarray, meta: Trajector
 
 
 def _smooth_slots(obs: np.ndarray, accel: np.ndarray, first: np.ndarray, meta: TrajectoryMeta,
-                  config: SmootherConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Gaps (m), s * dv (m/s) and steps since the segment start, each [T, S, 6], of the six neighbour
-    slots; a lane change of the ego starts a new segment in every slot."""
+                  config: SmootherConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Gaps (m), s * dv (m/s), their smoothed std [..., 2] (m, m/s) and steps since the segment start, each
+    [T, S, 6], of the six neighbour slots; a lane change of the ego starts a new segment in every slot."""
     dt, n_steps = meta.dt_s, len(obs)
     lane = obs[..., I_K]
     start = first.copy()
@@ -447,9 +457,10 @@ def _smooth_slots(obs: np.ndarray, accel: np.ndarray, first: np.ndarray, meta: T
     model = _Model(np.array([[1.0, dt, dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]]), np.array([0.0, 0.0, 1.0]),
                    np.array([max(abs(meta.a_min_mps2), abs(meta.a_max_mps2)) ** 2]))
     r = _slot_noise(y, b, start, meta, config)
-    x, since = _smooth(model, y, b, start, r, np.asarray(config.jerk_grid_mps2) ** 2, config)
+    x, variance, since = _smooth(model, y, b, start, r, np.asarray(config.jerk_grid_mps2) ** 2, config)
     shape = obs[..., I_DP].shape
-    return x[..., 0].reshape(shape), x[..., 1].reshape(shape), since.reshape(shape)
+    std = np.sqrt(variance).reshape(*shape, 2)
+    return x[..., 0].reshape(shape), x[..., 1].reshape(shape), std, since.reshape(shape)
 
 
 def _nobody_in_range(observed_gap: np.ndarray, since: np.ndarray, range_m: float, share: float) -> np.ndarray:
@@ -482,7 +493,7 @@ def smooth_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, config: Smoother
     obs = rows.pad(df[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64))
     accel = rows.pad(df["accel_observed_mps2"].to_numpy(dtype=np.float64))
     speed = _smooth_speed(obs, accel, rows, meta, config)
-    gap, rate, since = _smooth_slots(obs, accel, rows.first, meta, config)
+    gap, rate, std, since = _smooth_slots(obs, accel, rows.first, meta, config)
     lane = obs[..., I_K, None]
     wall = (_SLOT_LEFT & (lane >= meta.n_lanes - 1)) | (_SLOT_RIGHT & (lane <= 0))
     empty = _nobody_in_range(obs[..., I_DP], since, meta.sensing_range_m, config.empty_share) & ~wall
@@ -496,4 +507,8 @@ def smooth_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, config: Smoother
     scaled = scale_observation(phys, meta.v_max_mps, meta.sensing_range_m, meta.n_lanes).astype(np.float64)
     out[[OBS_PHYS_COLUMNS[i] for i in _CONTINUOUS]] = phys[:, _CONTINUOUS]
     out[[OBS_SCALED_COLUMNS[i] for i in _CONTINUOUS]] = scaled[:, _CONTINUOUS]
+    known = (wall | empty)[..., None]
+    spread = np.zeros((len(df), 6, 2))
+    rows.unpad(np.where(known, 0.0, std), spread)
+    out[list(STATE_STD_COLUMNS)] = spread.transpose(0, 2, 1).reshape(len(df), -1)
     return out
