@@ -77,8 +77,9 @@ def test_walls_and_empty_lanes_are_exact_and_other_columns_untouched() -> None:
 
 
 def test_kalman_rts_smoother_equals_the_batch_least_squares_estimate() -> None:
-    """Without jumps the RTS pass is the posterior mean: minimise the observation residuals weighted by
-    1/r, the jerks w_t by 1/q and the initial acceleration by 1/prior over (x_0, w_0..w_{T-2})."""
+    """Without jumps the RTS pass is the posterior: its mean minimises the observation residuals weighted by
+    1/r, the jerks w_t by 1/q and the initial acceleration by 1/prior over (x_0, w_0..w_{T-2}), and its
+    variances are those of that least-squares estimate."""
     rng = np.random.default_rng(1)
     steps, q, r = 6, np.array([0.3]), np.array([4.0, 0.25])
     y = rng.normal(size=(steps, 1, 2)) * np.sqrt(r)
@@ -88,7 +89,7 @@ def test_kalman_rts_smoother_equals_the_batch_least_squares_estimate() -> None:
     start[0] = True
     gains = _gains((SLOT_MODEL,), q, r, steps, rtol=0.0)
     run = _forward(SLOT_MODEL, gains, np.zeros(1, dtype=np.intp), y, b, start, jump_d2=np.inf)
-    smoothed = _backward(gains, np.zeros(1, dtype=np.intp), run)[:, 0]
+    smoothed, variances = (a[:, 0] for a in _backward(gains, np.zeros(1, dtype=np.intp), run))
 
     f, load = SLOT_MODEL.transition, SLOT_MODEL.loading
     n_free = 3 + steps - 1
@@ -103,10 +104,13 @@ def test_kalman_rts_smoother_equals_the_batch_least_squares_estimate() -> None:
     prior = np.zeros((1, n_free))
     prior[0, 2] = 1.0 / np.sqrt(SLOT_MODEL.prior[0])
     jerk = np.hstack([np.zeros((steps - 1, 3)), np.eye(steps - 1) / np.sqrt(q[0])])
-    z = np.linalg.lstsq(np.vstack([*rows, prior, jerk]), np.concatenate([*target, [0.0], np.zeros(steps - 1)]),
-                        rcond=None)[0]
+    system = np.vstack([*rows, prior, jerk])
+    z = np.linalg.lstsq(system, np.concatenate([*target, [0.0], np.zeros(steps - 1)]), rcond=None)[0]
     np.testing.assert_allclose(smoothed, np.array([d @ z + o for d, o in zip(design, offset, strict=True)]),
                                atol=1e-9)
+    covariance = np.linalg.inv(system.T @ system)
+    np.testing.assert_allclose(variances, np.array([np.diag(d[:2] @ covariance @ d[:2].T) for d in design]),
+                               rtol=1e-9)
 
 
 def test_each_series_gets_its_own_likeliest_jerk() -> None:

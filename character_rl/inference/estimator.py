@@ -88,9 +88,9 @@ class EstimatorConfig:
     sample that counts as no improvement. ``start_grid``: the restarts start from the best points (lowest
     NLL) of a grid of that many points per component over C (cell centres); 0 for uniform random starts.
     ``cap_margin_std``: for trajectories whose states carry a std
-    (``sd_*`` columns, from the smoother), an observed acceleration at or above the cap computed with the
-    leaders' gaps and relative speeds that many std below their estimates may have been capped: it counts as
-    censored at its own value (the policy asked for at least that much).
+    (``sd_*`` columns, from the smoother), the cap is uncertain: an observation at or above the cap computed
+    with the leaders' gaps and relative speeds that many std lower may have been capped or not
+    (:mod:`~character_rl.inference.likelihood`); 0 takes the cap as exact.
 
     Defaults chosen by measurement: see the module docstring.
     """
@@ -422,11 +422,13 @@ def _choose_rows(
 
 
 def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig) -> tuple[np.ndarray, ...]:
-    """Scaled (upper, lower) bounds of the executed acceleration and lane feasibility (right, left) [n, 2].
+    """Scaled (upper, lowest plausible upper, lower) bounds of the executed acceleration [n] and lane
+    feasibility (right, left) [n, 2].
 
     Upper: the safety cap given the executed lane change, and the speed limit; lower: the deceleration
-    that stops the car within one step. With state std columns, an observation that may have been capped
-    (``EstimatorConfig.cap_margin_std``) gets its own value as the upper bound.
+    that stops the car within one step. The lowest plausible upper bound equals the upper one unless the
+    rows carry the std of their states (``STATE_STD_COLUMNS``): then it is the upper bound with the
+    leaders' gaps and relative speeds ``config.cap_margin_std`` std lower.
     """
     obs = rows[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64)
     lane_change = rows["lane_change_observed"].to_numpy()
@@ -436,25 +438,24 @@ def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: Estimator
     def upper_bound(states: np.ndarray) -> np.ndarray:
         cap = acceleration_cap(states, meta.dt_s, safety, lane_change=lane_change,
                                sensing_range_m=meta.sensing_range_m)
-        return np.minimum(cap, (meta.v_max_mps - v) / meta.dt_s)
+        return proto_from_acceleration(np.minimum(cap, (meta.v_max_mps - v) / meta.dt_s), meta.a_min_mps2,
+                                       meta.a_max_mps2)
 
     upper = upper_bound(obs)
+    upper_low = upper
     if set(STATE_STD_COLUMNS) <= set(rows.columns) and config.cap_margin_std > 0:
         low = obs.copy()
         std = config.cap_margin_std * rows[list(STATE_STD_COLUMNS)].to_numpy(dtype=np.float64)
         leaders = np.array([LEADER_LEFT, LEADER_SAME, LEADER_RIGHT])
         low[:, I_DP.start + leaders] = np.maximum(obs[:, I_DP.start + leaders] - std[:, leaders], 0.0)
         low[:, I_DV.start + leaders] = obs[:, I_DV.start + leaders] - std[:, 6 + leaders]
-        accel = rows["accel_observed_mps2"].to_numpy(dtype=np.float64)
-        maybe_capped = (accel >= upper_bound(low)) & (accel < upper)
-        upper = np.where(maybe_capped, accel, upper)
-    lower = -np.maximum(v, 0.0) / meta.dt_s
+        upper_low = np.minimum(upper_bound(low), upper)
+    lower = proto_from_acceleration(-np.maximum(v, 0.0) / meta.dt_s, meta.a_min_mps2, meta.a_max_mps2)
     feasible = np.stack(
         [lane_change_feasible(obs, d, meta.n_lanes, safety, sensing_range_m=meta.sensing_range_m) for d in (-1, 1)],
         axis=1,
     )
-    to_proto = (proto_from_acceleration(x, meta.a_min_mps2, meta.a_max_mps2) for x in (upper, lower))
-    return (*to_proto, feasible)
+    return upper, upper_low, lower, feasible
 
 
 def _padder(vehicle: np.ndarray, position: np.ndarray, n_vehicles: int) -> Callable[[np.ndarray, object], torch.Tensor]:
@@ -490,7 +491,7 @@ def samples_from_trajectories(
     ids, rows = _choose_rows(df[df["episode"] == chosen], vehicle_ids, config)
     vehicle = pd.Categorical(rows["vehicle_id"], categories=ids).codes
     pad = _padder(vehicle, rows.groupby("vehicle_id", sort=False).cumcount().to_numpy(), len(ids))
-    upper, lower, feasible = _observer_bounds(rows, meta, config)
+    upper, upper_low, lower, feasible = _observer_bounds(rows, meta, config)
     accel = proto_from_acceleration(rows["accel_observed_mps2"].to_numpy(), meta.a_min_mps2, meta.a_max_mps2)
     f32 = np.float32
     samples = InferenceSamples(
@@ -498,6 +499,7 @@ def samples_from_trajectories(
         v_target_scaled=pad((rows["v_target_mps"].to_numpy() / meta.v_max_mps).astype(f32), 0.0),
         accel_observed=pad(accel.astype(f32), 0.0),
         accel_upper=pad(upper.astype(f32), np.inf),
+        accel_upper_low=pad(upper_low.astype(f32), np.inf),
         accel_lower=pad(lower.astype(f32), -np.inf),
         lane_observed=pad(rows["lane_change_observed"].to_numpy().astype(f32), 0.0),
         lane_feasible=pad(feasible, False),

@@ -29,6 +29,8 @@ import torch
 from character_rl.env.layout import OBS_DIM
 from character_rl.inference.likelihood import (
     InferenceSamples,
+    ambiguous,
+    capped_or_free,
     censoring,
     lane_consistent,
     requested_lane_change,
@@ -120,9 +122,17 @@ class ActorNLL:
         residual = torch.minimum(torch.maximum(mu, s.accel_lower), s.accel_upper) - s.accel_observed
         inside = (mu > s.accel_lower) & (mu < s.accel_upper)
         density = self._log_norm + residual * residual / (2.0 * sigma**2)
+        g_density = residual * inside / sigma**2
+        # Uncertain caps: the better of censored at a and the density around mu, and that one's derivative.
+        either, capped = capped_or_free(mu, s.accel_observed, sigma)
+        z_at = (mu - s.accel_observed) / sigma
+        hazard_at = torch.exp(-0.5 * z_at * z_at - _HALF_LOG_2PI - torch.special.log_ndtr(z_at))
+        g_either = torch.where(capped, -hazard_at / sigma, (mu - s.accel_observed) / sigma**2)
+        density = torch.where(rows.ambiguous, either, density)
+        g_density = torch.where(rows.ambiguous, g_either, g_density)
         nll = torch.where(rows.at_upper, -log_upper, torch.where(rows.at_lower, -log_lower, density))
         g_mu = torch.where(rows.at_upper, -hazard_upper / sigma, torch.where(
-            rows.at_lower, hazard_lower / sigma, residual * inside / sigma**2))
+            rows.at_lower, hazard_lower / sigma, g_density))
         # Lane changes: |observed - a_bar^d| where inconsistent.
         consistent = lane_consistent(requested_lane_change(lane), s)
         miss = s.lane_observed - lane
@@ -155,10 +165,11 @@ class _Rows:
     at_lower: torch.Tensor
     upper_safe: torch.Tensor
     lower_safe: torch.Tensor
+    ambiguous: torch.Tensor
 
     @classmethod
     def of(cls, samples: InferenceSamples, tol: float) -> _Rows:
         at_upper, at_lower = censoring(samples, tol)
         zero = torch.zeros_like(samples.accel_upper)
         return cls(samples, at_upper, at_lower, torch.where(at_upper, samples.accel_upper, zero),
-                   torch.where(at_lower, samples.accel_lower, zero))
+                   torch.where(at_lower, samples.accel_lower, zero), ambiguous(samples, at_lower))

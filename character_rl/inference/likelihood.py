@@ -14,6 +14,11 @@ safety cap (+inf without a leader) and ``lower`` the deceleration that stops the
 * otherwise the Gaussian density ``0.5 ln(2 pi sigma^2) + (a - m)^2 / (2 sigma^2)`` with the model mean
   ``m = clamp(mu, lower, upper)``.
 
+Where the cap itself is uncertain (computed from estimated states: ``accel_upper_low``, the lowest
+plausible cap, lies below ``upper``), an observation at or above the lowest plausible cap may have been
+capped or not: its NLL is the smaller of the two explanations, censored at ``a`` (``-log P(X >= a)``) or the
+Gaussian density around ``mu`` (the latent "capped" profiled out per sample).
+
 Discrete part (appendix F with the signs fixed and the safety layer added): with ``d = g(a_bar^d)`` the
 requested lane change, the observation ``a^d*`` is consistent when ``d == a^d*``, or when ``a^d* = 0`` and
 the requested direction ``d != 0`` was infeasible (the layer refused it: "requested or kept"). An
@@ -53,8 +58,11 @@ class InferenceSamples:
     lane_observed: torch.Tensor  # [V, N] observed lane change in {-1, 0, +1}
     lane_feasible: torch.Tensor  # [V, N, 2] bool
     mask: torch.Tensor  # [V, N] bool: a real sample (False: padding)
+    accel_upper_low: torch.Tensor | None = None  # [V, N] lowest plausible cap (None: accel_upper, exact)
 
     def __post_init__(self) -> None:
+        if self.accel_upper_low is None:
+            object.__setattr__(self, "accel_upper_low", self.accel_upper)
         shape = tuple(self.mask.shape)
         if len(shape) != 2:
             raise ValueError(f"samples.mask must be [V, N], got {shape}")
@@ -63,7 +71,8 @@ class InferenceSamples:
             "lane_feasible": (*shape, 2),
             **{
                 name: shape
-                for name in ("v_target_scaled", "accel_observed", "accel_upper", "accel_lower", "lane_observed")
+                for name in ("v_target_scaled", "accel_observed", "accel_upper", "accel_lower", "lane_observed",
+                             "accel_upper_low")
             },
         }
         for name, want in expected.items():
@@ -109,13 +118,29 @@ def proto_actions(
 
 
 def censoring(samples: InferenceSamples, tol: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
-    """Which samples [V, N] sit at the upper bound and which at the lower one (see the module docstring):
-    ``tol`` (scaled units) is how close to a bound an observation must be to count as sitting at it."""
+    """Which samples [V, N] sit at the (exact) upper bound and which at the lower one (see the module
+    docstring): ``tol`` (scaled units) is how close to a bound an observation must be to count as sitting at
+    it."""
     a = samples.accel_observed
     upper, lower = samples.accel_upper, samples.accel_lower
-    at_upper = (upper < 1.0) & (a >= upper - tol)
+    at_upper = (samples.accel_upper_low >= upper) & (upper < 1.0) & (a >= upper - tol)
     at_lower = (lower > -1.0) & (a <= lower + tol) & ~at_upper
     return at_upper, at_lower
+
+
+def ambiguous(samples: InferenceSamples, at_lower: torch.Tensor) -> torch.Tensor:
+    """Which samples [V, N] may or may not have been capped: at or above the lowest plausible cap
+    ``accel_upper_low`` where that lies below ``accel_upper`` (an uncertain cap), and not at the lower bound."""
+    a, low = samples.accel_observed, samples.accel_upper_low
+    return (low < samples.accel_upper) & (a >= low) & ~at_lower
+
+
+def capped_or_free(mu: torch.Tensor, a: torch.Tensor, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(NLL [...], whether "capped" explains it better) of observations ``a`` that may sit at an unseen
+    cap: the better of censored at ``a`` (the policy asked for at least ``a``) and the Gaussian density."""
+    capped = -torch.special.log_ndtr((mu - a) / sigma)
+    free = 0.5 * math.log(2.0 * math.pi * sigma**2) + (a - mu) ** 2 / (2.0 * sigma**2)
+    return torch.minimum(capped, free), capped < free
 
 
 def continuous_nll(
@@ -138,6 +163,8 @@ def continuous_nll(
     lower_safe = torch.where(at_lower, lower, torch.zeros_like(lower))
     censored_upper = -torch.special.log_ndtr((mu - upper_safe) / sigma)
     censored_lower = -torch.special.log_ndtr((lower_safe - mu) / sigma)
+    either, _ = capped_or_free(mu, a, sigma)
+    density = torch.where(ambiguous(samples, at_lower), either, density)
     return torch.where(at_upper, censored_upper, torch.where(at_lower, censored_lower, density))
 
 
