@@ -27,6 +27,8 @@ from character_rl.env.safety import SafetyConfig, apply_safety
 from character_rl.inference.estimator import (
     EstimateResult,
     EstimatorConfig,
+    _objective,
+    _starts,
     estimate_characters,
     samples_from_trajectories,
     standard_errors,
@@ -38,7 +40,7 @@ from character_rl.inference.export import (
     summary_table,
     write_characters_csv,
 )
-from character_rl.inference.schema import TrajectoryMeta
+from character_rl.inference.schema import STATE_STD_COLUMNS, TrajectoryMeta
 
 SPACE = CharacterSpace()
 META = TrajectoryMeta(
@@ -184,6 +186,44 @@ def test_estimator_leaves_the_actor_as_it_was_and_rejects_bad_config() -> None:
         EstimatorConfig(restarts=0)
     with pytest.raises(ValueError, match=r"estimator\.lr"):
         EstimatorConfig(lr=-1.0)
+    with pytest.raises(ValueError, match=r"estimator\.start_grid"):
+        EstimatorConfig(start_grid=-1)
+    with pytest.raises(ValueError, match=r"estimator\.cap_margin_std"):
+        EstimatorConfig(cap_margin_std=-0.5)
+
+
+def test_restarts_start_from_the_best_points_of_the_grid() -> None:
+    actor = random_actor(seed=1)
+    df = synthetic_trajectories(actor, np.array([[0.3, 1.6, 0.8], [1.5, 0.4, 1.2]]), n_steps=100, seed=3)
+    config = EstimatorConfig(start_grid=3, restarts=2)
+    samples = samples_from_trajectories(df, META, config).samples
+    objective = _objective(actor, SPACE, samples, config)
+    starts = _starts(objective, 2, config)
+    centres = torch.tensor([-2 / 3, 0.0, 2 / 3])
+    grid = torch.cartesian_prod(centres, centres, centres)  # the 27 cell centres of [-1, 1]^3
+    nll, _ = objective(grid.unsqueeze(1).expand(-1, 2, -1).contiguous(), torch.ones(27, 2, dtype=torch.bool))
+    for v in range(2):
+        torch.testing.assert_close(starts[:, v], grid[nll[:, v].argsort()[:2]])
+    random = _starts(objective, 2, EstimatorConfig(start_grid=0, restarts=2))
+    assert not any(torch.isclose(random[0, 0], point).all() for point in grid)
+
+
+def test_state_std_columns_make_the_cap_uncertain_below_its_estimate() -> None:
+    actor = random_actor(seed=1)
+    df = synthetic_trajectories(actor, np.array([[1.0, 1.0, 1.0]]), n_steps=200, seed=4)
+    exact = samples_from_trajectories(df, META).samples
+    assert torch.equal(exact.accel_upper_low, exact.accel_upper)
+    zero = samples_from_trajectories(df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.0)), META).samples
+    assert torch.equal(zero.accel_upper_low, zero.accel_upper)
+    uncertain = samples_from_trajectories(df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.5)), META).samples
+    capped = torch.isfinite(exact.accel_upper) & (exact.accel_upper < 1.0)
+    assert capped.float().mean() > 0.1
+    low, upper = uncertain.accel_upper_low[capped], exact.accel_upper[capped]
+    assert (low <= upper).all() and (low < upper).float().mean() > 0.2  # a closer leader, a lower cap
+    torch.testing.assert_close(uncertain.accel_upper, exact.accel_upper)
+    off = samples_from_trajectories(df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.5)), META,
+                                    EstimatorConfig(cap_margin_std=0.0)).samples
+    assert torch.equal(off.accel_upper_low, off.accel_upper)
 
 
 def test_a_character_the_actor_ignores_gets_infinite_standard_error_and_a_warning() -> None:

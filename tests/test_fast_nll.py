@@ -14,8 +14,8 @@ SPACE = CharacterSpace()
 
 
 def random_samples(n_vehicles: int, n_samples: int, seed: int) -> InferenceSamples:
-    """Samples with every case: capped (censored) and floored accelerations, lane changes observed, refused
-    and infeasible, and padding."""
+    """Samples with every case: capped (censored) and floored accelerations, uncertain caps (some observations
+    at or above the lowest plausible cap), lane changes observed, refused and infeasible, and padding."""
     g = torch.Generator().manual_seed(seed)
     shape = (n_vehicles, n_samples)
     accel = torch.rand(shape, generator=g) * 2 - 1
@@ -23,12 +23,15 @@ def random_samples(n_vehicles: int, n_samples: int, seed: int) -> InferenceSampl
     lower = torch.where(torch.rand(shape, generator=g) < 0.1, accel, torch.tensor(-torch.inf))
     mask = torch.rand(shape, generator=g) < 0.9
     mask[:, :5] = True
+    uncertain = (upper == torch.inf) & (torch.rand(shape, generator=g) < 0.4)
+    upper = torch.where(uncertain, accel + torch.rand(shape, generator=g), upper)
+    upper_low = torch.where(uncertain, upper - 2 * torch.rand(shape, generator=g), upper)
     return InferenceSamples(
         obs_scaled=torch.rand(*shape, OBS_DIM, generator=g) * 2 - 1,
         v_target_scaled=torch.rand(shape, generator=g),
         accel_observed=accel, accel_upper=upper, accel_lower=torch.where(upper < torch.inf, -torch.inf, lower),
         lane_observed=torch.randint(-1, 2, shape, generator=g).float(),
-        lane_feasible=torch.rand(*shape, 2, generator=g) < 0.7, mask=mask,
+        lane_feasible=torch.rand(*shape, 2, generator=g) < 0.7, mask=mask, accel_upper_low=upper_low,
     )
 
 

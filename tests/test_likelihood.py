@@ -28,6 +28,7 @@ def make_samples(
     lane: list[float] | None = None,
     feasible: list[tuple[bool, bool]] | None = None,
     mask: list[bool] | None = None,
+    upper_low: list[float] | None = None,
     seed: int = 0,
 ) -> InferenceSamples:
     """One vehicle's samples [1, N] with random observations; bounds default to none, lanes to keep."""
@@ -42,6 +43,7 @@ def make_samples(
         lane_observed=torch.tensor([lane or [0.0] * n]),
         lane_feasible=torch.tensor([feasible or [(True, True)] * n]),
         mask=torch.tensor([mask or [True] * n]),
+        accel_upper_low=None if upper_low is None else torch.tensor([upper_low]),
     )
 
 
@@ -135,3 +137,15 @@ def test_samples_with_mismatched_shapes_are_rejected() -> None:
     good = make_samples([0.0, 0.0])
     with pytest.raises(ValueError, match=r"samples\.accel_upper must have shape \(1, 2\)"):
         InferenceSamples(**{**good.__dict__, "accel_upper": torch.zeros(1, 3)})
+
+
+def test_an_observation_that_may_sit_at_an_uncertain_cap_costs_the_better_explanation() -> None:
+    # sigma = 0.4. Sample 0: a = 0.2, cap 0.9 but plausibly as low as 0.1: mu = 0.8 asked for more than a,
+    # censored at a: -ln Phi(1.5) = 0.069143 (the density would cost 0.5 ln(2 pi 0.16) + 1.125 = 1.127648).
+    # Sample 1: the same with mu = 0.2: the density, 0.5 ln(2 pi 0.16) = 0.002648 (censored: ln 2).
+    # Sample 2: a = 0.05 below the lowest plausible cap 0.1: the density around mu = 0.8, 1.760460.
+    # Sample 3: an exact cap (no lowest plausible value given) at a = 0.5: censored at the cap, 1.175911.
+    samples = make_samples([0.2, 0.2, 0.05, 0.5], upper=[0.9, 0.9, 0.9, 0.5], upper_low=[0.1, 0.1, 0.1, 0.5])
+    mu = torch.tensor([[0.8, 0.2, 0.8, 0.3]])
+    nll = continuous_nll(mu, samples, sigma=0.4)[0]
+    torch.testing.assert_close(nll, torch.tensor([0.069143, 0.002648, 1.760460, 1.175911]), atol=1e-5, rtol=0)

@@ -10,7 +10,7 @@ from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM, OBS_NAMES, Ch
 from character_rl.env.observation import ring_observations, scale_observation
 from character_rl.inference.estimator import samples_from_trajectories
 from character_rl.inference.record import recordings_frame
-from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, TrajectoryMeta
+from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, STATE_STD_COLUMNS, TrajectoryMeta
 from character_rl.inference.smoothing import (
     SmootherConfig,
     _backward,
@@ -72,6 +72,7 @@ def test_walls_and_empty_lanes_are_exact_and_other_columns_untouched() -> None:
         assert (out[f"o_dp_{side}"] == 0.0).all() and (out[f"o_dv_{side}"] == 0.0).all()
     assert (out[["o_dp_lS", "o_dp_fS"]] == RING_M).all().all()  # nobody in range: the range, dv 0
     assert (out[["o_dv_lS", "o_dv_fS"]] == 0.0).all().all()
+    assert (out[list(STATE_STD_COLUMNS)] == 0.0).all().all()  # known exactly: no uncertainty
     pd.testing.assert_series_equal(out["accel_observed_mps2"], noisy["accel_observed_mps2"])
     pd.testing.assert_series_equal(out["o_k"], noisy["o_k"])
 
@@ -215,6 +216,15 @@ def test_smoothing_a_noisy_ring_recovers_the_states() -> None:
         assert _rms(out, clean, names) < _rms(noisy, clean, names) / gain, names
     given = smooth_trajectories(noisy, META, SmootherConfig(noise_std=0.05))
     assert _rms(given, clean, dp) < _rms(noisy, clean, dp) / 3.0
+    # The std columns: below the noise (0.05 x 300 m, 0.05 x 10 m/s) and calibrated where a neighbour is
+    # (measured: 96 % of the gap errors and 97 % of the relative-speed errors within 2 std, 64 / 73 % within 1).
+    for kind, noise in (("dp", 15.0), ("dv", 0.5)):
+        names = [n for n in CONTINUOUS if n.startswith(kind)]
+        std = out[[f"sd_{n}" for n in names]].to_numpy()
+        err = np.abs(out[[f"o_{n}" for n in names]].to_numpy() - clean[[f"o_{n}" for n in names]].to_numpy())
+        known = std > 0
+        assert known.mean() > 0.3 and (std < noise).all()
+        assert (err[known] < 2.0 * std[known]).mean() > 0.85, kind
 
 
 def test_the_smoother_fits_the_estimators_hook() -> None:
