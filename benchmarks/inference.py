@@ -8,8 +8,8 @@ SUMO is closed before any timing.
 Two timed runs on ``--threads`` torch threads (default: torch's, one per core; the estimate's large matrix
 products use them all):
 
-* paper budget: lr 1e-3, 200 Adam iterations, 1 restart, with ``lr_final`` so small that no row stops
-  early, so exactly 200 steps are timed. Goal < 5 s.
+* paper budget: lr 1e-3, 200 Adam iterations, 1 random start (no grid scan), with ``lr_final`` so small
+  that no row stops early, so exactly 200 steps are timed. Goal < 5 s.
 * the default ``EstimatorConfig`` (restarts, adaptive step sizes, early stop). Goal < 30 s.
 
 Each prints the wall time, the Adam steps of the longest best restart, the cost per (restart x vehicle x
@@ -41,7 +41,7 @@ from character_rl.inference.export import accuracy_percent
 from character_rl.pipeline import RolloutSpec, load_policy, policy_env_config, record_rollouts
 from character_rl.rl.policy import Policy
 
-PAPER_BUDGET = EstimatorConfig(lr=1e-3, iterations=200, restarts=1, lr_final=1e-12)
+PAPER_BUDGET = EstimatorConfig(lr=1e-3, iterations=200, restarts=1, lr_final=1e-12, start_grid=0)
 GOALS_S = {
     "paper budget (200 it x 1 restart)": (PAPER_BUDGET, 5.0),
     "default EstimatorConfig": (EstimatorConfig(), 30.0),

@@ -116,8 +116,7 @@ def _rollout(args: argparse.Namespace) -> int:
 def _estimator_config(args: argparse.Namespace) -> EstimatorConfig:
     from character_rl.inference.estimator import EstimatorConfig
 
-    given = {k: getattr(args, k) for k in ("lr", "iterations", "window", "sigma", "restarts")
-             if getattr(args, k) is not None}
+    given = {k: getattr(args, k) for k, _ in _ESTIMATOR_OPTIONS if getattr(args, k) is not None}
     return EstimatorConfig(**given)
 
 
@@ -157,9 +156,16 @@ def _accuracy(args: argparse.Namespace) -> int:
     return 0
 
 
+_ESTIMATOR_OPTIONS: tuple[tuple[str, type], ...] = (
+    ("lr", float), ("iterations", int), ("window", int), ("sigma", float), ("restarts", int), ("start_grid", int),
+    ("cap_margin_std", float),
+)
+
+
 def _add_estimator_options(p: argparse.ArgumentParser) -> None:
-    for name, tp in (("lr", float), ("iterations", int), ("window", int), ("sigma", float), ("restarts", int)):
-        p.add_argument(f"--{name}", type=tp, default=None, help="estimator setting (default: see docs/inference.md)")
+    for name, tp in _ESTIMATOR_OPTIONS:
+        p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=tp, default=None,
+                       help="estimator setting (default: see docs/inference.md)")
 
 
 def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
