@@ -31,6 +31,11 @@ defaults with tol 1e-6, patience 50 (~290 iterations)  99.5-99.6 %     99.8 %
 defaults with sigma 0.1                                99.9 %          99.97 %
 =====================================================  ==============  ==============
 
+That table was measured with uniform random starts. The grid starts (``start_grid = 4``: the restarts begin at
+the best of 64 cell centres) were chosen later on the trained policy (``character-rl accuracy``): noise-free,
+120 agents, 96.3 -> 99.0 %; smoothed at noise 0.01, 72 agents, 93.4 -> 95.7 % (grid 0 against 4). There the
+random starts' errors were starts ending on a shelf of the likelihood (the NLL at the truth was lower).
+
 The error left at the defaults is the bias of sigma = 0.4 on noise-free data (censored samples pull the
 mean up against a broad density; the NLL at the estimate is below the NLL at the truth), not the optimiser.
 With Gaussian noise of std 0.2 / 0.4 on the observed accelerations: 93.6-96.2 % / 86.9-92.5 %, and the truth

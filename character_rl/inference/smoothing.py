@@ -47,11 +47,14 @@ at the sensing range (scaled 1), so a segment whose observed gaps sit at the ran
 ``empty_share`` of its rows (for a segment of one or two rows, an outlier's: of the rows within
 ``_EMPTY_HALF_WIDTH`` steps) gets gap = the sensing range and dv 0.
 
+Also written: the smoothed std of each slot's gap and relative speed (``STATE_STD_COLUMNS``, from the RTS
+covariance recursion; 0 for walls and empty slots), which the estimator's observer model turns into an
+uncertain safety cap.
+
 Measured with the shipped policy (12 agents + 9 background cars, 6 episodes x 1000 steps, 72 agents per
 level, default estimator; ``character-rl accuracy --smooth --noise-episodes 6``), accuracy (%) at noise std
-0.01 / 0.05 / 0.1 / 0.2 / 0.3: smoothed 94.2 (89.9 on other episodes) / 88.6 / 80.2 / 75.2 / 67.1, raw
-(36 agents) 77.4 / 55.7 / 55.5 / 54.4 / 53.2, noise-free 96.2 (paper: 99.6 / 98.3 / 91.8 / 81.1 / 69.5).
-What is left is mostly the gaps, also through the safety cap the observer model computes from them
+0.01 / 0.05 / 0.1 / 0.2 / 0.3: smoothed 96.6 (95.7 on other episodes) / 90.7 / 81.4 / 75.4 / 65.9, noise-free
+99.1 (paper: 99.6 / 98.3 / 91.8 / 81.1 / 69.5); what is left at 0.05 and above is the states' error
 (``docs/results.md``). The earlier policy was very sensitive to its own speed: a constant offset of std
 0.0016 (scaled; std / sqrt(1000) at 0.05) alone cost 12 points on noise-free data. Measured: 0.9 s for
 63,000 rows (3 episodes x 21 vehicles x 1000 steps), 4.2 s for 126,000.
