@@ -42,7 +42,8 @@ With Gaussian noise of std 0.2 / 0.4 on the observed accelerations: 93.6-96.2 % 
 fell within +-2 se for 100 % / 94-100 % of the components (calibrated when sigma matches the noise,
 conservative when it exceeds it). Time, with the toolkit's actor (:mod:`~character_rl.inference.fast_nll`): about
 0.26-0.29 us per Adam step and (restart x vehicle x sample) on the 2 cores here; 21 vehicles x 3000 samples take
-3.7 s for 200 steps of 1 restart and 13.1 s with the defaults (``benchmarks/inference.py``). Other actor modules
+3.7 s for 200 steps of 1 restart and 13.1 s with the defaults on 2026-12-12 (``benchmarks/inference.py``; 12.3 s
+and 32.6 s on 2026-12-16's ~3x slower machine). Other actor modules
 go through autograd, about 10x slower.
 """
 
