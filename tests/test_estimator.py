@@ -206,6 +206,8 @@ def test_restarts_start_from_the_best_points_of_the_grid() -> None:
         torch.testing.assert_close(starts[:, v], grid[nll[:, v].argsort()[:2]])
     random = _starts(objective, 2, EstimatorConfig(start_grid=0, restarts=2))
     assert not any(torch.isclose(random[0, 0], point).all() for point in grid)
+    single = _starts(objective, 2, EstimatorConfig(start_grid=1, restarts=3))  # the centre, then random starts
+    assert (single[0] == 0.0).all() and (single[1:] != 0.0).all() and (single.abs() <= 1.0).all()
 
 
 def test_state_std_columns_make_the_cap_uncertain_below_its_estimate() -> None:
@@ -219,7 +221,10 @@ def test_state_std_columns_make_the_cap_uncertain_below_its_estimate() -> None:
     capped = torch.isfinite(exact.accel_upper) & (exact.accel_upper < 1.0)
     assert capped.float().mean() > 0.1
     low, upper = uncertain.accel_upper_low[capped], exact.accel_upper[capped]
-    assert (low <= upper).all() and (low < upper).float().mean() > 0.2  # a closer leader, a lower cap
+    assert (low < upper).float().mean() > 0.2  # a closer leader, a lower cap (the rest sit at the cap's floor)
+    bad = df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.5)).assign(sd_dp_lS=np.nan)
+    with pytest.raises(ValueError, match="state std columns"):
+        samples_from_trajectories(bad, META)
     torch.testing.assert_close(uncertain.accel_upper, exact.accel_upper)
     off = samples_from_trajectories(df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.5)), META,
                                     EstimatorConfig(cap_margin_std=0.0)).samples

@@ -26,10 +26,13 @@ def random_samples(n_vehicles: int, n_samples: int, seed: int) -> InferenceSampl
     uncertain = (upper == torch.inf) & (torch.rand(shape, generator=g) < 0.4)
     upper = torch.where(uncertain, accel + torch.rand(shape, generator=g), upper)
     upper_low = torch.where(uncertain, upper - 2 * torch.rand(shape, generator=g), upper)
+    floor = torch.where(uncertain & (torch.rand(shape, generator=g) < 0.5), accel - torch.rand(shape, generator=g),
+                        torch.tensor(-torch.inf))  # finite floors under some uncertain caps
+    lower = torch.where(uncertain, floor, torch.where(upper < torch.inf, -torch.inf, lower))
     return InferenceSamples(
         obs_scaled=torch.rand(*shape, OBS_DIM, generator=g) * 2 - 1,
         v_target_scaled=torch.rand(shape, generator=g),
-        accel_observed=accel, accel_upper=upper, accel_lower=torch.where(upper < torch.inf, -torch.inf, lower),
+        accel_observed=accel, accel_upper=upper, accel_lower=lower,
         lane_observed=torch.randint(-1, 2, shape, generator=g).float(),
         lane_feasible=torch.rand(*shape, 2, generator=g) < 0.7, mask=mask, accel_upper_low=upper_low,
     )

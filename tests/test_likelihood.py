@@ -144,7 +144,7 @@ def test_an_observation_that_may_sit_at_an_uncertain_cap_costs_the_better_explan
     # censored at a: -ln Phi(1.5) = 0.069143 (the density would cost 0.5 ln(2 pi 0.16) + 1.125 = 1.127648).
     # Sample 1: the same with mu = 0.2: the density, 0.5 ln(2 pi 0.16) = 0.002648 (censored: ln 2).
     # Sample 2: a = 0.05 below the lowest plausible cap 0.1: the density around mu = 0.8, 1.760460.
-    # Sample 3: an exact cap (no lowest plausible value given) at a = 0.5: censored at the cap, 1.175911.
+    # Sample 3: an exact cap (its lowest plausible value is the cap itself) at a = 0.5: censored at the cap, 1.175911.
     samples = make_samples([0.2, 0.2, 0.05, 0.5], upper=[0.9, 0.9, 0.9, 0.5], upper_low=[0.1, 0.1, 0.1, 0.5])
     mu = torch.tensor([[0.8, 0.2, 0.8, 0.3]])
     nll = continuous_nll(mu, samples, sigma=0.4)[0]

@@ -263,7 +263,8 @@ class _Adam:
 def _starts(objective: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]],
             n_vehicles: int, config: EstimatorConfig) -> torch.Tensor:
     """Starting points u [R, V, 3]: per vehicle the R grid points with the lowest NLL (``start_grid``), then
-    uniform random ones for restarts beyond the grid's size."""
+    uniform random ones for restarts beyond the grid's size. The grid is evaluated ``restarts`` points at a
+    time (the memory of one optimisation step)."""
     generator = torch.Generator().manual_seed(config.seed)
     u = 2.0 * torch.rand(config.restarts, n_vehicles, 3, generator=generator) - 1.0
     if config.start_grid == 0:
@@ -271,7 +272,8 @@ def _starts(objective: Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor
     centres = (torch.arange(config.start_grid, dtype=u.dtype) + 0.5) * (2.0 / config.start_grid) - 1.0
     grid = torch.cartesian_prod(centres, centres, centres)  # [G, 3]
     points = grid.unsqueeze(1).expand(-1, n_vehicles, -1).contiguous()  # [G, V, 3]
-    nll, _ = objective(points, torch.ones(points.shape[:2], dtype=torch.bool))
+    nll = torch.cat([objective(chunk, torch.ones(chunk.shape[:2], dtype=torch.bool))[0]
+                     for chunk in points.split(config.restarts)])
     best = nll.argsort(dim=0)[: config.restarts]  # [min(R, G), V]
     u[: len(best)] = grid[best]
     return u
@@ -434,7 +436,8 @@ def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: Estimator
     Upper: the safety cap given the executed lane change, and the speed limit; lower: the deceleration
     that stops the car within one step. The lowest plausible upper bound equals the upper one unless the
     rows carry the std of their states (``STATE_STD_COLUMNS``): then it is the upper bound with the
-    leaders' gaps and relative speeds ``config.cap_margin_std`` std lower.
+    leaders' gaps and relative speeds ``config.cap_margin_std`` std lower. The own speed (smoothed to a few
+    mm/s) and the lane feasibility are taken as exact.
     """
     obs = rows[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64)
     lane_change = rows["lane_change_observed"].to_numpy()
@@ -450,11 +453,15 @@ def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: Estimator
     upper = upper_bound(obs)
     upper_low = upper
     if set(STATE_STD_COLUMNS) <= set(rows.columns) and config.cap_margin_std > 0:
+        std = rows[list(STATE_STD_COLUMNS)].to_numpy(dtype=np.float64)
+        if not (np.isfinite(std) & (std >= 0)).all():
+            raise ValueError(f"trajectories: the state std columns {list(STATE_STD_COLUMNS)} must be finite and >= 0")
         low = obs.copy()
-        std = config.cap_margin_std * rows[list(STATE_STD_COLUMNS)].to_numpy(dtype=np.float64)
-        leaders = np.array([LEADER_LEFT, LEADER_SAME, LEADER_RIGHT])
-        low[:, I_DP.start + leaders] = np.maximum(obs[:, I_DP.start + leaders] - std[:, leaders], 0.0)
-        low[:, I_DV.start + leaders] = obs[:, I_DV.start + leaders] - std[:, 6 + leaders]
+        for slot in (LEADER_LEFT, LEADER_SAME, LEADER_RIGHT):
+            name = OBS_PHYS_COLUMNS[I_DP.start + slot][2:]  # "dp_<slot>"
+            gap, speed = I_DP.start + slot, I_DV.start + slot
+            low[:, gap] = np.maximum(obs[:, gap] - config.cap_margin_std * rows[f"sd_{name}"].to_numpy(), 0.0)
+            low[:, speed] = obs[:, speed] - config.cap_margin_std * rows[f"sd_dv_{name[3:]}"].to_numpy()
         upper_low = np.minimum(upper_bound(low), upper)
     lower = proto_from_acceleration(-np.maximum(v, 0.0) / meta.dt_s, meta.a_min_mps2, meta.a_max_mps2)
     feasible = np.stack(

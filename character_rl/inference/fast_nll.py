@@ -124,10 +124,11 @@ class ActorNLL:
         density = self._log_norm + residual * residual / (2.0 * sigma**2)
         g_density = residual * inside / sigma**2
         # Uncertain caps: the better of censored at a and the density around mu, and that one's derivative.
-        either, capped = capped_or_free(mu, s.accel_observed, sigma)
+        either, capped = capped_or_free(mu, s, sigma)
         z_at = (mu - s.accel_observed) / sigma
         hazard_at = torch.exp(-0.5 * z_at * z_at - _HALF_LOG_2PI - torch.special.log_ndtr(z_at))
-        g_either = torch.where(capped, -hazard_at / sigma, (mu - s.accel_observed) / sigma**2)
+        free_slope = (torch.maximum(mu, s.accel_lower) - s.accel_observed) * (mu > s.accel_lower) / sigma**2
+        g_either = torch.where(capped, -hazard_at / sigma, free_slope)
         density = torch.where(rows.ambiguous, either, density)
         g_density = torch.where(rows.ambiguous, g_either, g_density)
         nll = torch.where(rows.at_upper, -log_upper, torch.where(rows.at_lower, -log_lower, density))
@@ -172,4 +173,4 @@ class _Rows:
         at_upper, at_lower = censoring(samples, tol)
         zero = torch.zeros_like(samples.accel_upper)
         return cls(samples, at_upper, at_lower, torch.where(at_upper, samples.accel_upper, zero),
-                   torch.where(at_lower, samples.accel_lower, zero), ambiguous(samples, at_lower))
+                   torch.where(at_lower, samples.accel_lower, zero), ambiguous(samples, at_lower, tol))

@@ -128,18 +128,24 @@ def censoring(samples: InferenceSamples, tol: float = 1e-3) -> tuple[torch.Tenso
     return at_upper, at_lower
 
 
-def ambiguous(samples: InferenceSamples, at_lower: torch.Tensor) -> torch.Tensor:
+def ambiguous(samples: InferenceSamples, at_lower: torch.Tensor, tol: float = 1e-3) -> torch.Tensor:
     """Which samples [V, N] may or may not have been capped: at or above the lowest plausible cap
-    ``accel_upper_low`` where that lies below ``accel_upper`` (an uncertain cap), and not at the lower bound."""
+    ``accel_upper_low`` (within ``tol``) where that lies below ``accel_upper`` (an uncertain cap), and not
+    at the lower bound."""
     a, low = samples.accel_observed, samples.accel_upper_low
-    return (low < samples.accel_upper) & (a >= low) & ~at_lower
+    return (low < samples.accel_upper) & (a >= low - tol) & ~at_lower
 
 
-def capped_or_free(mu: torch.Tensor, a: torch.Tensor, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(NLL [...], whether "capped" explains it better) of observations ``a`` that may sit at an unseen
-    cap: the better of censored at ``a`` (the policy asked for at least ``a``) and the Gaussian density."""
+def capped_or_free(mu: torch.Tensor, samples: InferenceSamples, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(NLL [..., V, N], whether "capped" explains it better) of observations that may sit at an unseen
+    cap: the better of censored at the observation ``a`` (the policy asked for at least ``a``) and the
+    Gaussian density around ``max(mu, lower)``. One is a probability and one a density (per scaled unit):
+    comparable at sigma = 0.4, where the density peaks at 1.0; the rule was chosen by measurement against
+    the exact density of min(request, Gaussian cap) (``docs/results.md``)."""
+    a = samples.accel_observed
     capped = -torch.special.log_ndtr((mu - a) / sigma)
-    free = 0.5 * math.log(2.0 * math.pi * sigma**2) + (a - mu) ** 2 / (2.0 * sigma**2)
+    free = 0.5 * math.log(2.0 * math.pi * sigma**2) + (a - torch.maximum(mu, samples.accel_lower)) ** 2 / (
+        2.0 * sigma**2)
     return torch.minimum(capped, free), capped < free
 
 
@@ -163,8 +169,8 @@ def continuous_nll(
     lower_safe = torch.where(at_lower, lower, torch.zeros_like(lower))
     censored_upper = -torch.special.log_ndtr((mu - upper_safe) / sigma)
     censored_lower = -torch.special.log_ndtr((lower_safe - mu) / sigma)
-    either, _ = capped_or_free(mu, a, sigma)
-    density = torch.where(ambiguous(samples, at_lower), either, density)
+    either, _ = capped_or_free(mu, samples, sigma)
+    density = torch.where(ambiguous(samples, at_lower, tol), either, density)
     return torch.where(at_upper, censored_upper, torch.where(at_lower, censored_lower, density))
 
 

@@ -462,7 +462,7 @@ def _smooth_slots(obs: np.ndarray, accel: np.ndarray, first: np.ndarray, meta: T
     r = _slot_noise(y, b, start, meta, config)
     x, variance, since = _smooth(model, y, b, start, r, np.asarray(config.jerk_grid_mps2) ** 2, config)
     shape = obs[..., I_DP].shape
-    std = np.sqrt(variance).reshape(*shape, 2)
+    std = np.sqrt(np.maximum(variance, 0.0)).reshape(*shape, 2)
     return x[..., 0].reshape(shape), x[..., 1].reshape(shape), std, since.reshape(shape)
 
 
