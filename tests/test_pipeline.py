@@ -9,7 +9,7 @@ import pandas as pd
 import pytest
 import torch
 
-from character_rl.cli import main
+from character_rl.cli import _estimator_config, build_parser, main
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.fcd import read_fcd
 from character_rl.inference.schema import read_trajectories, write_trajectories
@@ -138,3 +138,11 @@ def test_the_policy_env_keeps_the_traffic_mix_but_not_training_devices() -> None
     env = policy_env_config(policy, n_agents=4)
     assert env.n_agents == 4 and len(env.background) == 1 and env.background[0].count == 2
     assert env.observation_noise_std == 0.0 and env.character_space.edge_share == 0.0
+
+
+def test_estimator_options_reach_the_estimator_config() -> None:
+    args = build_parser().parse_args(["infer", "--trajectories", "t.parquet", "--out", "c.csv", "--start-grid", "0",
+                                      "--cap-margin-std", "3", "--restarts", "2"])
+    config = _estimator_config(args)
+    assert (config.start_grid, config.cap_margin_std, config.restarts) == (0, 3.0, 2)
+    assert _estimator_config(build_parser().parse_args(["infer", "--trajectories", "t", "--out", "c"])).start_grid == 4
