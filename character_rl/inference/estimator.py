@@ -63,7 +63,16 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from character_rl.env.action import proto_from_acceleration
-from character_rl.env.layout import I_DP, I_DV, I_V, LEADER_LEFT, LEADER_RIGHT, LEADER_SAME, CharacterSpace
+from character_rl.env.layout import (
+    I_DP,
+    I_DV,
+    I_V,
+    LEADER_LEFT,
+    LEADER_RIGHT,
+    LEADER_SAME,
+    OBS_NAMES,
+    CharacterSpace,
+)
 from character_rl.env.safety import SafetyConfig, acceleration_cap, lane_change_feasible
 from character_rl.inference.fast_nll import ActorNLL
 from character_rl.inference.likelihood import InferenceSamples, negative_log_likelihood
@@ -453,15 +462,14 @@ def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: Estimator
     upper = upper_bound(obs)
     upper_low = upper
     if set(STATE_STD_COLUMNS) <= set(rows.columns) and config.cap_margin_std > 0:
-        std = rows[list(STATE_STD_COLUMNS)].to_numpy(dtype=np.float64)
-        if not (np.isfinite(std) & (std >= 0)).all():
+        std = rows[list(STATE_STD_COLUMNS)]
+        if not (np.isfinite(std.to_numpy()) & (std.to_numpy() >= 0)).all():
             raise ValueError(f"trajectories: the state std columns {list(STATE_STD_COLUMNS)} must be finite and >= 0")
         low = obs.copy()
         for slot in (LEADER_LEFT, LEADER_SAME, LEADER_RIGHT):
-            name = OBS_PHYS_COLUMNS[I_DP.start + slot][2:]  # "dp_<slot>"
-            gap, speed = I_DP.start + slot, I_DV.start + slot
-            low[:, gap] = np.maximum(obs[:, gap] - config.cap_margin_std * rows[f"sd_{name}"].to_numpy(), 0.0)
-            low[:, speed] = obs[:, speed] - config.cap_margin_std * rows[f"sd_dv_{name[3:]}"].to_numpy()
+            for i in (I_DP.start + slot, I_DV.start + slot):
+                low[:, i] -= config.cap_margin_std * std[f"sd_{OBS_NAMES[i]}"].to_numpy()
+        low[:, I_DP] = np.maximum(low[:, I_DP], 0.0)
         upper_low = np.minimum(upper_bound(low), upper)
     lower = proto_from_acceleration(-np.maximum(v, 0.0) / meta.dt_s, meta.a_min_mps2, meta.a_max_mps2)
     feasible = np.stack(

@@ -126,7 +126,7 @@ class ActorNLL:
         # Uncertain caps: the better of censored at a and the density around mu, and that one's derivative.
         either, capped = capped_or_free(mu, s, sigma)
         z_at = (mu - s.accel_observed) / sigma
-        hazard_at = torch.exp(-0.5 * z_at * z_at - _HALF_LOG_2PI - torch.special.log_ndtr(z_at))
+        hazard_at = torch.exp(-0.5 * z_at * z_at - _HALF_LOG_2PI + either)  # where capped, either = -log Phi(z_at)
         free_slope = (torch.maximum(mu, s.accel_lower) - s.accel_observed) * (mu > s.accel_lower) / sigma**2
         g_either = torch.where(capped, -hazard_at / sigma, free_slope)
         density = torch.where(rows.ambiguous, either, density)

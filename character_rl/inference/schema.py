@@ -48,7 +48,7 @@ CHARACTER_COLUMNS: tuple[str, ...] = ("c1", "c2", "c3")
 # Written by the state smoother (not part of the stored schema): the smoothed std of each neighbour slot's
 # gap (m, ``sd_dp_<slot>``) and relative speed (m/s, ``sd_dv_<slot>``); 0 where the value is known exactly.
 STATE_STD_COLUMNS: tuple[str, ...] = tuple(
-    f"sd_{kind}_{name[3:]}" for kind in ("dp", "dv") for name in OBS_NAMES if name.startswith(f"{kind}_")
+    f"sd_{name}" for kind in ("dp_", "dv_") for name in OBS_NAMES if name.startswith(kind)
 )
 TRAJECTORY_COLUMNS: tuple[str, ...] = (
     *KEY_COLUMNS,

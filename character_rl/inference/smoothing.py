@@ -274,10 +274,11 @@ def _backward(gains: _Gains, choice: np.ndarray, run: _Pass) -> tuple[np.ndarray
     variances[-1] = np.diagonal(covariance, axis1=1, axis2=2)[:, :m]
     for t in range(len(smoothed) - 2, -1, -1):
         inside = (run.since[t + 1] != 0)[:, None]
-        gain = rts[gains.rows(choice, run.since[t])]
+        row = gains.rows(choice, run.since[t])
+        gain = rts[row]
         correction = np.einsum("sij,sj->si", gain, smoothed[t + 1] - run.predicted[t + 1])
         smoothed[t] = np.where(inside, run.filtered[t] + correction, run.filtered[t])
-        own = filtered[gains.rows(choice, run.since[t])]
+        own = filtered[row]
         spread = covariance - predicted[gains.rows(choice, run.since[t + 1])]
         covariance = np.where(inside[..., None], own + gain @ spread @ np.swapaxes(gain, 1, 2), own)
         variances[t] = np.diagonal(covariance, axis1=1, axis2=2)[:, :m]
