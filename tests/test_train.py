@@ -57,17 +57,21 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
 
 
 def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) -> None:
-    straight = Trainer(tiny_config(), tmp_path / "straight", progress=False)
+    """Weight averaging over the last 60 steps spans the interrupt: its running mean is checkpointed too."""
+    straight = Trainer(tiny_config(average_actor_from=60), tmp_path / "straight", progress=False)
     try:
         expected = _weights(straight.run())
+        live = straight.td3.actor.mlp.flat.detach().clone()
     finally:
         straight.close()
-    first = Trainer(tiny_config(total_env_steps=80), tmp_path / "resumed", progress=False)
+    assert not torch.equal(expected, live), "the saved policy is the weights' mean, not the last weights"
+    assert straight.n_averaged == 60  # one update per env step after step 60
+    first = Trainer(tiny_config(total_env_steps=80, average_actor_from=60), tmp_path / "resumed", progress=False)
     try:
         first.run()  # stops at a checkpoint on an episode boundary, as an interrupt there would
     finally:
         first.close()
-    second = Trainer(tiny_config(), tmp_path / "resumed", resume=True, progress=False)
+    second = Trainer(tiny_config(average_actor_from=60), tmp_path / "resumed", resume=True, progress=False)
     try:
         got = _weights(second.run())
     finally:
@@ -75,6 +79,27 @@ def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) 
     assert torch.equal(expected, got)
     rows = list(csv.DictReader((tmp_path / "resumed" / "metrics.csv").open()))
     assert [float(r["env_step"]) for r in rows] == [40, 80, 120]
+    provenance = json.loads((tmp_path / "resumed" / "provenance.json").read_text())
+    assert provenance["actor_average"] == {"from_env_step": 60, "updates": straight.n_averaged}
+
+
+def test_actor_average_is_the_running_mean_of_the_weights(tmp_path: Path) -> None:
+    trainer = Trainer(tiny_config(average_actor_from=0), tmp_path / "run", progress=False)
+    try:
+        flat = trainer.td3.actor.mlp.flat
+        snapshots = [torch.randn_like(flat) for _ in range(3)]
+        for weights in snapshots:
+            flat.data.copy_(weights)
+            trainer._average_actor()
+        assert torch.allclose(trainer.actor_average, torch.stack(snapshots).mean(0), atol=1e-6)
+        assert torch.allclose(_weights(trainer.policy()), trainer.actor_average, atol=0)
+    finally:
+        trainer.close()
+
+
+def test_average_actor_from_outside_the_run_is_refused() -> None:
+    with pytest.raises(ValueError, match=r"train\.average_actor_from"):
+        tiny_config(average_actor_from=120)
 
 
 def test_existing_run_without_resume_is_refused(tmp_path: Path) -> None:

@@ -54,6 +54,7 @@ class TrainConfig:
     worker_chunk_steps: int = 50  # env steps a worker plays per round
     torch_threads: int = 1
     max_wall_minutes: float | None = None  # stop (and save the policy) at the first episode end after this
+    average_actor_from: int | None = None  # env step; the saved policy = mean actor weights over updates after it
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -64,6 +65,9 @@ class TrainConfig:
             raise ValueError(f"train.workers: must be >= 0, got {self.workers}")
         if self.updates_per_env_step < 0:
             raise ValueError(f"train.updates_per_env_step: must be >= 0, got {self.updates_per_env_step}")
+        if self.average_actor_from is not None and not 0 <= self.average_actor_from < self.total_env_steps:
+            raise ValueError(f"train.average_actor_from: must be in [0, total_env_steps = {self.total_env_steps}), "
+                             f"got {self.average_actor_from}")
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
@@ -138,6 +142,8 @@ class Trainer:
         self.next_checkpoint = config.checkpoint_every
         self.last_update: dict[str, float] = {}
         self._updates_owed = 0.0
+        self.actor_average: torch.Tensor | None = None  # running mean of the actor's flat weights
+        self.n_averaged = 0
         self._stop = False
         self._git_commit = git_commit()  # the code this process runs, whatever is committed meanwhile
         runner_episode = 0
@@ -150,6 +156,7 @@ class Trainer:
             self.wall_s, self.next_checkpoint = ckpt["wall_s"], ckpt["next_checkpoint"]
             self._updates_owed = ckpt["updates_owed"]
             runner_episode = ckpt["runner_episode"]
+            self.actor_average, self.n_averaged = ckpt.get("actor_average"), ckpt.get("n_averaged", 0)
             print(f"resumed {self.out} at env step {self.env_step:,} (episode {self.episodes_done})")
         else:
             _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
@@ -179,8 +186,20 @@ class Trainer:
         self._updates_owed += env_steps * self.config.updates_per_env_step
         n = int(self._updates_owed)
         self._updates_owed -= n
+        start = self.config.average_actor_from
         for _ in range(n):
             self.last_update = self.td3.update(self.buffer.sample(self.config.td3.batch_size))
+            if start is not None and self.env_step > start:
+                self._average_actor()
+
+    def _average_actor(self) -> None:
+        """Fold the actor's current weights into their running mean (stochastic weight averaging)."""
+        flat = self.td3.actor.mlp.flat.detach()
+        self.n_averaged += 1
+        if self.actor_average is None:
+            self.actor_average = flat.clone()
+        else:
+            self.actor_average.add_(flat - self.actor_average, alpha=1.0 / self.n_averaged)
 
     def _absorb(self, tr: Transitions, env_steps: int, bar: tqdm | None) -> None:
         self.buffer.add_batch(tr.obs, tr.action, tr.terms, tr.next_obs, tr.done)
@@ -208,7 +227,7 @@ class Trainer:
             "td3": self.td3.state_dict(), "buffer": self.buffer.state_dict(), "rng": self.rng.bit_generator.state,
             "env_step": self.env_step, "episodes_done": self.episodes_done, "wall_s": self.wall_s,
             "next_checkpoint": self.next_checkpoint, "updates_owed": self._updates_owed,
-            "runner_episode": runner_episode,
+            "runner_episode": runner_episode, "actor_average": self.actor_average, "n_averaged": self.n_averaged,
         }, self.out / CHECKPOINT)
 
     def _handle_signal(self, signum: int, frame: FrameType | None) -> None:
@@ -264,7 +283,7 @@ class Trainer:
         return Transitions.concatenate([w.result() for w in self.workers]), n_steps * len(self.workers)
 
     def policy(self) -> Policy:
-        """The current actor as a loadable Policy with provenance."""
+        """The current actor (or, with ``average_actor_from``, its mean weights) as a Policy with provenance."""
         meta = {
             "config": to_dict(self.config),
             "seed": self.config.seed,
@@ -276,7 +295,9 @@ class Trainer:
             "git_commit": self._git_commit,
             "final_metrics": self._final_metrics(),
         }
-        return Policy.from_td3(self.td3, meta)
+        if self.actor_average is not None:
+            meta["actor_average"] = {"from_env_step": self.config.average_actor_from, "updates": self.n_averaged}
+        return Policy.from_td3(self.td3, meta, actor_flat=self.actor_average)
 
     def _final_metrics(self) -> dict[str, float]:
         path = self.out / METRICS
