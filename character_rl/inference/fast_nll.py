@@ -62,6 +62,7 @@ class ActorNLL:
         self._buffers: list[torch.Tensor] = []
         self._rows_cache: dict[tuple[int, ...], _Rows] = {}
         self._log_norm = 0.5 * math.log(2.0 * math.pi * sigma**2)
+        self._every_vehicle = torch.arange(self.fixed.shape[0])
 
     def __call__(self, u: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(NLL [R, V], gradient [R, V, 3]) at ``u`` [R, V, 3] for the rows where ``active`` [R, V] is True;
@@ -87,8 +88,16 @@ class ActorNLL:
         """NLL [K] and gradient [K, 3] of K rows: characters ``u`` [K, 3] of the vehicles ``vehicle`` [K]."""
         k, n = u.shape[0], self.n_samples
         first = self._buffer(0, k, self.w_c.shape[0])
-        torch.index_select(self.fixed, 0, vehicle, out=first.view(k, n, -1))
-        first.view(k, n, -1).add_((u @ self.w_c.T).unsqueeze(1)).relu_()
+        u_in = u @ self.w_c.T  # [K, H]
+        n_vehicles = self.fixed.shape[0]
+        if k % n_vehicles == 0 and torch.equal(vehicle, self._every_vehicle.repeat(k // n_vehicles)):
+            # Whole restarts (the usual case): broadcast the fixed part instead of gathering it row by row.
+            torch.add(self.fixed, u_in.view(-1, n_vehicles, 1, u_in.shape[1]),
+                      out=first.view(-1, n_vehicles, n, u_in.shape[1]))
+        else:
+            torch.index_select(self.fixed, 0, vehicle, out=first.view(k, n, -1))
+            first.view(k, n, -1).add_(u_in.unsqueeze(1))
+        first.relu_()
         activations = [first]  # each [K x N, width]
         for i, (w, b) in enumerate(self.layers[:-1], start=1):
             out = torch.addmm(b, activations[-1], w.T, out=self._buffer(i, k, w.shape[0]))
@@ -109,37 +118,38 @@ class ActorNLL:
     def _per_sample(self, proto: torch.Tensor, vehicle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(summed NLL [K], its gradient [K, N, 2] in the network's pre-tanh outputs) from the proto-actions
         ``proto`` [K, N, 2] (acceleration, lane) of the vehicles ``vehicle`` [K]: the NLL of
-        :func:`continuous_nll` + :func:`discrete_nll`, differentiated by hand."""
+        :func:`continuous_nll` + :func:`discrete_nll`, differentiated by hand. The Gaussian density is
+        evaluated everywhere, then overwritten where a sample is censored or its cap uncertain (the
+        samples' flat indices are kept in :class:`_Rows`: a few percent of them, typically)."""
         rows, sigma = self._rows_of(vehicle), self.sigma
-        mu, lane = proto[..., 0], proto[..., 1]
-        # Censored samples: -log Phi(z), whose derivative in z is -phi(z) / Phi(z).
-        z_upper, z_lower = (mu - rows.upper_safe) / sigma, (rows.lower_safe - mu) / sigma
-        log_upper, log_lower = torch.special.log_ndtr(z_upper), torch.special.log_ndtr(z_lower)
-        hazard_upper = torch.exp(-0.5 * z_upper * z_upper - _HALF_LOG_2PI - log_upper)
-        hazard_lower = torch.exp(-0.5 * z_lower * z_lower - _HALF_LOG_2PI - log_lower)
-        # The Gaussian density around the mean clamp(mu, lower, upper).
         s = rows.samples
-        residual = torch.minimum(torch.maximum(mu, s.accel_lower), s.accel_upper) - s.accel_observed
-        inside = (mu > s.accel_lower) & (mu < s.accel_upper)
-        density = self._log_norm + residual * residual / (2.0 * sigma**2)
-        g_density = residual * inside / sigma**2
-        # Uncertain caps: the better of censored at a and the density around mu, and that one's derivative.
-        either, capped = capped_or_free(mu, s, sigma)
-        z_at = (mu - s.accel_observed) / sigma
+        mu, lane = proto[..., 0], proto[..., 1]
+        # The Gaussian density around the mean clamp(mu, lower, upper).
+        residual = torch.clamp(mu, s.accel_lower, s.accel_upper).sub_(s.accel_observed)
+        nll = (residual * residual).div_(2.0 * sigma**2).add_(self._log_norm)
+        g_mu = residual.mul_(rows.inside_mean(mu)).div_(sigma**2)
+        mu_flat, nll_flat, g_flat = proto.view(-1, 2)[:, 0], nll.view(-1), g_mu.view(-1)
+        # Censored samples: -log Phi(z), whose derivative in z is -phi(z) / Phi(z).
+        for index, bound, sign in ((rows.upper_index, rows.upper_bound, 1.0),
+                                   (rows.lower_index, rows.lower_bound, -1.0)):
+            z = (mu_flat[index] - bound).mul_(sign / sigma)
+            log_phi = torch.special.log_ndtr(z)
+            nll_flat[index] = -log_phi
+            g_flat[index] = torch.exp(-0.5 * z * z - _HALF_LOG_2PI - log_phi).mul_(-sign / sigma)
+        # Uncertain caps: the better of censored at a and the density around max(mu, lower), and its slope.
+        index, a, lower = rows.uncertain_index, rows.uncertain_observed, rows.uncertain_lower
+        mu_u = mu_flat[index]
+        either, capped = capped_or_free(mu_u, a, lower, sigma)
+        z_at = (mu_u - a) / sigma
         hazard_at = torch.exp(-0.5 * z_at * z_at - _HALF_LOG_2PI + either)  # where capped, either = -log Phi(z_at)
-        free_slope = (torch.maximum(mu, s.accel_lower) - s.accel_observed) * (mu > s.accel_lower) / sigma**2
-        g_either = torch.where(capped, -hazard_at / sigma, free_slope)
-        density = torch.where(rows.ambiguous, either, density)
-        g_density = torch.where(rows.ambiguous, g_either, g_density)
-        nll = torch.where(rows.at_upper, -log_upper, torch.where(rows.at_lower, -log_lower, density))
-        g_mu = torch.where(rows.at_upper, -hazard_upper / sigma, torch.where(
-            rows.at_lower, hazard_lower / sigma, g_density))
+        free_slope = (torch.maximum(mu_u, lower) - a) * (mu_u > lower) / sigma**2
+        nll_flat[index] = either
+        g_flat[index] = torch.where(capped, -hazard_at / sigma, free_slope)
         # Lane changes: |observed - a_bar^d| where inconsistent.
-        consistent = lane_consistent(requested_lane_change(lane), s)
+        inconsistent = ~lane_consistent(requested_lane_change(lane), s)
         miss = s.lane_observed - lane
-        nll = nll + torch.where(consistent, torch.zeros_like(miss), miss.abs())
-        g_lane = torch.where(consistent, torch.zeros_like(miss), -torch.sign(miss))
-        nll = torch.where(s.mask, nll, torch.zeros_like(nll))
+        nll = torch.where(s.mask, nll.add_(miss.abs().mul_(inconsistent)), 0.0)
+        g_lane = torch.sign(miss).mul_(inconsistent).neg_()
         g = torch.stack((g_mu, g_lane), dim=-1).mul_(s.mask.unsqueeze(-1)).mul_(1.0 - proto * proto)  # tanh
         return nll.sum(dim=-1), g
 
@@ -158,19 +168,29 @@ class ActorNLL:
 
 @dataclass(frozen=True)
 class _Rows:
-    """Samples of some vehicles with their censoring (:func:`censoring`) and the finite bounds the censored
-    branches are evaluated at (the others' are discarded, but must not overflow)."""
+    """Samples of some vehicles and what follows from them alone: the flat (row x sample) indices of the
+    samples censored at the upper bound (:func:`censoring`), at the lower bound, and with an uncertain cap
+    (:func:`ambiguous`), with their bounds and observations there."""
 
     samples: InferenceSamples
-    at_upper: torch.Tensor
-    at_lower: torch.Tensor
-    upper_safe: torch.Tensor
-    lower_safe: torch.Tensor
-    ambiguous: torch.Tensor
+    upper_index: torch.Tensor
+    upper_bound: torch.Tensor
+    lower_index: torch.Tensor
+    lower_bound: torch.Tensor
+    uncertain_index: torch.Tensor
+    uncertain_observed: torch.Tensor
+    uncertain_lower: torch.Tensor
 
     @classmethod
     def of(cls, samples: InferenceSamples, tol: float) -> _Rows:
         at_upper, at_lower = censoring(samples, tol)
-        zero = torch.zeros_like(samples.accel_upper)
-        return cls(samples, at_upper, at_lower, torch.where(at_upper, samples.accel_upper, zero),
-                   torch.where(at_lower, samples.accel_lower, zero), ambiguous(samples, at_lower, tol))
+        upper = at_upper.view(-1).nonzero().squeeze(1)
+        lower = at_lower.view(-1).nonzero().squeeze(1)
+        uncertain = ambiguous(samples, at_lower, tol).view(-1).nonzero().squeeze(1)
+        a, low = samples.accel_observed.reshape(-1), samples.accel_lower.reshape(-1)
+        return cls(samples, upper, samples.accel_upper.reshape(-1)[upper], lower, low[lower],
+                   uncertain, a[uncertain], low[uncertain])
+
+    def inside_mean(self, mu: torch.Tensor) -> torch.Tensor:
+        """Where the model mean clamp(mu, lower, upper) is mu itself (its derivative in mu is 1)."""
+        return (mu > self.samples.accel_lower) & (mu < self.samples.accel_upper)

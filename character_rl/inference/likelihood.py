@@ -136,16 +136,16 @@ def ambiguous(samples: InferenceSamples, at_lower: torch.Tensor, tol: float = 1e
     return (low < samples.accel_upper) & (a >= low - tol) & ~at_lower
 
 
-def capped_or_free(mu: torch.Tensor, samples: InferenceSamples, sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """(NLL [..., V, N], whether "capped" explains it better) of observations that may sit at an unseen
-    cap: the better of censored at the observation ``a`` (the policy asked for at least ``a``) and the
-    Gaussian density around ``max(mu, lower)``. One is a probability and one a density (per scaled unit):
+def capped_or_free(mu: torch.Tensor, a: torch.Tensor, lower: torch.Tensor,
+                   sigma: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """(NLL, whether "capped" explains it better) of observations ``a`` that may sit at an unseen cap, given
+    the policy's means ``mu`` and the floors ``lower`` (all of one shape, scaled units): the better of
+    censored at the observation ``a`` (the policy asked for at least ``a``) and the Gaussian density around
+    ``max(mu, lower)``. One is a probability and one a density (per scaled unit):
     comparable at sigma = 0.4, where the density peaks at 1.0; the rule was chosen by measurement against
     the exact density of min(request, Gaussian cap) (``docs/results.md``)."""
-    a = samples.accel_observed
     capped = -torch.special.log_ndtr((mu - a) / sigma)
-    free = 0.5 * math.log(2.0 * math.pi * sigma**2) + (a - torch.maximum(mu, samples.accel_lower)) ** 2 / (
-        2.0 * sigma**2)
+    free = 0.5 * math.log(2.0 * math.pi * sigma**2) + (a - torch.maximum(mu, lower)) ** 2 / (2.0 * sigma**2)
     return torch.minimum(capped, free), capped < free
 
 
@@ -169,7 +169,7 @@ def continuous_nll(
     lower_safe = torch.where(at_lower, lower, torch.zeros_like(lower))
     censored_upper = -torch.special.log_ndtr((mu - upper_safe) / sigma)
     censored_lower = -torch.special.log_ndtr((lower_safe - mu) / sigma)
-    either, _ = capped_or_free(mu, samples, sigma)
+    either, _ = capped_or_free(mu, a, lower, sigma)
     density = torch.where(ambiguous(samples, at_lower, tol), either, density)
     return torch.where(at_upper, censored_upper, torch.where(at_lower, censored_lower, density))
 
