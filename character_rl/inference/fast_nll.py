@@ -7,12 +7,17 @@ only the three character inputs changing. So:
 * the first layer's response to the parts of the input that never change (the observation, v*, the
   bias) is computed once, ``P = W_obs o + W_v v* + b`` [V, N, H]; an iteration adds ``W_c u`` per
   (restart, vehicle) row, ``u`` the character in the network's scaled coordinates;
+* a constant unit appended to the first layer's outputs carries the second layer's bias, so that layer is
+  one matrix product with no separate bias pass; the output layer is computed as ``W_out A^T`` [2, rows]
+  (its long side last: 2x faster than ``A W_out^T`` here), which also leaves mu and the lane proto-action
+  contiguous for the per-sample math;
 * the backward pass runs by hand, only for the gradient in ``u`` (no weight gradients), into buffers
   reused from one iteration to the next (a large tensor freshly allocated each time costs page faults);
   the ReLU backward is one fused ``threshold_backward``;
 * the per-sample NLL of :func:`~character_rl.inference.likelihood.continuous_nll` and
   :func:`~character_rl.inference.likelihood.discrete_nll` is differentiated by hand too, with their
   censoring and lane-consistency rules (the same functions) and what depends on the samples alone kept;
+* censored samples and those with an uncertain cap (a few percent) are evaluated at their indices alone;
 * only the rows still optimising (``pairs``) are evaluated, in chunks that bound the buffers' memory.
 
 ``tests/test_fast_nll.py`` checks values and gradients against autograd through
@@ -40,7 +45,7 @@ from character_rl.rl.networks import Actor
 # Columns of a first-layer weight [H, 1 + 18]: bias, observation, scaled c, v*/v_max (layout.policy_input).
 _BIAS, _OBS, _C, _V = 0, slice(1, 1 + OBS_DIM), slice(1 + OBS_DIM, 4 + OBS_DIM), 4 + OBS_DIM
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
-MAX_BUFFER_ROWS = 1 << 20  # (row x sample) entries per chunk: 3 buffers of 2^20 x 64 float32 = 768 MB
+MAX_BUFFER_ROWS = 1 << 20  # (row x sample) entries per chunk: 3 buffers of 2^20 x 65 float32 = 816 MB
 
 
 class ActorNLL:
@@ -52,10 +57,16 @@ class ActorNLL:
         layers = [layer[0] for layer in actor.mlp.layers(actor.mlp.flat.detach())]  # each [out, 1 + in]
         first, dtype = layers[0], layers[0].dtype
         obs, v = samples.obs_scaled.to(dtype), samples.v_target_scaled.to(dtype)
-        self.fixed = torch.addmm(first[:, _BIAS], obs.reshape(-1, OBS_DIM), first[:, _OBS].T).view(
+        fixed = torch.addmm(first[:, _BIAS], obs.reshape(-1, OBS_DIM), first[:, _OBS].T).view(
             *obs.shape[:2], -1).addcmul_(v.unsqueeze(-1), first[:, _V])  # [V, N, H]
-        self.w_c = first[:, _C].contiguous()  # [H, 3]
-        self.layers = [(layer[:, 1:].contiguous(), layer[:, 0].contiguous()) for layer in layers[1:]]
+        # A constant unit after the first layer's: relu(1) = 1, so the next layer's bias becomes its weight and
+        # that layer one matrix product, without a separate pass adding the bias.
+        self.fixed = torch.cat((fixed, torch.ones_like(fixed[..., :1])), dim=-1)  # [V, N, H + 1]
+        self.w_c = torch.cat((first[:, _C], torch.zeros_like(first[:1, _C])))  # [H + 1, 3]
+        self.layers: list[tuple[torch.Tensor, torch.Tensor | None]] = [
+            (layer[:, 1:].contiguous(), layer[:, 0].contiguous()) for layer in layers[1:]]  # (weight, bias)
+        w, b = self.layers[0]
+        self.layers[0] = (torch.cat((w, b.unsqueeze(1)), dim=1), None)
         self.samples, self.sigma, self.tol = samples, sigma, tol
         self.n_samples = samples.mask.shape[1]
         self.chunk = max(1, max_buffer_rows // max(self.n_samples, 1))
@@ -100,35 +111,39 @@ class ActorNLL:
         first.relu_()
         activations = [first]  # each [K x N, width]
         for i, (w, b) in enumerate(self.layers[:-1], start=1):
-            out = torch.addmm(b, activations[-1], w.T, out=self._buffer(i, k, w.shape[0]))
+            out, x = self._buffer(i, k, w.shape[0]), activations[-1]
+            out = torch.mm(x, w.T, out=out) if b is None else torch.addmm(b, x, w.T, out=out)
             activations.append(out.relu_())
         w_out, b_out = self.layers[-1]
-        proto = torch.tanh(torch.addmm(b_out, activations[-1], w_out.T)).view(k, n, -1)
+        pre = torch.mm(w_out, activations[-1].T)  # [2, K x N]: the long side last is the faster product here
+        if b_out is not None:
+            pre.add_(b_out.unsqueeze(1))
+        proto = pre.tanh_().view(-1, k, n)
         nll, g_proto = self._per_sample(proto, vehicle)
         # Backward, for the gradient in u alone: the gradient of each activation is ReLU-masked in place into
         # the pre-activation's, and the next one down goes into the buffer of the activation just used up.
-        g = torch.mm(g_proto.view(k * n, -1), w_out, out=self._buffer(len(activations), k, w_out.shape[1]))
+        g = torch.mm(g_proto.view(-1, k * n).T, w_out, out=self._buffer(len(activations), k, w_out.shape[1]))
         for i in range(len(activations) - 1, 0, -1):
             torch.ops.aten.threshold_backward.grad_input(g, activations[i], 0.0, grad_input=g)
-            g = torch.mm(g, self.layers[i - 1][0], out=activations[i] if activations[i].shape[1] ==
-                         self.layers[i - 1][0].shape[1] else None)
+            w = self.layers[i - 1][0]
+            g = torch.mm(g, w, out=self._buffer(i, k, w.shape[1]))
         torch.ops.aten.threshold_backward.grad_input(g, activations[0], 0.0, grad_input=g)
         return nll, g.view(k, n, -1).sum(dim=1) @ self.w_c
 
     def _per_sample(self, proto: torch.Tensor, vehicle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(summed NLL [K], its gradient [K, N, 2] in the network's pre-tanh outputs) from the proto-actions
-        ``proto`` [K, N, 2] (acceleration, lane) of the vehicles ``vehicle`` [K]: the NLL of
+        """(summed NLL [K], its gradient [2, K, N] in the network's pre-tanh outputs) from the proto-actions
+        ``proto`` [2, K, N] (acceleration, lane) of the vehicles ``vehicle`` [K]: the NLL of
         :func:`continuous_nll` + :func:`discrete_nll`, differentiated by hand. The Gaussian density is
         evaluated everywhere, then overwritten where a sample is censored or its cap uncertain (the
         samples' flat indices are kept in :class:`_Rows`: a few percent of them, typically)."""
         rows, sigma = self._rows_of(vehicle), self.sigma
         s = rows.samples
-        mu, lane = proto[..., 0], proto[..., 1]
+        mu, lane = proto[0], proto[1]
         # The Gaussian density around the mean clamp(mu, lower, upper).
         residual = torch.clamp(mu, s.accel_lower, s.accel_upper).sub_(s.accel_observed)
         nll = (residual * residual).div_(2.0 * sigma**2).add_(self._log_norm)
         g_mu = residual.mul_(rows.inside_mean(mu)).div_(sigma**2)
-        mu_flat, nll_flat, g_flat = proto.view(-1, 2)[:, 0], nll.view(-1), g_mu.view(-1)
+        mu_flat, nll_flat, g_flat = mu.reshape(-1), nll.view(-1), g_mu.view(-1)
         # Censored samples: -log Phi(z), whose derivative in z is -phi(z) / Phi(z).
         for index, bound, sign in ((rows.upper_index, rows.upper_bound, 1.0),
                                    (rows.lower_index, rows.lower_bound, -1.0)):
@@ -150,7 +165,7 @@ class ActorNLL:
         miss = s.lane_observed - lane
         nll = torch.where(s.mask, nll.add_(miss.abs().mul_(inconsistent)), 0.0)
         g_lane = torch.sign(miss).mul_(inconsistent).neg_()
-        g = torch.stack((g_mu, g_lane), dim=-1).mul_(s.mask.unsqueeze(-1)).mul_(1.0 - proto * proto)  # tanh
+        g = torch.stack((g_mu, g_lane)).mul_(s.mask).mul_(1.0 - proto * proto)  # tanh
         return nll.sum(dim=-1), g
 
     def _rows_of(self, vehicle: torch.Tensor) -> _Rows:
