@@ -91,15 +91,23 @@ def test_actor_average_is_the_running_mean_of_the_weights(tmp_path: Path) -> Non
         for weights in snapshots:
             flat.data.copy_(weights)
             trainer._average_actor()
-        assert torch.allclose(trainer.actor_average, torch.stack(snapshots).mean(0), atol=1e-6)
-        assert torch.allclose(_weights(trainer.policy()), trainer.actor_average, atol=0)
+        assert trainer.actor_average.dtype == torch.float64
+        assert torch.allclose(trainer.actor_average, torch.stack(snapshots).double().mean(0), atol=1e-12)
+        assert torch.equal(_weights(trainer.policy()), trainer.actor_average.float())
     finally:
         trainer.close()
 
 
-def test_average_actor_from_outside_the_run_is_refused() -> None:
+def test_average_actor_from_outside_the_run_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"train\.average_actor_from"):
         tiny_config(average_actor_from=120)
+    first = Trainer(tiny_config(total_env_steps=80, average_actor_from=40), tmp_path / "run", progress=False)
+    try:
+        first.run()
+    finally:
+        first.close()
+    with pytest.raises(ValueError, match=r"train\.average_actor_from: the checkpoint averaged .* from env step 40"):
+        Trainer(tiny_config(average_actor_from=None), tmp_path / "run", resume=True, progress=False)
 
 
 def test_existing_run_without_resume_is_refused(tmp_path: Path) -> None:

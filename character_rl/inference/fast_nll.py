@@ -5,8 +5,8 @@ The estimate evaluates one frozen ReLU MLP on every (restart, vehicle, sample) r
 only the three character inputs changing. So:
 
 * the first layer's response to the parts of the input that never change (the observation, v*, the
-  bias) is computed once, ``P = W_obs o + W_v v* + b`` [V, N, H]; an iteration adds ``W_c u`` per
-  (restart, vehicle) row, ``u`` the character in the network's scaled coordinates;
+  bias) is computed once, ``P = W_obs o + W_v v* + b`` [V, N, H] (+ the constant unit below); an iteration
+  adds ``W_c u`` per (restart, vehicle) row, ``u`` the character in the network's scaled coordinates;
 * a constant unit appended to the first layer's outputs carries the second layer's bias, so that layer is
   one matrix product with no separate bias pass; the output layer is computed as ``W_out A^T`` [2, rows]
   (its long side last: 2x faster than ``A W_out^T`` here), which also leaves mu and the lane proto-action
@@ -99,7 +99,7 @@ class ActorNLL:
         """NLL [K] and gradient [K, 3] of K rows: characters ``u`` [K, 3] of the vehicles ``vehicle`` [K]."""
         k, n = u.shape[0], self.n_samples
         first = self._buffer(0, k, self.w_c.shape[0])
-        u_in = u @ self.w_c.T  # [K, H]
+        u_in = u @ self.w_c.T  # [K, H + 1]
         n_vehicles = self.fixed.shape[0]
         if k % n_vehicles == 0 and torch.equal(vehicle, self._every_vehicle.repeat(k // n_vehicles)):
             # Whole restarts (the usual case): broadcast the fixed part instead of gathering it row by row.

@@ -1,11 +1,12 @@
 """The training command: multi-character TD3 against SUMO traffic, with progress, metrics, checkpoints, resume.
 
 A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` (one row per episode),
-``checkpoint.pt`` (learner, optimiser, replay buffer, counters; written atomically), and at the end
-``policy.pt`` + ``provenance.json``. Checkpoints are taken at the first episode boundary after every
-``checkpoint_every`` env steps, at the end, and on SIGINT/SIGTERM. A resumed run continues from the last
-checkpoint; when that checkpoint sits on an episode boundary the resumed run is bit-identical to an
-uninterrupted one (an interrupt mid-episode keeps that episode's transitions and starts the next episode).
+``checkpoint.pt`` (learner, optimiser, replay buffer, counters, the actor's weight average if one is kept;
+written atomically), and at the end ``policy.pt`` + ``provenance.json``. Checkpoints are taken at the first
+episode boundary after every ``checkpoint_every`` env steps, at the end, and on SIGINT/SIGTERM. A resumed run
+continues from the last checkpoint; when that checkpoint sits on an episode boundary the resumed run is
+bit-identical to an uninterrupted one (an interrupt mid-episode keeps that episode's transitions and starts the
+next episode).
 """
 
 from __future__ import annotations
@@ -157,6 +158,10 @@ class Trainer:
             self._updates_owed = ckpt["updates_owed"]
             runner_episode = ckpt["runner_episode"]
             self.actor_average, self.n_averaged = ckpt.get("actor_average"), ckpt.get("n_averaged", 0)
+            if self.n_averaged and ckpt.get("average_actor_from") != config.average_actor_from:
+                raise ValueError(f"train.average_actor_from: the checkpoint averaged the actor from env step "
+                                 f"{ckpt.get('average_actor_from')}; resume with that value, got "
+                                 f"{config.average_actor_from}")
             print(f"resumed {self.out} at env step {self.env_step:,} (episode {self.episodes_done})")
         else:
             _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
@@ -193,11 +198,12 @@ class Trainer:
                 self._average_actor()
 
     def _average_actor(self) -> None:
-        """Fold the actor's current weights into their running mean (stochastic weight averaging)."""
-        flat = self.td3.actor.mlp.flat.detach()
+        """Fold the actor's current weights into their running mean (stochastic weight averaging), kept in
+        float64: over 10^5-10^7 updates a float32 mean would round its 1/n-sized steps away."""
+        flat = self.td3.actor.mlp.flat.detach().double()
         self.n_averaged += 1
         if self.actor_average is None:
-            self.actor_average = flat.clone()
+            self.actor_average = flat
         else:
             self.actor_average.add_(flat - self.actor_average, alpha=1.0 / self.n_averaged)
 
@@ -228,6 +234,7 @@ class Trainer:
             "env_step": self.env_step, "episodes_done": self.episodes_done, "wall_s": self.wall_s,
             "next_checkpoint": self.next_checkpoint, "updates_owed": self._updates_owed,
             "runner_episode": runner_episode, "actor_average": self.actor_average, "n_averaged": self.n_averaged,
+            "average_actor_from": self.config.average_actor_from,
         }, self.out / CHECKPOINT)
 
     def _handle_signal(self, signum: int, frame: FrameType | None) -> None:
@@ -295,7 +302,7 @@ class Trainer:
             "git_commit": self._git_commit,
             "final_metrics": self._final_metrics(),
         }
-        if self.actor_average is not None:
+        if self.config.average_actor_from is not None:  # updates 0: no update came after it, the last weights
             meta["actor_average"] = {"from_env_step": self.config.average_actor_from, "updates": self.n_averaged}
         return Policy.from_td3(self.td3, meta, actor_flat=self.actor_average)
 
