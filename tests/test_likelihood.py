@@ -4,16 +4,19 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
 
+from character_rl.env.action import post_process
 from character_rl.env.layout import OBS_DIM, POLICY_INPUT_DIM, CharacterSpace
 from character_rl.inference.likelihood import (
     InferenceSamples,
     continuous_nll,
     discrete_nll,
     negative_log_likelihood,
+    requested_lane_change,
     scale_character,
 )
 
@@ -149,3 +152,15 @@ def test_an_observation_that_may_sit_at_an_uncertain_cap_costs_the_better_explan
     mu = torch.tensor([[0.8, 0.2, 0.8, 0.3]])
     nll = continuous_nll(mu, samples, sigma=0.4)[0]
     torch.testing.assert_close(nll, torch.tensor([0.069143, 0.002648, 1.760460, 1.175911]), atol=1e-5, rtol=0)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_requested_lane_change_is_the_post_processor(dtype: torch.dtype) -> None:
+    edges = np.array([-1 / 3, 1 / 3])
+    near = np.concatenate([np.nextafter(edges, -2), edges, np.nextafter(edges, 2)])
+    proto = torch.tensor(np.concatenate([np.linspace(-1.5, 1.5, 3001), near]), dtype=dtype)
+    got = requested_lane_change(proto)
+    assert got.dtype == dtype
+    assert np.array_equal(got.numpy().astype(np.int64), post_process(proto.numpy()))
+    with pytest.raises(ValueError, match="NaN"):
+        requested_lane_change(torch.tensor([0.0, math.nan]))
