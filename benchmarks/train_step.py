@@ -141,7 +141,8 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=100, help="updates per timed round")
     parser.add_argument("--rounds", type=int, default=15)
     parser.add_argument("--buffer-rows", type=int, default=200_000)
-    parser.add_argument("--train-steps", type=int, default=2000, help="env steps of the end-to-end training run")
+    parser.add_argument("--train-steps", type=int, default=2000,
+                        help="env steps of the end-to-end training run (0 skips it)")
     args = parser.parse_args()
     torch.set_num_threads(1)
     buffer = filled_buffer(args.buffer_rows)
@@ -165,6 +166,8 @@ def main() -> None:
         f"goal: >= {GOAL_UPDATES_PER_S:.0f} updates/s at batch {GOAL_BATCH} (best round, every variant): "
         f"{'met' if met else 'NOT met'} (slowest variant {min(goal_rates):.0f}/s)"
     )
+    if args.train_steps <= 0:
+        return
     agent_steps, updates, agents = training_throughput(args.train_steps)
     print(f"training (quick preset, {agents} agents + SUMO traffic, in-process): {agent_steps:.0f} agent-steps/s, "
           f"{updates:.0f} gradient updates/s")

@@ -14,7 +14,7 @@ from torch import nn
 from character_rl.env.layout import CharacterSpace
 from character_rl.rl.networks import Actor, StackedMLP, TwinCritic
 from character_rl.rl.replay import Batch, ReplayBuffer
-from character_rl.rl.td3 import TD3, TD3Config
+from character_rl.rl.td3 import LANE_BIN_CENTRES, TD3, TD3Config
 
 SPACE = CharacterSpace()
 TINY = {"hidden": (8, 8), "batch_size": 32}
@@ -120,9 +120,19 @@ class ReferenceTD3:
         if self.n % cfg.policy_delay:
             return
         pre = self.actor.preactivation(b.obs)
-        q1 = self.q(self.critic(b.obs, torch.tanh(pre)), w)[0]
+        a = torch.tanh(pre)
         w_pre = torch.tensor(cfg.actor_penalty_weights)
-        actor_loss = -q1.mean() + cfg.actor_preactivation_penalty * (w_pre * pre**2).mean()
+        penalty = cfg.actor_preactivation_penalty * (w_pre * pre**2).mean()
+        if cfg.lane_greedy_weight == 0.0:
+            actor_loss = -self.q(self.critic(b.obs, a), w)[0].mean() + penalty
+        else:  # the lane output is regressed onto the best bin's centre and gets no slope from Q1
+            centres = torch.tensor(LANE_BIN_CENTRES)
+            with torch.no_grad():
+                q_bins = torch.cat([self.q(self.critic(b.obs, torch.stack([a[:, 0], torch.full_like(a[:, 0], m)], 1)),
+                                           w)[0] for m in centres], dim=1)
+            target = centres[q_bins.argmax(1)]
+            q1 = self.q(self.critic(b.obs, torch.stack([a[:, 0], a[:, 1].detach()], 1)), w)[0]
+            actor_loss = -q1.mean() + penalty + cfg.lane_greedy_weight * ((a[:, 1] - target) ** 2).mean()
         self.actor_opt.zero_grad()
         actor_loss.backward()
         self.actor_opt.step()
@@ -135,8 +145,9 @@ class ReferenceTD3:
 @pytest.mark.parametrize(
     "options",
     [{}, {"decomposed_critic": True, "actor_preactivation_penalty": 0.1},
-     {"actor_preactivation_penalty": 0.5, "actor_penalty_weights": (1.0, 0.0)}],
-    ids=["plain", "decomposed+penalty", "acceleration-only-penalty"],
+     {"actor_preactivation_penalty": 0.5, "actor_penalty_weights": (1.0, 0.0)},
+     {"lane_greedy_weight": 0.5}, {"lane_greedy_weight": 2.0, "decomposed_critic": True}],
+    ids=["plain", "decomposed+penalty", "acceleration-only-penalty", "greedy-lane", "greedy-lane+decomposed"],
 )
 def test_update_equals_an_autograd_reference(options: dict) -> None:
     config = TD3Config(hidden=(16, 16), target_noise=0.0, tau=0.05, **options)
@@ -322,7 +333,7 @@ def test_load_state_dict_refuses_another_config() -> None:
     ("field", "value"),
     [("gamma", 1.0), ("tau", 0.0), ("policy_delay", 0), ("batch_size", 2.5), ("target_noise", -0.1),
      ("actor_lr", 0.0), ("hidden", ()), ("relabel_fraction", 1.5), ("sigma_lane", -1.0),
-     ("actor_preactivation_penalty", -1.0)],
+     ("actor_preactivation_penalty", -1.0), ("lane_greedy_weight", -0.5)],
 )  # fmt: skip
 def test_config_errors_name_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):

@@ -6,7 +6,10 @@ The reward is rebuilt from the stored terms, R = c . (R1, R2, R3) + r_fail, with
 - **character relabelling** (``relabel_fraction``): part of every batch gets characters c' drawn uniformly
   from C (in both x and x'), and its reward is recomputed from the terms with c';
 - **decomposed critic** (``decomposed_critic``): each critic predicts Psi(x, a) in R^4, the discounted sum of
-  every term, with Q = c . Psi[:3] + Psi[3] and one TD target per term.
+  every term, with Q = c . Psi[:3] + Psi[3] and one TD target per term;
+- **greedy lane bins** (``lane_greedy_weight``): the lane proto-action is regressed onto the centre of the
+  post-processor bin (W = 1) that critic 1 rates best at the actor's acceleration, instead of following the
+  critic's slope, which is flat inside a bin.
 
 TD3 as in Fujimoto et al. (2018): twin critics with the smaller target, target policy smoothing, and every
 ``policy_delay`` critic updates one actor update followed by a soft update (rate tau) of both targets.
@@ -40,6 +43,8 @@ CHARACTER_COLUMNS = slice(OBS_DIM, OBS_DIM + 3)
 _ACTION_COLUMNS = slice(POLICY_INPUT_DIM, POLICY_INPUT_DIM + ACTION_DIM)  # of the critic's input [x, a]
 _ACTION_LOW = torch.full((1, ACTION_DIM), -1.0)  # per-dimension proto-action bounds (acceleration, lane)
 _ACTION_HIGH = torch.full((1, ACTION_DIM), 1.0)
+LANE_BIN_CENTRES = (-2.0 / 3.0, 0.0, 2.0 / 3.0)
+"""Centres of the post-processor's three lane bins for W = 1 ([-1, -1/3), [-1/3, 1/3), [1/3, 1])."""
 
 
 def _require(ok: bool, name: str, allowed: str, value: object) -> None:
@@ -68,6 +73,8 @@ class TD3Config:
     # Per output (acceleration, lane) multipliers of that penalty: (1, 0) pulls only an indifferent driver's
     # acceleration toward zero and leaves its lane choice to the critic.
     actor_penalty_weights: tuple[float, float] = (1.0, 1.0)
+    # Weight w of the greedy lane loss w * mean (a_lane - centre of the best bin)^2; 0 = the plain DPG slope.
+    lane_greedy_weight: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(self.hidden))
@@ -89,6 +96,7 @@ class TD3Config:
         object.__setattr__(self, "actor_penalty_weights", tuple(float(w) for w in self.actor_penalty_weights))
         ok_weights = len(self.actor_penalty_weights) == 2 and min(self.actor_penalty_weights) >= 0.0
         _require(ok_weights, "actor_penalty_weights", "two numbers >= 0", self.actor_penalty_weights)
+        _require(self.lane_greedy_weight >= 0.0, "lane_greedy_weight", "a number >= 0", self.lane_greedy_weight)
 
 
 class FlatAdam:
@@ -317,14 +325,21 @@ class TD3:
         n = weights.shape[0]
         pre = passes.actor.forward()[0]
         action = torch.tanh(pre, out=passes.action)
+        greedy = self.config.lane_greedy_weight
+        lane_target = self._best_lane_bin(weights, passes) if greedy > 0.0 else None
         q1 = passes.critic1.forward()
         if self.config.decomposed_critic:
             q1_value, grad_q1 = _weighted_sum(q1, weights), weights.mul(-1.0 / n).unsqueeze(0)
         else:
             q1_value, grad_q1 = q1, torch.full_like(q1, -1.0 / n)
-        grad_action = passes.critic1.backward(grad_q1, input_columns=_ACTION_COLUMNS)
-        grad_pre = grad_action[0].mul_(1.0 - action.square())  # type: ignore[index]
+        grad_action = passes.critic1.backward(grad_q1, input_columns=_ACTION_COLUMNS)[0]  # type: ignore[index]
         loss = -float(q1_value.mean())
+        if lane_target is not None:
+            # The lane column follows w * mean (a_lane - target)^2 instead of -dQ1/da_lane.
+            miss = action[:, 1] - lane_target
+            torch.mul(miss, 2.0 * greedy / n, out=grad_action[:, 1])
+            loss += greedy * float(miss.square().mean())
+        grad_pre = grad_action.mul_(1.0 - action.square())
         penalty = self.config.actor_preactivation_penalty
         if penalty > 0.0:
             # d/dpre of penalty * mean over the B x 2 entries of w_d pre^2 (pre is [B, 2], one column per output)
@@ -334,6 +349,21 @@ class TD3:
         passes.actor.backward(grad_pre.unsqueeze(0), self._actor.grad_layers)
         self._actor.step()
         return loss
+
+    def _best_lane_bin(self, weights: torch.Tensor, passes: _Passes) -> torch.Tensor:
+        """Per row, the centre of the lane bin with the highest Q1(x, (a_acc, centre)), [B].
+
+        Evaluates critic 1 once per bin on the passes' input matrix and leaves its action columns as found.
+        """
+        lane = passes.action[:, 1].clone()
+        values = []
+        for centre in LANE_BIN_CENTRES:
+            passes.action[:, 1] = centre
+            q1 = passes.critic1.forward()[0]
+            values.append(_weighted_sum(q1, weights) if self.config.decomposed_critic else q1.clone())
+        passes.action[:, 1] = lane
+        best = torch.cat(values, dim=1).argmax(dim=1)
+        return torch.tensor(LANE_BIN_CENTRES)[best]
 
     # ----- checkpoints --------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, object]:
