@@ -209,7 +209,8 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
     a.add_argument("--episodes", type=int, default=10, help="episodes with random characters (default 10)")
     a.add_argument("--noise-episodes", type=int, default=3, help="of those, how many enter the noise table")
-    a.add_argument("--steps", type=int, default=1000, help="steps per episode (default 1000)")
+    a.add_argument("--steps", type=int, default=3000,
+                   help="steps per episode (default 3000: the paper's N = 3000 samples per agent)")
     a.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.01, 0.05, 0.1, 0.2, 0.3],
                    help="observation-noise std levels (scaled units)")
     a.add_argument("--seed", type=int, default=0)

@@ -84,14 +84,16 @@ class AccuracyConfig:
     ``smoother``: if set, every noise level's table goes through
     :func:`character_rl.inference.smoothing.smooth_trajectories` before the estimate (None: raw observations).
 
+    ``steps`` (3000) gives every agent the paper's N = 3000 samples (appendix C.2).
+
     Cost: the estimator's time grows with agents x ``steps`` x (``episodes`` + ``noise_episodes`` x the
-    other levels). The defaults took 11.3 minutes (678 s) with the default estimator for a policy with 12
-    learning agents (+ 9 background cars), on 2 cores shared with two training runs.
+    other levels). With ``noise_episodes = 6`` and the state smoother, 18 minutes for a policy with 12
+    learning agents (+ 9 background cars) on one torch thread beside a training run (2026-12-16).
     """
 
     episodes: int = 10
     noise_episodes: int = 3
-    steps: int = 1000
+    steps: int = 3000
     noise_levels: tuple[float, ...] = (0.0, 0.01, 0.05, 0.1, 0.2, 0.3)
     bins: int = 8
     weak_c2_from: float = 1.2
