@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from character_rl.env.action import acceleration_from_proto, post_process, proto_from_acceleration
+from character_rl.env.action import acceleration_from_proto, lane_bin_centres, post_process, proto_from_acceleration
 
 
 def _edges(W: int) -> list[tuple[float, int]]:
@@ -27,6 +27,14 @@ def test_bin_edges_belong_to_the_upper_bin(W: int) -> None:
     for edge, w in _edges(W):
         assert post_process(edge, W) == w, f"edge {edge} of W={W}"
         assert post_process(edge - 1e-6, W) == w - 1, f"just below edge {edge} of W={W}"
+
+
+def test_lane_bin_centres_hand_computed_and_midway_between_edges() -> None:
+    np.testing.assert_allclose(lane_bin_centres(1), [-2 / 3, 0.0, 2 / 3], atol=1e-15)
+    for W in (1, 2, 3):
+        bounds = [-W] + [edge for edge, _ in _edges(W)] + [W]
+        np.testing.assert_allclose(lane_bin_centres(W), np.convolve(bounds, [0.5, 0.5], "valid"), atol=1e-12)
+        np.testing.assert_array_equal(post_process(np.array(lane_bin_centres(W)), W), np.arange(-W, W + 1))
 
 
 def test_w2_and_w3_hand_computed() -> None:

@@ -13,7 +13,7 @@ import numpy as np
 
 # Proto-actions this close (in bins) below a bin edge go to the upper bin: round-off in computing an edge
 # such as 1/3 must not flip the bin; real policy outputs are never that close by design.
-_EDGE_TOLERANCE = 1e-9
+EDGE_TOLERANCE = 1e-9
 
 
 def _clip(x: np.ndarray, low: float, high: float) -> np.ndarray:
@@ -28,6 +28,17 @@ def _like_input(proto: object, result: np.ndarray, kind: type) -> object:
     return kind(result)
 
 
+def lane_bin_constants(W: int) -> tuple[float, float]:
+    """(scale, shift) of g: the lane action is floor(scale * (a + shift)), scale = (2W+1)/(2W), shift = W/(2W+1)."""
+    return (2 * W + 1) / (2 * W), W / (2 * W + 1)
+
+
+def lane_bin_centres(W: int = 1) -> tuple[float, ...]:
+    """Centre of each of g's 2W+1 bins on the proto-action axis, for the lane actions -W..W in order."""
+    scale, shift = lane_bin_constants(W)
+    return tuple((k + 0.5) / scale - shift for k in range(-W, W + 1))
+
+
 def post_process(proto: np.ndarray | float, W: int = 1) -> np.ndarray | int:
     """The post-processor g(a, W) = min(floor((2W+1)/(2W) * (a + W/(2W+1))), W) on a clipped to [-W, W].
 
@@ -39,7 +50,8 @@ def post_process(proto: np.ndarray | float, W: int = 1) -> np.ndarray | int:
     a = _clip(np.asarray(proto, dtype=np.float64), -W, W)
     if np.isnan(a).any():
         raise ValueError("proto must not contain NaN")
-    bins = np.floor((2 * W + 1) / (2 * W) * (a + W / (2 * W + 1)) + _EDGE_TOLERANCE)
+    scale, shift = lane_bin_constants(W)
+    bins = np.floor(scale * (a + shift) + EDGE_TOLERANCE)
     result = _clip(bins, -W, W).astype(np.int64)
     return _like_input(proto, result, int)
 

@@ -36,7 +36,7 @@ import math
 import numpy as np
 from numba import njit
 
-from character_rl.env.action import _EDGE_TOLERANCE
+from character_rl.env.action import EDGE_TOLERANCE, lane_bin_constants
 from character_rl.env.layout import (
     FOLLOWER_LEFT,
     FOLLOWER_RIGHT,
@@ -83,7 +83,7 @@ def pack_constants(
     c = np.zeros(N_CONSTANTS)
     W = lane_change_W
     c[DT_S], c[V_MAX], c[A_MIN], c[A_MAX] = dt_s, v_max_mps, reward.a_min_mps2, reward.a_max_mps2
-    c[LANE_BIN_SCALE], c[LANE_BIN_SHIFT], c[LANE_W] = (2 * W + 1) / (2 * W), W / (2 * W + 1), W
+    (c[LANE_BIN_SCALE], c[LANE_BIN_SHIFT]), c[LANE_W] = lane_bin_constants(W), W
     c[N_LANES], c[SENSING_M], c[SAFETY_ON] = n_lanes, sensing_range_m, safety.enabled
     tau_b = safety.reaction_time_s * safety.decel_mps2
     c[TAU_B], c[TAU_B_SQ], c[TWO_B] = tau_b, tau_b**2, 2.0 * safety.decel_mps2
@@ -230,7 +230,7 @@ def _lane_bin(a: float, c: np.ndarray) -> int:
     """:func:`character_rl.env.action.post_process` of one proto-action already in [-1, 1]."""
     w = c[LANE_W]
     a = min(max(a, -w), w)
-    return int(min(max(np.floor(c[LANE_BIN_SCALE] * (a + c[LANE_BIN_SHIFT]) + _EDGE_TOLERANCE), -w), w))
+    return int(min(max(np.floor(c[LANE_BIN_SCALE] * (a + c[LANE_BIN_SHIFT]) + EDGE_TOLERANCE), -w), w))
 
 
 def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray

@@ -34,14 +34,14 @@ from dataclasses import dataclass
 
 import torch
 
-from character_rl.env.action import _EDGE_TOLERANCE
+from character_rl.env.action import EDGE_TOLERANCE, lane_bin_constants
 from character_rl.env.layout import OBS_DIM, POLICY_INPUT_DIM, CharacterSpace
 
 Actor = Callable[[torch.Tensor], torch.Tensor]
 """A frozen actor: policy inputs [B, 18] -> tanh proto-actions [B, 2] (acceleration, lane)."""
 
 SIGMA_DEFAULT = 0.4  # scaled action units [code]
-_BIN_SCALE, _BIN_SHIFT = 3 / 2, 1 / 3  # post_process's (2W + 1) / (2W) and W / (2W + 1) for W = 1
+_BIN_SCALE, _BIN_SHIFT = lane_bin_constants(1)  # post_process's, W = 1
 
 
 @dataclass(frozen=True)
@@ -191,7 +191,7 @@ def requested_lane_change(lane_proto: torch.Tensor) -> torch.Tensor:
     a = lane_proto.detach().to(torch.float64).clamp(-1.0, 1.0)
     if torch.isnan(a).any():
         raise ValueError("lane_proto must not contain NaN")
-    bins = torch.floor(_BIN_SCALE * (a + _BIN_SHIFT) + _EDGE_TOLERANCE).clamp_(-1.0, 1.0)
+    bins = torch.floor(_BIN_SCALE * (a + _BIN_SHIFT) + EDGE_TOLERANCE).clamp_(-1.0, 1.0)
     return bins.to(lane_proto.dtype)
 
 

@@ -26,6 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from character_rl.env.action import lane_bin_centres
 from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, OBS_DIM, POLICY_INPUT_DIM, CharacterSpace
 from character_rl.rl.networks import (
     Actor,
@@ -43,8 +44,9 @@ CHARACTER_COLUMNS = slice(OBS_DIM, OBS_DIM + 3)
 _ACTION_COLUMNS = slice(POLICY_INPUT_DIM, POLICY_INPUT_DIM + ACTION_DIM)  # of the critic's input [x, a]
 _ACTION_LOW = torch.full((1, ACTION_DIM), -1.0)  # per-dimension proto-action bounds (acceleration, lane)
 _ACTION_HIGH = torch.full((1, ACTION_DIM), 1.0)
-LANE_BIN_CENTRES = (-2.0 / 3.0, 0.0, 2.0 / 3.0)
-"""Centres of the post-processor's three lane bins for W = 1 ([-1, -1/3), [-1/3, 1/3), [1/3, 1])."""
+LANE_BIN_CENTRES = lane_bin_centres(1)
+"""Centres of the post-processor's three lane bins for W = 1 ([-1, -1/3), [-1/3, 1/3), [1/3, 1]): -2/3, 0, 2/3."""
+_LANE_BIN_CENTRES = torch.tensor(LANE_BIN_CENTRES)
 
 
 def _require(ok: bool, name: str, allowed: str, value: object) -> None:
@@ -363,7 +365,7 @@ class TD3:
             values.append(_weighted_sum(q1, weights) if self.config.decomposed_critic else q1.clone())
         passes.action[:, 1] = lane
         best = torch.cat(values, dim=1).argmax(dim=1)
-        return torch.tensor(LANE_BIN_CENTRES)[best]
+        return _LANE_BIN_CENTRES[best]
 
     # ----- checkpoints --------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, object]:
