@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
 from character_rl.env.layout import OBS_DIM, CharacterSpace
-from character_rl.inference.fast_nll import ActorNLL
+from character_rl.inference.fast_nll import ActorNLL, _log_ndtr, _tanh32
 from character_rl.inference.likelihood import InferenceSamples, negative_log_likelihood
 from character_rl.rl.networks import Actor
 
@@ -72,3 +74,30 @@ def test_only_active_rows_are_evaluated_in_chunks_of_bounded_size() -> None:
     assert nll[~active].isnan().all() and (grad[~active] == 0).all()
     again, _ = fn(u, active)  # reused buffers and cached rows give the same numbers
     torch.testing.assert_close(again, nll, equal_nan=True)
+
+
+def test_compiled_log_ndtr_and_tanh_match_torch_in_both_tails() -> None:
+    z = torch.linspace(-40.0, 12.0, 2001, dtype=torch.float64)
+    ours = torch.tensor([_log_ndtr(float(x)) for x in z], dtype=torch.float64)
+    torch.testing.assert_close(ours, torch.special.log_ndtr(z), rtol=1e-9, atol=1e-12)
+    x = torch.linspace(-25.0, 25.0, 4001, dtype=torch.float32)
+    tanh = torch.tensor([float(_tanh32(float(v))) for v in x], dtype=torch.float32)
+    torch.testing.assert_close(tanh, torch.tanh(x), rtol=0.0, atol=2e-7)
+
+
+@pytest.mark.parametrize("hidden", [(16,), (32, 32), (24, 16, 8)])
+def test_hessian_equals_autograd_twice_through_the_reference(hidden: tuple[int, ...]) -> None:
+    actor = Actor(hidden, generator=torch.Generator().manual_seed(7)).requires_grad_(False)
+    samples = random_samples(5, 40, seed=8)
+    u = torch.rand(5, 3, generator=torch.Generator().manual_seed(9), dtype=torch.float64) * 2 - 1
+    low, high = torch.as_tensor(SPACE.low), torch.as_tensor(SPACE.high)
+    c = (low + (u + 1) * 0.5 * (high - low)).requires_grad_(True)
+    samples64 = samples.to(torch.float64)
+    actor64 = copy.deepcopy(actor).to(torch.float64)
+    total = negative_log_likelihood(actor64, c, samples64, SPACE, 0.4, 1e-3, include_discrete=False).sum()
+    (grad,) = torch.autograd.grad(total, c, create_graph=True)
+    expected = torch.stack([torch.autograd.grad(grad[:, k].sum(), c, retain_graph=True)[0] for k in range(3)], dim=1)
+    du_dc = 2.0 / (high - low)
+    hessian = ActorNLL(actor, samples, 0.4, 1e-3, max_buffer_rows=2 * 40).hessian(u)  # in chunks of 2 vehicles
+    torch.testing.assert_close(hessian * du_dc[:, None] * du_dc[None, :], expected, rtol=1e-6, atol=1e-8)
+    assert expected.abs().max() > 1e-2

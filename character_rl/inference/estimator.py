@@ -323,7 +323,14 @@ def _optimise(
 def _hessians(
     actor: nn.Module, c_hat: np.ndarray, samples: InferenceSamples, space: CharacterSpace, config: EstimatorConfig
 ) -> np.ndarray:
-    """The 3x3 Hessians [V, 3, 3] of each vehicle's continuous NLL in c at ``c_hat``, in float64."""
+    """The 3x3 Hessians [V, 3, 3] of each vehicle's continuous NLL in c at ``c_hat``, in float64: for the
+    toolkit's own actor from :meth:`ActorNLL.hessian <character_rl.inference.fast_nll.ActorNLL.hessian>`
+    (one pass, 20x faster), for any other module by autograd twice through the reference NLL."""
+    if isinstance(actor, Actor):
+        u = torch.as_tensor(space.scale(c_hat), dtype=torch.float64)
+        du_dc = torch.as_tensor(2.0 / (space.high_array - space.low_array))
+        h_u = ActorNLL(actor, samples, config.sigma, config.cap_tol).hessian(u)
+        return (h_u * du_dc[:, None] * du_dc[None, :]).numpy()
     actor64 = copy.deepcopy(actor).to(torch.float64)
     samples64 = samples.to(torch.float64)
     c = torch.as_tensor(c_hat, dtype=torch.float64).clone().requires_grad_(True)

@@ -5,47 +5,191 @@ The estimate evaluates one frozen ReLU MLP on every (restart, vehicle, sample) r
 only the three character inputs changing. So:
 
 * the first layer's response to the parts of the input that never change (the observation, v*, the
-  bias) is computed once, ``P = W_obs o + W_v v* + b`` [V, N, H] (+ the constant unit below); an iteration
-  adds ``W_c u`` per (restart, vehicle) row, ``u`` the character in the network's scaled coordinates;
-* a constant unit appended to the first layer's outputs carries the second layer's bias, so that layer is
-  one matrix product with no separate bias pass; the output layer is computed as ``W_out A^T`` [2, rows]
-  (its long side last: 2x faster than ``A W_out^T`` here), which also leaves mu and the lane proto-action
-  contiguous for the per-sample math;
-* the backward pass runs by hand, only for the gradient in ``u`` (no weight gradients), into buffers
-  reused from one iteration to the next (a large tensor freshly allocated each time costs page faults);
-  the ReLU backward is one fused ``threshold_backward``;
-* the per-sample NLL of :func:`~character_rl.inference.likelihood.continuous_nll` and
-  :func:`~character_rl.inference.likelihood.discrete_nll` is differentiated by hand too, with their
-  censoring and lane-consistency rules (the same functions) and what depends on the samples alone kept;
-* censored samples and those with an uncertain cap (a few percent) are evaluated at their indices alone;
-* only the rows still optimising (``pairs``) are evaluated, in chunks that bound the buffers' memory.
+  bias) is computed once, ``P = W_obs o + W_v v* + b`` [V, N, H]; an iteration adds ``W_c u`` per
+  (restart, vehicle) row, ``u`` the character in the network's scaled coordinates;
+* the hidden layers' matrix products stay with torch (MKL): every width 64 is a multiple of the vector
+  width, so no column of ones carries a bias (a 65th column cost 15-30 % more per product);
+* everything between the products runs in compiled loops (numba, in parallel over blocks of samples),
+  each reading and writing its [rows x samples, H] arrays once: the first layer's ``relu(P + W_c u)``;
+  the *head* -- the last hidden layer's bias and ReLU, the output layer, tanh, the per-sample NLL of
+  :func:`~character_rl.inference.likelihood.continuous_nll` and
+  :func:`~character_rl.inference.likelihood.discrete_nll` (censoring, uncertain caps and lane consistency:
+  the samples are classified once by the same :func:`censoring` and :func:`ambiguous`) and its
+  derivative back to the last hidden pre-activation; and the ReLU-masked sum over samples of the first
+  layer's gradient. The torch ops they replace made a pass over memory each (measured 37 -> 23 ms per
+  call at 21 x 3000 rows, ``docs/results.md``);
+* only the rows still optimising are evaluated, in chunks that bound the buffers' memory.
 
-``tests/test_fast_nll.py`` checks values and gradients against autograd through
-:func:`~character_rl.inference.likelihood.negative_log_likelihood`.
+The network runs in float32, the per-sample NLL in float64. ``tests/test_fast_nll.py`` checks values and
+gradients against autograd through :func:`~character_rl.inference.likelihood.negative_log_likelihood`.
+Compiled once per machine (``cache=True``, like :mod:`character_rl.env.kernel`).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
+import numba
+import numpy as np
 import torch
+from numba import njit, prange
 
+from character_rl.env.action import EDGE_TOLERANCE, lane_bin_constants
 from character_rl.env.layout import OBS_DIM
-from character_rl.inference.likelihood import (
-    InferenceSamples,
-    ambiguous,
-    capped_or_free,
-    censoring,
-    lane_consistent,
-    requested_lane_change,
-)
+from character_rl.inference.likelihood import InferenceSamples, ambiguous, censoring
 from character_rl.rl.networks import Actor
 
 # Columns of a first-layer weight [H, 1 + 18]: bias, observation, scaled c, v*/v_max (layout.policy_input).
 _BIAS, _OBS, _C, _V = 0, slice(1, 1 + OBS_DIM), slice(1 + OBS_DIM, 4 + OBS_DIM), 4 + OBS_DIM
+_BIN_SCALE, _BIN_SHIFT = lane_bin_constants(1)  # post_process's, W = 1
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
-MAX_BUFFER_ROWS = 1 << 20  # (row x sample) entries per chunk: 3 buffers of 2^20 x 65 float32 = 816 MB
+_SQRT_HALF = math.sqrt(0.5)
+# Kinds of sample, the branch of the NLL each takes.
+FREE, AT_UPPER, AT_LOWER, UNCERTAIN, PADDING = 0, 1, 2, 3, 4
+BLOCK = 512  # samples per parallel work item
+MAX_BUFFER_ROWS = 1 << 20  # (row x sample) entries per chunk: 3 buffers of 2^20 x 64 float32 = 805 MB
+_FAST = {"nsz", "arcp", "contract", "reassoc"}  # vectorised sums; no 'ninf': the bounds may be infinite
+
+
+@njit(cache=True, fastmath=_FAST)
+def _log_ndtr(z: float) -> float:
+    """log Phi(z), accurate in both tails."""
+    if z > 6.0:
+        return math.log1p(-0.5 * math.erfc(z * _SQRT_HALF))
+    if z > -30.0:
+        return math.log(0.5 * math.erfc(-z * _SQRT_HALF))
+    r = 1.0 / (z * z)  # asymptotic series, error below 1e-10 here
+    return -0.5 * z * z - math.log(-z) - _HALF_LOG_2PI + math.log(1.0 - r + 3.0 * r * r - 15.0 * r * r * r)
+
+
+@njit(cache=True, fastmath=_FAST)
+def _censored(z: float) -> tuple[float, float]:
+    """(-log Phi(z), its derivative -phi(z) / Phi(z))."""
+    log_phi = _log_ndtr(z)
+    return -log_phi, -math.exp(-0.5 * z * z - _HALF_LOG_2PI - log_phi)
+
+
+@njit(cache=True, fastmath=_FAST)
+def _tanh32(x: float) -> np.float32:
+    """tanh in float64 from exp, rounded to float32 (absolute error ~1e-16): libm's tanh took 2.5x longer."""
+    if abs(x) > 20.0:
+        return np.float32(1.0 if x > 0.0 else -1.0)
+    return np.float32(1.0 - 2.0 / (math.exp(2.0 * np.float64(x)) + 1.0))
+
+
+@njit(cache=True, parallel=True, fastmath=_FAST)
+def _first_layer(fixed: np.ndarray, u_in: np.ndarray, vehicle: np.ndarray, out: np.ndarray) -> None:
+    """out[k N + s] = relu(fixed[vehicle[k], s] + u_in[k]): the first hidden layer of K rows."""
+    n, width = fixed.shape[1], fixed.shape[2]
+    n_blocks = (n + BLOCK - 1) // BLOCK
+    for b in prange(u_in.shape[0] * n_blocks):
+        k, v = b // n_blocks, vehicle[b // n_blocks]
+        for s in range((b % n_blocks) * BLOCK, min((b % n_blocks + 1) * BLOCK, n)):
+            r = k * n + s
+            for j in range(width):
+                out[r, j] = max(fixed[v, s, j] + u_in[k, j], np.float32(0.0))
+
+
+@njit(cache=True, parallel=True, fastmath=_FAST)
+def _masked_sum(g: np.ndarray, act: np.ndarray, n: int, out: np.ndarray) -> None:
+    """out[k] = sum over the N samples of row k of g * (act > 0): the first layer's gradient, summed."""
+    n_rows, width = out.shape
+    n_blocks = (n + BLOCK - 1) // BLOCK
+    partial = np.zeros((n_rows * n_blocks, width), dtype=np.float32)
+    for b in prange(n_rows * n_blocks):
+        k = b // n_blocks
+        for s in range((b % n_blocks) * BLOCK, min((b % n_blocks + 1) * BLOCK, n)):
+            r = k * n + s
+            for j in range(width):
+                partial[b, j] += g[r, j] if act[r, j] > 0.0 else np.float32(0.0)
+    for k in range(n_rows):  # plain loops: an array expression here made numba's parallel loop 4x slower
+        for j in range(width):
+            total = 0.0
+            for b in range(k * n_blocks, (k + 1) * n_blocks):
+                total += partial[b, j]
+            out[k, j] = total
+
+
+@njit(cache=True, fastmath=_FAST)
+def _sample_nll(kind: int, mu: float, lane: float, a: float, lower: float, upper: float, bound: float,
+                lane_observed: float, right_ok: bool, left_ok: bool, sigma: float, log_norm: float
+                ) -> tuple[float, float, float]:
+    """(NLL, d/d mu, d/d lane) of one sample given the proto-actions (mu, lane), by ``kind``: the density
+    around clamp(mu, lower, upper), censored at ``bound`` (above or below), or capped-or-free with
+    ``bound`` the floor; then the lane-consistency term. ``log_norm`` = 0.5 log(2 pi sigma^2)."""
+    inv_var = 1.0 / (sigma * sigma)
+    if kind == FREE:
+        residual = min(max(mu, lower), upper) - a
+        nll = 0.5 * residual * residual * inv_var + log_norm
+        g_mu = residual * inv_var if lower < mu < upper else 0.0
+    elif kind == AT_UPPER:
+        nll, d = _censored((mu - bound) / sigma)
+        g_mu = d / sigma
+    elif kind == AT_LOWER:
+        nll, d = _censored((bound - mu) / sigma)
+        g_mu = -d / sigma
+    else:  # UNCERTAIN: the better of censored at a and the density around max(mu, floor)
+        capped, d = _censored((mu - a) / sigma)
+        mean = max(mu, bound)
+        free = log_norm + 0.5 * (a - mean) * (a - mean) * inv_var
+        if capped < free:
+            nll, g_mu = capped, d / sigma
+        else:
+            nll, g_mu = free, ((mean - a) * inv_var if mu > bound else 0.0)
+    requested = min(max(math.floor(_BIN_SCALE * (min(max(lane, -1.0), 1.0) + _BIN_SHIFT) + EDGE_TOLERANCE),
+                        -1.0), 1.0)
+    consistent = requested == lane_observed
+    if not consistent and lane_observed == 0.0 and requested != 0.0:
+        consistent = not (left_ok if requested > 0.0 else right_ok)  # refused by the safety layer, kept
+    g_lane = 0.0
+    if not consistent:
+        miss = lane_observed - lane
+        nll += abs(miss)
+        g_lane = -1.0 if miss > 0.0 else (1.0 if miss < 0.0 else 0.0)
+    return nll, g_mu, g_lane
+
+
+@njit(cache=True, parallel=True, fastmath=_FAST)
+def _head(z: np.ndarray, bias: np.ndarray, vehicle: np.ndarray, w_out: np.ndarray, b_out: np.ndarray,
+          kind: np.ndarray, data: np.ndarray, feasible: np.ndarray, sigma: float, nll_out: np.ndarray,
+          g_z: np.ndarray) -> None:
+    """From the last hidden layer's pre-activations less their bias ``z`` [K N, H]: per row k the summed
+    NLL ``nll_out[k]`` and, per sample, its gradient in ``z`` (written into ``g_z``). ``data`` [5, V, N]:
+    observed acceleration, floor, cap, censoring bound, observed lane change; ``feasible`` [V, N, 2]."""
+    n, width = kind.shape[1], z.shape[1]
+    n_rows = vehicle.shape[0]
+    n_blocks = (n + BLOCK - 1) // BLOCK
+    partial = np.zeros(n_rows * n_blocks)
+    log_norm = 0.5 * math.log(2.0 * math.pi * sigma * sigma)
+    for b in prange(n_rows * n_blocks):
+        k, v = b // n_blocks, vehicle[b // n_blocks]
+        total = 0.0
+        for s in range((b % n_blocks) * BLOCK, min((b % n_blocks + 1) * BLOCK, n)):
+            r = k * n + s
+            if kind[v, s] == PADDING:
+                for i in range(width):
+                    g_z[r, i] = 0.0
+                continue
+            o0, o1 = b_out[0], b_out[1]
+            for i in range(width):
+                h = max(z[r, i] + bias[i], np.float32(0.0))
+                o0 += w_out[0, i] * h
+                o1 += w_out[1, i] * h
+            mu, lane = _tanh32(o0), _tanh32(o1)
+            nll, g_mu, g_lane = _sample_nll(kind[v, s], mu, lane, data[0, v, s], data[1, v, s], data[2, v, s],
+                                            data[3, v, s], data[4, v, s], feasible[v, s, 0], feasible[v, s, 1],
+                                            sigma, log_norm)
+            total += nll
+            g0 = np.float32(g_mu * (1.0 - mu * mu))  # through tanh
+            g1 = np.float32(g_lane * (1.0 - lane * lane))
+            for i in range(width):
+                g_z[r, i] = g0 * w_out[0, i] + g1 * w_out[1, i] if z[r, i] + bias[i] > 0.0 else np.float32(0.0)
+        partial[b] = total
+    for k in range(n_rows):
+        total = 0.0
+        for b in range(k * n_blocks, (k + 1) * n_blocks):
+            total += partial[b]
+        nll_out[k] = total
 
 
 class ActorNLL:
@@ -54,158 +198,136 @@ class ActorNLL:
 
     def __init__(self, actor: Actor, samples: InferenceSamples, sigma: float, tol: float,
                  max_buffer_rows: int = MAX_BUFFER_ROWS) -> None:
-        layers = [layer[0] for layer in actor.mlp.layers(actor.mlp.flat.detach())]  # each [out, 1 + in]
-        first, dtype = layers[0], layers[0].dtype
-        obs, v = samples.obs_scaled.to(dtype), samples.v_target_scaled.to(dtype)
-        fixed = torch.addmm(first[:, _BIAS], obs.reshape(-1, OBS_DIM), first[:, _OBS].T).view(
-            *obs.shape[:2], -1).addcmul_(v.unsqueeze(-1), first[:, _V])  # [V, N, H]
-        # A constant unit after the first layer's: relu(1) = 1, so the next layer's bias becomes its weight and
-        # that layer one matrix product, without a separate pass adding the bias.
-        self.fixed = torch.cat((fixed, torch.ones_like(fixed[..., :1])), dim=-1)  # [V, N, H + 1]
-        self.w_c = torch.cat((first[:, _C], torch.zeros_like(first[:1, _C])))  # [H + 1, 3]
-        self.layers: list[tuple[torch.Tensor, torch.Tensor | None]] = [
-            (layer[:, 1:].contiguous(), layer[:, 0].contiguous()) for layer in layers[1:]]  # (weight, bias)
-        w, b = self.layers[0]
-        self.layers[0] = (torch.cat((w, b.unsqueeze(1)), dim=1), None)
-        self.samples, self.sigma, self.tol = samples, sigma, tol
+        layers = [layer[0].float() for layer in actor.mlp.layers(actor.mlp.flat.detach())]  # each [out, 1 + in]
+        first = layers[0]
+        obs, v = samples.obs_scaled.float(), samples.v_target_scaled.float()
+        self.fixed = torch.addmm(first[:, _BIAS], obs.reshape(-1, OBS_DIM), first[:, _OBS].T).view(
+            *obs.shape[:2], -1).addcmul_(v.unsqueeze(-1), first[:, _V]).numpy()  # [V, N, H]
+        self.w_c = first[:, _C].contiguous()  # [H, 3]
+        # Hidden layers after the first: (W^T for the forward product, W for the backward one, bias).
+        self.hidden = [(layer[:, 1:].T.contiguous(), layer[:, 1:].contiguous(), layer[:, 0].contiguous())
+                       for layer in layers[1:-1]]
+        # The head adds the last hidden layer's bias itself (none after the first layer: that one has its own).
+        self.head_bias = self.hidden[-1][2].numpy() if self.hidden else np.zeros(first.shape[0], np.float32)
+        self.w_out, self.b_out = layers[-1][:, 1:].contiguous().numpy(), layers[-1][:, 0].contiguous().numpy()
+        at_upper, at_lower = censoring(samples, tol)
+        kind = torch.full(samples.mask.shape, FREE, dtype=torch.int8)
+        kind[at_upper], kind[at_lower] = AT_UPPER, AT_LOWER
+        kind[ambiguous(samples, at_lower, tol)] = UNCERTAIN
+        kind[~samples.mask] = PADDING
+        self.kind = kind.numpy()
+        bound = torch.where(at_upper, samples.accel_upper, samples.accel_lower)
+        self.data = torch.stack([samples.accel_observed, samples.accel_lower, samples.accel_upper, bound,
+                                 samples.lane_observed]).to(torch.float64).numpy()
+        self.feasible = samples.lane_feasible.contiguous().numpy()
+        self.sigma = float(sigma)
         self.n_samples = samples.mask.shape[1]
         self.chunk = max(1, max_buffer_rows // max(self.n_samples, 1))
         self._buffers: list[torch.Tensor] = []
-        self._rows_cache: dict[tuple[int, ...], _Rows] = {}
-        self._log_norm = 0.5 * math.log(2.0 * math.pi * sigma**2)
-        self._every_vehicle = torch.arange(self.fixed.shape[0])
 
     def __call__(self, u: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(NLL [R, V], gradient [R, V, 3]) at ``u`` [R, V, 3] for the rows where ``active`` [R, V] is True;
-        the other rows get NLL NaN and gradient 0."""
+        the other rows get NLL NaN and gradient 0. Runs on torch's number of threads."""
         nll = torch.full(u.shape[:-1], torch.nan, dtype=u.dtype)
         grad = torch.zeros_like(u)
         restart, vehicle = active.nonzero(as_tuple=True)
+        numba.set_num_threads(min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
         for start in range(0, restart.numel(), self.chunk):
             r, v = restart[start:start + self.chunk], vehicle[start:start + self.chunk]
             nll[r, v], grad[r, v] = self._rows(u[r, v], v)
         return nll, grad
 
     def _buffer(self, index: int, rows: int, width: int) -> torch.Tensor:
-        """Reusable buffer ``index``, viewed as [rows x N, width] (grown to a whole chunk when too small)."""
+        """Reusable buffer ``index``, viewed as [rows x N, width] (grown to a whole chunk when too small): a
+        large tensor freshly allocated each call costs page faults."""
         while len(self._buffers) <= index:
-            self._buffers.append(torch.empty(0, dtype=self.fixed.dtype))
+            self._buffers.append(torch.empty(0))
         need = rows * self.n_samples * width
         if self._buffers[index].numel() < need:
-            self._buffers[index] = torch.empty(max(need, self.chunk * self.n_samples * width), dtype=self.fixed.dtype)
+            self._buffers[index] = torch.empty(max(need, self.chunk * self.n_samples * width))
         return self._buffers[index][:need].view(rows * self.n_samples, width)
 
     def _rows(self, u: torch.Tensor, vehicle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """NLL [K] and gradient [K, 3] of K rows: characters ``u`` [K, 3] of the vehicles ``vehicle`` [K]."""
         k, n = u.shape[0], self.n_samples
+        vehicle_np = vehicle.numpy()
         first = self._buffer(0, k, self.w_c.shape[0])
-        u_in = u @ self.w_c.T  # [K, H + 1]
-        n_vehicles = self.fixed.shape[0]
-        if k % n_vehicles == 0 and torch.equal(vehicle, self._every_vehicle.repeat(k // n_vehicles)):
-            # Whole restarts (the usual case): broadcast the fixed part instead of gathering it row by row.
-            torch.add(self.fixed, u_in.view(-1, n_vehicles, 1, u_in.shape[1]),
-                      out=first.view(-1, n_vehicles, n, u_in.shape[1]))
-        else:
-            torch.index_select(self.fixed, 0, vehicle, out=first.view(k, n, -1))
-            first.view(k, n, -1).add_(u_in.unsqueeze(1))
-        first.relu_()
-        activations = [first]  # each [K x N, width]
-        for i, (w, b) in enumerate(self.layers[:-1], start=1):
-            out, x = self._buffer(i, k, w.shape[0]), activations[-1]
-            out = torch.mm(x, w.T, out=out) if b is None else torch.addmm(b, x, w.T, out=out)
-            activations.append(out.relu_())
-        w_out, b_out = self.layers[-1]
-        pre = torch.mm(w_out, activations[-1].T)  # [2, K x N]: the long side last is the faster product here
-        if b_out is not None:
-            pre.add_(b_out.unsqueeze(1))
-        proto = pre.tanh_().view(-1, k, n)
-        nll, g_proto = self._per_sample(proto, vehicle)
-        # Backward, for the gradient in u alone: the gradient of each activation is ReLU-masked in place into
-        # the pre-activation's, and the next one down goes into the buffer of the activation just used up.
-        g = torch.mm(g_proto.view(-1, k * n).T, w_out, out=self._buffer(len(activations), k, w_out.shape[1]))
+        _first_layer(self.fixed, (u.float() @ self.w_c.T).contiguous().numpy(), vehicle_np, first.numpy())
+        activations = [first]  # each [K x N, width]; the last one without its bias or ReLU (the head's)
+        for i, (w_t, _, bias) in enumerate(self.hidden, start=1):
+            out = self._buffer(i, k, w_t.shape[1])
+            if i < len(self.hidden):
+                torch.addmm(bias, activations[-1], w_t, out=out).relu_()
+            else:
+                torch.mm(activations[-1], w_t, out=out)
+            activations.append(out)
+        nll = np.empty(k)
+        g = self._buffer(len(activations), k, activations[-1].shape[1])
+        _head(activations[-1].numpy(), self.head_bias, vehicle_np, self.w_out, self.b_out, self.kind, self.data,
+              self.feasible, self.sigma, nll, g.numpy())
+        # Backward, for the gradient in u alone: each layer's gradient goes into the buffer of the activation
+        # just used up, and is ReLU-masked in place (the first layer's by the masked sum).
         for i in range(len(activations) - 1, 0, -1):
-            torch.ops.aten.threshold_backward.grad_input(g, activations[i], 0.0, grad_input=g)
-            w = self.layers[i - 1][0]
+            w = self.hidden[i - 1][1]
             g = torch.mm(g, w, out=self._buffer(i, k, w.shape[1]))
-        torch.ops.aten.threshold_backward.grad_input(g, activations[0], 0.0, grad_input=g)
-        return nll, g.view(k, n, -1).sum(dim=1) @ self.w_c
+            if i > 1:
+                torch.ops.aten.threshold_backward.grad_input(g, activations[i - 1], 0.0, grad_input=g)
+        g_sum = np.empty((k, first.shape[1]), dtype=np.float32)
+        _masked_sum(g.numpy(), first.numpy(), n, g_sum)
+        return torch.from_numpy(nll).to(u.dtype), (torch.from_numpy(g_sum) @ self.w_c).to(u.dtype)
 
-    def _per_sample(self, proto: torch.Tensor, vehicle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(summed NLL [K], its gradient [2, K, N] in the network's pre-tanh outputs) from the proto-actions
-        ``proto`` [2, K, N] (acceleration, lane) of the vehicles ``vehicle`` [K]: the NLL of
-        :func:`continuous_nll` + :func:`discrete_nll`, differentiated by hand. The Gaussian density is
-        evaluated everywhere, then overwritten where a sample is censored or its cap uncertain (the
-        samples' flat indices are kept in :class:`_Rows`: a few percent of them, typically)."""
-        rows, sigma = self._rows_of(vehicle), self.sigma
-        s = rows.samples
-        mu, lane = proto[0], proto[1]
-        # The Gaussian density around the mean clamp(mu, lower, upper).
-        residual = torch.clamp(mu, s.accel_lower, s.accel_upper).sub_(s.accel_observed)
-        nll = (residual * residual).div_(2.0 * sigma**2).add_(self._log_norm)
-        g_mu = residual.mul_(rows.inside_mean(mu)).div_(sigma**2)
-        mu_flat, nll_flat, g_flat = mu.reshape(-1), nll.view(-1), g_mu.view(-1)
-        # Censored samples: -log Phi(z), whose derivative in z is -phi(z) / Phi(z).
-        for index, bound, sign in ((rows.upper_index, rows.upper_bound, 1.0),
-                                   (rows.lower_index, rows.lower_bound, -1.0)):
-            z = (mu_flat[index] - bound).mul_(sign / sigma)
-            log_phi = torch.special.log_ndtr(z)
-            nll_flat[index] = -log_phi
-            g_flat[index] = torch.exp(-0.5 * z * z - _HALF_LOG_2PI - log_phi).mul_(-sign / sigma)
-        # Uncertain caps: the better of censored at a and the density around max(mu, lower), and its slope.
-        index, a, lower = rows.uncertain_index, rows.uncertain_observed, rows.uncertain_lower
-        mu_u = mu_flat[index]
-        either, capped = capped_or_free(mu_u, a, lower, sigma)
-        z_at = (mu_u - a) / sigma
-        hazard_at = torch.exp(-0.5 * z_at * z_at - _HALF_LOG_2PI + either)  # where capped, either = -log Phi(z_at)
-        free_slope = (torch.maximum(mu_u, lower) - a) * (mu_u > lower) / sigma**2
-        nll_flat[index] = either
-        g_flat[index] = torch.where(capped, -hazard_at / sigma, free_slope)
-        # Lane changes: |observed - a_bar^d| where inconsistent.
-        inconsistent = ~lane_consistent(requested_lane_change(lane), s)
-        miss = s.lane_observed - lane
-        nll = torch.where(s.mask, nll.add_(miss.abs().mul_(inconsistent)), 0.0)
-        g_lane = torch.sign(miss).mul_(inconsistent).neg_()
-        g = torch.stack((g_mu, g_lane)).mul_(s.mask).mul_(1.0 - proto * proto)  # tanh
-        return nll.sum(dim=-1), g
+    def hessian(self, u: torch.Tensor) -> torch.Tensor:
+        """The 3x3 Hessians [V, 3, 3] in ``u`` of each vehicle's continuous NLL (the lane term left out, as
+        SPEC §8's standard errors have it) at ``u`` [V, 3], in float64. The ReLU layers are piecewise linear,
+        so the Hessian is ``sum_n l''(o_n) J_n J_n^T``: ``o_n`` the acceleration output before tanh,
+        ``J_n = d o_n / d u`` and ``l''`` the sample's NLL's second derivative in ``o_n``."""
+        f64 = torch.float64
+        w_c = self.w_c.to(f64)
+        hessians = []
+        for start in range(0, u.shape[0], self.chunk):
+            rows = slice(start, start + self.chunk)
+            activations = [torch.relu(torch.from_numpy(self.fixed[rows]).to(f64)
+                                      + (u[rows].to(f64) @ w_c.T).unsqueeze(1))]  # each [V, N, width]
+            for w_t, _, bias in self.hidden:
+                activations.append(torch.relu(activations[-1] @ w_t.to(f64) + bias.to(f64)))
+            w_out = torch.from_numpy(self.w_out[0]).to(f64)
+            mu = torch.tanh(activations[-1] @ w_out + float(self.b_out[0]))  # [V, N]
+            d1, d2 = self._accel_derivatives(mu, rows)
+            weight = d2 * (1.0 - mu * mu) ** 2 - 2.0 * mu * (1.0 - mu * mu) * d1  # d^2 l / d o^2, through tanh
+            g = (activations[-1] > 0) * w_out
+            for i in range(len(self.hidden), 0, -1):
+                g = (g @ self.hidden[i - 1][1].to(f64)) * (activations[i - 1] > 0)
+            jacobian = g @ w_c  # [V, N, 3]
+            hessians.append(torch.einsum("vn,vni,vnj->vij", weight, jacobian, jacobian))
+        return torch.cat(hessians)
 
-    def _rows_of(self, vehicle: torch.Tensor) -> _Rows:
-        """The samples of the vehicles ``vehicle`` [K] and what follows from them alone (kept while the same
-        rows are asked for)."""
-        key = tuple(vehicle.tolist())
-        if key not in self._rows_cache:
-            if len(self._rows_cache) >= 16:  # the rows still optimising changed: forget the older sets
-                self._rows_cache.clear()
-            s = self.samples
-            self._rows_cache[key] = _Rows.of(InferenceSamples(**{
-                name: getattr(s, name).index_select(0, vehicle) for name in s.__dataclass_fields__}), self.tol)
-        return self._rows_cache[key]
+    def _accel_derivatives(self, mu: torch.Tensor, rows: slice) -> tuple[torch.Tensor, torch.Tensor]:
+        """(dl/d mu, d^2 l / d mu^2) [V, N] of the continuous NLL l of each sample of the vehicles ``rows``,
+        by kind (0 for padding); mu in float64."""
+        kind = torch.from_numpy(self.kind[rows]).long()
+        a, lower, upper, bound = (torch.from_numpy(self.data[i, rows]) for i in range(4))
+        sigma = self.sigma
 
+        def censored(z: torch.Tensor, sign: float) -> tuple[torch.Tensor, torch.Tensor]:
+            """-log Phi(z) with z = sign (mu - b) / sigma: its derivatives in mu."""
+            hazard = torch.exp(-0.5 * z * z - _HALF_LOG_2PI - torch.special.log_ndtr(z))
+            return -sign * hazard / sigma, hazard * (z + hazard) / sigma**2
 
-@dataclass(frozen=True)
-class _Rows:
-    """Samples of some vehicles and what follows from them alone: the flat (row x sample) indices of the
-    samples censored at the upper bound (:func:`censoring`), at the lower bound, and with an uncertain cap
-    (:func:`ambiguous`), with their bounds and observations there."""
-
-    samples: InferenceSamples
-    upper_index: torch.Tensor
-    upper_bound: torch.Tensor
-    lower_index: torch.Tensor
-    lower_bound: torch.Tensor
-    uncertain_index: torch.Tensor
-    uncertain_observed: torch.Tensor
-    uncertain_lower: torch.Tensor
-
-    @classmethod
-    def of(cls, samples: InferenceSamples, tol: float) -> _Rows:
-        at_upper, at_lower = censoring(samples, tol)
-        upper = at_upper.view(-1).nonzero().squeeze(1)
-        lower = at_lower.view(-1).nonzero().squeeze(1)
-        uncertain = ambiguous(samples, at_lower, tol).view(-1).nonzero().squeeze(1)
-        a, low = samples.accel_observed.reshape(-1), samples.accel_lower.reshape(-1)
-        return cls(samples, upper, samples.accel_upper.reshape(-1)[upper], lower, low[lower],
-                   uncertain, a[uncertain], low[uncertain])
-
-    def inside_mean(self, mu: torch.Tensor) -> torch.Tensor:
-        """Where the model mean clamp(mu, lower, upper) is mu itself (its derivative in mu is 1)."""
-        return (mu > self.samples.accel_lower) & (mu < self.samples.accel_upper)
+        inside = ((mu > lower) & (mu < upper)).to(mu.dtype)
+        d1 = (torch.clamp(mu, lower, upper) - a) * inside / sigma**2
+        d2 = inside / sigma**2
+        up1, up2 = censored(torch.where(kind == AT_UPPER, mu - bound, 0.0) / sigma, 1.0)
+        low1, low2 = censored(torch.where(kind == AT_LOWER, bound - mu, 0.0) / sigma, -1.0)
+        capped1, capped2 = censored(torch.where(kind == UNCERTAIN, mu - a, 0.0) / sigma, 1.0)
+        floor = torch.where(kind == UNCERTAIN, bound, -torch.inf)
+        mean = torch.maximum(mu, floor)
+        free = 0.5 * math.log(2.0 * math.pi * sigma**2) + (a - mean) ** 2 / (2.0 * sigma**2)
+        capped = (kind == UNCERTAIN) & (-torch.special.log_ndtr((mu - a) / sigma) < free)
+        free_inside = (mu > floor).to(mu.dtype)
+        cases = [(kind == AT_UPPER, up1, up2), (kind == AT_LOWER, low1, low2),
+                 (capped, capped1, capped2),
+                 ((kind == UNCERTAIN) & ~capped, (mean - a) * free_inside / sigma**2, free_inside / sigma**2),
+                 (kind == PADDING, torch.zeros_like(mu), torch.zeros_like(mu))]
+        for where, first, second in cases:
+            d1, d2 = torch.where(where, first, d1), torch.where(where, second, d2)
+        return d1, d2
