@@ -32,6 +32,7 @@ from character_rl.inference.estimator import (
     estimate_characters,
     samples_from_trajectories,
     standard_errors,
+    state_error_covariance,
 )
 from character_rl.inference.export import (
     ESTIMATE_COLUMNS,
@@ -163,6 +164,26 @@ def test_standard_errors_invert_a_positive_definite_hessian() -> None:
     se, ok = standard_errors(h)
     np.testing.assert_allclose(se, [[0.5, 1.0, 2.0]])
     assert ok.all()
+
+
+def test_standard_errors_add_the_states_error_through_the_inverse_curvature() -> None:
+    h = np.diag([4.0, 1.0, 0.25])[None]
+    state = np.diag([16.0, 0.0, 0.0])[None]  # var(c1) = 1/4 + (1/4) 16 (1/4) = 1.25
+    se, ok = standard_errors(h, state)
+    np.testing.assert_allclose(se, [[np.sqrt(1.25), 1.0, 2.0]])
+    assert ok.all()
+
+
+def test_state_error_covariance_shares_one_offset_per_segment_and_value() -> None:
+    mixed = torch.zeros(1, 3, OBS_DIM, 3, dtype=torch.float64)
+    mixed[0, :, 1, 0] = torch.tensor([1.0, 2.0, 3.0])  # value 1 moves the c1 gradient
+    mixed[0, :, 2, 1] = torch.tensor([1.0, 1.0, 1.0])  # value 2 moves the c2 gradient
+    std = torch.full((1, 3, OBS_DIM), 0.5)
+    segment = torch.zeros(1, 3, OBS_DIM, dtype=torch.long)
+    segment[0, 2, :] = 1  # the last sample starts a new segment
+    cov = state_error_covariance(mixed, std, segment)[0]
+    # value 1: (1 + 2) 0.5 = 1.5 and 3 x 0.5 = 1.5 -> 4.5; value 2: 2 x 0.5 = 1 and 0.5 -> 1.25
+    np.testing.assert_allclose(cov, np.diag([4.5, 1.25, 0.0]))
 
 
 def test_standard_errors_of_a_flat_direction_are_inf_only_where_it_reaches() -> None:

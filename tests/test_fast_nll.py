@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 
 import pytest
 import torch
@@ -98,6 +99,15 @@ def test_hessian_equals_autograd_twice_through_the_reference(hidden: tuple[int, 
     (grad,) = torch.autograd.grad(total, c, create_graph=True)
     expected = torch.stack([torch.autograd.grad(grad[:, k].sum(), c, retain_graph=True)[0] for k in range(3)], dim=1)
     du_dc = 2.0 / (high - low)
-    hessian = ActorNLL(actor, samples, 0.4, 1e-3, max_buffer_rows=2 * 40).hessian(u)  # in chunks of 2 vehicles
+    obs = samples64.obs_scaled.clone().requires_grad_(True)
+    total = negative_log_likelihood(actor64, c, dataclasses.replace(samples64, obs_scaled=obs), SPACE, 0.4, 1e-3,
+                                    include_discrete=False).sum()
+    (grad,) = torch.autograd.grad(total, c, create_graph=True)
+    expected_mixed = torch.stack([torch.autograd.grad(grad[:, k].sum(), obs, retain_graph=True)[0]
+                                  for k in range(3)], dim=-1)  # [V, N, 14, 3]
+    fn = ActorNLL(actor, samples, 0.4, 1e-3, max_buffer_rows=2 * 40)  # in chunks of 2 vehicles
+    hessian, mixed = fn.hessian(u, mixed=True)
     torch.testing.assert_close(hessian * du_dc[:, None] * du_dc[None, :], expected, rtol=1e-6, atol=1e-8)
-    assert expected.abs().max() > 1e-2
+    torch.testing.assert_close(mixed * du_dc, expected_mixed, rtol=1e-6, atol=1e-8)
+    assert expected.abs().max() > 1e-2 and expected_mixed.abs().max() > 1e-2
+    assert fn.hessian(u)[1] is None

@@ -104,6 +104,7 @@ def test_masked_padding_changes_neither_the_nll_nor_its_gradient() -> None:
         **{
             name: torch.cat((getattr(real, name), getattr(garbage, name)), dim=1)
             for name in InferenceSamples.__dataclass_fields__
+            if getattr(real, name) is not None
         }
     )
     padded = InferenceSamples(**{**padded.__dict__, "mask": torch.tensor([[True] * 3 + [False] * 2])})

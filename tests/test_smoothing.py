@@ -5,10 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+import torch
+from torch import nn
 
 from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM, OBS_NAMES, CharacterSpace
 from character_rl.env.observation import ring_observations, scale_observation
-from character_rl.inference.estimator import samples_from_trajectories
+from character_rl.inference.estimator import EstimatorConfig, _curvatures, samples_from_trajectories
 from character_rl.inference.record import recordings_frame
 from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, STATE_STD_COLUMNS, TrajectoryMeta
 from character_rl.inference.smoothing import (
@@ -21,6 +23,7 @@ from character_rl.inference.smoothing import (
     _noise_variance,
     smooth_trajectories,
 )
+from character_rl.rl.networks import Actor
 from character_rl.rl.rollout import Recording
 
 DT = 0.1
@@ -131,12 +134,24 @@ def test_each_series_gets_its_own_likeliest_jerk() -> None:
     assert choice.tolist() == [0, 2]
 
 
+def test_own_speed_std_is_the_offsets_noise_std_over_the_root_of_the_samples() -> None:
+    rng = np.random.default_rng(3)
+    v_true = np.full(400, 5.0)
+    out = smooth_trajectories(single_lane_table(v_true + rng.normal(0.0, 0.2, 400), np.zeros(400)), ONE_LANE)
+    assert (out["sd_v"] == out["sd_v"].iloc[0]).all()  # one offset, one std, for the whole series
+    assert 0.7 * 0.2 / 20.0 < out["sd_v"].iloc[0] < 1.3 * 0.2 / 20.0
+    assert abs(out["o_v"].iloc[0] - 5.0) < 3.0 * out["sd_v"].iloc[0]
+
+
 def test_a_jump_of_the_gap_starts_a_new_segment() -> None:
     """A leader 20 m ahead is replaced by one 60 m ahead (same speed): neither side is smeared."""
     gap = np.where(np.arange(200) < 100, 20.0, 60.0)
     out = smooth_trajectories(_slot_table(gap, np.random.default_rng(2)), META)
     assert np.abs(out["o_dp_lS"] - gap).max() < 1.5
     assert np.abs(out["o_dp_lS"] - gap).mean() < 0.5
+    segment = out["seg_lS"].to_numpy()  # numbered from 0, one more from the jump on
+    assert segment[0] == 0 and (np.diff(segment) >= 0).all() and segment[-1] >= 1
+    assert (segment[110:] == segment[-1]).all() and (segment[:90] < segment[-1]).all()
     exact = _slot_table(gap, np.random.default_rng(2), noise=0.0)  # noise-free: the jump stays where it is
     out = smooth_trajectories(exact, META)
     np.testing.assert_allclose(out[list(OBS_PHYS_COLUMNS)], exact[list(OBS_PHYS_COLUMNS)], atol=1e-6)
@@ -253,3 +268,33 @@ def test_missing_or_non_finite_columns_are_rejected() -> None:
     table.loc[2, "o_v"] = np.nan
     with pytest.raises(ValueError, match="finite"):
         smooth_trajectories(table, ONE_LANE)
+
+
+class _AutogradActor(nn.Module):
+    """The same network, not an :class:`Actor`: the estimator takes its autograd path."""
+
+    def __init__(self, actor: Actor) -> None:
+        super().__init__()
+        self.actor = actor
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.actor(x)
+
+
+def test_smoothed_states_give_the_standard_errors_a_state_term_by_hand_and_by_autograd() -> None:
+    noisy = recordings_frame([ring_recording(steps=150)], META, noise_std=0.05, seed=6)
+    target = samples_from_trajectories(noisy, META, smoother=smooth_trajectories)
+    std = target.samples.obs_std
+    assert std is not None and (std[..., I_V] > 0).all() and (std[..., I_DP] > 0).any()
+    assert (std[..., I_K] == 0).all() and (target.samples.obs_segment[..., I_V] == 0).all()
+    actor = Actor((16, 16), generator=torch.Generator().manual_seed(3)).requires_grad_(False)
+    c_hat = np.tile([1.0, 0.5, 1.5], (target.samples.n_vehicles, 1))
+    space = CharacterSpace()
+    hessian, state = _curvatures(actor, c_hat, target.samples, space, EstimatorConfig())
+    hessian_ag, state_ag = _curvatures(_AutogradActor(actor), c_hat, target.samples, space, EstimatorConfig())
+    np.testing.assert_allclose(hessian, hessian_ag, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(state, state_ag, rtol=1e-5, atol=1e-12)
+    assert np.abs(state).max() > 1e-5
+    exact = samples_from_trajectories(recordings_frame([ring_recording(steps=150)], META), META)
+    assert exact.samples.obs_std is None
+    assert _curvatures(actor, c_hat, exact.samples, space, EstimatorConfig())[1] is None

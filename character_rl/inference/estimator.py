@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import math
 import warnings
 from collections.abc import Callable, Iterator, Sequence
@@ -70,6 +71,7 @@ from character_rl.env.layout import (
     LEADER_LEFT,
     LEADER_RIGHT,
     LEADER_SAME,
+    OBS_DIM,
     OBS_NAMES,
     CharacterSpace,
 )
@@ -80,6 +82,8 @@ from character_rl.inference.schema import (
     CHARACTER_COLUMNS,
     OBS_PHYS_COLUMNS,
     OBS_SCALED_COLUMNS,
+    SEGMENT_COLUMNS,
+    SPEED_STD_COLUMN,
     STATE_STD_COLUMNS,
     TrajectoryMeta,
 )
@@ -88,7 +92,8 @@ from character_rl.rl.networks import Actor
 Smoother = Callable[[pd.DataFrame, TrajectoryMeta], pd.DataFrame]
 """Hook for noisy observations (SPEC §8, errors in variables): a function returning the trajectory table
 with its ``o_*`` and ``s_*`` columns replaced by smoothed estimates, and optionally their std in
-``STATE_STD_COLUMNS`` (:func:`character_rl.inference.smoothing.smooth_trajectories` is one)."""
+``STATE_STD_COLUMNS`` and ``SPEED_STD_COLUMN`` with the segments in ``SEGMENT_COLUMNS``
+(:func:`character_rl.inference.smoothing.smooth_trajectories` is one)."""
 
 
 @dataclass(frozen=True)
@@ -320,33 +325,74 @@ def _optimise(
     return trace
 
 
-def _hessians(
+def _curvatures(
     actor: nn.Module, c_hat: np.ndarray, samples: InferenceSamples, space: CharacterSpace, config: EstimatorConfig
-) -> np.ndarray:
-    """The 3x3 Hessians [V, 3, 3] of each vehicle's continuous NLL in c at ``c_hat``, in float64: for the
-    toolkit's own actor from :meth:`ActorNLL.hessian <character_rl.inference.fast_nll.ActorNLL.hessian>`
-    (one pass, 20x faster), for any other module by autograd twice through the reference NLL."""
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """At ``c_hat``, in float64: the 3x3 Hessians [V, 3, 3] of each vehicle's continuous NLL in c, and where
+    the states are estimates (``samples.obs_std``) the covariance [V, 3, 3] of the NLL's gradient that their
+    errors cause (:func:`state_error_covariance`), else None. For the toolkit's own actor from
+    :meth:`ActorNLL.hessian <character_rl.inference.fast_nll.ActorNLL.hessian>` (one pass, 20x faster), for any
+    other module by autograd twice through the reference NLL."""
     if isinstance(actor, Actor):
         u = torch.as_tensor(space.scale(c_hat), dtype=torch.float64)
         du_dc = torch.as_tensor(2.0 / (space.high_array - space.low_array))
-        h_u = ActorNLL(actor, samples, config.sigma, config.cap_tol).hessian(u)
-        return (h_u * du_dc[:, None] * du_dc[None, :]).numpy()
-    actor64 = copy.deepcopy(actor).to(torch.float64)
+        h_u, mixed_u = ActorNLL(actor, samples, config.sigma, config.cap_tol).hessian(
+            u, mixed=samples.obs_std is not None)
+        hessian, mixed = h_u * du_dc[:, None] * du_dc[None, :], None if mixed_u is None else mixed_u * du_dc
+    else:
+        hessian, mixed = _autograd_curvatures(actor, c_hat, samples, space, config)
+    state = None if mixed is None else state_error_covariance(mixed, samples.obs_std, samples.obs_segment)
+    return hessian.numpy(), state
+
+
+def _autograd_curvatures(
+    actor: nn.Module, c_hat: np.ndarray, samples: InferenceSamples, space: CharacterSpace, config: EstimatorConfig
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(Hessians [V, 3, 3], mixed second derivatives [V, N, 14, 3] in (observation, c) or None) by autograd."""
     samples64 = samples.to(torch.float64)
+    if samples.obs_std is not None:
+        samples64 = dataclasses.replace(samples64, obs_scaled=samples64.obs_scaled.clone().requires_grad_(True))
     c = torch.as_tensor(c_hat, dtype=torch.float64).clone().requires_grad_(True)
     total = negative_log_likelihood(
-        actor64, c, samples64, space, config.sigma, config.cap_tol, include_discrete=False
+        copy.deepcopy(actor).to(torch.float64), c, samples64, space, config.sigma, config.cap_tol,
+        include_discrete=False,
     ).sum()
     (grad,) = torch.autograd.grad(total, c, create_graph=True)
     if not grad.requires_grad:  # the NLL is linear in c: no curvature at all
-        return np.zeros((c.shape[0], 3, 3))
-    rows = [torch.autograd.grad(grad[:, k].sum(), c, retain_graph=True, allow_unused=True)[0] for k in range(3)]
-    rows = [torch.zeros_like(c) if r is None else r for r in rows]
-    return torch.stack(rows, dim=1).detach().numpy()
+        zero = torch.zeros(c.shape[0], 3, 3, dtype=torch.float64)
+        return zero, None if samples.obs_std is None else torch.zeros((*samples.obs_scaled.shape, 3))
+    wrt = (c,) if samples.obs_std is None else (c, samples64.obs_scaled)
+    rows = [torch.autograd.grad(grad[:, k].sum(), wrt, retain_graph=True, allow_unused=True) for k in range(3)]
+    hessian = torch.stack([torch.zeros_like(c) if r[0] is None else r[0] for r in rows], dim=1)
+    if samples.obs_std is None:
+        return hessian.detach(), None
+    obs = samples64.obs_scaled
+    return hessian.detach(), torch.stack([torch.zeros_like(obs) if r[1] is None else r[1] for r in rows], -1)
 
 
-def standard_errors(hessians: np.ndarray, rel_tol: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
-    """(se [V, 3], ok [V]) from NLL Hessians [V, 3, 3]: ``sqrt(diag(H^-1))`` on the well-curved eigenspace.
+def state_error_covariance(mixed: torch.Tensor, obs_std: torch.Tensor, obs_segment: torch.Tensor) -> np.ndarray:
+    """The covariance [V, 3, 3] of the NLL's gradient in c caused by errors of estimated states.
+
+    ``mixed`` [V, N, 14, 3]: d^2 l_n / (d o_nj d c) per sample n and observation value j; ``obs_std``
+    [V, N, 14]: each value's std; ``obs_segment`` [V, N, 14]: the stretch over which its error is one shared
+    offset. A smoother's error in a segment is dominated by its level, so each (value, segment) gets one
+    unit normal z: the gradient moves by ``Q = sum_n mixed_nj std_nj`` times z, and the covariance is
+    ``sum Q Q^T`` over (value, segment). The estimate then moves by ``-H^-1 Q z`` (the delta method;
+    :func:`standard_errors` adds ``H^-1 (sum Q Q^T) H^-1`` to the curvature's ``H^-1``)."""
+    v, n = obs_std.shape[:2]
+    weighted = (mixed * obs_std.to(mixed.dtype).unsqueeze(-1)).reshape(v, n * OBS_DIM, 3)
+    segment = obs_segment.long()
+    key = (segment * OBS_DIM + torch.arange(OBS_DIM)).reshape(v, n * OBS_DIM)  # one group per (segment, value)
+    q = torch.zeros(v, int(key.max()) + 1 if key.numel() else 1, 3, dtype=mixed.dtype)
+    q.scatter_add_(1, key.unsqueeze(-1).expand(-1, -1, 3), weighted)
+    return torch.einsum("vgi,vgj->vij", q, q).numpy()
+
+
+def standard_errors(hessians: np.ndarray, state_covariance: np.ndarray | None = None,
+                    rel_tol: float = 1e-8) -> tuple[np.ndarray, np.ndarray]:
+    """(se [V, 3], ok [V]) from NLL Hessians [V, 3, 3]: ``sqrt(diag(H^-1 + H^-1 S H^-1))`` on the well-curved
+    eigenspace, ``S`` [V, 3, 3] the gradient's covariance from the states' errors
+    (:func:`state_error_covariance`; None: exact states, ``sqrt(diag(H^-1))``).
 
     An eigenvalue below ``rel_tol`` times the largest |eigenvalue| is a flat (or negative) direction: every
     component with a share in it gets ``inf``. A non-finite Hessian gives NaN. ``ok`` is False in both cases.
@@ -357,7 +403,12 @@ def standard_errors(hessians: np.ndarray, rel_tol: float = 1e-8) -> tuple[np.nda
     eigenvalues, vectors = np.linalg.eigh(h)
     scale = np.maximum(np.abs(eigenvalues).max(axis=1, keepdims=True), np.finfo(np.float64).tiny)
     curved = eigenvalues > rel_tol * scale  # [V, 3]
-    variance = np.einsum("vkj,vj->vk", vectors**2, np.where(curved, 1.0 / np.where(curved, eigenvalues, 1.0), 0.0))
+    inverse = np.where(curved, 1.0 / np.where(curved, eigenvalues, 1.0), 0.0)
+    pseudo = np.einsum("vkj,vj,vlj->vkl", vectors, inverse, vectors)  # H^-1 on the curved eigenspace
+    covariance = pseudo
+    if state_covariance is not None:
+        covariance = pseudo + pseudo @ np.nan_to_num(np.asarray(state_covariance, dtype=np.float64)) @ pseudo
+    variance = np.maximum(np.diagonal(covariance, axis1=1, axis2=2), 0.0)
     flat_share = np.einsum("vkj,vj->vk", vectors**2, (~curved).astype(np.float64)) > 1e-12
     se = np.where(flat_share, np.inf, np.sqrt(variance))
     se[~finite] = np.nan
@@ -380,7 +431,7 @@ def estimate_characters(
         best = trace.best.argmin(dim=0)  # [V]
         cols = torch.arange(samples.n_vehicles)
         c_hat = _unscale(trace.best_u[best, cols], character_space).numpy().astype(np.float64)
-        se, ok = standard_errors(_hessians(actor, c_hat, samples, character_space, config))
+        se, ok = standard_errors(*_curvatures(actor, c_hat, samples, character_space, config))
     if (n_bad := int((~ok).sum())) > 0:
         warnings.warn(
             f"character inference: the curvature of {n_bad} of {ok.size} vehicle(s) is flat, not positive or "
@@ -486,6 +537,28 @@ def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: Estimator
     return upper, upper_low, lower, feasible
 
 
+def _state_errors(rows: pd.DataFrame, meta: TrajectoryMeta,
+                  pad: Callable[[np.ndarray, object], torch.Tensor]) -> dict[str, torch.Tensor]:
+    """``obs_std`` and ``obs_segment`` of :class:`InferenceSamples` from the smoother's columns (scaled units;
+    the own speed's error one offset per series, each slot's one per segment), or nothing where the rows
+    lack them (exact states)."""
+    needed = [*STATE_STD_COLUMNS, SPEED_STD_COLUMN, *SEGMENT_COLUMNS]
+    if not set(needed) <= set(rows.columns):
+        return {}
+    values = rows[needed].to_numpy(dtype=np.float64)
+    if not (np.isfinite(values) & (values >= 0)).all():
+        raise ValueError(f"trajectories: the smoother's columns {needed} must be finite and >= 0")
+    std = np.zeros((len(rows), OBS_DIM))
+    segment = np.zeros((len(rows), OBS_DIM), dtype=np.int64)
+    std[:, I_V] = rows[SPEED_STD_COLUMN].to_numpy() / meta.v_max_mps
+    for slot, column in enumerate(SEGMENT_COLUMNS):
+        for block, scale in ((I_DV, meta.v_max_mps), (I_DP, meta.sensing_range_m)):
+            i = block.start + slot
+            std[:, i] = rows[f"sd_{OBS_NAMES[i]}"].to_numpy() / scale
+            segment[:, i] = rows[column].to_numpy()
+    return {"obs_std": pad(std.astype(np.float32), 0.0), "obs_segment": pad(segment, 0)}
+
+
 def _padder(vehicle: np.ndarray, position: np.ndarray, n_vehicles: int) -> Callable[[np.ndarray, object], torch.Tensor]:
     """A function scattering per-row values [n, ...] into a padded tensor [V, N_max, ...] (``fill`` elsewhere)."""
     shape = (n_vehicles, int(position.max()) + 1)
@@ -532,6 +605,7 @@ def samples_from_trajectories(
         lane_observed=pad(rows["lane_change_observed"].to_numpy().astype(f32), 0.0),
         lane_feasible=pad(feasible, False),
         mask=pad(np.ones(len(rows), dtype=bool), False),
+        **_state_errors(rows, meta, pad),
     )
     truth = rows.groupby("vehicle_id", sort=False)[list(CHARACTER_COLUMNS)].last().reindex(ids).to_numpy()
     return TargetSamples(episode=chosen, vehicle_ids=ids, samples=samples, truth=truth.astype(np.float64))

@@ -204,6 +204,7 @@ class ActorNLL:
         self.fixed = torch.addmm(first[:, _BIAS], obs.reshape(-1, OBS_DIM), first[:, _OBS].T).view(
             *obs.shape[:2], -1).addcmul_(v.unsqueeze(-1), first[:, _V]).numpy()  # [V, N, H]
         self.w_c = first[:, _C].contiguous()  # [H, 3]
+        self.w_obs = first[:, _OBS].contiguous()  # [H, 14]
         # Hidden layers after the first: (W^T for the forward product, W for the backward one, bias).
         self.hidden = [(layer[:, 1:].T.contiguous(), layer[:, 1:].contiguous(), layer[:, 0].contiguous())
                        for layer in layers[1:-1]]
@@ -276,14 +277,16 @@ class ActorNLL:
         _masked_sum(g.numpy(), first.numpy(), n, g_sum)
         return torch.from_numpy(nll).to(u.dtype), (torch.from_numpy(g_sum) @ self.w_c).to(u.dtype)
 
-    def hessian(self, u: torch.Tensor) -> torch.Tensor:
-        """The 3x3 Hessians [V, 3, 3] in ``u`` of each vehicle's continuous NLL (the lane term left out, as
-        SPEC §8's standard errors have it) at ``u`` [V, 3], in float64. The ReLU layers are piecewise linear,
-        so the Hessian is ``sum_n l''(o_n) J_n J_n^T``: ``o_n`` the acceleration output before tanh,
-        ``J_n = d o_n / d u`` and ``l''`` the sample's NLL's second derivative in ``o_n``."""
+    def hessian(self, u: torch.Tensor, mixed: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """At ``u`` [V, 3], in float64: the 3x3 Hessians [V, 3, 3] in ``u`` of each vehicle's continuous NLL (the
+        lane term left out, as SPEC §8's standard errors have it), and with ``mixed`` the per-sample second
+        derivatives [V, N, 14, 3] in (scaled observation value, u), else None. The ReLU layers are piecewise
+        linear, so with ``o_n`` the acceleration output before tanh, ``l''_n`` the sample's NLL's second
+        derivative in it and ``J_n`` the gradient of ``o_n`` in u (``K_n``: in the observation), the Hessian is
+        ``sum_n l''_n J_n J_n^T`` and the mixed derivative ``l''_n K_n J_n^T``."""
         f64 = torch.float64
-        w_c = self.w_c.to(f64)
-        hessians = []
+        w_c, w_obs = self.w_c.to(f64), self.w_obs.to(f64)
+        hessians, mixed_parts = [], []
         for start in range(0, u.shape[0], self.chunk):
             rows = slice(start, start + self.chunk)
             activations = [torch.relu(torch.from_numpy(self.fixed[rows]).to(f64)
@@ -299,7 +302,9 @@ class ActorNLL:
                 g = (g @ self.hidden[i - 1][1].to(f64)) * (activations[i - 1] > 0)
             jacobian = g @ w_c  # [V, N, 3]
             hessians.append(torch.einsum("vn,vni,vnj->vij", weight, jacobian, jacobian))
-        return torch.cat(hessians)
+            if mixed:
+                mixed_parts.append(torch.einsum("vn,vnj,vni->vnji", weight, g @ w_obs, jacobian))
+        return torch.cat(hessians), torch.cat(mixed_parts) if mixed else None
 
     def _accel_derivatives(self, mu: torch.Tensor, rows: slice) -> tuple[torch.Tensor, torch.Tensor]:
         """(dl/d mu, d^2 l / d mu^2) [V, N] of the continuous NLL l of each sample of the vehicles ``rows``,

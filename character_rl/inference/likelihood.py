@@ -60,6 +60,10 @@ class InferenceSamples:
     lane_feasible: torch.Tensor  # [V, N, 2] bool
     mask: torch.Tensor  # [V, N] bool: a real sample (False: padding)
     accel_upper_low: torch.Tensor | None = None  # [V, N] lowest plausible cap (None: accel_upper, exact)
+    # Estimated states (None: exact): the std of each observation value [V, N, 14] (scaled units) and the
+    # number of the stretch [V, N, 14] over which its error is one shared offset (the smoother's segments).
+    obs_std: torch.Tensor | None = None
+    obs_segment: torch.Tensor | None = None
 
     def __post_init__(self) -> None:
         if self.accel_upper_low is None:
@@ -67,7 +71,11 @@ class InferenceSamples:
         shape = tuple(self.mask.shape)
         if len(shape) != 2:
             raise ValueError(f"samples.mask must be [V, N], got {shape}")
+        if (self.obs_std is None) != (self.obs_segment is None):
+            raise ValueError("samples.obs_std and samples.obs_segment come together: give both or neither")
+        optional = {} if self.obs_std is None else {"obs_std": (*shape, OBS_DIM), "obs_segment": (*shape, OBS_DIM)}
         expected = {
+            **optional,
             "obs_scaled": (*shape, OBS_DIM),
             "lane_feasible": (*shape, 2),
             **{
@@ -92,7 +100,8 @@ class InferenceSamples:
     def to(self, dtype: torch.dtype) -> InferenceSamples:
         """A copy with the floating-point tensors in ``dtype`` (masks and feasibility stay bool)."""
         fields = {name: getattr(self, name) for name in self.__dataclass_fields__}
-        return InferenceSamples(**{k: v.to(dtype) if v.is_floating_point() else v for k, v in fields.items()})
+        return InferenceSamples(**{k: v.to(dtype) if v is not None and v.is_floating_point() else v
+                                   for k, v in fields.items()})
 
 
 def scale_character(c: torch.Tensor, space: CharacterSpace) -> torch.Tensor:

@@ -50,6 +50,12 @@ CHARACTER_COLUMNS: tuple[str, ...] = ("c1", "c2", "c3")
 STATE_STD_COLUMNS: tuple[str, ...] = tuple(
     f"sd_{name}" for kind in ("dp_", "dv_") for name in OBS_NAMES if name.startswith(kind)
 )
+# Also written by the smoother: the std (m/s) of the own speed, whose one error is the offset shared by the
+# whole series, and per neighbour slot the number of its segment within the series (``seg_<slot>``, 0, 1, ...:
+# a new segment where the neighbour changes), inside which the smoothed gap's and relative speed's errors are
+# taken as one shared offset by the standard errors.
+SPEED_STD_COLUMN = "sd_v"
+SEGMENT_COLUMNS: tuple[str, ...] = tuple(f"seg_{name[3:]}" for name in OBS_NAMES if name.startswith("dp_"))
 TRAJECTORY_COLUMNS: tuple[str, ...] = (
     *KEY_COLUMNS,
     *OBS_PHYS_COLUMNS,

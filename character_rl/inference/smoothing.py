@@ -80,7 +80,14 @@ from character_rl.env.layout import (
     OBS_DIM,
 )
 from character_rl.env.observation import scale_observation
-from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, STATE_STD_COLUMNS, TrajectoryMeta
+from character_rl.inference.schema import (
+    OBS_PHYS_COLUMNS,
+    OBS_SCALED_COLUMNS,
+    SEGMENT_COLUMNS,
+    SPEED_STD_COLUMN,
+    STATE_STD_COLUMNS,
+    TrajectoryMeta,
+)
 
 _SLOT_SIGN = np.where(np.isin(np.arange(6), (LEADER_LEFT, LEADER_SAME, LEADER_RIGHT)), 1.0, -1.0)
 _SLOT_LEFT = np.isin(np.arange(6), (LEADER_LEFT, FOLLOWER_LEFT))
@@ -414,8 +421,10 @@ def _given_std(config: SmootherConfig, scale: float) -> float | None:
 
 
 def _smooth_speed(obs: np.ndarray, accel: np.ndarray, rows: _Series, meta: TrajectoryMeta,
-                  config: SmootherConfig) -> np.ndarray:
-    """Own speed [T, S] (m/s): the integrated acceleration [T, S] (m/s^2) plus the offset of each series."""
+                  config: SmootherConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Own speed [T, S] (m/s): the integrated acceleration [T, S] (m/s^2) plus the offset of each series; and
+    the offset's std [S] (m/s): the noise std over the root of the samples it is the mean of (the median's
+    is sqrt(pi / 2) times that)."""
     integral = np.zeros_like(accel)
     integral[1:] = np.cumsum(accel[:-1] * meta.dt_s, axis=0)
     residual = np.where(rows.valid, obs[..., I_V] - integral, np.nan)
@@ -430,7 +439,8 @@ def _smooth_speed(obs: np.ndarray, accel: np.ndarray, rows: _Series, meta: Traje
     lowest = np.where(rows.valid, -integral, -np.inf).max(axis=0)  # v >= 0 at every step
     highest = np.where(rows.valid, meta.v_max_mps - integral, np.inf).min(axis=0)  # v <= v_max at every step
     offset = np.where(lowest <= highest, np.clip(offset, lowest, highest), offset)
-    return np.maximum(integral + offset, 0.0)
+    n = np.where(count > 0, count, rows.valid.sum(axis=0) / (np.pi / 2))
+    return np.maximum(integral + offset, 0.0), std / np.sqrt(np.maximum(n, 1.0))
 
 
 def _slot_noise(y: np.ndarray, b: np.ndarray, start: np.ndarray, meta: TrajectoryMeta,
@@ -496,7 +506,7 @@ def smooth_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, config: Smoother
     rows = _Series.of(df)
     obs = rows.pad(df[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64))
     accel = rows.pad(df["accel_observed_mps2"].to_numpy(dtype=np.float64))
-    speed = _smooth_speed(obs, accel, rows, meta, config)
+    speed, speed_std = _smooth_speed(obs, accel, rows, meta, config)
     gap, rate, std, since = _smooth_slots(obs, accel, rows.first, meta, config)
     lane = obs[..., I_K, None]
     wall = (_SLOT_LEFT & (lane >= meta.n_lanes - 1)) | (_SLOT_RIGHT & (lane <= 0))
@@ -515,4 +525,10 @@ def smooth_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, config: Smoother
     spread = np.zeros((len(df), 6, 2))
     rows.unpad(np.where(known, 0.0, std), spread)
     out[list(STATE_STD_COLUMNS)] = spread.transpose(0, 2, 1).reshape(len(df), -1)
+    speed_spread = np.zeros(len(df))
+    rows.unpad(np.broadcast_to(speed_std, speed.shape), speed_spread)
+    out[SPEED_STD_COLUMN] = speed_spread
+    segment = np.zeros((len(df), 6), dtype=np.int64)
+    rows.unpad(np.cumsum(since == 0, axis=0) - 1, segment)
+    out[list(SEGMENT_COLUMNS)] = segment
     return out
