@@ -13,7 +13,8 @@ Standard errors come from the curvature of the continuous (Gaussian/censored) pa
 estimate: ``se_k = sqrt((H^-1)_kk)``. The discrete part is a piecewise-linear penalty, not a density, and
 carries no curvature information. Directions in which H is flat or not positive (a ridge, an estimate on
 the boundary of C) give ``se = inf`` for every component they involve and ``hessian_ok = False``; a
-non-finite H gives NaN.
+non-finite H gives NaN. Where the states are the smoother's estimates (``samples.obs_std``), their errors are
+added by the delta method, ``se_k = sqrt((H^-1 + H^-1 S H^-1)_kk)`` (:func:`state_error_covariance`).
 
 Defaults were measured on the synthetic setup of ``tests/test_estimator.py`` (``synthetic_trajectories``:
 iid observations driven through the real safety layer, which caps about 20 % of the accelerations) with a
@@ -158,7 +159,7 @@ class EstimateResult:
     """Per-vehicle estimates ([V] or [V, 3] arrays); ``restart_*`` hold every restart ([R, V, ...])."""
 
     c_hat: np.ndarray  # [V, 3] best estimate inside C
-    se: np.ndarray  # [V, 3] curvature standard errors (inf: flat direction, NaN: non-finite curvature)
+    se: np.ndarray  # [V, 3] standard errors: curvature (+ the states' errors) (inf: flat, NaN: non-finite)
     nll_per_sample: np.ndarray  # [V] NLL of the best restart / n_samples
     n_samples: np.ndarray  # [V] int
     iterations: np.ndarray  # [V] int, Adam steps the best restart took
