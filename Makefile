@@ -33,7 +33,7 @@ test: install-dev
 	$(BIN)/python -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
 lint: install-dev
-	$(BIN)/ruff check character_rl tests benchmarks
+	$(BIN)/ruff check character_rl tests benchmarks runners
 
 bench: install
 	$(BIN)/python benchmarks/sim_step.py
