@@ -16,7 +16,7 @@ only the three character inputs changing. So:
   :func:`~character_rl.inference.likelihood.discrete_nll` (censoring, uncertain caps and lane consistency:
   the samples are classified once by the same :func:`censoring` and :func:`ambiguous`) and its
   derivative back to the last hidden pre-activation; and the ReLU-masked sum over samples of the first
-  layer's gradient. The torch ops they replace made a pass over memory each (measured 37 -> 23 ms per
+  layer's gradient. The torch ops they replace made a pass over memory each (measured 37 -> 20-22 ms per
   call at 21 x 3000 rows, ``docs/results.md``);
 * only the rows still optimising are evaluated, in chunks that bound the buffers' memory.
 
