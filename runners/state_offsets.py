@@ -28,9 +28,10 @@ from character_rl.inference.estimator import (
     TargetSamples,
     estimate_characters,
     samples_from_trajectories,
+    state_error_groups,
 )
 from character_rl.inference.export import accuracy_percent
-from character_rl.inference.likelihood import negative_log_likelihood
+from character_rl.inference.likelihood import negative_log_likelihood, unscale_character
 from character_rl.inference.schema import read_trajectories
 from character_rl.inference.smoothing import smooth_trajectories
 from character_rl.rl.policy import Policy
@@ -43,9 +44,8 @@ def with_offsets(policy: Policy, target: TargetSamples, c_start: np.ndarray, ste
     if samples.obs_std is None or samples.obs_segment is None:
         raise ValueError("trajectories: no smoother std columns; the offsets need smoothed states")
     v, n = samples.mask.shape
-    key = (samples.obs_segment.long() * OBS_DIM + torch.arange(OBS_DIM)).reshape(v, -1)
+    key = state_error_groups(samples.obs_segment)
     delta = torch.zeros(v, int(key.max()) + 1, requires_grad=True)
-    low, high = torch.as_tensor(space.low), torch.as_tensor(space.high)
     u = torch.tensor(space.scale(c_start), dtype=torch.float32).requires_grad_(True)
     optimiser = torch.optim.Adam([{"params": [u], "lr": c_lr}, {"params": [delta], "lr": offset_lr}])
     std = samples.obs_std.reshape(v, -1)
@@ -53,13 +53,13 @@ def with_offsets(policy: Policy, target: TargetSamples, c_start: np.ndarray, ste
         optimiser.zero_grad()
         shift = (std * torch.gather(delta, 1, key)).reshape(v, n, OBS_DIM)
         shifted = dataclasses.replace(samples, obs_scaled=(samples.obs_scaled + shift).clamp(-1.0, 1.0))
-        c = low + (u + 1.0) * 0.5 * (high - low)
+        c = unscale_character(u, space)
         loss = negative_log_likelihood(policy.actor, c, shifted, space).sum() + 0.5 * delta.pow(2).sum()
         loss.backward()
         optimiser.step()
         with torch.no_grad():
             u.clamp_(-1.0, 1.0)
-    return (low + (u.detach() + 1.0) * 0.5 * (high - low)).numpy().astype(np.float64)
+    return unscale_character(u.detach(), space).numpy().astype(np.float64)
 
 
 def main() -> None:

@@ -18,6 +18,7 @@ from character_rl.inference.likelihood import (
     negative_log_likelihood,
     requested_lane_change,
     scale_character,
+    unscale_character,
 )
 
 SPACE = CharacterSpace()
@@ -135,6 +136,7 @@ def test_scale_character_maps_the_box_to_minus_one_one() -> None:
     space = CharacterSpace(low=(0.0, 1.0, -1.0), high=(2.0, 3.0, 1.0))
     c = torch.tensor([[0.0, 2.0, 1.0]])
     torch.testing.assert_close(scale_character(c, space), torch.tensor([[-1.0, 0.0, 1.0]]))
+    torch.testing.assert_close(unscale_character(torch.tensor([[-1.0, 0.0, 1.0]]), space), c)
 
 
 def test_samples_with_mismatched_shapes_are_rejected() -> None:

@@ -78,7 +78,7 @@ from character_rl.env.layout import (
 )
 from character_rl.env.safety import SafetyConfig, acceleration_cap, lane_change_feasible
 from character_rl.inference.fast_nll import ActorNLL
-from character_rl.inference.likelihood import InferenceSamples, negative_log_likelihood
+from character_rl.inference.likelihood import InferenceSamples, negative_log_likelihood, unscale_character
 from character_rl.inference.schema import (
     CHARACTER_COLUMNS,
     OBS_PHYS_COLUMNS,
@@ -230,12 +230,6 @@ def _frozen(actor: nn.Module) -> Iterator[None]:
         actor.train(was_training)
 
 
-def _unscale(u: torch.Tensor, space: CharacterSpace) -> torch.Tensor:
-    low = torch.as_tensor(space.low, dtype=u.dtype)
-    high = torch.as_tensor(space.high, dtype=u.dtype)
-    return low + (u + 1.0) * 0.5 * (high - low)
-
-
 def _objective(actor: nn.Module, space: CharacterSpace, samples: InferenceSamples, config: EstimatorConfig
                ) -> Callable[[torch.Tensor, torch.Tensor], tuple[torch.Tensor, torch.Tensor]]:
     """(u [R, V, 3], active [R, V]) -> (NLL [R, V], its gradient in u) of the active rows. The toolkit's own
@@ -247,7 +241,8 @@ def _objective(actor: nn.Module, space: CharacterSpace, samples: InferenceSample
     def autograd_objective(u: torch.Tensor, active: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         u = u.detach().requires_grad_(True)
         with torch.enable_grad():
-            nll = negative_log_likelihood(actor, _unscale(u, space), samples, space, config.sigma, config.cap_tol)
+            c = unscale_character(u, space)
+            nll = negative_log_likelihood(actor, c, samples, space, config.sigma, config.cap_tol)
             (grad,) = torch.autograd.grad((nll * active).sum(), u)
         return nll.detach(), grad
 
@@ -361,7 +356,8 @@ def _autograd_curvatures(
     (grad,) = torch.autograd.grad(total, c, create_graph=True)
     if not grad.requires_grad:  # the NLL is linear in c: no curvature at all
         zero = torch.zeros(c.shape[0], 3, 3, dtype=torch.float64)
-        return zero, None if samples.obs_std is None else torch.zeros((*samples.obs_scaled.shape, 3))
+        return zero, None if samples.obs_std is None else torch.zeros((*samples.obs_scaled.shape, 3),
+                                                                       dtype=torch.float64)
     wrt = (c,) if samples.obs_std is None else (c, samples64.obs_scaled)
     rows = [torch.autograd.grad(grad[:, k].sum(), wrt, retain_graph=True, allow_unused=True) for k in range(3)]
     hessian = torch.stack([torch.zeros_like(c) if r[0] is None else r[0] for r in rows], dim=1)
@@ -369,6 +365,13 @@ def _autograd_curvatures(
         return hessian.detach(), None
     obs = samples64.obs_scaled
     return hessian.detach(), torch.stack([torch.zeros_like(obs) if r[1] is None else r[1] for r in rows], -1)
+
+
+def state_error_groups(obs_segment: torch.Tensor) -> torch.Tensor:
+    """Per vehicle the group [V, N x 14] of every (sample, observation value) entry: one group, numbered from 0,
+    per (segment, value), the entries that share one offset of the state's error."""
+    v, n = obs_segment.shape[:2]
+    return (obs_segment.long() * OBS_DIM + torch.arange(OBS_DIM)).reshape(v, n * OBS_DIM)
 
 
 def state_error_covariance(mixed: torch.Tensor, obs_std: torch.Tensor, obs_segment: torch.Tensor) -> np.ndarray:
@@ -382,8 +385,7 @@ def state_error_covariance(mixed: torch.Tensor, obs_std: torch.Tensor, obs_segme
     :func:`standard_errors` adds ``H^-1 (sum Q Q^T) H^-1`` to the curvature's ``H^-1``)."""
     v, n = obs_std.shape[:2]
     weighted = (mixed * obs_std.to(mixed.dtype).unsqueeze(-1)).reshape(v, n * OBS_DIM, 3)
-    segment = obs_segment.long()
-    key = (segment * OBS_DIM + torch.arange(OBS_DIM)).reshape(v, n * OBS_DIM)  # one group per (segment, value)
+    key = state_error_groups(obs_segment)
     q = torch.zeros(v, int(key.max()) + 1 if key.numel() else 1, 3, dtype=mixed.dtype)
     q.scatter_add_(1, key.unsqueeze(-1).expand(-1, -1, 3), weighted)
     return torch.einsum("vgi,vgj->vij", q, q).numpy()
@@ -431,7 +433,7 @@ def estimate_characters(
         trace = _optimise(actor, character_space, samples, config, progress)
         best = trace.best.argmin(dim=0)  # [V]
         cols = torch.arange(samples.n_vehicles)
-        c_hat = _unscale(trace.best_u[best, cols], character_space).numpy().astype(np.float64)
+        c_hat = unscale_character(trace.best_u[best, cols], character_space).numpy().astype(np.float64)
         se, ok = standard_errors(*_curvatures(actor, c_hat, samples, character_space, config))
     if (n_bad := int((~ok).sum())) > 0:
         warnings.warn(
@@ -448,7 +450,7 @@ def estimate_characters(
         converged=(~trace.active(config)[best, cols]).numpy(),
         restarts=config.restarts,
         hessian_ok=ok,
-        restart_c=_unscale(trace.best_u, character_space).numpy().astype(np.float64),
+        restart_c=unscale_character(trace.best_u, character_space).numpy().astype(np.float64),
         restart_nll_per_sample=trace.best.numpy().astype(np.float64),
     )
 

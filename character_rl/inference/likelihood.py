@@ -111,6 +111,13 @@ def scale_character(c: torch.Tensor, space: CharacterSpace) -> torch.Tensor:
     return 2.0 * (c - low) / (high - low) - 1.0
 
 
+def unscale_character(u: torch.Tensor, space: CharacterSpace) -> torch.Tensor:
+    """Inverse of :func:`scale_character`: u [..., 3] in [-1, 1] back to C."""
+    low = torch.as_tensor(space.low, dtype=u.dtype)
+    high = torch.as_tensor(space.high, dtype=u.dtype)
+    return low + (u + 1.0) * 0.5 * (high - low)
+
+
 def proto_actions(
     actor: Actor, c: torch.Tensor, samples: InferenceSamples, space: CharacterSpace
 ) -> tuple[torch.Tensor, torch.Tensor]:
