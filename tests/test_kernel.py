@@ -10,7 +10,7 @@ from character_rl.env import kernel
 from character_rl.env.action import acceleration_from_proto, post_process
 from character_rl.env.core import BACKSTOP_TOLERANCE_MPS2, EnvConfig, RingTraffic
 from character_rl.env.layout import I_K, I_V
-from character_rl.env.observation import ring_observations, scale_observation
+from character_rl.env.observation import ring_neighbours, ring_observations, scale_observation
 from character_rl.env.reward import RewardConfig, reward_terms
 from character_rl.env.safety import SafetyConfig, apply_safety
 from character_rl.scenario.population import BackgroundGroup
@@ -47,13 +47,16 @@ def _constants(safety: SafetyConfig, n_lanes: int, sensing_m: float, reward: Rew
 @pytest.mark.parametrize("seed", range(60))
 def test_ring_observations_equal_the_reference_bit_for_bit(seed: int) -> None:
     ring, ring_m, n_lanes, sensing_m = _ring_case(seed)
-    expected = ring_observations(*ring, ring_m, n_lanes, sensing_m)
-    assert np.array_equal(kernel.ring_observations(*ring, ring_m, n_lanes, sensing_m), expected)
+    expected, who = ring_neighbours(*ring, ring_m, n_lanes, sensing_m)
+    got, got_who = kernel.ring_observations(*ring, ring_m, n_lanes, sensing_m)
+    assert np.array_equal(got, expected)
+    assert np.array_equal(got_who, who)
 
 
 def test_ring_observations_of_an_empty_road_have_no_rows() -> None:
     empty = np.zeros(0)
-    assert kernel.ring_observations(empty, np.zeros(0, dtype=np.int64), empty, empty, 100.0, 2, 50.0).shape == (0, 14)
+    obs, who = kernel.ring_observations(empty, np.zeros(0, dtype=np.int64), empty, empty, 100.0, 2, 50.0)
+    assert obs.shape == (0, 14) and who.shape == (0, 6)
 
 
 @pytest.mark.parametrize("seed", range(20))
@@ -66,9 +69,9 @@ def test_lane_observations_place_vehicles_by_lane_code_as_ring_position_does(see
     edge = np.minimum(p // (ring_m / 3), 2).astype(np.int64)
     code, lane_pos = 1 + edge * n_lanes + lane, p - offsets[edge]
     got = kernel.lane_observations(code, lane_pos, speed, length, code_offset, code_lane, ring_m, n_lanes, sensing_m)
-    expected = ring_observations(np.mod(offsets[edge] + lane_pos, ring_m), lane, speed, length, ring_m, n_lanes,
-                                 sensing_m)
-    assert np.array_equal(got, expected)
+    expected = ring_neighbours(np.mod(offsets[edge] + lane_pos, ring_m), lane, speed, length, ring_m, n_lanes,
+                               sensing_m)
+    assert all(np.array_equal(a, b) for a, b in zip(got, expected, strict=True))
 
 
 def _reference_command(obs: np.ndarray, proto: np.ndarray, safety: SafetyConfig, n_lanes: int,

@@ -9,7 +9,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 from character_rl.env.layout import OBS_DIM, OBS_INDEX
-from character_rl.env.observation import ring_observations, scale_observation, unscale_observation
+from character_rl.env.observation import ring_neighbours, ring_observations, scale_observation, unscale_observation
 
 # A 100 m ring with 3 lanes, lane 2 empty.   A, B in lane 0; C, D in lane 1 (D just past the seam).
 #   name   pos   lane  speed  length
@@ -37,6 +37,24 @@ def _observe(vehicles: dict, ring_length_m: float = 100.0, n_lanes: int = 3, sen
 def test_hand_drawn_ring_matches_hand_computed_observations() -> None:
     obs = _observe(RING)
     np.testing.assert_allclose(obs, np.array(list(EXPECTED.values()), dtype=float))
+
+
+# Who the neighbours are (rows of RING; -1: a wall or nobody), slots lL lS lR fL fS fR, worked out by hand.
+EXPECTED_NEIGHBOURS = {
+    "A": [3, 1, -1, 2, 1, -1],
+    "B": [2, 0, -1, 3, 0, -1],
+    "C": [-1, 3, 0, -1, 3, 1],
+    "D": [-1, 2, 1, -1, 2, 0],
+}
+
+
+def test_hand_drawn_ring_has_hand_found_neighbours() -> None:
+    pos, lane, speed, length = (np.array(column) for column in zip(*RING.values(), strict=True))
+    obs, who = ring_neighbours(pos, lane, speed, length, 100.0, 3, 100.0)
+    np.testing.assert_array_equal(obs, _observe(RING))
+    np.testing.assert_array_equal(who, np.array(list(EXPECTED_NEIGHBOURS.values())))
+    _, near = ring_neighbours(pos, lane, speed, length, 100.0, 3, 50.0)
+    assert near[0, 4] == -1 and near[1, 0] == -1  # B behind A at 75 m, C ahead of B at 61 m: out of range
 
 
 def test_overlapping_neighbour_in_next_lane_gives_zero_gap() -> None:

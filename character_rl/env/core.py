@@ -283,7 +283,7 @@ class RingTraffic:
             self._lengths = self.sim.vehicle_lengths(state.ids)
         if len(state.lanes.edge) != len(self._code_lane):  # lanes seen for the first time
             self._learn_lanes(state.lanes)
-        self._obs_phys_all = kernel.lane_observations(
+        self._obs_phys_all, self._neighbours_all = kernel.lane_observations(
             state.lane_code, state.lane_position_m, state.speed_mps, self._lengths, self._code_offset_m,
             self._code_lane, self.geometry.length_m, self.n_lanes, self.sensing_range_m)
         return changed
@@ -338,6 +338,11 @@ class RingTraffic:
     def all_vehicle_observations(self) -> tuple[list[str], np.ndarray]:
         """Every vehicle's id and physical observation (agents and background), for recording."""
         return list(self._vehicle_ids), self._obs_phys_all.copy()
+
+    def all_vehicle_neighbours(self) -> np.ndarray:
+        """Who every vehicle's six neighbours are [n, 6]: rows of :meth:`all_vehicle_observations`, -1 for
+        a wall or nobody within the sensing range."""
+        return self._neighbours_all.copy()
 
     # ---- one step ---------------------------------------------------------------------------------------
     def step(self, proto: np.ndarray) -> StepResult:

@@ -114,17 +114,20 @@ def _by_lane(lane: np.ndarray, n_lanes: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def ring_observations(position_m: np.ndarray, lane: np.ndarray, speed_mps: np.ndarray, length_m: np.ndarray,
-                      ring_length_m: float, n_lanes: int, sensing_range_m: float) -> np.ndarray:
-    """:func:`character_rl.env.observation.ring_observations` (inputs already checked): [N, 14] in m, m/s."""
-    obs = np.empty((position_m.shape[0], OBS_DIM))
-    _ring_observations_into(position_m, lane, speed_mps, length_m, ring_length_m, n_lanes, sensing_range_m, obs)
-    return obs
+                      ring_length_m: float, n_lanes: int, sensing_range_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`character_rl.env.observation.ring_neighbours` (inputs already checked): the observations
+    [N, 14] (m, m/s) and the six neighbours' rows [N, 6] (-1: a wall or nobody in range)."""
+    obs, neighbours = np.empty((position_m.shape[0], OBS_DIM)), np.empty((position_m.shape[0], 6), dtype=np.int64)
+    _ring_observations_into(position_m, lane, speed_mps, length_m, ring_length_m, n_lanes, sensing_range_m, obs,
+                            neighbours)
+    return obs, neighbours
 
 
 @njit(cache=True)
 def _ring_observations_into(position_m: np.ndarray, lane: np.ndarray, speed_mps: np.ndarray, length_m: np.ndarray,
-                            ring_length_m: float, n_lanes: int, sensing_range_m: float, obs: np.ndarray) -> None:
-    """:func:`ring_observations`, written into ``obs``.
+                            ring_length_m: float, n_lanes: int, sensing_range_m: float, obs: np.ndarray,
+                            neighbours: np.ndarray) -> None:
+    """:func:`ring_observations`, written into ``obs`` and ``neighbours``.
 
     Each vehicle scans the vehicles of its three lanes in ascending row order, so that of several at the
     same distance the first is taken, as numpy's argmin does; the scan is written with conditional
@@ -160,32 +163,35 @@ def _ring_observations_into(position_m: np.ndarray, lane: np.ndarray, speed_mps:
                 blank = missing or gap > sensing_range_m
                 obs[i, _DP + col] = 0.0 if missing else min(gap, sensing_range_m)
                 obs[i, _DV + col] = 0.0 if blank else speed_mps[other] - speed_mps[i]
+                neighbours[i, col] = -1 if blank else other
 
 
 def lane_observations(lane_code: np.ndarray, lane_position_m: np.ndarray, speed_mps: np.ndarray,
                       length_m: np.ndarray, code_offset_m: np.ndarray, code_lane: np.ndarray, ring_length_m: float,
-                      n_lanes: int, sensing_range_m: float) -> np.ndarray:
-    """:func:`ring_observations` [N, 14] of vehicles given by lane (a code, as SUMO reads come) and lane
-    position (m): ``code_offset_m[code]`` is the ring position (m) where that lane's edge starts,
+                      n_lanes: int, sensing_range_m: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ring_observations` ([N, 14], [N, 6]) of vehicles given by lane (a code, as SUMO reads come)
+    and lane position (m): ``code_offset_m[code]`` is the ring position (m) where that lane's edge starts,
     ``code_lane[code]`` its lane index, as :meth:`~character_rl.scenario.ring.RingGeometry.ring_position`
     has them."""
-    obs = np.empty((lane_code.shape[0], OBS_DIM))
+    obs, neighbours = np.empty((lane_code.shape[0], OBS_DIM)), np.empty((lane_code.shape[0], 6), dtype=np.int64)
     _lane_observations_into(lane_code, lane_position_m, speed_mps, length_m, code_offset_m, code_lane,
-                            ring_length_m, n_lanes, sensing_range_m, obs)
-    return obs
+                            ring_length_m, n_lanes, sensing_range_m, obs, neighbours)
+    return obs, neighbours
 
 
 @njit(cache=True)
 def _lane_observations_into(lane_code: np.ndarray, lane_position_m: np.ndarray, speed_mps: np.ndarray,
                             length_m: np.ndarray, code_offset_m: np.ndarray, code_lane: np.ndarray,
-                            ring_length_m: float, n_lanes: int, sensing_range_m: float, obs: np.ndarray) -> None:
-    """:func:`lane_observations`, written into ``obs`` (see :func:`_command_into`)."""
+                            ring_length_m: float, n_lanes: int, sensing_range_m: float, obs: np.ndarray,
+                            neighbours: np.ndarray) -> None:
+    """:func:`lane_observations`, written into ``obs`` and ``neighbours`` (see :func:`_command_into`)."""
     n = lane_code.shape[0]
     position, lane = np.empty(n), np.empty(n, dtype=np.int64)
     for i in range(n):
         position[i] = np.mod(code_offset_m[lane_code[i]] + lane_position_m[i], ring_length_m)
         lane[i] = code_lane[lane_code[i]]
-    _ring_observations_into(position, lane, speed_mps, length_m, ring_length_m, n_lanes, sensing_range_m, obs)
+    _ring_observations_into(position, lane, speed_mps, length_m, ring_length_m, n_lanes, sensing_range_m, obs,
+                            neighbours)
 
 
 # ---- safety layer ---------------------------------------------------------------------------------------

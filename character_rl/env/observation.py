@@ -21,7 +21,7 @@ Missing neighbours and missing lanes:
 * a lane that does not exist (left of the innermost lane, right of lane 0): gap = 0, dv = 0 (a wall,
   which makes a lane change there look as bad as it is).
 
-``RingTraffic`` computes the observations with the compiled twins of :func:`ring_observations` and
+``RingTraffic`` computes the observations with the compiled twins of :func:`ring_neighbours` and
 :func:`scale_observation` in :mod:`character_rl.env.kernel`; ``tests/test_kernel.py`` checks they agree
 bit for bit, so a change to the math here needs the same change there.
 """
@@ -81,7 +81,21 @@ def ring_observations(
     n_lanes: int,
     sensing_range_m: float,
 ) -> np.ndarray:
-    """Physical observations [N, 14] of N vehicles on a ring (front-bumper positions in m, lanes, m/s, m).
+    """Physical observations [N, 14] of N vehicles on a ring (front-bumper positions in m, lanes, m/s, m)."""
+    return ring_neighbours(position_m, lane, speed_mps, length_m, ring_length_m, n_lanes, sensing_range_m)[0]
+
+
+def ring_neighbours(
+    position_m: np.ndarray,
+    lane: np.ndarray,
+    speed_mps: np.ndarray,
+    length_m: np.ndarray,
+    ring_length_m: float,
+    n_lanes: int,
+    sensing_range_m: float,
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`ring_observations` [N, 14] and who the six neighbours are: their rows [N, 6] in the slot order
+    of the observation's dv/dp blocks, -1 for a wall or nobody within the sensing range.
 
     Dense [2, 3, N, N] neighbour search: N is a few dozen vehicles, so numpy's per-call cost dominates and
     the search is kept to a few dozen array operations.
@@ -93,7 +107,7 @@ def ring_observations(
     _check_ring_inputs((p, lane, v, length), lane, ring_length_m, n_lanes, sensing_range_m)
     n = p.shape[0]
     if n == 0:
-        return np.empty((0, OBS_DIM), dtype=np.float64)
+        return np.empty((0, OBS_DIM), dtype=np.float64), np.empty((0, 6), dtype=np.int64)
 
     # forward[i, j]: distance from i's front bumper forward to j's, in [0, L); backward = the other way round.
     p = np.mod(p, ring_length_m)
@@ -122,7 +136,7 @@ def ring_observations(
     obs[:, I_DV] = dv.reshape(6, n).T
     obs[:, I_DP] = gap.reshape(6, n).T
     obs[:, I_K] = lane
-    return obs
+    return obs, np.where(blank, -1, nearest).reshape(6, n).T
 
 
 def _scale_factors(obs: np.ndarray, v_max_mps: float, sensing_range_m: float) -> np.ndarray:

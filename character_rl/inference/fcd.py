@@ -1,10 +1,10 @@
 """SUMO FCD output -> the trajectory table, so that characters of SUMO-driven vehicles can be estimated.
 
 Any SUMO run on a ring scenario with ``--fcd-output FILE`` will do. From every time step's vehicles (lane,
-lane position, speed) this rebuilds the ring positions, the six-neighbour observations of every vehicle
-(:func:`character_rl.env.observation.ring_observations`), and the observed actions. The network must be a
-closed ring (checked by :class:`character_rl.scenario.ring.RingGeometry`). SUMO's FCD carries no vehicle
-lengths: all vehicles are taken to be ``vehicle_length_m`` long (SUMO's default passenger car, 5 m).
+lane position, speed) this rebuilds the ring positions, the six-neighbour observations of every vehicle and
+who its neighbours are (:func:`character_rl.env.observation.ring_neighbours`), and the observed actions. The
+network must be a closed ring (checked by :class:`character_rl.scenario.ring.RingGeometry`). SUMO's FCD carries
+no vehicle lengths: all vehicles are taken to be ``vehicle_length_m`` long (SUMO's default passenger car, 5 m).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ import numpy as np
 import pandas as pd
 
 from character_rl.env.layout import CharacterSpace
-from character_rl.env.observation import ring_observations
+from character_rl.env.observation import ring_neighbours
 from character_rl.env.reward import RewardConfig
 from character_rl.env.safety import SafetyConfig
 from character_rl.inference.record import recording_frame
@@ -68,6 +68,7 @@ def read_fcd(path: str | Path, net: str | Path, v_target_mps: float = 3.5, v_max
 
         v_max_mps = max(lane.getSpeed() for e in sumolib.net.readNet(str(net)).getEdges() for lane in e.getLanes())
     obs = np.full((len(times), len(ids), 14), np.nan)
+    neighbours = np.full((len(times), len(ids), 6), -1, dtype=np.int64)
     for t, step in enumerate(steps):
         if not step:
             continue
@@ -75,11 +76,12 @@ def read_fcd(path: str | Path, net: str | Path, v_target_mps: float = 3.5, v_max
         unknown = set(edges) - set(geometry.edges)
         if unknown:
             raise ValueError(f"fcd: vehicles on edges {sorted(unknown)[:3]} that are not part of the ring {net}")
-        rows = [index[v[0]] for v in step]
+        rows = np.array([index[v[0]] for v in step], dtype=np.int64)
         pos = geometry.ring_position(list(edges), np.array([v[2] for v in step]))
-        obs[t, rows] = ring_observations(pos, np.array(lanes, dtype=np.int64), np.array([v[3] for v in step]),
-                                         np.full(len(step), vehicle_length_m), geometry.length_m,
-                                         geometry.n_lanes, geometry.length_m)
+        obs[t, rows], who = ring_neighbours(pos, np.array(lanes, dtype=np.int64), np.array([v[3] for v in step]),
+                                            np.full(len(step), vehicle_length_m), geometry.length_m,
+                                            geometry.n_lanes, geometry.length_m)
+        neighbours[t, rows] = np.where(who >= 0, rows[who], -1)
     safety = safety or SafetyConfig()
     reward = RewardConfig()
     meta = TrajectoryMeta(dt_s=dt, v_max_mps=float(v_max_mps), sensing_range_m=geometry.length_m,
@@ -89,7 +91,7 @@ def read_fcd(path: str | Path, net: str | Path, v_target_mps: float = 3.5, v_max
     n = len(ids)
     rec = Recording(vehicle_ids=ids, is_agent=np.zeros(n, dtype=bool), characters=np.full((n, 3), np.nan),
                     v_target_mps=np.full(n, v_target_mps), obs_phys=obs, proto=np.full((len(times) - 1, n, 2), np.nan),
-                    crashed=np.zeros(n, dtype=bool), dt_s=dt, seed=0)
+                    crashed=np.zeros(n, dtype=bool), dt_s=dt, seed=0, neighbours=neighbours)
     df = recording_frame(rec, 0, meta)
     df["lane_change_observed"] = df["lane_change_observed"].clip(-1, 1)
     return validate_trajectories(df, meta), meta

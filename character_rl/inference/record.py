@@ -4,7 +4,8 @@ Observation noise (``noise_std``, on the scaled observations) models an imperfec
 the 14 observation values the estimator sees (``s_*`` and, consistently, ``o_*``; the lane index stays an
 integer). The observed actions come from the vehicles' true motion (speed difference / dt, lane
 difference): the noise stands for errors in what the observer knows of the surroundings, as in the paper's
-Table 1, not for a noisy accelerometer.
+Table 1, not for a noisy accelerometer. Who the neighbours are (``nb_*``, when the recording knows) is
+observed exactly.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import pandas as pd
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import OBS_INDEX, OBS_NAMES
 from character_rl.env.observation import scale_observation, unscale_observation
-from character_rl.inference.schema import TrajectoryMeta
+from character_rl.inference.schema import NEIGHBOUR_COLUMNS, TrajectoryMeta
 from character_rl.rl.rollout import Recording
 
 
@@ -49,7 +50,7 @@ def recording_frame(rec: Recording, episode: int, meta: TrajectoryMeta, noise_st
         phys = unscale_observation(scaled, meta.v_max_mps, meta.sensing_range_m, meta.n_lanes)
         phys[:, OBS_INDEX["k"]] = k
     proto = rec.proto[t_idx, v_idx]
-    return pd.DataFrame({
+    frame = pd.DataFrame({
         "episode": episode, "step": t_idx, "time_s": t_idx * rec.dt_s,
         "vehicle_id": np.asarray(rec.vehicle_ids, dtype=object)[v_idx], "is_agent": rec.is_agent[v_idx],
         **{f"o_{n}": phys[:, i] for i, n in enumerate(OBS_NAMES)},
@@ -59,6 +60,12 @@ def recording_frame(rec: Recording, episode: int, meta: TrajectoryMeta, noise_st
         "v_target_mps": rec.v_target_mps[v_idx],
         "c1": rec.characters[v_idx, 0], "c2": rec.characters[v_idx, 1], "c3": rec.characters[v_idx, 2],
     })
+    if rec.neighbours is not None:
+        names = np.asarray([*rec.vehicle_ids, ""], dtype=object)  # row -1: nobody
+        who = rec.neighbours[t_idx, v_idx]
+        for slot, column in enumerate(NEIGHBOUR_COLUMNS):
+            frame[column] = names[who[:, slot]]
+    return frame
 
 
 def recordings_frame(recs: Sequence[Recording], meta: TrajectoryMeta, noise_std: float = 0.0,

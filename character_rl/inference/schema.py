@@ -56,6 +56,10 @@ STATE_STD_COLUMNS: tuple[str, ...] = tuple(
 # taken as one shared offset by the standard errors.
 SPEED_STD_COLUMN = "sd_v"
 SEGMENT_COLUMNS: tuple[str, ...] = tuple(f"seg_{name[3:]}" for name in OBS_NAMES if name.startswith("dp_"))
+# Optional (all six or none): who each neighbour slot's vehicle is, its ``vehicle_id`` ("" for a wall or nobody
+# within the sensing range; ``nb_<slot>``), as rollouts and the FCD reader record them. The scene smoother
+# (:mod:`character_rl.inference.scene`) pools what every vehicle's row says about the same neighbour.
+NEIGHBOUR_COLUMNS: tuple[str, ...] = tuple(f"nb_{name[3:]}" for name in OBS_NAMES if name.startswith("dp_"))
 TRAJECTORY_COLUMNS: tuple[str, ...] = (
     *KEY_COLUMNS,
     *OBS_PHYS_COLUMNS,
@@ -157,8 +161,14 @@ def validate_trajectories(df: pd.DataFrame, meta: TrajectoryMeta) -> pd.DataFram
     _check_integer_values(df, "lane_change_observed", range(-1, 2))
     if df.duplicated(["episode", "vehicle_id", "step"]).any():
         raise ValueError("trajectories: duplicated (episode, vehicle_id, step) rows")
+    neighbours = [c for c in NEIGHBOUR_COLUMNS if c in df.columns]
+    if neighbours and len(neighbours) < len(NEIGHBOUR_COLUMNS):
+        missing_slots = [c for c in NEIGHBOUR_COLUMNS if c not in neighbours]
+        raise ValueError(f"trajectories: the neighbour columns come all six or none; missing {missing_slots}")
     extra = [c for c in df.columns if c not in TRAJECTORY_COLUMNS]
     out = df.loc[:, [*TRAJECTORY_COLUMNS, *extra]].copy()
+    if neighbours:
+        out[neighbours] = out[neighbours].fillna("").astype(str)  # CSV reads "" back as NaN
     out[list(_INT_COLUMNS)] = out[list(_INT_COLUMNS)].astype(np.int64)
     out["vehicle_id"] = out["vehicle_id"].astype(str)
     out["is_agent"] = out["is_agent"].astype(bool)
@@ -249,5 +259,5 @@ def read_trajectories(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, Traje
         if not first.startswith(prefix):
             raise ValueError(f"{str(source)!r}: first line must start with {prefix!r}")
         meta = TrajectoryMeta.from_json(first[len(prefix) :])
-        df = pd.read_csv(source, skiprows=1, dtype={"vehicle_id": str})
+        df = pd.read_csv(source, skiprows=1, dtype={"vehicle_id": str} | dict.fromkeys(NEIGHBOUR_COLUMNS, str))
     return validate_trajectories(df, meta), meta

@@ -21,7 +21,9 @@ ActFn = Callable[[np.ndarray], np.ndarray]
 
 @dataclass
 class Recording:
-    """One episode: vehicles in a fixed order, observations [T+1, V, 14] (m, m/s), proto-actions [T, V, 2]."""
+    """One episode: vehicles in a fixed order, observations [T+1, V, 14] (m, m/s), proto-actions [T, V, 2];
+    ``neighbours`` [T+1, V, 6]: who each vehicle's six neighbours were, as positions in ``vehicle_ids``
+    (-1: a wall or nobody within the sensing range, and for absent vehicles), None when not known."""
 
     vehicle_ids: list[str]
     is_agent: np.ndarray
@@ -32,6 +34,7 @@ class Recording:
     crashed: np.ndarray  # [V] bool
     dt_s: float
     seed: int
+    neighbours: np.ndarray | None = None
 
     @property
     def steps(self) -> int:
@@ -54,7 +57,8 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
         n_veh = len(ids)
         obs = np.full((steps + 1, n_veh, OBS_DIM), np.nan)
         proto = np.full((steps, n_veh, 2), np.nan)
-        obs[0] = obs0
+        neighbours = np.full((steps + 1, n_veh, 6), -1, dtype=np.int64)
+        obs[0], neighbours[0] = obs0, core.all_vehicle_neighbours()
         agent_rows = np.array([order[a] for a in core.agent_ids])
         crashed = np.zeros(n_veh, dtype=bool)
         x = core.policy_inputs(core.observations()[1])
@@ -67,7 +71,10 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
             proto[t, alive_rows] = a
             crashed[alive_rows[r.crashed]] = True
             now_ids, now_obs = core.all_vehicle_observations()
-            obs[t + 1, [order[v] for v in now_ids]] = now_obs
+            rows = np.array([order[v] for v in now_ids], dtype=np.int64)
+            obs[t + 1, rows] = now_obs
+            now_neighbours = core.all_vehicle_neighbours()
+            neighbours[t + 1, rows] = np.where(now_neighbours >= 0, rows[now_neighbours], -1)
             x = r.inputs[~r.crashed]
         is_agent = np.zeros(n_veh, dtype=bool)
         is_agent[agent_rows] = True
@@ -75,7 +82,7 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
         chars[agent_rows] = core.characters
         vt = np.full(n_veh, config.v_target_mps)
         vt[agent_rows] = core.v_target
-        return Recording(list(ids), is_agent, chars, vt, obs, proto, crashed, config.step_length_s, seed)
+        return Recording(list(ids), is_agent, chars, vt, obs, proto, crashed, config.step_length_s, seed, neighbours)
     finally:
         if own:
             core.close()
