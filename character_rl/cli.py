@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -10,6 +11,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from character_rl.inference.estimator import EstimatorConfig
+    from character_rl.inference.smoothing import SmootherConfig
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -126,14 +128,24 @@ def _infer(args: argparse.Namespace) -> int:
     policy = load_policy(args.policy)
     df, meta = read_any_trajectories(args.trajectories, net=args.net, v_target_mps=args.target_velocity)
     smoother = None
-    if args.smooth:
+    if (config := _smoother_config(args)) is not None:
         from character_rl.inference.smoothing import smooth_trajectories
 
-        smoother = smooth_trajectories
+        smoother = functools.partial(smooth_trajectories, config=config)
     table = infer_characters(policy, df, meta, _estimator_config(args), smoother=smoother)
     path = write_csv(table, args.out)
     print(f"characters of {len(table)} vehicle(s) written to {path}")
     return 0
+
+
+def _smoother_config(args: argparse.Namespace) -> SmootherConfig | None:
+    """The state smoother ``--smooth`` asks for: None without it; ``scene`` pools every vehicle's rows where
+    the table names the neighbours, ``vehicle`` smooths each vehicle's own rows alone."""
+    if args.smooth is None:
+        return None
+    from character_rl.inference.smoothing import SmootherConfig
+
+    return SmootherConfig(scene=args.smooth == "scene")
 
 
 def _accuracy(args: argparse.Namespace) -> int:
@@ -142,11 +154,7 @@ def _accuracy(args: argparse.Namespace) -> int:
 
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
-    smoother = None
-    if args.smooth:
-        from character_rl.inference.smoothing import SmootherConfig
-
-        smoother = SmootherConfig()
+    smoother = _smoother_config(args)
     config = AccuracyConfig(episodes=args.episodes, noise_episodes=min(args.noise_episodes, args.episodes),
                             steps=args.steps, noise_levels=tuple(args.noise), seed=args.seed,
                             estimator=_estimator_config(args), smoother=smoother)
@@ -199,8 +207,9 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     i.add_argument("--net", default=None, help="the ring's .net.xml (for FCD input)")
     i.add_argument("--target-velocity", type=float, default=3.5, help="v* assumed for FCD vehicles (m/s)")
     _add_estimator_options(i)
-    i.add_argument("--smooth", action="store_true",
-                   help="estimate the states with a Kalman/RTS smoother first (for noisy observations)")
+    _add_smooth_option(i, "estimate the states first, for noisy observations: 'scene' (the default) pools all "
+                          "vehicles' rows where the table names the neighbours, 'vehicle' uses each vehicle's "
+                          "own rows alone (a Kalman/RTS smoother)")
     i.add_argument("--out", required=True, help="output CSV, e.g. characters.csv")
     i.set_defaults(func=_infer)
 
@@ -214,11 +223,14 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.01, 0.05, 0.1, 0.2, 0.3],
                    help="observation-noise std levels (scaled units)")
     a.add_argument("--seed", type=int, default=0)
-    a.add_argument("--smooth", action="store_true",
-                   help="the noise table on Kalman/RTS-smoothed states (as infer --smooth)")
+    _add_smooth_option(a, "the noise table on estimated states (as infer --smooth)")
     _add_estimator_options(a)
     a.add_argument("--out", required=True, help="output folder")
     a.set_defaults(func=_accuracy)
+
+
+def _add_smooth_option(parser: argparse.ArgumentParser, text: str) -> None:
+    parser.add_argument("--smooth", nargs="?", const="scene", default=None, choices=("scene", "vehicle"), help=text)
 
 
 def _add_scenario(sub: argparse._SubParsersAction) -> None:

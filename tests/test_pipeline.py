@@ -12,7 +12,7 @@ import torch
 from character_rl.cli import _estimator_config, build_parser, main
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.fcd import read_fcd
-from character_rl.inference.schema import read_trajectories, write_trajectories
+from character_rl.inference.schema import NEIGHBOUR_COLUMNS, read_trajectories, write_trajectories
 from character_rl.pipeline import policy_env_config
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
@@ -48,6 +48,19 @@ def test_rollout_records_every_vehicle_with_the_truth(trajectories: Path) -> Non
     assert meta.dt_s == pytest.approx(0.1) and meta.n_lanes == 3
 
 
+def test_rollout_names_every_slots_neighbour(trajectories: Path) -> None:
+    df, _ = read_trajectories(trajectories)
+    speed = df.set_index(["step", "vehicle_id"])["o_v"]
+    for column in NEIGHBOUR_COLUMNS:
+        seen = df[df[column] != ""]
+        theirs = speed.reindex(pd.MultiIndex.from_arrays([seen["step"], seen[column]])).to_numpy()
+        assert np.isfinite(theirs).mean() > 0.99
+        np.testing.assert_allclose((theirs - seen["o_v"])[np.isfinite(theirs)],
+                                   seen[f"o_dv_{column[3:]}"][np.isfinite(theirs)], atol=1e-9)
+    outer = df[df["o_k"] == 0]
+    assert len(outer) and (outer[["nb_lR", "nb_fR"]] == "").all().all()  # walls name nobody
+
+
 def test_infer_writes_one_row_per_vehicle_with_truth_and_errors(trajectories: Path, policy_file: Path,
                                                                  tmp_path: Path) -> None:
     out = tmp_path / "characters.csv"
@@ -61,6 +74,10 @@ def test_infer_writes_one_row_per_vehicle_with_truth_and_errors(trajectories: Pa
     assert main(["infer", "--policy", str(policy_file), "--trajectories", str(trajectories), *FAST, "--smooth",
                  "--out", str(smoothed)]) == 0
     assert len(pd.read_csv(smoothed)) == 6
+    alone = tmp_path / "alone.csv"
+    assert main(["infer", "--policy", str(policy_file), "--trajectories", str(trajectories), *FAST, "--smooth",
+                 "vehicle", "--out", str(alone)]) == 0
+    assert not pd.read_csv(alone)[["c1", "c2", "c3"]].equals(pd.read_csv(smoothed)[["c1", "c2", "c3"]])
 
 
 def test_fcd_from_a_real_sumo_run_gives_every_vehicle_an_estimate(default_scenario: Path, policy_file: Path,
@@ -74,6 +91,7 @@ def test_fcd_from_a_real_sumo_run_gives_every_vehicle_an_estimate(default_scenar
             sim.step()
     df, meta = read_fcd(fcd, default_scenario / files["net"])
     assert df["vehicle_id"].nunique() == 21 and meta.source == "fcd"
+    assert set(df["nb_lS"]) <= {*df["vehicle_id"], ""} and (df["nb_lS"] != "").any()
     out = tmp_path / "characters.csv"
     assert main(["infer", "--policy", str(policy_file), "--trajectories", str(fcd), "--net",
                  str(default_scenario / files["net"]), *FAST, "--out", str(out)]) == 0

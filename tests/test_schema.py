@@ -13,6 +13,7 @@ import pytest
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.schema import (
     META_KEY,
+    NEIGHBOUR_COLUMNS,
     OBS_PHYS_COLUMNS,
     OBS_SCALED_COLUMNS,
     SCHEMA_VERSION,
@@ -89,6 +90,23 @@ def assert_nothing_written(directory: Path) -> None:
 def test_missing_column_is_named_and_nothing_is_written(tmp_path: Path, suffix: str) -> None:
     with pytest.raises(ValueError, match=r"missing column\(s\) \['o_dp_lS'\]"):
         write_trajectories(small_table().drop(columns="o_dp_lS"), META, tmp_path / f"traj{suffix}")
+    assert_nothing_written(tmp_path)
+
+
+@pytest.mark.parametrize("suffix", [".parquet", ".csv"])
+def test_neighbour_columns_round_trip_with_nobody_as_an_empty_string(tmp_path: Path, suffix: str) -> None:
+    df = small_table()
+    for column in NEIGHBOUR_COLUMNS:
+        df[column] = np.where(df["vehicle_id"] == "7", "flow.0", "")
+    df.loc[0, "nb_lS"] = "12"  # a neighbour without rows of its own, whose id looks like a number
+    back, _ = read_trajectories(write_trajectories(df, META, tmp_path / f"traj{suffix}"))
+    pd.testing.assert_frame_equal(back[list(NEIGHBOUR_COLUMNS)], df[list(NEIGHBOUR_COLUMNS)])
+
+
+def test_neighbour_columns_come_all_six_or_none(tmp_path: Path) -> None:
+    df = small_table().assign(nb_lS="", nb_fS="")
+    with pytest.raises(ValueError, match=r"neighbour columns come all six or none; missing \['nb_lL'"):
+        write_trajectories(df, META, tmp_path / "traj.parquet")
     assert_nothing_written(tmp_path)
 
 

@@ -9,7 +9,7 @@ import torch
 from torch import nn
 
 from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM, OBS_NAMES, CharacterSpace
-from character_rl.env.observation import ring_observations, scale_observation
+from character_rl.env.observation import ring_neighbours, scale_observation
 from character_rl.inference.estimator import EstimatorConfig, _curvatures, samples_from_trajectories
 from character_rl.inference.record import recordings_frame
 from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, STATE_STD_COLUMNS, TrajectoryMeta
@@ -34,6 +34,7 @@ ONE_LANE = TrajectoryMeta(**{**META.__dict__, "n_lanes": 1})
 SLOT_MODEL = _Model(np.array([[1.0, DT, DT * DT], [0.0, 1.0, DT], [0.0, 0.0, 1.0]]), np.array([0.0, 0.0, 1.0]),
                     np.array([1.0]))
 CONTINUOUS = [n for n in OBS_NAMES if n != "k"]
+PER_VEHICLE = SmootherConfig(scene=False)  # each vehicle's own rows alone, though the ring names the neighbours
 
 
 def single_lane_table(v_obs: np.ndarray, accel: np.ndarray, gap_m: float = RING_M) -> pd.DataFrame:
@@ -186,7 +187,8 @@ def test_noise_variance_comes_from_second_differences_inside_segments() -> None:
 
 def ring_recording(steps: int = 400, seed: int = 0) -> Recording:
     """Nine cars on a 3-lane 300 m ring (SUMO kinematics: move with the new speed): smooth accelerations,
-    three lanes of different pace, four lane changes; observations from the env's own ``ring_observations``."""
+    three lanes of different pace, four lane changes; observations and who the neighbours are from the env's
+    own ``ring_neighbours``."""
     rng = np.random.default_rng(seed)
     n = 9
     lane = np.repeat([0, 1, 2], 3)
@@ -194,9 +196,11 @@ def ring_recording(steps: int = 400, seed: int = 0) -> Recording:
     speed = 2.0 + 1.5 * lane + rng.uniform(0.0, 0.5, n)
     phase, period = rng.uniform(0, 2 * np.pi, n), rng.uniform(8.0, 20.0, n)
     changes = {80: (0, 1), 150: (4, -1), 230: (8, -1), 300: (1, 1)}  # step: (car, direction)
-    obs = []
+    obs, neighbours = [], []
     for step in range(steps + 1):
-        obs.append(ring_observations(position, lane, speed, np.full(n, 5.0), RING_M, 3, RING_M))
+        seen, who = ring_neighbours(position, lane, speed, np.full(n, 5.0), RING_M, 3, RING_M)
+        obs.append(seen)
+        neighbours.append(who)
         accel = 0.4 * np.sin(2 * np.pi * step * DT / period + phase)
         speed = np.clip(speed + accel * DT, 0.0, 10.0)
         position = np.mod(position + speed * DT, RING_M)
@@ -205,7 +209,8 @@ def ring_recording(steps: int = 400, seed: int = 0) -> Recording:
             lane[car] += direction
     return Recording(vehicle_ids=[f"car{i}" for i in range(n)], is_agent=np.ones(n, dtype=bool),
                      characters=np.full((n, 3), np.nan), v_target_mps=np.full(n, 3.5), obs_phys=np.array(obs),
-                     proto=np.full((steps, n, 2), np.nan), crashed=np.zeros(n, dtype=bool), dt_s=DT, seed=seed)
+                     proto=np.full((steps, n, 2), np.nan), crashed=np.zeros(n, dtype=bool), dt_s=DT, seed=seed,
+                     neighbours=np.array(neighbours))
 
 
 def _rms(a: pd.DataFrame, b: pd.DataFrame, names: list[str]) -> float:
@@ -216,7 +221,7 @@ def test_smoothing_a_noise_free_ring_changes_nothing_that_matters() -> None:
     clean = recordings_frame([ring_recording()], META)
     # Within 2 mm and 2 mm/s: the noise floor is 0.3 mm of gap; measured 1.2 mm at most (0.7 mm with the
     # online jump test at 3.5 std instead of 5).
-    out = smooth_trajectories(clean, META)
+    out = smooth_trajectories(clean, META, PER_VEHICLE)
     np.testing.assert_allclose(out[list(OBS_PHYS_COLUMNS)], clean[list(OBS_PHYS_COLUMNS)], atol=2e-3)
 
 
@@ -224,12 +229,12 @@ def test_smoothing_a_noisy_ring_recovers_the_states() -> None:
     recording = ring_recording()
     clean = recordings_frame([recording], META)
     noisy = recordings_frame([recording], META, noise_std=0.05, seed=4)
-    out = smooth_trajectories(noisy, META)
+    out = smooth_trajectories(noisy, META, PER_VEHICLE)
     speed, dv, dp = ["s_v"], [f"s_{n}" for n in CONTINUOUS if n.startswith("dv")], [f"s_{n}" for n in CONTINUOUS
                                                                                      if n.startswith("dp")]
     for names, gain in ((speed, 10.0), (dv, 2.0), (dp, 3.0)):
         assert _rms(out, clean, names) < _rms(noisy, clean, names) / gain, names
-    given = smooth_trajectories(noisy, META, SmootherConfig(noise_std=0.05))
+    given = smooth_trajectories(noisy, META, SmootherConfig(noise_std=0.05, scene=False))
     assert _rms(given, clean, dp) < _rms(noisy, clean, dp) / 3.0
     # The std columns: below the noise (0.05 x 300 m, 0.05 x 10 m/s) and calibrated where a neighbour is
     # (measured: 96 % of the gap errors and 97 % of the relative-speed errors within 2 std, 64 / 73 % within 1).
@@ -294,7 +299,7 @@ def test_smoothed_states_give_the_standard_errors_a_state_term_by_hand_and_by_au
     hessian_ag, state_ag = _curvatures(_AutogradActor(actor), c_hat, target.samples, space, EstimatorConfig())
     np.testing.assert_allclose(hessian, hessian_ag, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(state, state_ag, rtol=1e-5, atol=1e-12)
-    assert np.abs(state).max() > 1e-5
+    assert np.abs(state).max() > 1e-6  # not negligible (7e-6 with the scene's stds, over 1e-5 with one vehicle's)
     exact = samples_from_trajectories(recordings_frame([ring_recording(steps=150)], META), META)
     assert exact.samples.obs_std is None
     assert _curvatures(actor, c_hat, exact.samples, space, EstimatorConfig())[1] is None

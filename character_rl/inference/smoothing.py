@@ -80,6 +80,7 @@ from character_rl.env.layout import (
     OBS_DIM,
 )
 from character_rl.env.observation import scale_observation
+from character_rl.inference.scene import has_neighbours, scene_states
 from character_rl.inference.schema import (
     OBS_PHYS_COLUMNS,
     OBS_SCALED_COLUMNS,
@@ -111,7 +112,9 @@ class SmootherConfig:
     forward filter; ``jump_window``: steps within which a two-sided jump must be the largest; ``jump_rounds``:
     passes of the two-sided test. ``noise_std``: the observation noise std in scaled units, None to
     estimate it. ``empty_share``: share of a segment's gaps at the sensing range that means nobody is in
-    range.
+    range. ``scene``: when the table names the neighbours (``nb_*``), take the own speeds and every slot
+    whose neighbour has rows from :mod:`character_rl.inference.scene`, which pools all vehicles'
+    observations (False: each vehicle's own rows alone, as without those columns).
 
     ``jump_sigma = 3.5`` by measurement (inference accuracy, the earlier policy trained without sensor
     noise, two recording sets): it beat 3, 4, 4.5, 5 and 6 by 1-2 points at noise 0.05-0.2 and tied at
@@ -131,6 +134,7 @@ class SmootherConfig:
     jump_rounds: int = 1
     noise_std: float | None = None
     empty_share: float = 0.3
+    scene: bool = True
 
     def __post_init__(self) -> None:
         grid = self.jerk_grid_mps2
@@ -506,11 +510,24 @@ def smooth_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, config: Smoother
     rows = _Series.of(df)
     obs = rows.pad(df[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64))
     accel = rows.pad(df["accel_observed_mps2"].to_numpy(dtype=np.float64))
+    scene = scene_states(df, meta, config.noise_std) if config.scene and has_neighbours(df) else None
     speed, speed_std = _smooth_speed(obs, accel, rows, meta, config)
+    speed_std = np.broadcast_to(speed_std, speed.shape)
     gap, rate, std, since = _smooth_slots(obs, accel, rows.first, meta, config)
+    segment = np.cumsum(since == 0, axis=0) - 1
     lane = obs[..., I_K, None]
     wall = (_SLOT_LEFT & (lane >= meta.n_lanes - 1)) | (_SLOT_RIGHT & (lane <= 0))
-    empty = _nobody_in_range(obs[..., I_DP], since, meta.sensing_range_m, config.empty_share) & ~wall
+    if scene is None:
+        empty = _nobody_in_range(obs[..., I_DP], since, meta.sensing_range_m, config.empty_share) & ~wall
+    else:
+        settled = rows.pad(scene.settled)
+        speed, speed_std = rows.pad(scene.speed), rows.pad(scene.speed_std)
+        gap = np.where(settled, rows.pad(scene.gap), gap)
+        rate = np.where(settled, rows.pad(scene.dv) * _SLOT_SIGN, rate)
+        pooled_std = np.stack([rows.pad(scene.gap_std), rows.pad(scene.dv_std)], axis=-1)
+        std = np.where(settled[..., None], pooled_std, std)
+        empty = rows.pad(scene.nobody) & ~wall
+        segment = _renumbered(np.where(settled, rows.pad(scene.block), -1 - segment), rows.first)
     smoothed = obs.copy()
     smoothed[..., I_V] = speed
     smoothed[..., I_DP] = np.where(wall, 0.0, np.where(empty, meta.sensing_range_m,
@@ -526,9 +543,19 @@ def smooth_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, config: Smoother
     rows.unpad(np.where(known, 0.0, std), spread)
     out[list(STATE_STD_COLUMNS)] = spread.transpose(0, 2, 1).reshape(len(df), -1)
     speed_spread = np.zeros(len(df))
-    rows.unpad(np.broadcast_to(speed_std, speed.shape), speed_spread)
+    rows.unpad(speed_std, speed_spread)
     out[SPEED_STD_COLUMN] = speed_spread
-    segment = np.zeros((len(df), 6), dtype=np.int64)
-    rows.unpad(np.cumsum(since == 0, axis=0) - 1, segment)
-    out[list(SEGMENT_COLUMNS)] = segment
+    segments = np.zeros((len(df), 6), dtype=np.int64)
+    rows.unpad(segment, segments)
+    out[list(SEGMENT_COLUMNS)] = segments
     return out
+
+
+def _renumbered(key: np.ndarray, first: np.ndarray) -> np.ndarray:
+    """Per series and slot, segments numbered 0, 1, ... in time from a key [T, S, 6] that changes where a new
+    segment starts; ``first`` [T, S] marks series starts and padding."""
+    change = np.ones_like(key, dtype=bool)
+    change[1:] = key[1:] != key[:-1]
+    change |= first[..., None]
+    count = np.cumsum(change, axis=0)
+    return count - np.maximum.accumulate(np.where(first[..., None], count, 0), axis=0)

@@ -1,0 +1,295 @@
+"""Scene pooling: every vehicle's states from what all the vehicles of one episode observed (SPEC §8, errors
+in variables).
+
+When a trajectory table names each slot's neighbour (``nb_*``, :data:`~character_rl.inference.schema.NEIGHBOUR_COLUMNS`)
+and holds the neighbours' own rows, the same physical quantities are observed many times over: a vehicle's
+speed by itself and, as a relative speed, by each of its neighbours; a gap by the vehicle behind (a leader
+slot) and the one in front (a follower slot). The observed accelerations are exact (the recorder's noise
+model, :mod:`character_rl.inference.record`), so each vehicle's speed is its integrated acceleration ``I``
+plus one unknown offset ``b`` per series (a contiguous run of one vehicle's rows), and its position the
+integral of that. SUMO moves with the new speed, ``x_{t+1} = x_t + v_{t+1} dt``, which holds to 1e-13 m in
+rollouts. Every observation is then linear in the offsets (noise ``e``):
+
+* own speed: ``v_obs - I = b_s + e``;
+* relative speed to neighbour ``n``: ``dv_obs - (I_n - I_s) = b_n - b_s + e``;
+* gap from ``back`` to ``front``: ``dp_obs - (Q_front - Q_back) = C_k + (b_front - b_back) t dt + e``, with
+  ``Q`` the integral of ``I`` (m) and one constant ``C_k`` per block: a contiguous stretch of steps in which
+  the pair are neighbours in some slot of either (within it the ring's winding cannot change).
+
+Weighted least squares (weights 1/noise variance, per kind: speeds, gaps) over all of them, with the block
+constants eliminated (each gap row enters through its deviation from the block's mean step), gives the
+offsets [S] and their covariance; the gaps follow. Rows the model does not fit are left out and the fit
+repeated: a gap that is 0 in truth (a car alongside overlaps; the observation clamps at 0) or within 3
+noise std of the sensing range (clipped by the recorder's noise), a speed within 3 std of a clip bound.
+The noise std per kind is estimated from the residuals (median absolute deviation) unless given.
+
+A slot is *settled* by the scene when its neighbour's row at that step is in the table (and its block kept
+some rows); a slot whose neighbour is "" holds nobody (or is a wall), exactly. Everything else is left to
+the per-vehicle smoother (:mod:`character_rl.inference.smoothing`), which calls this module when the
+table names the neighbours.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from character_rl.env.layout import FOLLOWER_LEFT, FOLLOWER_RIGHT, FOLLOWER_SAME, I_DP, I_DV, I_V
+from character_rl.inference.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS, TrajectoryMeta
+
+_MAD_TO_STD = 1.482602218505602  # std of a normal over its median absolute deviation
+_CLIP_MARGIN = 3.0  # noise std between a fitted value and a clip bound for its observation to count
+_NOISE_FLOOR = 1e-6  # least noise std (scaled units): keeps the weights finite on noise-free data
+_MAX_PASSES = 12  # least-squares passes at most (:func:`_fitted`)
+_FOLLOWER = np.isin(np.arange(6), (FOLLOWER_LEFT, FOLLOWER_SAME, FOLLOWER_RIGHT))
+
+
+@dataclass(frozen=True)
+class SceneStates:
+    """Per table row: own speed and its std (m/s); per slot [rows, 6] the relative speed (m/s) and gap (m)
+    with their stds, the block number (unique in the table; -1 where unsettled), whether the scene settled
+    the slot, and whether the slot names nobody ("")."""
+
+    speed: np.ndarray
+    speed_std: np.ndarray
+    dv: np.ndarray
+    dv_std: np.ndarray
+    gap: np.ndarray
+    gap_std: np.ndarray
+    block: np.ndarray
+    settled: np.ndarray
+    nobody: np.ndarray
+
+
+def has_neighbours(df: pd.DataFrame) -> bool:
+    """Whether the table names every slot's neighbour."""
+    return set(NEIGHBOUR_COLUMNS) <= set(df.columns)
+
+
+@dataclass(frozen=True)
+class _Rows:
+    """One episode's rows: series index, step, integrated acceleration ``I`` (m/s) and its integral ``Q``
+    (m), and per slot the neighbour's row in the episode (-1: none there) [n, 6]."""
+
+    series: np.ndarray
+    step: np.ndarray
+    integral: np.ndarray
+    position: np.ndarray
+    neighbour: np.ndarray
+    nobody: np.ndarray
+
+    @classmethod
+    def of(cls, episode: pd.DataFrame, dt: float) -> _Rows:
+        vehicle, names = pd.factorize(episode["vehicle_id"].astype(str))
+        step = episode["step"].to_numpy(dtype=np.int64)
+        order = np.lexsort((step, vehicle))
+        new = np.ones(len(order), dtype=bool)
+        new[1:] = (vehicle[order][1:] != vehicle[order][:-1]) | (step[order][1:] != step[order][:-1] + 1)
+        series = np.empty(len(order), dtype=np.int64)
+        series[order] = np.cumsum(new) - 1
+        accel = episode["accel_observed_mps2"].to_numpy(dtype=np.float64)[order] * dt
+        integral, position = np.empty(len(order)), np.empty(len(order))
+        integral[order] = _restarted_sum(accel, new) - accel  # over the series' earlier steps
+        position[order] = _restarted_sum(integral[order] * dt, new)  # x_t - x_first = dt sum_{first < tau <= t} I
+        grid = np.full((int(step.max()) + 1, len(names)), -1, dtype=np.int64)
+        grid[step, vehicle] = np.arange(len(step))
+        who = episode[list(NEIGHBOUR_COLUMNS)].to_numpy(dtype=object).astype(str)
+        code = pd.Index(names).get_indexer(who.ravel()).reshape(who.shape)
+        neighbour = np.where(code >= 0, grid[step[:, None], np.maximum(code, 0)], -1)
+        return cls(series, step, integral, position, neighbour, who == "")
+
+
+def _restarted_sum(values: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """The running sum of ``values`` [n], restarted at every row where ``new`` is True."""
+    total = np.cumsum(values)
+    start = np.flatnonzero(new)
+    before = total[start] - values[start]
+    return total - np.repeat(before, np.diff(np.append(start, len(values))))
+
+
+def _mad_std(residual: np.ndarray, floor: float) -> float:
+    """Robust std (median absolute deviation about 0) of ``residual``, at least ``floor``."""
+    return max(float(_MAD_TO_STD * np.median(np.abs(residual))), floor) if residual.size else floor
+
+
+def _pairs(size: int, p: np.ndarray, q: np.ndarray, weight: np.ndarray, weighted_value: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """Normal equations [size, size], [size] of observations ``y ~ x (b[q] - b[p])``, given ``weight`` =
+    w x^2 and ``weighted_value`` = w x y per observation."""
+    flat = np.bincount(q * size + q, weight, size * size) + np.bincount(p * size + p, weight, size * size)
+    flat -= np.bincount(p * size + q, weight, size * size) + np.bincount(q * size + p, weight, size * size)
+    rhs = np.bincount(q, weighted_value, size) - np.bincount(p, weighted_value, size)
+    return flat.reshape(size, size), rhs
+
+
+@dataclass(frozen=True)
+class _Gaps:
+    """The gap observations of one episode: observing row and slot, the back and front series, the step, the
+    observed gap ``dp_obs`` and the drift ``Q_front - Q_back`` (m), and the block of each."""
+
+    row: np.ndarray
+    slot: np.ndarray
+    back: np.ndarray
+    front: np.ndarray
+    step: np.ndarray
+    observed: np.ndarray
+    drift: np.ndarray
+    block: np.ndarray
+
+    @property
+    def value(self) -> np.ndarray:
+        """``dp_obs - (Q_front - Q_back)`` (m): the block constant plus the offsets' drift, plus noise."""
+        return self.observed - self.drift
+
+    @classmethod
+    def of(cls, rows: _Rows, obs: np.ndarray) -> _Gaps:
+        row, slot = np.nonzero(rows.neighbour >= 0)
+        other = rows.neighbour[row, slot]
+        follower = _FOLLOWER[slot]
+        back, front = np.where(follower, other, row), np.where(follower, row, other)
+        drift = rows.position[front] - rows.position[back]
+        back, front, step = rows.series[back], rows.series[front], rows.step[row]
+        order = np.lexsort((step, front, back))
+        new = np.ones(len(order), dtype=bool)
+        new[1:] = ((back[order][1:] != back[order][:-1]) | (front[order][1:] != front[order][:-1])
+                   | (step[order][1:] > step[order][:-1] + 1))
+        block = np.empty(len(order), dtype=np.int64)
+        block[order] = np.cumsum(new) - 1
+        return cls(row, slot, back, front, step, obs[row, I_DP.start + slot], drift, block)
+
+
+@dataclass(frozen=True)
+class _Speeds:
+    """One episode's speed observations, each linear in the offsets ``b``: own speeds (``v_obs - I``, of
+    series ``series``) and relative speeds (``dv_obs - (I_n - I_s)`` = ``b[q] - b[p]``, one per gap row)."""
+
+    observed: np.ndarray
+    own: np.ndarray
+    series: np.ndarray
+    observed_rate: np.ndarray
+    rate: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+
+    @classmethod
+    def of(cls, rows: _Rows, gaps: _Gaps, obs: np.ndarray) -> _Speeds:
+        other = rows.neighbour[gaps.row, gaps.slot]
+        observed_rate = obs[gaps.row, I_DV.start + gaps.slot]
+        rate = observed_rate - (rows.integral[other] - rows.integral[gaps.row])
+        return cls(obs[:, I_V], obs[:, I_V] - rows.integral, rows.series, observed_rate, rate,
+                   rows.series[gaps.row], rows.series[other])
+
+
+@dataclass(frozen=True)
+class _Fit:
+    """The least squares of one pass: offsets [S] (m/s) and their covariance, per block the kept rows' count,
+    mean step and mean ``dp_obs - drift`` (m), each gap row's lever ``(t - mean step) dt`` (s)."""
+
+    b: np.ndarray
+    covariance: np.ndarray
+    count: np.ndarray
+    mean_value: np.ndarray
+    lever: np.ndarray
+
+    def speed(self, rows: _Rows) -> np.ndarray:
+        return rows.integral + self.b[rows.series]
+
+    def gap(self, gaps: _Gaps) -> np.ndarray:
+        """The fitted gaps (m), unclamped."""
+        return gaps.drift + self.mean_value[gaps.block] + (self.b[gaps.front] - self.b[gaps.back]) * self.lever
+
+
+def _least_squares(rows: _Rows, gaps: _Gaps, speeds: _Speeds, keep: tuple[np.ndarray, ...],
+                   sigma: tuple[float, float], dt: float) -> _Fit:
+    """One weighted least-squares pass over the kept (own speed, relative speed, gap) rows, noise std
+    ``sigma`` (m/s, m); the block constants eliminated."""
+    keep_own, keep_rate, keep_gap = keep
+    w_v, w_g = sigma[0] ** -2, sigma[1] ** -2
+    size, n_blocks = int(rows.series.max()) + 1, int(gaps.block.max()) + 1 if len(gaps.block) else 0
+    count = np.bincount(gaps.block, keep_gap, n_blocks)
+    mean_step = np.bincount(gaps.block, keep_gap * gaps.step, n_blocks) / np.maximum(count, 1.0)
+    mean_value = np.bincount(gaps.block, keep_gap * gaps.value, n_blocks) / np.maximum(count, 1.0)
+    lever = (gaps.step - mean_step[gaps.block]) * dt
+    normal, rhs = _pairs(size, speeds.p, speeds.q, w_v * keep_rate, w_v * keep_rate * speeds.rate)
+    gap_weight = w_g * keep_gap * lever
+    gap_normal, gap_rhs = _pairs(size, gaps.back, gaps.front, gap_weight * lever,
+                                 gap_weight * (gaps.value - mean_value[gaps.block]))
+    normal += gap_normal + np.diag(np.bincount(speeds.series, w_v * keep_own, size))
+    rhs += gap_rhs + np.bincount(speeds.series, w_v * keep_own * speeds.own, size)
+    normal += np.eye(size) * 1e-12 * np.trace(normal)
+    covariance = np.linalg.inv(normal)
+    return _Fit(covariance @ rhs, covariance, count, mean_value, lever)
+
+
+def _fitted(rows: _Rows, gaps: _Gaps, speeds: _Speeds, meta: TrajectoryMeta, noise_std: float | None
+            ) -> tuple[_Fit, float]:
+    """Passes of :func:`_least_squares` until the kept rows settle: pass 0 with unit weights (or the given
+    noise), then the noise std from the residuals and the rows the last fit keeps. Returns the last fit and
+    the gaps' noise std (m)."""
+    v_max, sensing = meta.v_max_mps, meta.sensing_range_m
+    floors = (_NOISE_FLOOR * v_max, _NOISE_FLOOR * sensing)
+    sigma = (1.0, 1.0) if noise_std is None else (max(noise_std * v_max, floors[0]),
+                                                  max(noise_std * sensing, floors[1]))
+    keep = (speeds.observed < v_max * (1.0 - 1e-9), np.abs(speeds.observed_rate) < v_max * (1.0 - 1e-9),
+            gaps.observed < sensing * (1.0 - 1e-9))  # not at a clip bound
+    for attempt in range(_MAX_PASSES):
+        fit = _least_squares(rows, gaps, speeds, keep, sigma, meta.dt_s)
+        speed, gap = fit.speed(rows), fit.gap(gaps)
+        rate = speed[rows.neighbour[gaps.row, gaps.slot]] - speed[gaps.row]
+        if noise_std is None:
+            residual = np.concatenate([(speeds.observed - speed)[keep[0]], (speeds.observed_rate - rate)[keep[1]]])
+            sigma = (_mad_std(residual, floors[0]), _mad_std((gaps.observed - gap)[keep[2]], floors[1]))
+        kept, keep = keep, (speed < v_max - _CLIP_MARGIN * sigma[0], np.abs(rate) < v_max - _CLIP_MARGIN * sigma[0],
+                            (gap > 0.0) & (gap < sensing - _CLIP_MARGIN * sigma[1]))
+        if attempt >= 2 and all(np.array_equal(a, b) for a, b in zip(kept, keep, strict=True)):
+            break
+    return fit, sigma[1]
+
+
+def _episode_states(episode: pd.DataFrame, meta: TrajectoryMeta, noise_std: float | None) -> SceneStates:
+    """:class:`SceneStates` of one episode's rows (blocks numbered from 0)."""
+    obs = episode[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64)
+    rows = _Rows.of(episode, meta.dt_s)
+    gaps = _Gaps.of(rows, obs)
+    speeds = _Speeds.of(rows, gaps, obs)
+    fit, gap_sigma = _fitted(rows, gaps, speeds, meta, noise_std)
+    variance = np.diagonal(fit.covariance)
+    pair_variance = variance[speeds.p] + variance[speeds.q] - 2.0 * fit.covariance[speeds.p, speeds.q]
+    speed = fit.speed(rows)
+    settled_rows = fit.count[gaps.block] > 0
+    at = (gaps.row, gaps.slot)
+    out = {name: np.full((len(obs), 6), np.nan) for name in ("dv", "dv_std", "gap", "gap_std")}
+    out["dv"][at] = speed[rows.neighbour[at]] - speed[gaps.row]
+    out["dv_std"][at] = np.sqrt(np.maximum(pair_variance, 0.0))
+    out["gap"][at] = np.clip(fit.gap(gaps), 0.0, meta.sensing_range_m)
+    out["gap_std"][at] = np.sqrt(gap_sigma**2 / np.maximum(fit.count[gaps.block], 1.0) + fit.lever**2 * pair_variance)
+    settled = np.zeros((len(obs), 6), dtype=bool)
+    settled[at] = settled_rows
+    block = np.full((len(obs), 6), -1, dtype=np.int64)
+    block[at] = np.where(settled_rows, gaps.block, -1)
+    return SceneStates(speed=np.maximum(speed, 0.0), speed_std=np.sqrt(np.maximum(variance[rows.series], 0.0)),
+                       block=block, settled=settled, nobody=rows.nobody, **out)
+
+
+def scene_states(df: pd.DataFrame, meta: TrajectoryMeta, noise_std: float | None = None) -> SceneStates:
+    """:class:`SceneStates` of every row of ``df`` (module docstring), episode by episode; ``noise_std``: the
+    observation noise std in scaled units, None to estimate it per episode."""
+    if not has_neighbours(df):
+        raise ValueError(f"trajectories: scene pooling needs the neighbour columns {list(NEIGHBOUR_COLUMNS)}")
+    episode = df["episode"].to_numpy()
+    merged: dict[str, np.ndarray] = {}
+    blocks = 0
+    for value in pd.unique(episode):
+        at = np.flatnonzero(episode == value)
+        part = _episode_states(df.iloc[at], meta, noise_std)
+        for name in SceneStates.__dataclass_fields__:
+            values = getattr(part, name)
+            if name == "block":
+                values = np.where(values >= 0, values + blocks, -1)
+            if name not in merged:
+                merged[name] = np.empty((len(df), *values.shape[1:]), dtype=values.dtype)
+            merged[name][at] = values
+        blocks += int(part.block.max()) + 1 if part.block.size else 0
+    return SceneStates(**merged)

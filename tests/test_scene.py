@@ -1,0 +1,102 @@
+"""Scene pooling: the offsets' least squares by hand, exact on a noise-free ring, better than the per-vehicle
+smoother on a noisy one, calibrated stds, and the fall-back where a neighbour has no rows."""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from character_rl.inference.record import recordings_frame
+from character_rl.inference.scene import _pairs, has_neighbours, scene_states
+from character_rl.inference.schema import NEIGHBOUR_COLUMNS
+from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
+from tests.test_smoothing import META, PER_VEHICLE, ring_recording
+
+SLOTS = [c[3:] for c in NEIGHBOUR_COLUMNS]
+
+
+def _slot_values(df: pd.DataFrame, kind: str) -> np.ndarray:
+    return df[[f"o_{kind}_{slot}" for slot in SLOTS]].to_numpy()
+
+
+def test_pair_normal_equations_by_hand() -> None:
+    # y0 = b1 - b0 with weight 2, y1 = 3 (b2 - b1) with weight 1: w x^2 and w x y per observation.
+    normal, rhs = _pairs(3, np.array([0, 1]), np.array([1, 2]), np.array([2.0, 9.0]), np.array([2.0 * 0.5, 3.0 * 4.0]))
+    np.testing.assert_array_equal(normal, [[2, -2, 0], [-2, 11, -9], [0, -9, 9]])
+    np.testing.assert_array_equal(rhs, [-1.0, 1.0 - 12.0, 12.0])
+
+
+def test_two_cars_speeds_and_gaps_are_the_least_squares_of_what_both_saw() -> None:
+    # One lane, two cars, one step (no gap drift to learn from): each sees its own speed (3.2 and 2.9 m/s) and
+    # the other as leader and as follower (dv -0.1 as car a sees it, +0.1 as b does: four rows). Least squares
+    # over (v_a - 3.2)^2 + (v_b - 2.9)^2 + 4 (v_b - v_a + 0.1)^2 (equal weights): v_a + v_b = 6.1 and
+    # 9 (v_b - v_a) = -1.1, so v = (28 / 9, 26.9 / 9). Each gap is the mean of the two views of it: a -> b seen
+    # as 100 (a's leader) and 102 (b's follower), b -> a as 186 and 190.
+    seen = {"a": (3.2, -0.1, 100.0, 190.0, "b"), "b": (2.9, 0.1, 186.0, 102.0, "a")}
+    rows = [{"episode": 0, "step": 0, "vehicle_id": vid, "is_agent": True, "accel_observed_mps2": 0.0, "o_v": v,
+             "o_k": 0, **{f"o_{kind}_{s}": 0.0 for kind in ("dv", "dp") for s in SLOTS}, "o_dv_lS": dv, "o_dv_fS": dv,
+             "o_dp_lS": ahead, "o_dp_fS": behind, **{f"nb_{s}": other if s in ("lS", "fS") else "" for s in SLOTS}}
+            for vid, (v, dv, ahead, behind, other) in seen.items()]
+    meta = META.__class__(**{**META.__dict__, "n_lanes": 1})
+    states = scene_states(pd.DataFrame(rows), meta, noise_std=0.01)
+    np.testing.assert_allclose(states.speed, [28 / 9, 26.9 / 9], rtol=1e-9)
+    np.testing.assert_allclose(states.dv[:, [1, 4]], [[-1.1 / 9] * 2, [1.1 / 9] * 2], rtol=1e-9)
+    np.testing.assert_allclose(states.gap[:, [1, 4]], [[101.0, 188.0], [188.0, 101.0]])
+    assert states.settled[:, [1, 4]].all() and not states.settled[:, [0, 2, 3, 5]].any()
+    assert states.nobody[:, [0, 2, 3, 5]].all()
+
+
+def test_a_noise_free_ring_is_pooled_exactly() -> None:
+    clean = recordings_frame([ring_recording()], META)
+    assert has_neighbours(clean)
+    states = scene_states(clean, META)
+    np.testing.assert_allclose(states.speed, clean["o_v"], atol=1e-6)
+    settled, gap = states.settled, _slot_values(clean, "dp")
+    assert settled.mean() > 0.6
+    np.testing.assert_allclose(states.dv[settled], _slot_values(clean, "dv")[settled], atol=1e-6)
+    # Exact where the cars do not overlap; where they do (the gap clamps at 0) the fit has only the rows it puts
+    # above 0 to go by, which left up to 0.7 m on 4 of the 624 such entries.
+    apart = settled & (gap > 0)
+    np.testing.assert_allclose(states.gap[apart], gap[apart], atol=1e-4)
+    overlap = settled & (gap == 0)
+    assert overlap.sum() > 500 and np.abs(states.gap[overlap]).max() < 1.0
+    assert (states.gap[overlap] == 0).mean() > 0.99
+
+
+def test_pooling_a_noisy_ring_beats_the_per_vehicle_smoother_with_calibrated_stds() -> None:
+    recording = ring_recording()
+    clean = recordings_frame([recording], META)
+    noisy = recordings_frame([recording], META, noise_std=0.05, seed=4)
+    pooled, alone = smooth_trajectories(noisy, META), smooth_trajectories(noisy, META, PER_VEHICLE)
+    # Measured (9 cars, 400 steps): rms errors own speed 0.022 / 0.012, dv 0.105 / 0.013 m/s, gaps 1.56 / 0.80 m
+    # (alone / pooled); 96 / 98 % of the pooled dv / gap errors within 2 std, 74 / 70 % within 1.
+    for kind, factor in (("v", 1.5), ("dv", 5.0), ("dp", 1.5)):
+        names = ["o_v"] if kind == "v" else [f"o_{kind}_{s}" for s in SLOTS]
+        errors = [np.sqrt(np.mean((out[names].to_numpy() - clean[names].to_numpy()) ** 2)) for out in (pooled, alone)]
+        assert errors[0] < errors[1] / factor, (kind, errors)
+    for kind in ("dv", "dp"):
+        std = pooled[[f"sd_{kind}_{s}" for s in SLOTS]].to_numpy()
+        err = np.abs(_slot_values(pooled, kind) - _slot_values(clean, kind))
+        known = std > 0
+        assert (err[known] < 2.0 * std[known]).mean() > 0.85 and (err[known] < std[known]).mean() < 0.85, kind
+
+
+def test_a_neighbour_without_rows_is_left_to_the_per_vehicle_smoother() -> None:
+    noisy = recordings_frame([ring_recording()], META, noise_std=0.05, seed=4)
+    partial = noisy[noisy["vehicle_id"] != "car3"].reset_index(drop=True)
+    states = scene_states(partial, META)
+    names_car3 = (partial[list(NEIGHBOUR_COLUMNS)] == "car3").to_numpy()
+    assert names_car3.any() and not states.settled[names_car3].any()
+    pooled, alone = smooth_trajectories(partial, META), smooth_trajectories(partial, META, PER_VEHICLE)
+    for kind in ("dv", "dp"):
+        np.testing.assert_array_equal(_slot_values(pooled, kind)[names_car3], _slot_values(alone, kind)[names_car3])
+
+
+def test_scene_pooling_without_neighbour_columns_is_refused_and_the_smoother_does_without() -> None:
+    noisy = recordings_frame([ring_recording(steps=60)], META, noise_std=0.05, seed=4).drop(
+        columns=list(NEIGHBOUR_COLUMNS))
+    with pytest.raises(ValueError, match="nb_lL"):
+        scene_states(noisy, META)
+    pd.testing.assert_frame_equal(smooth_trajectories(noisy, META), smooth_trajectories(noisy, META, PER_VEHICLE))
+    assert SmootherConfig().scene
