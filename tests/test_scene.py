@@ -7,11 +7,13 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from character_rl.env.observation import ring_neighbours
 from character_rl.inference.record import recordings_frame
 from character_rl.inference.scene import _pairs, has_neighbours, scene_states
 from character_rl.inference.schema import NEIGHBOUR_COLUMNS
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
-from tests.test_smoothing import META, PER_VEHICLE, ring_recording
+from character_rl.rl.rollout import Recording
+from tests.test_smoothing import DT, META, PER_VEHICLE, RING_M, ring_recording
 
 SLOTS = [c[3:] for c in NEIGHBOUR_COLUMNS]
 
@@ -62,6 +64,31 @@ def test_a_noise_free_ring_is_pooled_exactly() -> None:
     overlap = settled & (gap == 0)
     assert overlap.sum() > 500 and np.abs(states.gap[overlap]).max() < 1.0
     assert (states.gap[overlap] == 0).mean() > 0.99
+
+
+def test_passing_a_car_alone_in_its_lane_keeps_the_pooling_exact() -> None:
+    # Lane 1 holds one slow car; two cars in lane 0 pass it. To them it is leader and follower at once, and the
+    # gap to it as a leader jumps by the ring's length as they pass: those slots are left to the smoother.
+    n, steps = 3, 300
+    position, lane, speed = np.array([0.0, 150.0, 20.0]), np.array([0, 0, 1]), np.array([4.0, 4.0, 2.0])
+    obs, neighbours = [], []
+    for _ in range(steps + 1):
+        seen, who = ring_neighbours(position, lane, speed, np.full(n, 5.0), RING_M, 2, RING_M)
+        obs.append(seen)
+        neighbours.append(who)
+        position = np.mod(position + speed * DT, RING_M)
+    recording = Recording(vehicle_ids=["a", "b", "slow"], is_agent=np.ones(n, dtype=bool),
+                          characters=np.full((n, 3), np.nan), v_target_mps=np.full(n, 3.5), obs_phys=np.array(obs),
+                          proto=np.full((steps, n, 2), np.nan), crashed=np.zeros(n, dtype=bool), dt_s=DT, seed=0,
+                          neighbours=np.array(neighbours))
+    meta = META.__class__(**{**META.__dict__, "n_lanes": 2})
+    clean = recordings_frame([recording], meta)
+    states = scene_states(clean, meta)
+    a = (clean["vehicle_id"] == "a").to_numpy()
+    assert not states.settled[a][:, [0, 3]].any()  # the slow car, alone in lane 1, seen from a
+    np.testing.assert_allclose(states.speed, clean["o_v"], atol=1e-6)
+    apart = states.settled & (_slot_values(clean, "dp") > 0)
+    np.testing.assert_allclose(states.gap[apart], _slot_values(clean, "dp")[apart], atol=1e-4)
 
 
 def test_pooling_a_noisy_ring_beats_the_per_vehicle_smoother_with_calibrated_stds() -> None:

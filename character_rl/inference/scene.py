@@ -35,15 +35,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import pandas as pd
+import torch
 
 from character_rl.env.layout import FOLLOWER_LEFT, FOLLOWER_RIGHT, FOLLOWER_SAME, I_DP, I_DV, I_V
 from character_rl.inference.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS, TrajectoryMeta
 
 _MAD_TO_STD = 1.482602218505602  # std of a normal over its median absolute deviation
-_CLIP_MARGIN = 3.0  # noise std between a fitted value and a clip bound for its observation to count
 _NOISE_FLOOR = 1e-6  # least noise std (scaled units): keeps the weights finite on noise-free data
 _MAX_PASSES = 12  # least-squares passes at most (:func:`_fitted`)
 _FOLLOWER = np.isin(np.arange(6), (FOLLOWER_LEFT, FOLLOWER_SAME, FOLLOWER_RIGHT))
+_BESIDE = np.array([True, False, True])  # the L/S/R sides: the lanes beside the observer's
 
 
 @dataclass(frozen=True)
@@ -127,7 +128,11 @@ def _pairs(size: int, p: np.ndarray, q: np.ndarray, weight: np.ndarray, weighted
 @dataclass(frozen=True)
 class _Gaps:
     """The gap observations of one episode: observing row and slot, the back and front series, the step, the
-    observed gap ``dp_obs`` and the drift ``Q_front - Q_back`` (m), and the block of each."""
+    observed gap ``dp_obs`` and the drift ``Q_front - Q_back`` (m), and the block of each.
+
+    Left out: the slots of a lane beside the observer whose leader and follower are the same car (alone in
+    it, as the observer sees it). Only there can a pair stay neighbours while one passes the other, and the
+    gap jump by the ring's length inside a block (in the observer's own lane nobody passes)."""
 
     row: np.ndarray
     slot: np.ndarray
@@ -145,7 +150,9 @@ class _Gaps:
 
     @classmethod
     def of(cls, rows: _Rows, obs: np.ndarray) -> _Gaps:
-        row, slot = np.nonzero(rows.neighbour >= 0)
+        who = rows.neighbour
+        alone = (who[:, :3] == who[:, 3:]) & (who[:, :3] >= 0) & _BESIDE  # leader and follower at once
+        row, slot = np.nonzero((who >= 0) & ~np.concatenate([alone, alone], axis=1))
         other = rows.neighbour[row, slot]
         follower = _FOLLOWER[slot]
         back, front = np.where(follower, other, row), np.where(follower, row, other)
@@ -162,30 +169,29 @@ class _Gaps:
 
 @dataclass(frozen=True)
 class _Speeds:
-    """One episode's speed observations, each linear in the offsets ``b``: own speeds (``v_obs - I``, of
-    series ``series``) and relative speeds (``dv_obs - (I_n - I_s)`` = ``b[q] - b[p]``, one per gap row)."""
+    """One episode's speed observations (m/s): own speeds of series ``series`` with the integrated
+    acceleration ``I`` of each row, and per gap row the relative speed observed by series ``p`` of series
+    ``q`` with ``I_q - I_p``: ``v_obs - I = b_s``, ``dv_obs - (I_q - I_p) = b_q - b_p`` (plus noise)."""
 
     observed: np.ndarray
-    own: np.ndarray
+    integral: np.ndarray
     series: np.ndarray
     observed_rate: np.ndarray
-    rate: np.ndarray
+    relative_integral: np.ndarray
     p: np.ndarray
     q: np.ndarray
 
     @classmethod
     def of(cls, rows: _Rows, gaps: _Gaps, obs: np.ndarray) -> _Speeds:
         other = rows.neighbour[gaps.row, gaps.slot]
-        observed_rate = obs[gaps.row, I_DV.start + gaps.slot]
-        rate = observed_rate - (rows.integral[other] - rows.integral[gaps.row])
-        return cls(obs[:, I_V], obs[:, I_V] - rows.integral, rows.series, observed_rate, rate,
-                   rows.series[gaps.row], rows.series[other])
+        return cls(obs[:, I_V], rows.integral, rows.series, obs[gaps.row, I_DV.start + gaps.slot],
+                   rows.integral[other] - rows.integral[gaps.row], rows.series[gaps.row], rows.series[other])
 
 
 @dataclass(frozen=True)
 class _Fit:
-    """The least squares of one pass: offsets [S] (m/s) and their covariance, per block the kept rows' count,
-    mean step and mean ``dp_obs - drift`` (m), each gap row's lever ``(t - mean step) dt`` (s)."""
+    """The least squares of one pass: offsets [S] (m/s) and their covariance, per block the kept rows' count
+    and mean ``dp - drift`` (m), each gap row's lever ``(t - the block's mean step) dt`` (s)."""
 
     b: np.ndarray
     covariance: np.ndarray
@@ -193,57 +199,77 @@ class _Fit:
     mean_value: np.ndarray
     lever: np.ndarray
 
-    def speed(self, rows: _Rows) -> np.ndarray:
-        return rows.integral + self.b[rows.series]
+    def speed(self, speeds: _Speeds) -> np.ndarray:
+        return speeds.integral + self.b[speeds.series]
+
+    def rate(self, speeds: _Speeds) -> np.ndarray:
+        return speeds.relative_integral + self.b[speeds.q] - self.b[speeds.p]
 
     def gap(self, gaps: _Gaps) -> np.ndarray:
         """The fitted gaps (m), unclamped."""
         return gaps.drift + self.mean_value[gaps.block] + (self.b[gaps.front] - self.b[gaps.back]) * self.lever
 
 
-def _least_squares(rows: _Rows, gaps: _Gaps, speeds: _Speeds, keep: tuple[np.ndarray, ...],
+def _least_squares(speeds: _Speeds, gaps: _Gaps, values: tuple[np.ndarray, ...], keep_gap: np.ndarray,
                    sigma: tuple[float, float], dt: float) -> _Fit:
-    """One weighted least-squares pass over the kept (own speed, relative speed, gap) rows, noise std
-    ``sigma`` (m/s, m); the block constants eliminated."""
-    keep_own, keep_rate, keep_gap = keep
+    """One weighted least-squares pass, noise std ``sigma`` (m/s, m), over the (own speed, relative speed,
+    gap) ``values`` and the gap rows ``keep_gap``; the block constants eliminated."""
+    own, rate, gap = values
     w_v, w_g = sigma[0] ** -2, sigma[1] ** -2
-    size, n_blocks = int(rows.series.max()) + 1, int(gaps.block.max()) + 1 if len(gaps.block) else 0
+    size, n_blocks = int(speeds.series.max()) + 1, int(gaps.block.max()) + 1 if len(gaps.block) else 0
     count = np.bincount(gaps.block, keep_gap, n_blocks)
     mean_step = np.bincount(gaps.block, keep_gap * gaps.step, n_blocks) / np.maximum(count, 1.0)
-    mean_value = np.bincount(gaps.block, keep_gap * gaps.value, n_blocks) / np.maximum(count, 1.0)
+    value = gap - gaps.drift
+    mean_value = np.bincount(gaps.block, keep_gap * value, n_blocks) / np.maximum(count, 1.0)
     lever = (gaps.step - mean_step[gaps.block]) * dt
-    normal, rhs = _pairs(size, speeds.p, speeds.q, w_v * keep_rate, w_v * keep_rate * speeds.rate)
+    normal, rhs = _pairs(size, speeds.p, speeds.q, np.full(len(rate), w_v), w_v * (rate - speeds.relative_integral))
     gap_weight = w_g * keep_gap * lever
     gap_normal, gap_rhs = _pairs(size, gaps.back, gaps.front, gap_weight * lever,
-                                 gap_weight * (gaps.value - mean_value[gaps.block]))
-    normal += gap_normal + np.diag(np.bincount(speeds.series, w_v * keep_own, size))
-    rhs += gap_rhs + np.bincount(speeds.series, w_v * keep_own * speeds.own, size)
+                                 gap_weight * (value - mean_value[gaps.block]))
+    normal += gap_normal + np.diag(np.bincount(speeds.series, None, size) * w_v)
+    rhs += gap_rhs + np.bincount(speeds.series, w_v * (own - speeds.integral), size)
     normal += np.eye(size) * 1e-12 * np.trace(normal)
     covariance = np.linalg.inv(normal)
     return _Fit(covariance @ rhs, covariance, count, mean_value, lever)
 
 
-def _fitted(rows: _Rows, gaps: _Gaps, speeds: _Speeds, meta: TrajectoryMeta, noise_std: float | None
-            ) -> tuple[_Fit, float]:
-    """Passes of :func:`_least_squares` until the kept rows settle: pass 0 with unit weights (or the given
-    noise), then the noise std from the residuals and the rows the last fit keeps. Returns the last fit and
-    the gaps' noise std (m)."""
+def _imputed(observed: np.ndarray, fitted: np.ndarray, sigma: float, bound: float) -> np.ndarray:
+    """``observed`` with each value at a clip bound ``+-bound`` replaced by its expectation beyond the bound
+    under N(fitted, sigma^2): ``mu + sigma phi(a) / Q(a)``, a = (bound - mu) / sigma (mirrored below)."""
+    out = observed.copy()
+    for sign in (1.0, -1.0):
+        at = sign * observed >= bound * (1.0 - 1e-9)
+        if at.any():
+            a = (bound - sign * fitted[at]) / sigma
+            log_tail = torch.special.log_ndtr(torch.from_numpy(-a)).numpy()
+            out[at] = fitted[at] + sign * sigma * np.exp(-0.5 * a * a - 0.5 * np.log(2.0 * np.pi) - log_tail)
+    return out
+
+
+def _fitted(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, noise_std: float | None) -> tuple[_Fit, float]:
+    """Passes of :func:`_least_squares` until the kept gap rows settle; returns the last fit and the gaps'
+    noise std (m). Pass 0 has unit weights (or the given noise); each later pass the noise std from the
+    residuals of the unclipped rows, the clipped observations replaced by their expectation beyond the clip
+    bound given the last fit (EM for censored observations), and the gap rows the last fit puts above 0."""
     v_max, sensing = meta.v_max_mps, meta.sensing_range_m
     floors = (_NOISE_FLOOR * v_max, _NOISE_FLOOR * sensing)
     sigma = (1.0, 1.0) if noise_std is None else (max(noise_std * v_max, floors[0]),
                                                   max(noise_std * sensing, floors[1]))
-    keep = (speeds.observed < v_max * (1.0 - 1e-9), np.abs(speeds.observed_rate) < v_max * (1.0 - 1e-9),
-            gaps.observed < sensing * (1.0 - 1e-9))  # not at a clip bound
+    raw = (speeds.observed, speeds.observed_rate, gaps.observed)
+    bounds = (v_max, v_max, sensing)
+    inside = [np.abs(r) < b * (1.0 - 1e-9) for r, b in zip(raw, bounds, strict=True)]
+    values, keep_gap = raw, np.ones(len(gaps.observed), dtype=bool)
     for attempt in range(_MAX_PASSES):
-        fit = _least_squares(rows, gaps, speeds, keep, sigma, meta.dt_s)
-        speed, gap = fit.speed(rows), fit.gap(gaps)
-        rate = speed[rows.neighbour[gaps.row, gaps.slot]] - speed[gaps.row]
+        fit = _least_squares(speeds, gaps, values, keep_gap, sigma, meta.dt_s)
+        fitted = (fit.speed(speeds), fit.rate(speeds), fit.gap(gaps))
         if noise_std is None:
-            residual = np.concatenate([(speeds.observed - speed)[keep[0]], (speeds.observed_rate - rate)[keep[1]]])
-            sigma = (_mad_std(residual, floors[0]), _mad_std((gaps.observed - gap)[keep[2]], floors[1]))
-        kept, keep = keep, (speed < v_max - _CLIP_MARGIN * sigma[0], np.abs(rate) < v_max - _CLIP_MARGIN * sigma[0],
-                            (gap > 0.0) & (gap < sensing - _CLIP_MARGIN * sigma[1]))
-        if attempt >= 2 and all(np.array_equal(a, b) for a, b in zip(kept, keep, strict=True)):
+            speed_residual = [(r - f)[i] for r, f, i in zip(raw[:2], fitted[:2], inside[:2], strict=True)]
+            gap_residual = (raw[2] - fitted[2])[inside[2] & keep_gap]
+            sigma = (_mad_std(np.concatenate(speed_residual), floors[0]), _mad_std(gap_residual, floors[1]))
+        per_kind = (sigma[0], sigma[0], sigma[1])
+        values = tuple(_imputed(r, f, s, b) for r, f, s, b in zip(raw, fitted, per_kind, bounds, strict=True))
+        kept, keep_gap = keep_gap, fitted[2] > 0.0
+        if attempt >= 2 and np.array_equal(kept, keep_gap):
             break
     return fit, sigma[1]
 
@@ -254,14 +280,14 @@ def _episode_states(episode: pd.DataFrame, meta: TrajectoryMeta, noise_std: floa
     rows = _Rows.of(episode, meta.dt_s)
     gaps = _Gaps.of(rows, obs)
     speeds = _Speeds.of(rows, gaps, obs)
-    fit, gap_sigma = _fitted(rows, gaps, speeds, meta, noise_std)
+    fit, gap_sigma = _fitted(speeds, gaps, meta, noise_std)
     variance = np.diagonal(fit.covariance)
     pair_variance = variance[speeds.p] + variance[speeds.q] - 2.0 * fit.covariance[speeds.p, speeds.q]
-    speed = fit.speed(rows)
+    speed = fit.speed(speeds)
     settled_rows = fit.count[gaps.block] > 0
     at = (gaps.row, gaps.slot)
     out = {name: np.full((len(obs), 6), np.nan) for name in ("dv", "dv_std", "gap", "gap_std")}
-    out["dv"][at] = speed[rows.neighbour[at]] - speed[gaps.row]
+    out["dv"][at] = fit.rate(speeds)
     out["dv_std"][at] = np.sqrt(np.maximum(pair_variance, 0.0))
     out["gap"][at] = np.clip(fit.gap(gaps), 0.0, meta.sensing_range_m)
     out["gap_std"][at] = np.sqrt(gap_sigma**2 / np.maximum(fit.count[gaps.block], 1.0) + fit.lever**2 * pair_variance)

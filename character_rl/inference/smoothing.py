@@ -47,6 +47,11 @@ at the sensing range (scaled 1), so a segment whose observed gaps sit at the ran
 ``empty_share`` of its rows (for a segment of one or two rows, an outlier's: of the rows within
 ``_EMPTY_HALF_WIDTH`` steps) gets gap = the sensing range and dv 0.
 
+Scene pooling: where the table names every slot's neighbour (``nb_*``) and ``SmootherConfig.scene`` is on
+(the default), the own speeds and every slot whose neighbour has a row at that step come instead from
+:mod:`character_rl.inference.scene`, which pools what all vehicles observed of each other, and a slot naming
+nobody is a wall or empty road exactly; the rest (neighbours without rows of their own) stays as above.
+
 Also written: the smoothed std of each slot's gap and relative speed (``STATE_STD_COLUMNS``, from the RTS
 covariance recursion; 0 for walls and empty slots), which the estimator's observer model turns into an
 uncertain safety cap.
