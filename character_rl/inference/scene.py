@@ -31,7 +31,7 @@ table names the neighbours.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pandas as pd
@@ -190,12 +190,13 @@ class _Speeds:
 
 @dataclass(frozen=True)
 class _Fit:
-    """The least squares of one pass: offsets [S] (m/s) and their covariance, per block the kept rows' count
-    and mean ``dp - drift`` (m), each gap row's lever ``(t - the block's mean step) dt`` (s)."""
+    """The least squares of one pass: offsets [S] (m/s) and their covariance, per block the kept rows' count,
+    mean step and mean ``dp - drift`` (m), each gap row's lever ``(t - the block's mean step) dt`` (s)."""
 
     b: np.ndarray
     covariance: np.ndarray
     count: np.ndarray
+    mean_step: np.ndarray
     mean_value: np.ndarray
     lever: np.ndarray
 
@@ -230,7 +231,7 @@ def _least_squares(speeds: _Speeds, gaps: _Gaps, values: tuple[np.ndarray, ...],
     rhs += gap_rhs + np.bincount(speeds.series, w_v * (own - speeds.integral), size)
     normal += np.eye(size) * 1e-12 * np.trace(normal)
     covariance = np.linalg.inv(normal)
-    return _Fit(covariance @ rhs, covariance, count, mean_value, lever)
+    return _Fit(covariance @ rhs, covariance, count, mean_step, mean_value, lever)
 
 
 def _imputed(observed: np.ndarray, fitted: np.ndarray, sigma: float, bound: float) -> np.ndarray:
@@ -246,32 +247,77 @@ def _imputed(observed: np.ndarray, fitted: np.ndarray, sigma: float, bound: floa
     return out
 
 
-def _fitted(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, noise_std: float | None) -> tuple[_Fit, float]:
-    """Passes of :func:`_least_squares` until the kept gap rows settle; returns the last fit and the gaps'
-    noise std (m). Pass 0 has unit weights (or the given noise); each later pass the noise std from the
-    residuals of the unclipped rows, the clipped observations replaced by their expectation beyond the clip
-    bound given the last fit (EM for censored observations), and the gap rows the last fit puts above 0."""
+def _merged(gaps: _Gaps, fit: _Fit, dt: float, sensing_m: float) -> _Gaps:
+    """``gaps`` with the blocks of one pair merged where the fit puts them at the same constant: within half
+    the sensing range, where another winding of the ring would differ by its length. The same two cars are
+    neighbours again and again as lane changes shuffle them (350 pairs had 4.3 blocks each in a 3000-step
+    episode), and every block of a pair and winding shares one constant."""
+    n_blocks = len(fit.count)
+    some_row = np.zeros(n_blocks, dtype=np.int64)
+    some_row[gaps.block] = np.arange(len(gaps.block))
+    back, front = gaps.back[some_row], gaps.front[some_row]
+    constant = fit.mean_value - (fit.b[front] - fit.b[back]) * fit.mean_step * dt
+    order = np.lexsort((constant, front, back))
+    alone = fit.count[order] == 0  # no kept row, no constant: merged with nothing
+    new = np.ones(n_blocks, dtype=bool)
+    new[1:] = ((back[order][1:] != back[order][:-1]) | (front[order][1:] != front[order][:-1])
+               | (np.diff(constant[order]) > 0.5 * sensing_m) | alone[1:] | alone[:-1])
+    merged = np.empty(n_blocks, dtype=np.int64)
+    merged[order] = np.cumsum(new) - 1
+    return replace(gaps, block=merged[gaps.block])
+
+
+@dataclass(frozen=True)
+class _State:
+    """What one pass hands the next: the observations to fit (clipped ones imputed), the gap rows kept and
+    the noise std (m/s, m)."""
+
+    values: tuple[np.ndarray, ...]
+    keep_gap: np.ndarray
+    sigma: tuple[float, float]
+
+
+def _passes(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, state: _State, estimate_noise: bool
+            ) -> tuple[_Fit, _State]:
+    """Passes of :func:`_least_squares` from ``state`` until the kept gap rows settle. After each, the noise
+    std from the residuals of the unclipped rows (if ``estimate_noise``), the clipped observations replaced
+    by their expectation beyond the clip bound given the fit (EM for censored observations), and the gap
+    rows the fit puts above 0."""
     v_max, sensing = meta.v_max_mps, meta.sensing_range_m
     floors = (_NOISE_FLOOR * v_max, _NOISE_FLOOR * sensing)
-    sigma = (1.0, 1.0) if noise_std is None else (max(noise_std * v_max, floors[0]),
-                                                  max(noise_std * sensing, floors[1]))
-    raw = (speeds.observed, speeds.observed_rate, gaps.observed)
-    bounds = (v_max, v_max, sensing)
+    raw, bounds = (speeds.observed, speeds.observed_rate, gaps.observed), (v_max, v_max, sensing)
     inside = [np.abs(r) < b * (1.0 - 1e-9) for r, b in zip(raw, bounds, strict=True)]
-    values, keep_gap = raw, np.ones(len(gaps.observed), dtype=bool)
     for attempt in range(_MAX_PASSES):
-        fit = _least_squares(speeds, gaps, values, keep_gap, sigma, meta.dt_s)
+        fit = _least_squares(speeds, gaps, state.values, state.keep_gap, state.sigma, meta.dt_s)
         fitted = (fit.speed(speeds), fit.rate(speeds), fit.gap(gaps))
-        if noise_std is None:
+        sigma = state.sigma
+        if estimate_noise:
             speed_residual = [(r - f)[i] for r, f, i in zip(raw[:2], fitted[:2], inside[:2], strict=True)]
-            gap_residual = (raw[2] - fitted[2])[inside[2] & keep_gap]
+            gap_residual = (raw[2] - fitted[2])[inside[2] & state.keep_gap]
             sigma = (_mad_std(np.concatenate(speed_residual), floors[0]), _mad_std(gap_residual, floors[1]))
         per_kind = (sigma[0], sigma[0], sigma[1])
         values = tuple(_imputed(r, f, s, b) for r, f, s, b in zip(raw, fitted, per_kind, bounds, strict=True))
-        kept, keep_gap = keep_gap, fitted[2] > 0.0
-        if attempt >= 2 and np.array_equal(kept, keep_gap):
+        settled = attempt >= 2 and np.array_equal(state.keep_gap, fitted[2] > 0.0)
+        state = _State(values, fitted[2] > 0.0, sigma)
+        if settled:
             break
-    return fit, sigma[1]
+    return fit, state
+
+
+def _fitted(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, noise_std: float | None
+            ) -> tuple[_Fit, _Gaps, float]:
+    """:func:`_passes` from unit weights (or the given noise std, scaled units), then again with the blocks
+    merged (:func:`_merged`); returns the last fit, the gap rows with their merged blocks and the gaps'
+    noise std (m)."""
+    floors = (_NOISE_FLOOR * meta.v_max_mps, _NOISE_FLOOR * meta.sensing_range_m)
+    sigma = (1.0, 1.0) if noise_std is None else (max(noise_std * meta.v_max_mps, floors[0]),
+                                                  max(noise_std * meta.sensing_range_m, floors[1]))
+    state = _State((speeds.observed, speeds.observed_rate, gaps.observed), np.ones(len(gaps.observed), dtype=bool),
+                   sigma)
+    fit, state = _passes(speeds, gaps, meta, state, noise_std is None)
+    gaps = _merged(gaps, fit, meta.dt_s, meta.sensing_range_m)
+    fit, state = _passes(speeds, gaps, meta, state, noise_std is None)
+    return fit, gaps, state.sigma[1]
 
 
 def _episode_states(episode: pd.DataFrame, meta: TrajectoryMeta, noise_std: float | None) -> SceneStates:
@@ -280,7 +326,7 @@ def _episode_states(episode: pd.DataFrame, meta: TrajectoryMeta, noise_std: floa
     rows = _Rows.of(episode, meta.dt_s)
     gaps = _Gaps.of(rows, obs)
     speeds = _Speeds.of(rows, gaps, obs)
-    fit, gap_sigma = _fitted(speeds, gaps, meta, noise_std)
+    fit, gaps, gap_sigma = _fitted(speeds, gaps, meta, noise_std)
     variance = np.diagonal(fit.covariance)
     pair_variance = variance[speeds.p] + variance[speeds.q] - 2.0 * fit.covariance[speeds.p, speeds.q]
     speed = fit.speed(speeds)
