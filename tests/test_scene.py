@@ -66,26 +66,48 @@ def test_a_noise_free_ring_is_pooled_exactly() -> None:
     assert (states.gap[overlap] == 0).mean() > 0.99
 
 
-def test_passing_a_car_alone_in_its_lane_keeps_the_pooling_exact() -> None:
-    # Lane 1 holds one slow car; two cars in lane 0 pass it. To them it is leader and follower at once, and the
-    # gap to it as a leader jumps by the ring's length as they pass: those slots are left to the smoother.
-    n, steps = 3, 300
-    position, lane, speed = np.array([0.0, 150.0, 20.0]), np.array([0, 0, 1]), np.array([4.0, 4.0, 2.0])
-    obs, neighbours = [], []
-    for _ in range(steps + 1):
-        seen, who = ring_neighbours(position, lane, speed, np.full(n, 5.0), RING_M, 2, RING_M)
+def _synthetic(position: np.ndarray, lane: np.ndarray, speed: np.ndarray, n_lanes: int, steps: int,
+               changes: dict[int, tuple[int, int]] | None = None) -> pd.DataFrame:
+    """The noise-free trajectory table of cars at constant speed on a ring (lane changes: step -> (car, lane))."""
+    n, obs, neighbours = len(position), [], []
+    for step in range(steps + 1):
+        seen, who = ring_neighbours(position, lane, speed, np.full(n, 5.0), RING_M, n_lanes, RING_M)
         obs.append(seen)
         neighbours.append(who)
         position = np.mod(position + speed * DT, RING_M)
-    recording = Recording(vehicle_ids=["a", "b", "slow"], is_agent=np.ones(n, dtype=bool),
+        if changes and step in changes:
+            car, to = changes[step]
+            lane[car] = to
+    recording = Recording(vehicle_ids=[f"car{i}" for i in range(n)], is_agent=np.ones(n, dtype=bool),
                           characters=np.full((n, 3), np.nan), v_target_mps=np.full(n, 3.5), obs_phys=np.array(obs),
                           proto=np.full((steps, n, 2), np.nan), crashed=np.zeros(n, dtype=bool), dt_s=DT, seed=0,
                           neighbours=np.array(neighbours))
+    return recordings_frame([recording], META.__class__(**{**META.__dict__, "n_lanes": n_lanes}))
+
+
+def test_a_pair_that_meets_again_shares_one_block() -> None:
+    # car0 follows car1 in lane 0; car2 cuts in between them at step 100 and leaves at step 200.
+    clean = _synthetic(np.array([0.0, 60.0, 30.0]), np.array([0, 0, 1]), np.full(3, 3.0), 2, 300,
+                       {100: (2, 0), 200: (2, 1)})
     meta = META.__class__(**{**META.__dict__, "n_lanes": 2})
-    clean = recordings_frame([recording], meta)
     states = scene_states(clean, meta)
-    a = (clean["vehicle_id"] == "a").to_numpy()
-    assert not states.settled[a][:, [0, 3]].any()  # the slow car, alone in lane 1, seen from a
+    ahead = (clean["vehicle_id"] == "car0").to_numpy()
+    block = states.block[ahead, 1]  # car0's same-lane leader
+    steps = clean.loc[ahead, "step"].to_numpy()
+    assert (clean.loc[ahead, "nb_lS"].to_numpy()[(steps > 101) & (steps < 200)] == "car2").all()
+    before, after = block[steps < 100], block[steps > 202]
+    assert len(set(before)) == 1 and set(before) == set(after)
+    np.testing.assert_allclose(states.gap[ahead, 1], clean.loc[ahead, "o_dp_lS"], atol=1e-4)
+
+
+def test_passing_a_car_alone_in_its_lane_keeps_the_pooling_exact() -> None:
+    # Lane 1 holds one slow car; two cars in lane 0 pass it. To them it is leader and follower at once, and the
+    # gap to it as a leader jumps by the ring's length as they pass: those slots are left to the smoother.
+    clean = _synthetic(np.array([0.0, 150.0, 20.0]), np.array([0, 0, 1]), np.array([4.0, 4.0, 2.0]), 2, 300)
+    meta = META.__class__(**{**META.__dict__, "n_lanes": 2})
+    states = scene_states(clean, meta)
+    first = (clean["vehicle_id"] == "car0").to_numpy()
+    assert not states.settled[first][:, [0, 3]].any()  # the slow car, alone in lane 1, seen from car0
     np.testing.assert_allclose(states.speed, clean["o_v"], atol=1e-6)
     apart = states.settled & (_slot_values(clean, "dp") > 0)
     np.testing.assert_allclose(states.gap[apart], _slot_values(clean, "dp")[apart], atol=1e-4)
