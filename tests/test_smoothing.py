@@ -259,7 +259,7 @@ def test_the_smoother_fits_the_estimators_hook() -> None:
     ("changes", "message"),
     [({"jerk_grid_mps2": ()}, "jerk_grid_mps2"), ({"jump_sigma": 0.0}, "jump_sigma"),
      ({"jump_window": 0}, "jump_window"), ({"jump_rounds": 1.5}, "jump_rounds"), ({"noise_std": -0.1}, "noise_std"),
-     ({"empty_share": 0.0}, "empty_share")],
+     ({"empty_share": 0.0}, "empty_share"), ({"scene": "yes"}, "scene")],
 )
 def test_bad_config_names_the_field(changes: dict[str, object], message: str) -> None:
     with pytest.raises(ValueError, match=f"smoother.{message}"):

@@ -156,6 +156,8 @@ class SmootherConfig:
             raise ValueError(f"smoother.noise_std must be >= 0 or None, got {self.noise_std}")
         if not 0 < self.empty_share <= 1:
             raise ValueError(f"smoother.empty_share must lie in (0, 1], got {self.empty_share}")
+        if not isinstance(self.scene, bool):
+            raise ValueError(f"smoother.scene must be True or False, got {self.scene!r}")
 
 
 # --------------------------------------------------------------------------------------------------------
