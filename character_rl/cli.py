@@ -129,8 +129,11 @@ def _infer(args: argparse.Namespace) -> int:
     df, meta = read_any_trajectories(args.trajectories, net=args.net, v_target_mps=args.target_velocity)
     smoother = None
     if (config := _smoother_config(args)) is not None:
+        from character_rl.inference.scene import has_neighbours
         from character_rl.inference.smoothing import smooth_trajectories
 
+        if config.scene and not has_neighbours(df):
+            print("note: the trajectories do not name the neighbours (nb_* columns): each vehicle is smoothed alone")
         smoother = functools.partial(smooth_trajectories, config=config)
     table = infer_characters(policy, df, meta, _estimator_config(args), smoother=smoother)
     path = write_csv(table, args.out)
