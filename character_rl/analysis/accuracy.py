@@ -82,13 +82,15 @@ class AccuracyConfig:
     ``path_iterations`` steps, learning rate ``path_lr`` (character units) on a cosine schedule.
     ``torch_threads`` while estimating: None = torch's default, one per core.
     ``smoother``: if set, every noise level's table goes through
-    :func:`character_rl.inference.smoothing.smooth_trajectories` before the estimate (None: raw observations).
+    :func:`character_rl.inference.smoothing.smooth_trajectories` before the estimate (None: raw observations);
+    the recordings name the neighbours, so with ``SmootherConfig(scene=True)`` (the default) the states are
+    pooled over the scene (:mod:`character_rl.inference.scene`).
 
     ``steps`` (3000) gives every agent the paper's N = 3000 samples (appendix C.2).
 
     Cost: the estimator's time grows with agents x ``steps`` x (``episodes`` + ``noise_episodes`` x the
-    other levels). With ``noise_episodes = 6`` and the state smoother, 18 minutes for a policy with 12
-    learning agents (+ 9 background cars) on one torch thread beside a training run (2026-12-16).
+    other levels). With ``episodes = noise_episodes = 6`` and the scene-pooled smoother, 11 minutes for a policy
+    with 12 learning agents (+ 9 background cars) on 2 threads (2026-12-17).
     """
 
     episodes: int = 10
