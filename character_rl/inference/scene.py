@@ -72,7 +72,7 @@ def has_neighbours(df: pd.DataFrame) -> bool:
 @dataclass(frozen=True)
 class _Rows:
     """One episode's rows: series index, step, integrated acceleration ``I`` (m/s) and its integral ``Q``
-    (m), and per slot the neighbour's row in the episode (-1: none there) [n, 6]."""
+    (m), and per slot [n, 6] the neighbour's row in the episode (-1: none there) and whether it names nobody."""
 
     series: np.ndarray
     step: np.ndarray
