@@ -18,11 +18,7 @@ rollouts. Every observation is then linear in the offsets (noise ``e``):
 
 Weighted least squares (weights 1/noise variance, per kind: speeds, gaps) over all of them, with the block
 constants eliminated (each gap row enters through its deviation from the block's mean step), gives the
-offsets [S] and their covariance; the gaps follow. Then the blocks of one pair at one winding are merged (the
-same two cars meet again as lane changes shuffle them) and the fit repeated. Last, the block constants are
-tied together: each is ``front's rear bumper - back's front bumper`` (+ whole laps of the ring), so two
-position unknowns per car (its length need not be known), fitted by least squares over all the blocks'
-constants, give every gap from all of a car's blocks at once (:func:`_linked_gaps`). Rows the model does not fit are left out and the fit
+offsets [S] and their covariance; the gaps follow. Rows the model does not fit are left out and the fit
 repeated: a gap that is 0 in truth (a car alongside overlaps; the observation clamps at 0) or within 3
 noise std of the sensing range (clipped by the recorder's noise), a speed within 3 std of a clip bound.
 The noise std per kind is estimated from the residuals (median absolute deviation) unless given.
