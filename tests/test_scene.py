@@ -9,7 +9,7 @@ import pytest
 
 from character_rl.env.observation import ring_neighbours
 from character_rl.inference.record import recordings_frame
-from character_rl.inference.scene import _pairs, _spanning_potentials, has_neighbours, scene_states
+from character_rl.inference.scene import _pairs, has_neighbours, scene_states
 from character_rl.inference.schema import NEIGHBOUR_COLUMNS
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.rl.rollout import Recording
@@ -27,14 +27,6 @@ def test_pair_normal_equations_by_hand() -> None:
     normal, rhs = _pairs(3, np.array([0, 1]), np.array([1, 2]), np.array([2.0, 9.0]), np.array([2.0 * 0.5, 3.0 * 4.0]))
     np.testing.assert_array_equal(normal, [[2, -2, 0], [-2, 11, -9], [0, -9, 9]])
     np.testing.assert_array_equal(rhs, [-1.0, 1.0 - 12.0, 12.0])
-
-
-def test_spanning_potentials_follow_the_heaviest_edges() -> None:
-    # Edges 0 -> 1 (value 2, weight 5), 1 -> 2 (3, weight 4), 0 -> 2 (10, weight 1): the tree takes the first two,
-    # so node 2 sits at 5, not 10; node 3 has no edge and stays at 0.
-    potential = _spanning_potentials(4, np.array([0, 1, 0]), np.array([1, 2, 2]), np.array([2.0, 3.0, 10.0]),
-                                     np.array([5.0, 4.0, 1.0]))
-    np.testing.assert_array_equal(potential, [0.0, 2.0, 5.0, 0.0])
 
 
 def test_two_cars_speeds_and_gaps_are_the_least_squares_of_what_both_saw() -> None:
@@ -126,10 +118,9 @@ def test_pooling_a_noisy_ring_beats_the_per_vehicle_smoother_with_calibrated_std
     clean = recordings_frame([recording], META)
     noisy = recordings_frame([recording], META, noise_std=0.05, seed=4)
     pooled, alone = smooth_trajectories(noisy, META), smooth_trajectories(noisy, META, PER_VEHICLE)
-    # Measured (9 cars, 400 steps): rms errors own speed 0.022 / 0.012, dv 0.105 / 0.013 m/s, gaps 1.56 / 0.41 m
-    # (alone / pooled); 96 / 99.8 % of the pooled dv / gap errors within 2 std, 71 / 89 % within 1 (with noise
-    # seed 5: 100 / 84 % and 71 / 73 %).
-    for kind, factor in (("v", 1.5), ("dv", 5.0), ("dp", 2.5)):
+    # Measured (9 cars, 400 steps): rms errors own speed 0.022 / 0.012, dv 0.105 / 0.013 m/s, gaps 1.56 / 0.80 m
+    # (alone / pooled); 96 / 98 % of the pooled dv / gap errors within 2 std, 74 / 70 % within 1.
+    for kind, factor in (("v", 1.5), ("dv", 5.0), ("dp", 1.5)):
         names = ["o_v"] if kind == "v" else [f"o_{kind}_{s}" for s in SLOTS]
         errors = [np.sqrt(np.mean((out[names].to_numpy() - clean[names].to_numpy()) ** 2)) for out in (pooled, alone)]
         assert errors[0] < errors[1] / factor, (kind, errors)
@@ -137,7 +128,7 @@ def test_pooling_a_noisy_ring_beats_the_per_vehicle_smoother_with_calibrated_std
         std = pooled[[f"sd_{kind}_{s}" for s in SLOTS]].to_numpy()
         err = np.abs(_slot_values(pooled, kind) - _slot_values(clean, kind))
         known = std > 0
-        assert (err[known] < 2.0 * std[known]).mean() > 0.8 and (err[known] < std[known]).mean() < 0.95, kind
+        assert (err[known] < 2.0 * std[known]).mean() > 0.85 and (err[known] < std[known]).mean() < 0.85, kind
 
 
 def test_a_neighbour_without_rows_is_left_to_the_per_vehicle_smoother() -> None:

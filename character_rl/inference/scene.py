@@ -320,97 +320,6 @@ def _fitted(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, noise_std: float
     return fit, gaps, state.sigma[1]
 
 
-def _spanning_potentials(n_nodes: int, back: np.ndarray, front: np.ndarray, value: np.ndarray,
-                         weight: np.ndarray) -> np.ndarray:
-    """Node potentials [n_nodes] with ``pot[front] - pot[back] = value`` on a spanning forest of the edges,
-    the heaviest first (Kruskal); each tree's root at 0."""
-    parent = np.arange(n_nodes)
-
-    def root(i: int) -> int:
-        while parent[i] != i:
-            parent[i] = parent[parent[i]]
-            i = parent[i]
-        return i
-
-    adjacency: list[list[tuple[int, float]]] = [[] for _ in range(n_nodes)]
-    for k in np.argsort(-weight, kind="stable"):
-        a, c = root(int(back[k])), root(int(front[k]))
-        if a != c:
-            parent[a] = c
-            adjacency[int(back[k])].append((int(front[k]), float(value[k])))
-            adjacency[int(front[k])].append((int(back[k]), -float(value[k])))
-    potential, seen = np.zeros(n_nodes), np.zeros(n_nodes, dtype=bool)
-    for start in range(n_nodes):
-        if seen[start]:
-            continue
-        seen[start], stack = True, [start]
-        while stack:
-            node = stack.pop()
-            for other, step in adjacency[node]:
-                if not seen[other]:
-                    seen[other], potential[other] = True, potential[node] + step
-                    stack.append(other)
-    return potential
-
-
-@dataclass(frozen=True)
-class _Linked:
-    """Gaps (m) and their std from bumper positions shared by all of a car's blocks, per gap row, and which
-    rows they cover (``linked``)."""
-
-    gap: np.ndarray
-    std: np.ndarray
-    linked: np.ndarray
-
-
-def _linked_gaps(rows: _Rows, gaps: _Gaps, fit: _Fit, gap_sigma: float, meta: TrajectoryMeta) -> _Linked:
-    """Every block's constant ``front's rear bumper - back's front bumper`` at each series' first step,
-    taken from two position unknowns per car (front and rear bumper: its length need not be known), fitted by
-    least squares over the blocks (weights: their kept rows) instead of one constant per block. A block
-    whose constant differs from the cars' positions by more than a quarter of the sensing range lies at
-    another winding of the ring and keeps its own constant."""
-    dt, size = meta.dt_s, len(fit.b)
-    first = np.full(size, np.iinfo(np.int64).max)
-    np.minimum.at(first, rows.series, rows.step)
-    n_blocks = len(fit.count)
-    some_row = np.zeros(n_blocks, dtype=np.int64)
-    some_row[gaps.block] = np.arange(len(gaps.block))
-    back, front = gaps.back[some_row], gaps.front[some_row]
-    # the block constant with each series' speed offset counted from its own first step
-    constant = fit.mean_value - (fit.b[front] * (fit.mean_step - first[front])
-                                 - fit.b[back] * (fit.mean_step - first[back])) * dt
-    usable = fit.count > 0
-    nodes_back, nodes_front = back, size + front  # node s: front bumper of series s; size + s: its rear
-    # Only blocks the fit kept whole inform the positions: one with rows at 0 (cars alongside) has a
-    # constant biased by the rows that clamp, which the shared positions would carry to every other block.
-    weight = np.where(fit.count == np.bincount(gaps.block, minlength=n_blocks), fit.count, 0.0) / gap_sigma**2
-    tolerance = 0.25 * meta.sensing_range_m
-    whole = weight > 0
-    potential = _spanning_potentials(2 * size, nodes_back[whole], nodes_front[whole], constant[whole],
-                                     weight[whole])
-    residual = constant - potential[nodes_front] + potential[nodes_back]
-    # Around the ring the windings of a cycle's blocks add up to whole laps: residuals of about +-L.
-    lapped = whole & (np.abs(residual) > tolerance)
-    ring = float(np.median(np.abs(residual[lapped]))) if lapped.any() else np.inf
-    laps = np.where(np.isfinite(ring), np.round(residual / ring), 0.0) if lapped.any() else np.zeros(n_blocks)
-    wound = constant - laps * (ring if lapped.any() else 0.0)
-    consistent = usable & (np.abs(wound - potential[nodes_front] + potential[nodes_back]) < tolerance)
-    normal, rhs = _pairs(2 * size, nodes_back, nodes_front, weight * consistent, weight * consistent * wound)
-    covariance = np.linalg.pinv(normal, rcond=1e-12, hermitian=True)  # one free position per connected set
-    potential = covariance @ rhs
-    linked_block = consistent & (np.abs(wound - potential[nodes_front] + potential[nodes_back]) < tolerance)
-    k = gaps.block
-    offset = (fit.b[gaps.front] * (gaps.step - first[gaps.front])
-              - fit.b[gaps.back] * (gaps.step - first[gaps.back])) * dt
-    gap = gaps.drift + potential[nodes_front[k]] - potential[nodes_back[k]] + (constant - wound)[k] + offset
-    variance = (covariance[nodes_front, nodes_front] + covariance[nodes_back, nodes_back]
-                - 2.0 * covariance[nodes_back, nodes_front])
-    b_var = np.diagonal(fit.covariance)
-    slope_var = b_var[gaps.front] + b_var[gaps.back] - 2.0 * fit.covariance[gaps.back, gaps.front]
-    std = np.sqrt(np.maximum(variance[k], 0.0) + fit.lever**2 * slope_var)
-    return _Linked(gap, std, linked_block[k])
-
-
 def _episode_states(episode: pd.DataFrame, meta: TrajectoryMeta, noise_std: float | None) -> SceneStates:
     """:class:`SceneStates` of one episode's rows (blocks numbered from 0)."""
     obs = episode[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64)
@@ -426,11 +335,8 @@ def _episode_states(episode: pd.DataFrame, meta: TrajectoryMeta, noise_std: floa
     out = {name: np.full((len(obs), 6), np.nan) for name in ("dv", "dv_std", "gap", "gap_std")}
     out["dv"][at] = fit.rate(speeds)
     out["dv_std"][at] = np.sqrt(np.maximum(pair_variance, 0.0))
-    linked = _linked_gaps(rows, gaps, fit, gap_sigma, meta)
-    own_gap = fit.gap(gaps)
-    own_std = np.sqrt(gap_sigma**2 / np.maximum(fit.count[gaps.block], 1.0) + fit.lever**2 * pair_variance)
-    out["gap"][at] = np.clip(np.where(linked.linked, linked.gap, own_gap), 0.0, meta.sensing_range_m)
-    out["gap_std"][at] = np.where(linked.linked, linked.std, own_std)
+    out["gap"][at] = np.clip(fit.gap(gaps), 0.0, meta.sensing_range_m)
+    out["gap_std"][at] = np.sqrt(gap_sigma**2 / np.maximum(fit.count[gaps.block], 1.0) + fit.lever**2 * pair_variance)
     settled = np.zeros((len(obs), 6), dtype=bool)
     settled[at] = settled_rows
     block = np.full((len(obs), 6), -1, dtype=np.int64)
