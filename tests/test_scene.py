@@ -142,6 +142,14 @@ def test_a_neighbour_without_rows_is_left_to_the_per_vehicle_smoother() -> None:
         np.testing.assert_array_equal(_slot_values(pooled, kind)[names_car3], _slot_values(alone, kind)[names_car3])
 
 
+def test_a_vehicle_alone_is_pooled_with_nobody() -> None:
+    noisy = recordings_frame([ring_recording(steps=60)], META, noise_std=0.05, seed=1)
+    alone = noisy[noisy["vehicle_id"] == "car0"].assign(**dict.fromkeys(NEIGHBOUR_COLUMNS, ""))
+    states = scene_states(alone, META)
+    assert not states.settled.any() and states.nobody.all() and np.isfinite(states.speed).all()
+    assert len(smooth_trajectories(alone, META)) == len(alone)
+
+
 def test_scene_pooling_without_neighbour_columns_is_refused_and_the_smoother_does_without() -> None:
     noisy = recordings_frame([ring_recording(steps=60)], META, noise_std=0.05, seed=4).drop(
         columns=list(NEIGHBOUR_COLUMNS))

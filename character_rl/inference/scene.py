@@ -122,7 +122,7 @@ def _pairs(size: int, p: np.ndarray, q: np.ndarray, weight: np.ndarray, weighted
     flat = np.bincount(q * size + q, weight, size * size) + np.bincount(p * size + p, weight, size * size)
     flat -= np.bincount(p * size + q, weight, size * size) + np.bincount(q * size + p, weight, size * size)
     rhs = np.bincount(q, weighted_value, size) - np.bincount(p, weighted_value, size)
-    return flat.reshape(size, size), rhs
+    return flat.reshape(size, size).astype(np.float64), rhs.astype(np.float64)  # float even with no observation
 
 
 @dataclass(frozen=True)
