@@ -39,9 +39,8 @@ import torch
 
 from character_rl.env.layout import FOLLOWER_LEFT, FOLLOWER_RIGHT, FOLLOWER_SAME, I_DP, I_DV, I_V
 from character_rl.inference.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS, TrajectoryMeta
+from character_rl.inference.series import MAD_TO_STD, NOISE_FLOOR, Series, integrated
 
-_MAD_TO_STD = 1.482602218505602  # std of a normal over its median absolute deviation
-_NOISE_FLOOR = 1e-6  # least noise std (scaled units): keeps the weights finite on noise-free data
 _MAX_PASSES = 12  # least-squares passes at most (:func:`_fitted`)
 _FOLLOWER = np.isin(np.arange(6), (FOLLOWER_LEFT, FOLLOWER_SAME, FOLLOWER_RIGHT))
 _BESIDE = np.array([True, False, True])  # the L/S/R sides: the lanes beside the observer's
@@ -83,36 +82,23 @@ class _Rows:
 
     @classmethod
     def of(cls, episode: pd.DataFrame, dt: float) -> _Rows:
+        series = Series.of(episode)
+        integral = integrated(series.pad(episode["accel_observed_mps2"].to_numpy(dtype=np.float64)), dt)
+        position = np.cumsum(integral * dt, axis=0)  # x_t - x_first = dt sum_{first < tau <= t} I (I_first = 0)
         vehicle, names = pd.factorize(episode["vehicle_id"].astype(str))
         step = episode["step"].to_numpy(dtype=np.int64)
-        order = np.lexsort((step, vehicle))
-        new = np.ones(len(order), dtype=bool)
-        new[1:] = (vehicle[order][1:] != vehicle[order][:-1]) | (step[order][1:] != step[order][:-1] + 1)
-        series = np.empty(len(order), dtype=np.int64)
-        series[order] = np.cumsum(new) - 1
-        accel = episode["accel_observed_mps2"].to_numpy(dtype=np.float64)[order] * dt
-        integral, position = np.empty(len(order)), np.empty(len(order))
-        integral[order] = _restarted_sum(accel, new) - accel  # over the series' earlier steps
-        position[order] = _restarted_sum(integral[order] * dt, new)  # x_t - x_first = dt sum_{first < tau <= t} I
         grid = np.full((int(step.max()) + 1, len(names)), -1, dtype=np.int64)
         grid[step, vehicle] = np.arange(len(step))
         who = episode[list(NEIGHBOUR_COLUMNS)].to_numpy(dtype=object).astype(str)
         code = pd.Index(names).get_indexer(who.ravel()).reshape(who.shape)
         neighbour = np.where(code >= 0, grid[step[:, None], np.maximum(code, 0)], -1)
-        return cls(series, step, integral, position, neighbour, who == "")
-
-
-def _restarted_sum(values: np.ndarray, new: np.ndarray) -> np.ndarray:
-    """The running sum of ``values`` [n], restarted at every row where ``new`` is True."""
-    total = np.cumsum(values)
-    start = np.flatnonzero(new)
-    before = total[start] - values[start]
-    return total - np.repeat(before, np.diff(np.append(start, len(values))))
+        return cls(series.row_series(), step, series.per_row(integral), series.per_row(position), neighbour,
+                   who == "")
 
 
 def _mad_std(residual: np.ndarray, floor: float) -> float:
     """Robust std (median absolute deviation about 0) of ``residual``, at least ``floor``."""
-    return max(float(_MAD_TO_STD * np.median(np.abs(residual))), floor) if residual.size else floor
+    return max(float(MAD_TO_STD * np.median(np.abs(residual))), floor) if residual.size else floor
 
 
 def _pairs(size: int, p: np.ndarray, q: np.ndarray, weight: np.ndarray, weighted_value: np.ndarray
@@ -284,7 +270,7 @@ def _passes(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, state: _State, e
     by their expectation beyond the clip bound given the fit (EM for censored observations), and the gap
     rows the fit puts above 0."""
     v_max, sensing = meta.v_max_mps, meta.sensing_range_m
-    floors = (_NOISE_FLOOR * v_max, _NOISE_FLOOR * sensing)
+    floors = (NOISE_FLOOR * v_max, NOISE_FLOOR * sensing)
     raw, bounds = (speeds.observed, speeds.observed_rate, gaps.observed), (v_max, v_max, sensing)
     inside = [np.abs(r) < b * (1.0 - 1e-9) for r, b in zip(raw, bounds, strict=True)]
     for attempt in range(_MAX_PASSES):
@@ -309,7 +295,7 @@ def _fitted(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, noise_std: float
     """:func:`_passes` from unit weights (or the given noise std, scaled units), then again with the blocks
     merged (:func:`_merged`); returns the last fit, the gap rows with their merged blocks and the gaps'
     noise std (m)."""
-    floors = (_NOISE_FLOOR * meta.v_max_mps, _NOISE_FLOOR * meta.sensing_range_m)
+    floors = (NOISE_FLOOR * meta.v_max_mps, NOISE_FLOOR * meta.sensing_range_m)
     sigma = (1.0, 1.0) if noise_std is None else (max(noise_std * meta.v_max_mps, floors[0]),
                                                   max(noise_std * meta.sensing_range_m, floors[1]))
     state = _State((speeds.observed, speeds.observed_rate, gaps.observed), np.ones(len(gaps.observed), dtype=bool),

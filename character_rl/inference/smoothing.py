@@ -39,7 +39,7 @@ over time is vectorised over all series.
 
 Estimated from the data: the observation noise variance per group (own speed, relative speeds, gaps) from
 the median absolute third difference inside segments with the known input removed (robust to jumps;
-``noise_std`` in scaled units overrides it; at least ``_NOISE_FLOOR``), and the jerk std of each series (one
+``noise_std`` in scaled units overrides it; at least ``NOISE_FLOOR``), and the jerk std of each series (one
 vehicle's slot over its trajectory: agents drive smoothly, SUMO's IDM cars dawdle) by the robust likelihood
 of its innovations (a jump counting as ``online_jump_sigma**2``). Known exactly: a slot whose lane does not
 exist (the ego in an edge lane) is a wall, gap 0 and dv 0. Nobody in range: the recorder's noise clips a gap
@@ -94,13 +94,12 @@ from character_rl.inference.schema import (
     STATE_STD_COLUMNS,
     TrajectoryMeta,
 )
+from character_rl.inference.series import MAD_TO_STD, NOISE_FLOOR, Series, integrated
 
 _SLOT_SIGN = np.where(np.isin(np.arange(6), (LEADER_LEFT, LEADER_SAME, LEADER_RIGHT)), 1.0, -1.0)
 _SLOT_LEFT = np.isin(np.arange(6), (LEADER_LEFT, FOLLOWER_LEFT))
 _SLOT_RIGHT = np.isin(np.arange(6), (LEADER_RIGHT, FOLLOWER_RIGHT))
 _CONTINUOUS = [i for i in range(OBS_DIM) if i != I_K]  # the 13 values the smoother estimates
-_NOISE_FLOOR = 1e-6  # least observation noise std (scaled units): keeps the covariances well conditioned
-_MAD_TO_STD = 1.482602218505602  # std of a normal over its median absolute deviation
 _CLIP_MARGIN = 3.0  # noise std between an own-speed sample and a clip bound for it to count as unclipped
 _EMPTY_HALF_WIDTH = 25  # steps either side that decide whether a gap at the range means nobody ...
 _SHORT_SEGMENT = 2  # ... in a segment this short or shorter
@@ -368,53 +367,11 @@ def _noise_variance(y: np.ndarray, start: np.ndarray, floor: float) -> float:
     inside = ~(start[1:-2] | start[2:-1] | start[3:])
     if not inside.any():
         return floor
-    return max(float((_MAD_TO_STD * np.median(np.abs(third[inside]))) ** 2 / 20.0), floor)
+    return max(float((MAD_TO_STD * np.median(np.abs(third[inside]))) ** 2 / 20.0), floor)
 
 
 # --------------------------------------------------------------------------------------------------------
-# From the trajectory table to padded series and back
-
-
-@dataclass(frozen=True)
-class _Series:
-    """The table's rows as padded series [T, S] (one column per contiguous run of one vehicle's steps):
-    row ``order[i]`` sits at step ``pos[i]`` of series ``series[i]``; ``valid`` [T, S] marks real rows,
-    ``first`` [T, S] each series' first row and the padding."""
-
-    order: np.ndarray
-    series: np.ndarray
-    pos: np.ndarray
-    valid: np.ndarray
-
-    @classmethod
-    def of(cls, df: pd.DataFrame) -> _Series:
-        vehicle = pd.factorize(df["vehicle_id"])[0]
-        episode, step = df["episode"].to_numpy(), df["step"].to_numpy()
-        order = np.lexsort((step, vehicle, episode))
-        episode, vehicle, step = episode[order], vehicle[order], step[order]
-        new = np.ones(len(order), dtype=bool)
-        new[1:] = (episode[1:] != episode[:-1]) | (vehicle[1:] != vehicle[:-1]) | (step[1:] != step[:-1] + 1)
-        series = np.cumsum(new) - 1
-        pos = np.arange(len(order)) - np.flatnonzero(new)[series]
-        valid = np.zeros((int(pos.max()) + 1, int(series.max()) + 1), dtype=bool)
-        valid[pos, series] = True
-        return cls(order, series, pos, valid)
-
-    @property
-    def first(self) -> np.ndarray:
-        first = ~self.valid
-        first[0] = True
-        return first
-
-    def pad(self, values: np.ndarray) -> np.ndarray:
-        """Per-row values [rows, ...] in table order -> [T, S, ...] (zeros in the padding)."""
-        out = np.zeros((*self.valid.shape, *values.shape[1:]), dtype=values.dtype)
-        out[self.pos, self.series] = values[self.order]
-        return out
-
-    def unpad(self, padded: np.ndarray, into: np.ndarray) -> None:
-        """Write ``padded`` [T, S, ...] back into the per-row array ``into`` [rows, ...] in table order."""
-        into[self.order] = padded[self.pos, self.series]
+# The trajectory table's checks and the smoothed states
 
 
 def _check_table(df: pd.DataFrame) -> None:
@@ -431,13 +388,12 @@ def _given_std(config: SmootherConfig, scale: float) -> float | None:
     return None if config.noise_std is None else config.noise_std * scale
 
 
-def _smooth_speed(obs: np.ndarray, accel: np.ndarray, rows: _Series, meta: TrajectoryMeta,
+def _smooth_speed(obs: np.ndarray, accel: np.ndarray, rows: Series, meta: TrajectoryMeta,
                   config: SmootherConfig) -> tuple[np.ndarray, np.ndarray]:
     """Own speed [T, S] (m/s): the integrated acceleration [T, S] (m/s^2) plus the offset of each series; and
     the offset's std [S] (m/s): the noise std over the root of the samples it is the mean of (the median's
     is sqrt(pi / 2) times that)."""
-    integral = np.zeros_like(accel)
-    integral[1:] = np.cumsum(accel[:-1] * meta.dt_s, axis=0)
+    integral = integrated(accel, meta.dt_s)
     residual = np.where(rows.valid, obs[..., I_V] - integral, np.nan)
     std = _given_std(config, meta.v_max_mps)
     if std is None:
@@ -464,7 +420,7 @@ def _slot_noise(y: np.ndarray, b: np.ndarray, start: np.ndarray, meta: Trajector
     else:
         free = y - np.cumsum(b[..., : y.shape[-1]], axis=0)
         variances = [_noise_variance(free[..., j], start, 0.0) for j in range(y.shape[-1])]
-    return np.maximum(np.array(variances), (_NOISE_FLOOR * np.asarray(scales)) ** 2)
+    return np.maximum(np.array(variances), (NOISE_FLOOR * np.asarray(scales)) ** 2)
 
 
 def _smooth_slots(obs: np.ndarray, accel: np.ndarray, first: np.ndarray, meta: TrajectoryMeta,
@@ -514,17 +470,17 @@ def smooth_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, config: Smoother
     out = df.copy()
     if df.empty:
         return out
-    rows = _Series.of(df)
+    rows = Series.of(df)
     obs = rows.pad(df[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64))
     accel = rows.pad(df["accel_observed_mps2"].to_numpy(dtype=np.float64))
     scene = scene_states(df, meta, config.noise_std) if config.scene and has_neighbours(df) else None
-    speed, speed_std = _smooth_speed(obs, accel, rows, meta, config)
-    speed_std = np.broadcast_to(speed_std, speed.shape)
     gap, rate, std, since = _smooth_slots(obs, accel, rows.first, meta, config)
     segment = np.cumsum(since == 0, axis=0) - 1
     lane = obs[..., I_K, None]
     wall = (_SLOT_LEFT & (lane >= meta.n_lanes - 1)) | (_SLOT_RIGHT & (lane <= 0))
     if scene is None:
+        speed, series_std = _smooth_speed(obs, accel, rows, meta, config)
+        speed_std = np.broadcast_to(series_std, speed.shape)
         empty = _nobody_in_range(obs[..., I_DP], since, meta.sensing_range_m, config.empty_share) & ~wall
     else:
         settled = rows.pad(scene.settled)
