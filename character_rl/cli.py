@@ -115,10 +115,14 @@ def _rollout(args: argparse.Namespace) -> int:
     return 0
 
 
-def _estimator_config(args: argparse.Namespace) -> EstimatorConfig:
-    from character_rl.inference.estimator import EstimatorConfig
+def _estimator_config(args: argparse.Namespace, per_vehicle_states: bool = False) -> EstimatorConfig:
+    """The estimator settings given on the command line; ``per_vehicle_states``: the states come from the
+    per-vehicle smoother, whose uncertain cap takes a margin unless ``--cap-margin-std`` says otherwise."""
+    from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD, EstimatorConfig
 
     given = {k: getattr(args, k) for k, _ in _ESTIMATOR_OPTIONS if getattr(args, k) is not None}
+    if per_vehicle_states:
+        given.setdefault("cap_margin_std", PER_VEHICLE_CAP_MARGIN_STD)
     return EstimatorConfig(**given)
 
 
@@ -127,7 +131,7 @@ def _infer(args: argparse.Namespace) -> int:
 
     policy = load_policy(args.policy)
     df, meta = read_any_trajectories(args.trajectories, net=args.net, v_target_mps=args.target_velocity)
-    smoother = None
+    smoother, per_vehicle = None, False
     if (config := _smoother_config(args)) is not None:
         from character_rl.inference.scene import has_neighbours
         from character_rl.inference.smoothing import smooth_trajectories
@@ -135,7 +139,8 @@ def _infer(args: argparse.Namespace) -> int:
         if config.scene and not has_neighbours(df):
             print("note: the trajectories do not name the neighbours (nb_* columns): each vehicle is smoothed alone")
         smoother = functools.partial(smooth_trajectories, config=config)
-    table = infer_characters(policy, df, meta, _estimator_config(args), smoother=smoother)
+        per_vehicle = not (config.scene and has_neighbours(df))
+    table = infer_characters(policy, df, meta, _estimator_config(args, per_vehicle), smoother=smoother)
     path = write_csv(table, args.out)
     print(f"characters of {len(table)} vehicle(s) written to {path}")
     return 0
@@ -160,7 +165,8 @@ def _accuracy(args: argparse.Namespace) -> int:
     smoother = _smoother_config(args)
     config = AccuracyConfig(episodes=args.episodes, noise_episodes=min(args.noise_episodes, args.episodes),
                             steps=args.steps, noise_levels=tuple(args.noise), seed=args.seed,
-                            estimator=_estimator_config(args), smoother=smoother)
+                            estimator=_estimator_config(args, smoother is not None and not smoother.scene),
+                            smoother=smoother)
     result = run_accuracy(policy, env, config, out=args.out)
     print(result["text"])
     print("wrote " + ", ".join(str(p) for p in result["files"].values()))

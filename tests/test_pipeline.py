@@ -11,6 +11,7 @@ import torch
 
 from character_rl.cli import _estimator_config, build_parser, main
 from character_rl.env.layout import CharacterSpace
+from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD
 from character_rl.inference.fcd import read_fcd
 from character_rl.inference.schema import NEIGHBOUR_COLUMNS, read_trajectories, write_trajectories
 from character_rl.pipeline import policy_env_config
@@ -164,3 +165,12 @@ def test_estimator_options_reach_the_estimator_config() -> None:
     config = _estimator_config(args)
     assert (config.start_grid, config.cap_margin_std, config.restarts) == (0, 3.0, 2)
     assert _estimator_config(build_parser().parse_args(["infer", "--trajectories", "t", "--out", "c"])).start_grid == 4
+
+
+def test_the_per_vehicle_smoothers_states_take_the_cap_margin_unless_one_is_given() -> None:
+    plain = build_parser().parse_args(["infer", "--trajectories", "t", "--out", "c", "--smooth", "vehicle"])
+    assert _estimator_config(plain).cap_margin_std == 0.0  # scene-pooled (or exact) states: the cap as computed
+    assert _estimator_config(plain, per_vehicle_states=True).cap_margin_std == PER_VEHICLE_CAP_MARGIN_STD
+    assert _estimator_config(build_parser().parse_args(
+        ["infer", "--trajectories", "t", "--out", "c", "--cap-margin-std", "1"]), per_vehicle_states=True
+    ).cap_margin_std == 1.0

@@ -1,5 +1,6 @@
 """Scene pooling: the offsets' least squares by hand, exact on a noise-free ring, better than the per-vehicle
-smoother on a noisy one, calibrated stds, and the fall-back where a neighbour has no rows."""
+smoother on a noisy one, calibrated stds, the fall-back where a neighbour has no rows, and the gaps the safety
+cap pins on a real SUMO episode."""
 
 from __future__ import annotations
 
@@ -8,10 +9,22 @@ import pandas as pd
 import pytest
 
 from character_rl.env.observation import ring_neighbours
+from character_rl.env.safety import SafetyConfig, acceleration_cap
 from character_rl.inference.record import recordings_frame
-from character_rl.inference.scene import _pairs, has_neighbours, scene_states
-from character_rl.inference.schema import NEIGHBOUR_COLUMNS
+from character_rl.inference.scene import (
+    _CapRows,
+    _fitted,
+    _Gaps,
+    _pairs,
+    _Rows,
+    _Speeds,
+    has_neighbours,
+    scene_states,
+)
+from character_rl.inference.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS, TrajectoryMeta
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
+from character_rl.pipeline import RolloutSpec, policy_env_config, record_recordings
+from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording
 from tests.test_smoothing import DT, META, PER_VEHICLE, RING_M, ring_recording
 
@@ -36,7 +49,8 @@ def test_two_cars_speeds_and_gaps_are_the_least_squares_of_what_both_saw() -> No
     # 9 (v_b - v_a) = -1.1, so v = (28 / 9, 26.9 / 9). Each gap is the mean of the two views of it: a -> b seen
     # as 100 (a's leader) and 102 (b's follower), b -> a as 186 and 190.
     seen = {"a": (3.2, -0.1, 100.0, 190.0, "b"), "b": (2.9, 0.1, 186.0, 102.0, "a")}
-    rows = [{"episode": 0, "step": 0, "vehicle_id": vid, "is_agent": True, "accel_observed_mps2": 0.0, "o_v": v,
+    rows = [{"episode": 0, "step": 0, "vehicle_id": vid, "is_agent": True, "accel_observed_mps2": 0.0,
+             "lane_change_observed": 0, "o_v": v,
              "o_k": 0, **{f"o_{kind}_{s}": 0.0 for kind in ("dv", "dp") for s in SLOTS}, "o_dv_lS": dv, "o_dv_fS": dv,
              "o_dp_lS": ahead, "o_dp_fS": behind, **{f"nb_{s}": other if s in ("lS", "fS") else "" for s in SLOTS}}
             for vid, (v, dv, ahead, behind, other) in seen.items()]
@@ -157,3 +171,51 @@ def test_scene_pooling_without_neighbour_columns_is_refused_and_the_smoother_doe
         scene_states(noisy, META)
     pd.testing.assert_frame_equal(smooth_trajectories(noisy, META), smooth_trajectories(noisy, META, PER_VEHICLE))
     assert SmootherConfig().scene
+
+
+@pytest.fixture(scope="module")
+def sumo_episode() -> tuple[list[Recording], TrajectoryMeta]:
+    """One 1000-step SUMO episode of the shipped policy's default mix (12 agents with random characters, 9
+    SUMO cars), with the safety layer."""
+    policy = Policy.default()
+    return record_recordings(policy, policy_env_config(policy), RolloutSpec(episodes=1, steps=1000, seed=2),
+                             progress=False)
+
+
+def _leader_gap_error(table: pd.DataFrame, clean: pd.DataFrame, rows: np.ndarray) -> float:
+    """rms error (m) of the same-lane leader's gap over ``rows``."""
+    return float(np.sqrt(np.mean((table["o_dp_lS"].to_numpy() - clean["o_dp_lS"].to_numpy())[rows] ** 2)))
+
+
+def test_the_safety_cap_bounds_every_agent_leader_gap_and_pins_the_capped_ones(
+        sumo_episode: tuple[list[Recording], TrajectoryMeta]) -> None:
+    recs, meta = sumo_episode
+    clean = recordings_frame(recs, meta)
+    # The bound inverted from the agents' own accelerations holds on SUMO's states to round-off, and with
+    # equality on the steps the cap held the car.
+    rows = _Rows.of(clean, meta.dt_s)
+    gaps = _Gaps.of(rows, clean[list(OBS_PHYS_COLUMNS)].to_numpy())
+    speeds = _Speeds.of(rows, gaps, clean[list(OBS_PHYS_COLUMNS)].to_numpy())
+    fit, gaps, state = _fitted(speeds, gaps, meta, None)
+    caps = _CapRows.of(clean, gaps, meta)
+    implied, bounded = caps.implied(fit, speeds, gaps, state.keep_gap, meta)
+    true_gap = gaps.observed
+    assert bounded.sum() > 1000
+    assert (implied[bounded] - true_gap[bounded]).max() < 1e-6
+    assert np.mean(np.abs(implied[bounded] - true_gap[bounded]) < 1e-6) > 0.01
+    # Noise-free, pooling with the cap stays exact; with noise, the cap pins the gaps of the steps it held an
+    # agent (measured at 0.02: 0.009 m rms there against 0.23 m without it, 0.234 against 0.245 m over all the
+    # agents' leader gaps).
+    pooled = smooth_trajectories(clean, meta)
+    apart = clean["o_dp_lS"].to_numpy() > 0
+    np.testing.assert_allclose(pooled["o_dp_lS"][apart], clean["o_dp_lS"][apart], atol=1e-4)
+    cap = acceleration_cap(clean[list(OBS_PHYS_COLUMNS)].to_numpy(), meta.dt_s, SafetyConfig(**meta.safety),
+                           lane_change=clean["lane_change_observed"].to_numpy(), sensing_range_m=meta.sensing_range_m)
+    agent = clean["is_agent"].to_numpy(dtype=bool)
+    held = agent & (np.abs(clean["accel_observed_mps2"].to_numpy() - cap) < 1e-6)
+    assert held.sum() > 100
+    noisy = recordings_frame(recs, meta, noise_std=0.02, seed=1)
+    uncapped = TrajectoryMeta(**{**meta.__dict__, "safety": None})
+    with_cap, without = smooth_trajectories(noisy, meta), smooth_trajectories(noisy, uncapped)
+    assert _leader_gap_error(with_cap, clean, held) < 0.1 * _leader_gap_error(without, clean, held)
+    assert _leader_gap_error(with_cap, clean, agent) < _leader_gap_error(without, clean, agent)

@@ -29,7 +29,7 @@ from character_rl.rl.rollout import Recording
 DT = 0.1
 RING_M = 300.0
 META = TrajectoryMeta(dt_s=DT, v_max_mps=10.0, sensing_range_m=RING_M, n_lanes=3, a_min_mps2=-1.0, a_max_mps2=1.0,
-                      character_space=CharacterSpace(), safety={}, source="rollout", scenario="synthetic")
+                      character_space=CharacterSpace(), safety=None, source="rollout", scenario="synthetic")
 ONE_LANE = TrajectoryMeta(**{**META.__dict__, "n_lanes": 1})
 SLOT_MODEL = _Model(np.array([[1.0, DT, DT * DT], [0.0, 1.0, DT], [0.0, 0.0, 1.0]]), np.array([0.0, 0.0, 1.0]),
                     np.array([1.0]))

@@ -97,6 +97,9 @@ with its ``o_*`` and ``s_*`` columns replaced by smoothed estimates, and optiona
 (:func:`character_rl.inference.smoothing.smooth_trajectories` is one)."""
 
 
+PER_VEHICLE_CAP_MARGIN_STD = 2.0  # the cap margin measured best with the per-vehicle smoother's states
+
+
 @dataclass(frozen=True)
 class EstimatorConfig:
     """Knobs of the estimate. ``lr`` is in scaled character units (C maps to [-1, 1] per component).
@@ -109,9 +112,11 @@ class EstimatorConfig:
     sample that counts as no improvement. ``start_grid``: the restarts start from the best points (lowest
     NLL) of a grid of that many points per component over C (cell centres); 0 for uniform random starts.
     ``cap_margin_std``: for trajectories whose states carry a std
-    (``sd_*`` columns, from the smoother), the cap is uncertain: an observation at or above the cap computed
-    with the leaders' gaps and relative speeds that many std lower may have been capped or not
-    (:mod:`~character_rl.inference.likelihood`); 0 takes the cap as exact.
+    (``sd_*`` columns, from the smoother), the cap may be taken as uncertain: an observation at or above the
+    cap computed with the leaders' gaps and relative speeds that many std lower may have been capped or not
+    (:mod:`~character_rl.inference.likelihood`); 0 takes the cap as exact. 0 is the measured best for
+    scene-pooled states (the cap pins the gaps it held), :data:`PER_VEHICLE_CAP_MARGIN_STD` for the
+    per-vehicle smoother's (``--smooth vehicle`` sets it).
 
     Defaults chosen by measurement: see the module docstring.
     """
@@ -128,7 +133,7 @@ class EstimatorConfig:
     tol: float = 1e-5
     patience: int = 20
     start_grid: int = 4
-    cap_margin_std: float = 2.0
+    cap_margin_std: float = 0.0
     seed: int = 0
 
     def __post_init__(self) -> None:

@@ -37,13 +37,31 @@ import numpy as np
 import pandas as pd
 import torch
 
-from character_rl.env.layout import FOLLOWER_LEFT, FOLLOWER_RIGHT, FOLLOWER_SAME, I_DP, I_DV, I_V
+from character_rl.env.layout import (
+    FOLLOWER_LEFT,
+    FOLLOWER_RIGHT,
+    FOLLOWER_SAME,
+    I_DP,
+    I_DV,
+    I_V,
+    LEADER_LEFT,
+    LEADER_RIGHT,
+    LEADER_SAME,
+)
+from character_rl.env.safety import SafetyConfig
 from character_rl.inference.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS, TrajectoryMeta
 from character_rl.inference.series import MAD_TO_STD, NOISE_FLOOR, Series, integrated
 
 _MAX_PASSES = 12  # least-squares passes at most (:func:`_fitted`)
 _FOLLOWER = np.isin(np.arange(6), (FOLLOWER_LEFT, FOLLOWER_SAME, FOLLOWER_RIGHT))
 _BESIDE = np.array([True, False, True])  # the L/S/R sides: the lanes beside the observer's
+# Gaps the safety cap pins (:func:`_pinned`): a block whose agent rows sit above the gap their acceleration implies
+# (by at most this many block std, with this many rows within this distance of the top) is lowered onto it; the
+# rows then within that distance count as capped, observations of the gap with this std (m).
+_CAP_LOWER_STD = 3.0
+_CAP_CLUSTER_ROWS = 3
+_CAP_CLUSTER_M = 0.02
+_CAPPED_STD_M = 0.02
 
 
 @dataclass(frozen=True)
@@ -200,7 +218,8 @@ class _Fit:
 def _least_squares(speeds: _Speeds, gaps: _Gaps, values: tuple[np.ndarray, ...], keep_gap: np.ndarray,
                    sigma: tuple[float, float], dt: float) -> _Fit:
     """One weighted least-squares pass, noise std ``sigma`` (m/s, m), over the (own speed, relative speed,
-    gap) ``values`` and the gap rows ``keep_gap``; the block constants eliminated."""
+    gap) ``values``, each gap row weighted by ``keep_gap`` (0: left out; > 1: more precise than the noise);
+    the block constants eliminated."""
     own, rate, gap = values
     w_v, w_g = sigma[0] ** -2, sigma[1] ** -2
     size, n_blocks = int(speeds.series.max()) + 1, int(gaps.block.max()) + 1 if len(gaps.block) else 0
@@ -291,10 +310,9 @@ def _passes(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, state: _State, e
 
 
 def _fitted(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, noise_std: float | None
-            ) -> tuple[_Fit, _Gaps, float]:
+            ) -> tuple[_Fit, _Gaps, _State]:
     """:func:`_passes` from unit weights (or the given noise std, scaled units), then again with the blocks
-    merged (:func:`_merged`); returns the last fit, the gap rows with their merged blocks and the gaps'
-    noise std (m)."""
+    merged (:func:`_merged`); returns the last fit, the gap rows with their merged blocks and the last state."""
     floors = (NOISE_FLOOR * meta.v_max_mps, NOISE_FLOOR * meta.sensing_range_m)
     sigma = (1.0, 1.0) if noise_std is None else (max(noise_std * meta.v_max_mps, floors[0]),
                                                   max(noise_std * meta.sensing_range_m, floors[1]))
@@ -303,7 +321,85 @@ def _fitted(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, noise_std: float
     fit, state = _passes(speeds, gaps, meta, state, noise_std is None)
     gaps = _merged(gaps, fit, meta.dt_s, meta.sensing_range_m)
     fit, state = _passes(speeds, gaps, meta, state, noise_std is None)
-    return fit, gaps, state.sigma[1]
+    return fit, gaps, state
+
+
+@dataclass(frozen=True)
+class _CapRows:
+    """The gap rows the safety cap bounds: an agent's same-lane leader, and the target lane's leader in a
+    step it changed lanes, where the executed acceleration ``accel`` (m/s^2) was above the emergency braking
+    (below it the cap says nothing about the gap)."""
+
+    bounded: np.ndarray
+    accel: np.ndarray
+    config: SafetyConfig
+
+    @classmethod
+    def of(cls, episode: pd.DataFrame, gaps: _Gaps, meta: TrajectoryMeta) -> _CapRows | None:
+        config = SafetyConfig(**meta.safety) if meta.safety is not None else None
+        if config is None or not config.enabled:
+            return None
+        agent = episode["is_agent"].to_numpy(dtype=bool)[gaps.row]
+        change = episode["lane_change_observed"].to_numpy()[gaps.row]
+        accel = episode["accel_observed_mps2"].to_numpy(dtype=np.float64)[gaps.row]
+        leader = ((gaps.slot == LEADER_SAME) | ((gaps.slot == LEADER_LEFT) & (change == 1))
+                  | ((gaps.slot == LEADER_RIGHT) & (change == -1)))
+        return cls(agent & leader & (accel > -config.emergency_decel_mps2 * (1.0 - 1e-9)), accel, config)
+
+    def implied(self, fit: _Fit, speeds: _Speeds, gaps: _Gaps, keep_gap: np.ndarray, meta: TrajectoryMeta
+                ) -> tuple[np.ndarray, np.ndarray]:
+        """The least gap (m) each bounded row's acceleration allows under the Krauss cap of
+        :mod:`~character_rl.env.safety` given the fitted speeds: ``v + a dt <= v_safe(gap)`` inverted, with
+        equality where the cap held the car; and which rows give one: kept by the fit (not alongside), inside
+        the sensing range (beyond it the layer sees no leader), the cap's clamps not in play."""
+        c, dt = self.config, meta.dt_s
+        v = fit.speed(speeds)[gaps.row]
+        v_leader = np.maximum(v + fit.rate(speeds), 0.0)
+        tau_b = c.reaction_time_s * c.decel_mps2
+        reach = v + self.accel * dt + tau_b
+        gap = (reach**2 - tau_b**2 - v_leader**2) / (2.0 * c.decel_mps2) + c.min_gap_m
+        fitted = fit.gap(gaps)
+        inside = (keep_gap > 0) & (fitted < meta.sensing_range_m)
+        return gap, self.bounded & inside & (reach > 0.0) & (gap > c.min_gap_m)
+
+
+def _pinned(fit: _Fit, gaps: _Gaps, implied: np.ndarray, bounded: np.ndarray, sigma: float
+            ) -> tuple[_Fit, np.ndarray]:
+    """The fit with each block's constant moved by the safety cap, and the rows then taken as capped.
+
+    Every bounded row's gap is at least its implied gap, exactly so where the cap held the car (5 % of the
+    agents' leader rows in rollouts, in long runs). A block whose fitted gaps fall below the bound somewhere is
+    raised until none does (the truth satisfies every bound); one that lies above the bound by at most
+    ``_CAP_LOWER_STD`` of its constant's std, with at least ``_CAP_CLUSTER_ROWS`` rows within ``_CAP_CLUSTER_M``
+    (or the constant's std, if smaller) of the top (a capped run, not one near miss), is lowered onto it."""
+    n_blocks = len(fit.count)
+    excess = implied - fit.gap(gaps)
+    top = np.full(n_blocks, -np.inf)
+    np.maximum.at(top, gaps.block[bounded], excess[bounded])
+    std = sigma / np.sqrt(np.maximum(fit.count, 1.0))
+    within = np.minimum(_CAP_CLUSTER_M, std)[gaps.block]  # on exact data, exactly at the top
+    near = bounded & (excess >= top[gaps.block] - within)
+    cluster = np.bincount(gaps.block[near], minlength=n_blocks)
+    lowered = (top < 0.0) & (top > -_CAP_LOWER_STD * std) & (cluster >= _CAP_CLUSTER_ROWS)
+    moved = (top > 0.0) | lowered
+    fit = replace(fit, mean_value=fit.mean_value + np.where(moved, top, 0.0))
+    capped = bounded & moved[gaps.block] & (implied - fit.gap(gaps) >= -within)
+    return fit, capped
+
+
+def _cap_pinned(fit: _Fit, speeds: _Speeds, gaps: _Gaps, state: _State, caps: _CapRows, meta: TrajectoryMeta
+                ) -> _Fit:
+    """The fit with the gaps the safety cap pins (:func:`_pinned`): the blocks moved, then one more least
+    squares with the capped rows as observations of their implied gap (std ``_CAPPED_STD_M``), which also
+    tells the pair's relative speed, and the blocks moved again."""
+    sigma = state.sigma[1]
+    implied, bounded = caps.implied(fit, speeds, gaps, state.keep_gap, meta)
+    fit, capped = _pinned(fit, gaps, implied, bounded, sigma)
+    values = (*state.values[:2], np.where(capped, implied, state.values[2]))
+    weight = state.keep_gap * (1.0 + (sigma / _CAPPED_STD_M) ** 2 * capped)
+    fit = _least_squares(speeds, gaps, values, weight, state.sigma, meta.dt_s)
+    implied, bounded = caps.implied(fit, speeds, gaps, state.keep_gap, meta)
+    return _pinned(fit, gaps, implied, bounded, sigma)[0]
 
 
 def _episode_states(episode: pd.DataFrame, meta: TrajectoryMeta, noise_std: float | None) -> SceneStates:
@@ -312,7 +408,11 @@ def _episode_states(episode: pd.DataFrame, meta: TrajectoryMeta, noise_std: floa
     rows = _Rows.of(episode, meta.dt_s)
     gaps = _Gaps.of(rows, obs)
     speeds = _Speeds.of(rows, gaps, obs)
-    fit, gaps, gap_sigma = _fitted(speeds, gaps, meta, noise_std)
+    fit, gaps, state = _fitted(speeds, gaps, meta, noise_std)
+    caps = _CapRows.of(episode, gaps, meta)
+    if caps is not None:
+        fit = _cap_pinned(fit, speeds, gaps, state, caps, meta)
+    gap_sigma = state.sigma[1]
     variance = np.diagonal(fit.covariance)
     pair_variance = variance[speeds.p] + variance[speeds.q] - 2.0 * fit.covariance[speeds.p, speeds.q]
     speed = fit.speed(speeds)
