@@ -25,6 +25,7 @@ from character_rl.env.layout import (
 from character_rl.env.observation import scale_observation
 from character_rl.env.safety import SafetyConfig, apply_safety
 from character_rl.inference.estimator import (
+    PER_VEHICLE_CAP_MARGIN_STD,
     EstimateResult,
     EstimatorConfig,
     _objective,
@@ -234,21 +235,22 @@ def test_restarts_start_from_the_best_points_of_the_grid() -> None:
 def test_state_std_columns_make_the_cap_uncertain_below_its_estimate() -> None:
     actor = random_actor(seed=1)
     df = synthetic_trajectories(actor, np.array([[1.0, 1.0, 1.0]]), n_steps=200, seed=4)
-    exact = samples_from_trajectories(df, META).samples
+    margin = EstimatorConfig(cap_margin_std=PER_VEHICLE_CAP_MARGIN_STD)
+    exact = samples_from_trajectories(df, META, margin).samples
     assert torch.equal(exact.accel_upper_low, exact.accel_upper)
-    zero = samples_from_trajectories(df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.0)), META).samples
+    zero = samples_from_trajectories(df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.0)), META, margin).samples
     assert torch.equal(zero.accel_upper_low, zero.accel_upper)
-    uncertain = samples_from_trajectories(df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.5)), META).samples
+    uncertain = samples_from_trajectories(df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.5)), META, margin).samples
     capped = torch.isfinite(exact.accel_upper) & (exact.accel_upper < 1.0)
     assert capped.float().mean() > 0.1
     low, upper = uncertain.accel_upper_low[capped], exact.accel_upper[capped]
     assert (low < upper).float().mean() > 0.2  # a closer leader, a lower cap (the rest sit at the cap's floor)
     bad = df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.5)).assign(sd_dp_lS=np.nan)
     with pytest.raises(ValueError, match="state std columns"):
-        samples_from_trajectories(bad, META)
+        samples_from_trajectories(bad, META, margin)
     torch.testing.assert_close(uncertain.accel_upper, exact.accel_upper)
-    off = samples_from_trajectories(df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.5)), META,
-                                    EstimatorConfig(cap_margin_std=0.0)).samples
+    # The default (margin 0, for exact and scene-pooled states) takes the cap as computed.
+    off = samples_from_trajectories(df.assign(**dict.fromkeys(STATE_STD_COLUMNS, 0.5)), META).samples
     assert torch.equal(off.accel_upper_low, off.accel_upper)
 
 

@@ -84,7 +84,9 @@ class AccuracyConfig:
     ``smoother``: if set, every noise level's table goes through
     :func:`character_rl.inference.smoothing.smooth_trajectories` before the estimate (None: raw observations);
     the recordings name the neighbours, so with ``SmootherConfig(scene=True)`` (the default) the states are
-    pooled over the scene (:mod:`character_rl.inference.scene`).
+    pooled over the scene (:mod:`character_rl.inference.scene`). With ``SmootherConfig(scene=False)`` give the
+    estimator ``cap_margin_std = PER_VEHICLE_CAP_MARGIN_STD`` (:mod:`~character_rl.inference.estimator`), as
+    ``character-rl accuracy --smooth vehicle`` does.
 
     ``steps`` (3000) gives every agent the paper's N = 3000 samples (appendix C.2).
 
