@@ -32,12 +32,16 @@ defaults with tol 1e-6, patience 50 (~290 iterations)  99.5-99.6 %     99.8 %
 defaults with sigma 0.1                                99.9 %          99.97 %
 =====================================================  ==============  ==============
 
-That table was measured with uniform random starts. The grid starts (``start_grid = 4``: the restarts begin at
-the best of 64 cell centres) were chosen later on the trained policy (``character-rl accuracy``): noise-free,
-120 agents, 96.3 -> 99.0 %; smoothed at noise 0.01, 72 agents, 93.4 -> 95.7 % (grid 0 against 4). There the
-random starts' errors were starts ending on a shelf of the likelihood (the NLL at the truth was lower).
+That table was measured with uniform random starts and sigma 0.4 (the authors' code). The default sigma is now 0.3,
+chosen later on the trained policy with scene-pooled states (``character-rl accuracy --smooth``, 72 agents per
+level): 99.46 -> 99.54 % at noise 0.01 and 98.20 -> 98.27 % at 0.05 on the reported episodes, better at every level
+with the same calibration, and on 72 fresh agents (``--seed 1``) 99.06 -> 99.25 % and 97.62 -> 97.80 %. The grid
+starts (``start_grid = 4``: the restarts begin at the best of 64 cell centres) were chosen later on the trained
+policy (``character-rl accuracy``): noise-free, 120 agents, 96.3 -> 99.0 %; smoothed at noise 0.01, 72 agents, 93.4
+-> 95.7 % (grid 0 against 4). There the random starts' errors were starts ending on a shelf of the likelihood (the
+NLL at the truth was lower).
 
-The error left at the defaults is the bias of sigma = 0.4 on noise-free data (censored samples pull the
+The error left at those settings is the bias of sigma = 0.4 on noise-free data (censored samples pull the
 mean up against a broad density; the NLL at the estimate is below the NLL at the truth), not the optimiser.
 With Gaussian noise of std 0.2 / 0.4 on the observed accelerations: 93.6-96.2 % / 86.9-92.5 %, and the truth
 fell within +-2 se for 100 % / 94-100 % of the components (calibrated when sigma matches the noise,
@@ -127,7 +131,7 @@ class EstimatorConfig:
     iterations: int = 1000
     window: int = 3000
     min_samples: int = 50
-    sigma: float = 0.4
+    sigma: float = 0.3
     cap_tol: float = 1e-3
     restarts: int = 4
     tol: float = 1e-5
