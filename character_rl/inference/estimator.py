@@ -80,7 +80,7 @@ from character_rl.env.layout import (
     OBS_NAMES,
     CharacterSpace,
 )
-from character_rl.env.safety import SafetyConfig, acceleration_cap, lane_change_feasible
+from character_rl.env.safety import acceleration_cap, lane_change_feasible
 from character_rl.inference.fast_nll import ActorNLL
 from character_rl.inference.likelihood import InferenceSamples, negative_log_likelihood, unscale_character
 from character_rl.inference.schema import (
@@ -468,15 +468,6 @@ def estimate_characters(
 # From a trajectory table to per-vehicle samples
 
 
-def _safety_config(meta: TrajectoryMeta) -> SafetyConfig:
-    if meta.safety is None:
-        return SafetyConfig(enabled=False)
-    try:
-        return SafetyConfig(**meta.safety)
-    except TypeError as err:
-        raise ValueError(f"meta.safety does not match SafetyConfig: {err}") from None
-
-
 def _choose_episode(df: pd.DataFrame, episode: int | None) -> int:
     episodes = sorted(int(e) for e in pd.unique(df["episode"]))
     if episode is None:
@@ -520,7 +511,7 @@ def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: Estimator
     """
     obs = rows[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64)
     lane_change = rows["lane_change_observed"].to_numpy()
-    safety = _safety_config(meta)
+    safety = meta.safety_config()
     v = obs[:, I_V]
 
     def upper_bound(states: np.ndarray) -> np.ndarray:

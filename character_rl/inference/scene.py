@@ -23,6 +23,11 @@ repeated: a gap that is 0 in truth (a car alongside overlaps; the observation cl
 noise std of the sensing range (clipped by the recorder's noise), a speed within 3 std of a clip bound.
 The noise std per kind is estimated from the residuals (median absolute deviation) unless given.
 
+Where the trajectories were driven with the safety layer, its Krauss cap bounds every agent's leader gap from
+below: the gap is at least what the agent's executed acceleration implies, and equal to it where the cap held the
+car. The fit's blocks are raised onto that bound, or lowered onto a capped run, and the capped rows enter one more
+least squares as near-exact gap observations (:func:`_cap_pinned`).
+
 A slot is *settled* by the scene when its neighbour's row at that step is in the table (and its block kept
 some rows); a slot whose neighbour is "" holds nobody (or is a wall), exactly. Everything else is left to
 the per-vehicle smoother (:mod:`character_rl.inference.smoothing`), which calls this module when the
@@ -336,8 +341,8 @@ class _CapRows:
 
     @classmethod
     def of(cls, episode: pd.DataFrame, gaps: _Gaps, meta: TrajectoryMeta) -> _CapRows | None:
-        config = SafetyConfig(**meta.safety) if meta.safety is not None else None
-        if config is None or not config.enabled:
+        config = meta.safety_config()
+        if not config.enabled:
             return None
         agent = episode["is_agent"].to_numpy(dtype=bool)[gaps.row]
         change = episode["lane_change_observed"].to_numpy()[gaps.row]

@@ -33,6 +33,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 from character_rl.env.layout import OBS_NAMES, CharacterSpace
+from character_rl.env.safety import SafetyConfig
 
 SCHEMA_VERSION = 1
 META_KEY = "character-rl-trajectories"
@@ -114,6 +115,15 @@ class TrajectoryMeta:
             raise ValueError(
                 f"schema_version: this reader knows version {SCHEMA_VERSION}, the file has {self.schema_version}"
             )
+
+    def safety_config(self) -> SafetyConfig:
+        """The safety layer the trajectories were driven with (disabled where ``safety`` is None)."""
+        if self.safety is None:
+            return SafetyConfig(enabled=False)
+        try:
+            return SafetyConfig(**self.safety)
+        except TypeError as err:
+            raise ValueError(f"meta.safety does not match SafetyConfig: {err}") from None
 
     def to_json(self) -> str:
         """The metadata as one line of JSON (the character space as ``{"low": [...], "high": [...]}``)."""
