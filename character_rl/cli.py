@@ -133,13 +133,12 @@ def _infer(args: argparse.Namespace) -> int:
     df, meta = read_any_trajectories(args.trajectories, net=args.net, v_target_mps=args.target_velocity)
     smoother, per_vehicle = None, False
     if (config := _smoother_config(args)) is not None:
-        from character_rl.inference.scene import has_neighbours
-        from character_rl.inference.smoothing import smooth_trajectories
+        from character_rl.inference.smoothing import pools_scene, smooth_trajectories
 
-        if config.scene and not has_neighbours(df):
+        per_vehicle = not pools_scene(df, config)
+        if config.scene and per_vehicle:
             print("note: the trajectories do not name the neighbours (nb_* columns): each vehicle is smoothed alone")
         smoother = functools.partial(smooth_trajectories, config=config)
-        per_vehicle = not (config.scene and has_neighbours(df))
     table = infer_characters(policy, df, meta, _estimator_config(args, per_vehicle), smoother=smoother)
     path = write_csv(table, args.out)
     print(f"characters of {len(table)} vehicle(s) written to {path}")

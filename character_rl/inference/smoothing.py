@@ -462,6 +462,12 @@ def _nobody_in_range(observed_gap: np.ndarray, since: np.ndarray, range_m: float
     return np.where(length <= _SHORT_SEGMENT, by_window, by_segment).reshape(since.shape)
 
 
+def pools_scene(df: pd.DataFrame, config: SmootherConfig) -> bool:
+    """Whether :func:`smooth_trajectories` takes the states of ``df`` from the scene (``config.scene`` and the
+    table names the neighbours) rather than from each vehicle alone."""
+    return config.scene and has_neighbours(df)
+
+
 def smooth_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, config: SmootherConfig | None = None) -> pd.DataFrame:
     """A copy of the trajectory table with the own speed, relative speeds and gaps (``o_*`` and ``s_*``)
     replaced by smoothed estimates (module docstring); lane index, actions and row order unchanged."""
@@ -473,7 +479,7 @@ def smooth_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, config: Smoother
     rows = Series.of(df)
     obs = rows.pad(df[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64))
     accel = rows.pad(df["accel_observed_mps2"].to_numpy(dtype=np.float64))
-    scene = scene_states(df, meta, config.noise_std) if config.scene and has_neighbours(df) else None
+    scene = scene_states(df, meta, config.noise_std) if pools_scene(df, config) else None
     gap, rate, std, since = _smooth_slots(obs, accel, rows.first, meta, config)
     segment = np.cumsum(since == 0, axis=0) - 1
     lane = obs[..., I_K, None]
