@@ -8,7 +8,10 @@ only the three character inputs changing. So:
   bias) is computed once, ``P = W_obs o + W_v v* + b`` [V, N, H]; an iteration adds ``W_c u`` per
   (restart, vehicle) row, ``u`` the character in the network's scaled coordinates;
 * the hidden layers' matrix products stay with torch (MKL): every width 64 is a multiple of the vector
-  width, so no column of ones carries a bias (a 65th column cost 15-30 % more per product);
+  width, so no column of ones carries a bias (a 65th column cost 15-30 % more per product); the rows are
+  split evenly over torch's threads as one batched product, which runs each part on its own thread
+  (MKL's own threading of one tall product [63 k, 64] x [64, 64] kept about 1.2 of 2 cores busy: 7.0 ->
+  5.9 ms, ``_product``);
 * everything between the products runs in compiled loops (numba, in parallel over blocks of samples),
   each reading and writing its [rows x samples, H] arrays once: the first layer's ``relu(P + W_c u)``;
   the *head* -- the last hidden layer's bias and ReLU, the output layer, tanh, the per-sample NLL of
@@ -192,6 +195,17 @@ def _head(z: np.ndarray, bias: np.ndarray, vehicle: np.ndarray, w_out: np.ndarra
         nll_out[k] = total
 
 
+def _product(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """``out = a @ b`` for a tall ``a`` [M, K]: with P torch threads and M a multiple of P, one batched product
+    of P blocks of rows, each on its own thread; else one product."""
+    parts = torch.get_num_threads()
+    if parts == 1 or a.shape[0] % parts:
+        return torch.mm(a, b, out=out)
+    rows = a.shape[0] // parts
+    torch.bmm(a.view(parts, rows, -1), b.expand(parts, *b.shape), out=out.view(parts, rows, -1))
+    return out
+
+
 class ActorNLL:
     """Summed NLL per (restart, vehicle) row of an :class:`~character_rl.rl.networks.Actor` and its gradient
     in the scaled character ``u`` [R, V, 3] (``u = CharacterSpace.scale(c)``), for fixed ``samples``."""
@@ -239,14 +253,17 @@ class ActorNLL:
         return nll, grad
 
     def _buffer(self, index: int, rows: int, width: int) -> torch.Tensor:
-        """Reusable buffer ``index``, viewed as [rows x N, width] (grown to a whole chunk when too small): a
-        large tensor freshly allocated each call costs page faults."""
+        """Reusable buffer ``index``, viewed as [rows x N, width], plus up to one padding row per torch thread
+        so that :func:`_product` can split it evenly (grown to a whole chunk when too small: a large tensor
+        freshly allocated each call costs page faults). The kernels never read the padding rows."""
         while len(self._buffers) <= index:
             self._buffers.append(torch.empty(0))
-        need = rows * self.n_samples * width
-        if self._buffers[index].numel() < need:
-            self._buffers[index] = torch.empty(max(need, self.chunk * self.n_samples * width))
-        return self._buffers[index][:need].view(rows * self.n_samples, width)
+        parts = torch.get_num_threads()
+        padded = -(-rows * self.n_samples // parts) * parts
+        if self._buffers[index].numel() < padded * width:
+            whole = -(-self.chunk * self.n_samples // parts) * parts
+            self._buffers[index] = torch.zeros(max(padded, whole) * width)
+        return self._buffers[index][:padded * width].view(padded, width)
 
     def _rows(self, u: torch.Tensor, vehicle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """NLL [K] and gradient [K, 3] of K rows: characters ``u`` [K, 3] of the vehicles ``vehicle`` [K]."""
@@ -256,11 +273,9 @@ class ActorNLL:
         _first_layer(self.fixed, (u.float() @ self.w_c.T).contiguous().numpy(), vehicle_np, first.numpy())
         activations = [first]  # each [K x N, width]; the last one without its bias or ReLU (the head's)
         for i, (w_t, _, bias) in enumerate(self.hidden, start=1):
-            out = self._buffer(i, k, w_t.shape[1])
+            out = _product(activations[-1], w_t, self._buffer(i, k, w_t.shape[1]))
             if i < len(self.hidden):
-                torch.addmm(bias, activations[-1], w_t, out=out).relu_()
-            else:
-                torch.mm(activations[-1], w_t, out=out)
+                out.add_(bias).relu_()
             activations.append(out)
         nll = np.empty(k)
         g = self._buffer(len(activations), k, activations[-1].shape[1])
@@ -270,7 +285,7 @@ class ActorNLL:
         # just used up, and is ReLU-masked in place (the first layer's by the masked sum).
         for i in range(len(activations) - 1, 0, -1):
             w = self.hidden[i - 1][1]
-            g = torch.mm(g, w, out=self._buffer(i, k, w.shape[1]))
+            g = _product(g, w, self._buffer(i, k, w.shape[1]))
             if i > 1:
                 torch.ops.aten.threshold_backward.grad_input(g, activations[i - 1], 0.0, grad_input=g)
         g_sum = np.empty((k, first.shape[1]), dtype=np.float32)
