@@ -1,4 +1,4 @@
-"""Gradient updates per second of the multi-character TD3 learner on one torch thread.
+"""Gradient updates per second of the multi-character TD3 learner on one torch thread (``--threads``).
 
 Each timed update is a full learner step: sample a batch from a filled replay buffer, then ``TD3.update``
 (critics every step, actor and soft target updates every ``policy_delay`` steps), for the plain learner, with
@@ -8,10 +8,15 @@ are reported, and, as a yardstick measured in the same conditions, a textbook au
 style: nn.Linear networks, two separate critics, torch.optim.Adam). Goal (SPEC §7): >= 1000 updates/s at
 batch 512.
 
+The products alone: every ``torch.bmm`` of the plain learner's updates is recorded (operand shapes, over
+``policy_delay`` updates, so one actor step) and timed by itself on fresh contiguous operands: no sampling,
+no element-wise work, no Adam. Their time is a floor on any update that does TD3's arithmetic with this
+machine's BLAS, so it bounds the rate a learner can reach here; printed beside the goal.
+
 Last, a real training run of ``--train-steps`` env steps with the quick preset (SUMO traffic, collection and
 learning in one process) gives agent-steps per second and gradient updates per second end to end.
 
-Run: .venv/bin/python benchmarks/train_step.py [--updates 100] [--rounds 15] [--train-steps 2000]
+Run: .venv/bin/python benchmarks/train_step.py [--updates 100] [--rounds 15] [--train-steps 2000] [--threads 1]
 """
 
 from __future__ import annotations
@@ -115,6 +120,38 @@ def updates_per_second(
     return max(rates), float(np.median(rates))
 
 
+def product_shapes(learner: TD3, buffer: ReplayBuffer, batch_size: int) -> list[tuple[torch.Size, torch.Size]]:
+    """Operand shapes of every ``torch.bmm`` in ``policy_delay`` updates of ``learner`` (one actor step)."""
+    shapes: list[tuple[torch.Size, torch.Size]] = []
+    real = torch.bmm
+
+    def recording(a: torch.Tensor, b: torch.Tensor, *, out: torch.Tensor | None = None) -> torch.Tensor:
+        shapes.append((a.shape, b.shape))
+        return real(a, b, out=out)
+
+    torch.bmm = recording  # type: ignore[assignment]
+    try:
+        for _ in range(learner.config.policy_delay):
+            learner.update(buffer.sample(batch_size))
+    finally:
+        torch.bmm = real
+    return shapes
+
+
+def products_per_second(shapes: list[tuple[torch.Size, torch.Size]], n_updates: int, rounds: int) -> float:
+    """Best rate over ``rounds`` (updates/s) of running only the products ``shapes`` of ``n_updates`` updates
+    (``product_shapes``) on fresh contiguous operands, 100 times per round."""
+    operands = [(torch.randn(a), torch.randn(b), torch.empty(a[0], a[1], b[2])) for a, b in shapes]
+    best = 0.0
+    for _ in range(rounds):
+        start = time.perf_counter()
+        for _ in range(100):
+            for a, b, out in operands:
+                torch.bmm(a, b, out=out)
+        best = max(best, 100 * n_updates / (time.perf_counter() - start))
+    return best
+
+
 def training_throughput(env_steps: int) -> tuple[float, float, int]:
     """(agent-steps/s, gradient updates/s, agents) of a real training run with the quick preset (SUMO + learner)."""
     import tempfile
@@ -143,10 +180,12 @@ def main() -> None:
     parser.add_argument("--buffer-rows", type=int, default=200_000)
     parser.add_argument("--train-steps", type=int, default=2000,
                         help="env steps of the end-to-end training run (0 skips it)")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch threads (default 1: in training the other core runs SUMO)")
     args = parser.parse_args()
-    torch.set_num_threads(1)
+    torch.set_num_threads(args.threads)
     buffer = filled_buffer(args.buffer_rows)
-    print(f"TD3 learner, 1 torch thread, hidden (64, 64), buffer of {args.buffer_rows} transitions")
+    print(f"TD3 learner, {args.threads} torch thread(s), hidden (64, 64), buffer of {args.buffer_rows} transitions")
     print(f"{'variant':30s} {'batch':>5s} {'best/s':>8s} {'ms':>7s} {'median/s':>9s}")
     goal_rates = []
     for name, overrides in {"textbook autograd (yardstick)": None, **VARIANTS}.items():
@@ -161,10 +200,18 @@ def main() -> None:
             print(f"{name:30s} {batch:5d} {best:8.0f} {1e3 / best:7.3f} {median:9.0f}")
             if batch == GOAL_BATCH and overrides is not None:
                 goal_rates.append(best)
+    plain = TD3(TD3Config(batch_size=GOAL_BATCH), CharacterSpace(), seed=0)
+    shapes = product_shapes(plain, buffer, GOAL_BATCH)
+    fma = sum(a.numel() * b[2] for a, b in shapes) / plain.config.policy_delay
+    bound = products_per_second(shapes, plain.config.policy_delay, args.rounds)
+    print(f"{'products alone (plain)':30s} {GOAL_BATCH:5d} {bound:8.0f} {1e3 / bound:7.3f}"
+          f"   ({len(shapes)} products per {plain.config.policy_delay} updates, {fma / 1e6:.1f} M multiply-adds"
+          f" per update: {fma * bound / 1e9:.1f} G/s)")
     met = all(rate >= GOAL_UPDATES_PER_S for rate in goal_rates)
     print(
         f"goal: >= {GOAL_UPDATES_PER_S:.0f} updates/s at batch {GOAL_BATCH} (best round, every variant): "
-        f"{'met' if met else 'NOT met'} (slowest variant {min(goal_rates):.0f}/s)"
+        f"{'met' if met else 'NOT met'} (slowest variant {min(goal_rates):.0f}/s); the products alone allow at most "
+        f"{bound:.0f}/s on this machine"
     )
     if args.train_steps <= 0:
         return
