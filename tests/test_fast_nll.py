@@ -77,6 +77,27 @@ def test_only_active_rows_are_evaluated_in_chunks_of_bounded_size() -> None:
     torch.testing.assert_close(again, nll, equal_nan=True)
 
 
+@pytest.mark.parametrize("threads", [2, 3])
+def test_products_split_over_threads_give_the_single_thread_values(threads: int) -> None:
+    # 3 x 5 x 41 = 615 rows x samples: with 2 threads padded to 616 (308 per block), with 3 split 205 each
+    actor = Actor((32, 32, 32), generator=torch.Generator().manual_seed(7)).requires_grad_(False)
+    samples = random_samples(5, 41, seed=8)
+    u = torch.rand(3, 5, 3, generator=torch.Generator().manual_seed(9)) * 2 - 1
+    active = torch.ones(3, 5, dtype=torch.bool)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        expected = ActorNLL(actor, samples, 0.4, 1e-3)(u, active)
+        torch.set_num_threads(threads)
+        fn = ActorNLL(actor, samples, 0.4, 1e-3)
+        got, again = fn(u, active), fn(u, active)
+    finally:
+        torch.set_num_threads(before)
+    for a, b in ((got, expected), (again, expected)):
+        torch.testing.assert_close(a[0], b[0], rtol=1e-6, atol=1e-5)
+        torch.testing.assert_close(a[1], b[1], rtol=1e-5, atol=1e-4)
+
+
 def test_compiled_log_ndtr_and_tanh_match_torch_in_both_tails() -> None:
     z = torch.linspace(-40.0, 12.0, 2001, dtype=torch.float64)
     ours = torch.tensor([_log_ndtr(float(x)) for x in z], dtype=torch.float64)

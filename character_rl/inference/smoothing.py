@@ -59,10 +59,11 @@ uncertain safety cap.
 Measured with the shipped policy (12 agents + 9 background cars, 6 episodes x 3000 steps, 72 agents per
 level, default estimator), accuracy (%) at noise std 0.01 / 0.05 / 0.1 / 0.2 / 0.3: scene-pooled (the
 default, ``character-rl accuracy --smooth``) 99.5 / 98.3 / 96.7 / 93.8 / 90.4; each vehicle alone
-(``--smooth vehicle``, measured with sigma 0.4) 98.3 / 92.7 / 86.3 / 79.2 / 67.7; noise-free 99.8 (paper: 99.6 / 98.3 / 91.8 / 81.1 /
-69.5; ``docs/results.md``). The policy is sensitive to its own speed: for an earlier one a constant offset
-of std 0.0016 (scaled; std / sqrt(1000) at 0.05) alone cost 12 points on noise-free data. Measured: 0.9 s
-for 63,000 rows (3 episodes x 21 vehicles x 1000 steps), 4.2 s for 126,000.
+(``--smooth vehicle``, measured with sigma 0.4) 98.3 / 92.7 / 86.3 / 79.2 / 67.7; noise-free 99.8
+(paper: 99.6 / 98.3 / 91.8 / 81.1 / 69.5; ``docs/results.md``). The policy is sensitive to its own speed:
+for an earlier one a constant offset of std 0.0016 (scaled; std / sqrt(1000) at 0.05) alone cost 12
+points on noise-free data. Measured: 0.9 s for 63,000 rows (3 episodes x 21 vehicles x 1000 steps), 4.2 s
+for 126,000.
 """
 
 from __future__ import annotations
