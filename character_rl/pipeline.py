@@ -171,7 +171,7 @@ def _infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, co
             frame.insert(0, "episode", episode)
         frames.append(frame)
         if progress:
-            print(summary_table(result, target.vehicle_ids, policy.character_space, truth))
+            print(summary_table(result, target.vehicle_ids, policy.character_space, truth, sigma=config.sigma))
     return pd.concat(frames, ignore_index=True)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,7 @@ from character_rl.inference.export import (
     summary_table,
     write_characters_csv,
 )
+from character_rl.inference.likelihood import poor_fit_nll
 from character_rl.inference.schema import STATE_STD_COLUMNS, TrajectoryMeta
 
 SPACE = CharacterSpace()
@@ -300,6 +302,16 @@ def test_accuracy_is_one_minus_the_mean_error_over_the_width_of_c() -> None:
     assert "accuracy 95.00 %" in text and "MAE c1 0.100  c2 0.000  c3 0.200" in text
     assert "singular curvature 1" in text
     assert len(text.splitlines()) == 5
+    assert summary_table(hand_result(), ["a", "b"], SPACE, truth=TRUTH, sigma=0.3) == text  # both fit
+
+
+def test_the_summary_names_the_vehicles_the_policy_explains_at_no_character() -> None:
+    # 0.5 ln(2 pi 0.09) + 2^2 / 2 = 0.5 (-0.57007) + 2 = 1.71497: a density sample missed by 2 sigma
+    assert poor_fit_nll(0.3) == pytest.approx(1.71497, abs=1e-5)
+    result = dataclasses.replace(hand_result(), nll_per_sample=np.array([0.5, 2.0]))
+    text = summary_table(result, ["a", "b"], SPACE, sigma=0.3)
+    assert "poor fit: 1 vehicle(s) (b) with NLL/sample > 1.71" in text
+    assert "poor fit" not in summary_table(result, ["a", "b"], SPACE)  # no sigma, no verdict
 
 
 def test_the_written_out_adam_steps_exactly_as_torch_adam() -> None:

@@ -16,6 +16,7 @@ import pandas as pd
 
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimateResult
+from character_rl.inference.likelihood import poor_fit_nll
 from character_rl.inference.schema import CHARACTER_COLUMNS, atomic_output
 
 ESTIMATE_COLUMNS: tuple[str, ...] = (
@@ -106,8 +107,11 @@ def summary_table(
     space: CharacterSpace,
     truth: np.ndarray | None = None,
     max_rows: int = _SUMMARY_ROWS,
+    sigma: float | None = None,
 ) -> str:
-    """A one-screen text table: estimates (and the truth when known) per vehicle, then accuracy and MAE."""
+    """A one-screen text table: estimates (and the truth when known) per vehicle, then accuracy and MAE; with
+    the estimator's ``sigma``, the vehicles whose NLL per sample says the policy explains them at no character
+    (:func:`~character_rl.inference.likelihood.poor_fit_nll`)."""
     _check_lengths(result, vehicle_ids, truth)
     header = ["vehicle", "c1", "c2", "c3", "se1", "se2", "se3"]
     if truth is not None:
@@ -123,6 +127,14 @@ def summary_table(
         f"{len(vehicle_ids)} vehicle(s), converged {int(result.converged.sum())}, "
         f"mean NLL/sample {np.mean(result.nll_per_sample):.4f}, singular curvature {n_bad}"
     )
+    if sigma is not None and (poor := result.nll_per_sample > poor_fit_nll(sigma)).any():
+        names = ", ".join(str(v) for v in np.asarray(vehicle_ids, dtype=object)[poor][:5])
+        more = f" and {int(poor.sum()) - 5} more" if poor.sum() > 5 else ""
+        lines.append(
+            f"poor fit: {int(poor.sum())} vehicle(s) ({names}{more}) with NLL/sample > {poor_fit_nll(sigma):.2f}, "
+            "missed by more than 2 sigma on average: the policy drives like them at no c, so their c is only the "
+            "nearest character"
+        )
     if truth is not None:
         lines.append(_truth_line(result, np.asarray(truth, dtype=np.float64), space))
     return "\n".join(lines)

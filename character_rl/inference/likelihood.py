@@ -191,6 +191,13 @@ def continuous_nll(
     return torch.where(at_upper, censored_upper, torch.where(at_lower, censored_lower, density))
 
 
+def poor_fit_nll(sigma: float = SIGMA_DEFAULT, misses: float = 2.0) -> float:
+    """NLL per sample above which the policy explains a vehicle at no character: the density term of a sample
+    missed by ``misses`` sigma, ``0.5 ln(2 pi sigma^2) + misses^2 / 2`` (1.71 for sigma 0.3). Censored and
+    lane-consistent samples cost less, so a vehicle above it is missed by more than that on average."""
+    return 0.5 * math.log(2.0 * math.pi * sigma**2) + 0.5 * misses**2
+
+
 def lane_consistent(requested: torch.Tensor, samples: InferenceSamples) -> torch.Tensor:
     """Whether each observed lane change agrees with the ``requested`` one g(a_bar^d) [..., V, N]: equal, or
     kept where the requested direction was infeasible (refused by the safety layer)."""
