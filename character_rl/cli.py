@@ -5,15 +5,13 @@ from __future__ import annotations
 import argparse
 import functools
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from character_rl.inference.estimator import EstimatorConfig
     from character_rl.inference.smoothing import SmootherConfig
-
-Handler = Callable[[argparse.Namespace], int]
 
 
 def _scenario_ring(args: argparse.Namespace) -> int:
@@ -284,11 +282,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one subcommand; bad input prints one line ``error: ...`` and returns 2."""
+    """Run one subcommand; bad input (a bad value, a missing or unreadable file) prints one line
+    ``error: ...`` and returns 2."""
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args))
-    except ValueError as exc:
+    except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -12,6 +12,7 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
+from character_rl.atomic import atomic_output
 from character_rl.config import from_dict
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.inference.estimator import (
@@ -22,7 +23,7 @@ from character_rl.inference.estimator import (
 )
 from character_rl.inference.export import characters_frame, summary_table
 from character_rl.inference.record import recordings_frame, trajectory_meta
-from character_rl.inference.schema import TrajectoryMeta, atomic_output, write_trajectories
+from character_rl.inference.schema import TrajectoryMeta, write_trajectories
 from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording, drive
 

@@ -185,3 +185,46 @@ def test_observed_actions_come_from_the_next_step_of_the_same_vehicle() -> None:
     assert out["step"].tolist() == [0, 1]  # a's last step and b's only step have no successor
     np.testing.assert_allclose(out["accel_observed_mps2"], [2.0, -1.0])
     assert out["lane_change_observed"].tolist() == [1, 0]
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "message"),
+    [
+        ("step", 1.5, r"'step' must hold integers >= 0, got 1.5"),
+        ("episode", -1, r"'episode' must hold integers >= 0, got -1"),
+        ("o_v", "fast", r"'o_v' must hold numbers, got 'fast'"),
+        ("s_dp_lS", np.inf, r"'s_dp_lS' holds 1 infinite value\(s\)"),
+        ("is_agent", "yes", r"'is_agent' must hold true/false or 1/0, got 'yes'"),
+    ],
+)
+def test_bad_values_are_named_and_nothing_is_written(tmp_path: Path, column: str, value: object, message: str) -> None:
+    df = small_table().astype({column: object})
+    df.loc[1, column] = value
+    with pytest.raises(ValueError, match=message):
+        write_trajectories(df, META, tmp_path / "traj.csv")
+    assert_nothing_written(tmp_path)
+
+
+def test_is_agent_read_as_text_or_numbers_becomes_bool(tmp_path: Path) -> None:
+    df = small_table()
+    for values in (df["is_agent"].map({True: "True", False: "false"}), df["is_agent"].astype(int)):
+        back, _ = read_trajectories(write_trajectories(df.assign(is_agent=values), META, tmp_path / "traj.csv"))
+        assert back["is_agent"].dtype == bool and back["is_agent"].tolist() == df["is_agent"].tolist()
+
+
+def test_metadata_numbers_are_checked_and_whole_lane_counts_become_int() -> None:
+    assert TrajectoryMeta.from_json(META.to_json().replace('"n_lanes": 3', '"n_lanes": 3.0')).n_lanes == 3
+    assert isinstance(TrajectoryMeta.from_json(META.to_json().replace('"n_lanes": 3', '"n_lanes": 3.0')).n_lanes, int)
+    with pytest.raises(ValueError, match=r"meta.n_lanes must be a number, got 'three'"):
+        TrajectoryMeta.from_json(META.to_json().replace('"n_lanes": 3', '"n_lanes": "three"'))
+
+
+def test_written_files_get_the_permissions_of_a_new_file(tmp_path: Path) -> None:
+    import os
+
+    mask = os.umask(0o022)
+    try:
+        path = write_trajectories(small_table(), META, tmp_path / "sub" / "traj.csv")  # the folder is created
+    finally:
+        os.umask(mask)
+    assert oct(path.stat().st_mode & 0o777) == oct(0o644)

@@ -40,13 +40,14 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
+from character_rl.atomic import atomic_output
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig, TargetSamples, samples_from_trajectories
 from character_rl.inference.export import accuracy_percent, direction_error_deg
 from character_rl.inference.likelihood import negative_log_likelihood
 from character_rl.inference.record import recordings_frame
-from character_rl.inference.schema import CHARACTER_COLUMNS, TrajectoryMeta, atomic_output
+from character_rl.inference.schema import CHARACTER_COLUMNS, TrajectoryMeta
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.pipeline import RolloutSpec, infer_characters, record_recordings, torch_threads, write_csv
 from character_rl.rl.policy import Policy

@@ -83,6 +83,10 @@ def _run(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[tuple[d
 
 def sweep(act: ActFn, env: EnvConfig, config: BehaviourConfig, progress: bool = True) -> pd.DataFrame:
     """One row per (component, value, seed) with the run's summary (c = value * e_k)."""
+    space = env.character_space
+    if bad := [v for v in config.values if not space.contains(v * np.eye(3)).all()]:
+        raise ValueError(f"values: value * e_k must lie inside C = [{list(space.low)}, {list(space.high)}] for "
+                         f"k = 1, 2, 3; these do not: {bad}")
     jobs = [({"component": k, "value": v}, v * np.eye(3)[k - 1], s)
             for k in (1, 2, 3) for v in config.values for s in config.seeds]
     return _run(act, env, config, jobs, progress)

@@ -14,10 +14,11 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from character_rl.atomic import atomic_output
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimateResult
 from character_rl.inference.likelihood import poor_fit_nll
-from character_rl.inference.schema import CHARACTER_COLUMNS, atomic_output
+from character_rl.inference.schema import CHARACTER_COLUMNS
 
 ESTIMATE_COLUMNS: tuple[str, ...] = (
     "vehicle_id",

@@ -18,11 +18,8 @@ A vehicle's last step has no successor and therefore no row. File-level facts li
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
-import tempfile
-from collections.abc import Iterator
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,6 +29,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from character_rl.atomic import atomic_output
 from character_rl.env.layout import OBS_NAMES, CharacterSpace
 from character_rl.env.safety import SafetyConfig
 
@@ -102,11 +100,15 @@ class TrajectoryMeta:
     schema_version: int = SCHEMA_VERSION
 
     def __post_init__(self) -> None:
+        for name in ("dt_s", "v_max_mps", "sensing_range_m", "a_min_mps2", "a_max_mps2", "n_lanes"):
+            if not _is_number(getattr(self, name)):
+                raise ValueError(f"meta.{name} must be a number, got {getattr(self, name)!r}")
         for name in ("dt_s", "v_max_mps", "sensing_range_m"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"meta.{name} must be > 0, got {getattr(self, name)}")
         if int(self.n_lanes) != self.n_lanes or self.n_lanes < 1:
             raise ValueError(f"meta.n_lanes must be an integer >= 1, got {self.n_lanes}")
+        object.__setattr__(self, "n_lanes", int(self.n_lanes))  # 3.0 from a JSON file is 3
         if not self.a_min_mps2 < self.a_max_mps2:
             raise ValueError(f"meta.a_min_mps2 < meta.a_max_mps2 needed, got [{self.a_min_mps2}, {self.a_max_mps2}]")
         if self.source not in SOURCES:
@@ -156,45 +158,85 @@ class TrajectoryMeta:
             raise ValueError(f"trajectory metadata: {err!r}; fields are {sorted(known)}") from None
 
 
+def _is_number(value: object) -> bool:
+    """A finite real number (not a bool, not a string)."""
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool) and bool(
+        np.isfinite(value))
+
+
 def validate_trajectories(df: pd.DataFrame, meta: TrajectoryMeta) -> pd.DataFrame:
     """Check ``df`` against the schema and return it with the schema's columns first, in canonical dtypes.
 
-    Raises one ValueError naming the missing column(s), the column holding NaN, an out-of-range lane or
-    lane change, or a duplicated (episode, vehicle_id, step).
+    Raises one ValueError naming the missing column(s), the column holding a non-numeric, NaN or infinite
+    value, a non-integer step or episode, an ``is_agent`` that is not a boolean, an out-of-range lane or lane
+    change, or a duplicated (episode, vehicle_id, step).
     """
     if missing := [c for c in TRAJECTORY_COLUMNS if c not in df.columns]:
         raise ValueError(f"trajectories: missing column(s) {missing}")
+    out = df.copy()
+    numeric = [c for c in TRAJECTORY_COLUMNS if c not in ("vehicle_id", "is_agent")]
+    for column in numeric:
+        out[column] = _numbers(out[column], column)
     for column in REQUIRED_VALUE_COLUMNS:
-        if (n_nan := int(df[column].isna().sum())) > 0:
+        if (n_nan := int(out[column].isna().sum())) > 0:
             raise ValueError(f"trajectories: column {column!r} holds {n_nan} NaN value(s); none are allowed")
-    _check_integer_values(df, "o_k", range(meta.n_lanes))
-    _check_integer_values(df, "lane_change_observed", range(-1, 2))
-    if df.duplicated(["episode", "vehicle_id", "step"]).any():
+        if column in numeric and (n_inf := int(np.isinf(out[column].to_numpy(dtype=np.float64)).sum())) > 0:
+            raise ValueError(f"trajectories: column {column!r} holds {n_inf} infinite value(s); none are allowed")
+    _check_integer_values(out, "episode", 0)
+    _check_integer_values(out, "step", 0)
+    _check_integer_values(out, "o_k", 0, meta.n_lanes - 1)
+    _check_integer_values(out, "lane_change_observed", -1, 1)
+    out["is_agent"] = _booleans(out["is_agent"], "is_agent")
+    if out.duplicated(["episode", "vehicle_id", "step"]).any():
         raise ValueError("trajectories: duplicated (episode, vehicle_id, step) rows")
-    neighbours = [c for c in NEIGHBOUR_COLUMNS if c in df.columns]
+    neighbours = [c for c in NEIGHBOUR_COLUMNS if c in out.columns]
     if neighbours and len(neighbours) < len(NEIGHBOUR_COLUMNS):
         missing_slots = [c for c in NEIGHBOUR_COLUMNS if c not in neighbours]
         raise ValueError(f"trajectories: the neighbour columns come all six or none; missing {missing_slots}")
-    extra = [c for c in df.columns if c not in TRAJECTORY_COLUMNS]
-    out = df.loc[:, [*TRAJECTORY_COLUMNS, *extra]].copy()
+    extra = [c for c in out.columns if c not in TRAJECTORY_COLUMNS]
+    out = out.loc[:, [*TRAJECTORY_COLUMNS, *extra]]
     if neighbours:
         out[neighbours] = out[neighbours].fillna("").astype(str)  # CSV reads "" back as NaN
     out[list(_INT_COLUMNS)] = out[list(_INT_COLUMNS)].astype(np.int64)
     out["vehicle_id"] = out["vehicle_id"].astype(str)
-    out["is_agent"] = out["is_agent"].astype(bool)
-    float_columns = [c for c in TRAJECTORY_COLUMNS if c not in (*_INT_COLUMNS, "vehicle_id", "is_agent")]
+    float_columns = [c for c in numeric if c not in _INT_COLUMNS]
     out[float_columns] = out[float_columns].astype(np.float64)
     return out.reset_index(drop=True)
 
 
-def _check_integer_values(df: pd.DataFrame, column: str, allowed: range) -> None:
+def _numbers(values: pd.Series, column: str) -> pd.Series:
+    """``values`` as numbers (NaN stays NaN); anything else is a ValueError naming the column and a value."""
+    numbers = pd.to_numeric(values, errors="coerce")
+    if (bad := numbers.isna() & values.notna()).any():
+        raise ValueError(f"trajectories: column {column!r} must hold numbers, got {values[bad].iloc[0]!r}")
+    return numbers
+
+
+_BOOLEANS = {True: True, False: False, "true": True, "false": False, "1": True, "0": False}
+
+
+def _booleans(values: pd.Series, column: str) -> pd.Series:
+    """``values`` as bool: bools, 0/1 or "true"/"false" (any case); anything else is a ValueError."""
+    if values.dtype == bool:
+        return values
+
+    def one(value: object) -> bool:
+        key = value.strip().lower() if isinstance(value, str) else value
+        try:
+            return _BOOLEANS[key]  # type: ignore[index]
+        except (KeyError, TypeError):
+            raise ValueError(f"trajectories: column {column!r} must hold true/false or 1/0, got {value!r}") from None
+
+    return values.map(one).astype(bool)
+
+
+def _check_integer_values(df: pd.DataFrame, column: str, low: int, high: int | None = None) -> None:
+    """Every value of ``column`` an integer in [low, high] (no upper limit when ``high`` is None)."""
     values = df[column].to_numpy(dtype=np.float64)
-    bad = (values != np.round(values)) | (values < allowed.start) | (values > allowed.stop - 1)
+    bad = (values != np.round(values)) | (values < low) | (values > (np.inf if high is None else high))
     if bad.any():
-        raise ValueError(
-            f"trajectories: column {column!r} must hold integers in {allowed.start}..{allowed.stop - 1}, "
-            f"got {values[bad][0]:g}"
-        )
+        limits = f"in {low}..{high}" if high is not None else f">= {low}"
+        raise ValueError(f"trajectories: column {column!r} must hold integers {limits}, got {values[bad][0]:g}")
 
 
 def add_observed_actions(df: pd.DataFrame, dt_s: float) -> pd.DataFrame:
@@ -219,20 +261,6 @@ def _check_suffix(path: Path) -> str:
     if suffix not in SUFFIXES:
         raise ValueError(f"trajectory path {str(path)!r}: suffix must be one of {SUFFIXES}, got {suffix!r}")
     return suffix
-
-
-@contextlib.contextmanager
-def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary path next to ``path``; on success move it onto ``path``, on error delete it."""
-    target = Path(path)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    try:
-        yield tmp
-        os.replace(tmp, target)
-    finally:
-        tmp.unlink(missing_ok=True)
 
 
 def write_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, path: str | os.PathLike[str]) -> Path:

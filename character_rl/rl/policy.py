@@ -16,7 +16,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -24,6 +23,7 @@ import numpy as np
 import torch
 
 from character_rl import __version__
+from character_rl.atomic import atomic_output
 from character_rl.env.layout import CharacterSpace
 from character_rl.paths import DEFAULT_POLICY
 from character_rl.rl.networks import Actor, as_policy_input
@@ -38,20 +38,11 @@ TRAIN_HINT = "character-rl train --preset quick --out runs/quick"
 
 
 def save_atomic(obj: object, path: str | os.PathLike[str]) -> None:
-    """``torch.save(obj, path)`` via a temporary file in the same folder and ``os.replace``: a reader sees
-    the old file or the new one, never a half-written one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """``torch.save(obj, path)`` atomically (:func:`~character_rl.atomic.atomic_output`), creating the folder."""
+    with atomic_output(path) as tmp, open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
 
 
 def _plain_metadata(metadata: dict[str, Any]) -> dict[str, Any]:

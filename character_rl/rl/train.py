@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from character_rl.atomic import atomic_output
 from character_rl.config import to_dict
 from character_rl.env.core import EnvConfig
 from character_rl.paths import REPO_DIR
@@ -36,7 +37,7 @@ from character_rl.rl.td3 import TD3, TD3Config
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.csv"
-LEARNER_METRICS = ("critic_loss", "actor_loss", "q_mean")  # the latest update's, NaN before learning starts
+LEARNER_METRICS = ("critic_loss", "actor_loss", "q_mean")  # the latest (actor) update's, NaN before any
 
 
 @dataclass(frozen=True)
@@ -101,7 +102,7 @@ class MetricsLog:
                 rows = [r for r in csv.DictReader(f) if float(r["env_step"]) <= keep_until_step]
         if rows:
             self.fields = list(rows[0])
-            with self.path.open("w", newline="") as f:
+            with atomic_output(self.path) as tmp, tmp.open("w", newline="") as f:
                 w = csv.DictWriter(f, fieldnames=self.fields)
                 w.writeheader()
                 w.writerows(rows)
@@ -196,7 +197,8 @@ class Trainer:
         self._updates_owed -= n
         start = self.config.average_actor_from
         for _ in range(n):
-            self.last_update = self.td3.update(self.buffer.sample(self.config.td3.batch_size))
+            # merged: a critic-only update keeps the last actor update's actor_loss
+            self.last_update = {**self.last_update, **self.td3.update(self.buffer.sample(self.config.td3.batch_size))}
             if start is not None and self.env_step > start:
                 self._average_actor()
 
