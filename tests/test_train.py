@@ -38,7 +38,8 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "commit-at-start")
-    trainer = Trainer(tiny_config(), tmp_path / "run", progress=False)
+    # learning from step 65: every episode ends after an odd number of updates, a critic-only one
+    trainer = Trainer(tiny_config(learning_starts=65), tmp_path / "run", progress=False)
     monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "committed-while-training")
     try:
         trainer.run()
@@ -48,6 +49,8 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert len(rows) == 3 and float(rows[-1]["env_step"]) == 120
     assert {"return_per_agent", "R1_mean", "R2_mean", "lane_request_rate", "critic_loss"} <= set(rows[-1])
+    # every episode ended after updates, so each row carries the last actor update's loss (not NaN)
+    assert all(np.isfinite(float(r["actor_loss"])) and np.isfinite(float(r["critic_loss"])) for r in rows[1:])
     policy = Policy.load(run / "policy.pt")
     x = np.zeros((5, 18), dtype=np.float32)
     assert policy.act(x).shape == (5, 2)
