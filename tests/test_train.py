@@ -15,6 +15,7 @@ from character_rl.cli import main
 from character_rl.config import load_config
 from character_rl.env.core import EnvConfig
 from character_rl.rl.policy import Policy
+from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
 from character_rl.rl.td3 import TD3Config
 from character_rl.rl.train import TrainConfig, Trainer
 
@@ -149,3 +150,38 @@ def test_bad_config_gives_one_clear_error(tmp_path: Path, capsys: pytest.Capture
     assert "batch_sise" in err and "batch_size" in err
     assert main(["train", "--preset", "nope", "--out", str(tmp_path / "run")]) == 2
     assert "unknown preset" in capsys.readouterr().err
+
+
+def test_worker_processes_warm_up_randomly_and_resume_at_new_episodes(tmp_path: Path) -> None:
+    """One SUMO worker process: the warm-up's actions are uniform random, as in-process; a resumed run starts
+    new episodes instead of replaying the old ones (same seeds, same characters)."""
+    config = tiny_config(workers=1, worker_chunk_steps=40, total_env_steps=80, random_env_steps=40,
+                         learning_starts=20)
+    first = Trainer(config, tmp_path / "run", progress=False)
+    try:
+        first.run()
+        actions = first.buffer.state_dict()["rows"][:, ACTION_COLUMNS]  # in collection order, 6 agents a step
+    finally:
+        first.close()
+    warm_up, acting = actions[: 40 * 6], actions[40 * 6 :]
+    assert np.all(np.abs(warm_up) <= 1.0) and warm_up.std(axis=0).min() > 0.5  # uniform in [-1, 1]: std 0.58
+    assert acting[:, 0].std() < 0.45  # the actor's acceleration plus noise of std 0.2
+    second = Trainer(replace(config, total_env_steps=160), tmp_path / "run", resume=True, progress=False)
+    try:
+        second.run()
+    finally:
+        second.close()
+    rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
+    assert [int(float(r["episode"])) for r in rows] == [0, 1, 2, 3]  # the resumed worker went on at episode 2
+    with pytest.raises(ValueError, match=r"written with 1 worker\(s\); resume with --workers 1, got 0"):
+        Trainer(replace(config, workers=0, total_env_steps=240), tmp_path / "run", resume=True, progress=False)
+
+
+def test_a_file_that_is_not_a_checkpoint_is_named(tmp_path: Path) -> None:
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "checkpoint.pt").write_text("garbage\n")
+    with pytest.raises(ValueError, match=r"checkpoint.pt is not a training checkpoint \("):
+        Trainer(tiny_config(), tmp_path / "run", resume=True, progress=False)
+    torch.save({"format": "character-rl-policy"}, tmp_path / "run" / "checkpoint.pt")
+    with pytest.raises(ValueError, match=r"is not a training checkpoint \(a policy file\?"):
+        Trainer(tiny_config(), tmp_path / "run", resume=True, progress=False)

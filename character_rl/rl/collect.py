@@ -3,7 +3,8 @@
 `EpisodeRunner` drives one `RingTraffic` (one SUMO) through episodes; characters are drawn per agent per
 episode from C, and every episode's seed follows from (run seed, worker, episode), so a run replays exactly.
 `ProcessWorker` runs an `EpisodeRunner` in its own process (libsumo allows one SUMO per process); its whole
-interface is `collect(actor_state, n_steps)` and `close()`, small enough for a Ray actor to stand in for it.
+interface is `collect(actor_state, n_steps, random_actions)`, `state()` / `restore(state)` for checkpoints and
+`close()`, small enough for a Ray actor to stand in for it.
 """
 
 from __future__ import annotations
@@ -150,15 +151,24 @@ class EpisodeRunner:
 
 
 class Worker(Protocol):
-    """What the learner needs of a collector: run steps with given actor weights; stop."""
+    """What the learner needs of a collector: run steps with given actor weights (or uniformly random actions,
+    the learner's warm-up); say where it stands, for a checkpoint; start again from there; stop."""
 
-    def collect(self, actor_state: dict[str, torch.Tensor], n_steps: int) -> Transitions: ...
+    def collect(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False
+                ) -> Transitions: ...
+
+    def state(self) -> dict[str, Any]: ...
+
+    def restore(self, state: dict[str, Any]) -> None: ...
 
     def close(self) -> None: ...
 
 
 def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
                  hidden: tuple[int, ...], episode_steps: int | None) -> None:
+    """A worker process: answers ``("collect", actor_state, n_steps, random_actions)`` with Transitions,
+    ``("state",)`` with the episode to resume at (the next one if an episode is running: its SUMO state is
+    not saved) and the exploration noise's generator state, ``("restore", state)`` by taking them; None stops."""
     from character_rl.rl.networks import Actor
 
     torch.set_num_threads(1)
@@ -170,14 +180,21 @@ def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, si
         with torch.no_grad():
             return explore(actor(torch.from_numpy(x)).numpy(), sigma, rng)
 
+    def act_randomly(x: np.ndarray) -> np.ndarray:
+        return rng.uniform(-1.0, 1.0, size=(len(x), ACTION_DIM))
+
     try:
-        while True:
-            msg = conn.recv()
-            if msg is None:
-                break
-            state, n_steps = msg
-            actor.load_state_dict(state)
-            conn.send(runner.run(act, n_steps))
+        while (msg := conn.recv()) is not None:
+            if msg[0] == "collect":
+                _, state, n_steps, random_actions = msg
+                actor.load_state_dict(state)
+                conn.send(runner.run(act_randomly if random_actions else act, n_steps))
+            elif msg[0] == "state":
+                conn.send({"episode": runner.episode + (0 if runner.at_episode_boundary else 1),
+                           "rng": rng.bit_generator.state})
+            else:  # "restore"
+                runner.abandon_episode()
+                runner.episode, rng.bit_generator.state = msg[1]["episode"], msg[1]["rng"]
     finally:
         runner.close()
         conn.close()
@@ -195,15 +212,26 @@ class ProcessWorker:
         self._proc.start()
         child.close()
 
-    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int) -> None:
-        self._conn.send(({k: v.detach().clone() for k, v in actor_state.items()}, n_steps))
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
+        self._conn.send(("collect", {k: v.detach().clone() for k, v in actor_state.items()}, n_steps,
+                         random_actions))
 
     def result(self) -> Transitions:
         return self._conn.recv()
 
-    def collect(self, actor_state: dict[str, torch.Tensor], n_steps: int) -> Transitions:
-        self.submit(actor_state, n_steps)
+    def collect(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False
+                ) -> Transitions:
+        self.submit(actor_state, n_steps, random_actions)
         return self.result()
+
+    def state(self) -> dict[str, Any]:
+        """Where to resume this worker: the episode number and the exploration generator's state."""
+        self._conn.send(("state",))
+        return self._conn.recv()
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Continue from a :meth:`state` (of a worker with the same run seed and number)."""
+        self._conn.send(("restore", state))
 
     def close(self) -> None:
         with contextlib.suppress(BrokenPipeError, OSError):

@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
+from typing import Any
 
 import numpy as np
 import torch
@@ -90,6 +91,22 @@ def git_commit() -> str:
         return "unknown"
 
 
+_CHECKPOINT_KEYS = ("td3", "buffer", "rng", "env_step", "episodes_done", "wall_s", "next_checkpoint",
+                    "updates_owed", "runner_episode")
+
+
+def _read_checkpoint(path: Path) -> dict[str, Any]:
+    """A training checkpoint written by :meth:`Trainer.checkpoint`; anything else is one clear ValueError."""
+    try:
+        ckpt = torch.load(path, weights_only=False)
+    except Exception as err:  # torch raises pickle, zip and runtime errors alike for a file that is not one
+        raise ValueError(f"--resume: {path} is not a training checkpoint ({str(err).splitlines()[0][:80]})") from None
+    if not isinstance(ckpt, dict) or (missing := [k for k in _CHECKPOINT_KEYS if k not in ckpt]):
+        raise ValueError(f"--resume: {path} is not a training checkpoint (a policy file? it lacks "
+                         f"{missing if isinstance(ckpt, dict) else 'everything'})")
+    return ckpt
+
+
 class MetricsLog:
     """metrics.csv, one row per episode; on resume, rows past the checkpoint are dropped."""
 
@@ -153,7 +170,7 @@ class Trainer:
         self._git_commit = git_commit()  # the code this process runs, whatever is committed meanwhile
         runner_episode = 0
         if resume:
-            ckpt = torch.load(ckpt_path, weights_only=False)
+            ckpt = _read_checkpoint(ckpt_path)
             self.td3.load_state_dict(ckpt["td3"])
             self.buffer.load_state_dict(ckpt["buffer"])
             self.rng.bit_generator.state = ckpt["rng"]
@@ -173,8 +190,15 @@ class Trainer:
         self.runner = EpisodeRunner(config.env, config.seed) if config.workers == 0 else None
         if self.runner is not None:
             self.runner.episode = runner_episode
+        states = (ckpt.get("worker_states") or []) if resume else [None] * config.workers
+        if len(states) != config.workers:
+            raise ValueError(f"workers: the checkpoint was written with {len(states)} worker(s); resume with "
+                             f"--workers {len(states)}, got {config.workers}")
         self.workers = [ProcessWorker(config.env, config.seed, w + 1, self._sigma, tuple(config.td3.hidden))
                         for w in range(config.workers)]
+        for worker, state in zip(self.workers, states, strict=True):
+            if state is not None:
+                worker.restore(state)
 
     @property
     def _sigma(self) -> tuple[float, float]:
@@ -240,6 +264,7 @@ class Trainer:
             "next_checkpoint": self.next_checkpoint, "updates_owed": self._updates_owed,
             "runner_episode": runner_episode, "actor_average": self.actor_average, "n_averaged": self.n_averaged,
             "average_actor_from": self.config.average_actor_from,
+            "worker_states": [w.state() for w in self.workers],
         }, self.out / CHECKPOINT)
 
     def _handle_signal(self, signum: int, frame: FrameType | None) -> None:
@@ -290,8 +315,9 @@ class Trainer:
         """One round: every worker plays ``worker_chunk_steps`` env steps with the current actor."""
         n_steps = self.config.worker_chunk_steps
         state = self.td3.actor.state_dict()
+        random_actions = self.env_step < self.config.random_env_steps  # the warm-up, as in-process
         for w in self.workers:
-            w.submit(state, n_steps)
+            w.submit(state, n_steps, random_actions)
         return Transitions.concatenate([w.result() for w in self.workers]), n_steps * len(self.workers)
 
     def policy(self) -> Policy:
