@@ -161,6 +161,8 @@ def _infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, co
                       agents_only: bool, progress: bool, smoother: Smoother | None) -> pd.DataFrame:
     frames = []
     episodes = sorted(int(e) for e in pd.unique(df["episode"]))
+    if not episodes:
+        raise ValueError("trajectories: the table holds no rows")
     for episode in episodes:
         rows = df[df["episode"] == episode]
         ids = list(pd.unique(rows.loc[rows["is_agent"], "vehicle_id"])) if agents_only else None

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import gzip
+import re
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +94,15 @@ def test_fcd_from_a_real_sumo_run_gives_every_vehicle_an_estimate(default_scenar
             sim.step()
     df, meta = read_fcd(fcd, default_scenario / files["net"])
     assert df["vehicle_id"].nunique() == 21 and meta.source == "fcd"
+    first_time = float(fcd.read_text().split('<timestep time="', 1)[1].split('"', 1)[0])
+    assert df["time_s"].min() == pytest.approx(first_time)  # SUMO's clock, not steps x dt from 0
+    packed = tmp_path / "fcd.xml.gz"
+    packed.write_bytes(gzip.compress(fcd.read_bytes()))
+    pd.testing.assert_frame_equal(read_fcd(packed, default_scenario / files["net"])[0], df)
+    no_speed = tmp_path / "no_speed.xml"
+    no_speed.write_text(re.sub(r' speed="[^"]*"', "", fcd.read_text()))
+    with pytest.raises(ValueError, match=r"lacks the attribute\(s\) \['speed'\]"):
+        read_fcd(no_speed, default_scenario / files["net"])
     assert set(df["nb_lS"]) <= {*df["vehicle_id"], ""} and (df["nb_lS"] != "").any()
     out = tmp_path / "characters.csv"
     assert main(["infer", "--policy", str(policy_file), "--trajectories", str(fcd), "--net",
@@ -133,6 +144,10 @@ def test_bad_inputs_give_clear_errors_and_no_csv(trajectories: Path, policy_file
     bad.to_csv(nan, index=False)
     nan.write_text(wrong.read_text().splitlines()[0].replace("99", "1") + "\n" + nan.read_text())
     _expect_error(capsys, [*base, "--trajectories", str(nan)], out, "NaN")
+    # no rows at all
+    empty = tmp_path / "empty.csv"
+    write_trajectories(df.iloc[:0], meta, empty)
+    _expect_error(capsys, [*base, "--trajectories", str(empty)], out, "the table holds no rows")
     # a trajectory shorter than the estimator needs
     short = tmp_path / "short.parquet"
     write_trajectories(df[df["step"] < 20], meta, short)

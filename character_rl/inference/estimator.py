@@ -485,6 +485,9 @@ def _choose_rows(
     """The last ``window`` rows of each target vehicle (sorted by step), with the target order."""
     present = list(pd.unique(rows["vehicle_id"]))
     ids = present if vehicle_ids is None else [str(v) for v in vehicle_ids]
+    if not ids:
+        raise ValueError("vehicle_ids: no target vehicles in the episode (an agents-only estimate of an episode "
+                         "without learning agents?)")
     if unknown := sorted(set(ids) - set(present)):
         raise ValueError(f"vehicle_ids: {unknown} not in the episode")
     rows = rows[rows["vehicle_id"].isin(ids)].sort_values(["vehicle_id", "step"])

@@ -9,6 +9,7 @@ no vehicle lengths: all vehicles are taken to be ``vehicle_length_m`` long (SUMO
 
 from __future__ import annotations
 
+import gzip
 import xml.etree.ElementTree as ET
 from dataclasses import asdict
 from pathlib import Path
@@ -25,19 +26,33 @@ from character_rl.inference.schema import TrajectoryMeta, validate_trajectories
 from character_rl.rl.rollout import Recording
 from character_rl.scenario.ring import RingGeometry
 
+_VEHICLE_ATTRIBUTES = ("id", "lane", "pos", "speed")
+
+
+def _vehicle(v: ET.Element, time: str | None, path: Path) -> tuple[str, str, float, float]:
+    """(id, lane id, lane position m, speed m/s) of one ``<vehicle>``; a missing attribute is named."""
+    if missing := [a for a in _VEHICLE_ATTRIBUTES if v.get(a) is None]:
+        raise ValueError(f"fcd: {path}: a <vehicle> at time {time} lacks the attribute(s) {missing}; need "
+                         f"{list(_VEHICLE_ATTRIBUTES)} (SUMO's --fcd-output writes them)")
+    if "_" not in v.get("lane", ""):
+        raise ValueError(f"fcd: {path}: lane {v.get('lane')!r} at time {time} is not '<edge>_<index>'")
+    return v.get("id", ""), v.get("lane", ""), float(v.get("pos", "nan")), float(v.get("speed", "nan"))
+
 
 def _parse(path: Path) -> tuple[np.ndarray, list[list[tuple[str, str, float, float]]]]:
-    """(times [T], per step the (id, lane id, lane position m, speed m/s) of every vehicle)."""
+    """(times [T], per step the (id, lane id, lane position m, speed m/s) of every vehicle); ``.gz`` is read
+    compressed."""
     times: list[float] = []
     steps: list[list[tuple[str, str, float, float]]] = []
+    opener = gzip.open if path.name.endswith(".gz") else open
     try:
-        for _, elem in ET.iterparse(path, events=("end",)):
-            if elem.tag == "timestep":
-                times.append(float(elem.get("time", "nan")))
-                steps.append([(v.get("id", ""), v.get("lane", ""), float(v.get("pos", "nan")),
-                               float(v.get("speed", "nan"))) for v in elem.iter("vehicle")])
-                elem.clear()
-    except ET.ParseError as exc:
+        with opener(path, "rb") as source:
+            for _, elem in ET.iterparse(source, events=("end",)):
+                if elem.tag == "timestep":
+                    times.append(float(elem.get("time", "nan")))
+                    steps.append([_vehicle(v, elem.get("time"), path) for v in elem.iter("vehicle")])
+                    elem.clear()
+    except (ET.ParseError, gzip.BadGzipFile, EOFError) as exc:
         raise ValueError(f"fcd: {path} is not valid XML ({exc})") from exc
     if len(times) < 2:
         raise ValueError(f"fcd: {path} has {len(times)} time step(s); need at least 2 (is it SUMO --fcd-output?)")
@@ -58,6 +73,8 @@ def read_fcd(path: str | Path, net: str | Path, v_target_mps: float = 3.5, v_max
     for p in (path, net):
         if not p.exists():
             raise ValueError(f"fcd: file not found: {p}")
+    if not (np.isfinite(v_target_mps) and v_target_mps > 0):
+        raise ValueError(f"target velocity: need a speed > 0 m/s, got {v_target_mps}")
     geometry = RingGeometry.from_net(net)
     times, steps = _parse(path)
     dt = _time_step(times, path)
@@ -75,7 +92,9 @@ def read_fcd(path: str | Path, net: str | Path, v_target_mps: float = 3.5, v_max
         edges, lanes = zip(*(lane.rsplit("_", 1) for _, lane, _, _ in step), strict=True)
         unknown = set(edges) - set(geometry.edges)
         if unknown:
-            raise ValueError(f"fcd: vehicles on edges {sorted(unknown)[:3]} that are not part of the ring {net}")
+            hint = (" (junction-internal lanes: build the net with netconvert --no-internal-links, as character-rl "
+                    "scenario ring does)" if any(e.startswith(":") for e in unknown) else "")
+            raise ValueError(f"fcd: vehicles on edges {sorted(unknown)[:3]} that are not part of the ring {net}{hint}")
         rows = np.array([index[v[0]] for v in step], dtype=np.int64)
         pos = geometry.ring_position(list(edges), np.array([v[2] for v in step]))
         obs[t, rows], who = ring_neighbours(pos, np.array(lanes, dtype=np.int64), np.array([v[3] for v in step]),
@@ -93,5 +112,6 @@ def read_fcd(path: str | Path, net: str | Path, v_target_mps: float = 3.5, v_max
                     v_target_mps=np.full(n, v_target_mps), obs_phys=obs, proto=np.full((len(times) - 1, n, 2), np.nan),
                     crashed=np.zeros(n, dtype=bool), dt_s=dt, seed=0, neighbours=neighbours)
     df = recording_frame(rec, 0, meta)
+    df["time_s"] = times[df["step"].to_numpy()]  # SUMO's simulation time, which need not start at 0
     df["lane_change_observed"] = df["lane_change_observed"].clip(-1, 1)
     return validate_trajectories(df, meta), meta
