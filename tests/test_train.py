@@ -114,11 +114,11 @@ def test_average_actor_from_outside_the_run_is_refused(tmp_path: Path) -> None:
         Trainer(tiny_config(average_actor_from=None), tmp_path / "run", resume=True, progress=False)
 
 
-def test_greedy_lane_bins_need_the_three_bins_of_w_1() -> None:
-    greedy = TD3Config(lane_greedy_weight=0.25)
-    assert tiny_config(td3=greedy).td3.lane_greedy_weight == 0.25
-    with pytest.raises(ValueError, match=r"td3\.lane_greedy_weight: needs env\.lane_change_W = 1"):
-        tiny_config(td3=greedy, env=EnvConfig(n_agents=6, episode_steps=40, lane_change_W=2))
+def test_only_one_lane_per_step_is_supported() -> None:
+    # the actor's tanh lane output spans [-1, 1]: for W >= 2 its bins would still be -1, 0, +1 only
+    for w in (0, 2):
+        with pytest.raises(ValueError, match=rf"lane_change_W: only 1 is supported .*got {w}"):
+            EnvConfig(n_agents=6, episode_steps=40, lane_change_W=w)
 
 
 def test_existing_run_without_resume_is_refused(tmp_path: Path) -> None:

@@ -68,9 +68,6 @@ class TrainConfig:
             raise ValueError(f"train.workers: must be >= 0, got {self.workers}")
         if self.updates_per_env_step < 0:
             raise ValueError(f"train.updates_per_env_step: must be >= 0, got {self.updates_per_env_step}")
-        if self.td3.lane_greedy_weight > 0.0 and self.env.lane_change_W != 1:
-            raise ValueError(f"td3.lane_greedy_weight: needs env.lane_change_W = 1 (its bins are W = 1's), "
-                             f"got lane_change_W = {self.env.lane_change_W}")
         if self.average_actor_from is not None and not 0 <= self.average_actor_from < self.total_env_steps:
             raise ValueError(f"train.average_actor_from: must be in [0, total_env_steps = {self.total_env_steps}), "
                              f"got {self.average_actor_from}")
