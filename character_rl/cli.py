@@ -14,6 +14,17 @@ if TYPE_CHECKING:
     from character_rl.inference.smoothing import SmootherConfig
 
 
+def _seed(text: str) -> int:
+    """A ``--seed``: an integer >= 0 (numpy's seed sequences take no negative ones)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
+    return value
+
+
 def _scenario_ring(args: argparse.Namespace) -> int:
     from character_rl.scenario.ring import RingSpec, build_ring
 
@@ -66,7 +77,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--preset", default="quick", help="quick (default, ~30 min on 2 cores) or paper")
     p.add_argument("--config", default=None, help="a TOML file overriding the preset key by key")
     p.add_argument("--out", required=True, help="run folder, e.g. runs/quick")
-    p.add_argument("--seed", type=int, default=None, help="overrides the config's seed")
+    p.add_argument("--seed", type=_seed, default=None, help="overrides the config's seed")
     p.add_argument("--workers", type=int, default=None, help="SUMO worker processes (0 = in-process)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.set_defaults(func=_train)
@@ -203,7 +214,7 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--episodes", type=int, default=1)
     r.add_argument("--steps", type=int, default=3000)
     r.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on the scaled observations")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--seed", type=_seed, default=0)
     r.add_argument("--out", required=True, help="trajectory file (.parquet or .csv)")
     r.set_defaults(func=_rollout)
 
@@ -228,7 +239,7 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
                    help="steps per episode (default 3000: the paper's N = 3000 samples per agent)")
     a.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.01, 0.05, 0.1, 0.2, 0.3],
                    help="observation-noise std levels (scaled units)")
-    a.add_argument("--seed", type=int, default=0)
+    a.add_argument("--seed", type=_seed, default=0)
     _add_smooth_option(a, "the noise table on estimated states (as infer --smooth)")
     _add_estimator_options(a)
     a.add_argument("--out", required=True, help="output folder")
@@ -247,7 +258,7 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
     ring.add_argument("--length", type=float, default=300.0, help="circumference in m (default 300)")
     ring.add_argument("--vehicles", type=int, default=21, help="vehicles in the shipped population (default 21)")
     ring.add_argument("--speed-limit", type=float, default=10.0, help="m/s (default 10)")
-    ring.add_argument("--seed", type=int, default=0, help="seed of the shipped placement (default 0)")
+    ring.add_argument("--seed", type=_seed, default=0, help="seed of the shipped placement (default 0)")
     ring.add_argument("--out", required=True, help="output folder")
     ring.set_defaults(func=_scenario_ring)
     rb = kinds.add_parser("roundabout", help="a true roundabout with approach arms and SUMO flows")
@@ -256,7 +267,7 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
     rb.add_argument("--arms", type=int, default=4, help="approach arms, 0..8 (default 4)")
     rb.add_argument("--arm-length", type=float, default=150.0, help="m (default 150)")
     rb.add_argument("--demand", type=float, default=300.0, help="vehicles/hour entering per arm (default 300)")
-    rb.add_argument("--seed", type=int, default=0)
+    rb.add_argument("--seed", type=_seed, default=0)
     rb.add_argument("--out", required=True, help="output folder")
     rb.set_defaults(func=_scenario_roundabout)
 
@@ -265,7 +276,7 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the pipeline on the shipped default scenario")
     p.add_argument("--scenario", default=None, help="scenario folder (default: the shipped ring)")
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--steps", type=int, default=3000, help="steps of 0.1 s (default 3000)")
     p.set_defaults(func=_demo)
 

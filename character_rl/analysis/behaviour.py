@@ -41,8 +41,11 @@ class BehaviourConfig:
             raise ValueError(f"values: need at least 5 values of c_k, got {len(self.values)}")
         if len(self.seeds) < 1:
             raise ValueError("seeds: need at least one seed")
-        if not 0 <= self.warmup_steps < self.steps:
-            raise ValueError(f"warmup_steps: must be in [0, steps={self.steps}), got {self.warmup_steps}")
+        if self.warmup_steps < 0:
+            raise ValueError(f"warmup_steps: must be >= 0, got {self.warmup_steps}")
+        if self.warmup_steps >= self.steps:
+            raise ValueError(f"steps: must exceed the warm-up of {self.warmup_steps} steps (behaviour.warmup_steps), "
+                             f"got {self.steps}")
 
 
 def summarise_run(rec: Recording, sensing_range_m: float, warmup_steps: int) -> dict[str, float]:

@@ -29,9 +29,9 @@ def check_range(field: str, value: float, low: float | None = None, high: float 
 
 
 def check_positive(field: str, value: float) -> None:
-    """Raise ValueError naming ``field`` when ``value`` is not > 0."""
-    if not value > 0:
-        raise ValueError(f"{field}: must be > 0, got {value:g}")
+    """Raise ValueError naming ``field`` when ``value`` is not a finite number > 0."""
+    if not 0 < value < float("inf"):
+        raise ValueError(f"{field}: must be a finite number > 0, got {value:g}")
 
 
 def _make_temp_dir(out: Path) -> Path:
