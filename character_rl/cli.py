@@ -55,14 +55,19 @@ def _demo(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from character_rl.config import load_config
-    from character_rl.rl.train import TrainConfig, Trainer
+    from character_rl.rl.train import TrainConfig, Trainer, config_changes, run_config
 
-    config = load_config(TrainConfig, preset=args.preset, file=args.config)
+    own = args.resume and args.preset is None and args.config is None  # resume with the run's own config
+    config = run_config(args.out) if own else load_config(TrainConfig, preset=args.preset or "quick",
+                                                          file=args.config)
     overrides = {k: v for k, v in (("seed", args.seed), ("workers", args.workers)) if v is not None}
     if overrides:
         from dataclasses import replace
 
         config = replace(config, **overrides)
+    if args.resume and (changes := config_changes(args.out, config)):
+        print("resuming with changes against the run's config.json: "
+              + ", ".join(f"{k} {was!r} -> {now!r}" for k, (was, now) in changes.items()))
     trainer = Trainer(config, args.out, resume=args.resume)
     try:
         trainer.run()
@@ -74,7 +79,8 @@ def _train(args: argparse.Namespace) -> int:
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("train", help="train the multi-character TD3 policy against SUMO traffic")
-    p.add_argument("--preset", default="quick", help="quick (default, ~30 min on 2 cores) or paper")
+    p.add_argument("--preset", default=None, help="quick (default, ~30 min on 2 cores) or paper; with --resume "
+                   "and neither this nor --config, the run's own config.json")
     p.add_argument("--config", default=None, help="a TOML file overriding the preset key by key")
     p.add_argument("--out", required=True, help="run folder, e.g. runs/quick")
     p.add_argument("--seed", type=_seed, default=None, help="overrides the config's seed")

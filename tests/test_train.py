@@ -17,7 +17,7 @@ from character_rl.env.core import EnvConfig
 from character_rl.rl.policy import Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
 from character_rl.rl.td3 import TD3Config
-from character_rl.rl.train import TrainConfig, Trainer
+from character_rl.rl.train import TrainConfig, Trainer, config_changes, run_config
 
 
 def tiny_config(**changes: object) -> TrainConfig:
@@ -185,3 +185,25 @@ def test_a_file_that_is_not_a_checkpoint_is_named(tmp_path: Path) -> None:
     torch.save({"format": "character-rl-policy"}, tmp_path / "run" / "checkpoint.pt")
     with pytest.raises(ValueError, match=r"is not a training checkpoint \(a policy file\?"):
         Trainer(tiny_config(), tmp_path / "run", resume=True, progress=False)
+
+
+def test_resume_uses_the_runs_own_config_and_names_every_change(tmp_path: Path,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "run"
+    config = tiny_config(total_env_steps=40)
+    trainer = Trainer(config, run, progress=False)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    assert run_config(run) == config  # config.json reads back as the run's config
+    assert config_changes(run, config) == {}
+    changed = replace(config, total_env_steps=80, env=replace(config.env, n_agents=4))
+    assert config_changes(run, changed) == {"env.n_agents": (6, 4), "total_env_steps": (40, 80)}
+    # the CLI without --preset/--config takes the run's own config: nothing changes, nothing left to do
+    assert main(["train", "--out", str(run), "--resume"]) == 0
+    assert "resuming with changes" not in capsys.readouterr().out
+    # the quick preset differs from this tiny run: every difference is named before the checkpoint refuses it
+    assert main(["train", "--out", str(run), "--resume", "--preset", "quick"]) == 2
+    captured = capsys.readouterr()
+    assert "resuming with changes" in captured.out and "env.n_agents 6 -> 12" in captured.out, captured.out

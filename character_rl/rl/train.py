@@ -28,7 +28,7 @@ import torch
 from tqdm import tqdm
 
 from character_rl.atomic import atomic_output
-from character_rl.config import to_dict
+from character_rl.config import from_dict, to_dict
 from character_rl.env.core import EnvConfig
 from character_rl.paths import REPO_DIR
 from character_rl.rl.collect import EpisodeRunner, ProcessWorker, Transitions, explore
@@ -74,9 +74,36 @@ class TrainConfig:
 
 
 def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+    with atomic_output(path) as tmp:
+        tmp.write_text(text, encoding="utf-8")
+
+
+def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        out.update(_flat(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
+    return out
+
+
+def run_config(out: str | os.PathLike[str]) -> TrainConfig:
+    """The config the run in ``out`` last ran with (its ``config.json``)."""
+    path = Path(out) / "config.json"
+    if not path.exists():
+        raise ValueError(f"--resume: no config.json in {out}")
+    try:
+        return from_dict(TrainConfig, json.loads(path.read_text(encoding="utf-8")))
+    except json.JSONDecodeError as err:
+        raise ValueError(f"--resume: {path} is not valid JSON ({err})") from None
+
+
+def config_changes(out: str | os.PathLike[str], config: TrainConfig) -> dict[str, tuple[Any, Any]]:
+    """What ``config`` changes against the run in ``out`` (dotted key -> (was, now)); empty without a
+    ``config.json``. A resumed run may change anything its checkpoint allows (a longer run, another learning
+    option from a checkpoint); this says what, so that nothing changes silently."""
+    if not (Path(out) / "config.json").exists():
+        return {}
+    was, now = _flat(to_dict(run_config(out))), _flat(to_dict(config))
+    return {k: (was.get(k), now.get(k)) for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)}
 
 
 def git_commit() -> str:
@@ -181,8 +208,7 @@ class Trainer:
                                  f"{ckpt.get('average_actor_from')}; resume with that value, got "
                                  f"{config.average_actor_from}")
             print(f"resumed {self.out} at env step {self.env_step:,} (episode {self.episodes_done})")
-        else:
-            _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
+        _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
         self.metrics = MetricsLog(self.out / METRICS, self.env_step if resume else None)
         self.runner = EpisodeRunner(config.env, config.seed) if config.workers == 0 else None
         if self.runner is not None:
