@@ -12,7 +12,8 @@ import pytest
 import sumolib
 
 from character_rl.cli import main
-from character_rl.scenario.population import BackgroundGroup, Population, place_on_ring
+from character_rl.env.core import EnvConfig
+from character_rl.scenario.population import BackgroundGroup, Population, VehicleType, place_on_ring
 from character_rl.scenario.ring import RingGeometry, RingSpec, build_ring
 from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 
@@ -116,3 +117,14 @@ def test_unwritable_directory_is_a_clear_error(tmp_path: Path, capsys: pytest.Ca
     blocker.write_text("not a folder")
     assert main(["scenario", "ring", "--out", str(blocker / "ring")]) == 2
     assert capsys.readouterr().err.startswith("error: out:")
+
+
+def test_config_values_sumo_would_reject_late_are_named_early() -> None:
+    from character_rl.scenario.ring import RingSpec
+
+    with pytest.raises(ValueError, match=r"vtype slow: color must be three numbers in \[0, 1\] as 'r,g,b'.*'red'"):
+        VehicleType(id="slow", color="red")
+    with pytest.raises(ValueError, match=r"backend: must be 'libsumo' or 'traci', got 'foo'"):
+        EnvConfig(backend="foo")
+    with pytest.raises(ValueError, match=r"length: must be a finite number > 0, got inf"):
+        RingSpec(length_m=float("inf"))

@@ -77,6 +77,8 @@ class EnvConfig:
             raise ValueError(f"observation_noise_std: must be >= 0, got {self.observation_noise_std}")
         if self.v_target_mps > self.v_max_mps:
             raise ValueError(f"v_target_mps: must be <= v_max_mps ({self.v_max_mps}), got {self.v_target_mps}")
+        if self.backend not in ("libsumo", "traci"):
+            raise ValueError(f"backend: must be 'libsumo' or 'traci', got {self.backend!r}")
         if self.lane_change_W != 1:
             # the actor's tanh lane output spans [-1, 1], whose bins for W >= 2 are still only -1, 0, +1
             raise ValueError(f"lane_change_W: only 1 is supported (one lane per step, the paper's setting), got "

@@ -41,6 +41,13 @@ class VehicleType:
             raise ValueError(f"vtype {self.id}: min_gap_m must be >= 0, got {self.min_gap_m}")
         if not 0 <= self.sigma <= 1:
             raise ValueError(f"vtype {self.id}: sigma must be in [0, 1], got {self.sigma}")
+        try:
+            rgb = [float(x) for x in self.color.split(",")]
+        except ValueError:
+            rgb = []
+        if len(rgb) != 3 or not all(0 <= x <= 1 for x in rgb):
+            raise ValueError(f"vtype {self.id}: color must be three numbers in [0, 1] as 'r,g,b' (e.g. '1,0.6,0'), "
+                             f"got {self.color!r}")
 
     def to_xml(self) -> str:
         """The `<vType>` element for a SUMO route file."""
