@@ -23,7 +23,7 @@ from character_rl.inference.estimator import (
 )
 from character_rl.inference.export import characters_frame, summary_table
 from character_rl.inference.record import recordings_frame, trajectory_meta
-from character_rl.inference.schema import TrajectoryMeta, write_trajectories
+from character_rl.inference.schema import TrajectoryMeta, check_output_path, write_trajectories
 from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording, drive
 
@@ -131,6 +131,7 @@ def record_rollouts(policy: Policy, env: EnvConfig, spec: RolloutSpec,
 def rollout_to_file(policy: Policy, env: EnvConfig, spec: RolloutSpec, out: str | Path,
                     progress: bool = True) -> Path:
     """Record and write trajectories (Parquet or CSV by suffix), atomically."""
+    check_output_path(out)
     df, meta = record_rollouts(policy, env, spec, progress)
     return write_trajectories(df, meta, out)
 

@@ -79,3 +79,8 @@ def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scena
         sweep_along(act, env, (0.0, 0.0, 0.0), config, progress=False)
     with pytest.raises(ValueError, match="inside C"):  # 2 x 1.5 = 3 > 2
         sweep_along(act, env, (1.5, 0.0, 0.0), config, progress=False)
+
+
+def test_the_sweep_needs_five_distinct_values() -> None:
+    with pytest.raises(ValueError, match=r"at least 5 distinct values of c_k, got \[0.0, 1.0\]"):
+        BehaviourConfig(values=(0.0, 1.0, 1.0, 1.0, 1.0))

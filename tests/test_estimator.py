@@ -327,3 +327,9 @@ def test_the_written_out_adam_steps_exactly_as_torch_adam() -> None:
         theirs.grad = grad.clone()
         reference.step()
     torch.testing.assert_close(mine, theirs.detach(), rtol=0, atol=1e-7)
+
+
+@pytest.mark.parametrize("field", ["lr", "sigma", "cap_margin_std"])
+def test_infinite_estimator_settings_are_refused(field: str) -> None:
+    with pytest.raises(ValueError, match=rf"estimator.{field} must be a finite number"):
+        EstimatorConfig(**{field: float("inf")})

@@ -189,3 +189,11 @@ def test_the_per_vehicle_smoothers_states_take_the_cap_margin_unless_one_is_give
     assert _estimator_config(build_parser().parse_args(
         ["infer", "--trajectories", "t", "--out", "c", "--cap-margin-std", "1"]), per_vehicle_states=True
     ).cap_margin_std == 1.0
+
+
+def test_rollout_checks_its_output_path_before_driving(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "base.csv").write_text("")
+    for out, needle in ((tmp_path / "r.txt", "suffix must be one of"),
+                        (tmp_path / "base.csv" / "x.csv", "is a file, so")):
+        assert main(["rollout", "--steps", "100000", "--out", str(out)]) == 2  # at once, not after 10^5 steps
+        assert needle in capsys.readouterr().err

@@ -128,3 +128,13 @@ def test_config_values_sumo_would_reject_late_are_named_early() -> None:
         EnvConfig(backend="foo")
     with pytest.raises(ValueError, match=r"length: must be a finite number > 0, got inf"):
         RingSpec(length_m=float("inf"))
+
+
+def test_a_folder_with_other_files_is_not_replaced_by_a_scenario(tmp_path: Path) -> None:
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("keep me")
+    assert main(["scenario", "ring", "--out", str(precious)]) == 2
+    assert (precious / "notes.txt").read_text() == "keep me"
+    assert main(["scenario", "roundabout", "--demand", "inf", "--out", str(tmp_path / "rb")]) == 2  # SUMO hung
+    assert not (tmp_path / "rb").exists()

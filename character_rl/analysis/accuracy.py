@@ -40,7 +40,7 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from character_rl.atomic import atomic_output
+from character_rl.atomic import save_figure
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig, TargetSamples, samples_from_trajectories
@@ -436,13 +436,6 @@ def _pyplot() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
-
-
-def save_figure(fig: Any, path: Path) -> None:
-    """Write a matplotlib figure as PNG atomically and close it."""
-    with atomic_output(path) as tmp:
-        fig.savefig(tmp, format="png", dpi=120)
-    _pyplot().close(fig)
 
 
 def _contour_panel(ax: Any, land: Landscape, pair: tuple[int, int]) -> Any:

@@ -17,6 +17,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from character_rl.atomic import save_figure
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import OBS_INDEX
 from character_rl.rl.rollout import ActFn, Recording, drive
@@ -37,8 +38,8 @@ class BehaviourConfig:
     warmup_steps: int = 300
 
     def __post_init__(self) -> None:
-        if len(self.values) < 5:
-            raise ValueError(f"values: need at least 5 values of c_k, got {len(self.values)}")
+        if len(set(self.values)) < 5:
+            raise ValueError(f"values: need at least 5 distinct values of c_k, got {sorted(set(self.values))}")
         if len(self.seeds) < 1:
             raise ValueError("seeds: need at least one seed")
         if self.warmup_steps < 0:
@@ -170,7 +171,4 @@ def plot(runs: pd.DataFrame, path: Path, v_target_mps: float, direction: Sequenc
             ax.legend()
     fig.suptitle("Behaviour against character (mean, band = 2 std over seeds)")
     fig.tight_layout()
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
+    save_figure(fig, path)

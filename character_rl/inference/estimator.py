@@ -146,8 +146,8 @@ class EstimatorConfig:
         if int(self.start_grid) != self.start_grid or self.start_grid < 0:
             raise ValueError(f"estimator.start_grid must be an integer >= 0, got {self.start_grid}")
         for name in positive:
-            if not getattr(self, name) > 0:
-                raise ValueError(f"estimator.{name} must be > 0, got {getattr(self, name)}")
+            if not 0 < getattr(self, name) < math.inf:
+                raise ValueError(f"estimator.{name} must be a finite number > 0, got {getattr(self, name)}")
         for name in at_least_one:
             value = getattr(self, name)
             if int(value) != value or value < 1:
@@ -155,8 +155,8 @@ class EstimatorConfig:
         if not 0 < self.lr_decay < 1:
             raise ValueError(f"estimator.lr_decay must lie in (0, 1), got {self.lr_decay}")
         for name in ("cap_tol", "cap_margin_std"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"estimator.{name} must be >= 0, got {getattr(self, name)}")
+            if not 0 <= getattr(self, name) < math.inf:
+                raise ValueError(f"estimator.{name} must be a finite number >= 0, got {getattr(self, name)}")
         if self.min_samples > self.window:
             raise ValueError(
                 f"estimator.min_samples ({self.min_samples}) must not exceed estimator.window ({self.window})"

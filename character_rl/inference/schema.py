@@ -263,6 +263,18 @@ def _check_suffix(path: Path) -> str:
     return suffix
 
 
+def check_output_path(path: str | os.PathLike[str]) -> Path:
+    """``path`` if trajectories can be written there (a known suffix, no file where a folder must be): checked
+    before a long recording, not after it."""
+    target = Path(path)
+    _check_suffix(target)
+    if target.is_dir():
+        raise ValueError(f"out: {target} is a folder; give a file name ending in {SUFFIXES}")
+    if blocking := next((p for p in target.parents if p.exists() and not p.is_dir()), None):
+        raise ValueError(f"out: {blocking} is a file, so {target} cannot be written")
+    return target
+
+
 def write_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, path: str | os.PathLike[str]) -> Path:
     """Validate and write ``df`` with ``meta`` to ``path`` (.parquet or .csv), atomically; returns the path."""
     target = Path(path)

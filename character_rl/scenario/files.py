@@ -20,7 +20,9 @@ def check_range(field: str, value: float, low: float | None = None, high: float 
                 integer: bool = False) -> None:
     """Raise ValueError naming ``field`` and its allowed range when ``value`` falls outside it (or, with
     ``integer``, is not a whole number)."""
-    ok = (low is None or value >= low) and (high is None or value <= high) and (not integer or int(value) == value)
+    finite = value == value and abs(value) != float("inf")  # NaN and inf are outside every range
+    ok = finite and (low is None or value >= low) and (high is None or value <= high) and (
+        not integer or int(value) == value)
     if not ok:
         lo = "-inf" if low is None else f"{low:g}"
         hi = "inf" if high is None else f"{high:g}"
@@ -35,9 +37,13 @@ def check_positive(field: str, value: float) -> None:
 
 
 def _make_temp_dir(out: Path) -> Path:
-    """A fresh temporary folder beside ``out``; ValueError naming ``out`` when that is impossible."""
+    """A fresh temporary folder beside ``out``; ValueError naming ``out`` when that is impossible, or when
+    ``out`` is a folder with other things in it than a scenario (replacing it would delete them)."""
     if out.exists() and not out.is_dir():
         raise ValueError(f"out: {out} exists and is not a directory")
+    if out.is_dir() and any(out.iterdir()) and not (out / SCENARIO_FILE).exists():
+        raise ValueError(f"out: {out} is a folder that holds no scenario ({SCENARIO_FILE}) but other files; "
+                         f"choose a new or empty folder, or an earlier scenario's, which is replaced")
     try:
         out.resolve().parent.mkdir(parents=True, exist_ok=True)
         return Path(tempfile.mkdtemp(prefix=f".{out.name}.", dir=out.resolve().parent))
