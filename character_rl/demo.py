@@ -26,13 +26,16 @@ from character_rl.pipeline import (
 def run_demo(out: Path, scenario: Path | None = None, seed: int = 0, steps: int = 3000, agents: int = 21) -> Path:
     """Run the pipeline; return the path of the characters CSV."""
     start = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
+    if steps < (need := EstimatorConfig().min_samples + 1):
+        raise ValueError(f"steps: the demo infers characters from every agent's samples and needs at least {need} "
+                         f"steps, got {steps}")
     scenario = scenario or default_scenario()
     policy = load_policy(None)
     env = policy_env_config(policy, scenario=scenario, n_agents=agents, steps=steps)
     print(f"1/3 driving {agents} agents with random characters (+{sum(g.count for g in env.background)} SUMO "
           f"vehicles) on {scenario.name} for {steps} steps with the shipped policy")
     df, meta = record_rollouts(policy, env, RolloutSpec(steps=steps, seed=seed))
+    out.mkdir(parents=True, exist_ok=True)
     write_trajectories(df, meta, out / "trajectories.parquet")
     print(f"2/3 inferring the agents' characters from {len(df):,} observed samples")
     table = infer_characters(policy, df, meta, EstimatorConfig(), agents_only=True)

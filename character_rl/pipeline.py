@@ -59,13 +59,25 @@ def read_characters_file(path: str | Path, env: EnvConfig) -> tuple[list[str], n
     """(vehicle ids, characters [n, 3], target velocities [n]) from a CSV with `vehicle_id, c1, c2, c3, v_target`."""
     try:
         df = pd.read_csv(path, dtype={"vehicle_id": str})
-    except (OSError, pd.errors.ParserError) as exc:
+    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError) as exc:
         raise ValueError(f"characters: cannot read {path} ({exc})") from exc
     missing = [c for c in CHARACTER_FILE_COLUMNS if c not in df.columns]
     if missing:
         raise ValueError(f"characters: {path} lacks column(s) {missing}; needs {list(CHARACTER_FILE_COLUMNS)}")
-    if df.empty or df["vehicle_id"].duplicated().any():
-        raise ValueError(f"characters: {path} needs one row per learning agent, with distinct vehicle_id values")
+    ids = df["vehicle_id"].fillna("").str.strip()
+    if df.empty or ids.duplicated().any() or (ids == "").any():
+        raise ValueError(f"characters: {path} needs one row per learning agent, with distinct, non-empty vehicle_id "
+                         "values")
+    if clash := [v for v in ids if v.startswith("bg_")]:
+        raise ValueError(f"characters: vehicle_id {clash[0]!r}: names starting with 'bg_' are the SUMO background "
+                         "vehicles'")
+    for column in ("c1", "c2", "c3", "v_target"):
+        numbers = pd.to_numeric(df[column], errors="coerce")
+        if (bad := numbers.isna() & df[column].notna()).any():
+            raise ValueError(f"characters: column {column!r} of {path} must hold numbers, got "
+                             f"{df.loc[bad, column].iloc[0]!r}")
+        df[column] = numbers
+    df["vehicle_id"] = ids
     chars = df[["c1", "c2", "c3"]].to_numpy(dtype=np.float64)
     v = df["v_target"].to_numpy(dtype=np.float64)
     if not np.all(np.isfinite(chars)) or not np.all(env.character_space.contains(chars)):

@@ -12,11 +12,13 @@ import pytest
 import torch
 
 from character_rl.cli import _estimator_config, build_parser, main
+from character_rl.demo import run_demo
+from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD
 from character_rl.inference.fcd import read_fcd
 from character_rl.inference.schema import NEIGHBOUR_COLUMNS, read_trajectories, write_trajectories
-from character_rl.pipeline import policy_env_config
+from character_rl.pipeline import policy_env_config, read_characters_file
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
 from character_rl.scenario.files import read_scenario
@@ -197,3 +199,36 @@ def test_rollout_checks_its_output_path_before_driving(tmp_path: Path, capsys: p
                         (tmp_path / "base.csv" / "x.csv", "is a file, so")):
         assert main(["rollout", "--steps", "100000", "--out", str(out)]) == 2  # at once, not after 10^5 steps
         assert needle in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("rows", "message"),
+    [
+        ("agent_0,1.0,0.5,0.5,3.5\nagent_1,1.0,0.5,0.5,3.5\n", None),
+        ("agent_0,1.0,0.5,0.5,3.5\nagent_0,1.0,0.5,0.5,3.5\n", "distinct, non-empty vehicle_id"),
+        (",1.0,0.5,0.5,3.5\n", "distinct, non-empty vehicle_id"),
+        ("bg_0,1.0,0.5,0.5,3.5\n", "'bg_0': names starting with 'bg_'"),
+        ("agent_0,abc,0.5,0.5,3.5\n", "column 'c1' of .* must hold numbers, got 'abc'"),
+        ("agent_0,3.0,0.5,0.5,3.5\n", r"c1..c3 must lie in C"),
+        ("agent_0,1.0,0.5,0.5,-1\n", r"v_target must lie in \(0, "),
+    ],
+)
+def test_a_characters_file_is_checked_before_driving(tmp_path: Path, rows: str, message: str | None) -> None:
+    path = tmp_path / "characters.csv"
+    path.write_text("vehicle_id,c1,c2,c3,v_target\n" + rows)
+    env = EnvConfig()
+    if message is None:
+        ids, chars, v = read_characters_file(path, env)
+        assert ids == ["agent_0", "agent_1"] and chars.shape == (2, 3) and v.tolist() == [3.5, 3.5]
+    else:
+        with pytest.raises(ValueError, match=message):
+            read_characters_file(path, env)
+
+
+def test_an_empty_characters_file_and_a_demo_too_short_to_infer_are_named(tmp_path: Path) -> None:
+    (tmp_path / "empty.csv").write_text("")
+    with pytest.raises(ValueError, match="characters: cannot read"):
+        read_characters_file(tmp_path / "empty.csv", EnvConfig())
+    with pytest.raises(ValueError, match=r"steps: the demo .* needs at least 51 steps, got 5"):
+        run_demo(tmp_path / "demo", steps=5)
+    assert not (tmp_path / "demo").exists()
