@@ -138,3 +138,22 @@ def test_a_folder_with_other_files_is_not_replaced_by_a_scenario(tmp_path: Path)
     assert (precious / "notes.txt").read_text() == "keep me"
     assert main(["scenario", "roundabout", "--demand", "inf", "--out", str(tmp_path / "rb")]) == 2  # SUMO hung
     assert not (tmp_path / "rb").exists()
+
+
+def test_broken_scenario_files_are_one_clear_error(tmp_path: Path, default_scenario: Path) -> None:
+    import shutil
+
+    from character_rl.scenario.files import read_scenario
+    from character_rl.sim.session import SumoSession
+
+    broken = tmp_path / "broken"
+    shutil.copytree(default_scenario, broken)
+    files = read_scenario(broken)["files"]
+    (broken / "scenario.json").write_text("{}")
+    with pytest.raises(ValueError, match=r"is not a scenario record \(needs 'params' and 'files' with 'net'\)"):
+        read_scenario(broken)
+    (broken / files["routes"]).write_text('<routes><vehicle id="a" route="nope" depart="0"/></routes>\n')
+    with pytest.raises(ValueError, match=r"SUMO could not load .* The route 'nope' for vehicle 'a' is not known"):
+        SumoSession(broken / files["net"], [broken / files["routes"]]).start()
+    with SumoSession(default_scenario / files["net"], [default_scenario / files["routes"]]) as sim:
+        sim.step()  # the failed start left libsumo free for the next session

@@ -116,7 +116,15 @@ def read_scenario(root: Path | str) -> dict[str, Any]:
     path = Path(root) / SCENARIO_FILE
     if not path.exists():
         raise ValueError(f"scenario: {root} has no {SCENARIO_FILE}; make one with `character-rl scenario ring ...`")
-    return json.loads(path.read_text(encoding="utf-8"))
+    try:
+        record = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as err:
+        raise ValueError(f"scenario: {path} is not valid JSON ({err})") from None
+    if (not isinstance(record, dict) or not isinstance(record.get("params"), dict)
+            or not isinstance(record.get("files"), dict) or "net" not in record["files"]):
+        raise ValueError(f"scenario: {path} is not a scenario record (needs 'params' and 'files' with 'net'); "
+                         "rebuild the folder with `character-rl scenario ...`")
+    return record
 
 
 def write_network(root: Path, name: str, nodes_xml: str, edges_xml: str,

@@ -7,6 +7,7 @@ module-level API, so the session holds whichever one it uses as ``self.api``.
 
 from __future__ import annotations
 
+import contextlib
 import operator
 import os
 from collections.abc import Callable, Iterable, Sequence
@@ -213,7 +214,12 @@ class SumoSession:
                 )
             import libsumo
 
-            libsumo.start(self.command())
+            try:
+                libsumo.start(self.command())
+            except libsumo.TraCIException as exc:
+                with contextlib.suppress(Exception):
+                    libsumo.close()
+                raise ValueError(f"scenario: SUMO could not load {self.net_file} and its routes: {exc}") from None
             _libsumo_owner = self
             self.api = libsumo
         else:
@@ -222,7 +228,10 @@ class SumoSession:
             import traci
 
             label = f"character_rl_{id(self)}"
-            traci.start(self.command(), label=label)
+            try:
+                traci.start(self.command(), label=label)
+            except traci.exceptions.TraCIException as exc:
+                raise ValueError(f"scenario: SUMO could not load {self.net_file} and its routes: {exc}") from None
             self.api = traci.getConnection(label)
         self._calls = _VehicleCalls.of(self.api, self.backend)
         self._reset_bookkeeping()
