@@ -157,3 +157,10 @@ def test_broken_scenario_files_are_one_clear_error(tmp_path: Path, default_scena
         SumoSession(broken / files["net"], [broken / files["routes"]]).start()
     with SumoSession(default_scenario / files["net"], [default_scenario / files["routes"]]) as sim:
         sim.step()  # the failed start left libsumo free for the next session
+    from character_rl.scenario.ring import RingGeometry
+
+    (broken / files["net"]).write_text("<net>\n")
+    with pytest.raises(ValueError, match=r"is not a SUMO network"):
+        RingGeometry.from_net(broken / files["net"])
+    with pytest.raises(ValueError, match=r"net: file not found"):
+        RingGeometry.from_net(broken / "missing.net.xml")

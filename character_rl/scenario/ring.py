@@ -82,7 +82,12 @@ class RingGeometry:
         """Read a ring's geometry from its .net.xml; clear error when the network is not a closed ring."""
         import sumolib
 
-        net = sumolib.net.readNet(str(net_file))
+        if not Path(net_file).is_file():
+            raise ValueError(f"net: file not found: {net_file}")
+        try:
+            net = sumolib.net.readNet(str(net_file))
+        except Exception as exc:  # sumolib's SAX parser raises parse, key and value errors alike
+            raise ValueError(f"net: {net_file} is not a SUMO network ({type(exc).__name__}: {exc})") from None
         edges = [e for e in net.getEdges() if not e.getID().startswith(":")]
         if not edges:
             raise ValueError(f"net: {net_file} has no edges")
