@@ -23,7 +23,7 @@ from character_rl.inference.estimator import (
 )
 from character_rl.inference.export import characters_frame, summary_table
 from character_rl.inference.record import recordings_frame, trajectory_meta
-from character_rl.inference.schema import TrajectoryMeta, check_output_path, write_trajectories
+from character_rl.inference.schema import TrajectoryMeta, check_output_path, numeric_column, write_trajectories
 from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording, drive
 
@@ -72,11 +72,7 @@ def read_characters_file(path: str | Path, env: EnvConfig) -> tuple[list[str], n
         raise ValueError(f"characters: vehicle_id {clash[0]!r}: names starting with 'bg_' are the SUMO background "
                          "vehicles'")
     for column in ("c1", "c2", "c3", "v_target"):
-        numbers = pd.to_numeric(df[column], errors="coerce")
-        if (bad := numbers.isna() & df[column].notna()).any():
-            raise ValueError(f"characters: column {column!r} of {path} must hold numbers, got "
-                             f"{df.loc[bad, column].iloc[0]!r}")
-        df[column] = numbers
+        df[column] = numeric_column(df[column], f"characters: column {column!r} of {path}")
     df["vehicle_id"] = ids
     chars = df[["c1", "c2", "c3"]].to_numpy(dtype=np.float64)
     v = df["v_target"].to_numpy(dtype=np.float64)

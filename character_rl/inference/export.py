@@ -128,11 +128,12 @@ def summary_table(
         f"{len(vehicle_ids)} vehicle(s), converged {int(result.converged.sum())}, "
         f"mean NLL/sample {np.mean(result.nll_per_sample):.4f}, singular curvature {n_bad}"
     )
-    if sigma is not None and (poor := result.nll_per_sample > poor_fit_nll(sigma)).any():
+    threshold = None if sigma is None else poor_fit_nll(sigma)
+    if threshold is not None and (poor := result.nll_per_sample > threshold).any():
         names = ", ".join(str(v) for v in np.asarray(vehicle_ids, dtype=object)[poor][:5])
         more = f" and {int(poor.sum()) - 5} more" if poor.sum() > 5 else ""
         lines.append(
-            f"poor fit: {int(poor.sum())} vehicle(s) ({names}{more}) with NLL/sample > {poor_fit_nll(sigma):.2f}, "
+            f"poor fit: {int(poor.sum())} vehicle(s) ({names}{more}) with NLL/sample > {threshold:.2f}, "
             "missed by more than 2 sigma on average: the policy drives like them at no c, so their c is only the "
             "nearest character"
         )

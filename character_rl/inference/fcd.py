@@ -31,12 +31,13 @@ _VEHICLE_ATTRIBUTES = ("id", "lane", "pos", "speed")
 
 def _vehicle(v: ET.Element, time: str | None, path: Path) -> tuple[str, str, float, float]:
     """(id, lane id, lane position m, speed m/s) of one ``<vehicle>``; a missing attribute is named."""
-    if missing := [a for a in _VEHICLE_ATTRIBUTES if v.get(a) is None]:
+    a = v.attrib
+    if missing := [name for name in _VEHICLE_ATTRIBUTES if name not in a]:
         raise ValueError(f"fcd: {path}: a <vehicle> at time {time} lacks the attribute(s) {missing}; need "
                          f"{list(_VEHICLE_ATTRIBUTES)} (SUMO's --fcd-output writes them)")
-    if "_" not in v.get("lane", ""):
-        raise ValueError(f"fcd: {path}: lane {v.get('lane')!r} at time {time} is not '<edge>_<index>'")
-    return v.get("id", ""), v.get("lane", ""), float(v.get("pos", "nan")), float(v.get("speed", "nan"))
+    if "_" not in a["lane"]:
+        raise ValueError(f"fcd: {path}: lane {a['lane']!r} at time {time} is not '<edge>_<index>'")
+    return a["id"], a["lane"], float(a["pos"]), float(a["speed"])
 
 
 def _parse(path: Path) -> tuple[np.ndarray, list[list[tuple[str, str, float, float]]]]:

@@ -176,7 +176,7 @@ def validate_trajectories(df: pd.DataFrame, meta: TrajectoryMeta) -> pd.DataFram
     out = df.copy()
     numeric = [c for c in TRAJECTORY_COLUMNS if c not in ("vehicle_id", "is_agent")]
     for column in numeric:
-        out[column] = _numbers(out[column], column)
+        out[column] = numeric_column(out[column], f"trajectories: column {column!r}")
     for column in REQUIRED_VALUE_COLUMNS:
         if (n_nan := int(out[column].isna().sum())) > 0:
             raise ValueError(f"trajectories: column {column!r} holds {n_nan} NaN value(s); none are allowed")
@@ -204,11 +204,12 @@ def validate_trajectories(df: pd.DataFrame, meta: TrajectoryMeta) -> pd.DataFram
     return out.reset_index(drop=True)
 
 
-def _numbers(values: pd.Series, column: str) -> pd.Series:
-    """``values`` as numbers (NaN stays NaN); anything else is a ValueError naming the column and a value."""
+def numeric_column(values: pd.Series, label: str) -> pd.Series:
+    """``values`` as numbers (NaN stays NaN); anything else is a ValueError ``"<label> must hold numbers"``
+    naming the first bad value."""
     numbers = pd.to_numeric(values, errors="coerce")
     if (bad := numbers.isna() & values.notna()).any():
-        raise ValueError(f"trajectories: column {column!r} must hold numbers, got {values[bad].iloc[0]!r}")
+        raise ValueError(f"{label} must hold numbers, got {values[bad].iloc[0]!r}")
     return numbers
 
 

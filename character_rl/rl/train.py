@@ -244,8 +244,8 @@ class Trainer:
         self._updates_owed -= n
         start = self.config.average_actor_from
         for _ in range(n):
-            # merged: a critic-only update keeps the last actor update's actor_loss
-            self.last_update = {**self.last_update, **self.td3.update(self.buffer.sample(self.config.td3.batch_size))}
+            # updated in place: a critic-only update keeps the last actor update's actor_loss
+            self.last_update.update(self.td3.update(self.buffer.sample(self.config.td3.batch_size)))
             if start is not None and self.env_step > start:
                 self._average_actor()
 

@@ -20,8 +20,7 @@ def check_range(field: str, value: float, low: float | None = None, high: float 
                 integer: bool = False) -> None:
     """Raise ValueError naming ``field`` and its allowed range when ``value`` falls outside it (or, with
     ``integer``, is not a whole number)."""
-    finite = value == value and abs(value) != float("inf")  # NaN and inf are outside every range
-    ok = finite and (low is None or value >= low) and (high is None or value <= high) and (
+    ok = math.isfinite(value) and (low is None or value >= low) and (high is None or value <= high) and (
         not integer or int(value) == value)
     if not ok:
         lo = "-inf" if low is None else f"{low:g}"
@@ -32,7 +31,7 @@ def check_range(field: str, value: float, low: float | None = None, high: float 
 
 def check_positive(field: str, value: float) -> None:
     """Raise ValueError naming ``field`` when ``value`` is not a finite number > 0."""
-    if not 0 < value < float("inf"):
+    if not (math.isfinite(value) and value > 0):
         raise ValueError(f"{field}: must be a finite number > 0, got {value:g}")
 
 
