@@ -8,8 +8,9 @@ import torch
 
 import character_rl.rl.policy as policy_module
 from character_rl.env.layout import CharacterSpace
+from character_rl.rl import Policy
 from character_rl.rl.networks import Actor
-from character_rl.rl.policy import FORMAT_VERSION, Policy
+from character_rl.rl.policy import FORMAT_VERSION
 from character_rl.rl.td3 import TD3, TD3Config
 
 SPACE = CharacterSpace(low=(0.5, 0.0, 0.0), high=(1.5, 1.0, 2.0))
@@ -122,3 +123,13 @@ def test_default_without_a_shipped_policy_says_how_to_train_one(tmp_path, monkey
     monkeypatch.setattr(policy_module, "DEFAULT_POLICY", tmp_path / "policy.pt")
     with pytest.raises(FileNotFoundError, match="character-rl train --preset quick --out runs/quick"):
         Policy.default()
+
+
+def test_the_shipped_default_loads_through_the_public_import() -> None:
+    import character_rl.rl
+
+    policy = character_rl.rl.Policy.default()
+    actions = policy.act(OBS)
+    assert actions.shape == (5, 2) and actions.dtype == np.float32
+    assert np.all(np.abs(actions) <= 1.0)
+    assert policy.character_space.low == (0.0, 0.0, 0.0) and policy.character_space.high == (2.0, 2.0, 2.0)
