@@ -74,6 +74,9 @@ def _train(args: argparse.Namespace) -> int:
     finally:
         trainer.close()
     print(f"run folder: {args.out}")
+    signum = trainer.stop_signal
+    if signum is not None and trainer.env_step < config.total_env_steps:
+        return 128 + signum  # the shell's exit code for a stop by that signal
     return 0
 
 

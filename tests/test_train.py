@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import csv
 import json
+import os
+import signal
 from dataclasses import replace
 from pathlib import Path
 
@@ -29,6 +31,18 @@ def tiny_config(**changes: object) -> TrainConfig:
         updates_per_env_step=1.0, checkpoint_every=40, seed=3,
     )
     return replace(config, **changes)
+
+
+def interrupt_at(trainer: Trainer, steps: set[int], signum: int = signal.SIGINT) -> None:
+    """Send this process ``signum`` when the trainer acts at each of the env ``steps``."""
+    act = trainer._act
+
+    def act_and_interrupt(x: np.ndarray) -> np.ndarray:
+        if trainer.env_step in steps:
+            os.kill(os.getpid(), signum)
+        return act(x)
+
+    trainer._act = act_and_interrupt  # type: ignore[method-assign]
 
 
 def _weights(policy: Policy) -> torch.Tensor:
@@ -70,11 +84,14 @@ def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) 
         straight.close()
     assert not torch.equal(expected, live), "the saved policy is the weights' mean, not the last weights"
     assert straight.n_averaged == 60  # one update per env step after step 60
-    first = Trainer(tiny_config(total_env_steps=80, average_actor_from=60), tmp_path / "resumed", progress=False)
+    first = Trainer(tiny_config(average_actor_from=60), tmp_path / "resumed", progress=False)
+    interrupt_at(first, {50})  # a real SIGINT in the middle of the second episode (steps 40-79)
     try:
-        first.run()  # stops at a checkpoint on an episode boundary, as an interrupt there would
+        first.run()  # plays that episode to its end, checkpoints there and stops
     finally:
         first.close()
+    assert first.stop_signal == signal.SIGINT and first.env_step == 80
+    assert not (tmp_path / "resumed" / "policy.pt").exists()
     second = Trainer(tiny_config(average_actor_from=60), tmp_path / "resumed", resume=True, progress=False)
     try:
         got = _weights(second.run())
@@ -85,6 +102,25 @@ def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) 
     assert [float(r["env_step"]) for r in rows] == [40, 80, 120]
     provenance = json.loads((tmp_path / "resumed" / "provenance.json").read_text())
     assert provenance["actor_average"] == {"from_env_step": 60, "updates": straight.n_averaged}
+
+
+def test_a_second_signal_stops_at_once_and_the_run_resumes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    first = Trainer(tiny_config(), tmp_path / "run", progress=False)
+    interrupt_at(first, {50, 52}, signal.SIGTERM)
+    try:
+        first.run()
+    finally:
+        first.close()
+    assert first.env_step == 53 and first.stop_signal == signal.SIGTERM  # stopped in the episode
+    assert "SIGTERM: stopping at the end of the running episode" in capsys.readouterr().err
+    second = Trainer(tiny_config(), tmp_path / "run", resume=True, progress=False)
+    try:
+        second.run()
+    finally:
+        second.close()
+    rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
+    # the cut episode (1) is not replayed: the resumed run plays episode 2 from its start
+    assert [int(float(r["episode"])) for r in rows] == [0, 2] and second.env_step == 120
 
 
 def test_actor_average_is_the_running_mean_of_the_weights(tmp_path: Path) -> None:
@@ -152,6 +188,18 @@ def test_bad_config_gives_one_clear_error(tmp_path: Path, capsys: pytest.Capture
     assert "unknown preset" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"buffer_capacity": 1000, "learning_starts": 2000, "total_env_steps": 1000}, r"must be at most 1,000"),
+    ({"total_env_steps": 10, "learning_starts": 100}, r"at most 60 \(the transitions"),  # 10 steps x 6 agents
+    ({"learning_starts": -5}, r"train.learning_starts: must be >= 0"),
+    ({"random_env_steps": -5}, r"train.random_env_steps: must be >= 0"),
+    ({"max_wall_minutes": -1.0}, r"train.max_wall_minutes: must be > 0"),
+])
+def test_a_config_that_could_never_learn_is_refused(changes: dict[str, object], message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        tiny_config(**changes)
+
+
 def test_worker_processes_warm_up_randomly_and_resume_at_new_episodes(tmp_path: Path) -> None:
     """One SUMO worker process: the warm-up's actions are uniform random, as in-process; a resumed run starts
     new episodes instead of replaying the old ones (same seeds, same characters)."""
@@ -175,6 +223,7 @@ def test_worker_processes_warm_up_randomly_and_resume_at_new_episodes(tmp_path: 
     assert [int(float(r["episode"])) for r in rows] == [0, 1, 2, 3]  # the resumed worker went on at episode 2
     with pytest.raises(ValueError, match=r"written with 1 worker\(s\); resume with --workers 1, got 0"):
         Trainer(replace(config, workers=0, total_env_steps=240), tmp_path / "run", resume=True, progress=False)
+    assert run_config(tmp_path / "run").workers == 1  # the refused resume left the run's config as it was
 
 
 def test_a_file_that_is_not_a_checkpoint_is_named(tmp_path: Path) -> None:

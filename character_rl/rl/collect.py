@@ -45,12 +45,14 @@ class Transitions:
     next_obs: np.ndarray
     done: np.ndarray
     episodes: list[dict[str, float]] = field(default_factory=list)
+    at_episode_boundary: bool = True  # no episode left running (of every collector, once concatenated)
 
     @classmethod
     def concatenate(cls, parts: list[Transitions]) -> Transitions:
         return cls(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("obs", "action", "terms", "next_obs",
                                                                                 "done")),
-                   episodes=[e for p in parts for e in p.episodes])
+                   episodes=[e for p in parts for e in p.episodes],
+                   at_episode_boundary=all(p.at_episode_boundary for p in parts))
 
     def __len__(self) -> int:
         return len(self.obs)
@@ -142,9 +144,10 @@ class EpisodeRunner:
         if not parts:
             empty = np.zeros((0, POLICY_INPUT_DIM), np.float32)
             return Transitions(empty, np.zeros((0, 2), np.float32), np.zeros((0, 4), np.float32), empty,
-                               np.zeros(0, np.float32), finished)
+                               np.zeros(0, np.float32), finished, self.at_episode_boundary)
         cols = list(zip(*parts, strict=True))
-        return Transitions(*(np.concatenate(c) for c in cols), episodes=finished)
+        return Transitions(*(np.concatenate(c) for c in cols), episodes=finished,
+                           at_episode_boundary=self.at_episode_boundary)
 
     def close(self) -> None:
         self.core.close()

@@ -99,7 +99,12 @@ class Policy:
             actor.load_state_dict(state["actor"])
             space = character_space_from_state(state["character_space"])
         except (KeyError, TypeError, RuntimeError, ValueError) as exc:
-            raise ValueError(f"{path}: a damaged character-rl policy file ({type(exc).__name__}: {exc})") from exc
+            reason = " ".join(str(exc).split())  # load_state_dict's report spans lines
+            raise ValueError(f"policy: {path}: a damaged character-rl policy file ({type(exc).__name__}: {reason})"
+                             ) from exc
+        if n_bad := sum(int((~torch.isfinite(p)).sum()) for p in actor.parameters()):
+            raise ValueError(f"policy: {path}: the actor's weights hold {n_bad} NaN or infinite value(s); it cannot "
+                             "drive or explain anyone (a diverged training run?): train it again or use another")
         return cls(actor, space, state.get("metadata", {}))
 
     @classmethod
@@ -135,12 +140,23 @@ def _read_policy_file(path: Path) -> dict[str, Any]:
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises many types for files that are not its own
-        raise ValueError(f"{path} is not a character-rl policy file (unreadable as one: {exc})") from exc
+        raise ValueError(f"policy: {path} is not a character-rl policy file (torch cannot read it: "
+                         f"{_load_failure(exc)})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT_NAME:
-        raise ValueError(f"{path} is not a character-rl policy file: no '{FORMAT_NAME}' format tag")
+        raise ValueError(f"policy: {path} is not a character-rl policy file: no '{FORMAT_NAME}' format tag")
     if state.get("format_version") != FORMAT_VERSION:
         raise ValueError(
-            f"{path}: policy format version {state.get('format_version')!r}; this character-rl "
+            f"policy: {path}: format version {state.get('format_version')!r}; this character-rl "
             f"({__version__}) reads version {FORMAT_VERSION}"
         )
     return state
+
+
+def _load_failure(exc: Exception) -> str:
+    """torch.load's complaint in one line: the unpickler's own reason, without torch's advice on ``weights_only``
+    (which would have the user unpickle code from a file that is not a policy)."""
+    text = str(exc)
+    if "WeightsUnpickler error:" in text:
+        text = text.split("WeightsUnpickler error:", 1)[1].split("Check the documentation", 1)[0]
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[0] if lines else type(exc).__name__

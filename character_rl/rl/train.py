@@ -5,8 +5,9 @@ A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` (one r
 written atomically), and at the end ``policy.pt`` + ``provenance.json``. Checkpoints are taken at the first
 episode boundary after every ``checkpoint_every`` env steps, at the end, and on SIGINT/SIGTERM. A resumed run
 continues from the last checkpoint; when that checkpoint sits on an episode boundary the resumed run is
-bit-identical to an uninterrupted one (an interrupt mid-episode keeps that episode's transitions and starts the
-next episode).
+bit-identical to an uninterrupted one. So the first SIGINT/SIGTERM lets the running episode finish (with
+workers: until every worker is between episodes, at most one episode length) and stops there; a second one
+stops at once, and that episode's transitions are kept but it is not played to its end on resume.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import os
 import platform
 import signal
 import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -64,6 +66,16 @@ class TrainConfig:
         for name in ("total_env_steps", "buffer_capacity", "checkpoint_every", "worker_chunk_steps", "torch_threads"):
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name}: must be >= 1, got {getattr(self, name)}")
+        for name in ("learning_starts", "random_env_steps"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name}: must be >= 0, got {getattr(self, name)}")
+        most = min(self.buffer_capacity, self.total_env_steps * self.env.n_agents)  # transitions ever held
+        if self.learning_starts > most:
+            raise ValueError(f"train.learning_starts: must be at most {most:,} (the transitions the buffer can "
+                             f"hold and the run collects: min(buffer_capacity, total_env_steps x n_agents)), so "
+                             f"that the run learns at all; got {self.learning_starts:,}")
+        if self.max_wall_minutes is not None and not self.max_wall_minutes > 0:
+            raise ValueError(f"train.max_wall_minutes: must be > 0 (or left out), got {self.max_wall_minutes}")
         if self.workers < 0:
             raise ValueError(f"train.workers: must be >= 0, got {self.workers}")
         if self.updates_per_env_step < 0:
@@ -176,11 +188,7 @@ class Trainer:
             raise ValueError(f"out: {self.out} already holds a run; pass --resume to continue it, or another --out")
         torch.set_num_threads(config.torch_threads)
         torch.manual_seed(config.seed)
-        space = config.env.character_space
-        self.td3 = TD3(config.td3, space, seed=config.seed)
-        need = ReplayBuffer.memory_bytes(config.buffer_capacity)
-        print(f"replay buffer: {config.buffer_capacity:,} transitions, {need / 2**20:,.0f} MiB")
-        self.buffer = ReplayBuffer(config.buffer_capacity, seed=config.seed)
+        self.td3 = TD3(config.td3, config.env.character_space, seed=config.seed)
         self.rng = np.random.default_rng([config.seed, 99])
         self.env_step = 0
         self.episodes_done = 0
@@ -190,38 +198,49 @@ class Trainer:
         self._updates_owed = 0.0
         self.actor_average: torch.Tensor | None = None  # running mean of the actor's flat weights
         self.n_averaged = 0
-        self._stop = False
+        self._stop_requested_at: int | None = None  # env step of the first SIGINT/SIGTERM
+        self._stop_now = False  # a second signal: stop without waiting for the episode to end
+        self.stop_signal: int | None = None  # the signal that stopped the run, if one did
         self._git_commit = git_commit()  # the code this process runs, whatever is committed meanwhile
-        runner_episode = 0
-        if resume:
-            ckpt = _read_checkpoint(ckpt_path)
-            self.td3.load_state_dict(ckpt["td3"])
-            self.buffer.load_state_dict(ckpt["buffer"])
-            self.rng.bit_generator.state = ckpt["rng"]
-            self.env_step, self.episodes_done = ckpt["env_step"], ckpt["episodes_done"]
-            self.wall_s, self.next_checkpoint = ckpt["wall_s"], ckpt["next_checkpoint"]
-            self._updates_owed = ckpt["updates_owed"]
-            runner_episode = ckpt["runner_episode"]
-            self.actor_average, self.n_averaged = ckpt.get("actor_average"), ckpt.get("n_averaged", 0)
-            if self.n_averaged and ckpt.get("average_actor_from") != config.average_actor_from:
-                raise ValueError(f"train.average_actor_from: the checkpoint averaged the actor from env step "
-                                 f"{ckpt.get('average_actor_from')}; resume with that value, got "
-                                 f"{config.average_actor_from}")
-            print(f"resumed {self.out} at env step {self.env_step:,} (episode {self.episodes_done})")
-        _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
-        self.metrics = MetricsLog(self.out / METRICS, self.env_step if resume else None)
-        self.runner = EpisodeRunner(config.env, config.seed) if config.workers == 0 else None
-        if self.runner is not None:
-            self.runner.episode = runner_episode
+        ckpt = _read_checkpoint(ckpt_path) if resume else {}
         states = (ckpt.get("worker_states") or []) if resume else [None] * config.workers
         if len(states) != config.workers:
             raise ValueError(f"workers: the checkpoint was written with {len(states)} worker(s); resume with "
                              f"--workers {len(states)}, got {config.workers}")
+        # The simulation before the buffer: a scenario SUMO refuses fails before hundreds of MiB are taken.
+        self.runner = EpisodeRunner(config.env, config.seed) if config.workers == 0 else None
         self.workers = [ProcessWorker(config.env, config.seed, w + 1, self._sigma, tuple(config.td3.hidden))
                         for w in range(config.workers)]
-        for worker, state in zip(self.workers, states, strict=True):
-            if state is not None:
-                worker.restore(state)
+        try:
+            need = ReplayBuffer.memory_bytes(config.buffer_capacity)
+            print(f"replay buffer: {config.buffer_capacity:,} transitions, {need / 2**20:,.0f} MiB")
+            self.buffer = ReplayBuffer(config.buffer_capacity, seed=config.seed)
+            if resume:
+                self._restore(ckpt, states)
+        except BaseException:
+            self.close()
+            raise
+        _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
+        self.metrics = MetricsLog(self.out / METRICS, self.env_step if resume else None)
+
+    def _restore(self, ckpt: dict[str, Any], worker_states: list[dict[str, Any]]) -> None:
+        """Take the learner, buffer, counters and collectors' positions from a checkpoint."""
+        self.td3.load_state_dict(ckpt["td3"])
+        self.buffer.load_state_dict(ckpt["buffer"])
+        self.rng.bit_generator.state = ckpt["rng"]
+        self.env_step, self.episodes_done = ckpt["env_step"], ckpt["episodes_done"]
+        self.wall_s, self.next_checkpoint = ckpt["wall_s"], ckpt["next_checkpoint"]
+        self._updates_owed = ckpt["updates_owed"]
+        self.actor_average, self.n_averaged = ckpt.get("actor_average"), ckpt.get("n_averaged", 0)
+        if self.n_averaged and ckpt.get("average_actor_from") != self.config.average_actor_from:
+            raise ValueError(f"train.average_actor_from: the checkpoint averaged the actor from env step "
+                             f"{ckpt.get('average_actor_from')}; resume with that value, got "
+                             f"{self.config.average_actor_from}")
+        if self.runner is not None:
+            self.runner.episode = ckpt["runner_episode"]
+        for worker, state in zip(self.workers, worker_states, strict=True):
+            worker.restore(state)
+        print(f"resumed {self.out} at env step {self.env_step:,} (episode {self.episodes_done})")
 
     @property
     def _sigma(self) -> tuple[float, float]:
@@ -291,7 +310,20 @@ class Trainer:
         }, self.out / CHECKPOINT)
 
     def _handle_signal(self, signum: int, frame: FrameType | None) -> None:
-        self._stop = True
+        self.stop_signal = signum
+        if self._stop_requested_at is None:
+            self._stop_requested_at = self.env_step
+            tqdm.write(f"{signal.Signals(signum).name}: stopping at the end of the running episode, so that "
+                       "--resume continues exactly; send it again to stop now", file=sys.stderr)
+        else:
+            self._stop_now = True
+
+    @property
+    def _stop_due(self) -> bool:
+        """With workers, whose episodes need not end together: each has played an episode length since the
+        stop was asked for (``_stop_requested_at`` set)."""
+        played = (self.env_step - (self._stop_requested_at or 0)) / max(1, len(self.workers))
+        return self.runner is None and played >= self.config.env.episode_steps
 
     # ---- the loop ---------------------------------------------------------------------------------------
     def run(self) -> Policy:
@@ -301,7 +333,7 @@ class Trainer:
         bar = tqdm(total=total, initial=self.env_step, unit="step", desc="train", disable=not self.progress,
                    smoothing=0.05)
         try:
-            while self.env_step < total and not self._stop:
+            while self.env_step < total and not self._stop_now:
                 t0 = time.perf_counter()
                 if self.runner is not None:
                     tr, steps = self.runner.run(self._act, 1), 1
@@ -310,11 +342,13 @@ class Trainer:
                 self._absorb(tr, steps, bar)
                 self._learn(steps)
                 self.wall_s += time.perf_counter() - t0
-                at_boundary = self.runner is None or self.runner.at_episode_boundary
-                if self.env_step >= self.next_checkpoint and at_boundary:
+                # workers' episodes need not end together: their periodic checkpoints take any round
+                if self.env_step >= self.next_checkpoint and (tr.at_episode_boundary or self.runner is None):
                     self.next_checkpoint += self.config.checkpoint_every
                     self.checkpoint()
-                if self._out_of_time and at_boundary:
+                if self._out_of_time and self._stop_requested_at is None:
+                    self._stop_requested_at = self.env_step
+                if self._stop_requested_at is not None and (tr.at_episode_boundary or self._stop_due):
                     break
             self.checkpoint()
         finally:
