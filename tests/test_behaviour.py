@@ -59,7 +59,7 @@ def test_spearman_and_trends_by_hand() -> None:
 
 def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scenario: Path, tmp_path: Path) -> None:
     env = replace(EnvConfig(), n_agents=4)
-    config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0,), steps=30, warmup_steps=5)
+    config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0, 1, 2), steps=30, warmup_steps=5)
     seen: list[np.ndarray] = []
 
     def act(x: np.ndarray) -> np.ndarray:
@@ -67,8 +67,8 @@ def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scena
         return np.zeros((len(x), 2))
 
     runs = sweep_along(act, env, (1.0, 0.5, 0.0), config, progress=False)
-    assert list(runs["value"]) == list(config.values)
-    np.testing.assert_allclose(runs[["c1", "c2", "c3"]].to_numpy(), np.outer(config.values, [1.0, 0.5, 0.0]))
+    assert sorted(runs["value"]) == sorted(list(config.values) * 3)  # every value, 3 seeds each
+    np.testing.assert_allclose(runs[["c1", "c2", "c3"]].to_numpy(), np.outer(runs["value"], [1.0, 0.5, 0.0]))
     assert np.all(np.isfinite(runs["speed_mps"])) and np.all(runs["lane_changes_per_min"] == 0.0)
     # The policy saw each run's character, scaled to [-1, 1] (C = [0, 2]^3): value 1 -> (0, -0.5, -1).
     scaled = np.unique(np.concatenate(seen).round(6), axis=0)
@@ -84,3 +84,5 @@ def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scena
 def test_the_sweep_needs_five_distinct_values() -> None:
     with pytest.raises(ValueError, match=r"at least 5 distinct values of c_k, got \[0.0, 1.0\]"):
         BehaviourConfig(values=(0.0, 1.0, 1.0, 1.0, 1.0))
+    with pytest.raises(ValueError, match=r"seeds: need at least 3 distinct seeds per value .*, got 2"):
+        BehaviourConfig(seeds=(0, 1, 1))

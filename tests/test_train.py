@@ -186,6 +186,13 @@ def test_bad_config_gives_one_clear_error(tmp_path: Path, capsys: pytest.Capture
     assert "batch_sise" in err and "batch_size" in err
     assert main(["train", "--preset", "nope", "--out", str(tmp_path / "run")]) == 2
     assert "unknown preset" in capsys.readouterr().err
+    bad.write_text('[[env.background]]\nlanes = [0]\n[env.background.vtype]\nid = "slow"\n')
+    assert main(["train", "--config", str(bad), "--out", str(tmp_path / "run")]) == 2
+    assert "config.env.background[0]: missing key(s) ['count']" in capsys.readouterr().err
+    bad.write_text('[[env.background]]\ncount = 2\n[env.background.vtype]\nid = "slow"\nlane_change_model = "LC"\n')
+    assert main(["train", "--config", str(bad), "--out", str(tmp_path / "run")]) == 2
+    assert "lane_change_model must be one of SUMO's LC2013" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # nothing written for a refused config
 
 
 @pytest.mark.parametrize(("changes", "message"), [

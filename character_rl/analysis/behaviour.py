@@ -40,8 +40,9 @@ class BehaviourConfig:
     def __post_init__(self) -> None:
         if len(set(self.values)) < 5:
             raise ValueError(f"values: need at least 5 distinct values of c_k, got {sorted(set(self.values))}")
-        if len(self.seeds) < 1:
-            raise ValueError("seeds: need at least one seed")
+        if len(set(self.seeds)) < 3:
+            raise ValueError(f"seeds: need at least 3 distinct seeds per value (Figure 7's spread), "
+                             f"got {len(set(self.seeds))}")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps: must be >= 0, got {self.warmup_steps}")
         if self.warmup_steps >= self.steps:

@@ -70,6 +70,8 @@ class EnvConfig:
             raise ValueError(f"n_agents: must be >= 1, got {self.n_agents}")
         if self.episode_steps < 1:
             raise ValueError(f"episode_steps: must be >= 1, got {self.episode_steps}")
+        if self.seed < 0:
+            raise ValueError(f"seed: must be an integer >= 0, got {self.seed}")
         for name in ("step_length_s", "v_max_mps", "v_target_mps"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")

@@ -78,6 +78,8 @@ class TrainConfig:
             raise ValueError(f"train.max_wall_minutes: must be > 0 (or left out), got {self.max_wall_minutes}")
         if self.workers < 0:
             raise ValueError(f"train.workers: must be >= 0, got {self.workers}")
+        if self.seed < 0:
+            raise ValueError(f"train.seed: must be an integer >= 0, got {self.seed}")
         if self.updates_per_env_step < 0:
             raise ValueError(f"train.updates_per_env_step: must be >= 0, got {self.updates_per_env_step}")
         if self.average_actor_from is not None and not 0 <= self.average_actor_from < self.total_env_steps:

@@ -13,6 +13,12 @@ from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
+CAR_FOLLOW_MODELS = ("Krauss", "KraussOrig1", "KraussPS", "KraussAB", "SmartSK", "Daniel1", "PWagner2009",
+                     "BKerner", "IDM", "IDMM", "EIDM", "Wiedemann", "W99", "ACC", "CACC", "CC", "Rail")
+"""SUMO's car-following models (the vType attribute carFollowModel)."""
+LANE_CHANGE_MODELS = ("LC2013", "LC2013_CC", "SL2015", "DK2008")
+"""SUMO's lane-change models (the vType attribute laneChangeModel)."""
+
 
 @dataclass(frozen=True)
 class VehicleType:
@@ -41,6 +47,10 @@ class VehicleType:
             raise ValueError(f"vtype {self.id}: min_gap_m must be >= 0, got {self.min_gap_m}")
         if not 0 <= self.sigma <= 1:
             raise ValueError(f"vtype {self.id}: sigma must be in [0, 1], got {self.sigma}")
+        for name, known in (("car_follow_model", CAR_FOLLOW_MODELS), ("lane_change_model", LANE_CHANGE_MODELS)):
+            if getattr(self, name) not in known:
+                raise ValueError(f"vtype {self.id}: {name} must be one of SUMO's {', '.join(known)}; "
+                                 f"got {getattr(self, name)!r}")
         try:
             rgb = [float(x) for x in self.color.split(",")]
         except ValueError:
