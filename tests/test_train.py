@@ -16,6 +16,7 @@ import torch
 from character_rl.cli import main
 from character_rl.config import load_config
 from character_rl.env.core import EnvConfig
+from character_rl.rl.collect import LocalWorker, ProcessWorker
 from character_rl.rl.policy import Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
 from character_rl.rl.td3 import TD3Config
@@ -231,6 +232,20 @@ def test_worker_processes_warm_up_randomly_and_resume_at_new_episodes(tmp_path: 
     with pytest.raises(ValueError, match=r"written with 1 worker\(s\); resume with --workers 1, got 0"):
         Trainer(replace(config, workers=0, total_env_steps=240), tmp_path / "run", resume=True, progress=False)
     assert run_config(tmp_path / "run").workers == 1  # the refused resume left the run's config as it was
+
+
+def test_any_worker_factory_stands_in_for_the_process_workers(tmp_path: Path) -> None:
+    """The trainer needs only the Worker interface: in-process workers give the very run process workers give."""
+    config = tiny_config(workers=1, worker_chunk_steps=40, total_env_steps=80, learning_starts=20)
+    weights = []
+    for name, factory in (("process", ProcessWorker), ("local", LocalWorker)):
+        trainer = Trainer(config, tmp_path / name, progress=False, worker_factory=factory)
+        try:
+            weights.append(_weights(trainer.run()))
+        finally:
+            trainer.close()
+        assert isinstance(trainer.workers[0], factory)
+    assert torch.equal(weights[0], weights[1])
 
 
 def test_a_file_that_is_not_a_checkpoint_is_named(tmp_path: Path) -> None:

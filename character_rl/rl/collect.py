@@ -3,8 +3,9 @@
 `EpisodeRunner` drives one `RingTraffic` (one SUMO) through episodes; characters are drawn per agent per
 episode from C, and every episode's seed follows from (run seed, worker, episode), so a run replays exactly.
 `ProcessWorker` runs an `EpisodeRunner` in its own process (libsumo allows one SUMO per process); its whole
-interface is `collect(actor_state, n_steps, random_actions)`, `state()` / `restore(state)` for checkpoints and
-`close()`, small enough for a Ray actor to stand in for it.
+interface (`Worker`) is `submit(actor_state, n_steps, random_actions)` / `result()`, `state()` / `restore(state)`
+for checkpoints and `close()`, small enough for a Ray actor to stand in for it: the trainer takes any
+`WorkerFactory`.
 """
 
 from __future__ import annotations
@@ -154,11 +155,14 @@ class EpisodeRunner:
 
 
 class Worker(Protocol):
-    """What the learner needs of a collector: run steps with given actor weights (or uniformly random actions,
-    the learner's warm-up); say where it stands, for a checkpoint; start again from there; stop."""
+    """What the learner needs of a collector: start running steps with given actor weights (or uniformly random
+    actions, the learner's warm-up) and later take their transitions (so that all workers run at once, like a
+    Ray actor's ``.remote`` call and ``ray.get``); say where it stands, for a checkpoint; start again from
+    there; stop."""
 
-    def collect(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False
-                ) -> Transitions: ...
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None: ...
+
+    def result(self) -> Transitions: ...
 
     def state(self) -> dict[str, Any]: ...
 
@@ -167,44 +171,85 @@ class Worker(Protocol):
     def close(self) -> None: ...
 
 
+class WorkerFactory(Protocol):
+    """Makes worker number ``worker`` (1, 2, ...) of a run: its env, run seed, exploration noise (sigma1,
+    sigma2) and the actor's hidden widths."""
+
+    def __call__(self, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
+                 hidden: tuple[int, ...]) -> Worker: ...
+
+
+class LocalWorker:
+    """A `Worker` in this process: one `EpisodeRunner`, a copy of the actor and its own exploration noise.
+
+    `ProcessWorker` runs one in a child process (libsumo allows one SUMO per process); a Ray actor would wrap
+    one the same way. `submit` plays nothing until `result` is asked for.
+    """
+
+    def __init__(self, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
+                 hidden: tuple[int, ...], episode_steps: int | None = None) -> None:
+        from character_rl.rl.networks import Actor
+
+        self.runner = EpisodeRunner(config, seed, worker, episode_steps)
+        self.actor = Actor(hidden)
+        self.sigma = sigma
+        self.rng = np.random.default_rng([seed, worker, 7])
+        self._job: tuple[int, bool] | None = None
+
+    def _act(self, x: np.ndarray) -> np.ndarray:
+        with torch.no_grad():
+            return explore(self.actor(torch.from_numpy(x)).numpy(), self.sigma, self.rng)
+
+    def _act_randomly(self, x: np.ndarray) -> np.ndarray:
+        return self.rng.uniform(-1.0, 1.0, size=(len(x), ACTION_DIM))
+
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
+        self.actor.load_state_dict(actor_state)
+        self._job = (n_steps, random_actions)
+
+    def result(self) -> Transitions:
+        if self._job is None:
+            raise RuntimeError("result() without a submit()")
+        (n_steps, random_actions), self._job = self._job, None
+        return self.runner.run(self._act_randomly if random_actions else self._act, n_steps)
+
+    def state(self) -> dict[str, Any]:
+        """The episode to resume at (the next one if an episode is running: its SUMO state is not saved) and
+        the exploration noise's generator state."""
+        return {"episode": self.runner.episode + (0 if self.runner.at_episode_boundary else 1),
+                "rng": self.rng.bit_generator.state}
+
+    def restore(self, state: dict[str, Any]) -> None:
+        """Continue from a :meth:`state` (of a worker with the same run seed and number)."""
+        self.runner.abandon_episode()
+        self.runner.episode, self.rng.bit_generator.state = state["episode"], state["rng"]
+
+    def close(self) -> None:
+        self.runner.close()
+
+
 def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
                  hidden: tuple[int, ...], episode_steps: int | None) -> None:
-    """A worker process: answers ``("collect", actor_state, n_steps, random_actions)`` with Transitions,
-    ``("state",)`` with the episode to resume at (the next one if an episode is running: its SUMO state is
-    not saved) and the exploration noise's generator state, ``("restore", state)`` by taking them; None stops."""
-    from character_rl.rl.networks import Actor
-
+    """A worker process serving one `LocalWorker`: ``("collect", actor_state, n_steps, random_actions)`` is
+    answered with Transitions, ``("state",)`` with its state, ``("restore", state)`` restores; None stops."""
     torch.set_num_threads(1)
-    runner = EpisodeRunner(config, seed, worker, episode_steps)
-    actor = Actor(hidden)
-    rng = np.random.default_rng([seed, worker, 7])
-
-    def act(x: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return explore(actor(torch.from_numpy(x)).numpy(), sigma, rng)
-
-    def act_randomly(x: np.ndarray) -> np.ndarray:
-        return rng.uniform(-1.0, 1.0, size=(len(x), ACTION_DIM))
-
+    local = LocalWorker(config, seed, worker, sigma, hidden, episode_steps)
     try:
         while (msg := conn.recv()) is not None:
             if msg[0] == "collect":
-                _, state, n_steps, random_actions = msg
-                actor.load_state_dict(state)
-                conn.send(runner.run(act_randomly if random_actions else act, n_steps))
+                local.submit(*msg[1:])
+                conn.send(local.result())
             elif msg[0] == "state":
-                conn.send({"episode": runner.episode + (0 if runner.at_episode_boundary else 1),
-                           "rng": rng.bit_generator.state})
+                conn.send(local.state())
             else:  # "restore"
-                runner.abandon_episode()
-                runner.episode, rng.bit_generator.state = msg[1]["episode"], msg[1]["rng"]
+                local.restore(msg[1])
     finally:
-        runner.close()
+        local.close()
         conn.close()
 
 
 class ProcessWorker:
-    """An `EpisodeRunner` in a child process; `collect` is asynchronous via `submit` / `result`."""
+    """A `LocalWorker` in a child process: `submit` returns at once, `result` waits for the transitions."""
 
     def __init__(self, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
                  hidden: tuple[int, ...], episode_steps: int | None = None) -> None:
@@ -221,11 +266,6 @@ class ProcessWorker:
 
     def result(self) -> Transitions:
         return self._conn.recv()
-
-    def collect(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False
-                ) -> Transitions:
-        self.submit(actor_state, n_steps, random_actions)
-        return self.result()
 
     def state(self) -> dict[str, Any]:
         """Where to resume this worker: the episode number and the exploration generator's state."""

@@ -33,7 +33,7 @@ from character_rl.atomic import atomic_output
 from character_rl.config import from_dict, to_dict
 from character_rl.env.core import EnvConfig
 from character_rl.paths import REPO_DIR
-from character_rl.rl.collect import EpisodeRunner, ProcessWorker, Transitions, explore
+from character_rl.rl.collect import EpisodeRunner, ProcessWorker, Transitions, WorkerFactory, explore
 from character_rl.rl.policy import Policy, save_atomic
 from character_rl.rl.replay import ReplayBuffer
 from character_rl.rl.td3 import TD3, TD3Config
@@ -178,7 +178,9 @@ class MetricsLog:
 class Trainer:
     """One training run in ``out``; `run()` trains until ``total_env_steps`` or an interrupt."""
 
-    def __init__(self, config: TrainConfig, out: Path | str, resume: bool = False, progress: bool = True) -> None:
+    def __init__(self, config: TrainConfig, out: Path | str, resume: bool = False, progress: bool = True,
+                 worker_factory: WorkerFactory = ProcessWorker) -> None:
+        """``worker_factory`` makes the ``config.workers`` collectors (default: SUMO processes)."""
         self.config = config
         self.out = Path(out)
         self.progress = progress
@@ -211,7 +213,7 @@ class Trainer:
                              f"--workers {len(states)}, got {config.workers}")
         # The simulation before the buffer: a scenario SUMO refuses fails before hundreds of MiB are taken.
         self.runner = EpisodeRunner(config.env, config.seed) if config.workers == 0 else None
-        self.workers = [ProcessWorker(config.env, config.seed, w + 1, self._sigma, tuple(config.td3.hidden))
+        self.workers = [worker_factory(config.env, config.seed, w + 1, self._sigma, tuple(config.td3.hidden))
                         for w in range(config.workers)]
         try:
             need = ReplayBuffer.memory_bytes(config.buffer_capacity)
