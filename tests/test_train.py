@@ -73,6 +73,12 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     provenance = json.loads((run / "provenance.json").read_text())
     assert provenance["seed"] == 3 and provenance["env_steps"] == 120 and "torch" in provenance["versions"]
     assert provenance["git_commit"] == "commit-at-start"  # the code the run started from
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    events = EventAccumulator(str(run / "tensorboard")).Reload()
+    returns = events.Scalars("train/return_per_agent")
+    assert [e.step for e in returns] == [40, 80, 120]
+    assert [e.value for e in returns] == pytest.approx([float(r["return_per_agent"]) for r in rows])
 
 
 def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) -> None:

@@ -1,6 +1,7 @@
 """The training command: multi-character TD3 against SUMO traffic, with progress, metrics, checkpoints, resume.
 
-A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` (one row per episode),
+A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` (one row per episode; the same
+scalars in ``tensorboard/`` when TensorBoard is installed: ``tensorboard --logdir runs``),
 ``checkpoint.pt`` (learner, optimiser, replay buffer, counters, the actor's weight average if one is kept;
 written atomically), and at the end ``policy.pt`` + ``provenance.json``. Checkpoints are taken at the first
 episode boundary after every ``checkpoint_every`` env steps, at the end, and on SIGINT/SIGTERM. A resumed run
@@ -40,6 +41,7 @@ from character_rl.rl.td3 import TD3, TD3Config
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.csv"
+TENSORBOARD = "tensorboard"  # the run's TensorBoard event folder
 LEARNER_METRICS = ("critic_loss", "actor_loss", "q_mean")  # the latest (actor) update's, NaN before any
 
 
@@ -146,11 +148,13 @@ def _read_checkpoint(path: Path) -> dict[str, Any]:
 
 
 class MetricsLog:
-    """metrics.csv, one row per episode; on resume, rows past the checkpoint are dropped."""
+    """metrics.csv, one row per episode, and the same numbers as TensorBoard scalars (``tensorboard/`` beside
+    it, x = env step) when TensorBoard is installed; on resume, rows and events past the checkpoint are dropped."""
 
     def __init__(self, path: Path, keep_until_step: int | None) -> None:
         self.path = path
         self.fields: list[str] | None = None
+        self.tensorboard = _tensorboard_writer(path.parent / TENSORBOARD, keep_until_step)
         rows: list[dict[str, str]] = []
         if keep_until_step is not None and path.exists():
             with path.open(newline="") as f:
@@ -173,6 +177,25 @@ class MetricsLog:
             if new:
                 w.writeheader()
             w.writerow(row)
+        if self.tensorboard is not None:
+            for key, value in row.items():
+                if key != "env_step" and np.isfinite(value):
+                    self.tensorboard.add_scalar(f"train/{key}", value, int(row["env_step"]))
+
+    def close(self) -> None:
+        if self.tensorboard is not None:
+            self.tensorboard.close()
+
+
+def _tensorboard_writer(log_dir: Path, keep_until_step: int | None) -> Any:
+    """A TensorBoard SummaryWriter for ``log_dir`` (events after ``keep_until_step`` purged), or None when
+    TensorBoard is not installed (``pip install 'character-rl[tensorboard]'``)."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    purge = None if keep_until_step is None else keep_until_step + 1
+    return SummaryWriter(str(log_dir), purge_step=purge)
 
 
 class Trainer:
@@ -413,6 +436,8 @@ class Trainer:
             self.runner.close()
         for w in self.workers:
             w.close()
+        if hasattr(self, "metrics"):
+            self.metrics.close()
 
 
 def _sumo_version() -> str:
