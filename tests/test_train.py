@@ -284,3 +284,14 @@ def test_resume_uses_the_runs_own_config_and_names_every_change(tmp_path: Path,
     assert main(["train", "--out", str(run), "--resume", "--preset", "quick"]) == 2
     captured = capsys.readouterr()
     assert "resuming with changes" in captured.out and "env.n_agents 6 -> 12" in captured.out, captured.out
+
+
+def test_the_command_line_goes_into_the_provenance(tmp_path: Path) -> None:
+    config = tmp_path / "tiny.toml"
+    config.write_text("total_env_steps = 40\nlearning_starts = 64\nbuffer_capacity = 5000\n"
+                      "[env]\nn_agents = 6\nepisode_steps = 40\n[td3]\nbatch_size = 32\nhidden = [16, 16]\n")
+    argv = ["train", "--config", str(config), "--out", str(tmp_path / "run"), "--seed", "2"]
+    assert main(argv) == 0
+    provenance = json.loads((tmp_path / "run" / "provenance.json").read_text())
+    assert provenance["command"] == f"character-rl train --config {config} --out {tmp_path / 'run'} --seed 2"
+    assert provenance["seed"] == 2 and "torch thread(s)" in provenance["trained_on"]

@@ -202,8 +202,9 @@ class Trainer:
     """One training run in ``out``; `run()` trains until ``total_env_steps`` or an interrupt."""
 
     def __init__(self, config: TrainConfig, out: Path | str, resume: bool = False, progress: bool = True,
-                 worker_factory: WorkerFactory = ProcessWorker) -> None:
-        """``worker_factory`` makes the ``config.workers`` collectors (default: SUMO processes)."""
+                 worker_factory: WorkerFactory = ProcessWorker, command: str | None = None) -> None:
+        """``worker_factory`` makes the ``config.workers`` collectors (default: SUMO processes); ``command``, the
+        command line that started the run, goes into the policy's provenance (on resume: the first one's)."""
         self.config = config
         self.out = Path(out)
         self.progress = progress
@@ -229,6 +230,7 @@ class Trainer:
         self._stop_now = False  # a second signal: stop without waiting for the episode to end
         self.stop_signal: int | None = None  # the signal that stopped the run, if one did
         self._git_commit = git_commit()  # the code this process runs, whatever is committed meanwhile
+        self.command = command
         ckpt = _read_checkpoint(ckpt_path) if resume else {}
         states = (ckpt.get("worker_states") or []) if resume else [None] * config.workers
         if len(states) != config.workers:
@@ -258,6 +260,7 @@ class Trainer:
         self.env_step, self.episodes_done = ckpt["env_step"], ckpt["episodes_done"]
         self.wall_s, self.next_checkpoint = ckpt["wall_s"], ckpt["next_checkpoint"]
         self._updates_owed = ckpt["updates_owed"]
+        self.command = ckpt.get("command") or self.command
         self.actor_average, self.n_averaged = ckpt.get("actor_average"), ckpt.get("n_averaged", 0)
         if self.n_averaged and ckpt.get("average_actor_from") != self.config.average_actor_from:
             raise ValueError(f"train.average_actor_from: the checkpoint averaged the actor from env step "
@@ -333,7 +336,7 @@ class Trainer:
             "next_checkpoint": self.next_checkpoint, "updates_owed": self._updates_owed,
             "runner_episode": runner_episode, "actor_average": self.actor_average, "n_averaged": self.n_averaged,
             "average_actor_from": self.config.average_actor_from,
-            "worker_states": [w.state() for w in self.workers],
+            "worker_states": [w.state() for w in self.workers], "command": self.command,
         }, self.out / CHECKPOINT)
 
     def _handle_signal(self, signum: int, frame: FrameType | None) -> None:
@@ -415,6 +418,9 @@ class Trainer:
             "v_max_mps": self.config.env.v_max_mps,
             "versions": {"torch": torch.__version__, "sumo": _sumo_version(), "python": platform.python_version()},
             "git_commit": self._git_commit,
+            "command": self.command,
+            "trained_on": f"{os.cpu_count()} CPU cores, {self.config.torch_threads} torch thread(s), "
+                          f"{self.config.workers} worker process(es)",
             "final_metrics": self._final_metrics(),
         }
         if self.config.average_actor_from is not None:  # updates 0: no update came after it, the last weights
