@@ -247,7 +247,7 @@ class Trainer:
             if resume:
                 self._restore(ckpt, states)
         except BaseException:
-            self.close()
+            self._close_collectors()
             raise
         _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
         self.metrics = MetricsLog(self.out / METRICS, self.env_step if resume else None)
@@ -438,12 +438,15 @@ class Trainer:
         return {k: float(np.mean([float(r[k]) for r in tail])) for k in keys if tail and k in tail[0]}
 
     def close(self) -> None:
+        """Stop the simulations and flush the metrics."""
+        self._close_collectors()
+        self.metrics.close()
+
+    def _close_collectors(self) -> None:
         if self.runner is not None:
             self.runner.close()
         for w in self.workers:
             w.close()
-        if hasattr(self, "metrics"):
-            self.metrics.close()
 
 
 def _sumo_version() -> str:
