@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import functools
+import shlex
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -68,7 +69,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.resume and (changes := config_changes(args.out, config)):
         print("resuming with changes against the run's config.json: "
               + ", ".join(f"{k} {was!r} -> {now!r}" for k, (was, now) in changes.items()))
-    trainer = Trainer(config, args.out, resume=args.resume)
+    trainer = Trainer(config, args.out, resume=args.resume, command=args.command)
     try:
         trainer.run()
     finally:
@@ -145,10 +146,13 @@ def _estimator_config(args: argparse.Namespace, per_vehicle_states: bool = False
 
 
 def _infer(args: argparse.Namespace) -> int:
+    from character_rl.inference.schema import check_output_path
     from character_rl.pipeline import infer_characters, load_policy, read_any_trajectories, write_csv
 
+    check_output_path(args.out, suffixes=(".csv",))
     policy = load_policy(args.policy)
-    df, meta = read_any_trajectories(args.trajectories, net=args.net, v_target_mps=args.target_velocity)
+    df, meta = read_any_trajectories(args.trajectories, net=args.net, v_target_mps=args.target_velocity,
+                                     policy=policy)
     smoother, per_vehicle = None, False
     if (config := _smoother_config(args)) is not None:
         from character_rl.inference.smoothing import pools_scene, smooth_trajectories
@@ -164,13 +168,14 @@ def _infer(args: argparse.Namespace) -> int:
 
 
 def _smoother_config(args: argparse.Namespace) -> SmootherConfig | None:
-    """The state smoother ``--smooth`` asks for: None without it; ``scene`` pools every vehicle's rows where
-    the table names the neighbours, ``vehicle`` smooths each vehicle's own rows alone."""
-    if args.smooth is None:
+    """The state smoother ``--smooth`` asks for: ``scene`` (also without the option) pools every vehicle's rows
+    where the table names the neighbours, ``vehicle`` smooths each vehicle's own rows alone; None with
+    ``--no-smooth``."""
+    if args.smooth == _NO_SMOOTH:
         return None
     from character_rl.inference.smoothing import SmootherConfig
 
-    return SmootherConfig(scene=args.smooth == "scene")
+    return SmootherConfig(scene=args.smooth != "vehicle")
 
 
 def _accuracy(args: argparse.Namespace) -> int:
@@ -196,10 +201,17 @@ _ESTIMATOR_OPTIONS: tuple[tuple[str, type], ...] = (
 )
 
 
+_ESTIMATOR_HELP = {
+    "window": "samples N per vehicle: its last N, and a vehicle with fewer is an error (default: up to the paper's "
+              "N = 3000 each, all of a shorter trajectory)",
+}
+
+
 def _add_estimator_options(p: argparse.ArgumentParser) -> None:
+    """The estimator's settings as ``--lr`` etc.; unset ones keep :class:`EstimatorConfig`'s defaults."""
     for name, tp in _ESTIMATOR_OPTIONS:
         p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=tp, default=None,
-                       help="estimator setting (default: see docs/inference.md)")
+                       help=_ESTIMATOR_HELP.get(name, "estimator setting (default: see docs/inference.md)"))
 
 
 def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
@@ -208,7 +220,7 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
     b.add_argument("--values", type=float, nargs="+", default=[0, 1 / 3, 2 / 3, 1, 4 / 3, 5 / 3, 2],
                    help="values of c_k to sweep (>= 5)")
-    b.add_argument("--seeds", type=int, default=3, help="seeds per value (default 3)")
+    b.add_argument("--seeds", type=int, default=3, help="seeds per value, at least 3 (default 3)")
     b.add_argument("--steps", type=int, default=3000, help="steps per run (default 3000)")
     b.add_argument("--along", type=float, nargs=3, default=None, metavar=("D1", "D2", "D3"),
                    help="sweep c = value * (D1, D2, D3) instead of each axis (a ray through C)")
@@ -230,12 +242,14 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     i = sub.add_parser("infer", help="estimate every vehicle's character from its trajectory; write a CSV")
     i.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
     i.add_argument("--trajectories", required=True, help="trajectory file (.parquet/.csv) or SUMO FCD output (.xml)")
-    i.add_argument("--net", default=None, help="the ring's .net.xml (for FCD input)")
-    i.add_argument("--target-velocity", type=float, default=3.5, help="v* assumed for FCD vehicles (m/s)")
+    i.add_argument("--net", default=None, help="the ring's .net.xml (FCD input only)")
+    i.add_argument("--target-velocity", type=float, default=None,
+                   help="v* assumed for every FCD vehicle, m/s (FCD input only; default: the policy's training v*, "
+                        "3.5 for the shipped policy)")
     _add_estimator_options(i)
-    _add_smooth_option(i, "estimate the states first, for noisy observations: 'scene' (the default) pools all "
-                          "vehicles' rows where the table names the neighbours, 'vehicle' uses each vehicle's "
-                          "own rows alone (a Kalman/RTS smoother)")
+    _add_smooth_option(i, "estimate the states first (the default), which noisy observations need: 'scene' (the "
+                          "default) pools all vehicles' rows where the table names the neighbours, 'vehicle' uses "
+                          "each vehicle's own rows alone (a Kalman/RTS smoother)")
     i.add_argument("--out", required=True, help="output CSV, e.g. characters.csv")
     i.set_defaults(func=_infer)
 
@@ -249,14 +263,22 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.01, 0.05, 0.1, 0.2, 0.3],
                    help="observation-noise std levels (scaled units)")
     a.add_argument("--seed", type=_seed, default=0)
-    _add_smooth_option(a, "the noise table on estimated states (as infer --smooth)")
+    _add_smooth_option(a, "every noise level on estimated states, as infer does (the default: 'scene')")
     _add_estimator_options(a)
     a.add_argument("--out", required=True, help="output folder")
     a.set_defaults(func=_accuracy)
 
 
+_NO_SMOOTH = "off"  # args.smooth after --no-smooth (None: neither option given, which smooths as 'scene')
+
+
 def _add_smooth_option(parser: argparse.ArgumentParser, text: str) -> None:
-    parser.add_argument("--smooth", nargs="?", const="scene", default=None, choices=("scene", "vehicle"), help=text)
+    """``--smooth [scene|vehicle]`` and ``--no-smooth`` into ``args.smooth`` (read by :func:`_smoother_config`)."""
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--smooth", nargs="?", const="scene", default=None, choices=("scene", "vehicle"), help=text)
+    group.add_argument("--no-smooth", dest="smooth", action="store_const", const=_NO_SMOOTH, default=None,
+                       help="use the observations as they are (exact ones lose nothing by smoothing, noisy ones lose "
+                            "much without it: docs/inference.md)")
 
 
 def _add_scenario(sub: argparse._SubParsersAction) -> None:
@@ -305,6 +327,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; bad input (a bad value, a missing or unreadable file) prints one line
     ``error: ...`` and returns 2."""
     args = build_parser().parse_args(argv)
+    args.command = shlex.join(["character-rl", *(sys.argv[1:] if argv is None else argv)])
     try:
         return int(args.func(args))
     except (ValueError, OSError) as exc:

@@ -2,16 +2,19 @@
 
 Build (or reuse) the default scenario, drive 21 learning agents with random characters using the shipped
 policy (beside the policy's SUMO background traffic), infer every agent's character from its observed
-trajectory, write ``characters.csv`` and print true against estimated.
+trajectory with the states pooled over the scene first (as ``character-rl infer`` does by default), write
+``characters.csv`` and print true against estimated for every agent.
 """
 
 from __future__ import annotations
 
+import functools
 import time
 from pathlib import Path
 
 from character_rl.inference.estimator import EstimatorConfig
 from character_rl.inference.schema import write_trajectories
+from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.paths import default_scenario
 from character_rl.pipeline import (
     RolloutSpec,
@@ -29,16 +32,18 @@ def run_demo(out: Path, scenario: Path | None = None, seed: int = 0, steps: int 
     if steps < (need := EstimatorConfig().min_samples + 1):
         raise ValueError(f"steps: the demo infers characters from every agent's samples and needs at least {need} "
                          f"steps, got {steps}")
+    out.mkdir(parents=True, exist_ok=True)  # a file in the way fails now, not after the drive
     scenario = scenario or default_scenario()
     policy = load_policy(None)
     env = policy_env_config(policy, scenario=scenario, n_agents=agents, steps=steps)
     print(f"1/3 driving {agents} agents with random characters (+{sum(g.count for g in env.background)} SUMO "
           f"vehicles) on {scenario.name} for {steps} steps with the shipped policy")
     df, meta = record_rollouts(policy, env, RolloutSpec(steps=steps, seed=seed))
-    out.mkdir(parents=True, exist_ok=True)
     write_trajectories(df, meta, out / "trajectories.parquet")
-    print(f"2/3 inferring the agents' characters from {len(df):,} observed samples")
-    table = infer_characters(policy, df, meta, EstimatorConfig(), agents_only=True)
+    print(f"2/3 inferring the agents' characters from {len(df):,} observed samples, the states pooled over the scene "
+          "first")
+    table = infer_characters(policy, df, meta, EstimatorConfig(), agents_only=True,
+                             smoother=functools.partial(smooth_trajectories, config=SmootherConfig()))
     path = write_csv(table, out / "characters.csv")
     print(f"3/3 wrote {path} and {out / 'trajectories.parquet'} in {time.perf_counter() - start:.0f} s")
     return path

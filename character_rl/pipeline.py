@@ -187,18 +187,29 @@ def _infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, co
     return pd.concat(frames, ignore_index=True)
 
 
-def read_any_trajectories(path: str | Path, net: str | Path | None = None,
-                          v_target_mps: float = 3.5) -> tuple[pd.DataFrame, TrajectoryMeta]:
-    """A trajectory table from our own files (.parquet/.csv) or from SUMO FCD output (.xml, needs ``net``)."""
+def read_any_trajectories(path: str | Path, net: str | Path | None = None, v_target_mps: float | None = None,
+                          policy: Policy | None = None) -> tuple[pd.DataFrame, TrajectoryMeta]:
+    """A trajectory table from our own files (.parquet/.csv) or from SUMO FCD output (.xml, needs ``net``).
+
+    FCD input is observed through the env ``policy`` was trained in (:func:`policy_env_config`, with the
+    policy's character space; :class:`EnvConfig`'s defaults without a policy), every vehicle with v* =
+    ``v_target_mps`` (default: that env's). ``net`` and ``v_target_mps`` are for FCD input only: a table
+    carries its own, so giving them with one is an error.
+    """
     path = Path(path)
     if not path.exists():
         raise ValueError(f"trajectories: file not found: {path}")
-    if path.suffix.lower() == ".xml" or path.name.endswith(".xml.gz"):
+    if path.suffix.lower() == ".xml" or path.name.lower().endswith(".xml.gz"):
         if net is None:
             raise ValueError("net: FCD input needs --net, the ring's .net.xml")
         from character_rl.inference.fcd import read_fcd
 
-        return read_fcd(path, net, v_target_mps=v_target_mps)
+        env = EnvConfig() if policy is None else replace(policy_env_config(policy),
+                                                         character_space=policy.character_space)
+        return read_fcd(path, net, env, v_target_mps=v_target_mps)
+    if given := [name for name, value in (("--net", net), ("--target-velocity", v_target_mps)) if value is not None]:
+        raise ValueError(f"{'/'.join(given)}: only for SUMO FCD input (.xml, .xml.gz); {path} is a trajectory table, "
+                         "which carries its own network facts and v_target_mps: leave them out")
     from character_rl.inference.schema import read_trajectories
 
     return read_trajectories(path)

@@ -20,6 +20,8 @@ from character_rl.analysis.accuracy import (
     binned_vs_truth,
     coverage_percent,
     direction_accuracy_percent,
+    direction_mae,
+    format_table,
     noise_table,
     record_episodes,
     ridge_directions,
@@ -50,6 +52,7 @@ def test_metrics_match_hand_computed_values() -> None:
     assert [m["mae_c1"], m["mae_c2"], m["mae_c3"]] == pytest.approx([1.6 / 3, 1.9 / 3, 0.55 / 3])
     # Unit vectors: (1, 0, 0) vs (1, 1, 0)/sqrt 2 differ by 1 - 1/sqrt 2 + 1/sqrt 2 = 1; the others by 0.
     assert m["direction_accuracy_pct"] == pytest.approx(100 * (1 - 1 / 9))
+    assert m["direction_mae"] == pytest.approx(1 / 9)  # the same errors, 9 components; C's width 1 per component
     assert m["direction_error_deg"] == pytest.approx(15.0)
     # Only the third vehicle has c2 >= 1.2.
     assert m["n_c2_high"] == 1
@@ -78,6 +81,20 @@ def test_direction_accuracy_leaves_out_zero_vectors() -> None:
                                      SPACE)
     assert acc == pytest.approx(100.0)
     assert math.isnan(direction_accuracy_percent(np.zeros((1, 3)), np.ones((1, 3)), SPACE))
+
+
+def test_direction_mae_is_the_unit_vectors_mae_without_zero_vectors() -> None:
+    # (0, 3, 4)/5 against (0, 0, 1): errors (0, 0.6, 0.2); the zero estimate has no direction and is left out.
+    c_hat = np.array([[0.0, 3.0, 4.0], [0.0, 0.0, 0.0]])
+    truth = np.array([[0.0, 0.0, 2.0], [1.0, 1.0, 1.0]])
+    assert direction_mae(c_hat, truth) == pytest.approx(0.8 / 3)
+    assert direction_mae(c_hat[::-1], truth[::-1]) == pytest.approx(0.8 / 3)
+    assert direction_mae(np.array([[-1.0, 0.0, 0.0]]), np.array([[1.0, 0.0, 0.0]])) == pytest.approx(2 / 3)
+    assert math.isnan(direction_mae(np.zeros((2, 3)), truth))
+    table = noise_table(_estimates(truth, c_hat, noise_std=0.0, episode=0), SPACE,
+                        AccuracyConfig(episodes=1, noise_episodes=1))
+    assert table["direction_mae"].tolist() == pytest.approx([0.8 / 3])
+    assert "dir MAE" in format_table(table).splitlines()[0] and "0.2667" in format_table(table)
 
 
 def test_coverage_is_nan_without_any_finite_standard_error() -> None:
@@ -145,7 +162,8 @@ def test_start_points_are_the_inset_corners_then_random_inside() -> None:
     ("changes", "field"),
     [({"noise_episodes": 11}, "noise_episodes"), ({"noise_levels": (0.0, 1.5)}, "noise_levels"),
      ({"noise_levels": (0.1, 0.1)}, "noise_levels"), ({"noise_levels": ()}, "noise_levels"),
-     ({"episodes": 0}, "episodes"), ({"path_lr": 0.0}, "path_lr"), ({"contour_grid": 2}, "contour_grid")],
+     ({"episodes": 0}, "episodes"), ({"path_lr": 0.0}, "path_lr"), ({"contour_grid": 2}, "contour_grid"),
+     ({"steps": 1000, "estimator": EstimatorConfig(window=3000)}, "steps")],
 )
 def test_config_names_the_bad_field(changes: dict[str, object], field: str) -> None:
     with pytest.raises(ValueError, match=re.escape(f"accuracy.{field}")):
@@ -158,7 +176,7 @@ def test_config_names_the_bad_field(changes: dict[str, object], field: str) -> N
 ENV = EnvConfig(n_agents=6, episode_steps=300)
 TINY = AccuracyConfig(
     episodes=2, noise_episodes=1, steps=300, noise_levels=(0.1, 0.0), contour_grid=7, path_starts=2,
-    path_iterations=5, estimator=EstimatorConfig(iterations=15, restarts=1, window=300),
+    path_iterations=5, estimator=EstimatorConfig(iterations=15, restarts=1),
 )
 
 
@@ -186,8 +204,8 @@ def test_run_tables_have_their_columns_and_rows(tiny_run: tuple[dict[str, Any], 
     assert estimates.groupby("noise_std").size().to_dict() == {0.0: 12, 0.1: 6}
     table = pd.read_csv(out / FILES["table"])
     assert table["noise_std"].tolist() == [0.0, 0.1]
-    assert {"accuracy_pct", "paper_accuracy_pct", "mae_c2", "direction_accuracy_pct", "accuracy_c2_high_pct",
-            "coverage_2se_pct"} <= set(table)
+    assert {"accuracy_pct", "paper_accuracy_pct", "mae_c2", "direction_accuracy_pct", "direction_mae",
+            "accuracy_c2_high_pct", "coverage_2se_pct"} <= set(table)
     assert set(pd.read_csv(out / FILES["paths"])["iteration"]) == set(range(TINY.path_iterations + 1))
     assert len(pd.read_csv(out / FILES["contours"])) == 3 * TINY.contour_grid**2
     assert set(pd.read_csv(out / FILES["ridge"])["direction"]) == {"scale", "across 1", "across 2"}

@@ -26,6 +26,7 @@ from character_rl.env.layout import (
 from character_rl.env.observation import scale_observation
 from character_rl.env.safety import SafetyConfig, apply_safety
 from character_rl.inference.estimator import (
+    PAPER_WINDOW,
     PER_VEHICLE_CAP_MARGIN_STD,
     EstimateResult,
     EstimatorConfig,
@@ -138,8 +139,37 @@ def test_window_keeps_the_last_samples_and_rejects_short_trajectories() -> None:
     target = samples_from_trajectories(df, META, EstimatorConfig(window=100, min_samples=10))
     last = df[df["step"] >= 20]
     np.testing.assert_allclose(target.samples.obs_scaled[0, :, I_V].numpy(), last["s_v"].to_numpy(), rtol=1e-6)
-    with pytest.raises(ValueError, match="min_samples = 200"):
-        samples_from_trajectories(df, META, EstimatorConfig(window=300, min_samples=200))
+    with pytest.raises(ValueError, match=r"^trajectory too short: 1 vehicle\(s\) .*min_samples = 200 samples "
+                                         r"\(agent0: 120\)"):
+        samples_from_trajectories(df, META, EstimatorConfig(min_samples=200))
+    assert samples_from_trajectories(df, META).samples.n_samples.tolist() == [120]  # no window: all of it
+
+
+def test_a_window_longer_than_a_trajectory_names_the_field_and_the_shortest_vehicles() -> None:
+    actor = random_actor(seed=1)
+    df = synthetic_trajectories(actor, np.tile([[1.0, 1.0, 1.0]], (5, 1)), n_steps=120, seed=3)
+    df = df[~((df["vehicle_id"] == "agent3") & (df["step"] < 30))]  # 90 samples
+    with pytest.raises(ValueError) as info:
+        samples_from_trajectories(df, META, EstimatorConfig(window=3000))
+    assert str(info.value) == (
+        "trajectory shorter than the window: estimator.window (--window) = 3000 samples per vehicle, but 5 of 5 "
+        "target vehicle(s) have fewer (agent3: 90, agent0: 120, agent1: 120 and 2 more); give --window 90 or less, "
+        "or leave it out (each vehicle then uses up to 3000 of its samples)")
+    with pytest.raises(ValueError, match=r"window \(--window\) = 100 .* 1 of 5 target vehicle\(s\) have fewer "
+                                         r"\(agent3: 90\); give --window 90"):
+        samples_from_trajectories(df, META, EstimatorConfig(window=100))
+    assert samples_from_trajectories(df, META, EstimatorConfig(window=90)).samples.n_samples.tolist() == [90] * 5
+
+
+def test_without_a_window_each_vehicle_gives_up_to_the_papers_3000_samples() -> None:
+    actor = random_actor(seed=1)
+    df = synthetic_trajectories(actor, np.array([[1.0, 1.0, 1.0]]), n_steps=PAPER_WINDOW + 50, seed=3)
+    target = samples_from_trajectories(df, META)
+    assert target.samples.n_samples.tolist() == [PAPER_WINDOW]
+    np.testing.assert_allclose(target.samples.obs_scaled[0, :, I_V].numpy(), df["s_v"].to_numpy()[50:], rtol=1e-6)
+    assert EstimatorConfig().samples_per_vehicle == 3000
+    with pytest.raises(ValueError, match=r"estimator\.window must be an integer >= 1, got 0"):
+        EstimatorConfig(window=0)
 
 
 def test_padding_of_vehicles_with_fewer_samples() -> None:
@@ -303,6 +333,19 @@ def test_accuracy_is_one_minus_the_mean_error_over_the_width_of_c() -> None:
     assert "singular curvature 1" in text
     assert len(text.splitlines()) == 5
     assert summary_table(hand_result(), ["a", "b"], SPACE, truth=TRUTH, sigma=0.3) == text  # both fit
+
+
+def test_the_summary_lists_all_21_vehicles_of_the_papers_scene() -> None:
+    def result(n: int) -> EstimateResult:
+        return dataclasses.replace(
+            hand_result(), c_hat=np.ones((n, 3)), se=np.full((n, 3), 0.1), nll_per_sample=np.zeros(n),
+            n_samples=np.full(n, 300), iterations=np.full(n, 40), converged=np.ones(n, dtype=bool),
+            hessian_ok=np.ones(n, dtype=bool))
+
+    ids = [f"agent_{j}" for j in range(22)]
+    lines = summary_table(result(21), ids[:21], SPACE).splitlines()
+    assert [line.split()[0] for line in lines[1:22]] == ids[:21] and "more vehicle" not in "\n".join(lines)
+    assert "... 1 more vehicle(s)" in summary_table(result(22), ids, SPACE)
 
 
 def test_the_summary_names_the_vehicles_the_policy_explains_at_no_character() -> None:

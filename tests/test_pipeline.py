@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gzip
 import re
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -11,14 +12,16 @@ import pandas as pd
 import pytest
 import torch
 
-from character_rl.cli import _estimator_config, build_parser, main
+from character_rl.cli import _estimator_config, _smoother_config, build_parser, main
 from character_rl.demo import run_demo
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
+from character_rl.env.safety import SafetyConfig
 from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD
 from character_rl.inference.fcd import read_fcd
 from character_rl.inference.schema import NEIGHBOUR_COLUMNS, read_trajectories, write_trajectories
-from character_rl.pipeline import policy_env_config, read_characters_file
+from character_rl.inference.smoothing import SmootherConfig
+from character_rl.pipeline import policy_env_config, read_any_trajectories, read_characters_file
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
 from character_rl.scenario.files import read_scenario
@@ -78,38 +81,93 @@ def test_infer_writes_one_row_per_vehicle_with_truth_and_errors(trajectories: Pa
     smoothed = tmp_path / "smoothed.csv"
     assert main(["infer", "--policy", str(policy_file), "--trajectories", str(trajectories), *FAST, "--smooth",
                  "--out", str(smoothed)]) == 0
-    assert len(pd.read_csv(smoothed)) == 6
+    pd.testing.assert_frame_equal(pd.read_csv(smoothed), table)  # smoothing over the scene is the default
+    raw = tmp_path / "raw.csv"
+    assert main(["infer", "--policy", str(policy_file), "--trajectories", str(trajectories), *FAST, "--no-smooth",
+                 "--out", str(raw)]) == 0
+    pd.testing.assert_frame_equal(pd.read_csv(raw)[["c1", "c2", "c3"]], table[["c1", "c2", "c3"]],
+                                  atol=1e-4)  # exact states stay exact: smoothing costs nothing without noise
     alone = tmp_path / "alone.csv"
     assert main(["infer", "--policy", str(policy_file), "--trajectories", str(trajectories), *FAST, "--smooth",
                  "vehicle", "--out", str(alone)]) == 0
     assert not pd.read_csv(alone)[["c1", "c2", "c3"]].equals(pd.read_csv(smoothed)[["c1", "c2", "c3"]])
 
 
-def test_fcd_from_a_real_sumo_run_gives_every_vehicle_an_estimate(default_scenario: Path, policy_file: Path,
-                                                                   tmp_path: Path) -> None:
-    files = read_scenario(default_scenario)["files"]
-    fcd = tmp_path / "fcd.xml"
-    with SumoSession(default_scenario / files["net"],
-                     [default_scenario / files["routes"], default_scenario / files["vehicles"]],
-                     extra_args=["--fcd-output", str(fcd)]) as sim:
-        for _ in range(150):
+def sumo_fcd(scenario: Path, out: Path, steps: int, step_length_s: float = 0.1) -> tuple[Path, Path]:
+    """(FCD file, net) of a real SUMO run of ``steps`` steps on ``scenario``."""
+    files = read_scenario(scenario)["files"]
+    with SumoSession(scenario / files["net"], [scenario / files["routes"], scenario / files["vehicles"]],
+                     step_length_s=step_length_s, extra_args=["--fcd-output", str(out)]) as sim:
+        for _ in range(steps):
             sim.step()
-    df, meta = read_fcd(fcd, default_scenario / files["net"])
+    return out, scenario / files["net"]
+
+
+@pytest.fixture(scope="module")
+def fcd_run(default_scenario: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    return sumo_fcd(default_scenario, tmp_path_factory.mktemp("fcd") / "fcd.xml", 150)
+
+
+def test_fcd_from_a_real_sumo_run_gives_every_vehicle_an_estimate(fcd_run: tuple[Path, Path], policy_file: Path,
+                                                                   tmp_path: Path) -> None:
+    fcd, net = fcd_run
+    df, meta = read_fcd(fcd, net)
     assert df["vehicle_id"].nunique() == 21 and meta.source == "fcd"
     first_time = float(fcd.read_text().split('<timestep time="', 1)[1].split('"', 1)[0])
     assert df["time_s"].min() == pytest.approx(first_time)  # SUMO's clock, not steps x dt from 0
     packed = tmp_path / "fcd.xml.gz"
     packed.write_bytes(gzip.compress(fcd.read_bytes()))
-    pd.testing.assert_frame_equal(read_fcd(packed, default_scenario / files["net"])[0], df)
+    pd.testing.assert_frame_equal(read_fcd(packed, net)[0], df)
     no_speed = tmp_path / "no_speed.xml"
     no_speed.write_text(re.sub(r' speed="[^"]*"', "", fcd.read_text()))
     with pytest.raises(ValueError, match=r"lacks the attribute\(s\) \['speed'\]"):
-        read_fcd(no_speed, default_scenario / files["net"])
+        read_fcd(no_speed, net)
     assert set(df["nb_lS"]) <= {*df["vehicle_id"], ""} and (df["nb_lS"] != "").any()
     out = tmp_path / "characters.csv"
-    assert main(["infer", "--policy", str(policy_file), "--trajectories", str(fcd), "--net",
-                 str(default_scenario / files["net"]), *FAST, "--out", str(out)]) == 0
+    assert main(["infer", "--policy", str(policy_file), "--trajectories", str(fcd), "--net", str(net), *FAST,
+                 "--out", str(out)]) == 0
     assert len(pd.read_csv(out)) == 21
+
+
+def test_fcd_input_is_observed_through_the_policys_training_env(fcd_run: tuple[Path, Path]) -> None:
+    fcd, net = fcd_run
+    space = CharacterSpace(low=(0.0, 0.0, 0.0), high=(3.0, 3.0, 3.0))
+    env = {"step_length_s": 0.1, "v_target_mps": 4.0, "safety": {"reaction_time_s": 1.5},
+           "reward": {"a_min_mps2": -2.0, "a_max_mps2": 2.0}, "character_space": {"low": [0, 0, 0], "high": [3, 3, 3]}}
+    df, meta = read_any_trajectories(fcd, net, policy=Policy(Actor((8,)), space, {"config": {"env": env}}))
+    assert meta.safety is not None and meta.safety["reaction_time_s"] == 1.5
+    assert (meta.a_min_mps2, meta.a_max_mps2, meta.character_space) == (-2.0, 2.0, space)
+    assert (df["v_target_mps"] == 4.0).all()
+    assert (read_any_trajectories(fcd, net, v_target_mps=3.0, policy=Policy(Actor((8,)), space))[0]["v_target_mps"]
+            == 3.0).all()
+    _, plain = read_any_trajectories(fcd, net, policy=Policy(Actor((8,)), space))  # no metadata: the defaults
+    assert plain.safety == asdict(SafetyConfig()) and (plain.a_min_mps2, plain.a_max_mps2) == (-1.0, 1.0)
+    assert plain.character_space == space
+
+
+def test_an_fcd_file_with_another_step_length_than_the_policys_is_refused(
+        default_scenario: Path, policy_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    fcd, net = sumo_fcd(default_scenario, tmp_path / "fcd_1s.xml", 5, step_length_s=1.0)
+    out = tmp_path / "characters.csv"
+    _expect_error(capsys, ["infer", "--policy", str(policy_file), "--trajectories", str(fcd), "--net", str(net),
+                           "--out", str(out)], out, "has time steps of 1 s, but the policy was trained with steps of "
+                                                    "0.1 s (its config.env.step_length_s)")
+
+
+@pytest.mark.parametrize(("attribute", "value"), [("speed", "nan"), ("pos", "abc"), ("speed", "inf")])
+def test_a_non_numeric_fcd_value_names_the_file_the_vehicle_and_the_time(fcd_run: tuple[Path, Path], tmp_path: Path,
+                                                                          attribute: str, value: str) -> None:
+    fcd, net = fcd_run
+    text = fcd.read_text()
+    first = re.search(rf'<timestep time="([^"]+)">\s*<vehicle id="([^"]+)"[^>]*? {attribute}="[^"]*"', text)
+    assert first is not None
+    bad = tmp_path / "bad.xml"
+    bad.write_text(text[:first.start()] + re.sub(rf' {attribute}="[^"]*"', f' {attribute}="{value}"',
+                                                  text[first.start():first.end()]) + text[first.end():])
+    with pytest.raises(ValueError) as info:
+        read_fcd(bad, net)
+    assert str(info.value) == (f"fcd: {bad}: vehicle {first.group(2)!r} at time {first.group(1)}: {attribute} is "
+                               f"{value!r}; it must be a finite number")
 
 
 def _expect_error(capsys: pytest.CaptureFixture[str], argv: list[str], out: Path, needle: str) -> None:
@@ -154,6 +212,14 @@ def test_bad_inputs_give_clear_errors_and_no_csv(trajectories: Path, policy_file
     short = tmp_path / "short.parquet"
     write_trajectories(df[df["step"] < 20], meta, short)
     _expect_error(capsys, [*base, "--trajectories", str(short)], out, "too short")
+    # a trajectory shorter than the window asked for
+    _expect_error(capsys, [*base, "--window", "500", "--trajectories", str(trajectories)], out,
+                  "trajectory shorter than the window: estimator.window (--window) = 500 samples per vehicle, but 6 "
+                  "of 6 target vehicle(s) have fewer (")
+    # FCD-only options with a trajectory table
+    for option in (["--net", "ring.net.xml"], ["--target-velocity", "4"]):
+        _expect_error(capsys, [*base, *option, "--trajectories", str(trajectories)], out,
+                      f"{option[0]}: only for SUMO FCD input")
     # an FCD file from a network that is not a ring
     roundabout = build_roundabout(RoundaboutSpec(), tmp_path / "rb")
     fcd = tmp_path / "fcd.xml"
@@ -165,6 +231,14 @@ def test_bad_inputs_give_clear_errors_and_no_csv(trajectories: Path, policy_file
     junk.write_bytes(b"not a policy")
     _expect_error(capsys, ["infer", "--policy", str(junk), "--trajectories", str(trajectories), "--out", str(out)],
                   out, "policy")
+
+
+def test_infer_checks_its_output_path_before_any_work(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    for out, needle in ((tmp_path, "is a folder; give a file name ending in .csv"),
+                        (tmp_path / "characters.parquet", "suffix must be one of ('.csv',)")):
+        assert main(["infer", "--trajectories", str(tmp_path / "missing.parquet"), "--out", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert needle in err and len(err.splitlines()) == 1, err  # before reading the (missing) trajectories
 
 
 def test_the_policy_env_keeps_the_traffic_mix_but_not_training_devices() -> None:
@@ -182,6 +256,21 @@ def test_estimator_options_reach_the_estimator_config() -> None:
     config = _estimator_config(args)
     assert (config.start_grid, config.cap_margin_std, config.restarts) == (0, 3.0, 2)
     assert _estimator_config(build_parser().parse_args(["infer", "--trajectories", "t", "--out", "c"])).start_grid == 4
+
+
+@pytest.mark.parametrize("command", [["infer", "--trajectories", "t"], ["accuracy"]])
+def test_smoothing_over_the_scene_is_the_default_and_no_smooth_turns_it_off(
+        command: list[str], capsys: pytest.CaptureFixture[str]) -> None:
+    def smoother(*options: str) -> SmootherConfig | None:
+        return _smoother_config(build_parser().parse_args([*command, "--out", "c.csv", *options]))
+
+    assert smoother() == smoother("--smooth") == smoother("--smooth", "scene") == SmootherConfig(scene=True)
+    assert smoother("--smooth", "vehicle") == SmootherConfig(scene=False)
+    assert smoother("--no-smooth") is None
+    for both in (["--no-smooth", "--smooth"], ["--smooth", "--no-smooth"]):
+        with pytest.raises(SystemExit):
+            smoother(*both)
+        assert "not allowed with argument" in capsys.readouterr().err
 
 
 def test_the_per_vehicle_smoothers_states_take_the_cap_margin_unless_one_is_given() -> None:

@@ -89,6 +89,29 @@ def test_load_rejects_a_file_that_is_not_a_policy(tmp_path) -> None:
         Policy.load(checkpoint)
 
 
+@pytest.mark.parametrize("content", [b"not a policy", bytes(np.random.default_rng(0).integers(0, 256, 4000,
+                                                                                        dtype=np.uint8)),
+                                     b"vehicle_id,c1,c2,c3\nagent_0,1,1,1\n"])
+def test_a_file_that_is_not_a_policy_is_one_line_naming_it(tmp_path, content: bytes) -> None:
+    path = tmp_path / "junk.pt"
+    path.write_bytes(content)
+    with pytest.raises(ValueError) as info:
+        Policy.load(path)
+    message = str(info.value)
+    assert message.startswith(f"policy: {path} is not a character-rl policy file (torch cannot read it: ")
+    assert "\n" not in message and "weights_only" not in message  # not torch's advice to unpickle code
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_a_policy_with_non_finite_weights_is_refused_at_load(tmp_path, bad: float) -> None:
+    policy = trained_policy()
+    policy.actor.mlp.flat.data[[3, 7]] = bad
+    path = tmp_path / "policy.pt"
+    policy.save(path)
+    with pytest.raises(ValueError, match=r"^policy: .*policy\.pt: the actor's weights hold 2 NaN or infinite value"):
+        Policy.load(path)
+
+
 def test_load_rejects_another_format_version(tmp_path) -> None:
     path = tmp_path / "policy.pt"
     trained_policy().save(path)
@@ -105,8 +128,9 @@ def test_load_rejects_a_damaged_policy_file(tmp_path) -> None:
     state = torch.load(path, weights_only=True)
     state["hidden"] = [16, 16]  # weights no longer fit
     torch.save(state, path)
-    with pytest.raises(ValueError, match="damaged"):
+    with pytest.raises(ValueError, match="damaged") as info:
         Policy.load(path)
+    assert "\n" not in str(info.value)
 
 
 def test_load_of_a_missing_file_names_it(tmp_path) -> None:
@@ -133,3 +157,15 @@ def test_the_shipped_default_loads_through_the_public_import() -> None:
     assert actions.shape == (5, 2) and actions.dtype == np.float32
     assert np.all(np.abs(actions) <= 1.0)
     assert policy.character_space.low == (0.0, 0.0, 0.0) and policy.character_space.high == (2.0, 2.0, 2.0)
+
+
+def test_the_shipped_policy_carries_its_provenance_file() -> None:
+    """policy.pt's metadata and assets/provenance.json are one record, with the command that reproduces it."""
+    import json
+
+    from character_rl.paths import DEFAULT_POLICY
+
+    metadata = Policy.default().metadata
+    assert metadata == json.loads((DEFAULT_POLICY.parent / "provenance.json").read_text())
+    assert metadata["command"].startswith("character-rl train --preset quick")
+    assert {"config", "seed", "versions", "git_commit", "wall_s", "final_metrics"} <= set(metadata)

@@ -20,9 +20,11 @@ levels differ by the noise scale alone. Each (level, episode) is estimated by
   ``accuracy_estimates.csv`` holds every estimate behind B and C.
 
 Metrics. Accuracy (SPEC §8) ``100 (1 - mean |c_hat - c| / (c_max - c_min))`` over vehicles and components;
-MAE in character units. The direction ``u = c / |c|`` gets the same formula on its components with the
-width of their range (1 where C lies on one side of 0 in that component, else 2) and the mean angle between
-``c_hat`` and ``c`` (degrees). The standard errors' calibration is the share of components, among those
+MAE in character units. The direction ``u = c / |c|`` gets the same: its MAE ``mean |u_hat - u|`` over vehicles
+and components, its accuracy by the same formula with the width of the components' range (1 where C lies on one
+side of 0 in that component, else 2; so for C = [0, 2]^3 the direction MAE is 1 - accuracy / 100), and the mean
+angle between ``c_hat`` and ``c`` (degrees). A vehicle whose c or c_hat is the zero vector has no direction and
+is left out of the three. The standard errors' calibration is the share of components, among those
 with a finite se, whose truth lies within +-2 se of the estimate.
 """
 
@@ -129,6 +131,9 @@ class AccuracyConfig:
             raise ValueError(f"accuracy.noise_levels must be distinct values in [0, 1], got {levels}")
         if not self.path_lr > 0:
             raise ValueError(f"accuracy.path_lr must be > 0, got {self.path_lr}")
+        if (window := self.estimator.window) is not None and window > self.steps:
+            raise ValueError(f"estimator.window (--window) = {window} exceeds accuracy.steps ({self.steps}), the "
+                             f"samples each agent gives: give --window {self.steps} or less, or leave it out")
 
     @property
     def levels(self) -> tuple[float, ...]:
@@ -195,15 +200,28 @@ def unit_vectors(c: np.ndarray) -> np.ndarray:
     return np.where(norm > 0, c / np.where(norm > 0, norm, 1.0), np.nan)
 
 
-def direction_accuracy_percent(c_hat: np.ndarray, truth: np.ndarray, space: CharacterSpace) -> float:
-    """SPEC §8 accuracy of the unit vectors c/|c|: each component's error over the width of its range
-    (1 where C's component lies on one side of 0, else 2); rows with a zero or unknown vector left out."""
+def direction_errors(c_hat: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``|c_hat/|c_hat| - c/|c||`` per component [m, 3], over the m rows where both vectors are known and not
+    zero (the zero vector has no direction: its rows are left out)."""
     u_hat, u = unit_vectors(np.asarray(c_hat, dtype=np.float64)), unit_vectors(np.asarray(truth, dtype=np.float64))
     known = np.isfinite(u_hat).all(axis=1) & np.isfinite(u).all(axis=1)
-    if not known.any():
+    return np.abs(u_hat[known] - u[known])
+
+
+def direction_mae(c_hat: np.ndarray, truth: np.ndarray) -> float:
+    """MAE of the unit vectors c/|c| over rows and components (:func:`direction_errors`); NaN if no row has one."""
+    err = direction_errors(c_hat, truth)
+    return float(err.mean()) if err.size else float("nan")
+
+
+def direction_accuracy_percent(c_hat: np.ndarray, truth: np.ndarray, space: CharacterSpace) -> float:
+    """SPEC §8 accuracy of the unit vectors c/|c|: each component's error (:func:`direction_errors`) over the
+    width of its range (1 where C's component lies on one side of 0, else 2); NaN if no row has a direction."""
+    err = direction_errors(c_hat, truth)
+    if not err.size:
         return float("nan")
     width = np.where((space.low_array >= 0) | (space.high_array <= 0), 1.0, 2.0)
-    return float(100.0 * (1.0 - np.mean(np.abs(u_hat[known] - u[known]) / width)))
+    return float(100.0 * (1.0 - np.mean(err / width)))
 
 
 def coverage_percent(abs_err: np.ndarray, se: np.ndarray, k: float = 2.0) -> float:
@@ -230,6 +248,7 @@ def accuracy_metrics(c_hat: np.ndarray, truth: np.ndarray, se: np.ndarray, space
         "mae": _mean(err.ravel()),
         **{f"mae_{name}": _mean(err[:, k]) for k, name in enumerate(CHARACTER_COLUMNS)},
         "direction_accuracy_pct": direction_accuracy_percent(c_hat, truth, space),
+        "direction_mae": direction_mae(c_hat, truth),
         "direction_error_deg": _mean(direction_error_deg(c_hat, truth)),
         "n_c2_high": int(high.sum()),
         "accuracy_c2_high_pct": accuracy_percent(c_hat[high], truth[high], space),
@@ -533,13 +552,14 @@ def plot_vs_noise(table: pd.DataFrame, path: Path) -> None:
 
 
 def format_table(table: pd.DataFrame) -> str:
-    """Table C as text: accuracy for c and direction, paper's value, MAE, weak region and calibration."""
+    """Table C as text: accuracy for c and its direction, paper's value, MAE of c (all, per component) and of
+    the direction, weak region and calibration."""
     lines = [f"{'noise':>6} {'n':>4} {'acc %':>7} {'paper %':>8} {'dir %':>7} {'angle':>6} {'MAE':>6} "
-             f"{'c1':>6} {'c2':>6} {'c3':>6} {'c2>=1.2 %':>10} {'in 2se %':>9}"]
+             f"{'c1':>6} {'c2':>6} {'c3':>6} {'dir MAE':>7} {'c2>=1.2 %':>10} {'in 2se %':>9}"]
     for r in table.itertuples():
         lines.append(f"{r.noise_std:>6.2f} {r.n_vehicles:>4d} {r.accuracy_pct:>7.2f} {r.paper_accuracy_pct:>8.1f} "
                      f"{r.direction_accuracy_pct:>7.2f} {r.direction_error_deg:>6.2f} {r.mae:>6.3f} {r.mae_c1:>6.3f} "
-                     f"{r.mae_c2:>6.3f} {r.mae_c3:>6.3f} {r.accuracy_c2_high_pct:>10.2f} "
+                     f"{r.mae_c2:>6.3f} {r.mae_c3:>6.3f} {r.direction_mae:>7.4f} {r.accuracy_c2_high_pct:>10.2f} "
                      f"{r.coverage_2se_pct:>9.1f}")
     return "\n".join(lines)
 

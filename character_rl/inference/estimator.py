@@ -102,6 +102,8 @@ with its ``o_*`` and ``s_*`` columns replaced by smoothed estimates, and optiona
 
 
 PER_VEHICLE_CAP_MARGIN_STD = 2.0  # the cap margin measured best with the per-vehicle smoother's states
+PAPER_WINDOW = 3000  # the paper's N (appendix C.2): samples per vehicle when no window is given
+_SHORT_NAMED = 3  # the shortest vehicles a too-short-for-the-window error names
 
 
 @dataclass(frozen=True)
@@ -111,11 +113,12 @@ class EstimatorConfig:
     Each restart of each vehicle starts with step size ``lr``, multiplied by ``lr_decay`` after every
     ``patience`` iterations without an improvement of the NLL per sample larger than ``tol``; it has
     converged when its step size falls below ``lr_final``. ``iterations`` caps the Adam steps.
-    ``window``: use the last N samples of each vehicle (all if fewer); fewer than ``min_samples`` is an
-    error. ``sigma`` and ``cap_tol`` are in scaled acceleration units. ``tol`` is the change of the NLL per
-    sample that counts as no improvement. ``start_grid``: the restarts start from the best points (lowest
-    NLL) of a grid of that many points per component over C (cell centres); 0 for uniform random starts.
-    ``cap_margin_std``: for trajectories whose states carry a std
+    ``window``: use the last N samples of each vehicle, and a vehicle with fewer is an error (``--window``);
+    None (the default): the last :data:`PAPER_WINDOW` (the paper's N = 3000), all of a shorter trajectory.
+    Fewer than ``min_samples`` is an error either way. ``sigma`` and ``cap_tol`` are in scaled acceleration
+    units. ``tol`` is the change of the NLL per sample that counts as no improvement. ``start_grid``: the
+    restarts start from the best points (lowest NLL) of a grid of that many points per component over C (cell
+    centres); 0 for uniform random starts. ``cap_margin_std``: for trajectories whose states carry a std
     (``sd_*`` columns, from the smoother), the cap may be taken as uncertain: an observation at or above the
     cap computed with the leaders' gaps and relative speeds that many std lower may have been capped or not
     (:mod:`~character_rl.inference.likelihood`); 0 takes the cap as exact. 0 is the measured best for
@@ -129,7 +132,7 @@ class EstimatorConfig:
     lr_final: float = 1e-3
     lr_decay: float = 0.3
     iterations: int = 1000
-    window: int = 3000
+    window: int | None = None
     min_samples: int = 50
     sigma: float = 0.3
     cap_tol: float = 1e-3
@@ -150,6 +153,8 @@ class EstimatorConfig:
                 raise ValueError(f"estimator.{name} must be a finite number > 0, got {getattr(self, name)}")
         for name in at_least_one:
             value = getattr(self, name)
+            if name == "window" and value is None:
+                continue
             if int(value) != value or value < 1:
                 raise ValueError(f"estimator.{name} must be an integer >= 1, got {value}")
         if not 0 < self.lr_decay < 1:
@@ -157,10 +162,14 @@ class EstimatorConfig:
         for name in ("cap_tol", "cap_margin_std"):
             if not 0 <= getattr(self, name) < math.inf:
                 raise ValueError(f"estimator.{name} must be a finite number >= 0, got {getattr(self, name)}")
-        if self.min_samples > self.window:
-            raise ValueError(
-                f"estimator.min_samples ({self.min_samples}) must not exceed estimator.window ({self.window})"
-            )
+        if self.min_samples > self.samples_per_vehicle:
+            raise ValueError(f"estimator.min_samples ({self.min_samples}) must not exceed estimator.window "
+                             f"({self.samples_per_vehicle})")
+
+    @property
+    def samples_per_vehicle(self) -> int:
+        """The most samples a vehicle contributes: ``window``, or :data:`PAPER_WINDOW` when it is not given."""
+        return PAPER_WINDOW if self.window is None else self.window
 
 
 @dataclass(frozen=True)
@@ -482,7 +491,8 @@ def _choose_episode(df: pd.DataFrame, episode: int | None) -> int:
 def _choose_rows(
     rows: pd.DataFrame, vehicle_ids: Sequence[str] | None, config: EstimatorConfig
 ) -> tuple[list[str], pd.DataFrame]:
-    """The last ``window`` rows of each target vehicle (sorted by step), with the target order."""
+    """The last ``window`` rows of each target vehicle (sorted by step), with the target order; a vehicle with
+    fewer than ``min_samples`` rows, or than an explicit ``window``, is an error naming the shortest."""
     present = list(pd.unique(rows["vehicle_id"]))
     ids = present if vehicle_ids is None else [str(v) for v in vehicle_ids]
     if not ids:
@@ -491,15 +501,26 @@ def _choose_rows(
     if unknown := sorted(set(ids) - set(present)):
         raise ValueError(f"vehicle_ids: {unknown} not in the episode")
     rows = rows[rows["vehicle_id"].isin(ids)].sort_values(["vehicle_id", "step"])
-    rows = rows.groupby("vehicle_id", sort=False).tail(config.window)
-    counts = rows["vehicle_id"].value_counts()
+    counts = rows.groupby("vehicle_id").size().sort_values(kind="stable")  # shortest first, ties by id
+    if config.window is not None and (short := counts[counts < config.window]).size > 0:
+        raise ValueError(
+            f"trajectory shorter than the window: estimator.window (--window) = {config.window} samples per "
+            f"vehicle, but {short.size} of {counts.size} target vehicle(s) have fewer ({_shortest(short)}); give "
+            f"--window {int(short.min())} or less, or leave it out (each vehicle then uses up to {PAPER_WINDOW} "
+            "of its samples)"
+        )
     if (short := counts[counts < config.min_samples]).size > 0:
         raise ValueError(
-            f"trajectory too short: vehicle(s) { ({k: int(v) for k, v in short.items()}) } have fewer than "
-            f"estimator.min_samples = "
-            f"{config.min_samples} samples"
+            f"trajectory too short: {short.size} vehicle(s) have fewer than estimator.min_samples = "
+            f"{config.min_samples} samples ({_shortest(short)}); record longer trajectories"
         )
-    return ids, rows
+    return ids, rows.groupby("vehicle_id", sort=False).tail(config.samples_per_vehicle)
+
+
+def _shortest(counts: pd.Series) -> str:
+    """``counts`` (samples per vehicle, ascending) as text: the first :data:`_SHORT_NAMED`, then how many more."""
+    named = ", ".join(f"{vid}: {int(n)}" for vid, n in counts.iloc[:_SHORT_NAMED].items())
+    return named + (f" and {counts.size - _SHORT_NAMED} more" if counts.size > _SHORT_NAMED else "")
 
 
 def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig) -> tuple[np.ndarray, ...]:

@@ -3,13 +3,19 @@
 Any SUMO run on a ring scenario with ``--fcd-output FILE`` will do. From every time step's vehicles (lane,
 lane position, speed) this rebuilds the ring positions, the six-neighbour observations of every vehicle and
 who its neighbours are (:func:`character_rl.env.observation.ring_neighbours`), and the observed actions. The
-network must be a closed ring (checked by :class:`character_rl.scenario.ring.RingGeometry`). SUMO's FCD carries
-no vehicle lengths: all vehicles are taken to be ``vehicle_length_m`` long (SUMO's default passenger car, 5 m).
+network must be a closed ring (checked by :class:`character_rl.scenario.ring.RingGeometry`; built without
+junction-internal lanes, ``netconvert --no-internal-links``). SUMO's FCD carries no vehicle lengths: all vehicles
+are taken to be ``vehicle_length_m`` long (SUMO's default passenger car, 5 m).
+
+The observer model is the env the policy was trained in (``env``, from the policy's metadata: its step length,
+which the FCD file must have, safety layer, acceleration bounds, character space and sensing range); a policy
+without that metadata gets :class:`~character_rl.env.core.EnvConfig`'s defaults.
 """
 
 from __future__ import annotations
 
 import gzip
+import math
 import xml.etree.ElementTree as ET
 from dataclasses import asdict
 from pathlib import Path
@@ -17,27 +23,39 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from character_rl.env.layout import CharacterSpace
+from character_rl.env.core import EnvConfig
 from character_rl.env.observation import ring_neighbours
-from character_rl.env.reward import RewardConfig
-from character_rl.env.safety import SafetyConfig
 from character_rl.inference.record import recording_frame
 from character_rl.inference.schema import TrajectoryMeta, validate_trajectories
 from character_rl.rl.rollout import Recording
 from character_rl.scenario.ring import RingGeometry
 
 _VEHICLE_ATTRIBUTES = ("id", "lane", "pos", "speed")
+_STEP_TOLERANCE_S = 1e-6  # how far the FCD file's step may be from the policy's
+
+
+def _number(text: str | None, what: str, path: Path) -> float:
+    """``text`` as a finite number; anything else is a ValueError naming the file and ``what`` it is."""
+    try:
+        value = float(text) if text is not None else math.nan
+    except ValueError:
+        value = math.nan
+    if not math.isfinite(value):
+        raise ValueError(f"fcd: {path}: {what} is {text!r}; it must be a finite number")
+    return value
 
 
 def _vehicle(v: ET.Element, time: str | None, path: Path) -> tuple[str, str, float, float]:
-    """(id, lane id, lane position m, speed m/s) of one ``<vehicle>``; a missing attribute is named."""
+    """(id, lane id, lane position m, speed m/s) of one ``<vehicle>``; a missing or non-numeric attribute is
+    named with the vehicle and the time."""
     a = v.attrib
     if missing := [name for name in _VEHICLE_ATTRIBUTES if name not in a]:
         raise ValueError(f"fcd: {path}: a <vehicle> at time {time} lacks the attribute(s) {missing}; need "
                          f"{list(_VEHICLE_ATTRIBUTES)} (SUMO's --fcd-output writes them)")
     if "_" not in a["lane"]:
         raise ValueError(f"fcd: {path}: lane {a['lane']!r} at time {time} is not '<edge>_<index>'")
-    return a["id"], a["lane"], float(a["pos"]), float(a["speed"])
+    pos, speed = (_number(a[name], f"vehicle {a['id']!r} at time {time}: {name}", path) for name in ("pos", "speed"))
+    return a["id"], a["lane"], pos, speed
 
 
 def _parse(path: Path) -> tuple[np.ndarray, list[list[tuple[str, str, float, float]]]]:
@@ -50,7 +68,7 @@ def _parse(path: Path) -> tuple[np.ndarray, list[list[tuple[str, str, float, flo
         with opener(path, "rb") as source:
             for _, elem in ET.iterparse(source, events=("end",)):
                 if elem.tag == "timestep":
-                    times.append(float(elem.get("time", "nan")))
+                    times.append(_number(elem.get("time"), f"the time of <timestep> {len(times) + 1}", path))
                     steps.append([_vehicle(v, elem.get("time"), path) for v in elem.iter("vehicle")])
                     elem.clear()
     except (ET.ParseError, gzip.BadGzipFile, EOFError) as exc:
@@ -60,25 +78,37 @@ def _parse(path: Path) -> tuple[np.ndarray, list[list[tuple[str, str, float, flo
     return np.asarray(times), steps
 
 
-def _time_step(times: np.ndarray, path: Path) -> float:
+def _time_step(times: np.ndarray, path: Path, env: EnvConfig) -> float:
+    """The FCD file's step (s): evenly spaced, and the step the policy was trained with (``env``)."""
     dt = np.diff(times)
-    if not np.all(np.isfinite(dt)) or dt.min() <= 0 or np.ptp(dt) > 1e-6:
+    if dt.min() <= 0 or np.ptp(dt) > _STEP_TOLERANCE_S:
         raise ValueError(f"fcd: {path} must have evenly spaced time steps (found steps {np.unique(dt.round(6))[:5]})")
+    if abs(dt[0] - env.step_length_s) > _STEP_TOLERANCE_S:
+        raise ValueError(f"fcd: {path} has time steps of {dt[0]:g} s, but the policy was trained with steps of "
+                         f"{env.step_length_s:g} s (its config.env.step_length_s): the observed accelerations would "
+                         f"not be comparable; run SUMO with --step-length {env.step_length_s:g}")
     return float(dt[0])
 
 
-def read_fcd(path: str | Path, net: str | Path, v_target_mps: float = 3.5, v_max_mps: float | None = None,
-             vehicle_length_m: float = 5.0, safety: SafetyConfig | None = None) -> tuple[pd.DataFrame, TrajectoryMeta]:
-    """The trajectory table (episode 0, truth unknown) and its metadata from an FCD file on ring ``net``."""
+def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_target_mps: float | None = None,
+             v_max_mps: float | None = None, vehicle_length_m: float = 5.0) -> tuple[pd.DataFrame, TrajectoryMeta]:
+    """The trajectory table (episode 0, truth unknown) and its metadata from an FCD file on ring ``net``.
+
+    ``env``: the env the policy was trained in (module docstring; None: the defaults); ``v_target_mps``: the v*
+    every vehicle is given (default: ``env``'s); ``v_max_mps``: default the fastest lane of ``net``.
+    """
     path, net = Path(path), Path(net)
+    env = env or EnvConfig()
     for p in (path, net):
         if not p.exists():
             raise ValueError(f"fcd: file not found: {p}")
+    v_target_mps = env.v_target_mps if v_target_mps is None else v_target_mps
     if not (np.isfinite(v_target_mps) and v_target_mps > 0):
         raise ValueError(f"target velocity: need a speed > 0 m/s, got {v_target_mps}")
     geometry = RingGeometry.from_net(net)
+    sensing_range_m = env.sensing_range_m or geometry.length_m
     times, steps = _parse(path)
-    dt = _time_step(times, path)
+    dt = _time_step(times, path, env)
     ids = sorted({v[0] for step in steps for v in step})
     index = {vid: i for i, vid in enumerate(ids)}
     if v_max_mps is None:
@@ -100,14 +130,12 @@ def read_fcd(path: str | Path, net: str | Path, v_target_mps: float = 3.5, v_max
         pos = geometry.ring_position(list(edges), np.array([v[2] for v in step]))
         obs[t, rows], who = ring_neighbours(pos, np.array(lanes, dtype=np.int64), np.array([v[3] for v in step]),
                                             np.full(len(step), vehicle_length_m), geometry.length_m,
-                                            geometry.n_lanes, geometry.length_m)
+                                            geometry.n_lanes, sensing_range_m)
         neighbours[t, rows] = np.where(who >= 0, rows[who], -1)
-    safety = safety or SafetyConfig()
-    reward = RewardConfig()
-    meta = TrajectoryMeta(dt_s=dt, v_max_mps=float(v_max_mps), sensing_range_m=geometry.length_m,
-                          n_lanes=geometry.n_lanes, a_min_mps2=reward.a_min_mps2, a_max_mps2=reward.a_max_mps2,
-                          character_space=CharacterSpace(), safety=asdict(safety) if safety.enabled else None,
-                          source="fcd", scenario=str(net))
+    meta = TrajectoryMeta(dt_s=dt, v_max_mps=float(v_max_mps), sensing_range_m=sensing_range_m,
+                          n_lanes=geometry.n_lanes, a_min_mps2=env.reward.a_min_mps2, a_max_mps2=env.reward.a_max_mps2,
+                          character_space=env.character_space,
+                          safety=asdict(env.safety) if env.safety.enabled else None, source="fcd", scenario=str(net))
     n = len(ids)
     rec = Recording(vehicle_ids=ids, is_agent=np.zeros(n, dtype=bool), characters=np.full((n, 3), np.nan),
                     v_target_mps=np.full(n, v_target_mps), obs_phys=obs, proto=np.full((len(times) - 1, n, 2), np.nan),

@@ -257,20 +257,21 @@ def add_observed_actions(df: pd.DataFrame, dt_s: float) -> pd.DataFrame:
     return out.reset_index(drop=True)
 
 
-def _check_suffix(path: Path) -> str:
+def _check_suffix(path: Path, suffixes: tuple[str, ...] = SUFFIXES, label: str = "trajectory path") -> str:
+    """The lower-case suffix of ``path`` if it is one of ``suffixes``; else a ValueError naming ``label``."""
     suffix = path.suffix.lower()
-    if suffix not in SUFFIXES:
-        raise ValueError(f"trajectory path {str(path)!r}: suffix must be one of {SUFFIXES}, got {suffix!r}")
+    if suffix not in suffixes:
+        raise ValueError(f"{label} {str(path)!r}: suffix must be one of {suffixes}, got {suffix!r}")
     return suffix
 
 
-def check_output_path(path: str | os.PathLike[str]) -> Path:
-    """``path`` if trajectories can be written there (a known suffix, no file where a folder must be): checked
-    before a long recording, not after it."""
+def check_output_path(path: str | os.PathLike[str], suffixes: tuple[str, ...] = SUFFIXES) -> Path:
+    """``path`` if a file ending in one of ``suffixes`` (default: the trajectory files') can be written there (no
+    folder in its place, no file where a folder must be): checked before a long job, not after it."""
     target = Path(path)
-    _check_suffix(target)
     if target.is_dir():
-        raise ValueError(f"out: {target} is a folder; give a file name ending in {SUFFIXES}")
+        raise ValueError(f"out: {target} is a folder; give a file name ending in {' or '.join(suffixes)}")
+    _check_suffix(target, suffixes, "out:")
     if blocking := next((p for p in target.parents if p.exists() and not p.is_dir()), None):
         raise ValueError(f"out: {blocking} is a file, so {target} cannot be written")
     return target
