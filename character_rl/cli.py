@@ -124,9 +124,12 @@ def _behaviour(args: argparse.Namespace) -> int:
 def _rollout(args: argparse.Namespace) -> int:
     from character_rl.pipeline import RolloutSpec, load_policy, policy_env_config, rollout_to_file
 
-    policy = load_policy(args.policy)
-    env = policy_env_config(policy, scenario=args.scenario, n_agents=args.agents, steps=args.steps)
     chars = None if args.characters == "random" else args.characters
+    if chars is not None and args.agents is not None:
+        raise ValueError("--agents: a characters file sets the learning agents (one per row); give one or the other")
+    policy = load_policy(args.policy)
+    env = policy_env_config(policy, scenario=args.scenario, n_agents=DEFAULT_AGENTS if args.agents is None else args.agents,
+                            steps=args.steps)
     spec = RolloutSpec(episodes=args.episodes, steps=args.steps, characters_file=chars, noise_std=args.noise,
                        seed=args.seed)
     path = rollout_to_file(policy, env, spec, args.out)
@@ -185,7 +188,8 @@ def _accuracy(args: argparse.Namespace) -> int:
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
     smoother = _smoother_config(args)
-    config = AccuracyConfig(episodes=args.episodes, noise_episodes=min(args.noise_episodes, args.episodes),
+    noise_episodes = min(DEFAULT_NOISE_EPISODES, args.episodes) if args.noise_episodes is None else args.noise_episodes
+    config = AccuracyConfig(episodes=args.episodes, noise_episodes=noise_episodes,
                             steps=args.steps, noise_levels=tuple(args.noise), seed=args.seed,
                             estimator=_estimator_config(args, smoother is not None and not smoother.scene),
                             smoother=smoother)
@@ -195,6 +199,8 @@ def _accuracy(args: argparse.Namespace) -> int:
     return 0
 
 
+DEFAULT_AGENTS = 21  # rollout: the paper's scene
+DEFAULT_NOISE_EPISODES = 3  # accuracy: episodes in the noise table
 _ESTIMATOR_OPTIONS: tuple[tuple[str, type], ...] = (
     ("lr", float), ("iterations", int), ("window", int), ("sigma", float), ("restarts", int), ("start_grid", int),
     ("cap_margin_std", float),
@@ -231,7 +237,9 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
     r.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
     r.add_argument("--characters", default="random", help="CSV vehicle_id,c1,c2,c3,v_target, or 'random'")
-    r.add_argument("--agents", type=int, default=21, help="learning agents with random characters (default 21)")
+    r.add_argument("--agents", type=int, default=None,
+                   help=f"learning agents with random characters (default {DEFAULT_AGENTS}; "
+                        "not with a characters file)")
     r.add_argument("--episodes", type=int, default=1)
     r.add_argument("--steps", type=int, default=3000)
     r.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on the scaled observations")
@@ -257,7 +265,9 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
     a.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
     a.add_argument("--episodes", type=int, default=10, help="episodes with random characters (default 10)")
-    a.add_argument("--noise-episodes", type=int, default=3, help="of those, how many enter the noise table")
+    a.add_argument("--noise-episodes", type=int, default=None,
+                   help=f"of those, how many enter the noise table (default {DEFAULT_NOISE_EPISODES}, "
+                        "at most --episodes)")
     a.add_argument("--steps", type=int, default=3000,
                    help="steps per episode (default 3000: the paper's N = 3000 samples per agent)")
     a.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.01, 0.05, 0.1, 0.2, 0.3],

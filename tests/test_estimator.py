@@ -242,6 +242,8 @@ def test_estimator_leaves_the_actor_as_it_was_and_rejects_bad_config() -> None:
         EstimatorConfig(lr=-1.0)
     with pytest.raises(ValueError, match=r"estimator\.start_grid"):
         EstimatorConfig(start_grid=-1)
+    with pytest.raises(ValueError, match=r"estimator\.start_grid must be an integer in \[0, 10\]"):
+        EstimatorConfig(start_grid=50)  # 125,000 NLL evaluations before the first step
     with pytest.raises(ValueError, match=r"estimator\.cap_margin_std"):
         EstimatorConfig(cap_margin_std=-0.5)
 

@@ -233,6 +233,17 @@ def test_bad_inputs_give_clear_errors_and_no_csv(trajectories: Path, policy_file
                   out, "policy")
 
 
+def test_options_that_would_be_ignored_are_refused(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    chars = tmp_path / "chars.csv"
+    chars.write_text("vehicle_id,c1,c2,c3,v_target\nme,1,1,1,3.5\n")
+    out = tmp_path / "t.parquet"
+    assert main(["rollout", "--characters", str(chars), "--agents", "5", "--out", str(out)]) == 2
+    assert "--agents: a characters file sets the learning agents" in capsys.readouterr().err
+    assert main(["accuracy", "--episodes", "2", "--noise-episodes", "5", "--out", str(tmp_path / "acc")]) == 2
+    assert "accuracy.noise_episodes (5) must not exceed episodes (2)" in capsys.readouterr().err
+    assert not out.exists() and not (tmp_path / "acc").exists()
+
+
 def test_infer_checks_its_output_path_before_any_work(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     for out, needle in ((tmp_path, "is a folder; give a file name ending in .csv"),
                         (tmp_path / "characters.parquet", "suffix must be one of ('.csv',)")):

@@ -106,6 +106,10 @@ PAPER_WINDOW = 3000  # the paper's N (appendix C.2): samples per vehicle when no
 _SHORT_NAMED = 3  # the shortest vehicles a too-short-for-the-window error names
 
 
+MAX_START_GRID = 10
+"""At most 10^3 grid points to start from (the default 4^3 = 64 already costs about as much as 64 Adam steps)."""
+
+
 @dataclass(frozen=True)
 class EstimatorConfig:
     """Knobs of the estimate. ``lr`` is in scaled character units (C maps to [-1, 1] per component).
@@ -146,8 +150,9 @@ class EstimatorConfig:
     def __post_init__(self) -> None:
         positive = ("lr", "lr_final", "sigma", "tol")
         at_least_one = ("iterations", "window", "min_samples", "restarts", "patience")
-        if int(self.start_grid) != self.start_grid or self.start_grid < 0:
-            raise ValueError(f"estimator.start_grid must be an integer >= 0, got {self.start_grid}")
+        if int(self.start_grid) != self.start_grid or not 0 <= self.start_grid <= MAX_START_GRID:
+            raise ValueError(f"estimator.start_grid must be an integer in [0, {MAX_START_GRID}] (a grid of "
+                             f"start_grid^3 points, each one NLL evaluation on every sample), got {self.start_grid}")
         for name in positive:
             if not 0 < getattr(self, name) < math.inf:
                 raise ValueError(f"estimator.{name} must be a finite number > 0, got {getattr(self, name)}")
