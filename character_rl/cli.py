@@ -128,8 +128,8 @@ def _rollout(args: argparse.Namespace) -> int:
     if chars is not None and args.agents is not None:
         raise ValueError("--agents: a characters file sets the learning agents (one per row); give one or the other")
     policy = load_policy(args.policy)
-    env = policy_env_config(policy, scenario=args.scenario, n_agents=DEFAULT_AGENTS if args.agents is None else args.agents,
-                            steps=args.steps)
+    agents = DEFAULT_AGENTS if args.agents is None else args.agents
+    env = policy_env_config(policy, scenario=args.scenario, n_agents=agents, steps=args.steps)
     spec = RolloutSpec(episodes=args.episodes, steps=args.steps, characters_file=chars, noise_std=args.noise,
                        seed=args.seed)
     path = rollout_to_file(policy, env, spec, args.out)
