@@ -210,9 +210,13 @@ def read_any_trajectories(path: str | Path, net: str | Path | None = None, v_tar
     if given := [name for name, value in (("--net", net), ("--target-velocity", v_target_mps)) if value is not None]:
         raise ValueError(f"{'/'.join(given)}: only for SUMO FCD input (.xml, .xml.gz); {path} is a trajectory table, "
                          "which carries its own network facts and v_target_mps: leave them out")
-    from character_rl.inference.schema import read_trajectories
+    from character_rl.inference.schema import check_step_length, read_trajectories
 
-    return read_trajectories(path)
+    df, meta = read_trajectories(path)
+    if policy is not None:
+        step = policy_env_config(policy).step_length_s
+        check_step_length(meta.dt_s, step, f"trajectories: {path}", f"record them with a step of {step:g} s")
+    return df, meta
 
 
 def write_csv(df: pd.DataFrame, path: str | Path) -> Path:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import gzip
 import re
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import numpy as np
@@ -216,6 +216,11 @@ def test_bad_inputs_give_clear_errors_and_no_csv(trajectories: Path, policy_file
     _expect_error(capsys, [*base, "--window", "500", "--trajectories", str(trajectories)], out,
                   "trajectory shorter than the window: estimator.window (--window) = 500 samples per vehicle, but 6 "
                   "of 6 target vehicle(s) have fewer (")
+    # a table recorded with another time step than the policy's
+    coarse = tmp_path / "coarse.parquet"
+    write_trajectories(df, replace(meta, dt_s=1.0), coarse)
+    _expect_error(capsys, [*base, "--trajectories", str(coarse)], out,
+                  "has time steps of 1 s, but the policy was trained with steps of 0.1 s")
     # FCD-only options with a trajectory table
     for option in (["--net", "ring.net.xml"], ["--target-velocity", "4"]):
         _expect_error(capsys, [*base, *option, "--trajectories", str(trajectories)], out,

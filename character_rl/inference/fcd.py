@@ -26,12 +26,11 @@ import pandas as pd
 from character_rl.env.core import EnvConfig
 from character_rl.env.observation import ring_neighbours
 from character_rl.inference.record import recording_frame
-from character_rl.inference.schema import TrajectoryMeta, validate_trajectories
+from character_rl.inference.schema import STEP_TOLERANCE_S, TrajectoryMeta, check_step_length, validate_trajectories
 from character_rl.rl.rollout import Recording
 from character_rl.scenario.ring import RingGeometry
 
 _VEHICLE_ATTRIBUTES = ("id", "lane", "pos", "speed")
-_STEP_TOLERANCE_S = 1e-6  # how far the FCD file's step may be from the policy's
 
 
 def _number(text: str | None, what: str, path: Path) -> float:
@@ -81,12 +80,10 @@ def _parse(path: Path) -> tuple[np.ndarray, list[list[tuple[str, str, float, flo
 def _time_step(times: np.ndarray, path: Path, env: EnvConfig) -> float:
     """The FCD file's step (s): evenly spaced, and the step the policy was trained with (``env``)."""
     dt = np.diff(times)
-    if dt.min() <= 0 or np.ptp(dt) > _STEP_TOLERANCE_S:
+    if dt.min() <= 0 or np.ptp(dt) > STEP_TOLERANCE_S:
         raise ValueError(f"fcd: {path} must have evenly spaced time steps (found steps {np.unique(dt.round(6))[:5]})")
-    if abs(dt[0] - env.step_length_s) > _STEP_TOLERANCE_S:
-        raise ValueError(f"fcd: {path} has time steps of {dt[0]:g} s, but the policy was trained with steps of "
-                         f"{env.step_length_s:g} s (its config.env.step_length_s): the observed accelerations would "
-                         f"not be comparable; run SUMO with --step-length {env.step_length_s:g}")
+    check_step_length(float(dt[0]), env.step_length_s, f"fcd: {path}",
+                      f"run SUMO with --step-length {env.step_length_s:g}")
     return float(dt[0])
 
 

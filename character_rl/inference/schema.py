@@ -257,6 +257,20 @@ def add_observed_actions(df: pd.DataFrame, dt_s: float) -> pd.DataFrame:
     return out.reset_index(drop=True)
 
 
+STEP_TOLERANCE_S = 1e-6
+"""How far a recording's time step may be from the policy's (s)."""
+
+
+def check_step_length(dt_s: float, policy_step_s: float, where: str, fix: str) -> None:
+    """A recording with time step ``dt_s`` observed through a policy trained with steps of ``policy_step_s``: the
+    observed accelerations (speed differences over dt) are only comparable when the two agree. ``where`` names
+    the recording, ``fix`` says how to make one that fits."""
+    if abs(dt_s - policy_step_s) > STEP_TOLERANCE_S:
+        raise ValueError(f"{where} has time steps of {dt_s:g} s, but the policy was trained with steps of "
+                         f"{policy_step_s:g} s (its config.env.step_length_s): the observed accelerations would "
+                         f"not be comparable; {fix}")
+
+
 def _check_suffix(path: Path, suffixes: tuple[str, ...] = SUFFIXES, label: str = "trajectory path") -> str:
     """The lower-case suffix of ``path`` if it is one of ``suffixes``; else a ValueError naming ``label``."""
     suffix = path.suffix.lower()
