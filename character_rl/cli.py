@@ -75,9 +75,8 @@ def _train(args: argparse.Namespace) -> int:
     finally:
         trainer.close()
     print(f"run folder: {args.out}")
-    signum = trainer.stop_signal
-    if signum is not None and trainer.env_step < config.total_env_steps:
-        return 128 + signum  # the shell's exit code for a stop by that signal
+    if trainer.stop_signal is not None and not trainer.finished:
+        return 128 + trainer.stop_signal  # the shell's exit code for a stop by that signal
     return 0
 
 
@@ -162,7 +161,8 @@ def _infer(args: argparse.Namespace) -> int:
 
         per_vehicle = not pools_scene(df, config)
         if config.scene and per_vehicle:
-            print("note: the trajectories do not name the neighbours (nb_* columns): each vehicle is smoothed alone")
+            print("note: the trajectories do not name the neighbours (nb_* columns): each vehicle is smoothed alone, "
+                  "and its capped accelerations get the per-vehicle cap margin (docs/inference.md)")
         smoother = functools.partial(smooth_trajectories, config=config)
     table = infer_characters(policy, df, meta, _estimator_config(args, per_vehicle), smoother=smoother)
     path = write_csv(table, args.out)

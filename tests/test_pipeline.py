@@ -25,6 +25,7 @@ from character_rl.pipeline import policy_env_config, read_any_trajectories, read
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
 from character_rl.scenario.files import read_scenario
+from character_rl.scenario.ring import RingSpec, build_ring
 from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 from character_rl.sim.session import SumoSession
 
@@ -118,6 +119,12 @@ def test_fcd_from_a_real_sumo_run_gives_every_vehicle_an_estimate(fcd_run: tuple
     packed = tmp_path / "fcd.xml.gz"
     packed.write_bytes(gzip.compress(fcd.read_bytes()))
     pd.testing.assert_frame_equal(read_fcd(packed, net)[0], df)
+    shouting = tmp_path / "FCD.XML.GZ"
+    shouting.write_bytes(packed.read_bytes())
+    pd.testing.assert_frame_equal(read_fcd(shouting, net)[0], df)
+    faster = build_ring(RingSpec(speed_limit_mps=13.9), tmp_path / "fast_ring")
+    with pytest.raises(ValueError, match=r"speed limit of 13.9 m/s, but the policy was trained with v_max = 10 m/s"):
+        read_fcd(fcd, next(faster.glob("*.net.xml")))
     no_speed = tmp_path / "no_speed.xml"
     no_speed.write_text(re.sub(r' speed="[^"]*"', "", fcd.read_text()))
     with pytest.raises(ValueError, match=r"lacks the attribute\(s\) \['speed'\]"):

@@ -46,6 +46,13 @@ def interrupt_at(trainer: Trainer, steps: set[int], signum: int = signal.SIGINT)
     trainer._act = act_and_interrupt  # type: ignore[method-assign]
 
 
+def tensorboard_scalars(run: Path, tag: str) -> list[tuple[int, float]]:
+    """(step, value) of every event of ``tag`` in the run's TensorBoard folder (skips without TensorBoard)."""
+    accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
+    events = accumulator.EventAccumulator(str(run / "tensorboard")).Reload()
+    return [(e.step, e.value) for e in events.Scalars(tag)]
+
+
 def _weights(policy: Policy) -> torch.Tensor:
     return torch.cat([p.detach().flatten() for p in policy.actor.parameters()])
 
@@ -73,12 +80,9 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     provenance = json.loads((run / "provenance.json").read_text())
     assert provenance["seed"] == 3 and provenance["env_steps"] == 120 and "torch" in provenance["versions"]
     assert provenance["git_commit"] == "commit-at-start"  # the code the run started from
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    events = EventAccumulator(str(run / "tensorboard")).Reload()
-    returns = events.Scalars("train/return_per_agent")
-    assert [e.step for e in returns] == [40, 80, 120]
-    assert [e.value for e in returns] == pytest.approx([float(r["return_per_agent"]) for r in rows])
+    returns = tensorboard_scalars(run, "train/return_per_agent")
+    assert [step for step, _ in returns] == [40, 80, 120]
+    assert [value for _, value in returns] == pytest.approx([float(r["return_per_agent"]) for r in rows])
 
 
 def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) -> None:
@@ -107,6 +111,7 @@ def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) 
     assert torch.equal(expected, got)
     rows = list(csv.DictReader((tmp_path / "resumed" / "metrics.csv").open()))
     assert [float(r["env_step"]) for r in rows] == [40, 80, 120]
+    assert [step for step, _ in tensorboard_scalars(tmp_path / "resumed", "train/episode")] == [40, 80, 120]
     provenance = json.loads((tmp_path / "resumed" / "provenance.json").read_text())
     assert provenance["actor_average"] == {"from_env_step": 60, "updates": straight.n_averaged}
 
@@ -128,6 +133,17 @@ def test_a_second_signal_stops_at_once_and_the_run_resumes(tmp_path: Path, capsy
     rows = list(csv.DictReader((tmp_path / "run" / "metrics.csv").open()))
     # the cut episode (1) is not replayed: the resumed run plays episode 2 from its start
     assert [int(float(r["episode"])) for r in rows] == [0, 2] and second.env_step == 120
+
+
+def test_a_signal_during_the_time_limits_last_episode_still_lets_it_end(tmp_path: Path) -> None:
+    trainer = Trainer(tiny_config(max_wall_minutes=1e-9), tmp_path / "run", progress=False)  # out of time at once
+    interrupt_at(trainer, {10})
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    assert trainer.env_step == 40 and trainer.finished  # the first signal waits for the episode's end, as ever
+    assert (tmp_path / "run" / "policy.pt").exists()  # a finished (timed-out) run saves its policy
 
 
 def test_actor_average_is_the_running_mean_of_the_weights(tmp_path: Path) -> None:

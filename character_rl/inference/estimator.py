@@ -168,8 +168,9 @@ class EstimatorConfig:
             if not 0 <= getattr(self, name) < math.inf:
                 raise ValueError(f"estimator.{name} must be a finite number >= 0, got {getattr(self, name)}")
         if self.min_samples > self.samples_per_vehicle:
-            raise ValueError(f"estimator.min_samples ({self.min_samples}) must not exceed estimator.window "
-                             f"({self.samples_per_vehicle})")
+            raise ValueError(f"estimator.min_samples ({self.min_samples}) must not exceed the samples per vehicle "
+                             f"({self.samples_per_vehicle}: estimator.window, --window, or the paper's "
+                             f"{PAPER_WINDOW} when it is not given)")
 
     @property
     def samples_per_vehicle(self) -> int:

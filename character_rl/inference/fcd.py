@@ -62,7 +62,7 @@ def _parse(path: Path) -> tuple[np.ndarray, list[list[tuple[str, str, float, flo
     compressed."""
     times: list[float] = []
     steps: list[list[tuple[str, str, float, float]]] = []
-    opener = gzip.open if path.name.endswith(".gz") else open
+    opener = gzip.open if path.name.lower().endswith(".gz") else open
     try:
         with opener(path, "rb") as source:
             for _, elem in ET.iterparse(source, events=("end",)):
@@ -87,13 +87,25 @@ def _time_step(times: np.ndarray, path: Path, env: EnvConfig) -> float:
     return float(dt[0])
 
 
+def _speed_scale(net: Path, env: EnvConfig) -> float:
+    """``env``'s speed scale v_max (m/s), checked against the fastest lane of ring ``net``."""
+    import sumolib
+
+    limit = max(lane.getSpeed() for e in sumolib.net.readNet(str(net)).getEdges() for lane in e.getLanes())
+    if abs(limit - env.v_max_mps) > 1e-6:
+        raise ValueError(f"fcd: {net} has a speed limit of {limit:g} m/s, but the policy was trained with "
+                         f"v_max = {env.v_max_mps:g} m/s (its config.env.v_max_mps, the scale of its speed inputs "
+                         f"and the observer's speed cap); build the ring with --speed-limit {env.v_max_mps:g}")
+    return env.v_max_mps
+
+
 def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_target_mps: float | None = None,
-             v_max_mps: float | None = None, vehicle_length_m: float = 5.0) -> tuple[pd.DataFrame, TrajectoryMeta]:
+             vehicle_length_m: float = 5.0) -> tuple[pd.DataFrame, TrajectoryMeta]:
     """The trajectory table (episode 0, truth unknown) and its metadata from an FCD file on ring ``net``.
 
-    ``env``: the env the policy was trained in (module docstring; None: the defaults); ``v_target_mps``: the v*
-    every vehicle is given (default: ``env``'s); ``v_max_mps``: default the fastest lane of ``net``.
-    """
+    ``env``: the env the policy was trained in (module docstring; None: the defaults), whose speed scale v_max
+    must be the speed limit of ``net`` (the policy's inputs are speeds over it, and the observer caps speeds at
+    it); ``v_target_mps``: the v* every vehicle is given (default: ``env``'s)."""
     path, net = Path(path), Path(net)
     env = env or EnvConfig()
     for p in (path, net):
@@ -103,15 +115,12 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
     if not (np.isfinite(v_target_mps) and v_target_mps > 0):
         raise ValueError(f"target velocity: need a speed > 0 m/s, got {v_target_mps}")
     geometry = RingGeometry.from_net(net)
+    v_max_mps = _speed_scale(net, env)
     sensing_range_m = env.sensing_range_m or geometry.length_m
     times, steps = _parse(path)
     dt = _time_step(times, path, env)
     ids = sorted({v[0] for step in steps for v in step})
     index = {vid: i for i, vid in enumerate(ids)}
-    if v_max_mps is None:
-        import sumolib
-
-        v_max_mps = max(lane.getSpeed() for e in sumolib.net.readNet(str(net)).getEdges() for lane in e.getLanes())
     obs = np.full((len(times), len(ids), 14), np.nan)
     neighbours = np.full((len(times), len(ids), 6), -1, dtype=np.int64)
     for t, step in enumerate(steps):

@@ -6,9 +6,11 @@ scalars in ``tensorboard/`` when TensorBoard is installed: ``tensorboard --logdi
 written atomically), and at the end ``policy.pt`` + ``provenance.json``. Checkpoints are taken at the first
 episode boundary after every ``checkpoint_every`` env steps, at the end, and on SIGINT/SIGTERM. A resumed run
 continues from the last checkpoint; when that checkpoint sits on an episode boundary the resumed run is
-bit-identical to an uninterrupted one. So the first SIGINT/SIGTERM lets the running episode finish (with
-workers: until every worker is between episodes, at most one episode length) and stops there; a second one
-stops at once, and that episode's transitions are kept but it is not played to its end on resume.
+bit-identical to an uninterrupted one. So the first SIGINT/SIGTERM lets the running episode finish and stops
+there; a second one stops at once, and that episode's transitions are kept but it is not played to its end on
+resume. With workers the stop waits until every worker is between episodes, which they reach together when
+``worker_chunk_steps`` divides ``episode_steps`` (the presets: 50 into 1000 and 3000) and no episode ends early
+(every agent crashed); else it comes after one episode length and cuts the workers' running episodes.
 """
 
 from __future__ import annotations
@@ -17,10 +19,12 @@ import csv
 import json
 import os
 import platform
+import shutil
 import signal
 import subprocess
 import sys
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
@@ -34,7 +38,7 @@ from character_rl.atomic import atomic_output
 from character_rl.config import from_dict, to_dict
 from character_rl.env.core import EnvConfig
 from character_rl.paths import REPO_DIR
-from character_rl.rl.collect import EpisodeRunner, ProcessWorker, Transitions, WorkerFactory, explore
+from character_rl.rl.collect import EpisodeRunner, ProcessWorker, Transitions, Worker, WorkerFactory, explore
 from character_rl.rl.policy import Policy, save_atomic
 from character_rl.rl.replay import ReplayBuffer
 from character_rl.rl.td3 import TD3, TD3Config
@@ -194,6 +198,12 @@ def _tensorboard_writer(log_dir: Path, keep_until_step: int | None) -> Any:
         from torch.utils.tensorboard import SummaryWriter
     except ImportError:
         return None
+    except Exception as exc:  # a broken install (protobuf, say) must not stop a training run
+        warnings.warn(f"TensorBoard is installed but cannot be loaded ({exc}); metrics go to the CSV only",
+                      stacklevel=2)
+        return None
+    if keep_until_step is None:
+        shutil.rmtree(log_dir, ignore_errors=True)  # a fresh run: events of an earlier one in this folder go
     purge = None if keep_until_step is None else keep_until_step + 1
     return SummaryWriter(str(log_dir), purge_step=purge)
 
@@ -226,9 +236,10 @@ class Trainer:
         self._updates_owed = 0.0
         self.actor_average: torch.Tensor | None = None  # running mean of the actor's flat weights
         self.n_averaged = 0
-        self._stop_requested_at: int | None = None  # env step of the first SIGINT/SIGTERM
-        self._stop_now = False  # a second signal: stop without waiting for the episode to end
-        self.stop_signal: int | None = None  # the signal that stopped the run, if one did
+        self._stop_from: int | None = None  # env step at which a stop was asked for (a signal, the time limit)
+        self._signals = 0  # SIGINT/SIGTERM received: 1 = stop at the episode's end, 2 = stop now
+        self._announced = False
+        self.stop_signal: int | None = None  # the last signal received, if any
         self._git_commit = git_commit()  # the code this process runs, whatever is committed meanwhile
         self.command = command
         ckpt = _read_checkpoint(ckpt_path) if resume else {}
@@ -237,10 +248,14 @@ class Trainer:
             raise ValueError(f"workers: the checkpoint was written with {len(states)} worker(s); resume with "
                              f"--workers {len(states)}, got {config.workers}")
         # The simulation before the buffer: a scenario SUMO refuses fails before hundreds of MiB are taken.
-        self.runner = EpisodeRunner(config.env, config.seed) if config.workers == 0 else None
-        self.workers = [worker_factory(config.env, config.seed, w + 1, self._sigma, tuple(config.td3.hidden))
-                        for w in range(config.workers)]
+        self.runner: EpisodeRunner | None = None
+        self.workers: list[Worker] = []
         try:
+            if config.workers == 0:
+                self.runner = EpisodeRunner(config.env, config.seed)
+            for w in range(config.workers):
+                self.workers.append(worker_factory(config.env, config.seed, w + 1, self._sigma,
+                                                   tuple(config.td3.hidden)))
             need = ReplayBuffer.memory_bytes(config.buffer_capacity)
             print(f"replay buffer: {config.buffer_capacity:,} transitions, {need / 2**20:,.0f} MiB")
             self.buffer = ReplayBuffer(config.buffer_capacity, seed=config.seed)
@@ -340,19 +355,17 @@ class Trainer:
         }, self.out / CHECKPOINT)
 
     def _handle_signal(self, signum: int, frame: FrameType | None) -> None:
+        """Only flags (the loop reports them): a signal may arrive while the progress bar is being written."""
         self.stop_signal = signum
-        if self._stop_requested_at is None:
-            self._stop_requested_at = self.env_step
-            tqdm.write(f"{signal.Signals(signum).name}: stopping at the end of the running episode, so that "
-                       "--resume continues exactly; send it again to stop now", file=sys.stderr)
-        else:
-            self._stop_now = True
+        self._signals += 1
+        if self._stop_from is None:
+            self._stop_from = self.env_step
 
     @property
     def _stop_due(self) -> bool:
         """With workers, whose episodes need not end together: each has played an episode length since the
-        stop was asked for (``_stop_requested_at`` set)."""
-        played = (self.env_step - (self._stop_requested_at or 0)) / max(1, len(self.workers))
+        stop was asked for (``_stop_from`` set)."""
+        played = (self.env_step - (self._stop_from or 0)) / max(1, len(self.workers))
         return self.runner is None and played >= self.config.env.episode_steps
 
     # ---- the loop ---------------------------------------------------------------------------------------
@@ -363,7 +376,7 @@ class Trainer:
         bar = tqdm(total=total, initial=self.env_step, unit="step", desc="train", disable=not self.progress,
                    smoothing=0.05)
         try:
-            while self.env_step < total and not self._stop_now:
+            while self.env_step < total and self._signals < 2:
                 t0 = time.perf_counter()
                 if self.runner is not None:
                     tr, steps = self.runner.run(self._act, 1), 1
@@ -376,9 +389,14 @@ class Trainer:
                 if self.env_step >= self.next_checkpoint and (tr.at_episode_boundary or self.runner is None):
                     self.next_checkpoint += self.config.checkpoint_every
                     self.checkpoint()
-                if self._out_of_time and self._stop_requested_at is None:
-                    self._stop_requested_at = self.env_step
-                if self._stop_requested_at is not None and (tr.at_episode_boundary or self._stop_due):
+                if self._out_of_time and self._stop_from is None:
+                    self._stop_from = self.env_step
+                if self._signals and not self._announced:
+                    self._announced = True
+                    tqdm.write(f"{signal.Signals(self.stop_signal).name}: stopping at the end of the running "
+                               "episode, so that --resume continues exactly; send it again to stop now",
+                               file=sys.stderr)
+                if self._stop_from is not None and (tr.at_episode_boundary or self._stop_due):
                     break
             self.checkpoint()
         finally:
@@ -386,12 +404,17 @@ class Trainer:
             for s, handler in old.items():
                 signal.signal(s, handler)
         policy = self.policy()
-        if self.env_step >= total or self._out_of_time:
+        if self.finished:
             policy.save(self.out / "policy.pt")
             _atomic_write_text(self.out / "provenance.json", json.dumps(policy.metadata, indent=2) + "\n")
         else:
             print(f"stopped at env step {self.env_step:,}; continue with --resume")
         return policy
+
+    @property
+    def finished(self) -> bool:
+        """The run is done: all its env steps, or its wall-time limit (then the policy is saved)."""
+        return self.env_step >= self.config.total_env_steps or self._out_of_time
 
     @property
     def _out_of_time(self) -> bool:
