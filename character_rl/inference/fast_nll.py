@@ -254,15 +254,16 @@ class ActorNLL:
 
     def _buffer(self, index: int, rows: int, width: int) -> torch.Tensor:
         """Reusable buffer ``index``, viewed as [rows x N, width], plus up to one padding row per torch thread
-        so that :func:`_product` can split it evenly (grown to a whole chunk when too small: a large tensor
-        freshly allocated each call costs page faults). The kernels never read the padding rows."""
+        so that :func:`_product` can split it evenly. Kept from call to call (a large tensor freshly allocated
+        each call costs page faults) and grown only when too small: the first call has the most rows, as the
+        optimisation's active rows only shrink (sizing it to a whole chunk instead zeroed ~1 GB per estimate at
+        21 x 3000 samples, 0.5 s of the paper budget's 6). The kernels never read the padding rows."""
         while len(self._buffers) <= index:
             self._buffers.append(torch.empty(0))
         parts = torch.get_num_threads()
         padded = -(-rows * self.n_samples // parts) * parts
         if self._buffers[index].numel() < padded * width:
-            whole = -(-self.chunk * self.n_samples // parts) * parts
-            self._buffers[index] = torch.zeros(max(padded, whole) * width)
+            self._buffers[index] = torch.zeros(padded * width)
         return self._buffers[index][:padded * width].view(padded, width)
 
     def _rows(self, u: torch.Tensor, vehicle: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
