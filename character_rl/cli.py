@@ -81,7 +81,10 @@ def _train(args: argparse.Namespace) -> int:
 
 
 def _add_train(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train", help="train the multi-character TD3 policy against SUMO traffic")
+    p = sub.add_parser("train", help="train the multi-character TD3 policy against SUMO traffic",
+                       epilog="Ctrl-C (or SIGTERM) lets the running episode end, checkpoints and exits 130 (143), so "
+                              "that --resume goes on exactly; a second Ctrl-C stops at once. Metrics: metrics.csv "
+                              "in --out, and TensorBoard events in --out/tensorboard when TensorBoard is installed.")
     p.add_argument("--preset", default=None, help="quick (default, ~30 min on 2 cores) or paper; with --resume "
                    "and neither this nor --config, the run's own config.json")
     p.add_argument("--config", default=None, help="a TOML file overriding the preset key by key")
