@@ -17,6 +17,7 @@ from character_rl.cli import main
 from character_rl.config import load_config
 from character_rl.env.core import EnvConfig
 from character_rl.rl.collect import LocalWorker, ProcessWorker
+from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
 from character_rl.rl.td3 import TD3Config
@@ -268,6 +269,22 @@ def test_any_worker_factory_stands_in_for_the_process_workers(tmp_path: Path) ->
             trainer.close()
         assert isinstance(trainer.workers[0], factory)
     assert torch.equal(weights[0], weights[1])
+
+
+def test_a_worker_process_survives_the_terminals_ctrl_c(tmp_path: Path) -> None:
+    """Ctrl-C reaches every process of the group; the worker leaves the stop to the trainer."""
+    config = tiny_config()
+    worker = ProcessWorker(config.env, config.seed, 1, (0.1, 0.1), tuple(config.td3.hidden))
+    try:
+        actor_state = Actor(config.td3.hidden).state_dict()
+        worker.submit(actor_state, 5)
+        assert len(worker.result()) == 5 * config.env.n_agents
+        os.kill(worker._proc.pid, signal.SIGINT)
+        os.kill(worker._proc.pid, signal.SIGTERM)
+        worker.submit(actor_state, 5)
+        assert len(worker.result()) == 5 * config.env.n_agents
+    finally:
+        worker.close()
 
 
 def test_a_file_that_is_not_a_checkpoint_is_named(tmp_path: Path) -> None:

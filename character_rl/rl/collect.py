@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import signal
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any, Protocol
@@ -231,7 +232,12 @@ class LocalWorker:
 def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
                  hidden: tuple[int, ...], episode_steps: int | None) -> None:
     """A worker process serving one `LocalWorker`: ``("collect", actor_state, n_steps, random_actions)`` is
-    answered with Transitions, ``("state",)`` with its state, ``("restore", state)`` restores; None stops."""
+    answered with Transitions, ``("state",)`` with its state, ``("restore", state)`` restores; None stops.
+
+    SIGINT and SIGTERM are ignored: a terminal's Ctrl-C reaches the whole process group, and the trainer, which
+    gets it too, decides when to stop (after the running episodes) and then stops its workers."""
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, signal.SIG_IGN)
     torch.set_num_threads(1)
     local = LocalWorker(config, seed, worker, sigma, hidden, episode_steps)
     try:
