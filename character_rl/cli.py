@@ -97,6 +97,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 def _behaviour(args: argparse.Namespace) -> int:
     from character_rl.analysis.behaviour import METRICS, BehaviourConfig, plot, sweep, sweep_along, trends
+    from character_rl.config import to_dict
+    from character_rl.joblog import JobLog, weights_digest
     from character_rl.pipeline import load_policy, policy_env_config, write_csv
 
     policy = load_policy(args.policy)
@@ -104,18 +106,26 @@ def _behaviour(args: argparse.Namespace) -> int:
     config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    # Every finished run is kept here: an interrupted sweep, run again with the same options, goes on after it.
+    log = JobLog(out / ".behaviour_progress.jsonl",
+                 {"config": to_dict(config), "env": to_dict(env), "along": args.along,
+                  "policy": weights_digest(policy.actor.mlp.flat)})
+    if log.done:
+        print(f"resuming: {len(log.done)} run(s) already done in {out}")
     if args.along is not None:
-        runs = sweep_along(policy.act, env, args.along, config)
+        runs = sweep_along(policy.act, env, args.along, config, log=log)
         write_csv(runs, out / "behaviour_along_runs.csv")
         plot(runs, out / "behaviour_along.png", env.v_target_mps, direction=args.along)
+        log.remove()
         print(runs.groupby("value")[list(METRICS)].agg(["mean", "std"]).round(3).to_string())
         print(f"wrote {out / 'behaviour_along_runs.csv'}, {out / 'behaviour_along.png'}")
         return 0
-    runs = sweep(policy.act, env, config)
+    runs = sweep(policy.act, env, config, log=log)
     write_csv(runs, out / "behaviour_runs.csv")
     table = trends(runs)
     write_csv(table, out / "behaviour_trends.csv")
     plot(runs, out / "behaviour.png", env.v_target_mps)
+    log.remove()
     summary = runs.groupby(["component", "value"])[["speed_mps", "follower_gap_m", "lane_changes_per_min"]]
     print(summary.mean().round(3).to_string())
     print(table.to_string(index=False))

@@ -12,6 +12,7 @@ import pytest
 from character_rl.analysis.behaviour import BehaviourConfig, plot, spearman, summarise_run, sweep_along, trends
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import OBS_DIM, OBS_INDEX
+from character_rl.joblog import JobLog
 from character_rl.rl.rollout import Recording
 
 
@@ -86,3 +87,42 @@ def test_the_sweep_needs_five_distinct_values() -> None:
         BehaviourConfig(values=(0.0, 1.0, 1.0, 1.0, 1.0))
     with pytest.raises(ValueError, match=r"seeds: need at least 3 distinct seeds per value .*, got 2"):
         BehaviourConfig(seeds=(0, 1, 1))
+
+
+def test_an_interrupted_sweep_resumes_after_its_finished_runs(default_scenario: Path, tmp_path: Path) -> None:
+    env = replace(EnvConfig(), n_agents=3)
+    config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0, 1, 2), steps=20, warmup_steps=5)
+    calls = 0
+
+    def act(x: np.ndarray) -> np.ndarray:
+        nonlocal calls
+        calls += 1
+        if calls == 4 * 20 + 3:  # in the fifth run
+            raise KeyboardInterrupt
+        return np.tile([0.3, 0.0], (len(x), 1))
+
+    path, fingerprint = tmp_path / "progress.jsonl", {"test": 1}
+    with pytest.raises(KeyboardInterrupt):
+        sweep_along(act, env, (1.0, 0.0, 0.0), config, progress=False, log=JobLog(path, fingerprint))
+    log = JobLog(path, fingerprint)
+    assert len(log.done) == 4
+    calls = -(10**6)  # no more interrupts
+    resumed = sweep_along(act, env, (1.0, 0.0, 0.0), config, progress=False, log=log)
+    assert calls == -(10**6) + 11 * 20  # only the 11 runs left were driven
+    straight = sweep_along(act, env, (1.0, 0.0, 0.0), config, progress=False)
+    pd.testing.assert_frame_equal(resumed, straight)
+
+
+def test_a_job_log_keeps_whole_lines_of_its_own_run_only(tmp_path: Path) -> None:
+    path = tmp_path / "log.jsonl"
+    log = JobLog(path, {"run": "a"})
+    log.add(JobLog.key(1), {"x": 1.5})
+    log.add(JobLog.key(2), {"x": float("nan")})
+    with path.open("a") as f:
+        f.write('{"key": "[3]", "row": {"x"')  # an append cut short
+    again = JobLog(path, {"run": "a"})
+    assert list(again.done) == [JobLog.key(1), JobLog.key(2)] and np.isnan(again.done[JobLog.key(2)]["x"])
+    assert JobLog(path, {"run": "b"}).done == {}  # other settings: started over
+    assert JobLog(path, {"run": "a"}).done == {}
+    JobLog(path, {"run": "a"}).remove()
+    assert not path.exists()

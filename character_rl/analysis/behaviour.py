@@ -20,6 +20,7 @@ from tqdm import tqdm
 from character_rl.atomic import save_figure
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import OBS_INDEX
+from character_rl.joblog import JobLog
 from character_rl.rl.rollout import ActFn, Recording, drive
 
 METRICS = ("speed_mps", "follower_gap_m", "lane_changes_per_min")
@@ -70,36 +71,46 @@ def summarise_run(rec: Recording, sensing_range_m: float, warmup_steps: int) -> 
 
 
 def _run(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[tuple[dict[str, float], np.ndarray, int]],
-         progress: bool) -> pd.DataFrame:
+         progress: bool, log: JobLog | None) -> pd.DataFrame:
     """One row per job ``(labels, c [3], seed)``: the labels and the summary of one episode in which every
-    learning agent has the character c."""
+    learning agent has the character c. Jobs already in ``log`` are taken from it, new ones added to it."""
     env = replace(env, episode_steps=config.steps)
-    core = RingTraffic(env)
-    rows = []
-    try:
-        for labels, c, seed in tqdm(jobs, desc="behaviour sweep", unit="run", disable=not progress):
-            chars = np.tile(c, (env.n_agents, 1))
-            rec = drive(env, act, chars, np.full(env.n_agents, env.v_target_mps), seed, config.steps, core=core)
-            rows.append({**labels, "seed": seed, **summarise_run(rec, core.sensing_range_m, config.warmup_steps)})
-    finally:
-        core.close()
-    return pd.DataFrame(rows)
+    done = {} if log is None else log.done
+    keys = [JobLog.key(labels, seed) for labels, _, seed in jobs]
+    todo = [(key, job) for key, job in zip(keys, jobs, strict=True) if key not in done]
+    if todo:
+        core = RingTraffic(env)
+        try:
+            for key, (labels, c, seed) in tqdm(todo, desc="behaviour sweep", unit="run", disable=not progress,
+                                               initial=len(jobs) - len(todo), total=len(jobs)):
+                chars = np.tile(c, (env.n_agents, 1))
+                rec = drive(env, act, chars, np.full(env.n_agents, env.v_target_mps), seed, config.steps, core=core)
+                row = {**labels, "seed": seed, **summarise_run(rec, core.sensing_range_m, config.warmup_steps)}
+                done[key] = row
+                if log is not None:
+                    log.add(key, row)
+        finally:
+            core.close()
+    return pd.DataFrame([done[key] for key in keys])
 
 
-def sweep(act: ActFn, env: EnvConfig, config: BehaviourConfig, progress: bool = True) -> pd.DataFrame:
-    """One row per (component, value, seed) with the run's summary (c = value * e_k)."""
+def sweep(act: ActFn, env: EnvConfig, config: BehaviourConfig, progress: bool = True,
+          log: JobLog | None = None) -> pd.DataFrame:
+    """One row per (component, value, seed) with the run's summary (c = value * e_k); with ``log``, runs
+    finished before an interrupt are taken from it and each new one is added as it ends."""
     space = env.character_space
     if bad := [v for v in config.values if not space.contains(v * np.eye(3)).all()]:
         raise ValueError(f"values: value * e_k must lie inside C = [{list(space.low)}, {list(space.high)}] for "
                          f"k = 1, 2, 3; these do not: {bad}")
     jobs = [({"component": k, "value": v}, v * np.eye(3)[k - 1], s)
             for k in (1, 2, 3) for v in config.values for s in config.seeds]
-    return _run(act, env, config, jobs, progress)
+    return _run(act, env, config, jobs, progress, log)
 
 
 def sweep_along(act: ActFn, env: EnvConfig, direction: Sequence[float], config: BehaviourConfig,
-                progress: bool = True) -> pd.DataFrame:
-    """One row per (value, seed) with the run's summary, for c = value * ``direction`` (a ray through C).
+                progress: bool = True, log: JobLog | None = None) -> pd.DataFrame:
+    """One row per (value, seed) with the run's summary, for c = value * ``direction`` (a ray through C); ``log``
+    as for :func:`sweep`.
 
     Along a ray the reward changes only by its scale, R(alpha c) = alpha (c . R_terms) + r_fail, so the
     best behaviour changes only as much as the weight of r_fail relative to the rest does (SPEC §8).
@@ -114,7 +125,7 @@ def sweep_along(act: ActFn, env: EnvConfig, direction: Sequence[float], config: 
                          f"{list(direction)} x {max(config.values, key=abs):g} does not")
     jobs = [({"value": v, "c1": c[0], "c2": c[1], "c3": c[2]}, c, s)
             for v, c in zip(config.values, chars, strict=True) for s in config.seeds]
-    return _run(act, env, config, jobs, progress)
+    return _run(act, env, config, jobs, progress, log)
 
 
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
