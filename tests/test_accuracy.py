@@ -12,6 +12,7 @@ import pandas as pd
 import pytest
 import torch
 
+import character_rl.analysis.accuracy as accuracy_module
 from character_rl.analysis.accuracy import (
     FILES,
     PAPER_TABLE1,
@@ -234,3 +235,29 @@ def test_recorded_episodes_are_those_of_record_rollouts_with_the_same_seed() -> 
 def test_contour_agent_beyond_the_agents_is_refused_before_any_work(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"accuracy\.contour_agent"):
         run_accuracy(random_policy(), ENV, AccuracyConfig(contour_agent=6), tmp_path, progress=False)
+
+
+def test_an_interrupted_run_resumes_after_its_finished_estimates(tiny_run: tuple[dict[str, Any], Path],
+                                                                 tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+                                                                 ) -> None:
+    estimate = accuracy_module._estimate_episode
+    calls = []
+
+    def interrupted(*args: Any, **kwargs: Any) -> pd.DataFrame:
+        calls.append(args[3])  # the episode
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return estimate(*args, **kwargs)
+
+    monkeypatch.setattr(accuracy_module, "_estimate_episode", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        run_accuracy(random_policy(), ENV, TINY, tmp_path, progress=False)
+    assert (tmp_path / ".accuracy_progress.jsonl").exists()  # the first estimate is kept
+    calls.clear()
+    monkeypatch.setattr(accuracy_module, "_estimate_episode", lambda *a, **k: calls.append(a[3]) or estimate(*a, **k))
+    run_accuracy(random_policy(), ENV, TINY, tmp_path, progress=False)
+    assert len(calls) == 2  # of 3 estimates (1 episode at noise 0.1, 2 at 0), only the 2 not yet done
+    _, straight = tiny_run
+    name = FILES["estimates"]
+    pd.testing.assert_frame_equal(pd.read_csv(tmp_path / name), pd.read_csv(straight / name))
+    assert not (tmp_path / ".accuracy_progress.jsonl").exists()

@@ -43,6 +43,7 @@ import torch
 from tqdm import tqdm
 
 from character_rl.atomic import save_figure
+from character_rl.config import to_dict
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig, TargetSamples, samples_from_trajectories
@@ -51,6 +52,7 @@ from character_rl.inference.likelihood import negative_log_likelihood
 from character_rl.inference.record import recordings_frame
 from character_rl.inference.schema import CHARACTER_COLUMNS, TrajectoryMeta
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
+from character_rl.joblog import JobLog, weights_digest
 from character_rl.pipeline import RolloutSpec, infer_characters, record_recordings, torch_threads, write_csv
 from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording
@@ -162,22 +164,31 @@ def _estimate_episode(policy: Policy, frame: pd.DataFrame, meta: TrajectoryMeta,
 
 
 def estimate_noise_levels(policy: Policy, recs: Sequence[Recording], meta: TrajectoryMeta, config: AccuracyConfig,
-                          progress: bool = True) -> pd.DataFrame:
-    """One row per (noise level, episode, agent): estimate, se, truth, abs error, direction error (deg)."""
+                          progress: bool = True, log: JobLog | None = None) -> pd.DataFrame:
+    """One row per (noise level, episode, agent): estimate, se, truth, abs error, direction error (deg). With
+    ``log``, the (level, episode) estimates finished before an interrupt are taken from it and each new one is
+    added as it ends."""
     levels = config.levels
     counts = [len(recs) if i == 0 else config.noise_episodes for i in range(len(levels))]
+    done = {} if log is None else log.done
     frames = []
     with tqdm(total=sum(counts), desc="character inference", unit="episode", disable=not progress) as bar:
         for noise_std, count in zip(levels, counts, strict=True):
-            table = recordings_frame(recs[:count], meta, noise_std, config.seed)
-            if config.smoother is not None:
-                table = smooth_trajectories(table, meta, config.smoother)
-            for episode in range(count):
-                bar.set_postfix(noise=noise_std, episode=episode)
-                est = _estimate_episode(policy, table, meta, episode, config.estimator)
-                est.insert(0, "episode", episode)
-                est.insert(0, "noise_std", noise_std)
-                frames.append(est)
+            keys = [JobLog.key(noise_std, episode) for episode in range(count)]
+            if any(key not in done for key in keys):
+                table = recordings_frame(recs[:count], meta, noise_std, config.seed)
+                if config.smoother is not None:
+                    table = smooth_trajectories(table, meta, config.smoother)
+            for episode, key in enumerate(keys):
+                if key not in done:
+                    bar.set_postfix(noise=noise_std, episode=episode)
+                    est = _estimate_episode(policy, table, meta, episode, config.estimator)
+                    est.insert(0, "episode", episode)
+                    est.insert(0, "noise_std", noise_std)
+                    done[key] = {"rows": est.to_dict(orient="records")}
+                    if log is not None:
+                        log.add(key, done[key])
+                frames.append(pd.DataFrame(done[key]["rows"]))
                 bar.update()
     estimates = pd.concat(frames, ignore_index=True)
     estimates["direction_error_deg"] = direction_error_deg(*_estimate_and_truth(estimates))
@@ -591,9 +602,15 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     space = policy.character_space
+    # Every finished (level, episode) estimate is kept here: run again with the same settings, an interrupted
+    # run goes on after them (the recordings are replayed: the same seeds give the same episodes).
+    log = JobLog(out / ".accuracy_progress.jsonl", {"config": to_dict(config), "env": to_dict(env),
+                                                     "policy": weights_digest(policy.actor.mlp.flat)})
+    if log.done and progress:
+        print(f"resuming: {len(log.done)} (noise level, episode) estimate(s) already done in {out}")
     with torch_threads(config.torch_threads or torch.get_num_threads()):
         recs, meta = record_episodes(policy, env, config, progress)
-        estimates = estimate_noise_levels(policy, recs, meta, config, progress)
+        estimates = estimate_noise_levels(policy, recs, meta, config, progress, log)
         land = likelihood_landscape(policy, recs[0], meta, config, progress)
     figure_b = estimates[estimates["noise_std"] == config.levels[0]]
     own = figure_b[(figure_b["episode"] == 0) & (figure_b["vehicle_id"] == land.vehicle_id)]
@@ -601,6 +618,7 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
     table = noise_table(estimates, space, config)
     binned = binned_vs_truth(figure_b, space, config.bins)
     files = _write_outputs(out, estimates, table, binned, land, figure_b, config, space)
+    log.remove()
     return {
         "files": files,
         "table": table.to_dict(orient="records"),
