@@ -87,6 +87,10 @@ def test_load_rejects_a_file_that_is_not_a_policy(tmp_path) -> None:
     torch.save(TD3(TD3Config(hidden=(8, 8)), SPACE).state_dict(), checkpoint)
     with pytest.raises(ValueError, match="not a character-rl policy file"):
         Policy.load(checkpoint)
+    training = tmp_path / "checkpoint.pt"
+    torch.save({"buffer": {"rows": np.zeros((3, 4), np.float32)}}, training)  # numpy arrays: pickled objects
+    with pytest.raises(ValueError, match=r"as a training checkpoint does; a run's policy is the policy.pt beside"):
+        Policy.load(training)
 
 
 @pytest.mark.parametrize("content", [b"not a policy", bytes(np.random.default_rng(0).integers(0, 256, 4000,

@@ -159,4 +159,7 @@ def _load_failure(exc: Exception) -> str:
     if "WeightsUnpickler error:" in text:
         text = text.split("WeightsUnpickler error:", 1)[1].split("Check the documentation", 1)[0]
     lines = [line.strip() for line in text.splitlines() if line.strip()]
+    if lines and lines[0].startswith("Unsupported global"):  # pickled objects, which a policy file never holds
+        return ("it holds pickled Python objects, as a training checkpoint does; a run's policy is the policy.pt "
+                "beside its checkpoint.pt")
     return lines[0] if lines else type(exc).__name__
