@@ -340,7 +340,7 @@ def _optimise(
         trace.steps += active
         bar.update()
         bar.set_postfix(nll=f"{trace.best.min(0).values.mean().item():.4f}",
-                        converged=f"{int((~active).sum())}/{active.numel()}")  # fmt: skip
+                        converged=f"{int((~active).sum())}/{active.numel()} vehicle x restart")  # fmt: skip
     bar.close()
     return trace
 
