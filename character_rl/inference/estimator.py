@@ -338,9 +338,10 @@ def _optimise(
         scale = (trace.step_scale * active).unsqueeze(-1)
         u.copy_((held + scale * (u - held)).clamp(-1.0, 1.0))
         trace.steps += active
-        bar.update()
         bar.set_postfix(nll=f"{trace.best.min(0).values.mean().item():.4f}",
-                        converged=f"{int((~active).sum())}/{active.numel()} vehicle x restart")  # fmt: skip
+                        converged=f"{int((~active).sum())}/{active.numel()} vehicle x restart",
+                        refresh=False)  # fmt: skip  # drawn by update, at most every mininterval
+        bar.update()
     bar.close()
     return trace
 

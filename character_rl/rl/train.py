@@ -334,7 +334,8 @@ class Trainer:
             self.metrics.write(row)
             if bar is not None:
                 bar.set_postfix(ep=self.episodes_done, ret=f"{ep['return_per_agent']:.1f}",
-                                v=f"{ep['speed_mean_mps']:.2f}", lc=f"{ep['lane_request_rate']:.2f}")
+                                v=f"{ep['speed_mean_mps']:.2f}", lc=f"{ep['lane_request_rate']:.2f}",
+                                refresh=False)  # drawn by the update below
         if bar is not None:
             bar.update(env_steps)
 
