@@ -97,8 +97,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 def _behaviour(args: argparse.Namespace) -> int:
     from character_rl.analysis.behaviour import METRICS, BehaviourConfig, plot, sweep, sweep_along, trends
-    from character_rl.config import to_dict
-    from character_rl.joblog import JobLog, weights_digest
+    from character_rl.joblog import JobLog, fingerprint
     from character_rl.pipeline import load_policy, policy_env_config, write_csv
 
     policy = load_policy(args.policy)
@@ -108,8 +107,7 @@ def _behaviour(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     # Every finished run is kept here: an interrupted sweep, run again with the same options, goes on after it.
     log = JobLog(out / ".behaviour_progress.jsonl",
-                 {"config": to_dict(config), "env": to_dict(env), "along": args.along,
-                  "policy": weights_digest(policy.actor.mlp.flat)})
+                 fingerprint(policy.actor.mlp.flat, config=config, env=env, along=args.along))
     if log.done:
         print(f"resuming: {len(log.done)} run(s) already done in {out}")
     if args.along is not None:

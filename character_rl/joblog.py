@@ -14,15 +14,17 @@ import os
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from character_rl.atomic import atomic_output
+from character_rl.config import to_dict
 
 
-def weights_digest(*tensors: Any) -> str:
-    """A short SHA-256 of arrays' bytes (e.g. a policy's weights), for fingerprints."""
-    digest = hashlib.sha256()
-    for t in tensors:
-        digest.update(t.detach().numpy().tobytes() if hasattr(t, "detach") else bytes(t))
-    return digest.hexdigest()[:16]
+def fingerprint(weights: torch.Tensor, **settings: Any) -> dict[str, Any]:
+    """A run's fingerprint: a short SHA-256 of the policy's ``weights`` (``policy``) and every setting as plain
+    data (dataclasses as nested dicts)."""
+    digest = hashlib.sha256(weights.detach().numpy().tobytes()).hexdigest()[:16]
+    return {"policy": digest, **{name: to_dict(value) for name, value in settings.items()}}
 
 
 class JobLog:

@@ -43,7 +43,6 @@ import torch
 from tqdm import tqdm
 
 from character_rl.atomic import save_figure
-from character_rl.config import to_dict
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig, TargetSamples, samples_from_trajectories
@@ -52,7 +51,7 @@ from character_rl.inference.likelihood import negative_log_likelihood
 from character_rl.inference.record import recordings_frame
 from character_rl.inference.schema import CHARACTER_COLUMNS, TrajectoryMeta
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
-from character_rl.joblog import JobLog, weights_digest
+from character_rl.joblog import JobLog, fingerprint
 from character_rl.pipeline import RolloutSpec, infer_characters, record_recordings, torch_threads, write_csv
 from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording
@@ -604,8 +603,7 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
     space = policy.character_space
     # Every finished (level, episode) estimate is kept here: run again with the same settings, an interrupted
     # run goes on after them (the recordings are replayed: the same seeds give the same episodes).
-    log = JobLog(out / ".accuracy_progress.jsonl", {"config": to_dict(config), "env": to_dict(env),
-                                                     "policy": weights_digest(policy.actor.mlp.flat)})
+    log = JobLog(out / ".accuracy_progress.jsonl", fingerprint(policy.actor.mlp.flat, config=config, env=env))
     if log.done and progress:
         print(f"resuming: {len(log.done)} (noise level, episode) estimate(s) already done in {out}")
     with torch_threads(config.torch_threads or torch.get_num_threads()):

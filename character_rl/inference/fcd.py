@@ -17,7 +17,7 @@ from __future__ import annotations
 import gzip
 import math
 import xml.etree.ElementTree as ET
-from dataclasses import asdict
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +25,7 @@ import pandas as pd
 
 from character_rl.env.core import EnvConfig
 from character_rl.env.observation import ring_neighbours
-from character_rl.inference.record import recording_frame
+from character_rl.inference.record import recording_frame, trajectory_meta
 from character_rl.inference.schema import STEP_TOLERANCE_S, TrajectoryMeta, check_step_length, validate_trajectories
 from character_rl.rl.rollout import Recording
 from character_rl.scenario.ring import RingGeometry
@@ -87,16 +87,13 @@ def _time_step(times: np.ndarray, path: Path, env: EnvConfig) -> float:
     return float(dt[0])
 
 
-def _speed_scale(net: Path, env: EnvConfig) -> float:
-    """``env``'s speed scale v_max (m/s), checked against the fastest lane of ring ``net``."""
-    import sumolib
-
-    limit = max(lane.getSpeed() for e in sumolib.net.readNet(str(net)).getEdges() for lane in e.getLanes())
+def _check_speed_scale(geometry: RingGeometry, net: Path, env: EnvConfig) -> None:
+    """``env``'s speed scale v_max (m/s) must be the speed limit of the ring ``net``."""
+    limit = geometry.speed_limit_mps
     if abs(limit - env.v_max_mps) > 1e-6:
         raise ValueError(f"fcd: {net} has a speed limit of {limit:g} m/s, but the policy was trained with "
                          f"v_max = {env.v_max_mps:g} m/s (its config.env.v_max_mps, the scale of its speed inputs "
                          f"and the observer's speed cap); build the ring with --speed-limit {env.v_max_mps:g}")
-    return env.v_max_mps
 
 
 def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_target_mps: float | None = None,
@@ -115,7 +112,7 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
     if not (np.isfinite(v_target_mps) and v_target_mps > 0):
         raise ValueError(f"target velocity: need a speed > 0 m/s, got {v_target_mps}")
     geometry = RingGeometry.from_net(net)
-    v_max_mps = _speed_scale(net, env)
+    _check_speed_scale(geometry, net, env)
     sensing_range_m = env.sensing_range_m or geometry.length_m
     times, steps = _parse(path)
     dt = _time_step(times, path, env)
@@ -138,10 +135,8 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
                                             np.full(len(step), vehicle_length_m), geometry.length_m,
                                             geometry.n_lanes, sensing_range_m)
         neighbours[t, rows] = np.where(who >= 0, rows[who], -1)
-    meta = TrajectoryMeta(dt_s=dt, v_max_mps=float(v_max_mps), sensing_range_m=sensing_range_m,
-                          n_lanes=geometry.n_lanes, a_min_mps2=env.reward.a_min_mps2, a_max_mps2=env.reward.a_max_mps2,
-                          character_space=env.character_space,
-                          safety=asdict(env.safety) if env.safety.enabled else None, source="fcd", scenario=str(net))
+    # the env's facts, with the file's own measured step
+    meta = replace(trajectory_meta(env, sensing_range_m, geometry.n_lanes, str(net)), dt_s=dt, source="fcd")
     n = len(ids)
     rec = Recording(vehicle_ids=ids, is_agent=np.zeros(n, dtype=bool), characters=np.full((n, 3), np.nan),
                     v_target_mps=np.full(n, v_target_mps), obs_phys=obs, proto=np.full((len(times) - 1, n, 2), np.nan),

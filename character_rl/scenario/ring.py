@@ -69,13 +69,15 @@ class RingSpec:
 
 @dataclass(frozen=True)
 class RingGeometry:
-    """What the env needs to know of a built ring: edge order and offsets (m), circumference, lanes."""
+    """What the env needs to know of a built ring: edge order and offsets (m), circumference, lanes, and the
+    speed limit of its fastest lane (m/s)."""
 
     edges: tuple[str, ...]
     edge_offset_m: dict[str, float]
     edge_length_m: dict[str, float]
     length_m: float
     n_lanes: int
+    speed_limit_mps: float
 
     @classmethod
     def from_net(cls, net_file: Path | str) -> RingGeometry:
@@ -112,7 +114,8 @@ class RingGeometry:
             offsets[e.getID()] = total
             lengths[e.getID()] = e.getLength()
             total += e.getLength()
-        return cls(tuple(e.getID() for e in order), offsets, lengths, total, lanes.pop())
+        speed_limit = max(lane.getSpeed() for e in order for lane in e.getLanes())
+        return cls(tuple(e.getID() for e in order), offsets, lengths, total, lanes.pop(), speed_limit)
 
     def locate(self, position_m: float) -> tuple[str, float]:
         """The edge and lane position (m) of a ring position."""
