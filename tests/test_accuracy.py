@@ -136,6 +136,21 @@ def test_noise_table_uses_the_first_noise_episodes_and_the_papers_values() -> No
     assert table["paper_accuracy_pct"][1] == PAPER_TABLE1[0.05] == 98.3
 
 
+def test_accuracy_standard_error_is_over_episodes() -> None:
+    # Two episodes of one vehicle each: errors 0.2 and 0.4 per component (width 2) -> 90 % and 80 %;
+    # std (ddof 1) of (90, 80) is 5 sqrt 2, over sqrt 2 episodes: 5 points. One episode has no spread.
+    frames = [
+        _estimates(TRUTH[:1], TRUTH[:1] + 0.2, noise_std=0.01, episode=0),
+        _estimates(TRUTH[:1], TRUTH[:1] + 0.4, noise_std=0.01, episode=1),
+    ]
+    table = noise_table(pd.concat(frames), SPACE, AccuracyConfig(episodes=2, noise_episodes=2))
+    assert table["accuracy_pct"].tolist() == pytest.approx([85.0])
+    assert table["accuracy_se_pct"].tolist() == pytest.approx([5.0])
+    assert "+-se" in format_table(table).splitlines()[0] and " 5.00 " in format_table(table)
+    one = noise_table(frames[0], SPACE, AccuracyConfig(episodes=1, noise_episodes=1))
+    assert math.isnan(one["accuracy_se_pct"][0])
+
+
 def test_segment_in_box_is_the_part_of_the_line_inside_c() -> None:
     assert segment_in_box(np.array([1.0, 0.5, 2.0]), np.array([1.0, 0.0, 0.0]), SPACE) == pytest.approx((-1.0, 1.0))
     diagonal = np.ones(3) / math.sqrt(3)

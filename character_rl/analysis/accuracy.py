@@ -30,6 +30,7 @@ with a finite se, whose truth lies within +-2 se of the estimate.
 
 from __future__ import annotations
 
+import math
 import time
 import warnings
 from collections.abc import Sequence
@@ -273,12 +274,23 @@ def _metrics_of(estimates: pd.DataFrame, space: CharacterSpace, weak_c2_from: fl
     return accuracy_metrics(*_estimate_and_truth(estimates), se, space, weak_c2_from)
 
 
+def episode_standard_error(estimates: pd.DataFrame, space: CharacterSpace) -> float:
+    """Standard error (percentage points) of the accuracy: the std (ddof 1) of the per-episode accuracies
+    over sqrt(episodes). Episodes, not vehicles, are the independent draws: the vehicles of one episode share
+    its traffic and its own-speed noise level. NaN with fewer than two episodes."""
+    per_episode = [accuracy_percent(*_estimate_and_truth(group), space) for _, group in estimates.groupby("episode")]
+    if len(per_episode) < 2:
+        return float("nan")
+    return float(np.std(per_episode, ddof=1) / math.sqrt(len(per_episode)))
+
+
 def noise_table(estimates: pd.DataFrame, space: CharacterSpace, config: AccuracyConfig) -> pd.DataFrame:
-    """Table C: one row per noise level over the first ``noise_episodes`` episodes, with the paper's value."""
+    """Table C: one row per noise level over the first ``noise_episodes`` episodes, with the paper's value and
+    the accuracy's standard error over episodes (``accuracy_se_pct``)."""
     subset = estimates[estimates["episode"] < config.noise_episodes]
     rows = [
         {"noise_std": s, "episodes": config.noise_episodes, "paper_accuracy_pct": PAPER_TABLE1.get(s, float("nan")),
-         **_metrics_of(group, space, config.weak_c2_from)}
+         **_metrics_of(group, space, config.weak_c2_from), "accuracy_se_pct": episode_standard_error(group, space)}
         for s, group in subset.groupby("noise_std", sort=True)
     ]
     return pd.DataFrame(rows)
@@ -546,7 +558,8 @@ def plot_vs_noise(table: pd.DataFrame, path: Path) -> None:
     """Table C as a figure: our accuracy for c and its direction against the paper's Table 1."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
-    ax.plot(table["noise_std"], table["accuracy_pct"], "o-", label="ours: c")
+    ax.errorbar(table["noise_std"], table["accuracy_pct"], yerr=2 * table["accuracy_se_pct"], fmt="o-", capsize=3,
+                label="ours: c (+-2 se over episodes)")
     ax.plot(table["noise_std"], table["direction_accuracy_pct"], "s--", color="tab:green",
             label="ours: direction c/|c|")
     ax.plot(list(PAPER_TABLE1), list(PAPER_TABLE1.values()), "^-", color="k", label="paper, Table 1")
@@ -564,10 +577,11 @@ def plot_vs_noise(table: pd.DataFrame, path: Path) -> None:
 def format_table(table: pd.DataFrame) -> str:
     """Table C as text: accuracy for c and its direction, paper's value, MAE of c (all, per component) and of
     the direction, weak region and calibration."""
-    lines = [f"{'noise':>6} {'n':>4} {'acc %':>7} {'paper %':>8} {'dir %':>7} {'angle':>6} {'MAE':>6} "
+    lines = [f"{'noise':>6} {'n':>4} {'acc %':>7} {'+-se':>5} {'paper %':>8} {'dir %':>7} {'angle':>6} {'MAE':>6} "
              f"{'c1':>6} {'c2':>6} {'c3':>6} {'dir MAE':>7} {'c2>=1.2 %':>10} {'in 2se %':>9}"]
     for r in table.itertuples():
-        lines.append(f"{r.noise_std:>6.2f} {r.n_vehicles:>4d} {r.accuracy_pct:>7.2f} {r.paper_accuracy_pct:>8.1f} "
+        lines.append(f"{r.noise_std:>6.2f} {r.n_vehicles:>4d} {r.accuracy_pct:>7.2f} {r.accuracy_se_pct:>5.2f} "
+                     f"{r.paper_accuracy_pct:>8.1f} "
                      f"{r.direction_accuracy_pct:>7.2f} {r.direction_error_deg:>6.2f} {r.mae:>6.3f} {r.mae_c1:>6.3f} "
                      f"{r.mae_c2:>6.3f} {r.mae_c3:>6.3f} {r.direction_mae:>7.4f} {r.accuracy_c2_high_pct:>10.2f} "
                      f"{r.coverage_2se_pct:>9.1f}")
