@@ -181,7 +181,7 @@ def estimate_noise_levels(policy: Policy, recs: Sequence[Recording], meta: Traje
                     table = smooth_trajectories(table, meta, config.smoother)
             for episode, key in enumerate(keys):
                 if key not in done:
-                    bar.set_postfix(noise=noise_std, episode=episode)
+                    bar.set_postfix(noise=noise_std, episode=episode, refresh=False)
                     est = _estimate_episode(policy, table, meta, episode, config.estimator)
                     est.insert(0, "episode", episode)
                     est.insert(0, "noise_std", noise_std)
@@ -559,7 +559,7 @@ def plot_vs_noise(table: pd.DataFrame, path: Path) -> None:
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.errorbar(table["noise_std"], table["accuracy_pct"], yerr=2 * table["accuracy_se_pct"], fmt="o-", capsize=3,
-                label="ours: c (+-2 se over episodes)")
+                label="ours: c (±2 se over episodes)")
     ax.plot(table["noise_std"], table["direction_accuracy_pct"], "s--", color="tab:green",
             label="ours: direction c/|c|")
     ax.plot(list(PAPER_TABLE1), list(PAPER_TABLE1.values()), "^-", color="k", label="paper, Table 1")
