@@ -116,13 +116,17 @@ class EpisodeRunner:
 
     def abandon_episode(self) -> None:
         """Drop the running episode (its transitions are already out); the next `run` starts the next one."""
-        if self._in_episode:
-            self.episode += 1
-            self._in_episode = False
+        self.episode, self._in_episode = self.resume_episode, False
 
     @property
     def at_episode_boundary(self) -> bool:
         return not self._in_episode
+
+    @property
+    def resume_episode(self) -> int:
+        """The episode a run resumed from here starts at: the next one while an episode runs (its SUMO state
+        is not saved)."""
+        return self.episode + (0 if self.at_episode_boundary else 1)
 
     def run(self, act: ActFn, n_steps: int) -> Transitions:
         """Play ``n_steps`` env steps with ``act`` (inputs [n, 18] -> proto-actions [n, 2])."""
@@ -215,10 +219,9 @@ class LocalWorker:
         return self.runner.run(self._act_randomly if random_actions else self._act, n_steps)
 
     def state(self) -> dict[str, Any]:
-        """The episode to resume at (the next one if an episode is running: its SUMO state is not saved) and
-        the exploration noise's generator state."""
-        return {"episode": self.runner.episode + (0 if self.runner.at_episode_boundary else 1),
-                "rng": self.rng.bit_generator.state}
+        """The episode to resume at (``EpisodeRunner.resume_episode``) and the exploration noise's generator
+        state."""
+        return {"episode": self.runner.resume_episode, "rng": self.rng.bit_generator.state}
 
     def restore(self, state: dict[str, Any]) -> None:
         """Continue from a :meth:`state` (of a worker with the same run seed and number)."""
