@@ -6,7 +6,8 @@ character relabelling, with the decomposed critic, and with both. The machine is
 every variant is timed in many short rounds; the best round (the learner's own speed) and the median round
 are reported, and, as a yardstick measured in the same conditions, a textbook autograd TD3 update (CleanRL
 style: nn.Linear networks, two separate critics, torch.optim.Adam). Goal (SPEC §7): >= 1000 updates/s at
-batch 512.
+batch 512, i.e. 3x the straightforward update SPEC timed at 3.1 ms; both are printed, the rate and the ratio to
+this run's yardstick (which the host's speed of the day cancels out of).
 
 The products alone: every ``torch.bmm`` of the plain learner's updates is recorded (operand shapes, over
 ``policy_delay`` updates, so one actor step) and timed by itself on fresh contiguous operands: no sampling,
@@ -36,6 +37,7 @@ from character_rl.rl.replay import Batch, ReplayBuffer
 from character_rl.rl.td3 import TD3, TD3Config
 
 GOAL_UPDATES_PER_S = 1000.0
+GOAL_RATIO = 3.0  # the same goal as a speed-up over the straightforward update (SPEC §7: 3.1 ms -> 1000/s)
 GOAL_BATCH = 512
 VARIANTS: dict[str, dict[str, object]] = {
     "plain": {},
@@ -187,7 +189,7 @@ def main() -> None:
     buffer = filled_buffer(args.buffer_rows)
     print(f"TD3 learner, {args.threads} torch thread(s), hidden (64, 64), buffer of {args.buffer_rows} transitions")
     print(f"{'variant':30s} {'batch':>5s} {'best/s':>8s} {'ms':>7s} {'median/s':>9s}")
-    goal_rates = []
+    goal_rates, yardstick = [], float("nan")
     for name, overrides in {"textbook autograd (yardstick)": None, **VARIANTS}.items():
         for batch in (GOAL_BATCH, 128):
             config = TD3Config(batch_size=batch, **(overrides or {}))  # type: ignore[arg-type]
@@ -200,6 +202,8 @@ def main() -> None:
             print(f"{name:30s} {batch:5d} {best:8.0f} {1e3 / best:7.3f} {median:9.0f}")
             if batch == GOAL_BATCH and overrides is not None:
                 goal_rates.append(best)
+            elif batch == GOAL_BATCH:
+                yardstick = best
     plain = TD3(TD3Config(batch_size=GOAL_BATCH), CharacterSpace(), seed=0)
     shapes = product_shapes(plain, buffer, GOAL_BATCH)
     fma = sum(a.numel() * b[2] for a, b in shapes) / plain.config.policy_delay
@@ -213,6 +217,11 @@ def main() -> None:
         f"{'met' if met else 'NOT met'} (slowest variant {min(goal_rates):.0f}/s); the products alone allow at most "
         f"{bound:.0f}/s on this machine"
     )
+    # The goal as SPEC §7 derives it, 3x a straightforward update, against the yardstick of this very run: a
+    # ratio the host's speed of the day cancels out of.
+    plain_ratio, slowest_ratio = goal_rates[0] / yardstick, min(goal_rates) / yardstick
+    print(f"against the textbook update of this run: plain {plain_ratio:.1f}x, slowest variant {slowest_ratio:.1f}x "
+          f"(goal >= {GOAL_RATIO:.0f}x: {'met' if slowest_ratio >= GOAL_RATIO else 'NOT met'})")
     if args.train_steps <= 0:
         return
     agent_steps, updates, agents = training_throughput(args.train_steps)
