@@ -3,11 +3,11 @@
 Each timed update is a full learner step: sample a batch from a filled replay buffer, then ``TD3.update``
 (critics every step, actor and soft target updates every ``policy_delay`` steps), for the plain learner, with
 character relabelling, with the decomposed critic, and with both. The machine is shared with other work, so
-every variant is timed in many short rounds; the best round (the learner's own speed) and the median round
-are reported, and, as a yardstick measured in the same conditions, a textbook autograd TD3 update (CleanRL
-style: nn.Linear networks, two separate critics, torch.optim.Adam). Goal (SPEC §7): >= 1000 updates/s at
-batch 512, i.e. 3x the straightforward update SPEC timed at 3.1 ms; both are printed, the rate and the ratio to
-this run's yardstick (which the host's speed of the day cancels out of).
+every variant is timed in many short rounds, interleaved across the variants; the best round (the learner's
+own speed) and the median round are reported, and, as a yardstick measured in the same rounds, a textbook
+autograd TD3 update (CleanRL style: nn.Linear networks, two separate critics, torch.optim.Adam). Goal (SPEC
+§7): >= 1000 updates/s at batch 512, i.e. 3x the straightforward update SPEC timed at 3.1 ms; both are
+printed, the rate and the ratio to this run's yardstick (which the host's speed of the day cancels out of).
 
 The products alone: every ``torch.bmm`` of the plain learner's updates is recorded (operand shapes, over
 ``policy_delay`` updates, so one actor step) and timed by itself on fresh contiguous operands: no sampling,
@@ -39,6 +39,7 @@ from character_rl.rl.td3 import TD3, TD3Config
 GOAL_UPDATES_PER_S = 1000.0
 GOAL_RATIO = 3.0  # the same goal as a speed-up over the straightforward update (SPEC §7: 3.1 ms -> 1000/s)
 GOAL_BATCH = 512
+YARDSTICK = "textbook autograd (yardstick)"
 VARIANTS: dict[str, dict[str, object]] = {
     "plain": {},
     "relabelled (70 %)": {"relabel_fraction": 0.7},
@@ -108,18 +109,23 @@ class TextbookTD3:
 
 
 def updates_per_second(
-    update: Callable[[Batch], object], batch_size: int, buffer: ReplayBuffer, updates: int, rounds: int
-) -> tuple[float, float]:
-    """(best, median) over ``rounds`` of the rate of sample + ``update`` at ``batch_size``, updates/s."""
-    for _ in range(200):  # warm-up: buffers allocated, caches and allocator settled
-        update(buffer.sample(batch_size))
-    rates = []
+    updates: dict[tuple[str, int], Callable[[Batch], object]], buffer: ReplayBuffer, n_updates: int, rounds: int
+) -> dict[tuple[str, int], tuple[float, float]]:
+    """(best, median) over ``rounds`` of the rate (updates/s) of sample + update for every ``(name, batch size)``.
+
+    The rounds are interleaved (round r of every learner, then round r + 1), so that the host's drifting speed
+    hits all of them alike and their ratios hold even when the rates do not."""
+    for (_, batch), update in updates.items():
+        for _ in range(200):  # warm-up: buffers allocated, caches and allocator settled
+            update(buffer.sample(batch))
+    rates: dict[tuple[str, int], list[float]] = {key: [] for key in updates}
     for _ in range(rounds):
-        start = time.perf_counter()
-        for _ in range(updates):
-            update(buffer.sample(batch_size))
-        rates.append(updates / (time.perf_counter() - start))
-    return max(rates), float(np.median(rates))
+        for (name, batch), update in updates.items():
+            start = time.perf_counter()
+            for _ in range(n_updates):
+                update(buffer.sample(batch))
+            rates[(name, batch)].append(n_updates / (time.perf_counter() - start))
+    return {key: (max(r), float(np.median(r))) for key, r in rates.items()}
 
 
 def product_shapes(learner: TD3, buffer: ReplayBuffer, batch_size: int) -> list[tuple[torch.Size, torch.Size]]:
@@ -189,21 +195,18 @@ def main() -> None:
     buffer = filled_buffer(args.buffer_rows)
     print(f"TD3 learner, {args.threads} torch thread(s), hidden (64, 64), buffer of {args.buffer_rows} transitions")
     print(f"{'variant':30s} {'batch':>5s} {'best/s':>8s} {'ms':>7s} {'median/s':>9s}")
-    goal_rates, yardstick = [], float("nan")
-    for name, overrides in {"textbook autograd (yardstick)": None, **VARIANTS}.items():
+    learners: dict[tuple[str, int], Callable[[Batch], object]] = {}
+    for name, overrides in {YARDSTICK: None, **VARIANTS}.items():
         for batch in (GOAL_BATCH, 128):
             config = TD3Config(batch_size=batch, **(overrides or {}))  # type: ignore[arg-type]
-            learner = (
-                TD3(config, CharacterSpace(), seed=0)
-                if overrides is not None
-                else TextbookTD3(config, CharacterSpace())
-            )
-            best, median = updates_per_second(learner.update, batch, buffer, args.updates, args.rounds)
-            print(f"{name:30s} {batch:5d} {best:8.0f} {1e3 / best:7.3f} {median:9.0f}")
-            if batch == GOAL_BATCH and overrides is not None:
-                goal_rates.append(best)
-            elif batch == GOAL_BATCH:
-                yardstick = best
+            space = CharacterSpace()
+            learner = TD3(config, space, seed=0) if overrides is not None else TextbookTD3(config, space)
+            learners[(name, batch)] = learner.update
+    measured = updates_per_second(learners, buffer, args.updates, args.rounds)
+    for (name, batch), (best, median) in measured.items():
+        print(f"{name:30s} {batch:5d} {best:8.0f} {1e3 / best:7.3f} {median:9.0f}")
+    yardstick = measured[(YARDSTICK, GOAL_BATCH)][0]
+    goal_rates = [measured[(name, GOAL_BATCH)][0] for name in VARIANTS]
     plain = TD3(TD3Config(batch_size=GOAL_BATCH), CharacterSpace(), seed=0)
     shapes = product_shapes(plain, buffer, GOAL_BATCH)
     fma = sum(a.numel() * b[2] for a, b in shapes) / plain.config.policy_delay
