@@ -1,0 +1,50 @@
+"""The learner benchmark's own logic: interleaved rounds and the product count it bounds the learner with."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+from types import ModuleType
+
+import pytest
+
+from character_rl.env.layout import CharacterSpace
+from character_rl.rl.td3 import TD3, TD3Config
+
+
+@pytest.fixture(scope="module")
+def bench() -> Iterator[ModuleType]:
+    path = Path(__file__).parents[1] / "benchmarks" / "train_step.py"
+    spec = importlib.util.spec_from_file_location("train_step", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules["train_step"] = module  # its dataclasses look their module up there
+    try:
+        spec.loader.exec_module(module)
+        yield module
+    finally:
+        del sys.modules["train_step"]
+
+
+def test_rounds_are_interleaved_across_learners(bench: ModuleType) -> None:
+    calls: list[str] = []
+    buffer = bench.filled_buffer(64)
+    updates = {(name, 8): (lambda batch, name=name: calls.append(name)) for name in ("a", "b")}
+    rates = bench.updates_per_second(updates, buffer, n_updates=3, rounds=2)
+    assert set(rates) == {("a", 8), ("b", 8)}
+    assert all(best >= median > 0 for best, median in rates.values())
+    # 200 warm-up updates each, then round 1 of a and of b, then round 2 of both.
+    assert calls[:400] == ["a"] * 200 + ["b"] * 200
+    assert calls[400:] == ["a"] * 3 + ["b"] * 3 + ["a"] * 3 + ["b"] * 3
+
+
+def test_the_plain_learner_runs_42_products_per_actor_step(bench: ModuleType) -> None:
+    # A critic-only update: actor target and critic target forward (3 + 3), critic forward (3), critic backward
+    # (3 weight gradients, 2 hidden-input gradients) = 14. The actor step adds critic 1 forward (3), its backward
+    # to the action only (2 hidden + 1 input), the actor forward (3) and backward (3 + 2) = 14: 14 + 14 + 14.
+    learner = TD3(TD3Config(batch_size=16), CharacterSpace(), seed=0)
+    shapes = bench.product_shapes(learner, bench.filled_buffer(64), 16)
+    assert len(shapes) == 42
+    assert all(a[-1] == b[-2] for a, b in shapes)  # every recorded pair is a valid product
