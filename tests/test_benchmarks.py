@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import importlib.util
-import sys
-from collections.abc import Iterator
 from pathlib import Path
 from types import ModuleType
 
@@ -15,17 +13,13 @@ from character_rl.rl.td3 import TD3, TD3Config
 
 
 @pytest.fixture(scope="module")
-def bench() -> Iterator[ModuleType]:
+def bench() -> ModuleType:
     path = Path(__file__).parents[1] / "benchmarks" / "train_step.py"
     spec = importlib.util.spec_from_file_location("train_step", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
-    sys.modules["train_step"] = module  # its dataclasses look their module up there
-    try:
-        spec.loader.exec_module(module)
-        yield module
-    finally:
-        del sys.modules["train_step"]
+    spec.loader.exec_module(module)
+    return module
 
 
 def test_rounds_are_interleaved_across_learners(bench: ModuleType) -> None:
