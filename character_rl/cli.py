@@ -218,17 +218,26 @@ _ESTIMATOR_OPTIONS: tuple[tuple[str, type], ...] = (
 )
 
 
-_ESTIMATOR_HELP = {
+_ESTIMATOR_HELP = {  # the defaults named here are EstimatorConfig's (tests/test_pipeline.py checks them)
+    "lr": "Adam's first step size, in scaled character units (C is [-1, 1] per component); it decays on plateaus "
+          "(default 0.05; the paper: 1e-3)",
+    "iterations": "at most this many Adam steps per restart; rows stop earlier once converged (default 1000)",
     "window": "samples N per vehicle: its last N, and a vehicle with fewer is an error (default: up to the paper's "
               "N = 3000 each, all of a shorter trajectory)",
+    "sigma": "std of the observer model's acceleration noise, scaled acceleration units (default 0.3)",
+    "restarts": "optimisations per vehicle; the best one is kept (default 4)",
+    "start_grid": "restarts start from the best points of a grid of this many points per component over C; "
+                  "0: uniform random starts (default 4, at most 10)",
+    "cap_margin_std": "with smoothed states: how many state std below its estimate the safety cap may lie, so that "
+                      "an acceleration near it counts as capped or free (default 0; 2 with --smooth vehicle)",
 }
 
 
 def _add_estimator_options(p: argparse.ArgumentParser) -> None:
     """The estimator's settings as ``--lr`` etc.; unset ones keep :class:`EstimatorConfig`'s defaults."""
+    group = p.add_argument_group("estimator (docs/inference.md)")
     for name, tp in _ESTIMATOR_OPTIONS:
-        p.add_argument(f"--{name.replace('_', '-')}", dest=name, type=tp, default=None,
-                       help=_ESTIMATOR_HELP.get(name, "estimator setting (default: see docs/inference.md)"))
+        group.add_argument(f"--{name.replace('_', '-')}", dest=name, type=tp, default=None, help=_ESTIMATOR_HELP[name])
 
 
 def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
@@ -251,10 +260,11 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--agents", type=int, default=None,
                    help=f"learning agents with random characters (default {DEFAULT_AGENTS}; "
                         "not with a characters file)")
-    r.add_argument("--episodes", type=int, default=1)
-    r.add_argument("--steps", type=int, default=3000)
-    r.add_argument("--noise", type=float, default=0.0, help="std of Gaussian noise on the scaled observations")
-    r.add_argument("--seed", type=_seed, default=0)
+    r.add_argument("--episodes", type=int, default=1, help="episodes to drive, each with new characters (default 1)")
+    r.add_argument("--steps", type=int, default=3000, help="steps of 0.1 s per episode (default 3000)")
+    r.add_argument("--noise", type=float, default=0.0,
+                   help="std of Gaussian noise on the scaled observations (default 0)")
+    r.add_argument("--seed", type=_seed, default=0, help="seed of placement, characters and noise (default 0)")
     r.add_argument("--out", required=True, help="trajectory file (.parquet or .csv)")
     r.set_defaults(func=_rollout)
 
@@ -282,8 +292,9 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     a.add_argument("--steps", type=int, default=3000,
                    help="steps per episode (default 3000: the paper's N = 3000 samples per agent)")
     a.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.01, 0.05, 0.1, 0.2, 0.3],
-                   help="observation-noise std levels (scaled units)")
-    a.add_argument("--seed", type=_seed, default=0)
+                   help="observation-noise std levels, scaled units (default 0 0.01 0.05 0.1 0.2 0.3)")
+    a.add_argument("--seed", type=_seed, default=0,
+                   help="seed of the episodes' placement, characters and noise (default 0)")
     _add_smooth_option(a, "every noise level on estimated states, as infer does (the default: 'scene')")
     _add_estimator_options(a)
     a.add_argument("--out", required=True, help="output folder")
@@ -328,14 +339,18 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the pipeline on the shipped default scenario")
     p.add_argument("--scenario", default=None, help="scenario folder (default: the shipped ring)")
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    p.add_argument("--seed", type=_seed, default=0)
+    p.add_argument("--seed", type=_seed, default=0, help="seed of placement and characters (default 0)")
     p.add_argument("--steps", type=int, default=3000, help="steps of 0.1 s (default 3000)")
     p.set_defaults(func=_demo)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser."""
-    parser = argparse.ArgumentParser(prog="character-rl", description=__doc__)
+    parser = argparse.ArgumentParser(
+        prog="character-rl",
+        description="Learning drivers with characters c = (c1, c2, c3) in SUMO traffic: build scenarios, train one "
+                    "multi-character TD3 policy, drive with it, and infer every vehicle's character from its "
+                    "trajectory. 'character-rl demo' runs the whole pipeline on the shipped defaults.")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_scenario(sub)
     _add_demo(sub)

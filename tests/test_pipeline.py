@@ -344,3 +344,16 @@ def test_an_empty_characters_file_and_a_demo_too_short_to_infer_are_named(tmp_pa
     with pytest.raises(ValueError, match=r"steps: the demo .* needs at least 51 steps, got 5"):
         run_demo(tmp_path / "demo", steps=5)
     assert not (tmp_path / "demo").exists()
+
+
+def test_the_estimator_options_help_names_estimatorconfigs_defaults() -> None:
+    from character_rl.cli import _ESTIMATOR_HELP, _ESTIMATOR_OPTIONS
+    from character_rl.inference.estimator import MAX_START_GRID, EstimatorConfig
+
+    defaults = EstimatorConfig()
+    for name, _ in _ESTIMATOR_OPTIONS:
+        value = getattr(defaults, name)
+        if value is not None:  # window: None, described in words
+            assert re.search(rf"\(default {value:g}\b", _ESTIMATOR_HELP[name]), name
+    assert f"at most {MAX_START_GRID}" in _ESTIMATOR_HELP["start_grid"]
+    assert f"{PER_VEHICLE_CAP_MARGIN_STD:g} with --smooth vehicle" in _ESTIMATOR_HELP["cap_margin_std"]
