@@ -6,9 +6,10 @@ import argparse
 import functools
 import shlex
 import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, TextIO
 
 if TYPE_CHECKING:
     from character_rl.inference.estimator import EstimatorConfig
@@ -359,13 +360,21 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warning(message: Warning | str, category: type[Warning], filename: str, lineno: int,
+                  file: TextIO | None = None, line: str | None = None) -> None:
+    """A warning as one line for a command's user, ``warning: message`` on stderr (no source file and line)."""
+    print(f"warning: {message}", file=sys.stderr if file is None else file)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; bad input (a bad value, a missing or unreadable file) prints one line
     ``error: ...`` and returns 2."""
     args = build_parser().parse_args(argv)
     args.command = shlex.join(["character-rl", *(sys.argv[1:] if argv is None else argv)])
     try:
-        return int(args.func(args))
+        with warnings.catch_warnings():  # restores the warnings machinery on the way out
+            warnings.showwarning = _show_warning
+            return int(args.func(args))
     except (ValueError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -21,7 +21,7 @@ from character_rl.inference.estimator import (
     estimate_characters,
     samples_from_trajectories,
 )
-from character_rl.inference.export import characters_frame, summary_table
+from character_rl.inference.export import characters_frame, summary_table, truth_line
 from character_rl.inference.record import recordings_frame, trajectory_meta
 from character_rl.inference.schema import TrajectoryMeta, check_output_path, numeric_column, write_trajectories
 from character_rl.rl.policy import Policy
@@ -183,8 +183,17 @@ def _infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, co
             frame.insert(0, "episode", episode)
         frames.append(frame)
         if progress:
+            if len(episodes) > 1:
+                print(f"episode {episode} ({len(frames)} of {len(episodes)})")
             print(summary_table(result, target.vehicle_ids, policy.character_space, truth, sigma=config.sigma))
-    return pd.concat(frames, ignore_index=True)
+    table = pd.concat(frames, ignore_index=True)
+    if progress and len(episodes) > 1 and "true_c1" in table:
+        columns = [[f"{prefix}{k}{suffix}" for k in ("c1", "c2", "c3")] for prefix, suffix in
+                   (("", ""), ("", "_se"), ("true_", ""))]
+        c_hat, se, truth = (table[cols].to_numpy(dtype=np.float64) for cols in columns)
+        print(f"all {len(episodes)} episodes, {len(table)} vehicle(s): "
+              f"{truth_line(c_hat, se, truth, policy.character_space)}")
+    return table
 
 
 def read_any_trajectories(path: str | Path, net: str | Path | None = None, v_target_mps: float | None = None,

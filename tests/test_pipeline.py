@@ -357,3 +357,26 @@ def test_the_estimator_options_help_names_estimatorconfigs_defaults() -> None:
             assert re.search(rf"\(default {value:g}\b", _ESTIMATOR_HELP[name]), name
     assert f"at most {MAX_START_GRID}" in _ESTIMATOR_HELP["start_grid"]
     assert f"{PER_VEHICLE_CAP_MARGIN_STD:g} with --smooth vehicle" in _ESTIMATOR_HELP["cap_margin_std"]
+
+
+def test_infer_on_several_episodes_labels_each_summary_and_pools_them(trajectories: Path, policy_file: Path,
+                                                                       tmp_path: Path,
+                                                                       capsys: pytest.CaptureFixture[str]) -> None:
+    df, meta = read_trajectories(trajectories)
+    two = tmp_path / "two.parquet"
+    write_trajectories(pd.concat([df, df.assign(episode=1)], ignore_index=True), meta, two)
+    out = tmp_path / "c.csv"
+    assert main(["infer", "--policy", str(policy_file), "--trajectories", str(two), "--iterations", "20",
+                 "--restarts", "1", "--start-grid", "0", "--out", str(out)]) == 0
+    captured = capsys.readouterr()
+    printed = captured.out
+    # The flat-curvature notice (5 of 6 vehicles here) is one line for the user, without a source line.
+    assert "warning: character inference: the curvature of" in captured.err
+    assert "estimate_characters(" not in captured.err
+    assert "episode 0 (1 of 2)" in printed and "episode 1 (2 of 2)" in printed
+    pooled = re.search(r"all 2 episodes, 12 vehicle\(s\): accuracy ([\d.]+) %", printed)
+    assert pooled is not None
+    table = pd.read_csv(out)
+    # The two episodes are the same trajectories, so the pooled accuracy is each episode's.
+    per_episode = re.findall(r"^accuracy ([\d.]+) %", printed, flags=re.M)
+    assert per_episode == [pooled.group(1)] * 2 and len(table) == 12

@@ -138,22 +138,23 @@ def summary_table(
             "nearest character"
         )
     if truth is not None:
-        lines.append(_truth_line(result, np.asarray(truth, dtype=np.float64), space))
+        lines.append(truth_line(result.c_hat, result.se, np.asarray(truth, dtype=np.float64), space))
     return "\n".join(lines)
 
 
-def _truth_line(result: EstimateResult, truth: np.ndarray, space: CharacterSpace) -> str:
-    """Accuracy, MAE per component, direction error and +-2 se coverage over the vehicles with a known truth."""
+def truth_line(c_hat: np.ndarray, se: np.ndarray, truth: np.ndarray, space: CharacterSpace) -> str:
+    """Accuracy, MAE per component, direction error and +-2 se coverage of estimates ``c_hat`` [V, 3] with
+    standard errors ``se`` [V, 3] over the vehicles with a known ``truth`` [V, 3]."""
     known = np.isfinite(truth).all(axis=1)
     if not known.any():
         return "truth unknown for every vehicle"
-    err = np.abs(result.c_hat[known] - truth[known])
+    err = np.abs(c_hat[known] - truth[known])
     mae = err.mean(axis=0)
-    angles = direction_error_deg(result.c_hat[known], truth[known])
+    angles = direction_error_deg(c_hat[known], truth[known])
     angle = float(np.nanmean(angles)) if np.isfinite(angles).any() else float("nan")
-    covered = float(np.mean(err <= 2.0 * result.se[known])) * 100.0
+    covered = float(np.mean(err <= 2.0 * se[known])) * 100.0
     return (
-        f"accuracy {accuracy_percent(result.c_hat, truth, space):.2f} %   "
+        f"accuracy {accuracy_percent(c_hat, truth, space):.2f} %   "
         f"MAE c1 {mae[0]:.3f}  c2 {mae[1]:.3f}  c3 {mae[2]:.3f}   direction error {angle:.2f} deg   "
         f"truth within 2 se {covered:.0f} %"
     )
