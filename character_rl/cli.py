@@ -99,13 +99,13 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 def _behaviour(args: argparse.Namespace) -> int:
     from character_rl.analysis.behaviour import METRICS, BehaviourConfig, plot, sweep, sweep_along, trends
     from character_rl.joblog import JobLog, fingerprint
+    from character_rl.paths import output_folder
     from character_rl.pipeline import load_policy, policy_env_config, write_csv
 
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
     config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args.out)
     # Every finished run is kept here: an interrupted sweep, run again with the same options, goes on after it.
     log = JobLog(out / ".behaviour_progress.jsonl",
                  fingerprint(policy.actor.mlp.flat, config=config, env=env, along=args.along))

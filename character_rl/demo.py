@@ -15,7 +15,7 @@ from pathlib import Path
 from character_rl.inference.estimator import EstimatorConfig
 from character_rl.inference.schema import write_trajectories
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
-from character_rl.paths import default_scenario
+from character_rl.paths import default_scenario, output_folder
 from character_rl.pipeline import (
     RolloutSpec,
     infer_characters,
@@ -32,7 +32,7 @@ def run_demo(out: Path, scenario: Path | None = None, seed: int = 0, steps: int 
     if steps < (need := EstimatorConfig().min_samples + 1):
         raise ValueError(f"steps: the demo infers characters from every agent's samples and needs at least {need} "
                          f"steps, got {steps}")
-    out.mkdir(parents=True, exist_ok=True)  # a file in the way fails now, not after the drive
+    out = output_folder(out)  # a file in the way fails now, not after the drive
     scenario = scenario or default_scenario()
     policy = load_policy(None)
     env = policy_env_config(policy, scenario=scenario, n_agents=agents, steps=steps)

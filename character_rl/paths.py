@@ -1,4 +1,4 @@
-"""Where the shipped things live: the default scenario and the pretrained policy."""
+"""Where the shipped things live (the default scenario, the pretrained policy), and output folders."""
 
 from __future__ import annotations
 
@@ -22,3 +22,14 @@ def default_scenario() -> Path:
     if not (cache / "scenario.json").exists():
         build_ring(RingSpec(), cache)
     return cache
+
+
+def output_folder(path: str | os.PathLike[str], field: str = "out") -> Path:
+    """``path`` as a folder to write into, created if missing; a file in its place (or in place of one of its
+    parents) is a ``ValueError`` naming ``field``, raised before any long work."""
+    folder = Path(path)
+    if blocking := next((p for p in (folder, *folder.parents) if p.exists() and not p.is_dir()), None):
+        where = "" if blocking == folder else f", so the folder {folder} cannot be made"
+        raise ValueError(f"{field}: {blocking} is a file{where}; give a folder")
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder

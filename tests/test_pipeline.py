@@ -380,3 +380,16 @@ def test_infer_on_several_episodes_labels_each_summary_and_pools_them(trajectori
     # The two episodes are the same trajectories, so the pooled accuracy is each episode's.
     per_episode = re.findall(r"^accuracy ([\d.]+) %", printed, flags=re.M)
     assert per_episode == [pooled.group(1)] * 2 and len(table) == 12
+
+
+@pytest.mark.parametrize("command", ["accuracy", "behaviour", "demo"])
+def test_an_output_folder_that_is_a_file_is_one_clear_error(command: str, tmp_path: Path,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    blocking = tmp_path / "traj.csv"
+    blocking.write_text("keep me")
+    for out in (blocking, blocking / "inside"):
+        assert main([command, "--out", str(out)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith(f"error: out: {blocking} is a file") and err.endswith("give a folder"), err
+        assert "\n" not in err
+    assert blocking.read_text() == "keep me"

@@ -53,6 +53,7 @@ from character_rl.inference.record import recordings_frame
 from character_rl.inference.schema import CHARACTER_COLUMNS, TrajectoryMeta
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.joblog import JobLog, fingerprint
+from character_rl.paths import output_folder
 from character_rl.pipeline import RolloutSpec, infer_characters, record_recordings, torch_threads, write_csv
 from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording
@@ -611,8 +612,7 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
     """
     config = config or AccuracyConfig()
     _check_contour_agent(config, env.n_agents)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(out)
     started = time.perf_counter()
     space = policy.character_space
     # Every finished (level, episode) estimate is kept here: run again with the same settings, an interrupted

@@ -37,7 +37,7 @@ from tqdm import tqdm
 from character_rl.atomic import atomic_output
 from character_rl.config import from_dict, to_dict
 from character_rl.env.core import EnvConfig
-from character_rl.paths import REPO_DIR
+from character_rl.paths import REPO_DIR, output_folder
 from character_rl.rl.collect import EpisodeRunner, ProcessWorker, Transitions, Worker, WorkerFactory, explore
 from character_rl.rl.policy import Policy, save_atomic
 from character_rl.rl.replay import ReplayBuffer
@@ -216,9 +216,8 @@ class Trainer:
         """``worker_factory`` makes the ``config.workers`` collectors (default: SUMO processes); ``command``, the
         command line that started the run, goes into the policy's provenance (on resume: the first one's)."""
         self.config = config
-        self.out = Path(out)
+        self.out = output_folder(out)
         self.progress = progress
-        self.out.mkdir(parents=True, exist_ok=True)
         ckpt_path = self.out / CHECKPOINT
         if resume and not ckpt_path.exists():
             raise ValueError(f"--resume: no checkpoint in {self.out}")
