@@ -29,9 +29,9 @@ from character_rl.pipeline import (
 def run_demo(out: Path, scenario: Path | None = None, seed: int = 0, steps: int = 3000, agents: int = 21) -> Path:
     """Run the pipeline; return the path of the characters CSV."""
     start = time.perf_counter()
-    if steps < (need := EstimatorConfig().min_samples + 1):
-        raise ValueError(f"steps: the demo infers characters from every agent's samples and needs at least {need} "
-                         f"steps, got {steps}")
+    if steps < (need := EstimatorConfig().min_samples):
+        raise ValueError(f"steps: the demo infers characters from every agent's samples (one per step) and needs at "
+                         f"least {need} steps, got {steps}")
     out = output_folder(out)  # a file in the way fails now, not after the drive
     scenario = scenario or default_scenario()
     policy = load_policy(None)

@@ -179,7 +179,8 @@ def test_start_points_are_the_inset_corners_then_random_inside() -> None:
     [({"noise_episodes": 11}, "noise_episodes"), ({"noise_levels": (0.0, 1.5)}, "noise_levels"),
      ({"noise_levels": (0.1, 0.1)}, "noise_levels"), ({"noise_levels": ()}, "noise_levels"),
      ({"episodes": 0}, "episodes"), ({"path_lr": 0.0}, "path_lr"), ({"contour_grid": 2}, "contour_grid"),
-     ({"steps": 1000, "estimator": EstimatorConfig(window=3000)}, "steps")],
+     ({"steps": 1000, "estimator": EstimatorConfig(window=3000)}, "steps"),
+     ({"steps": 49}, "steps (--steps) = 49: every agent gives one sample per step")],
 )
 def test_config_names_the_bad_field(changes: dict[str, object], field: str) -> None:
     with pytest.raises(ValueError, match=re.escape(f"accuracy.{field}")):

@@ -341,7 +341,7 @@ def test_an_empty_characters_file_and_a_demo_too_short_to_infer_are_named(tmp_pa
     (tmp_path / "empty.csv").write_text("")
     with pytest.raises(ValueError, match="characters: cannot read"):
         read_characters_file(tmp_path / "empty.csv", EnvConfig())
-    with pytest.raises(ValueError, match=r"steps: the demo .* needs at least 51 steps, got 5"):
+    with pytest.raises(ValueError, match=r"steps: the demo .* needs at least 50 steps, got 5"):
         run_demo(tmp_path / "demo", steps=5)
     assert not (tmp_path / "demo").exists()
 

@@ -134,6 +134,9 @@ class AccuracyConfig:
             raise ValueError(f"accuracy.noise_levels must be distinct values in [0, 1], got {levels}")
         if not self.path_lr > 0:
             raise ValueError(f"accuracy.path_lr must be > 0, got {self.path_lr}")
+        if self.steps < (need := self.estimator.min_samples):
+            raise ValueError(f"accuracy.steps (--steps) = {self.steps}: every agent gives one sample per step and the "
+                             f"estimator needs at least {need} per vehicle; give --steps {need} or more")
         if (window := self.estimator.window) is not None and window > self.steps:
             raise ValueError(f"estimator.window (--window) = {window} exceeds accuracy.steps ({self.steps}), the "
                              f"samples each agent gives: give --window {self.steps} or less, or leave it out")
