@@ -40,8 +40,8 @@ def run_demo(out: Path, scenario: Path | None = None, seed: int = 0, steps: int 
           f"vehicles) on {scenario.name} for {steps} steps with the shipped policy")
     df, meta = record_rollouts(policy, env, RolloutSpec(steps=steps, seed=seed))
     write_trajectories(df, meta, out / "trajectories.parquet")
-    print(f"2/3 inferring the agents' characters from {len(df):,} observed samples, the states pooled over the scene "
-          "first")
+    print(f"2/3 inferring the {agents} agents' characters from their {int(df['is_agent'].sum()):,} observed samples, "
+          f"the states pooled over the scene ({len(df):,} samples of all vehicles) first")
     table = infer_characters(policy, df, meta, EstimatorConfig(), agents_only=True,
                              smoother=functools.partial(smooth_trajectories, config=SmootherConfig()))
     path = write_csv(table, out / "characters.csv")

@@ -393,3 +393,11 @@ def test_an_output_folder_that_is_a_file_is_one_clear_error(command: str, tmp_pa
         assert err.startswith(f"error: out: {blocking} is a file") and err.endswith("give a folder"), err
         assert "\n" not in err
     assert blocking.read_text() == "keep me"
+
+
+def test_a_missing_fcd_or_net_file_names_which(fcd_run: tuple[Path, Path], tmp_path: Path) -> None:
+    fcd, net = fcd_run
+    with pytest.raises(ValueError, match=r"^net \(--net\): file not found"):
+        read_fcd(fcd, tmp_path / "missing.net.xml")
+    with pytest.raises(ValueError, match=r"^fcd: file not found"):
+        read_fcd(tmp_path / "missing.xml", net)

@@ -228,3 +228,10 @@ def test_written_files_get_the_permissions_of_a_new_file(tmp_path: Path) -> None
     finally:
         os.umask(mask)
     assert oct(path.stat().st_mode & 0o777) == oct(0o644)
+
+
+def test_metadata_without_a_schema_version_says_so() -> None:
+    raw = json.loads(META.to_json())
+    del raw["schema_version"]
+    with pytest.raises(ValueError, match="schema_version: the file's metadata has none; this reader knows version 1"):
+        TrajectoryMeta.from_json(json.dumps(raw))

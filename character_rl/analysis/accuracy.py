@@ -553,7 +553,9 @@ def plot_vs_truth(binned: pd.DataFrame, estimates: pd.DataFrame, space: Characte
         ax.legend(fontsize=8, loc="upper left")
         ax.grid(alpha=0.3)
     n_runs = estimates["episode"].nunique()
-    fig.suptitle(f"Estimated vs true character, {len(estimates)} agents in {n_runs} episodes")
+    noise = ", ".join(f"{v:g}" for v in sorted(pd.unique(estimates["noise_std"])))
+    fig.suptitle(f"Estimated vs true character, {len(estimates)} agents in {n_runs} episodes, "
+                 f"observation noise std {noise}")
     fig.tight_layout()
     save_figure(fig, path)
 

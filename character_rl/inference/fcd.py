@@ -105,9 +105,9 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
     it); ``v_target_mps``: the v* every vehicle is given (default: ``env``'s)."""
     path, net = Path(path), Path(net)
     env = env or EnvConfig()
-    for p in (path, net):
+    for field, p in (("fcd", path), ("net (--net)", net)):
         if not p.exists():
-            raise ValueError(f"fcd: file not found: {p}")
+            raise ValueError(f"{field}: file not found: {p}")
     v_target_mps = env.v_target_mps if v_target_mps is None else v_target_mps
     if not (np.isfinite(v_target_mps) and v_target_mps > 0):
         raise ValueError(f"target velocity: need a speed > 0 m/s, got {v_target_mps}")

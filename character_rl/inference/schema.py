@@ -142,10 +142,12 @@ class TrajectoryMeta:
             raise ValueError(f"trajectory metadata is not valid JSON: {err}") from None
         if not isinstance(raw, dict):
             raise ValueError("trajectory metadata must be a JSON object")
-        if raw.get("schema_version") != SCHEMA_VERSION:
+        if "schema_version" not in raw:
+            raise ValueError(f"schema_version: the file's metadata has none; this reader knows version "
+                             f"{SCHEMA_VERSION}")
+        if raw["schema_version"] != SCHEMA_VERSION:
             raise ValueError(
-                f"schema_version: this reader knows version {SCHEMA_VERSION}, "
-                f"the file has {raw.get('schema_version')!r}"
+                f"schema_version: this reader knows version {SCHEMA_VERSION}, the file has {raw['schema_version']!r}"
             )
         known = set(cls.__dataclass_fields__)
         if unknown := sorted(set(raw) - known):
