@@ -163,11 +163,6 @@ def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, con
     Runs on torch's threads (one per core by default): the estimate's large matrix products use them all
     (21 vehicles x 3000 samples, 200 iterations: 3.7 s on 2 threads, 6.5 s on 1; ``benchmarks/inference.py``).
     """
-    return _infer_characters(policy, df, meta, config, agents_only, progress, smoother)
-
-
-def _infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig,
-                      agents_only: bool, progress: bool, smoother: Smoother | None) -> pd.DataFrame:
     frames = []
     episodes = sorted(int(e) for e in pd.unique(df["episode"]))
     if not episodes:
