@@ -79,7 +79,8 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     x = np.zeros((5, 18), dtype=np.float32)
     assert policy.act(x).shape == (5, 2)
     provenance = json.loads((run / "provenance.json").read_text())
-    assert provenance["seed"] == 3 and provenance["env_steps"] == 120 and "torch" in provenance["versions"]
+    assert provenance["seed"] == 3 and provenance["env_steps"] == 120
+    assert set(provenance["versions"]) == {"character_rl", "torch", "numpy", "sumo", "python"}
     assert provenance["git_commit"] == "commit-at-start"  # the code the run started from
     returns = tensorboard_scalars(run, "train/return_per_agent")
     assert [step for step, _ in returns] == [40, 80, 120]

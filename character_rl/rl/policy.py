@@ -112,7 +112,7 @@ class Policy:
                  actor_flat: torch.Tensor | None = None) -> Policy:
         """A frozen copy of a learner's actor, or of the actor with the flat weights ``actor_flat`` (e.g. their
         running mean). ``metadata`` is added to the provenance recorded here (TD3 config, number of updates,
-        package versions); its keys win."""
+        package versions); its keys win, except ``versions``, which is merged into the package versions."""
         actor = Actor(td3.config.hidden)
         actor.load_state_dict(td3.actor.state_dict())
         if actor_flat is not None:
@@ -122,7 +122,9 @@ class Policy:
             "n_updates": td3.n_updates,
             "versions": {"character_rl": __version__, "torch": torch.__version__, "numpy": np.__version__},
         }
-        return cls(actor, td3.character_space, {**provenance, **(metadata or {})})
+        extra = dict(metadata or {})
+        provenance["versions"].update(extra.pop("versions", {}))  # type: ignore[attr-defined]
+        return cls(actor, td3.character_space, {**provenance, **extra})
 
     @classmethod
     def default(cls) -> Policy:

@@ -42,6 +42,7 @@ from character_rl.rl.collect import EpisodeRunner, ProcessWorker, Transitions, W
 from character_rl.rl.policy import Policy, save_atomic
 from character_rl.rl.replay import ReplayBuffer
 from character_rl.rl.td3 import TD3, TD3Config
+from character_rl.sim.binaries import sumo_version
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.csv"
@@ -441,7 +442,7 @@ class Trainer:
             "episodes": self.episodes_done,
             "wall_s": round(self.wall_s, 1),
             "v_max_mps": self.config.env.v_max_mps,
-            "versions": {"torch": torch.__version__, "sumo": _sumo_version(), "python": platform.python_version()},
+            "versions": {"sumo": sumo_version(), "python": platform.python_version()},  # beside from_td3's
             "git_commit": self._git_commit,
             "command": self.command,
             "trained_on": f"{os.cpu_count()} CPU cores, {self.config.torch_threads} torch thread(s), "
@@ -473,8 +474,3 @@ class Trainer:
         for w in self.workers:
             w.close()
 
-
-def _sumo_version() -> str:
-    from character_rl.sim.binaries import sumo_version
-
-    return sumo_version()
