@@ -38,8 +38,9 @@ from character_rl.rl.policy import Policy
 
 
 def with_offsets(policy: Policy, target: TargetSamples, c_start: np.ndarray, steps: int, c_lr: float,
-                 offset_lr: float) -> np.ndarray:
-    """MAP characters [V, 3] with the state offsets as standard-normal random effects (module docstring)."""
+                 offset_lr: float, sigma: float) -> np.ndarray:
+    """MAP characters [V, 3] with the state offsets as standard-normal random effects (module docstring),
+    under the observer noise std ``sigma`` (scaled acceleration units)."""
     samples, space = target.samples, policy.character_space
     if samples.obs_std is None or samples.obs_segment is None:
         raise ValueError("trajectories: no smoother std columns; the offsets need smoothed states")
@@ -54,7 +55,7 @@ def with_offsets(policy: Policy, target: TargetSamples, c_start: np.ndarray, ste
         shift = (std * torch.gather(delta, 1, key)).reshape(v, n, OBS_DIM)
         shifted = dataclasses.replace(samples, obs_scaled=(samples.obs_scaled + shift).clamp(-1.0, 1.0))
         c = unscale_character(u, space)
-        loss = negative_log_likelihood(policy.actor, c, shifted, space).sum() + 0.5 * delta.pow(2).sum()
+        loss = negative_log_likelihood(policy.actor, c, shifted, space, sigma).sum() + 0.5 * delta.pow(2).sum()
         loss.backward()
         optimiser.step()
         with torch.no_grad():
@@ -78,7 +79,7 @@ def main() -> None:
         target = samples_from_trajectories(df, meta, episode=episode, smoother=smooth_trajectories)
         agents = ~np.isnan(target.truth).any(axis=1)
         standard = estimate_characters(policy.actor, space, target.samples, EstimatorConfig(), progress=False).c_hat
-        joint = with_offsets(policy, target, standard, args.steps, args.c_lr, args.offset_lr)
+        joint = with_offsets(policy, target, standard, args.steps, args.c_lr, args.offset_lr, EstimatorConfig().sigma)
         pooled.append((standard[agents], joint[agents], target.truth[agents]))
         print(f"episode {episode}: standard {accuracy_percent(standard[agents], target.truth[agents], space):.2f} %, "
               f"with offsets {accuracy_percent(joint[agents], target.truth[agents], space):.2f} %", flush=True)

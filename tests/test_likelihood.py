@@ -112,7 +112,7 @@ def test_masked_padding_changes_neither_the_nll_nor_its_gradient() -> None:
     values, grads = [], []
     for samples in (real, padded):
         c = torch.tensor([[0.5, 1.5, 1.0]], requires_grad=True)
-        nll = negative_log_likelihood(actor, c, samples, SPACE)
+        nll = negative_log_likelihood(actor, c, samples, SPACE, 0.4)
         (grad,) = torch.autograd.grad(nll.sum(), c)
         values.append(nll)
         grads.append(grad)
@@ -124,10 +124,10 @@ def test_restarts_broadcast_like_separate_evaluations_and_give_finite_gradients(
     actor = small_actor()
     samples = make_samples([0.1, -0.4, 0.3, 0.9], upper=[INF, -0.4, INF, 0.9], lane=[0.0, 1.0, 0.0, -1.0])
     c = torch.tensor([[[0.5, 1.5, 1.0]], [[2.0, 0.0, 0.3]]], requires_grad=True)  # [R=2, V=1, 3]
-    nll = negative_log_likelihood(actor, c, samples, SPACE)
+    nll = negative_log_likelihood(actor, c, samples, SPACE, 0.4)
     assert nll.shape == (2, 1)
     for r in range(2):
-        torch.testing.assert_close(nll[r], negative_log_likelihood(actor, c[r].detach(), samples, SPACE))
+        torch.testing.assert_close(nll[r], negative_log_likelihood(actor, c[r].detach(), samples, SPACE, 0.4))
     (grad,) = torch.autograd.grad(nll.sum(), c)
     assert torch.isfinite(grad).all() and (grad.abs() > 0).any()
 

@@ -4,9 +4,10 @@ Batched over vehicles: samples are padded to ``[V, N]`` with a mask, characters 
 (leading dimensions, e.g. restarts, broadcast). Per sample ``t`` of vehicle ``j``, with the policy's
 proto-actions ``(mu, a_bar^d) = actor([o_t, c scaled, v*/v_max])``:
 
-Continuous part (scaled acceleration units, sigma = 0.4 by default). The observer model is the safety
-layer and the road: the executed acceleration is ``clamp(mu, lower, upper)`` where ``upper`` is the
-safety cap (+inf without a leader) and ``lower`` the deceleration that stops the car (speeds stay >= 0).
+Continuous part (scaled acceleration units, noise std sigma: the estimator's default is 0.3, the authors'
+code's 0.4). The observer model is the safety layer and the road: the executed acceleration is
+``clamp(mu, lower, upper)`` where ``upper`` is the safety cap (+inf without a leader) and ``lower`` the
+deceleration that stops the car (speeds stay >= 0).
 
 * observed at the upper bound (within ``tol``) where ``upper < 1`` (the policy could have asked for more):
   censored, ``-log P(a >= upper) = -log_ndtr((mu - upper) / sigma)``;
@@ -37,10 +38,9 @@ import torch
 from character_rl.env.action import EDGE_TOLERANCE, lane_bin_constants
 from character_rl.env.layout import OBS_DIM, POLICY_INPUT_DIM, CharacterSpace
 
-Actor = Callable[[torch.Tensor], torch.Tensor]
+ActorFn = Callable[[torch.Tensor], torch.Tensor]
 """A frozen actor: policy inputs [B, 18] -> tanh proto-actions [B, 2] (acceleration, lane)."""
 
-SIGMA_DEFAULT = 0.4  # scaled action units [code]
 _BIN_SCALE, _BIN_SHIFT = lane_bin_constants(1)  # post_process's, W = 1
 
 
@@ -119,7 +119,7 @@ def unscale_character(u: torch.Tensor, space: CharacterSpace) -> torch.Tensor:
 
 
 def proto_actions(
-    actor: Actor, c: torch.Tensor, samples: InferenceSamples, space: CharacterSpace
+    actor: ActorFn, c: torch.Tensor, samples: InferenceSamples, space: CharacterSpace
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The actor's (acceleration, lane) proto-actions [..., V, N] for characters c [..., V, 3]."""
     obs = samples.obs_scaled
@@ -169,7 +169,7 @@ def capped_or_free(mu: torch.Tensor, a: torch.Tensor, lower: torch.Tensor,
 def continuous_nll(
     mu: torch.Tensor,
     samples: InferenceSamples,
-    sigma: float = SIGMA_DEFAULT,
+    sigma: float,
     tol: float = 1e-3,
 ) -> torch.Tensor:
     """Per-sample NLL [..., V, N] of the observed scaled accelerations given the policy's means ``mu``.
@@ -191,7 +191,7 @@ def continuous_nll(
     return torch.where(at_upper, censored_upper, torch.where(at_lower, censored_lower, density))
 
 
-def poor_fit_nll(sigma: float = SIGMA_DEFAULT, misses: float = 2.0) -> float:
+def poor_fit_nll(sigma: float, misses: float = 2.0) -> float:
     """NLL per sample above which the policy explains a vehicle at no character: the density term of a sample
     missed by ``misses`` sigma, ``0.5 ln(2 pi sigma^2) + misses^2 / 2`` (1.71 for sigma 0.3). Censored and
     lane-consistent samples cost less, so a vehicle above it is missed by more than that on average."""
@@ -225,11 +225,11 @@ def discrete_nll(lane_proto: torch.Tensor, samples: InferenceSamples) -> torch.T
 
 
 def negative_log_likelihood(
-    actor: Actor,
+    actor: ActorFn,
     c: torch.Tensor,
     samples: InferenceSamples,
     space: CharacterSpace,
-    sigma: float = SIGMA_DEFAULT,
+    sigma: float,
     tol: float = 1e-3,
     *,
     include_discrete: bool = True,
