@@ -95,8 +95,10 @@ class RolloutSpec:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        if self.episodes < 1 or self.steps < 2:
-            raise ValueError("episodes must be >= 1 and steps >= 2")
+        if self.episodes < 1:
+            raise ValueError(f"episodes: must be >= 1, got {self.episodes}")
+        if self.steps < 2:
+            raise ValueError(f"steps: must be >= 2 (steps of 0.1 s per episode), got {self.steps}")
         if not 0 <= self.noise_std <= 1:
             raise ValueError(f"noise: must be in [0, 1] (scaled observation units), got {self.noise_std}")
 

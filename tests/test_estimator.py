@@ -294,7 +294,7 @@ def test_a_character_the_actor_ignores_gets_infinite_standard_error_and_a_warnin
         actor[0].weight[:, OBS_DIM + 2] = 0.0  # c3 has no effect at all
     df = synthetic_trajectories(actor, np.array([[1.0, 0.5, 1.0]]), n_steps=100, seed=7)
     target = samples_from_trajectories(df, META, EstimatorConfig(min_samples=10))
-    with pytest.warns(UserWarning, match="standard errors are inf/NaN"):
+    with pytest.warns(UserWarning, match=r"standard errors \(the \*_se columns\) are inf or NaN"):
         result = estimate_characters(actor, SPACE, target.samples, EstimatorConfig(iterations=50), progress=False)
     assert np.isinf(result.se[0, 2]) and np.isfinite(result.se[0, :2]).all()
     assert not result.hessian_ok[0]

@@ -463,7 +463,7 @@ def estimate_characters(
     if (n_bad := int((~ok).sum())) > 0:
         warnings.warn(
             f"character inference: the curvature of {n_bad} of {ok.size} vehicle(s) is flat, not positive or "
-            "not finite; their standard errors are inf/NaN (hessian_ok False)",
+            "not finite; their standard errors (the *_se columns) are inf or NaN",
             stacklevel=2,
         )
     return EstimateResult(

@@ -110,7 +110,7 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
             raise ValueError(f"{field}: file not found: {p}")
     v_target_mps = env.v_target_mps if v_target_mps is None else v_target_mps
     if not (np.isfinite(v_target_mps) and v_target_mps > 0):
-        raise ValueError(f"target velocity: need a speed > 0 m/s, got {v_target_mps}")
+        raise ValueError(f"target velocity (--target-velocity): need a speed > 0 m/s, got {v_target_mps}")
     geometry = RingGeometry.from_net(net)
     _check_speed_scale(geometry, net, env)
     sensing_range_m = env.sensing_range_m or geometry.length_m

@@ -142,6 +142,7 @@ class TrajectoryMeta:
             raise ValueError(f"trajectory metadata is not valid JSON: {err}") from None
         if not isinstance(raw, dict):
             raise ValueError("trajectory metadata must be a JSON object")
+        # The version before the fields: a newer schema's new fields must not hide that it is another version.
         if "schema_version" not in raw:
             raise ValueError(f"schema_version: the file's metadata has none; this reader knows version "
                              f"{SCHEMA_VERSION}")

@@ -22,8 +22,7 @@ import torch
 
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM
-
-ActFn = Any  # Callable[[np.ndarray [n, 18]], np.ndarray [n, 2]]
+from character_rl.rl.rollout import ActFn
 
 
 def episode_seed(run_seed: int, worker: int, episode: int) -> int:
@@ -61,7 +60,8 @@ class Transitions:
 
 
 class EpisodeStats:
-    """Running sums over one episode; `summary` gives per-agent-step means."""
+    """Running sums over one episode; `summary` gives per-agent-step means, the return per agent (a sum over
+    the episode) and the crash count."""
 
     # reward, R1, R2, R3, r_fail, lane requests, refused requests, capped accelerations, crashes, speed (m/s)
     _N = 1 + N_REWARD_TERMS + 5
@@ -92,13 +92,12 @@ class EpisodeStats:
 class EpisodeRunner:
     """One SUMO simulation played episode after episode; `run` returns the transitions of ``n_steps`` steps."""
 
-    def __init__(self, config: EnvConfig, seed: int, worker: int = 0, episode_steps: int | None = None) -> None:
+    def __init__(self, config: EnvConfig, seed: int, worker: int = 0) -> None:
         self.config = config
         self.seed = seed
         self.worker = worker
         self.core = RingTraffic(config)
         self.episode = 0
-        self.episode_steps = episode_steps or config.episode_steps
         self._in_episode = False
         self._stats = EpisodeStats()
         self._inputs = np.zeros((0, POLICY_INPUT_DIM), dtype=np.float32)  # the alive agents' policy inputs
@@ -143,7 +142,7 @@ class EpisodeRunner:
             self._stats.add(r.reward, r.terms, r.lane_requested, r.lane_refused, r.accel_capped, r.crashed,
                             r.obs_phys[:, 0])
             self._inputs = r.inputs[~r.crashed]
-            if self.core.step_count >= self.episode_steps or not self.core.alive.any():
+            if self.core.step_count >= self.config.episode_steps or not self.core.alive.any():
                 finished.append(self._stats.summary(self.episode, self.core.step_count, self.config.n_agents))
                 self.episode += 1
                 self._in_episode = False
@@ -192,10 +191,10 @@ class LocalWorker:
     """
 
     def __init__(self, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
-                 hidden: tuple[int, ...], episode_steps: int | None = None) -> None:
+                 hidden: tuple[int, ...]) -> None:
         from character_rl.rl.networks import Actor
 
-        self.runner = EpisodeRunner(config, seed, worker, episode_steps)
+        self.runner = EpisodeRunner(config, seed, worker)
         self.actor = Actor(hidden)
         self.sigma = sigma
         self.rng = np.random.default_rng([seed, worker, 7])
@@ -233,7 +232,7 @@ class LocalWorker:
 
 
 def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
-                 hidden: tuple[int, ...], episode_steps: int | None) -> None:
+                 hidden: tuple[int, ...]) -> None:
     """A worker process serving one `LocalWorker`: ``("collect", actor_state, n_steps, random_actions)`` is
     answered with Transitions, ``("state",)`` with its state, ``("restore", state)`` restores; None stops.
 
@@ -242,7 +241,7 @@ def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, si
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, signal.SIG_IGN)
     torch.set_num_threads(1)
-    local = LocalWorker(config, seed, worker, sigma, hidden, episode_steps)
+    local = LocalWorker(config, seed, worker, sigma, hidden)
     try:
         while (msg := conn.recv()) is not None:
             if msg[0] == "collect":
@@ -261,11 +260,11 @@ class ProcessWorker:
     """A `LocalWorker` in a child process: `submit` returns at once, `result` waits for the transitions."""
 
     def __init__(self, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
-                 hidden: tuple[int, ...], episode_steps: int | None = None) -> None:
+                 hidden: tuple[int, ...]) -> None:
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_worker_main, args=(child, config, seed, worker, sigma, tuple(hidden),
-                                                            episode_steps), daemon=True)
+        self._proc = ctx.Process(target=_worker_main, args=(child, config, seed, worker, sigma, tuple(hidden)),
+                                 daemon=True)
         self._proc.start()
         child.close()
 

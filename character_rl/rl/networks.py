@@ -179,11 +179,9 @@ class Actor(nn.Module):
         self,
         hidden: Sequence[int] = (64, 64),
         generator: torch.Generator | None = None,
-        input_dim: int = POLICY_INPUT_DIM,
-        action_dim: int = ACTION_DIM,
     ) -> None:
         super().__init__()
-        sizes = _validated_sizes(input_dim, hidden, action_dim)
+        sizes = _validated_sizes(POLICY_INPUT_DIM, hidden, ACTION_DIM)
         self.hidden = sizes[1:-1]
         self.mlp = StackedMLP(1, sizes, generator)
 
@@ -208,11 +206,9 @@ class TwinCritic(nn.Module):
         hidden: Sequence[int] = (64, 64),
         output_dim: int = 1,
         generator: torch.Generator | None = None,
-        input_dim: int = POLICY_INPUT_DIM,
-        action_dim: int = ACTION_DIM,
     ) -> None:
         super().__init__()
-        self.mlp = StackedMLP(N_CRITICS, _validated_sizes(input_dim + action_dim, hidden, output_dim), generator)
+        self.mlp = StackedMLP(N_CRITICS, _validated_sizes(POLICY_INPUT_DIM + ACTION_DIM, hidden, output_dim), generator)
 
     def forward(self, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Both critics' outputs, [2, B, m]."""

@@ -47,7 +47,7 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
 
     Pass an open ``core`` to reuse its SUMO session (libsumo allows one per process).
     """
-    steps = steps or config.episode_steps
+    steps = config.episode_steps if steps is None else steps
     own = core is None
     core = core or RingTraffic(config)
     try:

@@ -3,8 +3,8 @@
 The reward is rebuilt from the stored terms, R = c . (R1, R2, R3) + r_fail, with c read from the policy input
 (columns 14:17, scaled to [-1, 1]) and unscaled with the character space. Beside the paper's plain form:
 
-- **character relabelling** (``relabel_fraction``): part of every batch gets characters c' drawn uniformly
-  from C (in both x and x'), and its reward is recomputed from the terms with c';
+- **character relabelling** (``relabel_fraction``): part of every batch gets characters c' drawn like
+  :meth:`CharacterSpace.sample` draws them (in both x and x'), and its reward is recomputed from the terms with c';
 - **decomposed critic** (``decomposed_critic``): each critic predicts Psi(x, a) in R^4, the discounted sum of
   every term, with Q = c . Psi[:3] + Psi[3] and one TD target per term;
 - **greedy lane bins** (``lane_greedy_weight``): the lane proto-action is regressed onto the centre of the
@@ -39,8 +39,7 @@ from character_rl.rl.networks import (
 )
 from character_rl.rl.replay import Batch
 
-CHARACTER_COLUMNS = slice(OBS_DIM, OBS_DIM + 3)
-"""Columns of the scaled character c in the policy input."""
+_CHARACTER_SLICE = slice(OBS_DIM, OBS_DIM + 3)  # columns of the scaled character c in the policy input
 _ACTION_COLUMNS = slice(POLICY_INPUT_DIM, POLICY_INPUT_DIM + ACTION_DIM)  # of the critic's input [x, a]
 _ACTION_LOW = torch.full((1, ACTION_DIM), -1.0)  # per-dimension proto-action bounds (acceleration, lane)
 _ACTION_HIGH = torch.full((1, ACTION_DIM), 1.0)
@@ -227,7 +226,7 @@ class TD3:
     def term_weights(self, obs: torch.Tensor) -> torch.Tensor:
         """Weights (c1, c2, c3, 1) of the reward terms, [B, 4], with c unscaled from ``obs[:, 14:17]``."""
         weights = torch.ones(obs.shape[0], N_REWARD_TERMS)
-        torch.addcmul(self._c_mid, obs[:, CHARACTER_COLUMNS], self._c_half, out=weights[:, :3])
+        torch.addcmul(self._c_mid, obs[:, _CHARACTER_SLICE], self._c_half, out=weights[:, :3])
         return weights
 
     def rewards(self, batch: Batch) -> torch.Tensor:
@@ -250,8 +249,8 @@ class TD3:
             at_edge = torch.rand(n, 3, generator=self._update_generator) < self.character_space.edge_share
             c_scaled.masked_fill_(at_edge, -1.0)
         obs, next_obs = batch.obs.clone(), batch.next_obs.clone()
-        obs[:n, CHARACTER_COLUMNS] = c_scaled
-        next_obs[:n, CHARACTER_COLUMNS] = c_scaled
+        obs[:n, _CHARACTER_SLICE] = c_scaled
+        next_obs[:n, _CHARACTER_SLICE] = c_scaled
         return dataclasses.replace(batch, obs=obs, next_obs=next_obs)
 
     @torch.no_grad()
