@@ -72,6 +72,7 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     run = tmp_path / "run"
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert len(rows) == 3 and float(rows[-1]["env_step"]) == 120
+    assert (run / "training_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert {"return_per_agent", "R1_mean", "R2_mean", "lane_request_rate", "critic_loss"} <= set(rows[-1])
     # every episode ended after updates, so each row carries the last actor update's loss (not NaN)
     assert all(np.isfinite(float(r["actor_loss"])) and np.isfinite(float(r["critic_loss"])) for r in rows[1:])

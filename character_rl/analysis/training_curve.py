@@ -6,6 +6,8 @@ from pathlib import Path
 
 import pandas as pd
 
+from character_rl.atomic import save_figure
+
 PANELS = (
     ("return_per_agent", "return per agent and episode"),
     ("R1_mean", "mean R1 (speed)"),
@@ -15,7 +17,8 @@ PANELS = (
 
 
 def plot_training_curve(metrics_csv: Path | str, out_png: Path | str, window: int = 20) -> Path:
-    """Plot every panel against env steps, raw (faint) and as a rolling mean over ``window`` episodes."""
+    """Plot every panel against env steps, raw (faint) and as a rolling mean over ``window`` episodes; the PNG
+    is written atomically."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -32,9 +35,5 @@ def plot_training_curve(metrics_csv: Path | str, out_png: Path | str, window: in
         ax.set_title(label, fontsize=10)
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    out = Path(out_png)
-    tmp = out.with_name(f".{out.name}.tmp.png")
-    fig.savefig(tmp, dpi=110)
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    save_figure(fig, out_png, dpi=110)
+    return Path(out_png)

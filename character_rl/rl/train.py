@@ -3,14 +3,16 @@
 A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` (one row per episode; the same
 scalars in ``tensorboard/`` when TensorBoard is installed: ``tensorboard --logdir runs``),
 ``checkpoint.pt`` (learner, optimiser, replay buffer, counters, the actor's weight average if one is kept;
-written atomically), and at the end ``policy.pt`` + ``provenance.json``. Checkpoints are taken at the first
-episode boundary after every ``checkpoint_every`` env steps, at the end, and on SIGINT/SIGTERM. A resumed run
-continues from the last checkpoint; when that checkpoint sits on an episode boundary the resumed run is
-bit-identical to an uninterrupted one. So the first SIGINT/SIGTERM lets the running episode finish and stops
-there; a second one stops at once, and that episode's transitions are kept but it is not played to its end on
-resume. With workers the stop waits until every worker is between episodes, which they reach together when
-``worker_chunk_steps`` divides ``episode_steps`` (the presets: 50 into 1000 and 3000) and no episode ends early
-(every agent crashed); else it comes after one episode length and cuts the workers' running episodes.
+written atomically), ``training_curve.png`` (metrics.csv's return, R1, R2 and lane-change requests against
+env steps, drawn when the run ends or stops), and at the end ``policy.pt`` + ``provenance.json``. Checkpoints
+are taken at the first episode boundary after every ``checkpoint_every`` env steps, at the end, and on
+SIGINT/SIGTERM. A resumed run continues from the last checkpoint; when that checkpoint sits on an episode
+boundary the resumed run is bit-identical to an uninterrupted one. So the first SIGINT/SIGTERM lets the running
+episode finish and stops there; a second one stops at once, and that episode's transitions are kept but it is
+not played to its end on resume. With workers the stop waits until every worker is between episodes, which they
+reach together when ``worker_chunk_steps`` divides ``episode_steps`` (the presets: 50 into 1000 and 3000) and
+no episode ends early (every agent crashed); else it comes after one episode length and cuts the workers'
+running episodes.
 """
 
 from __future__ import annotations
@@ -34,6 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from character_rl.analysis.training_curve import plot_training_curve
 from character_rl.atomic import atomic_output
 from character_rl.config import from_dict, to_dict
 from character_rl.env.core import EnvConfig
@@ -46,6 +49,7 @@ from character_rl.sim.binaries import sumo_version
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.csv"
+TRAINING_CURVE = "training_curve.png"  # metrics.csv as a figure, drawn when a run ends or stops
 TENSORBOARD = "tensorboard"  # the run's TensorBoard event folder
 LEARNER_METRICS = ("critic_loss", "actor_loss", "q_mean")  # the latest (actor) update's, NaN before any
 
@@ -405,6 +409,8 @@ class Trainer:
             for s, handler in old.items():
                 signal.signal(s, handler)
         policy = self.policy()
+        if self.episodes_done:
+            plot_training_curve(self.out / METRICS, self.out / TRAINING_CURVE)
         if self.finished:
             policy.save(self.out / "policy.pt")
             _atomic_write_text(self.out / "provenance.json", json.dumps(policy.metadata, indent=2) + "\n")
