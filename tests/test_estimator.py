@@ -41,11 +41,12 @@ from character_rl.inference.export import (
     ESTIMATE_COLUMNS,
     TRUTH_COLUMNS,
     accuracy_percent,
+    characters_frame,
     summary_table,
-    write_characters_csv,
 )
 from character_rl.inference.likelihood import poor_fit_nll
 from character_rl.inference.schema import STATE_STD_COLUMNS, TrajectoryMeta
+from character_rl.pipeline import write_csv
 
 SPACE = CharacterSpace()
 META = TrajectoryMeta(
@@ -305,7 +306,6 @@ def hand_result() -> EstimateResult:
         c_hat=np.array([[1.0, 1.0, 1.0], [0.0, 0.0, 0.0]]), se=np.array([[0.1, 0.1, 0.1], [0.3, 0.3, np.inf]]),
         nll_per_sample=np.array([0.5, 0.7]), n_samples=np.array([300, 200]), iterations=np.array([40, 60]),
         converged=np.array([True, False]), restarts=4, hessian_ok=np.array([True, False]),
-        restart_c=np.zeros((4, 2, 3)), restart_nll_per_sample=np.zeros((4, 2)),
     )  # fmt: skip
 
 
@@ -313,18 +313,17 @@ TRUTH = np.array([[1.2, 1.0, 1.0], [0.0, 0.0, 0.4]])
 
 
 def test_characters_csv_has_exactly_the_documented_columns(tmp_path: Path) -> None:
-    plain = pd.read_csv(write_characters_csv(hand_result(), ["a", "b"], tmp_path / "plain.csv"))
+    plain = pd.read_csv(write_csv(characters_frame(hand_result(), ["a", "b"]), tmp_path / "plain.csv"))
     assert tuple(plain.columns) == ESTIMATE_COLUMNS
-    with_truth = pd.read_csv(write_characters_csv(hand_result(), ["a", "b"], tmp_path / "truth.csv", truth=TRUTH))
+    with_truth = pd.read_csv(write_csv(characters_frame(hand_result(), ["a", "b"], TRUTH), tmp_path / "truth.csv"))
     assert tuple(with_truth.columns) == (*ESTIMATE_COLUMNS, *TRUTH_COLUMNS)
     np.testing.assert_allclose(with_truth[["abs_err_c1", "abs_err_c3"]], [[0.2, 0.0], [0.0, 0.4]])
     assert np.isinf(with_truth.loc[1, "c3_se"]) and with_truth["converged"].tolist() == [True, False]
 
 
-def test_characters_csv_rejects_mismatched_ids_and_writes_nothing(tmp_path: Path) -> None:
+def test_characters_frame_rejects_mismatched_ids() -> None:
     with pytest.raises(ValueError, match=r"vehicle_ids: need one id per estimate \(2\), got 1"):
-        write_characters_csv(hand_result(), ["a"], tmp_path / "out.csv")
-    assert list(tmp_path.iterdir()) == []
+        characters_frame(hand_result(), ["a"])
 
 
 def test_accuracy_is_one_minus_the_mean_error_over_the_width_of_c() -> None:

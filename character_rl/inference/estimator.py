@@ -190,8 +190,6 @@ class EstimateResult:
     converged: np.ndarray  # [V] bool, the best restart met the stopping rule
     restarts: int
     hessian_ok: np.ndarray  # [V] bool, the curvature was finite and positive definite
-    restart_c: np.ndarray  # [R, V, 3]
-    restart_nll_per_sample: np.ndarray  # [R, V]
 
 
 @dataclass(frozen=True)
@@ -475,8 +473,6 @@ def estimate_characters(
         converged=(~trace.active(config)[best, cols]).numpy(),
         restarts=config.restarts,
         hessian_ok=ok,
-        restart_c=unscale_character(trace.best_u, character_space).numpy().astype(np.float64),
-        restart_nll_per_sample=trace.best.numpy().astype(np.float64),
     )
 
 

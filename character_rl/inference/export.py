@@ -7,14 +7,11 @@ and the direction error (the angle between c_hat and c) for the scale ridge of S
 
 from __future__ import annotations
 
-import os
 from collections.abc import Sequence
-from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
-from character_rl.atomic import atomic_output
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimateResult
 from character_rl.inference.likelihood import poor_fit_nll
@@ -65,20 +62,6 @@ def characters_frame(
         frame[[f"true_{c}" for c in CHARACTER_COLUMNS]] = true
         frame[[f"abs_err_{c}" for c in CHARACTER_COLUMNS]] = np.abs(result.c_hat - true)
     return frame
-
-
-def write_characters_csv(
-    result: EstimateResult,
-    vehicle_ids: Sequence[str],
-    path: str | os.PathLike[str],
-    truth: np.ndarray | None = None,
-) -> Path:
-    """Write ``characters.csv`` (one row per vehicle, :func:`characters_frame`) atomically; returns the path."""
-    frame = characters_frame(result, vehicle_ids, truth)
-    target = Path(path)
-    with atomic_output(target) as tmp:
-        frame.to_csv(tmp, index=False)
-    return target
 
 
 def accuracy_percent(c_hat: np.ndarray, truth: np.ndarray, space: CharacterSpace) -> float:
