@@ -95,7 +95,8 @@ def test_direction_mae_is_the_unit_vectors_mae_without_zero_vectors() -> None:
     table = noise_table(_estimates(truth, c_hat, noise_std=0.0, episode=0), SPACE,
                         AccuracyConfig(episodes=1, noise_episodes=1))
     assert table["direction_mae"].tolist() == pytest.approx([0.8 / 3])
-    assert "dir MAE" in format_table(table).splitlines()[0] and "0.2667" in format_table(table)
+    assert "dir MAE" in format_table(table, 1.2).splitlines()[0] and "0.2667" in format_table(table, 1.2)
+    assert "c2>=1.5 %" in format_table(table, 1.5).splitlines()[0]
 
 
 def test_coverage_is_nan_without_any_finite_standard_error() -> None:
@@ -146,7 +147,7 @@ def test_accuracy_standard_error_is_over_episodes() -> None:
     table = noise_table(pd.concat(frames), SPACE, AccuracyConfig(episodes=2, noise_episodes=2))
     assert table["accuracy_pct"].tolist() == pytest.approx([85.0])
     assert table["accuracy_se_pct"].tolist() == pytest.approx([5.0])
-    assert "+-se" in format_table(table).splitlines()[0] and " 5.00 " in format_table(table)
+    assert "+-se" in format_table(table, 1.2).splitlines()[0] and " 5.00 " in format_table(table, 1.2)
     one = noise_table(frames[0], SPACE, AccuracyConfig(episodes=1, noise_episodes=1))
     assert math.isnan(one["accuracy_se_pct"][0])
 

@@ -252,7 +252,7 @@ def _mean(values: np.ndarray) -> float:
 
 
 def accuracy_metrics(c_hat: np.ndarray, truth: np.ndarray, se: np.ndarray, space: CharacterSpace,
-                     weak_c2_from: float = 1.2) -> dict[str, float]:
+                     weak_c2_from: float) -> dict[str, float]:
     """Accuracy (%) and MAE for c and its direction, the weak region c2 >= ``weak_c2_from`` alone, and the
     +-2 se calibration of estimates ``c_hat`` [n, 3] with standard errors ``se`` against ``truth``."""
     err = np.abs(c_hat - truth)
@@ -580,11 +580,12 @@ def plot_vs_noise(table: pd.DataFrame, path: Path) -> None:
 # The job
 
 
-def format_table(table: pd.DataFrame) -> str:
+def format_table(table: pd.DataFrame, weak_c2_from: float) -> str:
     """Table C as text: accuracy for c and its direction, paper's value, MAE of c (all, per component) and of
-    the direction, weak region and calibration."""
+    the direction, the weak region c2 >= ``weak_c2_from`` and calibration."""
+    weak = f"c2>={weak_c2_from:g} %"
     lines = [f"{'noise':>6} {'n':>4} {'acc %':>7} {'+-se':>5} {'paper %':>8} {'dir %':>7} {'angle':>6} {'MAE':>6} "
-             f"{'c1':>6} {'c2':>6} {'c3':>6} {'dir MAE':>7} {'c2>=1.2 %':>10} {'in 2se %':>9}"]
+             f"{'c1':>6} {'c2':>6} {'c3':>6} {'dir MAE':>7} {weak:>10} {'in 2se %':>9}"]
     for r in table.itertuples():
         lines.append(f"{r.noise_std:>6.2f} {r.n_vehicles:>4d} {r.accuracy_pct:>7.2f} {r.accuracy_se_pct:>5.2f} "
                      f"{r.paper_accuracy_pct:>8.1f} "
@@ -643,5 +644,5 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
                          **_metrics_of(figure_b, space, config.weak_c2_from)},
         "contour_vehicle": land.vehicle_id,
         "seconds": time.perf_counter() - started,
-        "text": format_table(table),
+        "text": format_table(table, config.weak_c2_from),
     }
