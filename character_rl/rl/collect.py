@@ -11,6 +11,7 @@ for checkpoints and `close()`, small enough for a Ray actor to stand in for it: 
 from __future__ import annotations
 
 import contextlib
+import functools
 import multiprocessing as mp
 import signal
 from dataclasses import dataclass, field
@@ -34,6 +35,16 @@ def explore(actions: np.ndarray, sigma: tuple[float, float], rng: np.random.Gene
     """Gaussian exploration noise per action dimension (sigma1 on acceleration, sigma2 on lane), clipped to [-1, 1]."""
     noise = rng.normal(0.0, 1.0, size=actions.shape) * np.asarray(sigma, dtype=np.float64)
     return np.clip(actions + noise, -1.0, 1.0)
+
+
+def collection_actions(actor: torch.nn.Module, x: np.ndarray, sigma: tuple[float, float], rng: np.random.Generator,
+                       random_actions: bool) -> np.ndarray:
+    """The proto-actions [n, 2] a collector plays for policy inputs ``x`` [n, 18]: uniform in [-1, 1] during the
+    warm-up (``random_actions``), else the actor's with exploration noise (:func:`explore`)."""
+    if random_actions:
+        return rng.uniform(-1.0, 1.0, size=(len(x), ACTION_DIM))
+    with torch.no_grad():
+        return explore(actor(torch.from_numpy(x)).numpy(), sigma, rng)
 
 
 @dataclass
@@ -200,12 +211,6 @@ class LocalWorker:
         self.rng = np.random.default_rng([seed, worker, 7])
         self._job: tuple[int, bool] | None = None
 
-    def _act(self, x: np.ndarray) -> np.ndarray:
-        with torch.no_grad():
-            return explore(self.actor(torch.from_numpy(x)).numpy(), self.sigma, self.rng)
-
-    def _act_randomly(self, x: np.ndarray) -> np.ndarray:
-        return self.rng.uniform(-1.0, 1.0, size=(len(x), ACTION_DIM))
 
     def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
         self.actor.load_state_dict(actor_state)
@@ -215,7 +220,9 @@ class LocalWorker:
         if self._job is None:
             raise RuntimeError("result() without a submit()")
         (n_steps, random_actions), self._job = self._job, None
-        return self.runner.run(self._act_randomly if random_actions else self._act, n_steps)
+        act = functools.partial(collection_actions, self.actor, sigma=self.sigma, rng=self.rng,
+                                random_actions=random_actions)
+        return self.runner.run(act, n_steps)
 
     def state(self) -> dict[str, Any]:
         """The episode to resume at (``EpisodeRunner.resume_episode``) and the exploration noise's generator

@@ -41,7 +41,14 @@ from character_rl.atomic import atomic_output
 from character_rl.config import from_dict, to_dict
 from character_rl.env.core import EnvConfig
 from character_rl.paths import REPO_DIR, output_folder
-from character_rl.rl.collect import EpisodeRunner, ProcessWorker, Transitions, Worker, WorkerFactory, explore
+from character_rl.rl.collect import (
+    EpisodeRunner,
+    ProcessWorker,
+    Transitions,
+    Worker,
+    WorkerFactory,
+    collection_actions,
+)
 from character_rl.rl.policy import Policy, save_atomic
 from character_rl.rl.replay import ReplayBuffer
 from character_rl.rl.td3 import TD3, TD3Config
@@ -297,11 +304,8 @@ class Trainer:
 
     # ---- acting -----------------------------------------------------------------------------------------
     def _act(self, x: np.ndarray) -> np.ndarray:
-        if self.env_step < self.config.random_env_steps:
-            return self.rng.uniform(-1.0, 1.0, size=(len(x), 2))
-        with torch.no_grad():
-            mean = self.td3.actor(torch.from_numpy(x)).numpy()
-        return explore(mean, self._sigma, self.rng)
+        warm_up = self.env_step < self.config.random_env_steps
+        return collection_actions(self.td3.actor, x, self._sigma, self.rng, warm_up)
 
     # ---- learning ---------------------------------------------------------------------------------------
     def _learn(self, env_steps: int) -> None:
