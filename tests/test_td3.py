@@ -12,6 +12,7 @@ import torch
 from torch import nn
 
 from character_rl.env.layout import CharacterSpace
+from character_rl.rl.collect import collection_actions
 from character_rl.rl.networks import Actor, StackedMLP, TwinCritic
 from character_rl.rl.replay import Batch, ReplayBuffer
 from character_rl.rl.td3 import LANE_BIN_CENTRES, TD3, TD3Config
@@ -274,13 +275,16 @@ def test_decomposed_critic_q_is_character_weighted_psi_plus_psi_fail() -> None:
 
 
 def test_exploration_noise_is_per_dimension_and_clipped_to_the_bounds() -> None:
-    td3 = TD3(TD3Config(**TINY, sigma_acceleration=0.0, sigma_lane=5.0), SPACE, seed=0)
+    td3 = TD3(TD3Config(**TINY), SPACE, seed=0)
     x = np.random.default_rng(0).uniform(-1, 1, (200, 18)).astype(np.float32)
-    greedy, noisy = td3.act(x, explore=False), td3.act(x, explore=True)
-    assert greedy.shape == noisy.shape == (200, 2)
-    np.testing.assert_array_equal(noisy[:, 0], greedy[:, 0])  # sigma_acceleration = 0
+    with torch.no_grad():
+        greedy = td3.actor(torch.from_numpy(x)).numpy()
+    noisy = collection_actions(td3.actor, x, (0.0, 5.0), np.random.default_rng(1), random_actions=False)
+    assert noisy.shape == (200, 2)
+    np.testing.assert_allclose(noisy[:, 0], greedy[:, 0])  # sigma_acceleration = 0
     assert np.abs(noisy[:, 1]).max() <= 1.0 and (np.abs(noisy[:, 1]) == 1.0).mean() > 0.5
-    assert td3.act(x[0], explore=False).shape == (2,)
+    warm_up = collection_actions(td3.actor, x, (0.0, 5.0), np.random.default_rng(1), random_actions=True)
+    assert np.abs(warm_up).max() <= 1.0 and abs(warm_up.mean()) < 0.1 and warm_up.std() > 0.5  # uniform in [-1, 1]
 
 
 # ----- determinism and checkpoints ----------------------------------------------------------------------
@@ -319,8 +323,8 @@ def test_state_dict_round_trip_resumes_bit_identically(options: dict) -> None:
         resumed.update(buffer.sample(32))
 
     assert all(torch.equal(a, b) for a, b in zip(all_weights(straight), all_weights(resumed), strict=True))
-    x = np.zeros((4, 18), dtype=np.float32)
-    np.testing.assert_array_equal(straight.act(x, explore=True), resumed.act(x, explore=True))
+    x = torch.zeros(4, 18)
+    torch.testing.assert_close(straight.actor(x), resumed.actor(x), rtol=0, atol=0)
 
 
 def test_load_state_dict_refuses_another_config() -> None:

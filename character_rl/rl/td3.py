@@ -34,7 +34,6 @@ from character_rl.rl.networks import (
     Trace,
     TracedPass,
     TwinCritic,
-    as_policy_input,
     select_members,
 )
 from character_rl.rl.replay import Batch
@@ -182,12 +181,14 @@ def _generator(seed: int) -> torch.Generator:
 
 
 class TD3:
-    """The multi-character TD3 learner: ``act`` for collection, ``update`` for one gradient update."""
+    """The multi-character TD3 learner: ``actor`` (collection plays it with :func:`~character_rl.rl.collect.explore`'s
+    noise), ``update`` for one gradient update."""
 
     def __init__(self, config: TD3Config, character_space: CharacterSpace, seed: int = 0) -> None:
         self.config = config
         self.character_space = character_space
-        init_seed, update_seed, explore_seed = np.random.SeedSequence(seed).generate_state(3)
+        # Three states as ever, so that a seed still gives the same networks and updates; the third is unused.
+        init_seed, update_seed, _ = np.random.SeedSequence(seed).generate_state(3)
         init = _generator(init_seed)
         n_outputs = N_REWARD_TERMS if config.decomposed_critic else 1
         self.actor = Actor(config.hidden, init)
@@ -197,30 +198,12 @@ class TD3:
         self._actor = _Learned(self.actor.mlp, self.actor_target.mlp, config.actor_lr)
         self._critic = _Learned(self.critic.mlp, self.critic_target.mlp, config.critic_lr)
         self._update_generator = _generator(update_seed)
-        self._explore_generator = _generator(explore_seed)
-        self._sigma = torch.tensor((config.sigma_acceleration, config.sigma_lane))
         self._penalty_weights = torch.tensor(config.actor_penalty_weights, dtype=torch.float32).unsqueeze(0)
         low, high = character_space.low_array[None], character_space.high_array[None]
         self._c_mid = torch.tensor((low + high) / 2, dtype=torch.float32)  # [1, 3]
         self._c_half = torch.tensor((high - low) / 2, dtype=torch.float32)
         self._passes: dict[int, _Passes] = {}
         self.n_updates = 0
-
-    # ----- acting -------------------------------------------------------------------------------------
-    @torch.no_grad()
-    def act(self, x: np.ndarray, explore: bool) -> np.ndarray:
-        """Proto-actions [B, 2] for policy inputs ``x`` [B, 18] (or [2] for [18]), in [-1, 1] per dimension.
-
-        With ``explore``, Gaussian noise of std (sigma_acceleration, sigma_lane) is added and the result
-        clipped to each dimension's bounds.
-        """
-        obs, single = as_policy_input(x, "x")
-        action = self.actor(obs)
-        if explore:
-            noise = torch.randn(action.shape, generator=self._explore_generator).mul_(self._sigma)
-            action = torch.clamp(action + noise, _ACTION_LOW, _ACTION_HIGH)
-        out = action.numpy()
-        return out[0] if single else out
 
     # ----- rewards and characters ---------------------------------------------------------------------
     def term_weights(self, obs: torch.Tensor) -> torch.Tensor:
@@ -380,7 +363,6 @@ class TD3:
             "actor_optimizer": self._actor.optimizer.state_dict(),
             "critic_optimizer": self._critic.optimizer.state_dict(),
             "update_generator": self._update_generator.get_state(),
-            "explore_generator": self._explore_generator.get_state(),
             "n_updates": self.n_updates,
         }
 
@@ -399,7 +381,6 @@ class TD3:
         self._actor.optimizer.load_state_dict(state["actor_optimizer"])  # type: ignore[arg-type]
         self._critic.optimizer.load_state_dict(state["critic_optimizer"])  # type: ignore[arg-type]
         self._update_generator.set_state(state["update_generator"])  # type: ignore[arg-type]
-        self._explore_generator.set_state(state["explore_generator"])  # type: ignore[arg-type]
         self.n_updates = int(state["n_updates"])  # type: ignore[call-overload]
 
 
