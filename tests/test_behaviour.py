@@ -26,7 +26,7 @@ def recording(speed: np.ndarray, follower_gap: np.ndarray, lane: np.ndarray) -> 
     obs[:, 1] = 99.0  # the background car must not count
     return Recording(vehicle_ids=["agent_0", "bg_0"], is_agent=np.array([True, False]),
                      characters=np.array([[1.0, 0.0, 0.0], [np.nan] * 3]), v_target_mps=np.array([3.5, np.nan]),
-                     obs_phys=obs, proto=np.zeros((steps, 2, 2)), crashed=np.zeros(2, dtype=bool), dt_s=0.1, seed=0)
+                     obs_phys=obs, proto=np.zeros((steps, 2, 2)), dt_s=0.1)
 
 
 def test_summary_of_a_hand_made_run() -> None:

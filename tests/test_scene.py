@@ -94,7 +94,7 @@ def _synthetic(position: np.ndarray, lane: np.ndarray, speed: np.ndarray, n_lane
             lane[car] = to
     recording = Recording(vehicle_ids=[f"car{i}" for i in range(n)], is_agent=np.ones(n, dtype=bool),
                           characters=np.full((n, 3), np.nan), v_target_mps=np.full(n, 3.5), obs_phys=np.array(obs),
-                          proto=np.full((steps, n, 2), np.nan), crashed=np.zeros(n, dtype=bool), dt_s=DT, seed=0,
+                          proto=np.full((steps, n, 2), np.nan), dt_s=DT,
                           neighbours=np.array(neighbours))
     return recordings_frame([recording], META.__class__(**{**META.__dict__, "n_lanes": n_lanes}))
 

@@ -209,7 +209,7 @@ def ring_recording(steps: int = 400, seed: int = 0) -> Recording:
             lane[car] += direction
     return Recording(vehicle_ids=[f"car{i}" for i in range(n)], is_agent=np.ones(n, dtype=bool),
                      characters=np.full((n, 3), np.nan), v_target_mps=np.full(n, 3.5), obs_phys=np.array(obs),
-                     proto=np.full((steps, n, 2), np.nan), crashed=np.zeros(n, dtype=bool), dt_s=DT, seed=seed,
+                     proto=np.full((steps, n, 2), np.nan), dt_s=DT,
                      neighbours=np.array(neighbours))
 
 

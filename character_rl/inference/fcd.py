@@ -140,7 +140,7 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
     n = len(ids)
     rec = Recording(vehicle_ids=ids, is_agent=np.zeros(n, dtype=bool), characters=np.full((n, 3), np.nan),
                     v_target_mps=np.full(n, v_target_mps), obs_phys=obs, proto=np.full((len(times) - 1, n, 2), np.nan),
-                    crashed=np.zeros(n, dtype=bool), dt_s=dt, seed=0, neighbours=neighbours)
+                    dt_s=dt, neighbours=neighbours)
     df = recording_frame(rec, 0, meta)
     df["time_s"] = times[df["step"].to_numpy()]  # SUMO's simulation time, which need not start at 0
     df["lane_change_observed"] = df["lane_change_observed"].clip(-1, 1)

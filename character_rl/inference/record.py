@@ -34,7 +34,8 @@ def trajectory_meta(env: EnvConfig, sensing_range_m: float, n_lanes: int, scenar
 
 def recording_frame(rec: Recording, episode: int, meta: TrajectoryMeta, noise_std: float = 0.0,
                     rng: np.random.Generator | None = None) -> pd.DataFrame:
-    """One episode as trajectory rows: every vehicle at every step t that it is still present at t + 1."""
+    """One episode as trajectory rows: every vehicle at every step t that it is still present at t + 1; with
+    ``noise_std`` > 0, ``rng`` draws the observation noise."""
     v_now, v_next = rec.obs_phys[:-1, :, OBS_INDEX["v"]], rec.obs_phys[1:, :, OBS_INDEX["v"]]
     t_idx, v_idx = np.nonzero(np.isfinite(v_now) & np.isfinite(v_next))
     phys = rec.obs_phys[t_idx, v_idx]
@@ -43,7 +44,8 @@ def recording_frame(rec: Recording, episode: int, meta: TrajectoryMeta, noise_st
     lane_change = np.rint(rec.obs_phys[t_idx + 1, v_idx, OBS_INDEX["k"]] - k).astype(np.int64)
     scaled = scale_observation(phys, meta.v_max_mps, meta.sensing_range_m, meta.n_lanes).astype(np.float64)
     if noise_std > 0:
-        rng = rng or np.random.default_rng(rec.seed)
+        if rng is None:
+            raise ValueError("rng: observation noise needs a random generator")
         k_scaled = scaled[:, OBS_INDEX["k"]].copy()
         scaled = np.clip(scaled + rng.normal(0.0, noise_std, size=scaled.shape), -1.0, 1.0)
         scaled[:, OBS_INDEX["k"]] = k_scaled  # the lane index is observed exactly

@@ -31,14 +31,8 @@ class Recording:
     v_target_mps: np.ndarray  # [V]
     obs_phys: np.ndarray
     proto: np.ndarray  # NaN for background vehicles and absent agents
-    crashed: np.ndarray  # [V] bool
     dt_s: float
-    seed: int
     neighbours: np.ndarray | None = None
-
-    @property
-    def steps(self) -> int:
-        return self.proto.shape[0]
 
 
 def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: np.ndarray, seed: int,
@@ -60,7 +54,6 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
         neighbours = np.full((steps + 1, n_veh, 6), -1, dtype=np.int64)
         obs[0], neighbours[0] = obs0, core.all_vehicle_neighbours()
         agent_rows = np.array([order[a] for a in core.agent_ids])
-        crashed = np.zeros(n_veh, dtype=bool)
         x = core.policy_inputs(core.observations()[1])
         for t in range(steps):
             if not core.alive.any():
@@ -69,7 +62,6 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
             a = np.asarray(act(x), dtype=np.float64).reshape(-1, 2)
             r = core.step(a)
             proto[t, alive_rows] = a
-            crashed[alive_rows[r.crashed]] = True
             now_ids, now_obs = core.all_vehicle_observations()
             rows = np.array([order[v] for v in now_ids], dtype=np.int64)
             obs[t + 1, rows] = now_obs
@@ -82,7 +74,7 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
         chars[agent_rows] = core.characters
         vt = np.full(n_veh, config.v_target_mps)
         vt[agent_rows] = core.v_target
-        return Recording(list(ids), is_agent, chars, vt, obs, proto, crashed, config.step_length_s, seed, neighbours)
+        return Recording(list(ids), is_agent, chars, vt, obs, proto, config.step_length_s, neighbours)
     finally:
         if own:
             core.close()
