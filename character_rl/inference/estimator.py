@@ -273,7 +273,9 @@ def _objective(actor: nn.Module, space: CharacterSpace, samples: InferenceSample
 
 class _Adam:
     """Adam on one tensor, with torch.optim.Adam's defaults and arithmetic (betas 0.9, 0.999, eps 1e-8),
-    written out because building a torch optimizer first imports torch's compiler (~1.5 s a process)."""
+    written out because building a torch optimizer first imports torch's compiler (~1.5 s a process).
+    (The learner's :class:`~character_rl.rl.td3.FlatAdam` folds the bias corrections into one scalar instead:
+    the same maths, rounded differently; each keeps its own so that neither's results move.)"""
 
     betas = (0.9, 0.999)
     eps = 1e-8
