@@ -109,6 +109,10 @@ def read_toml(path: Path | str) -> dict[str, Any]:
 def preset_path(name: str) -> Path:
     """The TOML file of a named preset (``quick``, ``paper``)."""
     path = PRESET_DIR / f"{name}.toml"
+    if not PRESET_DIR.is_dir():
+        raise ValueError(f"preset: the presets live in runners/configs/ of a source checkout, which this install "
+                         f"({REPO_DIR}) lacks: install the checkout with `make demo` or `pip install -e .`, or give "
+                         f"--config FILE")
     if not path.exists():
         known = sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
         raise ValueError(f"preset: unknown preset {name!r}; known presets: {known}")

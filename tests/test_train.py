@@ -330,3 +330,12 @@ def test_the_command_line_goes_into_the_provenance(tmp_path: Path) -> None:
     provenance = json.loads((tmp_path / "run" / "provenance.json").read_text())
     assert provenance["command"] == f"character-rl train --config {config} --out {tmp_path / 'run'} --seed 2"
     assert provenance["seed"] == 2 and "torch thread(s)" in provenance["trained_on"]
+
+
+def test_a_preset_outside_a_source_checkout_says_where_presets_live(tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    from character_rl.config import preset_path
+
+    monkeypatch.setattr("character_rl.config.PRESET_DIR", tmp_path / "site-packages" / "runners" / "configs")
+    with pytest.raises(ValueError, match=r"^preset: the presets live in runners/configs/ .* --config FILE$"):
+        preset_path("quick")
