@@ -211,7 +211,6 @@ class LocalWorker:
         self.rng = np.random.default_rng([seed, worker, 7])
         self._job: tuple[int, bool] | None = None
 
-
     def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
         self.actor.load_state_dict(actor_state)
         self._job = (n_steps, random_actions)
