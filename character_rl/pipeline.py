@@ -21,7 +21,7 @@ from character_rl.inference.estimator import (
     estimate_characters,
     samples_from_trajectories,
 )
-from character_rl.inference.export import characters_frame, summary_table, truth_line
+from character_rl.inference.export import characters_frame, frame_arrays, summary_table, truth_line
 from character_rl.inference.record import recordings_frame, trajectory_meta
 from character_rl.inference.schema import TrajectoryMeta, check_output_path, numeric_column, write_trajectories
 from character_rl.rl.policy import Policy
@@ -185,9 +185,7 @@ def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, con
             print(summary_table(result, target.vehicle_ids, policy.character_space, truth, sigma=config.sigma))
     table = pd.concat(frames, ignore_index=True)
     if progress and len(episodes) > 1 and "true_c1" in table:
-        columns = [[f"{prefix}{k}{suffix}" for k in ("c1", "c2", "c3")] for prefix, suffix in
-                   (("", ""), ("", "_se"), ("true_", ""))]
-        c_hat, se, truth = (table[cols].to_numpy(dtype=np.float64) for cols in columns)
+        c_hat, se, truth = (frame_arrays(table, kind) for kind in ("estimate", "se", "truth"))
         print(f"all {len(episodes)} episodes, {len(table)} vehicle(s): "
               f"{truth_line(c_hat, se, truth, policy.character_space)}")
     return table

@@ -47,7 +47,7 @@ from character_rl.atomic import save_figure
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig, TargetSamples, samples_from_trajectories
-from character_rl.inference.export import accuracy_percent, direction_error_deg
+from character_rl.inference.export import accuracy_percent, direction_error_deg, frame_arrays
 from character_rl.inference.likelihood import negative_log_likelihood
 from character_rl.inference.record import recordings_frame
 from character_rl.inference.schema import CHARACTER_COLUMNS, TrajectoryMeta
@@ -200,9 +200,7 @@ def estimate_noise_levels(policy: Policy, recs: Sequence[Recording], meta: Traje
 
 
 def _estimate_and_truth(estimates: pd.DataFrame) -> tuple[np.ndarray, np.ndarray]:
-    c_hat = estimates[list(CHARACTER_COLUMNS)].to_numpy(dtype=np.float64)
-    truth = estimates[[f"true_{c}" for c in CHARACTER_COLUMNS]].to_numpy(dtype=np.float64)
-    return c_hat, truth
+    return frame_arrays(estimates, "estimate"), frame_arrays(estimates, "truth")
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -274,8 +272,7 @@ def accuracy_metrics(c_hat: np.ndarray, truth: np.ndarray, se: np.ndarray, space
 
 
 def _metrics_of(estimates: pd.DataFrame, space: CharacterSpace, weak_c2_from: float) -> dict[str, float]:
-    se = estimates[[f"{c}_se" for c in CHARACTER_COLUMNS]].to_numpy(dtype=np.float64)
-    return accuracy_metrics(*_estimate_and_truth(estimates), se, space, weak_c2_from)
+    return accuracy_metrics(*_estimate_and_truth(estimates), frame_arrays(estimates, "se"), space, weak_c2_from)
 
 
 def episode_standard_error(estimates: pd.DataFrame, space: CharacterSpace) -> float:

@@ -64,6 +64,14 @@ def characters_frame(
     return frame
 
 
+def frame_arrays(frame: pd.DataFrame, kind: str) -> np.ndarray:
+    """One [V, 3] float64 array out of a characters table (:func:`characters_frame`): ``kind`` "estimate"
+    (c1..c3), "se" (c1_se..c3_se) or "truth" (true_c1..true_c3)."""
+    columns = {"estimate": list(CHARACTER_COLUMNS), "se": [f"{c}_se" for c in CHARACTER_COLUMNS],
+               "truth": [f"true_{c}" for c in CHARACTER_COLUMNS]}[kind]
+    return frame[columns].to_numpy(dtype=np.float64)
+
+
 def accuracy_percent(c_hat: np.ndarray, truth: np.ndarray, space: CharacterSpace) -> float:
     """SPEC §8 accuracy in percent; rows whose truth holds NaN are left out (NaN if none is left)."""
     known = np.isfinite(truth).all(axis=1)
