@@ -86,8 +86,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                        epilog="Ctrl-C (or SIGTERM) lets the running episode end, checkpoints and exits 130 (143), so "
                               "that --resume goes on exactly; a second Ctrl-C stops at once. Metrics: metrics.csv "
                               "in --out, and TensorBoard events in --out/tensorboard when TensorBoard is installed.")
-    p.add_argument("--preset", default=None, help="quick (default, ~30 min on 2 cores) or paper; with --resume "
-                   "and neither this nor --config, the run's own config.json")
+    p.add_argument("--preset", default=None, help="quick (default, 12-50 min on 2 cores, by the host) or paper; "
+                   "with --resume and neither this nor --config, the run's own config.json")
     p.add_argument("--config", default=None, help="a TOML file overriding the preset key by key")
     p.add_argument("--out", required=True, help="run folder, e.g. runs/quick")
     p.add_argument("--seed", type=_seed, default=None, help="overrides the config's seed")
