@@ -308,7 +308,9 @@ class TD3:
         """
         n = weights.shape[0]
         pre = passes.actor.forward()[0]
-        action = torch.tanh(pre, out=passes.action)
+        # tanh into a contiguous tensor, then one copy: written straight into the strided action columns it
+        # takes ~10x as long (the same values either way).
+        action = passes.action.copy_(torch.tanh(pre))
         greedy = self.config.lane_greedy_weight
         lane_target = self._best_lane_bin(weights, passes) if greedy > 0.0 else None
         q1 = passes.critic1.forward()
