@@ -1,58 +1,103 @@
 """Plain TD3 against character relabelling and the decomposed critic at equal wall time (SPEC §7).
 
-Trains the quick preset with each variant of runners/configs/ablation/ (max_wall_minutes each), two at a time,
-then measures the behaviour trends of every policy with a short sweep and prints a Markdown table.
+Trains the quick preset with each variant of runners/configs/ablation/ and each of ``--seeds``, **all runs at
+once**, so that every run sees the same machine and the same share of it, for the variants' common
+``max_wall_minutes``. Then it measures every policy two ways, with the toolkit's own commands:
 
-Run: .venv/bin/python runners/ablation.py --out runs/ablation [--parallel 2] [--eval-steps 1000]
+- the Figure 7 sweep (``character-rl behaviour`` with its defaults: 7 values x 3 seeds x 3000 steps), whose
+  Spearman rho per axis says whether the policy drives by its character the paper's way on the axes of C;
+- inference accuracy on the policy's own rollouts (``character-rl accuracy --episodes 2 --noise 0 0.01``):
+  how well the character can be read back from the driving, i.e. how much the behaviour depends on c at all.
+
+Prints a Markdown table and writes it as ``OUT/ablation.csv``. Every step keeps its outputs, so the same
+command run again after an interrupt goes on where it stopped (training with ``--resume``).
+
+Run: .venv/bin/python runners/ablation.py --out runs/ablation [--seeds 0 1] [--parallel 2]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from character_rl.analysis.behaviour import BehaviourConfig, sweep, trends
-from character_rl.pipeline import load_policy, policy_env_config
+import pandas as pd
+
+from character_rl.pipeline import write_csv
 
 HERE = Path(__file__).resolve().parent
 VARIANTS = ("plain", "relabel", "decomposed", "both")
+ACCURACY_ARGS = ("--episodes", "2", "--noise-episodes", "2", "--noise", "0", "0.01")
 
 
-def train(variant: str, out: Path) -> Path:
-    run = out / variant
-    if not (run / "policy.pt").exists():
-        cmd = [sys.executable, "-m", "character_rl.cli", "train", "--preset", "quick", "--config",
-               str(HERE / "configs" / "ablation" / f"{variant}.toml"), "--out", str(run)]
-        if (run / "checkpoint.pt").exists():
-            cmd.append("--resume")
-        with (out / f"{variant}.log").open("w") as log:
-            subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT)
-    return run
+def _cli(args: list[str], log: Path) -> None:
+    """Run ``character-rl ARGS`` with its output in ``log``; a failure names the log."""
+    with log.open("w") as out:
+        done = subprocess.run([sys.executable, "-m", "character_rl.cli", *args], stdout=out, stderr=subprocess.STDOUT)
+    if done.returncode != 0:
+        raise RuntimeError(f"character-rl {' '.join(args)} failed (exit {done.returncode}); see {log}")
+
+
+def train(run: Path, variant: str, seed: int) -> None:
+    """The quick preset with ``variant``'s config and ``seed`` into ``run`` (resumed if interrupted)."""
+    if (run / "policy.pt").exists():
+        return
+    args = ["train", "--preset", "quick", "--config", str(HERE / "configs" / "ablation" / f"{variant}.toml"),
+            "--seed", str(seed), "--out", str(run)]
+    _cli(args + (["--resume"] if (run / "checkpoint.pt").exists() else []), run.with_suffix(".train.log"))
+
+
+def evaluate(run: Path) -> dict[str, object]:
+    """Behaviour trends and inference accuracy of the policy in ``run`` (each measured once, then read back)."""
+    policy = str(run / "policy.pt")
+    if not (run / "behaviour" / "behaviour_trends.csv").exists():
+        _cli(["behaviour", "--policy", policy, "--out", str(run / "behaviour")], run.with_suffix(".behaviour.log"))
+    if not (run / "accuracy" / "accuracy_table.csv").exists():
+        _cli(["accuracy", "--policy", policy, *ACCURACY_ARGS, "--out", str(run / "accuracy")],
+             run.with_suffix(".accuracy.log"))
+    provenance = json.loads((run / "provenance.json").read_text())
+    trends = pd.read_csv(run / "behaviour" / "behaviour_trends.csv")
+    accuracy = pd.read_csv(run / "accuracy" / "accuracy_table.csv").set_index("noise_std")["accuracy_pct"]
+    row: dict[str, object] = {
+        "env_steps": provenance["env_steps"],
+        "updates": provenance["n_updates"],
+        "return_per_agent": provenance["final_metrics"]["return_per_agent"],
+    }
+    row.update({f"rho_c{int(r.component)}": r.spearman_rho for r in trends.itertuples()})
+    row["trends_held"] = int(trends["holds"].sum())
+    row.update({f"accuracy_pct_noise_{noise:g}": value for noise, value in accuracy.items()})
+    return row
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--out", default="runs/ablation")
-    parser.add_argument("--parallel", type=int, default=2)
-    parser.add_argument("--eval-steps", type=int, default=1000)
-    parser.add_argument("--variants", nargs="+", default=list(VARIANTS))
+    parser.add_argument("--out", default="runs/ablation", help="output folder (default runs/ablation)")
+    parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1], help="training seeds (default 0 1)")
+    parser.add_argument("--parallel", type=int, default=2, help="evaluations at once (default 2, one per core)")
     args = parser.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    runs = {(v, s): out / f"{v}_seed{s}" for v in args.variants for s in args.seeds}
+    print(f"training {len(runs)} runs at once (runners/configs/ablation/*.toml: max_wall_minutes each) ...", flush=True)
+    with ThreadPoolExecutor(len(runs)) as pool:
+        list(pool.map(lambda key: train(runs[key], *key), runs))
+    print("evaluating (character-rl behaviour, character-rl accuracy) ...", flush=True)
     with ThreadPoolExecutor(args.parallel) as pool:
-        runs = list(pool.map(lambda v: train(v, out), args.variants))
-    config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0, 1), steps=args.eval_steps,
-                             warmup_steps=min(300, args.eval_steps // 3))
-    print("| variant | env steps | rho c1 (speed error) | rho c2 (follower gap) | rho c3 (lane changes) |")
-    print("|---|---|---|---|---|")
-    for variant, run in zip(args.variants, runs, strict=True):
-        policy = load_policy(run / "policy.pt")
-        table = trends(sweep(policy.act, policy_env_config(policy), config, progress=False))
-        rho = [f"{r:+.2f}" for r in table["spearman_rho"]]
-        print(f"| {variant} | {policy.metadata.get('env_steps', '?')} | {' | '.join(rho)} |")
+        rows = list(pool.map(evaluate, runs.values()))
+    table = pd.DataFrame(rows, index=pd.MultiIndex.from_tuples(list(runs), names=["variant", "seed"])).reset_index()
+    write_csv(table, out / "ablation.csv")
+    print(markdown(table))
+
+
+def markdown(table: pd.DataFrame) -> str:
+    """``table`` as a Markdown table, numbers to two decimals."""
+    cells = [[f"{v:.2f}" if isinstance(v, float) else str(v) for v in row] for row in table.itertuples(index=False)]
+    lines = ["| " + " | ".join(table.columns) + " |", "|" + "---|" * len(table.columns)]
+    return "\n".join(lines + ["| " + " | ".join(row) + " |" for row in cells])
 
 
 if __name__ == "__main__":
