@@ -26,6 +26,7 @@ from pathlib import Path
 
 import pandas as pd
 
+from character_rl.paths import output_folder
 from character_rl.pipeline import write_csv
 
 HERE = Path(__file__).resolve().parent
@@ -79,8 +80,7 @@ def main() -> None:
     parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1], help="training seeds (default 0 1)")
     parser.add_argument("--parallel", type=int, default=2, help="evaluations at once (default 2, one per core)")
     args = parser.parse_args()
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args.out, "--out")
     runs = {(v, s): out / f"{v}_seed{s}" for v in args.variants for s in args.seeds}
     print(f"training {len(runs)} runs at once (runners/configs/ablation/*.toml: max_wall_minutes each) ...", flush=True)
     with ThreadPoolExecutor(len(runs)) as pool:
