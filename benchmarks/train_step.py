@@ -9,10 +9,13 @@ autograd TD3 update (CleanRL style: nn.Linear networks, two separate critics, to
 §7): >= 1000 updates/s at batch 512, i.e. 3x the straightforward update SPEC timed at 3.1 ms; both are
 printed, the rate and the ratio to this run's yardstick (which the host's speed of the day cancels out of).
 
-The products alone: every ``torch.bmm`` of the plain learner's updates is recorded (operand shapes, over
-``policy_delay`` updates, so one actor step) and timed by itself on fresh contiguous operands: no sampling,
-no element-wise work, no Adam. Their time is a floor on any update that does TD3's arithmetic with this
-machine's BLAS, so it bounds the rate a learner can reach here; printed beside the goal.
+The products alone: every ``torch.bmm`` of the plain learner's updates is recorded (over ``policy_delay``
+updates, so one actor step) with the learner's own operand and output tensors, and the sequence is replayed
+by itself: no sampling, no element-wise work, no Adam, but the same layouts (transposed weights, a broadcast
+input) and the same memory, so the same caches. Their time is a floor on this learner's update with this
+machine's BLAS, so it bounds the rate it can reach here; printed beside the goal. (Fresh contiguous operands
+would not do: MKL takes the [2, 512, 65] x [2, 65, 1] head product 4-6x slower contiguous than in the
+learner's layout.)
 
 Last, a real training run of ``--train-steps`` env steps with the quick preset (SUMO traffic, collection and
 learning in one process) gives agent-steps per second and gradient updates per second end to end.
@@ -128,13 +131,17 @@ def updates_per_second(
     return {key: (max(r), float(np.median(r))) for key, r in rates.items()}
 
 
-def product_shapes(learner: TD3, buffer: ReplayBuffer, batch_size: int) -> list[tuple[torch.Size, torch.Size]]:
-    """Operand shapes of every ``torch.bmm`` in ``policy_delay`` updates of ``learner`` (one actor step)."""
-    shapes: list[tuple[torch.Size, torch.Size]] = []
+Product = tuple[torch.Tensor, torch.Tensor, "torch.Tensor | None"]
+
+
+def learner_products(learner: TD3, buffer: ReplayBuffer, batch_size: int) -> list[Product]:
+    """Every ``torch.bmm`` of ``policy_delay`` updates of ``learner`` (one actor step): its operands and output
+    buffer (None where bmm allocates), the learner's own tensors, so that a replay reads the same memory."""
+    products: list[Product] = []
     real = torch.bmm
 
     def recording(a: torch.Tensor, b: torch.Tensor, *, out: torch.Tensor | None = None) -> torch.Tensor:
-        shapes.append((a.shape, b.shape))
+        products.append((a, b, out))
         return real(a, b, out=out)
 
     torch.bmm = recording  # type: ignore[assignment]
@@ -143,18 +150,17 @@ def product_shapes(learner: TD3, buffer: ReplayBuffer, batch_size: int) -> list[
             learner.update(buffer.sample(batch_size))
     finally:
         torch.bmm = real
-    return shapes
+    return products
 
 
-def products_per_second(shapes: list[tuple[torch.Size, torch.Size]], n_updates: int, rounds: int) -> float:
-    """Best rate over ``rounds`` (updates/s) of running only the products ``shapes`` of ``n_updates`` updates
-    (``product_shapes``) on fresh contiguous operands, 100 times per round."""
-    operands = [(torch.randn(a), torch.randn(b), torch.empty(a[0], a[1], b[2])) for a, b in shapes]
+def products_per_second(products: list[Product], n_updates: int, rounds: int) -> float:
+    """Best rate over ``rounds`` (updates/s) of replaying only the products ``products`` of ``n_updates``
+    updates (``learner_products``), in order, 100 times per round."""
     best = 0.0
     for _ in range(rounds):
         start = time.perf_counter()
         for _ in range(100):
-            for a, b, out in operands:
+            for a, b, out in products:
                 torch.bmm(a, b, out=out)
         best = max(best, 100 * n_updates / (time.perf_counter() - start))
     return best
@@ -208,11 +214,11 @@ def main() -> None:
     yardstick = measured[(YARDSTICK, GOAL_BATCH)][0]
     goal_rates = [measured[(name, GOAL_BATCH)][0] for name in VARIANTS]
     plain = TD3(TD3Config(batch_size=GOAL_BATCH), CharacterSpace(), seed=0)
-    shapes = product_shapes(plain, buffer, GOAL_BATCH)
-    fma = sum(a.numel() * b[2] for a, b in shapes) / plain.config.policy_delay
-    bound = products_per_second(shapes, plain.config.policy_delay, args.rounds)
+    products = learner_products(plain, buffer, GOAL_BATCH)
+    fma = sum(a.numel() * b.shape[2] for a, b, _ in products) / plain.config.policy_delay
+    bound = products_per_second(products, plain.config.policy_delay, args.rounds)
     print(f"{'products alone (plain)':30s} {GOAL_BATCH:5d} {bound:8.0f} {1e3 / bound:7.3f}"
-          f"   ({len(shapes)} products per {plain.config.policy_delay} updates, {fma / 1e6:.1f} M multiply-adds"
+          f"   ({len(products)} products per {plain.config.policy_delay} updates, {fma / 1e6:.1f} M multiply-adds"
           f" per update: {fma * bound / 1e9:.1f} G/s)")
     met = all(rate >= GOAL_UPDATES_PER_S for rate in goal_rates)
     print(

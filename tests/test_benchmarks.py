@@ -39,6 +39,11 @@ def test_the_plain_learner_runs_42_products_per_actor_step(bench: ModuleType) ->
     # (3 weight gradients, 2 hidden-input gradients) = 14. The actor step adds critic 1 forward (3), its backward
     # to the action only (2 hidden + 1 input), the actor forward (3) and backward (3 + 2) = 14: 14 + 14 + 14.
     learner = TD3(TD3Config(batch_size=16), CharacterSpace(), seed=0)
-    shapes = bench.product_shapes(learner, bench.filled_buffer(64), 16)
-    assert len(shapes) == 42
-    assert all(a[-1] == b[-2] for a, b in shapes)  # every recorded pair is a valid product
+    products = bench.learner_products(learner, bench.filled_buffer(64), 16)
+    assert len(products) == 42
+    assert all(a.shape[-1] == b.shape[-2] for a, b, _ in products)  # every recorded pair is a valid product
+    # The replay reads the learner's own tensors (so its layouts): the forward products read the weights as
+    # transposed views of the networks' flat parameters.
+    weights = {net.mlp.flat.untyped_storage().data_ptr() for net in (learner.actor, learner.critic)}
+    assert sum(b.untyped_storage().data_ptr() in weights and not b.is_contiguous() for _, b, _ in products) >= 9
+    assert bench.products_per_second(products, 2, rounds=1) > 0
