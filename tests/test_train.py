@@ -21,7 +21,7 @@ from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
 from character_rl.rl.td3 import TD3Config
-from character_rl.rl.train import TrainConfig, Trainer, config_changes, run_config
+from character_rl.rl.train import TrainConfig, Trainer, config_changes, reproduce_recipe, run_config
 
 
 def tiny_config(**changes: object) -> TrainConfig:
@@ -62,6 +62,7 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "commit-at-start")
+    monkeypatch.setattr("character_rl.rl.train.git_tree_clean", lambda: True)
     # learning from step 65: every episode ends after an odd number of updates, a critic-only one
     trainer = Trainer(tiny_config(learning_starts=65), tmp_path / "run", progress=False)
     monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "committed-while-training")
@@ -83,6 +84,7 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     assert provenance["seed"] == 3 and provenance["env_steps"] == 120
     assert set(provenance["versions"]) == {"character_rl", "torch", "numpy", "sumo", "python"}
     assert provenance["git_commit"] == "commit-at-start"  # the code the run started from
+    assert provenance["reproduce"] == "not from a command alone: the run was started from Python, at commit-at-start"
     returns = tensorboard_scalars(run, "train/return_per_agent")
     assert [step for step, _ in returns] == [40, 80, 120]
     assert [value for _, value in returns] == pytest.approx([float(r["return_per_agent"]) for r in rows])
@@ -330,6 +332,16 @@ def test_the_command_line_goes_into_the_provenance(tmp_path: Path) -> None:
     provenance = json.loads((tmp_path / "run" / "provenance.json").read_text())
     assert provenance["command"] == f"character-rl train --config {config} --out {tmp_path / 'run'} --seed 2"
     assert provenance["seed"] == 2 and "torch thread(s)" in provenance["trained_on"]
+    assert provenance["reproduce"].endswith(f"make install && .venv/bin/{provenance['command']}") or (
+        "uncommitted changes" in provenance["reproduce"])  # as the checkout the tests run in is
+
+
+def test_the_reproduce_recipe_names_a_commit_only_when_it_holds_the_code() -> None:
+    assert reproduce_recipe("abc", True, "character-rl train --out r") == (
+        "git checkout abc && make install && .venv/bin/character-rl train --out r")
+    assert "uncommitted changes" in reproduce_recipe("abc", False, "character-rl train --out r")
+    assert "git checkout" not in reproduce_recipe("unknown", True, "character-rl train --out r")
+    assert "from Python" in reproduce_recipe("abc", True, None)
 
 
 def test_a_preset_outside_a_source_checkout_says_where_presets_live(tmp_path: Path,

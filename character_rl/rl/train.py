@@ -147,6 +147,28 @@ def git_commit() -> str:
         return "unknown"
 
 
+def git_tree_clean() -> bool:
+    """Whether the repository's tracked files are as committed (False too when git cannot tell)."""
+    try:
+        out = subprocess.run(["git", "-C", str(REPO_DIR), "status", "--porcelain", "--untracked-files=no"],
+                             capture_output=True, text=True)
+    except OSError:
+        return False
+    return out.returncode == 0 and out.stdout.strip() == ""
+
+
+def reproduce_recipe(commit: str, clean: bool, command: str | None) -> str:
+    """How to rerun a training run bit for bit: its commit, installed, and its command (on the torch version and
+    kind of CPU its provenance records); or why the commit alone cannot give it back."""
+    if commit == "unknown":
+        return "not from a commit alone: the code the run started from was in no git repository"
+    if not clean:
+        return f"not from a commit alone: the run started from {commit} with uncommitted changes"
+    if command is None:
+        return f"not from a command alone: the run was started from Python, at {commit}"
+    return f"git checkout {commit} && make install && .venv/bin/{command}"
+
+
 _CHECKPOINT_KEYS = ("td3", "buffer", "rng", "env_step", "episodes_done", "wall_s", "next_checkpoint",
                     "updates_owed", "runner_episode")
 
@@ -252,6 +274,7 @@ class Trainer:
         self._announced = False
         self.stop_signal: int | None = None  # the last signal received, if any
         self._git_commit = git_commit()  # the code this process runs, whatever is committed meanwhile
+        self._git_clean = git_tree_clean()
         self.command = command
         ckpt = _read_checkpoint(ckpt_path) if resume else {}
         states = (ckpt.get("worker_states") or []) if resume else [None] * config.workers
@@ -455,6 +478,7 @@ class Trainer:
             "versions": {"sumo": sumo_version(), "python": platform.python_version()},  # beside from_td3's
             "git_commit": self._git_commit,
             "command": self.command,
+            "reproduce": reproduce_recipe(self._git_commit, self._git_clean, self.command),
             "trained_on": f"{os.cpu_count()} CPU cores, {self.config.torch_threads} torch thread(s), "
                           f"{self.config.workers} worker process(es)",
             "final_metrics": self._final_metrics(),
