@@ -332,6 +332,7 @@ def test_the_command_line_goes_into_the_provenance(tmp_path: Path) -> None:
     provenance = json.loads((tmp_path / "run" / "provenance.json").read_text())
     assert provenance["command"] == f"character-rl train --config {config} --out {tmp_path / 'run'} --seed 2"
     assert provenance["seed"] == 2 and "torch thread(s)" in provenance["trained_on"]
+    assert provenance["cpu_capability"] == torch.backends.cpu.get_cpu_capability()  # e.g. AVX2, AVX512
     assert provenance["reproduce"].endswith(f"make install && .venv/bin/{provenance['command']}") or (
         "uncommitted changes" in provenance["reproduce"])  # as the checkout the tests run in is
 

@@ -158,8 +158,8 @@ def git_tree_clean() -> bool:
 
 
 def reproduce_recipe(commit: str, clean: bool, command: str | None) -> str:
-    """How to rerun a training run bit for bit: its commit, installed, and its command (on the torch version and
-    kind of CPU its provenance records); or why the commit alone cannot give it back."""
+    """How to rerun a training run bit for bit: its commit, installed, and its command (with the torch version
+    and on a CPU of the capability its provenance records); or why the commit alone cannot give it back."""
     if commit == "unknown":
         return "not from a commit alone: the code the run started from was in no git repository"
     if not clean:
@@ -479,6 +479,9 @@ class Trainer:
             "git_commit": self._git_commit,
             "command": self.command,
             "reproduce": reproduce_recipe(self._git_commit, self._git_clean, self.command),
+            # torch's kernels differ by the CPU's vector width, and so does the rounding: a run repeats bit for
+            # bit only where torch runs the same ones (docs/results.md)
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(),
             "trained_on": f"{os.cpu_count()} CPU cores, {self.config.torch_threads} torch thread(s), "
                           f"{self.config.workers} worker process(es)",
             "final_metrics": self._final_metrics(),
