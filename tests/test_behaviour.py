@@ -9,7 +9,15 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from character_rl.analysis.behaviour import BehaviourConfig, plot, spearman, summarise_run, sweep_along, trends
+from character_rl.analysis.behaviour import (
+    BehaviourConfig,
+    plot,
+    resampled_rhos,
+    spearman,
+    summarise_run,
+    sweep_along,
+    trends,
+)
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import OBS_DIM, OBS_INDEX
 from character_rl.joblog import JobLog
@@ -56,6 +64,24 @@ def test_spearman_and_trends_by_hand() -> None:
     assert table.loc[1, "holds"] and table.loc[1, "spearman_rho"] == pytest.approx(-1.0)
     assert not table.loc[2, "holds"]
     assert table.loc[3, "spearman_rho"] == pytest.approx(-0.9) and table.loc[3, "holds"]
+    # one seed per value: every resampling is the sweep itself
+    assert table["holds_in_resamples"].tolist() == [1.0, 0.0, 1.0]
+
+
+def test_resampling_the_seeds_shows_how_far_a_verdict_rests_on_them() -> None:
+    # Two seeds per value. The last value's seeds (0.1, 0.7) keep the falling order when the resampling draws
+    # (0.1, 0.1) or one of each (mean 0.4 < 0.45), and break it when it draws (0.7, 0.7): 0.7 sits between 0.8
+    # and 0.6, rho = 1 - 6 * 34 / 120 = -0.7. So 3 draws in 4 hold.
+    seeds = [[1.0, 1.0], [0.8, 0.8], [0.6, 0.6], [0.45, 0.45], [0.1, 0.7]]
+    rows = [{"component": k, "value": float(v), m: x} for v, pair in enumerate(seeds) for x in pair
+            for k, m in ((1, "speed_error_mps"), (2, "follower_gap_m"), (3, "lane_changes_per_min"))]
+    table = trends(pd.DataFrame(rows), draws=4000).set_index("component")
+    assert table.loc[1, "holds"] and table.loc[1, "spearman_rho"] == pytest.approx(-1.0)
+    assert table.loc[1, "holds_in_resamples"] == pytest.approx(0.75, abs=0.03)
+    assert table.loc[2, "holds_in_resamples"] == 0.0  # the gap should grow; it falls in every resampling
+    rhos = resampled_rhos([np.array(p) for p in seeds], range(5), 4000, np.random.default_rng(1))
+    assert set(np.round(rhos, 6)) == {-0.7, -1.0}
+    assert np.isnan(resampled_rhos([np.ones(2)] * 5, range(5), 3, np.random.default_rng(0))).all()
 
 
 def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scenario: Path, tmp_path: Path) -> None:

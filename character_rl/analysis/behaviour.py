@@ -136,14 +136,34 @@ def spearman(x: Sequence[float], y: Sequence[float]) -> float:
     return float(np.corrcoef(rx, ry)[0, 1])
 
 
-def trends(runs: pd.DataFrame) -> pd.DataFrame:
-    """Per component: the trend's metric, Spearman rho of the sweep means against c_k, and whether it holds."""
+def resampled_rhos(by_value: Sequence[np.ndarray], values: Sequence[float], draws: int,
+                   rng: np.random.Generator) -> np.ndarray:
+    """Spearman rho of the sweep means against ``values`` for ``draws`` resamplings (with replacement) of each
+    value's per-seed results ``by_value``; NaN where a resampling's means are all equal."""
+    means = np.column_stack([np.asarray(m)[rng.integers(0, len(m), size=(draws, len(m)))].mean(axis=1)
+                             for m in by_value])
+    ranks = pd.DataFrame(means).rank(axis=1).to_numpy()
+    x = pd.Series(list(values)).rank().to_numpy()
+    rc, xc = ranks - ranks.mean(axis=1, keepdims=True), x - x.mean()
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return (rc @ xc) / np.sqrt((rc**2).sum(axis=1) * (xc**2).sum())
+
+
+def trends(runs: pd.DataFrame, draws: int = 2000, seed: int = 0) -> pd.DataFrame:
+    """Per component: the trend's metric, Spearman rho of the sweep means against c_k, whether it holds, and
+    in what share of ``draws`` resamplings of the seeds (with replacement, per value) it would hold: how far
+    the verdict rests on the seeds drawn."""
+    rng = np.random.default_rng(seed)
     out = []
     for k, (metric, sign) in TRENDS.items():
-        means = runs[runs.component == k].groupby("value")[metric].mean()
+        sweep_k = runs[runs.component == k]
+        means = sweep_k.groupby("value")[metric].mean()
         rho = spearman(means.index.to_list(), means.to_list())
+        by_value = [sweep_k.loc[sweep_k.value == v, metric].to_numpy() for v in means.index]
+        held = sign * resampled_rhos(by_value, means.index.to_list(), draws, rng) >= RHO_NEEDED - 1e-9
         out.append({"component": k, "metric": metric, "expected_sign": sign, "spearman_rho": rho,
-                    "holds": bool(np.isfinite(rho) and sign * rho >= RHO_NEEDED - 1e-9)})
+                    "holds": bool(np.isfinite(rho) and sign * rho >= RHO_NEEDED - 1e-9),
+                    "holds_in_resamples": float(held.mean())})
     return pd.DataFrame(out)
 
 
