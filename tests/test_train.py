@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import json
 import os
+import shutil
 import signal
 from dataclasses import replace
 from pathlib import Path
@@ -338,11 +339,43 @@ def test_the_command_line_goes_into_the_provenance(tmp_path: Path) -> None:
 
 
 def test_the_reproduce_recipe_names_a_commit_only_when_it_holds_the_code() -> None:
-    assert reproduce_recipe("abc", True, "character-rl train --out r") == (
-        "git checkout abc && make install && .venv/bin/character-rl train --out r")
-    assert "uncommitted changes" in reproduce_recipe("abc", False, "character-rl train --out r")
-    assert "git checkout" not in reproduce_recipe("unknown", True, "character-rl train --out r")
-    assert "from Python" in reproduce_recipe("abc", True, None)
+    def seg(commit: str = "abc", clean: bool = True, config: object = "A") -> dict[str, object]:
+        return {"commit": commit, "clean": clean, "config": config}
+
+    cmd = "character-rl train --out r"
+    assert reproduce_recipe([seg(), seg()], cmd) == f"git checkout abc && make install && .venv/bin/{cmd}"
+    assert "uncommitted changes" in reproduce_recipe([seg(), seg(clean=False)], cmd)
+    assert "git checkout" not in reproduce_recipe([seg(commit="unknown")], cmd)
+    assert "from Python" in reproduce_recipe([seg()], None)
+    assert reproduce_recipe([seg(), seg(commit="def")], cmd) == (
+        "not from one commit: the run started from abc and was resumed from def")
+    assert "another config" in reproduce_recipe([seg(), seg(config="B")], cmd)
+
+
+def test_a_run_resumed_as_it_was_keeps_its_recipe_and_one_resumed_otherwise_loses_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "abc")
+    monkeypatch.setattr("character_rl.rl.train.git_tree_clean", lambda: True)
+    cmd = f"character-rl train --out {tmp_path / 'run'}"
+    for resumed_config in (tiny_config(), tiny_config(total_env_steps=160)):
+        shutil.rmtree(tmp_path / "run", ignore_errors=True)
+        first = Trainer(tiny_config(), tmp_path / "run", progress=False, command=cmd)
+        interrupt_at(first, {50})
+        try:
+            first.run()
+        finally:
+            first.close()
+        second = Trainer(resumed_config, tmp_path / "run", resume=True, progress=False, command="ignored")
+        try:
+            second.run()
+        finally:
+            second.close()
+        recipe = json.loads((tmp_path / "run" / "provenance.json").read_text())["reproduce"]
+        if resumed_config == tiny_config():
+            assert recipe == f"git checkout abc && make install && .venv/bin/{cmd}"  # the first run's command
+        else:
+            assert recipe == "not from one command: the run was resumed with another config (its config.json), at abc"
 
 
 def test_a_preset_outside_a_source_checkout_says_where_presets_live(tmp_path: Path,

@@ -157,15 +157,23 @@ def git_tree_clean() -> bool:
     return out.returncode == 0 and out.stdout.strip() == ""
 
 
-def reproduce_recipe(commit: str, clean: bool, command: str | None) -> str:
+def reproduce_recipe(segments: list[dict[str, Any]], command: str | None) -> str:
     """How to rerun a training run bit for bit: its commit, installed, and its command (with the torch version
-    and on a CPU of the capability its provenance records); or why the commit alone cannot give it back."""
+    and on a CPU of the capability its provenance records); or why that cannot give it back. ``segments``: one
+    ``{"commit", "clean", "config"}`` per process that ran a part of it (the first run, then each resume)."""
+    first = segments[0]
+    commit = first["commit"]
     if commit == "unknown":
         return "not from a commit alone: the code the run started from was in no git repository"
-    if not clean:
+    if not all(seg["clean"] for seg in segments):
         return f"not from a commit alone: the run started from {commit} with uncommitted changes"
     if command is None:
         return f"not from a command alone: the run was started from Python, at {commit}"
+    if any(seg["commit"] != commit for seg in segments):
+        return (f"not from one commit: the run started from {commit} and was resumed from "
+                f"{', '.join(sorted({seg['commit'] for seg in segments[1:]} - {commit}))}")
+    if any(seg["config"] != first["config"] for seg in segments):
+        return f"not from one command: the run was resumed with another config (its config.json), at {commit}"
     return f"git checkout {commit} && make install && .venv/bin/{command}"
 
 
@@ -274,7 +282,8 @@ class Trainer:
         self._announced = False
         self.stop_signal: int | None = None  # the last signal received, if any
         self._git_commit = git_commit()  # the code this process runs, whatever is committed meanwhile
-        self._git_clean = git_tree_clean()
+        # the code and config of each process that runs a part of this run (the first, then each resume)
+        self._segments = [{"commit": self._git_commit, "clean": git_tree_clean(), "config": to_dict(config)}]
         self.command = command
         ckpt = _read_checkpoint(ckpt_path) if resume else {}
         states = (ckpt.get("worker_states") or []) if resume else [None] * config.workers
@@ -310,6 +319,7 @@ class Trainer:
         self.wall_s, self.next_checkpoint = ckpt["wall_s"], ckpt["next_checkpoint"]
         self._updates_owed = ckpt["updates_owed"]
         self.command = ckpt.get("command") or self.command
+        self._segments = ckpt.get("segments", []) + self._segments
         self.actor_average, self.n_averaged = ckpt.get("actor_average"), ckpt.get("n_averaged", 0)
         if self.n_averaged and ckpt.get("average_actor_from") != self.config.average_actor_from:
             raise ValueError(f"train.average_actor_from: the checkpoint averaged the actor from env step "
@@ -383,7 +393,7 @@ class Trainer:
             "next_checkpoint": self.next_checkpoint, "updates_owed": self._updates_owed,
             "runner_episode": runner_episode, "actor_average": self.actor_average, "n_averaged": self.n_averaged,
             "average_actor_from": self.config.average_actor_from,
-            "worker_states": [w.state() for w in self.workers], "command": self.command,
+            "worker_states": [w.state() for w in self.workers], "command": self.command, "segments": self._segments,
         }, self.out / CHECKPOINT)
 
     def _handle_signal(self, signum: int, frame: FrameType | None) -> None:
@@ -478,7 +488,7 @@ class Trainer:
             "versions": {"sumo": sumo_version(), "python": platform.python_version()},  # beside from_td3's
             "git_commit": self._git_commit,
             "command": self.command,
-            "reproduce": reproduce_recipe(self._git_commit, self._git_clean, self.command),
+            "reproduce": reproduce_recipe(self._segments, self.command),
             # torch's kernels differ by the CPU's vector width, and so does the rounding: a run repeats bit for
             # bit only where torch runs the same ones (docs/results.md)
             "cpu_capability": torch.backends.cpu.get_cpu_capability(),
