@@ -14,7 +14,7 @@ updates, so one actor step) with the learner's own operand and output tensors, a
 by itself: no sampling, no element-wise work, no Adam, but the same layouts (transposed weights, a broadcast
 input) and the same memory, so the same caches. Their time is a floor on this learner's update with this
 machine's BLAS, so it bounds the rate it can reach here; printed beside the goal. (Fresh contiguous operands
-would not do: MKL takes the [2, 512, 65] x [2, 65, 1] head product 4-6x slower contiguous than in the
+would not do: MKL takes the [2, 512, 65] x [2, 65, 1] head product 4-8x slower contiguous than in the
 learner's layout.)
 
 Last, a real training run of ``--train-steps`` env steps with the quick preset (SUMO traffic, collection and

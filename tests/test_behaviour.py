@@ -57,9 +57,10 @@ def test_spearman_and_trends_by_hand() -> None:
     values = [0.0, 0.5, 1.0, 1.5, 2.0]
     rows = []
     for v in values:
-        rows += [{"component": 1, "value": v, "speed_error_mps": 1.0 - v / 2},  # falls: holds
-                 {"component": 2, "value": v, "follower_gap_m": 30.0 - v},  # falls, should grow: fails
-                 {"component": 3, "value": v, "lane_changes_per_min": [3.0, 1.0, 2.0, 0.5, 0.2][values.index(v)]}]
+        rows += [{"component": 1, "value": v, "seed": 0, "speed_error_mps": 1.0 - v / 2},  # falls: holds
+                 {"component": 2, "value": v, "seed": 0, "follower_gap_m": 30.0 - v},  # falls, should grow: fails
+                 {"component": 3, "value": v, "seed": 0,
+                  "lane_changes_per_min": [3.0, 1.0, 2.0, 0.5, 0.2][values.index(v)]}]
     table = trends(pd.DataFrame(rows)).set_index("component")
     assert table.loc[1, "holds"] and table.loc[1, "spearman_rho"] == pytest.approx(-1.0)
     assert not table.loc[2, "holds"]
@@ -73,15 +74,24 @@ def test_resampling_the_seeds_shows_how_far_a_verdict_rests_on_them() -> None:
     # (0.1, 0.1) or one of each (mean 0.4 < 0.45), and break it when it draws (0.7, 0.7): 0.7 sits between 0.8
     # and 0.6, rho = 1 - 6 * 34 / 120 = -0.7. So 3 draws in 4 hold.
     seeds = [[1.0, 1.0], [0.8, 0.8], [0.6, 0.6], [0.45, 0.45], [0.1, 0.7]]
-    rows = [{"component": k, "value": float(v), m: x} for v, pair in enumerate(seeds) for x in pair
+    rows = [{"component": k, "value": float(v), "seed": i, m: x} for v, pair in enumerate(seeds)
+            for i, x in enumerate(pair)
             for k, m in ((1, "speed_error_mps"), (2, "follower_gap_m"), (3, "lane_changes_per_min"))]
     table = trends(pd.DataFrame(rows), draws=4000).set_index("component")
     assert table.loc[1, "holds"] and table.loc[1, "spearman_rho"] == pytest.approx(-1.0)
     assert table.loc[1, "holds_in_resamples"] == pytest.approx(0.75, abs=0.03)
     assert table.loc[2, "holds_in_resamples"] == 0.0  # the gap should grow; it falls in every resampling
-    rhos = resampled_rhos([np.array(p) for p in seeds], range(5), 4000, np.random.default_rng(1))
+    rhos = resampled_rhos(np.array(seeds), range(5), 4000, np.random.default_rng(1))
     assert set(np.round(rhos, 6)) == {-0.7, -1.0}
-    assert np.isnan(resampled_rhos([np.ones(2)] * 5, range(5), 3, np.random.default_rng(0))).all()
+    assert np.isnan(resampled_rhos(np.ones((5, 2)), range(5), 3, np.random.default_rng(0))).all()
+    # A run without a result (NaN, e.g. no follower) is left out of its value's mean: with seed 1's last result
+    # missing, the last mean is 0.1 (rho -1) whenever seed 0 is drawn at all, and a value without any result
+    # (both draws seed 1) makes that draw's rho NaN.
+    table = np.array(seeds)
+    table[4, 1] = np.nan
+    rhos = resampled_rhos(table, range(5), 4000, np.random.default_rng(2))
+    assert np.mean(np.isclose(rhos, -1.0)) == pytest.approx(0.75, abs=0.03)  # both draws seed 1: no mean
+    assert np.isnan(rhos[~np.isclose(rhos, -1.0)]).all()
 
 
 def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scenario: Path, tmp_path: Path) -> None:

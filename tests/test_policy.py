@@ -172,6 +172,7 @@ def test_the_shipped_policy_carries_its_provenance_file() -> None:
     metadata = Policy.default().metadata
     assert metadata == json.loads((DEFAULT_POLICY.parent / "provenance.json").read_text())
     assert metadata["command"].startswith("character-rl train --preset quick")
-    assert {"config", "seed", "versions", "git_commit", "wall_s", "final_metrics", "reproduce"} <= set(metadata)
+    assert {"config", "seed", "versions", "git_commit", "wall_s", "final_metrics", "reproduce",
+            "cpu_capability"} <= set(metadata)
     assert metadata["reproduce"].startswith(f"git checkout {metadata['git_commit']} && make install && .venv/bin/"
                                             f"{metadata['command']}")

@@ -22,7 +22,7 @@ from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
 from character_rl.rl.td3 import TD3Config
-from character_rl.rl.train import TrainConfig, Trainer, config_changes, reproduce_recipe, run_config
+from character_rl.rl.train import UNRECORDED, TrainConfig, Trainer, config_changes, reproduce_recipe, run_config
 
 
 def tiny_config(**changes: object) -> TrainConfig:
@@ -350,6 +350,7 @@ def test_the_reproduce_recipe_names_a_commit_only_when_it_holds_the_code() -> No
     assert reproduce_recipe([seg(), seg(commit="def")], cmd) == (
         "not from one commit: the run started from abc and was resumed from def")
     assert "another config" in reproduce_recipe([seg(), seg(config="B")], cmd)
+    assert "did not record its code" in reproduce_recipe([seg(commit=UNRECORDED, clean=False), seg()], cmd)
 
 
 def test_a_run_resumed_as_it_was_keeps_its_recipe_and_one_resumed_otherwise_loses_it(
@@ -366,6 +367,9 @@ def test_a_run_resumed_as_it_was_keeps_its_recipe_and_one_resumed_otherwise_lose
             first.run()
         finally:
             first.close()
+        if resumed_config != tiny_config():  # and a checkpoint from before segment records: its code unknown
+            ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
+            torch.save({k: v for k, v in ckpt.items() if k != "segments"}, tmp_path / "old_checkpoint.pt")
         second = Trainer(resumed_config, tmp_path / "run", resume=True, progress=False, command="ignored")
         try:
             second.run()
@@ -376,6 +380,14 @@ def test_a_run_resumed_as_it_was_keeps_its_recipe_and_one_resumed_otherwise_lose
             assert recipe == f"git checkout abc && make install && .venv/bin/{cmd}"  # the first run's command
         else:
             assert recipe == "not from one command: the run was resumed with another config (its config.json), at abc"
+            shutil.copy(tmp_path / "old_checkpoint.pt", tmp_path / "run" / "checkpoint.pt")
+            old = Trainer(resumed_config, tmp_path / "run", resume=True, progress=False)
+            try:
+                provenance = old.policy().metadata
+            finally:
+                old.close()
+            assert provenance["git_commit"] == UNRECORDED
+            assert "did not record its code" in provenance["reproduce"]
 
 
 def test_a_preset_outside_a_source_checkout_says_where_presets_live(tmp_path: Path,

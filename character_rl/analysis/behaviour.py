@@ -8,6 +8,7 @@ per vehicle-minute. The figure shows the mean over seeds with a band of two stan
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -136,31 +137,38 @@ def spearman(x: Sequence[float], y: Sequence[float]) -> float:
     return float(np.corrcoef(rx, ry)[0, 1])
 
 
-def resampled_rhos(by_value: Sequence[np.ndarray], values: Sequence[float], draws: int,
-                   rng: np.random.Generator) -> np.ndarray:
-    """Spearman rho of the sweep means against ``values`` for ``draws`` resamplings (with replacement) of each
-    value's per-seed results ``by_value``; NaN where a resampling's means are all equal."""
-    means = np.column_stack([np.asarray(m)[rng.integers(0, len(m), size=(draws, len(m)))].mean(axis=1)
-                             for m in by_value])
-    ranks = pd.DataFrame(means).rank(axis=1).to_numpy()
-    x = pd.Series(list(values)).rank().to_numpy()
-    rc, xc = ranks - ranks.mean(axis=1, keepdims=True), x - x.mean()
-    with np.errstate(invalid="ignore", divide="ignore"):
+def resampled_rhos(table: np.ndarray, values: Sequence[float], draws: int, rng: np.random.Generator) -> np.ndarray:
+    """Spearman rho of the sweep means against ``values`` for ``draws`` resamplings of the seeds.
+
+    ``table`` is [value, seed]: one run's result per cell, NaN where a run gave none (e.g. no follower) or
+    was not run. The seeds are resampled with replacement as whole columns, since a sweep runs the same seeds
+    (the same traffic) at every value; a value's mean skips NaN. Returns [draws], NaN where a resampling's
+    means are all equal or a value has no result.
+    """
+    table = np.asarray(table, dtype=np.float64)
+    picked = table[:, rng.integers(0, table.shape[1], size=(draws, table.shape[1]))]  # [value, draw, seed]
+    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # a value whose drawn seeds are all NaN: mean NaN
+        means = np.nanmean(picked, axis=2).T  # [draw, value]
+        ranks = pd.DataFrame(means).rank(axis=1).to_numpy()
+        x = pd.Series(list(values)).rank().to_numpy()
+        rc, xc = ranks - ranks.mean(axis=1, keepdims=True), x - x.mean()
         return (rc @ xc) / np.sqrt((rc**2).sum(axis=1) * (xc**2).sum())
 
 
 def trends(runs: pd.DataFrame, draws: int = 2000, seed: int = 0) -> pd.DataFrame:
     """Per component: the trend's metric, Spearman rho of the sweep means against c_k, whether it holds, and
-    in what share of ``draws`` resamplings of the seeds (with replacement, per value) it would hold: how far
-    the verdict rests on the seeds drawn."""
+    in what share of ``draws`` resamplings of the seeds (:func:`resampled_rhos`) it would hold: how far the
+    verdict rests on the seeds drawn (near 50 % when rho sits near the threshold either side)."""
     rng = np.random.default_rng(seed)
     out = []
     for k, (metric, sign) in TRENDS.items():
         sweep_k = runs[runs.component == k]
         means = sweep_k.groupby("value")[metric].mean()
         rho = spearman(means.index.to_list(), means.to_list())
-        by_value = [sweep_k.loc[sweep_k.value == v, metric].to_numpy() for v in means.index]
-        held = sign * resampled_rhos(by_value, means.index.to_list(), draws, rng) >= RHO_NEEDED - 1e-9
+        table = sweep_k.pivot_table(index="value", columns="seed", values=metric, aggfunc="mean", dropna=False)
+        table = table.reindex(means.index)
+        held = sign * resampled_rhos(table.to_numpy(), means.index.to_list(), draws, rng) >= RHO_NEEDED - 1e-9
         out.append({"component": k, "metric": metric, "expected_sign": sign, "spearman_rho": rho,
                     "holds": bool(np.isfinite(rho) and sign * rho >= RHO_NEEDED - 1e-9),
                     "holds_in_resamples": float(held.mean())})

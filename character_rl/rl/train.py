@@ -148,13 +148,17 @@ def git_commit() -> str:
 
 
 def git_tree_clean() -> bool:
-    """Whether the repository's tracked files are as committed (False too when git cannot tell)."""
+    """Whether the package, the configs and pyproject.toml are as committed, with no untracked file among them
+    (False too when git cannot tell)."""
     try:
-        out = subprocess.run(["git", "-C", str(REPO_DIR), "status", "--porcelain", "--untracked-files=no"],
-                             capture_output=True, text=True)
+        out = subprocess.run(["git", "--no-optional-locks", "-C", str(REPO_DIR), "status", "--porcelain", "--",
+                              "character_rl", "runners", "pyproject.toml"], capture_output=True, text=True)
     except OSError:
         return False
     return out.returncode == 0 and out.stdout.strip() == ""
+
+
+UNRECORDED = "unrecorded"  # the commit of a run part that a checkpoint from before segment records ran
 
 
 def reproduce_recipe(segments: list[dict[str, Any]], command: str | None) -> str:
@@ -165,6 +169,8 @@ def reproduce_recipe(segments: list[dict[str, Any]], command: str | None) -> str
     commit = first["commit"]
     if commit == "unknown":
         return "not from a commit alone: the code the run started from was in no git repository"
+    if commit == UNRECORDED:
+        return "not from a commit alone: the run was resumed from a checkpoint that did not record its code"
     if not all(seg["clean"] for seg in segments):
         return f"not from a commit alone: the run started from {commit} with uncommitted changes"
     if command is None:
@@ -281,9 +287,9 @@ class Trainer:
         self._signals = 0  # SIGINT/SIGTERM received: 1 = stop at the episode's end, 2 = stop now
         self._announced = False
         self.stop_signal: int | None = None  # the last signal received, if any
-        self._git_commit = git_commit()  # the code this process runs, whatever is committed meanwhile
-        # the code and config of each process that runs a part of this run (the first, then each resume)
-        self._segments = [{"commit": self._git_commit, "clean": git_tree_clean(), "config": to_dict(config)}]
+        # the code (as this process starts, whatever is committed meanwhile) and config of each process that runs
+        # a part of this run: the first, then each resume
+        self._segments = [{"commit": git_commit(), "clean": git_tree_clean(), "config": to_dict(config)}]
         self.command = command
         ckpt = _read_checkpoint(ckpt_path) if resume else {}
         states = (ckpt.get("worker_states") or []) if resume else [None] * config.workers
@@ -319,7 +325,9 @@ class Trainer:
         self.wall_s, self.next_checkpoint = ckpt["wall_s"], ckpt["next_checkpoint"]
         self._updates_owed = ckpt["updates_owed"]
         self.command = ckpt.get("command") or self.command
-        self._segments = ckpt.get("segments", []) + self._segments
+        # a checkpoint from before segments were kept: what ran first is unknown
+        before = ckpt.get("segments") or [{"commit": UNRECORDED, "clean": False, "config": None}]
+        self._segments = before + self._segments
         self.actor_average, self.n_averaged = ckpt.get("actor_average"), ckpt.get("n_averaged", 0)
         if self.n_averaged and ckpt.get("average_actor_from") != self.config.average_actor_from:
             raise ValueError(f"train.average_actor_from: the checkpoint averaged the actor from env step "
@@ -486,7 +494,7 @@ class Trainer:
             "wall_s": round(self.wall_s, 1),
             "v_max_mps": self.config.env.v_max_mps,
             "versions": {"sumo": sumo_version(), "python": platform.python_version()},  # beside from_td3's
-            "git_commit": self._git_commit,
+            "git_commit": self._segments[0]["commit"],  # the code the run started from
             "command": self.command,
             "reproduce": reproduce_recipe(self._segments, self.command),
             # torch's kernels differ by the CPU's vector width, and so does the rounding: a run repeats bit for
