@@ -138,24 +138,28 @@ def config_changes(out: str | os.PathLike[str], config: TrainConfig) -> dict[str
     return {k: (was.get(k), now.get(k)) for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)}
 
 
-def git_commit() -> str:
-    """The repository's current commit, or 'unknown'."""
+NO_GIT = "unknown"  # the commit of code that is in no git repository
+
+
+def _git(*args: str) -> str | None:
+    """Standard output of ``git args`` in this repository (read-only: no optional locks), or None on failure."""
     try:
-        out = subprocess.run(["git", "-C", str(REPO_DIR), "rev-parse", "HEAD"], capture_output=True, text=True)
-        return out.stdout.strip() or "unknown"
+        out = subprocess.run(["git", "--no-optional-locks", "-C", str(REPO_DIR), *args], capture_output=True,
+                             text=True)
     except OSError:
-        return "unknown"
+        return None
+    return out.stdout if out.returncode == 0 else None
+
+
+def git_commit() -> str:
+    """The repository's current commit, or ``NO_GIT``."""
+    return (_git("rev-parse", "HEAD") or "").strip() or NO_GIT
 
 
 def git_tree_clean() -> bool:
     """Whether the package, the configs and pyproject.toml are as committed, with no untracked file among them
     (False too when git cannot tell)."""
-    try:
-        out = subprocess.run(["git", "--no-optional-locks", "-C", str(REPO_DIR), "status", "--porcelain", "--",
-                              "character_rl", "runners", "pyproject.toml"], capture_output=True, text=True)
-    except OSError:
-        return False
-    return out.returncode == 0 and out.stdout.strip() == ""
+    return _git("status", "--porcelain", "--", "character_rl", "runners", "pyproject.toml") == ""
 
 
 UNRECORDED = "unrecorded"  # the commit of a run part that a checkpoint from before segment records ran
@@ -167,7 +171,7 @@ def reproduce_recipe(segments: list[dict[str, Any]], command: str | None) -> str
     ``{"commit", "clean", "config"}`` per process that ran a part of it (the first run, then each resume)."""
     first = segments[0]
     commit = first["commit"]
-    if commit == "unknown":
+    if commit == NO_GIT:
         return "not from a commit alone: the code the run started from was in no git repository"
     if commit == UNRECORDED:
         return "not from a commit alone: the run was resumed from a checkpoint that did not record its code"
