@@ -129,12 +129,20 @@ def sweep_along(act: ActFn, env: EnvConfig, direction: Sequence[float], config: 
     return _run(act, env, config, jobs, progress, log)
 
 
+def _rank_correlations(x: Sequence[float], ys: np.ndarray) -> np.ndarray:
+    """Spearman's rank correlation of ``x`` [n] with each row of ``ys`` [rows, n] (average ranks for ties; NaN
+    entries are ranked NaN): [rows], NaN where ``x`` or a row has no spread."""
+    rx = pd.Series(list(x)).rank().to_numpy()
+    ry = pd.DataFrame(ys).rank(axis=1).to_numpy()
+    rc, xc = ry - ry.mean(axis=1, keepdims=True), rx - rx.mean()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # 0 / 0 where there is no spread: NaN
+        return (rc @ xc) / np.sqrt((rc**2).sum(axis=1) * (xc**2).sum())
+
+
 def spearman(x: Sequence[float], y: Sequence[float]) -> float:
     """Spearman's rank correlation (average ranks for ties)."""
-    rx, ry = pd.Series(x).rank().to_numpy(), pd.Series(y).rank().to_numpy()
-    if rx.std() == 0 or ry.std() == 0:
-        return float("nan")
-    return float(np.corrcoef(rx, ry)[0, 1])
+    return float(_rank_correlations(x, np.asarray([y], dtype=np.float64))[0])
 
 
 def resampled_rhos(table: np.ndarray, values: Sequence[float], draws: int, rng: np.random.Generator) -> np.ndarray:
@@ -147,13 +155,10 @@ def resampled_rhos(table: np.ndarray, values: Sequence[float], draws: int, rng: 
     """
     table = np.asarray(table, dtype=np.float64)
     picked = table[:, rng.integers(0, table.shape[1], size=(draws, table.shape[1]))]  # [value, draw, seed]
-    with np.errstate(invalid="ignore", divide="ignore"), warnings.catch_warnings():
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # a value whose drawn seeds are all NaN: mean NaN
         means = np.nanmean(picked, axis=2).T  # [draw, value]
-        ranks = pd.DataFrame(means).rank(axis=1).to_numpy()
-        x = pd.Series(list(values)).rank().to_numpy()
-        rc, xc = ranks - ranks.mean(axis=1, keepdims=True), x - x.mean()
-        return (rc @ xc) / np.sqrt((rc**2).sum(axis=1) * (xc**2).sum())
+    return _rank_correlations(values, means)
 
 
 def trends(runs: pd.DataFrame, draws: int = 2000, seed: int = 0) -> pd.DataFrame:
