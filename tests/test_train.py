@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import json
 import os
-import shutil
 import signal
 from dataclasses import replace
 from pathlib import Path
@@ -353,41 +352,57 @@ def test_the_reproduce_recipe_names_a_commit_only_when_it_holds_the_code() -> No
     assert "did not record its code" in reproduce_recipe([seg(commit=UNRECORDED, clean=False), seg()], cmd)
 
 
-def test_a_run_resumed_as_it_was_keeps_its_recipe_and_one_resumed_otherwise_loses_it(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def _interrupted_run(run: Path, command: str) -> None:
+    """The tiny config's run in ``run``, from a clean commit "abc", stopped by a SIGINT at env step 50."""
+    first = Trainer(tiny_config(), run, progress=False, command=command)
+    interrupt_at(first, {50})
+    try:
+        first.run()
+    finally:
+        first.close()
+
+
+def _resumed_provenance(run: Path, config: TrainConfig) -> dict[str, object]:
+    """The provenance of the run in ``run`` resumed to its end with ``config``."""
+    second = Trainer(config, run, resume=True, progress=False, command="ignored")
+    try:
+        second.run()
+    finally:
+        second.close()
+    return json.loads((run / "provenance.json").read_text())
+
+
+@pytest.fixture
+def clean_commit_abc(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "abc")
     monkeypatch.setattr("character_rl.rl.train.git_tree_clean", lambda: True)
+
+
+@pytest.mark.usefixtures("clean_commit_abc")
+def test_a_run_resumed_as_it_was_keeps_its_first_commands_recipe(tmp_path: Path) -> None:
     cmd = f"character-rl train --out {tmp_path / 'run'}"
-    for resumed_config in (tiny_config(), tiny_config(total_env_steps=160)):
-        shutil.rmtree(tmp_path / "run", ignore_errors=True)
-        first = Trainer(tiny_config(), tmp_path / "run", progress=False, command=cmd)
-        interrupt_at(first, {50})
-        try:
-            first.run()
-        finally:
-            first.close()
-        if resumed_config != tiny_config():  # and a checkpoint from before segment records: its code unknown
-            ckpt = torch.load(tmp_path / "run" / "checkpoint.pt", weights_only=False)
-            torch.save({k: v for k, v in ckpt.items() if k != "segments"}, tmp_path / "old_checkpoint.pt")
-        second = Trainer(resumed_config, tmp_path / "run", resume=True, progress=False, command="ignored")
-        try:
-            second.run()
-        finally:
-            second.close()
-        recipe = json.loads((tmp_path / "run" / "provenance.json").read_text())["reproduce"]
-        if resumed_config == tiny_config():
-            assert recipe == f"git checkout abc && make install && .venv/bin/{cmd}"  # the first run's command
-        else:
-            assert recipe == "not from one command: the run was resumed with another config (its config.json), at abc"
-            shutil.copy(tmp_path / "old_checkpoint.pt", tmp_path / "run" / "checkpoint.pt")
-            old = Trainer(resumed_config, tmp_path / "run", resume=True, progress=False)
-            try:
-                provenance = old.policy().metadata
-            finally:
-                old.close()
-            assert provenance["git_commit"] == UNRECORDED
-            assert "did not record its code" in provenance["reproduce"]
+    _interrupted_run(tmp_path / "run", cmd)
+    recipe = _resumed_provenance(tmp_path / "run", tiny_config())["reproduce"]
+    assert recipe == f"git checkout abc && make install && .venv/bin/{cmd}"  # the first run's command
+
+
+@pytest.mark.usefixtures("clean_commit_abc")
+def test_a_run_resumed_otherwise_or_from_an_old_checkpoint_says_why_it_has_no_recipe(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    _interrupted_run(run, f"character-rl train --out {run}")
+    ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
+    longer = tiny_config(total_env_steps=160)
+    recipe = _resumed_provenance(run, longer)["reproduce"]
+    assert recipe == "not from one command: the run was resumed with another config (its config.json), at abc"
+    # a checkpoint from before segment records: the code it ran is unknown
+    torch.save({k: v for k, v in ckpt.items() if k != "segments"}, run / "checkpoint.pt")
+    old = Trainer(longer, run, resume=True, progress=False)
+    try:
+        provenance = old.policy().metadata
+    finally:
+        old.close()
+    assert provenance["git_commit"] == UNRECORDED
+    assert "did not record its code" in provenance["reproduce"]
 
 
 def test_a_preset_outside_a_source_checkout_says_where_presets_live(tmp_path: Path,
