@@ -108,7 +108,7 @@ def run_raw(env: RoundaboutParallelEnv, log: CommandLog) -> tuple[Seconds, Vehic
     """Time of replaying ``log`` through libsumo on the episode the env just ran; the final vehicle states."""
     core = env.core
     core.reset(core.sim.seed, core.characters, core.v_target)
-    api = core.sim.api
+    api = core.sim.api  # the one place outside sim/ that calls SUMO itself: this is the raw-libsumo yardstick
     set_speed, change_lane, simulation_step = api.vehicle.setSpeed, api.vehicle.changeLane, api.simulationStep
     duration_s = core.sim.step_length_s
     wall, cpu = time.perf_counter(), time.thread_time()

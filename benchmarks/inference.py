@@ -48,11 +48,6 @@ GOALS_S = {
 }
 
 
-def choose_policy(path: Path | None) -> Policy:
-    """The policy at ``path``, else the shipped default."""
-    return load_policy(path)
-
-
 def rollout_targets(policy: Policy, steps: int, vehicles: int) -> TargetSamples:
     """Samples of the first ``vehicles`` vehicles (agents first) of one rollout of ``steps`` steps."""
     env = policy_env_config(policy, steps=steps)
@@ -85,7 +80,7 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=torch.get_num_threads(),
                         help="torch threads while estimating (default: one per core)")
     args = parser.parse_args()
-    policy = choose_policy(args.policy)
+    policy = load_policy(args.policy)
     target = rollout_targets(policy, args.steps, args.vehicles)
     torch.set_num_threads(args.threads)
     n = target.samples.n_samples.numpy()

@@ -21,7 +21,7 @@ def steps_per_second(backend: str, steps: int) -> float:
     routes = [scenario / files["routes"], scenario / files["vehicles"]]
     with SumoSession(scenario / files["net"], routes, backend=backend) as sim:
         sim.step()
-        for vid in sim.api.vehicle.getIDList():
+        for vid in sim.poll_vehicles().ids:
             sim.subscribe(vid)
         start = time.perf_counter()
         for _ in range(steps):

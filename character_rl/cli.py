@@ -97,7 +97,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _behaviour(args: argparse.Namespace) -> int:
-    from character_rl.analysis.behaviour import METRICS, BehaviourConfig, plot, sweep, sweep_along, trends
+    from character_rl.analysis.behaviour import METRICS, BehaviourConfig, plot, run_jobs, sweep_jobs, trends
     from character_rl.joblog import JobLog, fingerprint
     from character_rl.paths import output_folder
     from character_rl.pipeline import load_policy, policy_env_config, write_csv
@@ -105,6 +105,7 @@ def _behaviour(args: argparse.Namespace) -> int:
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
     config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps)
+    jobs = sweep_jobs(env, config, args.along)  # checked against C before anything is written
     out = output_folder(args.out)
     # Every finished run is kept here: an interrupted sweep, run again with the same options, goes on after it.
     log = JobLog(out / ".behaviour_progress.jsonl",
@@ -112,14 +113,14 @@ def _behaviour(args: argparse.Namespace) -> int:
     if log.done:
         print(f"resuming: {len(log.done)} run(s) already done in {out}")
     if args.along is not None:
-        runs = sweep_along(policy.act, env, args.along, config, log=log)
+        runs = run_jobs(policy.act, env, config, jobs, log=log)
         write_csv(runs, out / "behaviour_along_runs.csv")
         plot(runs, out / "behaviour_along.png", env.v_target_mps, direction=args.along)
         log.remove()
         print(runs.groupby("value")[list(METRICS)].agg(["mean", "std"]).round(3).to_string())
         print(f"wrote {out / 'behaviour_along_runs.csv'}, {out / 'behaviour_along.png'}")
         return 0
-    runs = sweep(policy.act, env, config, log=log)
+    runs = run_jobs(policy.act, env, config, jobs, log=log)
     write_csv(runs, out / "behaviour_runs.csv")
     table = trends(runs)
     write_csv(table, out / "behaviour_trends.csv")
@@ -133,13 +134,13 @@ def _behaviour(args: argparse.Namespace) -> int:
 
 
 def _rollout(args: argparse.Namespace) -> int:
-    from character_rl.pipeline import RolloutSpec, load_policy, policy_env_config, rollout_to_file
+    from character_rl.pipeline import PAPER_AGENTS, RolloutSpec, load_policy, policy_env_config, rollout_to_file
 
     chars = None if args.characters == "random" else args.characters
     if chars is not None and args.agents is not None:
         raise ValueError("--agents: a characters file sets the learning agents (one per row); give one or the other")
     policy = load_policy(args.policy)
-    agents = DEFAULT_AGENTS if args.agents is None else args.agents
+    agents = PAPER_AGENTS if args.agents is None else args.agents
     env = policy_env_config(policy, scenario=args.scenario, n_agents=agents, steps=args.steps)
     spec = RolloutSpec(episodes=args.episodes, steps=args.steps, characters_file=chars, noise_std=args.noise,
                        seed=args.seed)
@@ -211,7 +212,6 @@ def _accuracy(args: argparse.Namespace) -> int:
     return 0
 
 
-DEFAULT_AGENTS = 21  # rollout: the paper's scene
 DEFAULT_NOISE_EPISODES = 3  # accuracy: episodes in the noise table
 _ESTIMATOR_OPTIONS: tuple[tuple[str, type], ...] = (
     ("lr", float), ("iterations", int), ("window", int), ("sigma", float), ("restarts", int), ("start_grid", int),
@@ -259,7 +259,7 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
     r.add_argument("--characters", default="random", help="CSV vehicle_id,c1,c2,c3,v_target, or 'random'")
     r.add_argument("--agents", type=int, default=None,
-                   help=f"learning agents with random characters (default {DEFAULT_AGENTS}; "
+                   help="learning agents with random characters (default: the paper's scene, 21; "
                         "not with a characters file)")
     r.add_argument("--episodes", type=int, default=1, help="episodes to drive, each with new characters (default 1)")
     r.add_argument("--steps", type=int, default=3000, help="steps of 0.1 s per episode (default 3000)")

@@ -17,6 +17,7 @@ from character_rl.inference.schema import write_trajectories
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.paths import default_scenario, output_folder
 from character_rl.pipeline import (
+    PAPER_AGENTS,
     RolloutSpec,
     infer_characters,
     load_policy,
@@ -24,8 +25,6 @@ from character_rl.pipeline import (
     record_rollouts,
     write_csv,
 )
-
-AGENTS = 21  # the paper's scene
 
 
 def run_demo(out: Path, scenario: Path | None = None, seed: int = 0, steps: int = 3000) -> Path:
@@ -37,13 +36,13 @@ def run_demo(out: Path, scenario: Path | None = None, seed: int = 0, steps: int 
     out = output_folder(out)  # a file in the way fails now, not after the drive
     scenario = scenario or default_scenario()
     policy = load_policy(None)
-    env = policy_env_config(policy, scenario=scenario, n_agents=AGENTS, steps=steps)
-    print(f"1/3 driving {AGENTS} agents with random characters (+{sum(g.count for g in env.background)} SUMO "
+    env = policy_env_config(policy, scenario=scenario, n_agents=PAPER_AGENTS, steps=steps)
+    print(f"1/3 driving {PAPER_AGENTS} agents with random characters (+{sum(g.count for g in env.background)} SUMO "
           f"vehicles) on {scenario.name} for {steps} steps with the shipped policy")
     df, meta = record_rollouts(policy, env, RolloutSpec(steps=steps, seed=seed))
     write_trajectories(df, meta, out / "trajectories.parquet")
-    print(f"2/3 inferring the {AGENTS} agents' characters from their {int(df['is_agent'].sum()):,} observed samples, "
-          f"the states pooled over the scene ({len(df):,} samples of all vehicles) first")
+    print(f"2/3 inferring the {PAPER_AGENTS} agents' characters from their {int(df['is_agent'].sum()):,} observed "
+          f"samples, the states pooled over the scene ({len(df):,} samples of all vehicles) first")
     table = infer_characters(policy, df, meta, EstimatorConfig(), agents_only=True,
                              smoother=functools.partial(smooth_trajectories, config=SmootherConfig()))
     path = write_csv(table, out / "characters.csv")

@@ -9,7 +9,7 @@ through the reference NLL (slow: ~1 min per 21 vehicles x 3000 samples x 300 ste
 run (``--offset-lr 0``) continues the optimisation of c alone, the same way. Prints each episode's accuracy of
 the agents and the pooled one.
 
-Run: .venv/bin/python runners/state_offsets.py TRAJECTORIES [--steps 300] [--offset-lr 0.05] [--c-lr 3e-3]
+Run: .venv/bin/python runners/state_offsets.py TRAJECTORIES [--policy P] [--steps 300] [--offset-lr 0.05] [--c-lr 3e-3]
 (trajectories from ``character-rl rollout --agents 12 --noise 0.05 ...``)
 """
 
@@ -34,6 +34,7 @@ from character_rl.inference.export import accuracy_percent
 from character_rl.inference.likelihood import negative_log_likelihood, unscale_character
 from character_rl.inference.schema import read_trajectories
 from character_rl.inference.smoothing import smooth_trajectories
+from character_rl.pipeline import load_policy
 from character_rl.rl.policy import Policy
 
 
@@ -65,13 +66,15 @@ def with_offsets(policy: Policy, target: TargetSamples, c_start: np.ndarray, ste
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("trajectories")
-    parser.add_argument("--steps", type=int, default=300)
-    parser.add_argument("--c-lr", type=float, default=3e-3)
-    parser.add_argument("--offset-lr", type=float, default=0.05)
+    parser.add_argument("trajectories", help="a trajectory file recorded with smoothing-ready noise (Parquet/CSV)")
+    parser.add_argument("--policy", default=None, help="the policy that drove them (default: the shipped policy)")
+    parser.add_argument("--steps", type=int, default=300, help="Adam steps of the joint MAP (default 300)")
+    parser.add_argument("--c-lr", type=float, default=3e-3, help="learning rate of scaled c (default 3e-3)")
+    parser.add_argument("--offset-lr", type=float, default=0.05,
+                        help="learning rate of the offsets; 0 = the control run, c alone (default 0.05)")
     args = parser.parse_args()
     warnings.simplefilter("ignore", UserWarning)  # flat-curvature notices
-    policy = Policy.default()
+    policy = load_policy(args.policy)
     space: CharacterSpace = policy.character_space
     df, meta = read_trajectories(args.trajectories)
     pooled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []

@@ -395,6 +395,15 @@ def test_an_output_folder_that_is_a_file_is_one_clear_error(command: str, tmp_pa
     assert blocking.read_text() == "keep me"
 
 
+@pytest.mark.parametrize(("options", "needle"), [
+    (["--values", "0", "1", "2", "3", "4"], "values: value * e_k must lie inside C"),
+    (["--along", "1", "1", "1", "--values", "0", "0.5", "1", "2", "3"], "direction: value * direction must stay"),
+])
+def test_a_sweep_outside_c_is_refused_before_anything_is_written(options: list[str], needle: str, tmp_path: Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
+    _expect_error(capsys, ["behaviour", *options, "--out", str(tmp_path / "b")], tmp_path / "b", needle)
+
+
 def test_a_missing_fcd_or_net_file_names_which(fcd_run: tuple[Path, Path], tmp_path: Path) -> None:
     fcd, net = fcd_run
     with pytest.raises(ValueError, match=r"^net \(--net\): file not found"):

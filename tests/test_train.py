@@ -108,6 +108,8 @@ def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) 
         first.close()
     assert first.stop_signal == signal.SIGINT and first.env_step == 80
     assert not (tmp_path / "resumed" / "policy.pt").exists()
+    with (tmp_path / "resumed" / "metrics.csv").open("a") as f:
+        f.write("12,3")  # a row a hard kill cut short (env step 12 of 120...): dropped, not read as step 12
     second = Trainer(tiny_config(average_actor_from=60), tmp_path / "resumed", resume=True, progress=False)
     try:
         got = _weights(second.run())
@@ -261,6 +263,29 @@ def test_worker_processes_warm_up_randomly_and_resume_at_new_episodes(tmp_path: 
     assert run_config(tmp_path / "run").workers == 1  # the refused resume left the run's config as it was
 
 
+def test_a_failing_worker_process_is_one_clear_error_before_anything_is_written(tmp_path: Path) -> None:
+    config = tiny_config(workers=1, env=replace(tiny_config().env, scenario=str(tmp_path / "no_scenario")))
+    with pytest.raises(ValueError, match=r"^worker 1: .*no_scenario"):
+        Trainer(config, tmp_path / "run", progress=False)
+    assert not (tmp_path / "run" / "config.json").exists()
+
+
+def test_a_resume_with_other_learner_options_or_buffer_names_each_before_starting(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    trainer = Trainer(tiny_config(total_env_steps=40), run, progress=False)
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    other = tiny_config(td3=replace(tiny_config().td3, relabel_fraction=0.0, batch_size=16))
+    with pytest.raises(ValueError, match=r"^td3.batch_size \(checkpoint 32, now 16\), "
+                                         r"td3.relabel_fraction \(checkpoint 0.5, now 0.0\): a run resumes only"):
+        Trainer(other, run, resume=True, progress=False)
+    with pytest.raises(ValueError, match=r"^train.buffer_capacity: the checkpoint's buffer has capacity 5,000; "
+                                         r"resume with that value, got 6,000"):
+        Trainer(tiny_config(buffer_capacity=6_000), run, resume=True, progress=False)
+
+
 def test_any_worker_factory_stands_in_for_the_process_workers(tmp_path: Path) -> None:
     """The trainer needs only the Worker interface: in-process workers give the very run process workers give."""
     config = tiny_config(workers=1, worker_chunk_steps=40, total_env_steps=80, learning_starts=20)
@@ -343,7 +368,10 @@ def test_the_reproduce_recipe_names_a_commit_only_when_it_holds_the_code() -> No
 
     cmd = "character-rl train --out r"
     assert reproduce_recipe([seg(), seg()], cmd) == f"git checkout abc && make install && .venv/bin/{cmd}"
-    assert "uncommitted changes" in reproduce_recipe([seg(), seg(clean=False)], cmd)
+    assert reproduce_recipe([seg(clean=False), seg()], cmd) == (
+        "not from a commit alone: the run started from abc with uncommitted changes")
+    assert reproduce_recipe([seg(), seg(commit="def", clean=False)], cmd) == (
+        "not from a commit alone: the run was resumed from def with uncommitted changes")
     assert "git checkout" not in reproduce_recipe([seg(commit="unknown")], cmd)
     assert "from Python" in reproduce_recipe([seg()], None)
     assert reproduce_recipe([seg(), seg(commit="def")], cmd) == (

@@ -31,7 +31,6 @@ with a finite se, whose truth lies within +-2 se of the estimate.
 from __future__ import annotations
 
 import math
-import time
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
@@ -83,7 +82,8 @@ class AccuracyConfig:
 
     The lowest of ``noise_levels`` (std on the scaled observations) is estimated on all ``episodes``
     (figure B); every level, for the table, on the first ``noise_episodes``. ``bins``: bins of the true
-    value per component in figure B. ``contour_agent``: which learning agent of episode 0 figure A shows
+    value per component in figure B. ``weak_c2_from``: the low edge of the region c2 >= 1.2 where the paper
+    reports inference trouble (SPEC §1), reported apart. ``contour_agent``: which learning agent of episode 0 figure A shows
     (position among the agents); ``contour_grid`` points per axis; ``path_starts`` Adam paths per panel of
     ``path_iterations`` steps, learning rate ``path_lr`` (character units) on a cosine schedule.
     ``torch_threads`` while estimating: None = torch's default, one per core.
@@ -616,7 +616,6 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
     config = config or AccuracyConfig()
     _check_contour_agent(config, env.n_agents)
     out = output_folder(out)
-    started = time.perf_counter()
     space = policy.character_space
     # Every finished (level, episode) estimate is kept here: run again with the same settings, an interrupted
     # run goes on after them (the recordings are replayed: the same seeds give the same episodes).
@@ -640,6 +639,5 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
         "all_episodes": {"noise_std": config.levels[0], "episodes": config.episodes,
                          **_metrics_of(figure_b, space, config.weak_c2_from)},
         "contour_vehicle": land.vehicle_id,
-        "seconds": time.perf_counter() - started,
         "text": format_table(table, config.weak_c2_from),
     }

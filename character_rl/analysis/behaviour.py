@@ -24,6 +24,9 @@ from character_rl.env.layout import OBS_INDEX
 from character_rl.joblog import JobLog
 from character_rl.rl.rollout import ActFn, Recording, drive
 
+Job = tuple[dict[str, float], np.ndarray, int]
+"""One run of a sweep: its labels, the character c [3] every learning agent gets, the seed."""
+
 METRICS = ("speed_mps", "follower_gap_m", "lane_changes_per_min")
 TRENDS = {1: ("speed_error_mps", -1), 2: ("follower_gap_m", +1), 3: ("lane_changes_per_min", -1)}
 """The paper's trend per component: (metric, expected sign of its Spearman correlation with c_k)."""
@@ -71,8 +74,8 @@ def summarise_run(rec: Recording, sensing_range_m: float, warmup_steps: int) -> 
     }
 
 
-def _run(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[tuple[dict[str, float], np.ndarray, int]],
-         progress: bool, log: JobLog | None) -> pd.DataFrame:
+def run_jobs(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[Job], progress: bool = True,
+             log: JobLog | None = None) -> pd.DataFrame:
     """One row per job ``(labels, c [3], seed)``: the labels and the summary of one episode in which every
     learning agent has the character c. Jobs already in ``log`` are taken from it, new ones added to it."""
     env = replace(env, episode_steps=config.steps)
@@ -95,38 +98,44 @@ def _run(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[tuple[d
     return pd.DataFrame([done[key] for key in keys])
 
 
+def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[float] | None = None) -> list[Job]:
+    """The runs of a sweep, checked against C before anything runs: each c_k at every value with the other two
+    at 0 (labels ``component``, ``value``), or, with ``direction``, c = value * direction (labels ``value``, c1-c3),
+    for every seed.
+
+    Along a ray the reward changes only by its scale, R(alpha c) = alpha (c . R_terms) + r_fail, so the
+    best behaviour changes only as much as the weight of r_fail relative to the rest does (SPEC §8).
+    """
+    space = env.character_space
+    c_range = f"C = [{list(space.low)}, {list(space.high)}]"
+    if direction is None:
+        if bad := [v for v in config.values if not space.contains(v * np.eye(3)).all()]:
+            raise ValueError(f"values: value * e_k must lie inside {c_range} for k = 1, 2, 3; these do not: {bad}")
+        return [({"component": k, "value": v}, v * np.eye(3)[k - 1], s)
+                for k in (1, 2, 3) for v in config.values for s in config.seeds]
+    d = np.asarray(direction, dtype=np.float64)
+    if d.shape != (3,) or not np.all(np.isfinite(d)) or not d.any():
+        raise ValueError(f"direction: need 3 finite weights, not all 0, got {list(direction)}")
+    chars = np.outer(config.values, d)
+    if not space.contains(chars).all():
+        raise ValueError(f"direction: value * direction must stay inside {c_range}; "
+                         f"{list(direction)} x {max(config.values, key=abs):g} does not")
+    return [({"value": v, "c1": c[0], "c2": c[1], "c3": c[2]}, c, s)
+            for v, c in zip(config.values, chars, strict=True) for s in config.seeds]
+
+
 def sweep(act: ActFn, env: EnvConfig, config: BehaviourConfig, progress: bool = True,
           log: JobLog | None = None) -> pd.DataFrame:
     """One row per (component, value, seed) with the run's summary (c = value * e_k); with ``log``, runs
     finished before an interrupt are taken from it and each new one is added as it ends."""
-    space = env.character_space
-    if bad := [v for v in config.values if not space.contains(v * np.eye(3)).all()]:
-        raise ValueError(f"values: value * e_k must lie inside C = [{list(space.low)}, {list(space.high)}] for "
-                         f"k = 1, 2, 3; these do not: {bad}")
-    jobs = [({"component": k, "value": v}, v * np.eye(3)[k - 1], s)
-            for k in (1, 2, 3) for v in config.values for s in config.seeds]
-    return _run(act, env, config, jobs, progress, log)
+    return run_jobs(act, env, config, sweep_jobs(env, config), progress, log)
 
 
 def sweep_along(act: ActFn, env: EnvConfig, direction: Sequence[float], config: BehaviourConfig,
                 progress: bool = True, log: JobLog | None = None) -> pd.DataFrame:
     """One row per (value, seed) with the run's summary, for c = value * ``direction`` (a ray through C); ``log``
-    as for :func:`sweep`.
-
-    Along a ray the reward changes only by its scale, R(alpha c) = alpha (c . R_terms) + r_fail, so the
-    best behaviour changes only as much as the weight of r_fail relative to the rest does (SPEC §8).
-    """
-    d = np.asarray(direction, dtype=np.float64)
-    if d.shape != (3,) or not np.all(np.isfinite(d)) or not d.any():
-        raise ValueError(f"direction: need 3 finite weights, not all 0, got {list(direction)}")
-    chars = np.outer(config.values, d)
-    if not env.character_space.contains(chars).all():
-        space = env.character_space
-        raise ValueError(f"direction: value * direction must stay inside C = [{list(space.low)}, {list(space.high)}]; "
-                         f"{list(direction)} x {max(config.values, key=abs):g} does not")
-    jobs = [({"value": v, "c1": c[0], "c2": c[1], "c3": c[2]}, c, s)
-            for v, c in zip(config.values, chars, strict=True) for s in config.seeds]
-    return _run(act, env, config, jobs, progress, log)
+    as for :func:`sweep`."""
+    return run_jobs(act, env, config, sweep_jobs(env, config, direction), progress, log)
 
 
 def _rank_correlations(x: Sequence[float], ys: np.ndarray) -> np.ndarray:

@@ -41,7 +41,8 @@ I_DV = slice(1, 7)
 I_DP = slice(7, 13)
 I_K = 13
 # Offsets inside the dv / dp blocks: leader then follower, each left, same, right.
-LEADER_LEFT, LEADER_SAME, LEADER_RIGHT, FOLLOWER_LEFT, FOLLOWER_SAME, FOLLOWER_RIGHT = range(6)
+N_NEIGHBOURS = I_DP.stop - I_DP.start  # the six neighbour slots, in this order:
+LEADER_LEFT, LEADER_SAME, LEADER_RIGHT, FOLLOWER_LEFT, FOLLOWER_SAME, FOLLOWER_RIGHT = range(N_NEIGHBOURS)
 
 POLICY_INPUT_DIM = OBS_DIM + 3 + 1
 ACTION_DIM = 2

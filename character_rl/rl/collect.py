@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from character_rl.env.core import EnvConfig, RingTraffic
-from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM
+from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM, REWARD_TERM_NAMES
 from character_rl.rl.rollout import ActFn
 
 
@@ -74,30 +74,27 @@ class EpisodeStats:
     """Running sums over one episode; `summary` gives per-agent-step means, the return per agent (a sum over
     the episode) and the crash count."""
 
-    # reward, R1, R2, R3, r_fail, lane requests, refused requests, capped accelerations, crashes, speed (m/s)
-    _N = 1 + N_REWARD_TERMS + 5
+    # per agent-step: the reward, its terms, lane requests, refused requests, capped accelerations, speed (m/s)
+    _MEANS = ("reward_mean", *(f"{t}_mean" for t in REWARD_TERM_NAMES), "lane_request_rate", "lane_refused_rate",
+              "accel_capped_rate", "speed_mean_mps")
 
     def __init__(self) -> None:
         self.n = 0
-        self.sums = np.zeros(self._N)
+        self.sums = np.zeros(len(self._MEANS))
+        self.crashes = 0
 
     def add(self, reward: np.ndarray, terms: np.ndarray, requested: np.ndarray, refused: np.ndarray,
             capped: np.ndarray, crashed: np.ndarray, speed_mps: np.ndarray) -> None:
         self.n += len(reward)
+        self.crashes += int(crashed.sum())
         self.sums += np.concatenate([[reward.sum()], terms.sum(axis=0),
                                      [(requested != 0).sum(), (refused & (requested != 0)).sum(), capped.sum(),
-                                      crashed.sum(), speed_mps.sum()]])
+                                      speed_mps.sum()]])
 
     def summary(self, episode: int, steps: int, n_agents: int) -> dict[str, float]:
-        m = self.sums / max(self.n, 1)
-        names = ("reward_mean", "R1_mean", "R2_mean", "R3_mean", "r_fail_mean", "lane_request_rate",
-                 "lane_refused_rate", "accel_capped_rate")
-        out: dict[str, float] = {"episode": episode, "episode_steps": steps,
-                                 "return_per_agent": float(self.sums[0] / max(n_agents, 1))}
-        out.update({k: float(v) for k, v in zip(names, m, strict=False)})
-        out["crashes"] = float(self.sums[8])
-        out["speed_mean_mps"] = float(m[9])
-        return out
+        means = self.sums / max(self.n, 1)
+        return {"episode": episode, "episode_steps": steps, "return_per_agent": float(self.sums[0] / max(n_agents, 1)),
+                **{k: float(v) for k, v in zip(self._MEANS, means, strict=True)}, "crashes": float(self.crashes)}
 
 
 class EpisodeRunner:
@@ -159,8 +156,9 @@ class EpisodeRunner:
                 self._in_episode = False
         if not parts:
             empty = np.zeros((0, POLICY_INPUT_DIM), np.float32)
-            return Transitions(empty, np.zeros((0, 2), np.float32), np.zeros((0, 4), np.float32), empty,
-                               np.zeros(0, np.float32), finished, self.at_episode_boundary)
+            return Transitions(empty, np.zeros((0, ACTION_DIM), np.float32),
+                               np.zeros((0, N_REWARD_TERMS), np.float32), empty, np.zeros(0, np.float32), finished,
+                               self.at_episode_boundary)
         cols = list(zip(*parts, strict=True))
         return Transitions(*(np.concatenate(c) for c in cols), episodes=finished,
                            at_episode_boundary=self.at_episode_boundary)
@@ -208,7 +206,7 @@ class LocalWorker:
         self.runner = EpisodeRunner(config, seed, worker)
         self.actor = Actor(hidden)
         self.sigma = sigma
-        self.rng = np.random.default_rng([seed, worker, 7])
+        self.rng = np.random.default_rng([seed, worker, 7])  # 7: this stream's tag, apart from the episodes' seeds
         self._job: tuple[int, bool] | None = None
 
     def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
@@ -237,18 +235,28 @@ class LocalWorker:
         self.runner.close()
 
 
+@dataclass(frozen=True)
+class WorkerFailure:
+    """A worker process's answer when its simulation failed: the error, as the trainer reports it."""
+
+    message: str
+
+
 def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
                  hidden: tuple[int, ...]) -> None:
     """A worker process serving one `LocalWorker`: ``("collect", actor_state, n_steps, random_actions)`` is
     answered with Transitions, ``("state",)`` with its state, ``("restore", state)`` restores; None stops.
+    Once anything fails (SUMO refusing the scenario, say), every later message is answered with a
+    `WorkerFailure` until the trainer stops the worker.
 
     SIGINT and SIGTERM are ignored: a terminal's Ctrl-C reaches the whole process group, and the trainer, which
     gets it too, decides when to stop (after the running episodes) and then stops its workers."""
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, signal.SIG_IGN)
     torch.set_num_threads(1)
-    local = LocalWorker(config, seed, worker, sigma, hidden)
+    local: LocalWorker | None = None
     try:
+        local = LocalWorker(config, seed, worker, sigma, hidden)
         while (msg := conn.recv()) is not None:
             if msg[0] == "collect":
                 local.submit(*msg[1:])
@@ -257,8 +265,15 @@ def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, si
                 conn.send(local.state())
             else:  # "restore"
                 local.restore(msg[1])
+    except Exception as exc:  # handed to the trainer, which raises it
+        failure = WorkerFailure(f"worker {worker}: {exc}")
+        with contextlib.suppress(EOFError, OSError):
+            conn.send(failure)
+            while conn.recv() is not None:
+                conn.send(failure)
     finally:
-        local.close()
+        if local is not None:
+            local.close()
         conn.close()
 
 
@@ -278,13 +293,25 @@ class ProcessWorker:
         self._conn.send(("collect", {k: v.detach().clone() for k, v in actor_state.items()}, n_steps,
                          random_actions))
 
+    def _receive(self) -> Any:
+        """The worker's next answer; its failure, or its death, as one error."""
+        try:
+            answer = self._conn.recv()
+        except (EOFError, OSError):
+            self._proc.join(timeout=5)
+            raise RuntimeError(f"a worker process died (exit code {self._proc.exitcode})") from None
+        if isinstance(answer, WorkerFailure):
+            raise ValueError(answer.message)
+        return answer
+
     def result(self) -> Transitions:
-        return self._conn.recv()
+        return self._receive()
 
     def state(self) -> dict[str, Any]:
-        """Where to resume this worker: the episode number and the exploration generator's state."""
+        """Where to resume this worker: the episode number and the exploration generator's state (waits until
+        its simulation runs, so a failing one is an error here)."""
         self._conn.send(("state",))
-        return self._conn.recv()
+        return self._receive()
 
     def restore(self, state: dict[str, Any]) -> None:
         """Continue from a :meth:`state` (of a worker with the same run seed and number)."""

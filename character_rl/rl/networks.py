@@ -215,10 +215,10 @@ class TwinCritic(nn.Module):
         return self.mlp(torch.cat((x, a), dim=1))
 
 
-def as_policy_input(x: np.ndarray | torch.Tensor, field: str = "obs") -> tuple[torch.Tensor, bool]:
+def as_policy_input(x: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, bool]:
     """``x`` ([B, 18] or [18]) as a float32 tensor [B, 18]; the flag says whether it was one row."""
     t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.asarray(x, dtype=np.float32))
     if t.ndim not in (1, 2) or t.shape[-1] != POLICY_INPUT_DIM:
         dim = POLICY_INPUT_DIM
-        raise ValueError(f"{field}: expected shape [B, {dim}] or [{dim}], got {tuple(t.shape)}")
+        raise ValueError(f"obs: expected shape [B, {dim}] or [{dim}], got {tuple(t.shape)}")
     return t.to(torch.float32).reshape(-1, POLICY_INPUT_DIM), t.ndim == 1

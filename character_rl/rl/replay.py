@@ -102,7 +102,7 @@ class ReplayBuffer:
         return Batch(rows[:, _OBS], rows[:, _ACTION], rows[:, _TERMS], rows[:, _NEXT_OBS], rows[:, _DONE])
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        """Everything needed to resume, as numpy arrays (``np.savez(path, **buffer.state_dict())``)."""
+        """Everything needed to resume, as numpy arrays (a training checkpoint keeps it with ``torch.save``)."""
         return {
             "rows": self._table[: self._size].numpy(),
             "position": np.int64(self._position),
@@ -114,7 +114,8 @@ class ReplayBuffer:
         """Restore what :meth:`state_dict` returned (the capacity must match)."""
         if int(state["capacity"]) != self.capacity:
             raise ValueError(
-                f"capacity: the saved buffer holds {int(state['capacity'])} rows, this one {self.capacity}"
+                f"capacity: the saved buffer has capacity {int(state['capacity'])}, this one {self.capacity}; "
+                "resume with the saved capacity"
             )
         rows = np.asarray(state["rows"], dtype=np.float32)
         if rows.ndim != 2 or rows.shape[1] != ROW_WIDTH or rows.shape[0] > self.capacity:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from character_rl.env.core import EnvConfig, RingTraffic
-from character_rl.env.layout import OBS_DIM
+from character_rl.env.layout import ACTION_DIM, N_NEIGHBOURS, OBS_DIM
 
 ActFn = Callable[[np.ndarray], np.ndarray]
 
@@ -50,8 +50,8 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
         order = {vid: i for i, vid in enumerate(ids)}
         n_veh = len(ids)
         obs = np.full((steps + 1, n_veh, OBS_DIM), np.nan)
-        proto = np.full((steps, n_veh, 2), np.nan)
-        neighbours = np.full((steps + 1, n_veh, 6), -1, dtype=np.int64)
+        proto = np.full((steps, n_veh, ACTION_DIM), np.nan)
+        neighbours = np.full((steps + 1, n_veh, N_NEIGHBOURS), -1, dtype=np.int64)
         obs[0], neighbours[0] = obs0, core.all_vehicle_neighbours()
         agent_rows = np.array([order[a] for a in core.agent_ids])
         x = core.policy_inputs(core.observations()[1])

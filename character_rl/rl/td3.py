@@ -370,11 +370,7 @@ class TD3:
 
     def load_state_dict(self, state: dict[str, object]) -> None:
         """Resume exactly from :meth:`state_dict` of a learner with the same config and character space."""
-        saved = TD3Config(**state["config"])  # type: ignore[arg-type]
-        fields = [f.name for f in dataclasses.fields(TD3Config)]
-        changed = [name for name in fields if getattr(saved, name) != getattr(self.config, name)]
-        if changed:
-            raise ValueError(f"config: the checkpoint differs from this learner in {', '.join(changed)}")
+        check_same_config(state, self.config)
         saved_space, space = state["character_space"], character_space_state(self.character_space)
         if saved_space != space:
             raise ValueError(f"character_space: the checkpoint has {saved_space}, this learner {space}")
@@ -384,6 +380,17 @@ class TD3:
         self._critic.optimizer.load_state_dict(state["critic_optimizer"])  # type: ignore[arg-type]
         self._update_generator.set_state(state["update_generator"])  # type: ignore[arg-type]
         self.n_updates = int(state["n_updates"])  # type: ignore[call-overload]
+
+
+def check_same_config(state: dict[str, object], config: TD3Config) -> None:
+    """One ValueError naming every ``td3.*`` option in which ``config`` differs from the checkpoint's learner
+    ``state`` (a :meth:`TD3.state_dict`), with both values: a learner resumes only with its own options."""
+    saved = TD3Config(**state["config"])  # type: ignore[arg-type]
+    changed = [f"td3.{f.name} (checkpoint {getattr(saved, f.name)!r}, now {getattr(config, f.name)!r})"
+               for f in dataclasses.fields(TD3Config) if getattr(saved, f.name) != getattr(config, f.name)]
+    if changed:
+        raise ValueError(f"{', '.join(changed)}: a run resumes only with the learner options it was trained with; "
+                         "use the checkpoint's values")
 
 
 def character_space_state(space: CharacterSpace) -> dict[str, list[float]]:

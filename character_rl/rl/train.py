@@ -18,6 +18,7 @@ running episodes.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import os
 import platform
@@ -51,7 +52,7 @@ from character_rl.rl.collect import (
 )
 from character_rl.rl.policy import Policy, save_atomic
 from character_rl.rl.replay import ReplayBuffer
-from character_rl.rl.td3 import TD3, TD3Config
+from character_rl.rl.td3 import TD3, TD3Config, check_same_config
 from character_rl.sim.binaries import sumo_version
 
 CHECKPOINT = "checkpoint.pt"
@@ -130,8 +131,9 @@ def run_config(out: str | os.PathLike[str]) -> TrainConfig:
 
 def config_changes(out: str | os.PathLike[str], config: TrainConfig) -> dict[str, tuple[Any, Any]]:
     """What ``config`` changes against the run in ``out`` (dotted key -> (was, now)); empty without a
-    ``config.json``. A resumed run may change anything its checkpoint allows (a longer run, another learning
-    option from a checkpoint); this says what, so that nothing changes silently."""
+    ``config.json``. A resumed run may change what its checkpoint allows (a longer run, say; not the learner's
+    ``td3`` options, the buffer's capacity or the number of workers); this says what, so that nothing changes
+    silently."""
     if not (Path(out) / "config.json").exists():
         return {}
     was, now = _flat(to_dict(run_config(out))), _flat(to_dict(config))
@@ -175,8 +177,9 @@ def reproduce_recipe(segments: list[dict[str, Any]], command: str | None) -> str
         return "not from a commit alone: the code the run started from was in no git repository"
     if commit == UNRECORDED:
         return "not from a commit alone: the run was resumed from a checkpoint that did not record its code"
-    if not all(seg["clean"] for seg in segments):
-        return f"not from a commit alone: the run started from {commit} with uncommitted changes"
+    if (dirty := next((seg for seg in segments if not seg["clean"]), None)) is not None:
+        part = "started" if dirty is first else "was resumed"
+        return f"not from a commit alone: the run {part} from {dirty['commit']} with uncommitted changes"
     if command is None:
         return f"not from a command alone: the run was started from Python, at {commit}"
     if any(seg["commit"] != commit for seg in segments):
@@ -205,7 +208,8 @@ def _read_checkpoint(path: Path) -> dict[str, Any]:
 
 class MetricsLog:
     """metrics.csv, one row per episode, and the same numbers as TensorBoard scalars (``tensorboard/`` beside
-    it, x = env step) when TensorBoard is installed; on resume, rows and events past the checkpoint are dropped."""
+    it, x = env step) when TensorBoard is installed; on resume, rows and events past the checkpoint (and a row
+    left unfinished) are dropped. Rows are appended as episodes end, not written atomically: a log."""
 
     def __init__(self, path: Path, keep_until_step: int | None) -> None:
         self.path = path
@@ -213,8 +217,9 @@ class MetricsLog:
         self.tensorboard = _tensorboard_writer(path.parent / TENSORBOARD, keep_until_step)
         rows: list[dict[str, str]] = []
         if keep_until_step is not None and path.exists():
-            with path.open(newline="") as f:
-                rows = [r for r in csv.DictReader(f) if float(r["env_step"]) <= keep_until_step]
+            text = path.read_text(encoding="utf-8")
+            text = text[: text.rfind("\n") + 1]  # a last row that a hard kill cut short is not a row
+            rows = [r for r in csv.DictReader(io.StringIO(text, newline="")) if float(r["env_step"]) <= keep_until_step]
         if rows:
             self.fields = list(rows[0])
             with atomic_output(self.path) as tmp, tmp.open("w", newline="") as f:
@@ -278,7 +283,7 @@ class Trainer:
         torch.set_num_threads(config.torch_threads)
         torch.manual_seed(config.seed)
         self.td3 = TD3(config.td3, config.env.character_space, seed=config.seed)
-        self.rng = np.random.default_rng([config.seed, 99])
+        self.rng = np.random.default_rng([config.seed, 99])  # 99: the in-process collector's stream tag
         self.env_step = 0
         self.episodes_done = 0
         self.wall_s = 0.0
@@ -300,6 +305,11 @@ class Trainer:
         if len(states) != config.workers:
             raise ValueError(f"workers: the checkpoint was written with {len(states)} worker(s); resume with "
                              f"--workers {len(states)}, got {config.workers}")
+        if resume:  # what the checkpoint cannot resume with, before SUMO starts and the buffer is taken
+            check_same_config(ckpt["td3"], config.td3)
+            if (saved := int(ckpt["buffer"]["capacity"])) != config.buffer_capacity:
+                raise ValueError(f"train.buffer_capacity: the checkpoint's buffer has capacity {saved:,}; resume "
+                                 f"with that value, got {config.buffer_capacity:,}")
         # The simulation before the buffer: a scenario SUMO refuses fails before hundreds of MiB are taken.
         self.runner: EpisodeRunner | None = None
         self.workers: list[Worker] = []
@@ -309,6 +319,8 @@ class Trainer:
             for w in range(config.workers):
                 self.workers.append(worker_factory(config.env, config.seed, w + 1, self._sigma,
                                                    tuple(config.td3.hidden)))
+            for worker in self.workers:  # answers once its simulation runs: a failing one fails here
+                worker.state()
             need = ReplayBuffer.memory_bytes(config.buffer_capacity)
             print(f"replay buffer: {config.buffer_capacity:,} transitions, {need / 2**20:,.0f} MiB")
             self.buffer = ReplayBuffer(config.buffer_capacity, seed=config.seed)
