@@ -71,6 +71,9 @@ def _train(args: argparse.Namespace) -> int:
         print("resuming with changes against the run's config.json: "
               + ", ".join(f"{k} {was!r} -> {now!r}" for k, (was, now) in changes.items()))
     trainer = Trainer(config, args.out, resume=args.resume, command=args.command)
+    if trainer.env_step >= config.total_env_steps:
+        print(f"the run is complete at {trainer.env_step:,} env steps (total_env_steps); to train on, resume with "
+              "a --config that raises total_env_steps")
     try:
         trainer.run()
     finally:
@@ -97,11 +100,21 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _behaviour(args: argparse.Namespace) -> int:
-    from character_rl.analysis.behaviour import METRICS, BehaviourConfig, plot, run_jobs, sweep_jobs, trends
+    from character_rl.analysis.behaviour import (
+        METRICS,
+        MIN_SEEDS,
+        BehaviourConfig,
+        plot,
+        run_jobs,
+        sweep_jobs,
+        trends,
+    )
     from character_rl.joblog import JobLog, fingerprint
     from character_rl.paths import output_folder
     from character_rl.pipeline import load_policy, policy_env_config, write_csv
 
+    if args.seeds < MIN_SEEDS:
+        raise ValueError(f"--seeds: need at least {MIN_SEEDS} seeds per value (Figure 7's spread), got {args.seeds}")
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
     config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps)
@@ -331,7 +344,8 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
     rb.add_argument("--arms", type=int, default=4, help="approach arms, 0..8 (default 4)")
     rb.add_argument("--arm-length", type=float, default=150.0, help="m (default 150)")
     rb.add_argument("--demand", type=float, default=300.0, help="vehicles/hour entering per arm (default 300)")
-    rb.add_argument("--seed", type=_seed, default=0)
+    rb.add_argument("--seed", type=_seed, default=0,
+                    help="SUMO's random seed in the .sumocfg: the flows' random departures (default 0)")
     rb.add_argument("--out", required=True, help="output folder")
     rb.set_defaults(func=_scenario_roundabout)
 

@@ -14,7 +14,7 @@ from tqdm import tqdm
 
 from character_rl.atomic import atomic_output
 from character_rl.config import from_dict
-from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.core import EnvConfig, RingTraffic, read_ring_scenario
 from character_rl.inference.estimator import (
     EstimatorConfig,
     Smoother,
@@ -48,6 +48,7 @@ def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agen
     changes: dict[str, object] = {"observation_noise_std": 0.0,
                                   "character_space": replace(env.character_space, edge_share=0.0)}
     if scenario is not None:
+        read_ring_scenario(Path(scenario))  # a folder the env cannot drive fails here, before any work
         changes["scenario"] = str(scenario)
     if n_agents is not None:
         changes["n_agents"] = n_agents
@@ -77,11 +78,13 @@ def read_characters_file(path: str | Path, env: EnvConfig) -> tuple[list[str], n
     df["vehicle_id"] = ids
     chars = df[["c1", "c2", "c3"]].to_numpy(dtype=np.float64)
     v = df["v_target"].to_numpy(dtype=np.float64)
-    if not np.all(np.isfinite(chars)) or not np.all(env.character_space.contains(chars)):
-        space = env.character_space
-        raise ValueError(f"characters: c1..c3 must lie in C = [{list(space.low)}, {list(space.high)}]")
-    if not np.all((v > 0) & (v <= env.v_max_mps)):
-        raise ValueError(f"characters: v_target must lie in (0, {env.v_max_mps}] m/s")
+    space = env.character_space
+    if (bad := ~(np.isfinite(chars).all(axis=1) & space.contains(chars))).any():
+        raise ValueError(f"characters: c1..c3 must lie in C = [{list(space.low)}, {list(space.high)}]; vehicle "
+                         f"{ids.iloc[int(np.argmax(bad))]!r} has {chars[bad][0].tolist()}")
+    if (bad := ~((v > 0) & (v <= env.v_max_mps))).any():
+        raise ValueError(f"characters: v_target must lie in (0, {env.v_max_mps}] m/s; vehicle "
+                         f"{ids.iloc[int(np.argmax(bad))]!r} has {v[bad][0]}")
     return df["vehicle_id"].tolist(), chars, v
 
 

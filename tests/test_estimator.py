@@ -42,6 +42,7 @@ from character_rl.inference.export import (
     TRUTH_COLUMNS,
     accuracy_percent,
     characters_frame,
+    natural_order,
     summary_table,
 )
 from character_rl.inference.likelihood import poor_fit_nll
@@ -326,12 +327,21 @@ def test_characters_frame_rejects_mismatched_ids() -> None:
         characters_frame(hand_result(), ["a"])
 
 
+def test_vehicles_are_listed_in_reading_order_with_their_own_numbers() -> None:
+    assert natural_order(["agent_10", "bg_1", "agent_2", "agent_1b", "agent_1"]).tolist() == [4, 3, 2, 0, 1]
+    frame = characters_frame(hand_result(), ["agent_10", "agent_9"], TRUTH)
+    assert frame["vehicle_id"].tolist() == ["agent_9", "agent_10"]
+    assert frame["c1"].tolist() == [0.0, 1.0] and frame["true_c3"].tolist() == [0.4, 1.0]  # rows moved whole
+    rows = summary_table(hand_result(), ["agent_10", "agent_9"], SPACE).splitlines()[1:3]
+    assert rows[0].split()[0] == "agent_9" and rows[1].split()[0] == "agent_10"
+
+
 def test_accuracy_is_one_minus_the_mean_error_over_the_width_of_c() -> None:
     # mean |err| / width = (0.2 + 0.4) / 6 / 2 = 0.05
     assert accuracy_percent(hand_result().c_hat, TRUTH, SPACE) == pytest.approx(95.0)
     text = summary_table(hand_result(), ["a", "b"], SPACE, truth=TRUTH)
     assert "accuracy 95.00 %" in text and "MAE c1 0.100  c2 0.000  c3 0.200" in text
-    assert "singular curvature 1" in text
+    assert "1 with a singular curvature (se = inf" in text
     assert len(text.splitlines()) == 5
     assert summary_table(hand_result(), ["a", "b"], SPACE, truth=TRUTH, sigma=0.3) == text  # both fit
 

@@ -321,8 +321,9 @@ def test_rollout_checks_its_output_path_before_driving(tmp_path: Path, capsys: p
         (",1.0,0.5,0.5,3.5\n", "distinct, non-empty vehicle_id"),
         ("bg_0,1.0,0.5,0.5,3.5\n", "'bg_0': names starting with 'bg_'"),
         ("agent_0,abc,0.5,0.5,3.5\n", "column 'c1' of .* must hold numbers, got 'abc'"),
-        ("agent_0,3.0,0.5,0.5,3.5\n", r"c1..c3 must lie in C"),
-        ("agent_0,1.0,0.5,0.5,-1\n", r"v_target must lie in \(0, "),
+        ("agent_0,1.0,0.5,0.5,3.5\nagent_1,3.0,0.5,0.5,3.5\n", r"c1..c3 must lie in C.*; vehicle 'agent_1' has "
+                                                               r"\[3.0, 0.5, 0.5\]"),
+        ("agent_0,1.0,0.5,0.5,-1\n", r"v_target must lie in \(0, .*; vehicle 'agent_0' has -1.0"),
     ],
 )
 def test_a_characters_file_is_checked_before_driving(tmp_path: Path, rows: str, message: str | None) -> None:

@@ -341,7 +341,8 @@ def test_resume_uses_the_runs_own_config_and_names_every_change(tmp_path: Path,
     assert config_changes(run, changed) == {"env.n_agents": (6, 4), "total_env_steps": (40, 80)}
     # the CLI without --preset/--config takes the run's own config: nothing changes, nothing left to do
     assert main(["train", "--out", str(run), "--resume"]) == 0
-    assert "resuming with changes" not in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "resuming with changes" not in printed and "the run is complete at 40 env steps" in printed
     # the quick preset differs from this tiny run: every difference is named before the checkpoint refuses it
     assert main(["train", "--out", str(run), "--resume", "--preset", "quick"]) == 2
     captured = capsys.readouterr()

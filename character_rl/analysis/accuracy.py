@@ -83,9 +83,9 @@ class AccuracyConfig:
     The lowest of ``noise_levels`` (std on the scaled observations) is estimated on all ``episodes``
     (figure B); every level, for the table, on the first ``noise_episodes``. ``bins``: bins of the true
     value per component in figure B. ``weak_c2_from``: the low edge of the region c2 >= 1.2 where the paper
-    reports inference trouble (SPEC §1), reported apart. ``contour_agent``: which learning agent of episode 0 figure A shows
-    (position among the agents); ``contour_grid`` points per axis; ``path_starts`` Adam paths per panel of
-    ``path_iterations`` steps, learning rate ``path_lr`` (character units) on a cosine schedule.
+    reports inference trouble (SPEC §1), reported apart. ``contour_agent``: which learning agent of episode 0
+    figure A shows (position among the agents); ``contour_grid`` points per axis; ``path_starts`` Adam paths per
+    panel of ``path_iterations`` steps, learning rate ``path_lr`` (character units) on a cosine schedule.
     ``torch_threads`` while estimating: None = torch's default, one per core.
     ``smoother``: if set, every noise level's table goes through
     :func:`character_rl.inference.smoothing.smooth_trajectories` before the estimate (None: raw observations);

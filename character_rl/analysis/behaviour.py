@@ -31,6 +31,7 @@ METRICS = ("speed_mps", "follower_gap_m", "lane_changes_per_min")
 TRENDS = {1: ("speed_error_mps", -1), 2: ("follower_gap_m", +1), 3: ("lane_changes_per_min", -1)}
 """The paper's trend per component: (metric, expected sign of its Spearman correlation with c_k)."""
 RHO_NEEDED = 0.9  # |Spearman rho| a trend needs (issue #4); compared with a rounding tolerance
+MIN_SEEDS = 3  # seeds per sweep value, at least (issue #4: Figure 7's spread)
 
 
 @dataclass(frozen=True)
@@ -45,8 +46,8 @@ class BehaviourConfig:
     def __post_init__(self) -> None:
         if len(set(self.values)) < 5:
             raise ValueError(f"values: need at least 5 distinct values of c_k, got {sorted(set(self.values))}")
-        if len(set(self.seeds)) < 3:
-            raise ValueError(f"seeds: need at least 3 distinct seeds per value (Figure 7's spread), "
+        if len(set(self.seeds)) < MIN_SEEDS:
+            raise ValueError(f"seeds: need at least {MIN_SEEDS} distinct seeds per value (Figure 7's spread), "
                              f"got {len(set(self.seeds))}")
         if self.warmup_steps < 0:
             raise ValueError(f"warmup_steps: must be >= 0, got {self.warmup_steps}")

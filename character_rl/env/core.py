@@ -185,6 +185,15 @@ class StepResult:
         return self._command_flags[2]
 
 
+def read_ring_scenario(scenario: Path) -> dict[str, Any]:
+    """The ``scenario.json`` record of a scenario folder the env can drive (a ring); one ValueError otherwise."""
+    record = read_scenario(scenario)
+    if (kind := record["params"].get("kind")) != "ring":
+        raise ValueError(f"scenario: the env drives ring scenarios; {scenario} is a {kind} (generated to run in "
+                         "SUMO with its own traffic, not driven by learning agents)")
+    return record
+
+
 class RingTraffic:
     """Learning agents (``agent_0..``) and SUMO background vehicles on a ring scenario, via one SumoSession.
 
@@ -200,15 +209,12 @@ class RingTraffic:
     def __init__(self, config: EnvConfig, *, gui: bool = False) -> None:
         self.config = config
         self.scenario = Path(config.scenario) if config.scenario else default_scenario()
-        record = read_scenario(self.scenario)
-        if record["params"].get("kind") != "ring":
-            kind = record["params"].get("kind")
-            raise ValueError(f"scenario: the env drives ring scenarios; {self.scenario} is a {kind}")
-        files = record["files"]
+        files = read_ring_scenario(self.scenario)["files"]
         self.geometry = RingGeometry.from_net(self.scenario / files["net"])
         self.n_lanes = self.geometry.n_lanes
         self.sensing_range_m = float(config.sensing_range_m or self.geometry.length_m)
         self.population = config.population()
+        self.population.validate_lanes(self.n_lanes)
         self.agent_ids = [f"agent_{i}" for i in range(config.n_agents)]
         self.sim = SumoSession(self.scenario / files["net"], [self.scenario / files["routes"]],
                                seed=config.seed, step_length_s=config.step_length_s, gui=gui,

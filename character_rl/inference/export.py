@@ -7,6 +7,7 @@ and the direction error (the angle between c_hat and c) for the scale ridge of S
 
 from __future__ import annotations
 
+import re
 from collections.abc import Sequence
 
 import numpy as np
@@ -42,10 +43,19 @@ def _check_lengths(result: EstimateResult, vehicle_ids: Sequence[str], truth: np
         raise ValueError(f"truth: need shape ({n}, 3), got {np.shape(truth)}")
 
 
+def natural_order(vehicle_ids: Sequence[str]) -> np.ndarray:
+    """Indices that put vehicle ids in reading order, runs of digits as numbers: agent_2 before agent_10."""
+    def key(vid: str) -> list[tuple[int, int, str]]:
+        return [(0, int(p), "") if p.isdigit() else (1, 0, p) for p in re.split(r"(\d+)", str(vid)) if p]
+
+    return np.array(sorted(range(len(vehicle_ids)), key=lambda j: key(vehicle_ids[j])), dtype=np.int64)
+
+
 def characters_frame(
     result: EstimateResult, vehicle_ids: Sequence[str], truth: np.ndarray | None = None
 ) -> pd.DataFrame:
-    """The estimates as a table with :data:`ESTIMATE_COLUMNS` (and :data:`TRUTH_COLUMNS` given the truth)."""
+    """The estimates as a table with :data:`ESTIMATE_COLUMNS` (and :data:`TRUTH_COLUMNS` given the truth), one
+    row per vehicle in :func:`natural_order`."""
     _check_lengths(result, vehicle_ids, truth)
     frame = pd.DataFrame({"vehicle_id": [str(v) for v in vehicle_ids]})
     frame[list(CHARACTER_COLUMNS)] = result.c_hat
@@ -61,7 +71,7 @@ def characters_frame(
         true = np.asarray(truth, dtype=np.float64)
         frame[[f"true_{c}" for c in CHARACTER_COLUMNS]] = true
         frame[[f"abs_err_{c}" for c in CHARACTER_COLUMNS]] = np.abs(result.c_hat - true)
-    return frame
+    return frame.iloc[natural_order(frame["vehicle_id"].tolist())].reset_index(drop=True)
 
 
 def frame_arrays(frame: pd.DataFrame, kind: str) -> np.ndarray:
@@ -109,15 +119,17 @@ def summary_table(
     if truth is not None:
         header += ["true1", "true2", "true3"]
     lines = [_format_row(header)]
-    for j, vid in enumerate(vehicle_ids[:max_rows]):
+    for j in natural_order(vehicle_ids)[:max_rows]:
         true = [] if truth is None else [float(x) for x in truth[j]]
-        lines.append(_format_row([str(vid)[:8], *map(float, result.c_hat[j]), *map(float, result.se[j]), *true]))
+        lines.append(_format_row([str(vehicle_ids[j])[:8], *map(float, result.c_hat[j]), *map(float, result.se[j]),
+                                  *true]))
     if len(vehicle_ids) > max_rows:
         lines.append(f"... {len(vehicle_ids) - max_rows} more vehicle(s)")
     n_bad = int((~result.hessian_ok).sum())
     lines.append(
         f"{len(vehicle_ids)} vehicle(s), converged {int(result.converged.sum())}, "
-        f"mean NLL/sample {np.mean(result.nll_per_sample):.4f}, singular curvature {n_bad}"
+        f"mean NLL/sample {np.mean(result.nll_per_sample):.4f}, {n_bad} with a singular curvature (se = inf where "
+        "the likelihood is flat: a ridge, or an estimate on the edge of C)"
     )
     threshold = None if sigma is None else poor_fit_nll(sigma)
     if threshold is not None and (poor := result.nll_per_sample > threshold).any():

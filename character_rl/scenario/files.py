@@ -73,9 +73,15 @@ def write_text(path: Path, text: str) -> None:
     path.write_text(text, encoding="utf-8", newline="\n")
 
 
-def write_sumocfg(root: Path, name: str, net: str, route_files: list[str], step_length_s: float) -> str:
-    """Write ``name.sumocfg`` that plain ``sumo -c`` and ``sumo-gui -c`` open; return its file name."""
+def write_sumocfg(root: Path, name: str, net: str, route_files: list[str], step_length_s: float,
+                  seed: int | None = None) -> str:
+    """Write ``name.sumocfg`` that plain ``sumo -c`` and ``sumo-gui -c`` open (with SUMO's random ``seed`` when
+    given: random departures and driver imperfection then repeat); return its file name."""
     cfg = f"{name}.sumocfg"
+    random = "" if seed is None else f"""    <random_number>
+        <seed value="{seed}"/>
+    </random_number>
+"""
     write_text(
         root / cfg,
         f"""<?xml version="1.0" encoding="UTF-8"?>
@@ -91,7 +97,7 @@ def write_sumocfg(root: Path, name: str, net: str, route_files: list[str], step_
         <time-to-teleport value="-1"/>
         <collision.action value="warn"/>
     </processing>
-</configuration>
+{random}</configuration>
 """,
     )
     return cfg
@@ -139,10 +145,12 @@ def write_network(root: Path, name: str, nodes_xml: str, edges_xml: str,
 
 
 def finish_scenario(root: Path, name: str, files: dict[str, str], route_keys: list[str], step_length_s: float,
-                    params: dict[str, Any], command: str, netconvert_command: list[str]) -> None:
-    """Write the .sumocfg (net + the route files named by ``route_keys``) and scenario.json."""
+                    params: dict[str, Any], command: str, netconvert_command: list[str],
+                    sumo_seed: int | None = None) -> None:
+    """Write the .sumocfg (net + the route files named by ``route_keys``, SUMO's seed if given) and
+    scenario.json."""
     routes = [files[k] for k in route_keys]
-    files["sumocfg"] = write_sumocfg(root, name, files["net"], routes, step_length_s)
+    files["sumocfg"] = write_sumocfg(root, name, files["net"], routes, step_length_s, sumo_seed)
     write_scenario_json(root, params, files, command, netconvert_command)
 
 

@@ -33,7 +33,8 @@ NAME = "roundabout"
 
 @dataclass(frozen=True)
 class RoundaboutSpec:
-    """Lanes on the ring, ring radius (m), arm count and length (m), demand per arm (vehicles/hour)."""
+    """Lanes on the ring, ring radius (m), arm count and length (m), demand per arm (vehicles/hour); ``seed``:
+    SUMO's random seed in the .sumocfg (the flows' random departures)."""
 
     lanes: int = 2
     radius_m: float = 30.0
@@ -123,7 +124,7 @@ def roundabout_command(spec: RoundaboutSpec, out: Path | str) -> str:
     return shlex.join(
         ["character-rl", "scenario", "roundabout", "--lanes", str(spec.lanes), "--radius", f"{spec.radius_m:g}",
          "--arms", str(spec.arms), "--arm-length", f"{spec.arm_length_m:g}", "--demand", f"{spec.demand_vph:g}",
-         "--out", str(out)]
+         "--seed", str(spec.seed), "--out", str(out)]
     )  # fmt: skip
 
 
@@ -136,6 +137,6 @@ def build_roundabout(spec: RoundaboutSpec, out: Path | str, step_length_s: float
         files["routes"] = f"{NAME}.rou.xml"
         write_text(tmp / files["routes"], _routes_xml(spec))
         finish_scenario(tmp, NAME, files, ["routes"], step_length_s, {"kind": "roundabout", **asdict(spec)},
-                        roundabout_command(spec, out), netconvert)
+                        roundabout_command(spec, out), netconvert, sumo_seed=spec.seed)
 
     return build_scenario(out, build)
