@@ -97,6 +97,8 @@ def test_direction_mae_is_the_unit_vectors_mae_without_zero_vectors() -> None:
     assert table["direction_mae"].tolist() == pytest.approx([0.8 / 3])
     assert "dir MAE" in format_table(table, 1.2).splitlines()[0] and "0.2667" in format_table(table, 1.2)
     assert "c2>=1.5 %" in format_table(table, 1.5).splitlines()[0]
+    # one episode at noise 0: no standard error and no paper value, shown as "-", not "nan"
+    assert format_table(table, 1.2).splitlines()[1].split()[3:5] == ["-", "-"]
 
 
 def test_coverage_is_nan_without_any_finite_standard_error() -> None:

@@ -579,13 +579,17 @@ def plot_vs_noise(table: pd.DataFrame, path: Path) -> None:
 
 def format_table(table: pd.DataFrame, weak_c2_from: float) -> str:
     """Table C as text: accuracy for c and its direction, paper's value, MAE of c (all, per component) and of
-    the direction, the weak region c2 >= ``weak_c2_from`` and calibration."""
+    the direction, the weak region c2 >= ``weak_c2_from`` and calibration; "-" where the paper has no value or
+    one episode gives no standard error."""
     weak = f"c2>={weak_c2_from:g} %"
     lines = [f"{'noise':>6} {'n':>4} {'acc %':>7} {'+-se':>5} {'paper %':>8} {'dir %':>7} {'angle':>6} {'MAE':>6} "
              f"{'c1':>6} {'c2':>6} {'c3':>6} {'dir MAE':>7} {weak:>10} {'in 2se %':>9}"]
+    def cell(value: float, width: int, digits: int) -> str:  # "-" where there is no value (NaN)
+        return f"{'-':>{width}}" if math.isnan(value) else f"{value:>{width}.{digits}f}"
+
     for r in table.itertuples():
-        lines.append(f"{r.noise_std:>6.2f} {r.n_vehicles:>4d} {r.accuracy_pct:>7.2f} {r.accuracy_se_pct:>5.2f} "
-                     f"{r.paper_accuracy_pct:>8.1f} "
+        lines.append(f"{r.noise_std:>6.2f} {r.n_vehicles:>4d} {r.accuracy_pct:>7.2f} {cell(r.accuracy_se_pct, 5, 2)} "
+                     f"{cell(r.paper_accuracy_pct, 8, 1)} "
                      f"{r.direction_accuracy_pct:>7.2f} {r.direction_error_deg:>6.2f} {r.mae:>6.3f} {r.mae_c1:>6.3f} "
                      f"{r.mae_c2:>6.3f} {r.mae_c3:>6.3f} {r.direction_mae:>7.4f} {r.accuracy_c2_high_pct:>10.2f} "
                      f"{r.coverage_2se_pct:>9.1f}")
@@ -610,8 +614,8 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
     """Record, estimate and write figure A, figure B and table C (module docstring) into ``out``.
 
     Returns ``files`` (name -> path), ``table`` (rows of table C as dicts), ``all_episodes`` (the metrics
-    of the lowest noise level over every episode, figure B's data), ``contour_vehicle``, ``seconds`` and
-    ``text`` (table C as text).
+    of the lowest noise level over every episode, figure B's data), ``contour_vehicle`` and ``text`` (table C
+    as text).
     """
     config = config or AccuracyConfig()
     _check_contour_agent(config, env.n_agents)
