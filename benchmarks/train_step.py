@@ -13,7 +13,9 @@ The products alone: every ``torch.bmm`` of the plain learner's updates is record
 updates, so one actor step) with the learner's own operand and output tensors, and the sequence is replayed
 by itself: no sampling, no element-wise work, no Adam, but the same layouts (transposed weights, a broadcast
 input) and the same memory, so the same caches. Their time is a floor on this learner's update with this
-machine's BLAS, so it bounds the rate it can reach here; printed beside the goal. (Fresh contiguous operands
+machine's BLAS, so it bounds the rate it can reach here; printed beside the goal. The replay runs twice: through
+torch (MKL) and through numpy (OpenBLAS, on as many threads), since on some CPUs (AMD's) one library's kernels
+are much faster than the other's. (Fresh contiguous operands
 would not do: MKL takes the [2, 512, 65] x [2, 65, 1] head product 4-8x slower contiguous than in the
 learner's layout.)
 
@@ -24,6 +26,14 @@ Run: .venv/bin/python benchmarks/train_step.py [--updates 100] [--rounds 15] [--
 """
 
 from __future__ import annotations
+
+import os
+import sys
+
+# numpy's BLAS (OpenBLAS) reads its thread count once, as numpy loads: give it the learner's (--threads, default 1)
+# before anything imports numpy, so that the products replayed through it run on as many threads as torch's.
+os.environ.setdefault("OPENBLAS_NUM_THREADS",
+                      next((v for k, v in zip(sys.argv, sys.argv[1:], strict=False) if k == "--threads"), "1"))
 
 import argparse
 import copy
@@ -153,16 +163,38 @@ def learner_products(learner: TD3, buffer: ReplayBuffer, batch_size: int) -> lis
     return products
 
 
-def products_per_second(products: list[Product], n_updates: int, rounds: int) -> float:
+BLAS_LIBRARIES = ("torch", "numpy")
+
+
+def numpy_products(products: list[Product]) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """The products as numpy arrays on the same memory (views, strides kept), an output for each."""
+    return [(a.numpy(), b.numpy(), np.empty((a.shape[0], a.shape[1], b.shape[2]), np.float32) if out is None
+             else out.numpy()) for a, b, out in products]
+
+
+def products_per_second(products: list[Product], n_updates: int, rounds: int) -> dict[str, float]:
     """Best rate over ``rounds`` (updates/s) of replaying only the products ``products`` of ``n_updates``
-    updates (``learner_products``), in order, 100 times per round."""
-    best = 0.0
+    updates (``learner_products``), in order, 100 times per round, per BLAS library: ``torch`` (``torch.bmm``,
+    MKL in the x86 wheels) and ``numpy`` (``numpy.matmul`` on the same memory: OpenBLAS, another library's
+    kernels for the same products); the two alternate round by round, so that the host's drift hits both."""
+    arrays = numpy_products(products)
+
+    def through_torch() -> None:
+        for a, b, out in products:
+            torch.bmm(a, b, out=out)
+
+    def through_numpy() -> None:
+        for a, b, out in arrays:
+            np.matmul(a, b, out=out)
+
+    replays = dict(zip(BLAS_LIBRARIES, (through_torch, through_numpy), strict=True))
+    best = dict.fromkeys(BLAS_LIBRARIES, 0.0)
     for _ in range(rounds):
-        start = time.perf_counter()
-        for _ in range(100):
-            for a, b, out in products:
-                torch.bmm(a, b, out=out)
-        best = max(best, 100 * n_updates / (time.perf_counter() - start))
+        for blas, replay in replays.items():
+            start = time.perf_counter()
+            for _ in range(100):
+                replay()
+            best[blas] = max(best[blas], 100 * n_updates / (time.perf_counter() - start))
     return best
 
 
@@ -216,15 +248,17 @@ def main() -> None:
     plain = TD3(TD3Config(batch_size=GOAL_BATCH), CharacterSpace(), seed=0)
     products = learner_products(plain, buffer, GOAL_BATCH)
     fma = sum(a.numel() * b.shape[2] for a, b, _ in products) / plain.config.policy_delay
-    bound = products_per_second(products, plain.config.policy_delay, args.rounds)
-    print(f"{'products alone (plain)':30s} {GOAL_BATCH:5d} {bound:8.0f} {1e3 / bound:7.3f}"
-          f"   ({len(products)} products per {plain.config.policy_delay} updates, {fma / 1e6:.1f} M multiply-adds"
-          f" per update: {fma * bound / 1e9:.1f} G/s)")
+    bounds = products_per_second(products, plain.config.policy_delay, args.rounds)
+    for blas, rate in bounds.items():
+        print(f"{f'products alone ({blas} BLAS)':30s} {GOAL_BATCH:5d} {rate:8.0f} {1e3 / rate:7.3f}"
+              f"   ({len(products)} products per {plain.config.policy_delay} updates, {fma / 1e6:.1f} M multiply-adds"
+              f" per update: {fma * rate / 1e9:.1f} G/s)")
+    bound = max(bounds.values())
     met = all(rate >= GOAL_UPDATES_PER_S for rate in goal_rates)
     print(
         f"goal: >= {GOAL_UPDATES_PER_S:.0f} updates/s at batch {GOAL_BATCH} (best round, every variant): "
         f"{'met' if met else 'NOT met'} (slowest variant {min(goal_rates):.0f}/s); the products alone allow at most "
-        f"{bound:.0f}/s on this machine"
+        f"{bound:.0f}/s on this machine, with the faster of the two BLAS libraries"
     )
     # The goal as SPEC §7 derives it, 3x a straightforward update, against the yardstick of this very run: a
     # ratio the host's speed of the day cancels out of.

@@ -6,7 +6,9 @@ import importlib.util
 from pathlib import Path
 from types import ModuleType
 
+import numpy as np
 import pytest
+import torch
 
 from character_rl.env.layout import CharacterSpace
 from character_rl.rl.td3 import TD3, TD3Config
@@ -46,4 +48,9 @@ def test_the_plain_learner_runs_42_products_per_actor_step(bench: ModuleType) ->
     # transposed views of the networks' flat parameters.
     weights = {net.mlp.flat.untyped_storage().data_ptr() for net in (learner.actor, learner.critic)}
     assert sum(b.untyped_storage().data_ptr() in weights and not b.is_contiguous() for _, b, _ in products) >= 9
-    assert bench.products_per_second(products, 2, rounds=1) > 0
+    rates = bench.products_per_second(products, 2, rounds=1)
+    assert set(rates) == {"torch", "numpy"} and min(rates.values()) > 0
+    # the numpy replay computes the same products, on the same memory
+    for (a, b, out), (an, bn, on) in zip(products, bench.numpy_products(products), strict=True):
+        assert out is None or np.shares_memory(on, out.numpy())
+        np.testing.assert_allclose(np.matmul(an, bn), torch.bmm(a, b).numpy(), rtol=1e-4, atol=1e-5)
