@@ -117,7 +117,8 @@ def _behaviour(args: argparse.Namespace) -> int:
         raise ValueError(f"--seeds: need at least {MIN_SEEDS} seeds per value (Figure 7's spread), got {args.seeds}")
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
-    config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps)
+    config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps,
+                             others=args.others)
     jobs = sweep_jobs(env, config, args.along)  # checked against C before anything is written
     out = output_folder(args.out)
     # Every finished run is kept here: an interrupted sweep, run again with the same options, goes on after it.
@@ -137,7 +138,7 @@ def _behaviour(args: argparse.Namespace) -> int:
     write_csv(runs, out / "behaviour_runs.csv")
     table = trends(runs)
     write_csv(table, out / "behaviour_trends.csv")
-    plot(runs, out / "behaviour.png", env.v_target_mps)
+    plot(runs, out / "behaviour.png", env.v_target_mps, others=config.others)
     log.remove()
     summary = runs.groupby(["component", "value"])[["speed_mps", "follower_gap_m", "lane_changes_per_min"]]
     print(summary.mean().round(3).to_string())
@@ -264,6 +265,9 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--steps", type=int, default=3000, help="steps per run (default 3000)")
     b.add_argument("--along", type=float, nargs=3, default=None, metavar=("D1", "D2", "D3"),
                    help="sweep c = value * (D1, D2, D3) instead of each axis (a ray through C)")
+    b.add_argument("--others", type=float, default=0.0,
+                   help="the other two weights while one is swept (default 0, Figure 7's: an edge of C; a positive "
+                        "value probes the learnt trade-off inside C)")
     b.add_argument("--out", required=True, help="output folder")
     b.set_defaults(func=_behaviour)
 

@@ -15,7 +15,9 @@ from character_rl.analysis.behaviour import (
     resampled_rhos,
     spearman,
     summarise_run,
+    sweep,
     sweep_along,
+    sweep_jobs,
     trends,
 )
 from character_rl.env.core import EnvConfig
@@ -116,6 +118,29 @@ def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scena
         sweep_along(act, env, (0.0, 0.0, 0.0), config, progress=False)
     with pytest.raises(ValueError, match="inside C"):  # 2 x 1.5 = 3 > 2
         sweep_along(act, env, (1.5, 0.0, 0.0), config, progress=False)
+
+
+def test_a_sweep_with_the_other_weights_inside_c_gives_them_to_every_run(default_scenario: Path) -> None:
+    env = replace(EnvConfig(), n_agents=3)
+    config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0, 1, 2), steps=12, warmup_steps=2,
+                             others=0.5)
+    jobs = sweep_jobs(env, config)
+    chars = {(labels["component"], labels["value"]): c.tolist() for labels, c, _ in jobs}
+    assert chars[(1, 2.0)] == [2.0, 0.5, 0.5] and chars[(3, 0.0)] == [0.5, 0.5, 0.0]
+    seen: list[np.ndarray] = []
+
+    def act(x: np.ndarray) -> np.ndarray:
+        seen.append(x[:, 14:17].copy())
+        return np.zeros((len(x), 2))
+
+    runs = sweep(act, env, config, progress=False)
+    assert len(runs) == 3 * 5 * 3 and set(runs["component"]) == {1, 2, 3}
+    # c2 = 1.5 with c1 = c3 = 0.5, scaled to [-1, 1] on C = [0, 2]^3: (-0.5, 0.5, -0.5)
+    assert [-0.5, 0.5, -0.5] in np.unique(np.concatenate(seen).round(6), axis=0).tolist()
+    with pytest.raises(ValueError, match=r"^others: .* inside C"):
+        sweep_jobs(env, replace(config, others=2.5))
+    with pytest.raises(ValueError, match=r"^others: a sweep along a direction sets every component"):
+        sweep_jobs(env, config, (1.0, 1.0, 1.0))
 
 
 def test_the_sweep_needs_five_distinct_values() -> None:

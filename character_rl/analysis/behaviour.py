@@ -36,12 +36,15 @@ MIN_SEEDS = 3  # seeds per sweep value, at least (issue #4: Figure 7's spread)
 
 @dataclass(frozen=True)
 class BehaviourConfig:
-    """The sweep: values of c_k, seeds, episode length and warm-up (steps of 0.1 s)."""
+    """The sweep: values of c_k, seeds, episode length and warm-up (steps of 0.1 s), and the value ``others``
+    of the other two components while c_k is swept (Figure 7's: 0, an edge of C where the reward leaves much
+    undetermined; a positive value probes the learnt trade-off inside C)."""
 
     values: tuple[float, ...] = (0.0, 1 / 3, 2 / 3, 1.0, 4 / 3, 5 / 3, 2.0)
     seeds: tuple[int, ...] = (0, 1, 2)
     steps: int = 3000
     warmup_steps: int = 300
+    others: float = 0.0
 
     def __post_init__(self) -> None:
         if len(set(self.values)) < 5:
@@ -101,8 +104,8 @@ def run_jobs(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[Job
 
 def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[float] | None = None) -> list[Job]:
     """The runs of a sweep, checked against C before anything runs: each c_k at every value with the other two
-    at 0 (labels ``component``, ``value``), or, with ``direction``, c = value * direction (labels ``value``, c1-c3),
-    for every seed.
+    at ``config.others`` (labels ``component``, ``value``), or, with ``direction``, c = value * direction
+    (labels ``value``, c1-c3), for every seed.
 
     Along a ray the reward changes only by its scale, R(alpha c) = alpha (c . R_terms) + r_fail, so the
     best behaviour changes only as much as the weight of r_fail relative to the rest does (SPEC §8).
@@ -110,10 +113,22 @@ def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[floa
     space = env.character_space
     c_range = f"C = [{list(space.low)}, {list(space.high)}]"
     if direction is None:
-        if bad := [v for v in config.values if not space.contains(v * np.eye(3)).all()]:
-            raise ValueError(f"values: value * e_k must lie inside {c_range} for k = 1, 2, 3; these do not: {bad}")
-        return [({"component": k, "value": v}, v * np.eye(3)[k - 1], s)
+        def character(k: int, v: float) -> np.ndarray:
+            return np.where(np.arange(1, 4) == k, v, config.others)
+
+        def inside(v: float) -> bool:
+            return bool(space.contains(np.array([character(k, v) for k in (1, 2, 3)])).all())
+
+        if not inside(config.others):
+            raise ValueError(f"others: the other two components' value must lie inside {c_range}, got "
+                             f"{config.others}")
+        if bad := [v for v in config.values if not inside(v)]:
+            raise ValueError(f"values: c_k = value (the other two at {config.others:g}) must lie inside {c_range} "
+                             f"for k = 1, 2, 3; these do not: {bad}")
+        return [({"component": k, "value": v}, character(k, v), s)
                 for k in (1, 2, 3) for v in config.values for s in config.seeds]
+    if config.others != 0.0:
+        raise ValueError(f"others: a sweep along a direction sets every component; got others = {config.others}")
     d = np.asarray(direction, dtype=np.float64)
     if d.shape != (3,) or not np.all(np.isfinite(d)) or not d.any():
         raise ValueError(f"direction: need 3 finite weights, not all 0, got {list(direction)}")
@@ -127,7 +142,8 @@ def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[floa
 
 def sweep(act: ActFn, env: EnvConfig, config: BehaviourConfig, progress: bool = True,
           log: JobLog | None = None) -> pd.DataFrame:
-    """One row per (component, value, seed) with the run's summary (c = value * e_k); with ``log``, runs
+    """One row per (component, value, seed) with the run's summary (c_k = value, the other two at
+    ``config.others``); with ``log``, runs
     finished before an interrupt are taken from it and each new one is added as it ends."""
     return run_jobs(act, env, config, sweep_jobs(env, config), progress, log)
 
@@ -205,10 +221,11 @@ def _panel(ax: Any, runs: pd.DataFrame, metric: str, label: str, xlabel: str) ->
     ax.grid(alpha=0.3)
 
 
-def plot(runs: pd.DataFrame, path: Path, v_target_mps: float, direction: Sequence[float] | None = None) -> None:
+def plot(runs: pd.DataFrame, path: Path, v_target_mps: float, direction: Sequence[float] | None = None,
+         others: float = 0.0) -> None:
     """The three-panel figure, mean over seeds with a band of two standard deviations: each metric against
-    its own c_k (the runs of :func:`sweep`), or every metric against the value along ``direction`` (the
-    runs of :func:`sweep_along`)."""
+    its own c_k (the runs of :func:`sweep`, the other two components at ``others``), or every metric against
+    the value along ``direction`` (the runs of :func:`sweep_along`)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -217,8 +234,8 @@ def plot(runs: pd.DataFrame, path: Path, v_target_mps: float, direction: Sequenc
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for k, (ax, (metric, label)) in enumerate(zip(axes, _PANELS, strict=True), start=1):
         if direction is None:
-            others = [f"c{j}" for j in (1, 2, 3) if j != k]
-            _panel(ax, runs[runs.component == k], metric, label, f"c{k} ({others[0]} = {others[1]} = 0)")
+            names = [f"c{j}" for j in (1, 2, 3) if j != k]
+            _panel(ax, runs[runs.component == k], metric, label, f"c{k} ({names[0]} = {names[1]} = {others:g})")
         else:
             _panel(ax, runs, metric, label, f"alpha (c = alpha * ({', '.join(f'{d:g}' for d in direction)}))")
         if k == 1:
