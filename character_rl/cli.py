@@ -103,6 +103,7 @@ def _behaviour(args: argparse.Namespace) -> int:
     from character_rl.analysis.behaviour import (
         METRICS,
         MIN_SEEDS,
+        RHO_NEEDED,
         BehaviourConfig,
         plot,
         run_jobs,
@@ -143,6 +144,8 @@ def _behaviour(args: argparse.Namespace) -> int:
     summary = runs.groupby(["component", "value"])[["speed_mps", "follower_gap_m", "lane_changes_per_min"]]
     print(summary.mean().round(3).to_string())
     print(table.to_string(index=False))
+    where = f"the other two weights at {config.others:g}" + (", as in Figure 7" if config.others == 0 else "")
+    print(f"{int(table['holds'].sum())} of 3 trends hold (Spearman |rho| >= {RHO_NEEDED:g}, the paper's sign; {where})")
     print(f"wrote {out / 'behaviour_runs.csv'}, {out / 'behaviour_trends.csv'}, {out / 'behaviour.png'}")
     return 0
 

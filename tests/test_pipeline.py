@@ -396,8 +396,21 @@ def test_an_output_folder_that_is_a_file_is_one_clear_error(command: str, tmp_pa
     assert blocking.read_text() == "keep me"
 
 
+def test_the_behaviour_command_writes_its_figure_and_says_how_many_trends_hold(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "b"
+    assert main(["behaviour", "--values", "0", "0.5", "1", "1.5", "2", "--steps", "310", "--others", "0.5",
+                 "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert re.search(r"^[0-3] of 3 trends hold \(Spearman \|rho\| >= 0.9, the paper's sign; the other two weights "
+                     r"at 0.5\)$", printed, flags=re.M), printed
+    runs = pd.read_csv(out / "behaviour_runs.csv")
+    assert len(runs) == 3 * 5 * 3 and len(pd.read_csv(out / "behaviour_trends.csv")) == 3
+    assert (out / "behaviour.png").stat().st_size > 10_000 and not (out / ".behaviour_progress.jsonl").exists()
+
+
 @pytest.mark.parametrize(("options", "needle"), [
-    (["--values", "0", "1", "2", "3", "4"], "values: value * e_k must lie inside C"),
+    (["--values", "0", "1", "2", "3", "4"], "values: c_k = value (the other two at 0) must lie inside C"),
     (["--along", "1", "1", "1", "--values", "0", "0.5", "1", "2", "3"], "direction: value * direction must stay"),
 ])
 def test_a_sweep_outside_c_is_refused_before_anything_is_written(options: list[str], needle: str, tmp_path: Path,
