@@ -231,7 +231,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     buffer = filled_buffer(args.buffer_rows)
-    print(f"TD3 learner, {args.threads} torch thread(s), hidden (64, 64), buffer of {args.buffer_rows} transitions")
+    print(f"TD3 learner, {args.threads} torch thread(s) (numpy's BLAS: OPENBLAS_NUM_THREADS = "
+          f"{os.environ['OPENBLAS_NUM_THREADS']}), hidden (64, 64), buffer of {args.buffer_rows} transitions")
     print(f"{'variant':30s} {'batch':>5s} {'best/s':>8s} {'ms':>7s} {'median/s':>9s}")
     learners: dict[tuple[str, int], Callable[[Batch], object]] = {}
     for name, overrides in {YARDSTICK: None, **VARIANTS}.items():
