@@ -30,10 +30,13 @@ from __future__ import annotations
 import os
 import sys
 
-# numpy's BLAS (OpenBLAS) reads its thread count once, as numpy loads: give it the learner's (--threads, default 1)
-# before anything imports numpy, so that the products replayed through it run on as many threads as torch's.
-os.environ.setdefault("OPENBLAS_NUM_THREADS",
-                      next((v for k, v in zip(sys.argv, sys.argv[1:], strict=False) if k == "--threads"), "1"))
+# numpy's BLAS (OpenBLAS) reads its thread count once, as numpy loads: run as a script, give it the learner's
+# (--threads N or --threads=N, default 1) before anything imports numpy, so that the products replayed through it
+# run on as many threads as torch's.
+if __name__ == "__main__":
+    _given = [v for k, v in zip(sys.argv, [*sys.argv[1:], ""], strict=True) if k == "--threads"]
+    _given += [a.split("=", 1)[1] for a in sys.argv if a.startswith("--threads=")]
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", (_given or ["1"])[-1])
 
 import argparse
 import copy
@@ -232,7 +235,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     buffer = filled_buffer(args.buffer_rows)
     print(f"TD3 learner, {args.threads} torch thread(s) (numpy's BLAS: OPENBLAS_NUM_THREADS = "
-          f"{os.environ['OPENBLAS_NUM_THREADS']}), hidden (64, 64), buffer of {args.buffer_rows} transitions")
+          f"{os.environ.get('OPENBLAS_NUM_THREADS', 'unset')}), hidden (64, 64), buffer of {args.buffer_rows} "
+          "transitions")
     print(f"{'variant':30s} {'batch':>5s} {'best/s':>8s} {'ms':>7s} {'median/s':>9s}")
     learners: dict[tuple[str, int], Callable[[Batch], object]] = {}
     for name, overrides in {YARDSTICK: None, **VARIANTS}.items():

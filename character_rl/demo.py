@@ -33,10 +33,10 @@ def run_demo(out: Path, scenario: Path | None = None, seed: int = 0, steps: int 
     if steps < (need := EstimatorConfig().min_samples):
         raise ValueError(f"steps: the demo infers characters from every agent's samples (one per step) and needs at "
                          f"least {need} steps, got {steps}")
-    out = output_folder(out)  # a file in the way fails now, not after the drive
     scenario = scenario or default_scenario()
     policy = load_policy(None)
-    env = policy_env_config(policy, scenario=scenario, n_agents=PAPER_AGENTS, steps=steps)
+    env = policy_env_config(policy, scenario=scenario, n_agents=PAPER_AGENTS, steps=steps)  # checks the scenario
+    out = output_folder(out)  # a file in the way fails now, not after the drive
     print(f"1/3 driving {PAPER_AGENTS} agents with random characters (+{sum(g.count for g in env.background)} SUMO "
           f"vehicles) on {scenario.name} for {steps} steps with the shipped policy")
     df, meta = record_rollouts(policy, env, RolloutSpec(steps=steps, seed=seed))

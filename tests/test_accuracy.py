@@ -99,6 +99,7 @@ def test_direction_mae_is_the_unit_vectors_mae_without_zero_vectors() -> None:
     assert "c2>=1.5 %" in format_table(table, 1.5).splitlines()[0]
     # one episode at noise 0: no standard error and no paper value, shown as "-", not "nan"
     assert format_table(table, 1.2).splitlines()[1].split()[3:5] == ["-", "-"]
+    assert "nan" not in format_table(table, 1.2)  # nor in the weak region's column, which holds no vehicle here
 
 
 def test_coverage_is_nan_without_any_finite_standard_error() -> None:

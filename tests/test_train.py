@@ -316,6 +316,20 @@ def test_a_worker_process_survives_the_terminals_ctrl_c(tmp_path: Path) -> None:
         worker.close()
 
 
+def test_a_bug_in_a_worker_process_comes_back_with_its_traceback() -> None:
+    """Not a bad input (ValueError) but a bug: the trainer gets the worker's traceback, not one tidy line."""
+    config = tiny_config()
+    worker = ProcessWorker(config.env, config.seed, 1, (0.1, 0.1), tuple(config.td3.hidden))
+    try:
+        worker._conn.send(("collect",))  # a request without its arguments: a TypeError in the worker
+        with pytest.raises(RuntimeError, match=r"(?s)^worker 1: .*the worker's traceback:\nTraceback .*TypeError"):
+            worker.result()
+        with pytest.raises(RuntimeError, match="^worker 1: "):  # and so on, until it is stopped
+            worker.state()
+    finally:
+        worker.close()
+
+
 def test_a_file_that_is_not_a_checkpoint_is_named(tmp_path: Path) -> None:
     (tmp_path / "run").mkdir()
     (tmp_path / "run" / "checkpoint.pt").write_text("garbage\n")

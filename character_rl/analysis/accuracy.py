@@ -579,8 +579,8 @@ def plot_vs_noise(table: pd.DataFrame, path: Path) -> None:
 
 def format_table(table: pd.DataFrame, weak_c2_from: float) -> str:
     """Table C as text: accuracy for c and its direction, paper's value, MAE of c (all, per component) and of
-    the direction, the weak region c2 >= ``weak_c2_from`` and calibration; "-" where the paper has no value or
-    one episode gives no standard error."""
+    the direction, the weak region c2 >= ``weak_c2_from`` and calibration; "-" where there is no value (the
+    paper has none, one episode gives no standard error, no vehicle lies in the weak region...)."""
     weak = f"c2>={weak_c2_from:g} %"
     lines = [f"{'noise':>6} {'n':>4} {'acc %':>7} {'+-se':>5} {'paper %':>8} {'dir %':>7} {'angle':>6} {'MAE':>6} "
              f"{'c1':>6} {'c2':>6} {'c3':>6} {'dir MAE':>7} {weak:>10} {'in 2se %':>9}"]
@@ -591,8 +591,8 @@ def format_table(table: pd.DataFrame, weak_c2_from: float) -> str:
         lines.append(f"{r.noise_std:>6.2f} {r.n_vehicles:>4d} {r.accuracy_pct:>7.2f} {cell(r.accuracy_se_pct, 5, 2)} "
                      f"{cell(r.paper_accuracy_pct, 8, 1)} "
                      f"{r.direction_accuracy_pct:>7.2f} {r.direction_error_deg:>6.2f} {r.mae:>6.3f} {r.mae_c1:>6.3f} "
-                     f"{r.mae_c2:>6.3f} {r.mae_c3:>6.3f} {r.direction_mae:>7.4f} {r.accuracy_c2_high_pct:>10.2f} "
-                     f"{r.coverage_2se_pct:>9.1f}")
+                     f"{r.mae_c2:>6.3f} {r.mae_c3:>6.3f} {cell(r.direction_mae, 7, 4)} "
+                     f"{cell(r.accuracy_c2_high_pct, 10, 2)} {cell(r.coverage_2se_pct, 9, 1)}")
     return "\n".join(lines)
 
 

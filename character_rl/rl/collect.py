@@ -14,6 +14,7 @@ import contextlib
 import functools
 import multiprocessing as mp
 import signal
+import traceback
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any, Protocol
@@ -237,9 +238,12 @@ class LocalWorker:
 
 @dataclass(frozen=True)
 class WorkerFailure:
-    """A worker process's answer when its simulation failed: the error, as the trainer reports it."""
+    """A worker process's answer when it failed: the error's message, whether it was a ValueError (a bad input,
+    such as a scenario SUMO refuses: one line for the user) and otherwise the traceback (a bug, to be read)."""
 
     message: str
+    bad_input: bool
+    traceback: str = ""
 
 
 def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
@@ -266,7 +270,8 @@ def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, si
             else:  # "restore"
                 local.restore(msg[1])
     except Exception as exc:  # handed to the trainer, which raises it
-        failure = WorkerFailure(f"worker {worker}: {exc}")
+        bad_input = isinstance(exc, ValueError)
+        failure = WorkerFailure(f"worker {worker}: {exc}", bad_input, "" if bad_input else traceback.format_exc())
         with contextlib.suppress(EOFError, OSError):
             conn.send(failure)
             while conn.recv() is not None:
@@ -301,7 +306,9 @@ class ProcessWorker:
             self._proc.join(timeout=5)
             raise RuntimeError(f"a worker process died (exit code {self._proc.exitcode})") from None
         if isinstance(answer, WorkerFailure):
-            raise ValueError(answer.message)
+            if answer.bad_input:
+                raise ValueError(answer.message)
+            raise RuntimeError(f"{answer.message}\nthe worker's traceback:\n{answer.traceback}")
         return answer
 
     def result(self) -> Transitions:

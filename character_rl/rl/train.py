@@ -353,6 +353,7 @@ class Trainer:
             self.runner.episode = ckpt["runner_episode"]
         for worker, state in zip(self.workers, worker_states, strict=True):
             worker.restore(state)
+            worker.state()  # a worker process answers after its restore: one that failed in it fails here
         print(f"resumed {self.out} at env step {self.env_step:,} (episode {self.episodes_done})")
 
     @property
