@@ -71,7 +71,12 @@ def from_dict(cls: type[T], data: dict[str, Any], where: str = "config") -> T:
         raise ValueError(f"{where}: missing key(s) {missing}; every {cls.__name__} needs them")
     hints = typing.get_type_hints(cls)
     kwargs = {name: _convert(hints[name], value, f"{where}.{name}") for name, value in data.items()}
-    return cls(**kwargs)
+    try:
+        return cls(**kwargs)
+    except ValueError as err:  # a check of cls's own naming one of its fields: say where in the file it is
+        if str(err).split(":", 1)[0] in fields:
+            raise ValueError(f"{where}.{err}") from None
+        raise
 
 
 def to_dict(obj: Any) -> Any:

@@ -169,14 +169,14 @@ def test_actor_average_is_the_running_mean_of_the_weights(tmp_path: Path) -> Non
 
 
 def test_average_actor_from_outside_the_run_is_refused(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match=r"train\.average_actor_from"):
+    with pytest.raises(ValueError, match=r"^average_actor_from: must be in"):
         tiny_config(average_actor_from=120)
     first = Trainer(tiny_config(total_env_steps=80, average_actor_from=40), tmp_path / "run", progress=False)
     try:
         first.run()
     finally:
         first.close()
-    with pytest.raises(ValueError, match=r"train\.average_actor_from: the checkpoint averaged .* from env step 40"):
+    with pytest.raises(ValueError, match=r"^average_actor_from: the checkpoint averaged .* from env step 40"):
         Trainer(tiny_config(average_actor_from=None), tmp_path / "run", resume=True, progress=False)
 
 
@@ -222,15 +222,23 @@ def test_bad_config_gives_one_clear_error(tmp_path: Path, capsys: pytest.Capture
     bad.write_text('[[env.background]]\ncount = 2\n[env.background.vtype]\nid = "slow"\nlane_change_model = "LC"\n')
     assert main(["train", "--config", str(bad), "--out", str(tmp_path / "run")]) == 2
     assert "lane_change_model must be one of SUMO's LC2013" in capsys.readouterr().err
+    # a value out of range is named by its place in the file, like a value of the wrong type
+    for text, named in (("[td3]\ngamma = 1.5\n", "error: config.td3.gamma: expected a number in [0, 1), got 1.5"),
+                        ("[env]\nn_agents = 0\n", "error: config.env.n_agents: must be >= 1, got 0"),
+                        ("total_env_steps = -3\n", "error: config.total_env_steps: must be >= 1, got -3"),
+                        ("total_env_steps = 'x'\n", "error: config.total_env_steps: expected int")):
+        bad.write_text(text)
+        assert main(["train", "--config", str(bad), "--out", str(tmp_path / "run")]) == 2
+        assert capsys.readouterr().err.startswith(named)
     assert not (tmp_path / "run").exists()  # nothing written for a refused config
 
 
 @pytest.mark.parametrize(("changes", "message"), [
     ({"buffer_capacity": 1000, "learning_starts": 2000, "total_env_steps": 1000}, r"must be at most 1,000"),
     ({"total_env_steps": 10, "learning_starts": 100}, r"at most 60 \(the transitions"),  # 10 steps x 6 agents
-    ({"learning_starts": -5}, r"train.learning_starts: must be >= 0"),
-    ({"random_env_steps": -5}, r"train.random_env_steps: must be >= 0"),
-    ({"max_wall_minutes": -1.0}, r"train.max_wall_minutes: must be > 0"),
+    ({"learning_starts": -5}, r"^learning_starts: must be >= 0"),
+    ({"random_env_steps": -5}, r"^random_env_steps: must be >= 0"),
+    ({"max_wall_minutes": -1.0}, r"^max_wall_minutes: must be > 0"),
 ])
 def test_a_config_that_could_never_learn_is_refused(changes: dict[str, object], message: str) -> None:
     with pytest.raises(ValueError, match=message):
@@ -281,7 +289,7 @@ def test_a_resume_with_other_learner_options_or_buffer_names_each_before_startin
     with pytest.raises(ValueError, match=r"^td3.batch_size \(checkpoint 32, now 16\), "
                                          r"td3.relabel_fraction \(checkpoint 0.5, now 0.0\): a run resumes only"):
         Trainer(other, run, resume=True, progress=False)
-    with pytest.raises(ValueError, match=r"^train.buffer_capacity: the checkpoint's buffer has capacity 5,000; "
+    with pytest.raises(ValueError, match=r"^buffer_capacity: the checkpoint's buffer has capacity 5,000; "
                                          r"resume with that value, got 6,000"):
         Trainer(tiny_config(buffer_capacity=6_000), run, resume=True, progress=False)
 
@@ -324,7 +332,7 @@ def test_a_bug_in_a_worker_process_comes_back_with_its_traceback() -> None:
         worker._conn.send(("collect",))  # a request without its arguments: a TypeError in the worker
         with pytest.raises(RuntimeError, match=r"(?s)^worker 1: .*the worker's traceback:\nTraceback .*TypeError"):
             worker.result()
-        with pytest.raises(RuntimeError, match="^worker 1: "):  # and so on, until it is stopped
+        with pytest.raises(RuntimeError, match=r"^worker 1: "):  # and so on, until it is stopped
             worker.state()
     finally:
         worker.close()

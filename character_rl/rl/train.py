@@ -84,25 +84,25 @@ class TrainConfig:
     def __post_init__(self) -> None:
         for name in ("total_env_steps", "buffer_capacity", "checkpoint_every", "worker_chunk_steps", "torch_threads"):
             if getattr(self, name) < 1:
-                raise ValueError(f"train.{name}: must be >= 1, got {getattr(self, name)}")
+                raise ValueError(f"{name}: must be >= 1, got {getattr(self, name)}")
         for name in ("learning_starts", "random_env_steps"):
             if getattr(self, name) < 0:
-                raise ValueError(f"train.{name}: must be >= 0, got {getattr(self, name)}")
+                raise ValueError(f"{name}: must be >= 0, got {getattr(self, name)}")
         most = min(self.buffer_capacity, self.total_env_steps * self.env.n_agents)  # transitions ever held
         if self.learning_starts > most:
-            raise ValueError(f"train.learning_starts: must be at most {most:,} (the transitions the buffer can "
+            raise ValueError(f"learning_starts: must be at most {most:,} (the transitions the buffer can "
                              f"hold and the run collects: min(buffer_capacity, total_env_steps x n_agents)), so "
                              f"that the run learns at all; got {self.learning_starts:,}")
         if self.max_wall_minutes is not None and not self.max_wall_minutes > 0:
-            raise ValueError(f"train.max_wall_minutes: must be > 0 (or left out), got {self.max_wall_minutes}")
+            raise ValueError(f"max_wall_minutes: must be > 0 (or left out), got {self.max_wall_minutes}")
         if self.workers < 0:
-            raise ValueError(f"train.workers: must be >= 0, got {self.workers}")
+            raise ValueError(f"workers: must be >= 0, got {self.workers}")
         if self.seed < 0:
-            raise ValueError(f"train.seed: must be an integer >= 0, got {self.seed}")
+            raise ValueError(f"seed: must be an integer >= 0, got {self.seed}")
         if self.updates_per_env_step < 0:
-            raise ValueError(f"train.updates_per_env_step: must be >= 0, got {self.updates_per_env_step}")
+            raise ValueError(f"updates_per_env_step: must be >= 0, got {self.updates_per_env_step}")
         if self.average_actor_from is not None and not 0 <= self.average_actor_from < self.total_env_steps:
-            raise ValueError(f"train.average_actor_from: must be in [0, total_env_steps = {self.total_env_steps}), "
+            raise ValueError(f"average_actor_from: must be in [0, total_env_steps = {self.total_env_steps}), "
                              f"got {self.average_actor_from}")
 
 
@@ -308,7 +308,7 @@ class Trainer:
         if resume:  # what the checkpoint cannot resume with, before SUMO starts and the buffer is taken
             check_same_config(ckpt["td3"], config.td3)
             if (saved := int(ckpt["buffer"]["capacity"])) != config.buffer_capacity:
-                raise ValueError(f"train.buffer_capacity: the checkpoint's buffer has capacity {saved:,}; resume "
+                raise ValueError(f"buffer_capacity: the checkpoint's buffer has capacity {saved:,}; resume "
                                  f"with that value, got {config.buffer_capacity:,}")
         # The simulation before the buffer: a scenario SUMO refuses fails before hundreds of MiB are taken.
         self.runner: EpisodeRunner | None = None
@@ -346,7 +346,7 @@ class Trainer:
         self._segments = before + self._segments
         self.actor_average, self.n_averaged = ckpt.get("actor_average"), ckpt.get("n_averaged", 0)
         if self.n_averaged and ckpt.get("average_actor_from") != self.config.average_actor_from:
-            raise ValueError(f"train.average_actor_from: the checkpoint averaged the actor from env step "
+            raise ValueError(f"average_actor_from: the checkpoint averaged the actor from env step "
                              f"{ckpt.get('average_actor_from')}; resume with that value, got "
                              f"{self.config.average_actor_from}")
         if self.runner is not None:
