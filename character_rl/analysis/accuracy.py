@@ -584,6 +584,7 @@ def format_table(table: pd.DataFrame, weak_c2_from: float) -> str:
     weak = f"c2>={weak_c2_from:g} %"
     lines = [f"{'noise':>6} {'n':>4} {'acc %':>7} {'+-se':>5} {'paper %':>8} {'dir %':>7} {'angle':>6} {'MAE':>6} "
              f"{'c1':>6} {'c2':>6} {'c3':>6} {'dir MAE':>7} {weak:>10} {'in 2se %':>9}"]
+
     def cell(value: float, width: int, digits: int) -> str:  # "-" where there is no value (NaN)
         return f"{'-':>{width}}" if math.isnan(value) else f"{value:>{width}.{digits}f}"
 

@@ -143,8 +143,8 @@ def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[floa
 def sweep(act: ActFn, env: EnvConfig, config: BehaviourConfig, progress: bool = True,
           log: JobLog | None = None) -> pd.DataFrame:
     """One row per (component, value, seed) with the run's summary (c_k = value, the other two at
-    ``config.others``); with ``log``, runs
-    finished before an interrupt are taken from it and each new one is added as it ends."""
+    ``config.others``); with ``log``, runs finished before an interrupt are taken from it and each new one is
+    added as it ends."""
     return run_jobs(act, env, config, sweep_jobs(env, config), progress, log)
 
 

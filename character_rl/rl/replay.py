@@ -101,6 +101,14 @@ class ReplayBuffer:
         rows = self._table.index_select(0, index)
         return Batch(rows[:, _OBS], rows[:, _ACTION], rows[:, _TERMS], rows[:, _NEXT_OBS], rows[:, _DONE])
 
+    @staticmethod
+    def check_capacity(state: dict[str, np.ndarray], capacity: int, field: str = "capacity") -> None:
+        """One ValueError naming ``field`` when a buffer of ``capacity`` cannot take the saved ``state`` (a
+        :meth:`state_dict`): the capacities must match. Static, so that a resume checks before allocating."""
+        if (saved := int(state["capacity"])) != capacity:
+            raise ValueError(f"{field}: the checkpoint's buffer has capacity {saved:,}; resume with that value, got "
+                             f"{capacity:,}")
+
     def state_dict(self) -> dict[str, np.ndarray]:
         """Everything needed to resume, as numpy arrays (a training checkpoint keeps it with ``torch.save``)."""
         return {
@@ -112,11 +120,7 @@ class ReplayBuffer:
 
     def load_state_dict(self, state: dict[str, np.ndarray]) -> None:
         """Restore what :meth:`state_dict` returned (the capacity must match)."""
-        if int(state["capacity"]) != self.capacity:
-            raise ValueError(
-                f"capacity: the saved buffer has capacity {int(state['capacity'])}, this one {self.capacity}; "
-                "resume with the saved capacity"
-            )
+        self.check_capacity(state, self.capacity)
         rows = np.asarray(state["rows"], dtype=np.float32)
         if rows.ndim != 2 or rows.shape[1] != ROW_WIDTH or rows.shape[0] > self.capacity:
             raise ValueError(f"rows: expected shape [<= {self.capacity}, {ROW_WIDTH}], got {rows.shape}")

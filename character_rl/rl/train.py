@@ -307,9 +307,7 @@ class Trainer:
                              f"--workers {len(states)}, got {config.workers}")
         if resume:  # what the checkpoint cannot resume with, before SUMO starts and the buffer is taken
             check_same_config(ckpt["td3"], config.td3)
-            if (saved := int(ckpt["buffer"]["capacity"])) != config.buffer_capacity:
-                raise ValueError(f"buffer_capacity: the checkpoint's buffer has capacity {saved:,}; resume "
-                                 f"with that value, got {config.buffer_capacity:,}")
+            ReplayBuffer.check_capacity(ckpt["buffer"], config.buffer_capacity, "buffer_capacity")
         # The simulation before the buffer: a scenario SUMO refuses fails before hundreds of MiB are taken.
         self.runner: EpisodeRunner | None = None
         self.workers: list[Worker] = []
