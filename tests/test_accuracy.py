@@ -19,7 +19,6 @@ from character_rl.analysis.accuracy import (
     AccuracyConfig,
     accuracy_metrics,
     binned_vs_truth,
-    coverage_percent,
     direction_accuracy_percent,
     direction_mae,
     format_table,
@@ -33,6 +32,7 @@ from character_rl.analysis.accuracy import (
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig
+from character_rl.inference.export import coverage_percent
 from character_rl.inference.record import recordings_frame
 from character_rl.pipeline import RolloutSpec, record_rollouts
 from character_rl.rl.networks import Actor

@@ -298,3 +298,25 @@ def test_reset_names_characters_or_target_velocities_of_the_wrong_shape_or_sign(
             core.reset(0, np.ones((3, 3)), np.full(4, 3.5))
     finally:
         core.close()
+
+
+def test_config_errors_name_the_sensing_range_initial_speed_and_a_speed_scale_unlike_the_rings() -> None:
+    for bad in (0.0, -5.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="sensing_range_m: must be a finite distance > 0 m"):
+            EnvConfig(sensing_range_m=bad)
+    with pytest.raises(ValueError, match=r"initial_speed_mps: must be in \[0, v_max_mps = 10.0\], got -3"):
+        EnvConfig(initial_speed_mps=-3.0)
+    with pytest.raises(ValueError, match=r"v_max_mps: must be the speed limit of the scenario .* \(10 m/s"):
+        RingTraffic(EnvConfig(n_agents=3, v_max_mps=15.0))
+
+
+def test_sumos_backstop_for_the_agents_follows_the_safety_layers_parameters() -> None:
+    safety = SafetyConfig(min_gap_m=4.0, decel_mps2=3.0, emergency_decel_mps2=7.0, reaction_time_s=1.5)
+    core = RingTraffic(EnvConfig(n_agents=3, safety=safety))
+    try:
+        core.reset(0, np.ones((3, 3)), np.full(3, 3.5))
+        vtype = core.sim.api.vehicletype  # type: ignore[union-attr]
+        assert (vtype.getMinGap("agent"), vtype.getDecel("agent"), vtype.getEmergencyDecel("agent"),
+                vtype.getTau("agent"), vtype.getMaxSpeed("agent")) == (4.0, 3.0, 7.0, 1.5, 10.0)
+    finally:
+        core.close()

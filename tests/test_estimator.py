@@ -44,6 +44,7 @@ from character_rl.inference.export import (
     characters_frame,
     natural_order,
     summary_table,
+    truth_line,
 )
 from character_rl.inference.likelihood import poor_fit_nll
 from character_rl.inference.schema import STATE_STD_COLUMNS, TrajectoryMeta
@@ -344,6 +345,14 @@ def test_accuracy_is_one_minus_the_mean_error_over_the_width_of_c() -> None:
     assert "1 with a singular curvature (se = inf" in text
     assert len(text.splitlines()) == 5
     assert summary_table(hand_result(), ["a", "b"], SPACE, truth=TRUTH, sigma=0.3) == text  # both fit
+
+
+def test_coverage_counts_only_the_components_with_a_finite_standard_error() -> None:
+    # errors 1 (se inf: a flat direction, no interval) and 0.1 (se 0.01: outside +-2 se)
+    c_hat, truth = np.array([[1.0, 1.0, 1.0], [1.1, 1.0, 1.0]]), np.array([[0.0, 1.0, 1.0], [1.0, 1.0, 1.0]])
+    se = np.array([[np.inf, 0.1, 0.1], [0.01, 0.1, 0.1]])
+    assert "truth within 2 se 80 % (of the finite se)" in truth_line(c_hat, se, truth, SPACE)  # 4 of 5
+    assert "truth within 2 se - %" in truth_line(c_hat, np.full((2, 3), np.inf), truth, SPACE)
 
 
 def test_the_summary_lists_all_21_vehicles_of_the_papers_scene() -> None:

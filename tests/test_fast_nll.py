@@ -18,7 +18,8 @@ SPACE = CharacterSpace()
 
 def random_samples(n_vehicles: int, n_samples: int, seed: int) -> InferenceSamples:
     """Samples with every case: capped (censored) and floored accelerations, uncertain caps (some observations
-    at or above the lowest plausible cap), lane changes observed, refused and infeasible, and padding."""
+    at or above the lowest plausible cap), bounds that meet, lane changes observed, refused and infeasible,
+    and padding."""
     g = torch.Generator().manual_seed(seed)
     shape = (n_vehicles, n_samples)
     accel = torch.rand(shape, generator=g) * 2 - 1
@@ -32,6 +33,8 @@ def random_samples(n_vehicles: int, n_samples: int, seed: int) -> InferenceSampl
     floor = torch.where(uncertain & (torch.rand(shape, generator=g) < 0.5), accel - torch.rand(shape, generator=g),
                         torch.tensor(-torch.inf))  # finite floors under some uncertain caps
     lower = torch.where(uncertain, floor, torch.where(upper < torch.inf, -torch.inf, lower))
+    meet = torch.rand(shape, generator=g) < 0.05  # bounds that meet: stopped behind a stopped leader
+    upper, lower, upper_low = (torch.where(meet, accel, x) for x in (upper, lower, upper_low))
     return InferenceSamples(
         obs_scaled=torch.rand(*shape, OBS_DIM, generator=g) * 2 - 1,
         v_target_scaled=torch.rand(shape, generator=g),

@@ -78,6 +78,17 @@ def test_below_a_binding_cap_the_density_is_centred_on_the_cap() -> None:
     assert continuous_nll(torch.tensor([[0.9]]), samples, sigma=0.4).item() == pytest.approx(0.283898, abs=1e-5)
 
 
+def test_bounds_that_meet_make_the_sample_say_nothing_about_the_request() -> None:
+    # stopped at the minimum gap behind a stopped leader: cap 0 = floor 0, so every request is executed as 0.
+    # Censored at the cap it would cost -ln Phi(mu / 0.3): 6.61 at mu = -0.9, 0.69 at 0, 0.001 at 0.9.
+    samples = make_samples([0.0] * 5, upper=[0.0] * 5, lower=[0.0] * 5)
+    mu = torch.tensor([[-0.9, -0.3, 0.0, 0.3, 0.9]], requires_grad=True)
+    nll = continuous_nll(mu, samples, sigma=0.3)
+    assert nll[0].tolist() == pytest.approx([0.5 * math.log(2 * math.pi * 0.09)] * 5, abs=1e-6)
+    (grad,) = torch.autograd.grad(nll.sum(), mu)
+    assert grad.abs().max().item() == 0.0
+
+
 def test_a_cap_the_policy_cannot_reach_is_not_censoring() -> None:
     # cap 1.2 >= 1: the observation 1.0 is an ordinary sample, density at mu = 0.9
     samples = make_samples([1.0], upper=[1.2])

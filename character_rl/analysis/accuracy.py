@@ -46,7 +46,7 @@ from character_rl.atomic import save_figure
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig, TargetSamples, samples_from_trajectories
-from character_rl.inference.export import accuracy_percent, direction_error_deg, frame_arrays
+from character_rl.inference.export import accuracy_percent, coverage_percent, direction_error_deg, frame_arrays
 from character_rl.inference.likelihood import negative_log_likelihood
 from character_rl.inference.record import recordings_frame
 from character_rl.inference.schema import CHARACTER_COLUMNS, TrajectoryMeta
@@ -235,12 +235,6 @@ def direction_accuracy_percent(c_hat: np.ndarray, truth: np.ndarray, space: Char
         return float("nan")
     width = np.where((space.low_array >= 0) | (space.high_array <= 0), 1.0, 2.0)
     return float(100.0 * (1.0 - np.mean(err / width)))
-
-
-def coverage_percent(abs_err: np.ndarray, se: np.ndarray, k: float = 2.0) -> float:
-    """Share (%) of the components with a finite se whose error is at most ``k`` se; NaN if none has one."""
-    finite = np.isfinite(se)
-    return float(100.0 * np.mean(abs_err[finite] <= k * se[finite])) if finite.any() else float("nan")
 
 
 def _mean(values: np.ndarray) -> float:

@@ -12,6 +12,7 @@ PettingZoo and Gymnasium classes only translate to and from their dict / single-
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Iterator, MutableMapping
 from dataclasses import dataclass, field
@@ -77,6 +78,12 @@ class EnvConfig:
                 raise ValueError(f"{name}: must be > 0, got {getattr(self, name)}")
         if not self.observation_noise_std >= 0:
             raise ValueError(f"observation_noise_std: must be >= 0, got {self.observation_noise_std}")
+        if self.sensing_range_m is not None and not (0 < self.sensing_range_m < math.inf):
+            raise ValueError(f"sensing_range_m: must be a finite distance > 0 m, or None for the ring's "
+                             f"circumference; got {self.sensing_range_m}")
+        if not 0 <= self.initial_speed_mps <= self.v_max_mps:
+            raise ValueError(f"initial_speed_mps: must be in [0, v_max_mps = {self.v_max_mps}], "
+                             f"got {self.initial_speed_mps}")
         if self.v_target_mps > self.v_max_mps:
             raise ValueError(f"v_target_mps: must be <= v_max_mps ({self.v_max_mps}), got {self.v_target_mps}")
         if self.backend not in ("libsumo", "traci"):
@@ -211,8 +218,14 @@ class RingTraffic:
         self.scenario = Path(config.scenario) if config.scenario else default_scenario()
         files = read_ring_scenario(self.scenario)["files"]
         self.geometry = RingGeometry.from_net(self.scenario / files["net"])
+        if abs(self.geometry.speed_limit_mps - config.v_max_mps) > 1e-6:
+            raise ValueError(f"v_max_mps: must be the speed limit of the scenario {self.scenario} "
+                             f"({self.geometry.speed_limit_mps:g} m/s; it scales the speed inputs and bounds the "
+                             f"agents), got {config.v_max_mps:g}; or build a ring with --speed-limit "
+                             f"{config.v_max_mps:g}")
         self.n_lanes = self.geometry.n_lanes
-        self.sensing_range_m = float(config.sensing_range_m or self.geometry.length_m)
+        sensing = config.sensing_range_m
+        self.sensing_range_m = float(self.geometry.length_m if sensing is None else sensing)
         self.population = config.population()
         self.population.validate_lanes(self.n_lanes)
         self.agent_ids = [f"agent_{i}" for i in range(config.n_agents)]
@@ -264,6 +277,10 @@ class RingTraffic:
         else:
             self.sim.reload(seed)
         self.characters, self.v_target = characters, v_target
+        safety = self.config.safety  # SUMO's backstop for the agents follows the safety layer's own rule
+        self.sim.tune_vtype(AGENT_VTYPE.id, max_speed_mps=self.config.v_max_mps, min_gap_m=safety.min_gap_m,
+                            decel_mps2=safety.decel_mps2, emergency_decel_mps2=safety.emergency_decel_mps2,
+                            tau_s=safety.reaction_time_s)
         for vtype in self.population.vtypes():
             self.sim.define_vtype(vtype)
         rng = np.random.default_rng(seed)

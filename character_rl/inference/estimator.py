@@ -332,12 +332,14 @@ def _optimise(
         active = trace.active(config)
         if step == config.iterations or not active.any():
             break
-        u.copy_(torch.where(plateau.unsqueeze(-1), trace.best_u, u))  # a decayed row restarts from its best
+        # A decayed row restarts from its best and takes its next step from the gradient there, next iteration.
+        u.copy_(torch.where(plateau.unsqueeze(-1), trace.best_u, u))
+        stepping = active & ~plateau
         held = u.clone()
-        adam.step(u, grad * active.unsqueeze(-1))
-        scale = (trace.step_scale * active).unsqueeze(-1)
+        adam.step(u, grad * stepping.unsqueeze(-1))
+        scale = (trace.step_scale * stepping).unsqueeze(-1)
         u.copy_((held + scale * (u - held)).clamp(-1.0, 1.0))
-        trace.steps += active
+        trace.steps += stepping
         bar.set_postfix(nll=f"{trace.best.min(0).values.mean().item():.4f}",
                         converged=f"{int((~active).sum())}/{active.numel()} vehicle x restart",
                         refresh=False)  # fmt: skip  # drawn by update, at most every mininterval

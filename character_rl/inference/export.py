@@ -7,6 +7,7 @@ and the direction error (the angle between c_hat and c) for the scale ridge of S
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Sequence
 
@@ -145,6 +146,12 @@ def summary_table(
     return "\n".join(lines)
 
 
+def coverage_percent(abs_err: np.ndarray, se: np.ndarray, k: float = 2.0) -> float:
+    """Share (%) of the components with a finite se whose error is at most ``k`` se; NaN if none has one."""
+    finite = np.isfinite(se)
+    return float(100.0 * np.mean(abs_err[finite] <= k * se[finite])) if finite.any() else float("nan")
+
+
 def truth_line(c_hat: np.ndarray, se: np.ndarray, truth: np.ndarray, space: CharacterSpace) -> str:
     """Accuracy, MAE per component, direction error and +-2 se coverage of estimates ``c_hat`` [V, 3] with
     standard errors ``se`` [V, 3] over the vehicles with a known ``truth`` [V, 3]."""
@@ -155,9 +162,9 @@ def truth_line(c_hat: np.ndarray, se: np.ndarray, truth: np.ndarray, space: Char
     mae = err.mean(axis=0)
     angles = direction_error_deg(c_hat[known], truth[known])
     angle = float(np.nanmean(angles)) if np.isfinite(angles).any() else float("nan")
-    covered = float(np.mean(err <= 2.0 * se[known])) * 100.0
+    covered = coverage_percent(err, se[known])
     return (
         f"accuracy {accuracy_percent(c_hat, truth, space):.2f} %   "
         f"MAE c1 {mae[0]:.3f}  c2 {mae[1]:.3f}  c3 {mae[2]:.3f}   direction error {angle:.2f} deg   "
-        f"truth within 2 se {covered:.0f} %"
+        f"truth within 2 se {'-' if math.isnan(covered) else f'{covered:.0f}'} % (of the finite se)"
     )

@@ -13,7 +13,9 @@ deceleration that stops the car (speeds stay >= 0).
   censored, ``-log P(a >= upper) = -log_ndtr((mu - upper) / sigma)``;
 * observed at the lower bound (within ``tol``) where ``lower > -1``: ``-log P(a <= lower)``, likewise;
 * otherwise the Gaussian density ``0.5 ln(2 pi sigma^2) + (a - m)^2 / (2 sigma^2)`` with the model mean
-  ``m = clamp(mu, lower, upper)``.
+  ``m = clamp(mu, lower, upper)``. Where the bounds meet (``upper - lower <= tol``: a car stopped behind a
+  stopped leader) every request gives the same acceleration, so the sample says nothing about mu: it stays
+  a density sample, whose clamped mean makes it constant in mu, never a censored one.
 
 Where the cap itself is uncertain (computed from estimated states: ``accel_upper_low``, the lowest
 plausible cap, lies below ``upper``), an observation at or above the lowest plausible cap may have been
@@ -140,17 +142,18 @@ def censoring(samples: InferenceSamples, tol: float = 1e-3) -> tuple[torch.Tenso
     it."""
     a = samples.accel_observed
     upper, lower = samples.accel_upper, samples.accel_lower
-    at_upper = (samples.accel_upper_low >= upper) & (upper < 1.0) & (a >= upper - tol)
-    at_lower = (lower > -1.0) & (a <= lower + tol) & ~at_upper
+    open_interval = upper - lower > tol  # else every request is executed as the same acceleration
+    at_upper = (samples.accel_upper_low >= upper) & (upper < 1.0) & (a >= upper - tol) & open_interval
+    at_lower = (lower > -1.0) & (a <= lower + tol) & ~at_upper & open_interval
     return at_upper, at_lower
 
 
 def ambiguous(samples: InferenceSamples, at_lower: torch.Tensor, tol: float = 1e-3) -> torch.Tensor:
     """Which samples [V, N] may or may not have been capped: at or above the lowest plausible cap
     ``accel_upper_low`` (within ``tol``) where that lies below ``accel_upper`` (an uncertain cap), and not
-    at the lower bound."""
-    a, low = samples.accel_observed, samples.accel_upper_low
-    return (low < samples.accel_upper) & (a >= low - tol) & ~at_lower
+    at the lower bound nor with bounds that meet."""
+    a, low, upper = samples.accel_observed, samples.accel_upper_low, samples.accel_upper
+    return (low < upper) & (a >= low - tol) & ~at_lower & (upper - samples.accel_lower > tol)
 
 
 def capped_or_free(mu: torch.Tensor, a: torch.Tensor, lower: torch.Tensor,

@@ -27,12 +27,10 @@ from character_rl.sim.binaries import sumo_binary
 # Agents keep SUMO's safe-speed check as a backstop, but their acceleration bounds are the env's, not the vType's.
 SPEED_MODE_AGENT = 1 | 8 | 16
 SPEED_MODE_RAW = 0  # no checks at all: the command is applied as is (collisions possible)
-SPEED_MODE_DEFAULT = 31
 # Lane-change mode: 0 in the low bits = no lane changes of SUMO's own; 512 = a requested change respects the
 # other drivers' speed and brake gaps (SUMO's backstop for the safety layer).
 LANE_CHANGE_MODE_AGENT = 512
 LANE_CHANGE_MODE_RAW = 0  # requested changes happen even into an occupied gap
-LANE_CHANGE_MODE_DEFAULT = 1621
 # A subscription reports these per vehicle: lane id (-> edge and lane index), lane position, speed.
 _SUBSCRIBED = (tc.VAR_LANE_ID, tc.VAR_LANEPOSITION, tc.VAR_SPEED)
 _read_subscription = operator.itemgetter(*_SUBSCRIBED)  # one vehicle's results -> (lane id, pos, speed)
@@ -141,7 +139,7 @@ class SumoSession:
     """A SUMO simulation of ``net_file`` with ``route_files``; a context manager.
 
     ``step_length_s`` is the SUMO step (s). Teleporting is off; collisions are detected and the colliding
-    vehicles handled as ``collision_action`` says (SUMO's ``--collision.action``).
+    vehicles removed (SUMO's ``--collision.action remove``).
     """
 
     def __init__(
@@ -153,7 +151,6 @@ class SumoSession:
         step_length_s: float = 0.1,
         gui: bool = False,
         backend: Backend | str | None = None,
-        collision_action: str = "remove",
         extra_args: Sequence[str] = (),
     ) -> None:
         self.net_file = Path(net_file)
@@ -167,16 +164,12 @@ class SumoSession:
         self.backend = Backend(backend) if backend is not None else (Backend.TRACI if gui else Backend.LIBSUMO)
         if gui and self.backend is Backend.LIBSUMO:
             raise ValueError("backend: sumo-gui needs backend='traci' (libsumo has no GUI)")
-        if collision_action not in ("remove", "warn", "teleport", "none"):
-            raise ValueError(f"collision_action: one of remove, warn, teleport, none; got {collision_action!r}")
-        self.collision_action = collision_action
         self.extra_args = list(extra_args)
         self.api: ModuleType | None = None
         self._lengths: dict[str, float] = {}
         self.lanes = LaneTable()
         self._calls: _VehicleCalls | None = None
         self._roster: list[str] | None = None  # the sorted vehicle ids, while no step can have changed them
-        self._subscribed: set[str] = set()
         self.collisions: list[str] = []
 
     # ---- life cycle -------------------------------------------------------------------------------------
@@ -189,7 +182,7 @@ class SumoSession:
             "--step-length", f"{self.step_length_s:g}",
             "--seed", str(self.seed if seed is None else seed),
             "--time-to-teleport", "-1",
-            "--collision.action", self.collision_action,
+            "--collision.action", "remove",
             "--collision.check-junctions", "true",
             "--no-step-log", "true",
             "--no-warnings", "true",
@@ -230,7 +223,7 @@ class SumoSession:
             label = f"character_rl_{id(self)}"
             try:
                 traci.start(self.command(), label=label)
-            except traci.exceptions.TraCIException as exc:
+            except (traci.exceptions.TraCIException, traci.exceptions.FatalTraCIError) as exc:
                 raise ValueError(f"scenario: SUMO could not load {self.net_file} and its routes: {exc}") from None
             self.api = traci.getConnection(label)
         self._calls = _VehicleCalls.of(self.api, self.backend)
@@ -277,7 +270,6 @@ class SumoSession:
     def _reset_bookkeeping(self) -> None:
         self._roster = None
         self._lengths.clear()
-        self._subscribed.clear()
         self.collisions = []
 
     # ---- time -------------------------------------------------------------------------------------------
@@ -312,18 +304,15 @@ class SumoSession:
     def subscribe(self, vehicle_id: str) -> None:
         """Have every step report this vehicle's edge, lane position, lane index and speed."""
         self._require().vehicle.subscribe(vehicle_id, _SUBSCRIBED)
-        self._subscribed.add(vehicle_id)
 
-    def control(self, vehicle_id: str, controlled: bool = True, backstop: bool = True) -> None:
-        """Hand a vehicle's speed and lane choice to us, or back to SUMO.
+    def control(self, vehicle_id: str, backstop: bool = True) -> None:
+        """Hand a vehicle's speed and lane choice to us.
 
-        Controlled with ``backstop``, SUMO keeps its safe-speed and lane-change gap checks; without, every
-        command is applied as is.
+        With ``backstop``, SUMO keeps its safe-speed and lane-change gap checks; without, every command is
+        applied as is.
         """
         api = self._require()
-        if not controlled:
-            speed_mode, lane_mode = SPEED_MODE_DEFAULT, LANE_CHANGE_MODE_DEFAULT
-        elif backstop:
+        if backstop:
             speed_mode, lane_mode = SPEED_MODE_AGENT, LANE_CHANGE_MODE_AGENT
         else:
             speed_mode, lane_mode = SPEED_MODE_RAW, LANE_CHANGE_MODE_RAW
@@ -388,7 +377,16 @@ class SumoSession:
         if vehicle_id in api.vehicle.getIDList():
             api.vehicle.remove(vehicle_id)
         self._roster = None
-        self._subscribed.discard(vehicle_id)
+
+    def tune_vtype(self, type_id: str, *, max_speed_mps: float, min_gap_m: float, decel_mps2: float,
+                   emergency_decel_mps2: float, tau_s: float) -> None:
+        """Set a loaded vType's speed cap (m/s), stopped gap (m), braking (m/s^2) and Krauss tau (s)."""
+        vt = self._require().vehicletype
+        vt.setMaxSpeed(type_id, max_speed_mps)
+        vt.setMinGap(type_id, min_gap_m)
+        vt.setDecel(type_id, decel_mps2)
+        vt.setEmergencyDecel(type_id, emergency_decel_mps2)
+        vt.setTau(type_id, tau_s)
 
     def define_vtype(self, vtype: VehicleType) -> None:
         """Make ``vtype`` known to the running simulation (copied from a route-file type of its car-following model)."""
@@ -402,13 +400,11 @@ class SumoSession:
         vt = api.vehicletype
         vt.copy(base, vtype.id)
         vt.setLength(vtype.id, vtype.length_m)
-        vt.setMinGap(vtype.id, vtype.min_gap_m)
         vt.setAccel(vtype.id, vtype.accel_mps2)
-        vt.setDecel(vtype.id, vtype.decel_mps2)
-        vt.setEmergencyDecel(vtype.id, vtype.emergency_decel_mps2)
-        vt.setTau(vtype.id, vtype.tau_s)
+        self.tune_vtype(vtype.id, max_speed_mps=vtype.max_speed_mps, min_gap_m=vtype.min_gap_m,
+                        decel_mps2=vtype.decel_mps2, emergency_decel_mps2=vtype.emergency_decel_mps2,
+                        tau_s=vtype.tau_s)
         vt.setImperfection(vtype.id, vtype.sigma)
-        vt.setMaxSpeed(vtype.id, vtype.max_speed_mps)
         vt.setSpeedFactor(vtype.id, vtype.speed_factor)
         vt.setSpeedDeviation(vtype.id, vtype.speed_dev)
         r, g, b = (int(255 * float(x)) for x in vtype.color.split(","))
