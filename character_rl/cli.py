@@ -127,15 +127,14 @@ def _behaviour(args: argparse.Namespace) -> int:
                  fingerprint(policy.actor.mlp.flat, config=config, env=env, along=args.along))
     if log.done:
         print(f"resuming: {len(log.done)} run(s) already done in {out}")
+    runs = run_jobs(policy.act, env, config, jobs, log=log)
     if args.along is not None:
-        runs = run_jobs(policy.act, env, config, jobs, log=log)
         write_csv(runs, out / "behaviour_along_runs.csv")
         plot(runs, out / "behaviour_along.png", env.v_target_mps, direction=args.along)
         log.remove()
         print(runs.groupby("value")[list(METRICS)].agg(["mean", "std"]).round(3).to_string())
         print(f"wrote {out / 'behaviour_along_runs.csv'}, {out / 'behaviour_along.png'}")
         return 0
-    runs = run_jobs(policy.act, env, config, jobs, log=log)
     write_csv(runs, out / "behaviour_runs.csv")
     table = trends(runs)
     write_csv(table, out / "behaviour_trends.csv")

@@ -13,10 +13,9 @@ from character_rl.analysis.behaviour import (
     BehaviourConfig,
     plot,
     resampled_rhos,
+    run_jobs,
     spearman,
     summarise_run,
-    sweep,
-    sweep_along,
     sweep_jobs,
     trends,
 )
@@ -105,7 +104,7 @@ def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scena
         seen.append(x[:, 14:17].copy())
         return np.zeros((len(x), 2))
 
-    runs = sweep_along(act, env, (1.0, 0.5, 0.0), config, progress=False)
+    runs = run_jobs(act, env, config, sweep_jobs(env, config, (1.0, 0.5, 0.0)), progress=False)
     assert sorted(runs["value"]) == sorted(list(config.values) * 3)  # every value, 3 seeds each
     np.testing.assert_allclose(runs[["c1", "c2", "c3"]].to_numpy(), np.outer(runs["value"], [1.0, 0.5, 0.0]))
     assert np.all(np.isfinite(runs["speed_mps"])) and np.all(runs["lane_changes_per_min"] == 0.0)
@@ -115,9 +114,9 @@ def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scena
     plot(runs, tmp_path / "along.png", env.v_target_mps, direction=(1.0, 0.5, 0.0))
     assert (tmp_path / "along.png").stat().st_size > 10_000
     with pytest.raises(ValueError, match="direction"):
-        sweep_along(act, env, (0.0, 0.0, 0.0), config, progress=False)
+        sweep_jobs(env, config, (0.0, 0.0, 0.0))
     with pytest.raises(ValueError, match="inside C"):  # 2 x 1.5 = 3 > 2
-        sweep_along(act, env, (1.5, 0.0, 0.0), config, progress=False)
+        sweep_jobs(env, config, (1.5, 0.0, 0.0))
 
 
 def test_a_sweep_with_the_other_weights_inside_c_gives_them_to_every_run(default_scenario: Path) -> None:
@@ -133,7 +132,7 @@ def test_a_sweep_with_the_other_weights_inside_c_gives_them_to_every_run(default
         seen.append(x[:, 14:17].copy())
         return np.zeros((len(x), 2))
 
-    runs = sweep(act, env, config, progress=False)
+    runs = run_jobs(act, env, config, sweep_jobs(env, config), progress=False)
     assert len(runs) == 3 * 5 * 3 and set(runs["component"]) == {1, 2, 3}
     # c2 = 1.5 with c1 = c3 = 0.5, scaled to [-1, 1] on C = [0, 2]^3: (-0.5, 0.5, -0.5)
     assert [-0.5, 0.5, -0.5] in np.unique(np.concatenate(seen).round(6), axis=0).tolist()
@@ -163,14 +162,15 @@ def test_an_interrupted_sweep_resumes_after_its_finished_runs(default_scenario: 
         return np.tile([0.3, 0.0], (len(x), 1))
 
     path, fingerprint = tmp_path / "progress.jsonl", {"test": 1}
+    jobs = sweep_jobs(env, config, (1.0, 0.0, 0.0))
     with pytest.raises(KeyboardInterrupt):
-        sweep_along(act, env, (1.0, 0.0, 0.0), config, progress=False, log=JobLog(path, fingerprint))
+        run_jobs(act, env, config, jobs, progress=False, log=JobLog(path, fingerprint))
     log = JobLog(path, fingerprint)
     assert len(log.done) == 4
     calls = -(10**6)  # no more interrupts
-    resumed = sweep_along(act, env, (1.0, 0.0, 0.0), config, progress=False, log=log)
+    resumed = run_jobs(act, env, config, jobs, progress=False, log=log)
     assert calls == -(10**6) + 11 * 20  # only the 11 runs left were driven
-    straight = sweep_along(act, env, (1.0, 0.0, 0.0), config, progress=False)
+    straight = run_jobs(act, env, config, jobs, progress=False)
     pd.testing.assert_frame_equal(resumed, straight)
 
 

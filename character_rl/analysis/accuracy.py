@@ -42,7 +42,7 @@ import pandas as pd
 import torch
 from tqdm import tqdm
 
-from character_rl.atomic import save_figure
+from character_rl.atomic import pyplot, save_figure
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig, TargetSamples, samples_from_trajectories
@@ -465,15 +465,6 @@ def likelihood_landscape(policy: Policy, rec: Recording, meta: TrajectoryMeta, c
 # Figures
 
 
-def _pyplot() -> Any:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _contour_panel(ax: Any, land: Landscape, pair: tuple[int, int]) -> Any:
     """One pair's log-likelihood contours (levels at quantiles: detail near the maximum) and its paths."""
     name = _pair_name(pair)
@@ -500,7 +491,7 @@ def _contour_panel(ax: Any, land: Landscape, pair: tuple[int, int]) -> Any:
 def plot_landscape(land: Landscape, path: Path) -> None:
     """Figure A: three contour panels with the paths (and the estimator's own estimate, projected), and the
     ridge profile."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 4, figsize=(21, 4.8))
     for ax, pair in zip(axes[:3], PAIRS, strict=True):
         fig.colorbar(_contour_panel(ax, land, pair), ax=ax, label="log-likelihood / sample")
@@ -527,7 +518,7 @@ def plot_landscape(land: Landscape, path: Path) -> None:
 def plot_vs_truth(binned: pd.DataFrame, estimates: pd.DataFrame, space: CharacterSpace, path: Path,
                   weak_c2_from: float) -> None:
     """Figure B: estimate vs truth per component, bin means with +-3 std bars, the identity line."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(14, 4.4))
     for k, (ax, name) in enumerate(zip(axes, CHARACTER_COLUMNS, strict=True)):
         ax.plot(estimates[f"true_{name}"], estimates[name], ".", color="tab:blue", alpha=0.2, ms=4)
@@ -553,7 +544,7 @@ def plot_vs_truth(binned: pd.DataFrame, estimates: pd.DataFrame, space: Characte
 
 def plot_vs_noise(table: pd.DataFrame, path: Path) -> None:
     """Table C as a figure: our accuracy for c and its direction against the paper's Table 1."""
-    plt = _pyplot()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(6, 4))
     ax.errorbar(table["noise_std"], table["accuracy_pct"], yerr=2 * table["accuracy_se_pct"], fmt="o-", capsize=3,
                 label="ours: c (±2 se over episodes)")

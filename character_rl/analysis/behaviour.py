@@ -18,7 +18,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from character_rl.atomic import save_figure
+from character_rl.atomic import pyplot, save_figure
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import OBS_INDEX
 from character_rl.joblog import JobLog
@@ -140,21 +140,6 @@ def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[floa
             for v, c in zip(config.values, chars, strict=True) for s in config.seeds]
 
 
-def sweep(act: ActFn, env: EnvConfig, config: BehaviourConfig, progress: bool = True,
-          log: JobLog | None = None) -> pd.DataFrame:
-    """One row per (component, value, seed) with the run's summary (c_k = value, the other two at
-    ``config.others``); with ``log``, runs finished before an interrupt are taken from it and each new one is
-    added as it ends."""
-    return run_jobs(act, env, config, sweep_jobs(env, config), progress, log)
-
-
-def sweep_along(act: ActFn, env: EnvConfig, direction: Sequence[float], config: BehaviourConfig,
-                progress: bool = True, log: JobLog | None = None) -> pd.DataFrame:
-    """One row per (value, seed) with the run's summary, for c = value * ``direction`` (a ray through C); ``log``
-    as for :func:`sweep`."""
-    return run_jobs(act, env, config, sweep_jobs(env, config, direction), progress, log)
-
-
 def _rank_correlations(x: Sequence[float], ys: np.ndarray) -> np.ndarray:
     """Spearman's rank correlation of ``x`` [n] with each row of ``ys`` [rows, n] (average ranks for ties; NaN
     entries are ranked NaN): [rows], NaN where ``x`` or a row has no spread."""
@@ -224,12 +209,9 @@ def _panel(ax: Any, runs: pd.DataFrame, metric: str, label: str, xlabel: str) ->
 def plot(runs: pd.DataFrame, path: Path, v_target_mps: float, direction: Sequence[float] | None = None,
          others: float = 0.0) -> None:
     """The three-panel figure, mean over seeds with a band of two standard deviations: each metric against
-    its own c_k (the runs of :func:`sweep`, the other two components at ``others``), or every metric against
-    the value along ``direction`` (the runs of :func:`sweep_along`)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    its own c_k (the runs of :func:`sweep_jobs` without a direction, the other two components at ``others``), or
+    every metric against the value along ``direction`` (the runs of :func:`sweep_jobs` along it)."""
+    plt = pyplot()
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for k, (ax, (metric, label)) in enumerate(zip(axes, _PANELS, strict=True), start=1):

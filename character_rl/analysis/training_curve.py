@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from character_rl.atomic import save_figure
+from character_rl.atomic import pyplot, save_figure
 
 PANELS = (
     ("return_per_agent", "return per agent and episode"),
@@ -19,10 +19,7 @@ PANELS = (
 def plot_training_curve(metrics_csv: Path | str, out_png: Path | str, window: int = 20) -> Path:
     """Plot every panel against env steps, raw (faint) and as a rolling mean over ``window`` episodes; the PNG
     is written atomically."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = pyplot()
 
     df = pd.read_csv(metrics_csv)
     if df.empty:

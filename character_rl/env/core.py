@@ -452,7 +452,7 @@ def step_info(result: StepResult, i: int) -> dict[str, Any]:
         },
         "safety_interventions": {
             "accel_capped": bool(result.accel_capped[i]),
-            "lane_refused": bool(result.lane_refused[i] and result.lane_requested[i] != 0),
+            "lane_refused": bool(result.lane_refused[i]),  # an unsafe gap, or no lane that way
             "backstop_accel": bool(result.backstop_accel[i]),
             "backstop_lane": bool(result.backstop_lane[i]),
         },

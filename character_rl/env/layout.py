@@ -50,6 +50,12 @@ REWARD_TERM_NAMES: tuple[str, ...] = ("R1", "R2", "R3", "r_fail")
 N_REWARD_TERMS = len(REWARD_TERM_NAMES)
 
 
+def check_lanes(n_lanes: int) -> None:
+    """One ValueError unless the road has at least one lane."""
+    if n_lanes < 1:
+        raise ValueError(f"n_lanes must be >= 1, got {n_lanes}")
+
+
 @dataclass(frozen=True)
 class CharacterSpace:
     """The box C of characters: c_k in [low_k, high_k] for k = 1..3 (dimensionless weights).

@@ -32,7 +32,7 @@ import functools
 
 import numpy as np
 
-from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM
+from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM, check_lanes
 
 # Lane offsets in the order of the layout's L/S/R blocks: left = lane + 1, same, right = lane - 1.
 _LANE_OFFSETS = np.array([1, 0, -1])
@@ -50,7 +50,7 @@ def _check_ring_inputs(
         raise ValueError(f"ring_length_m must be > 0, got {ring_length_m}")
     if not sensing_range_m > 0:
         raise ValueError(f"sensing_range_m must be > 0, got {sensing_range_m}")
-    _check_lanes(n_lanes)
+    check_lanes(n_lanes)
     shapes = {a.shape for a in arrays}
     if len(shapes) != 1 or lane.ndim != 1:
         raise ValueError(f"position_m, lane, speed_mps and length_m need one shape [N], got {sorted(shapes)}")
@@ -65,11 +65,6 @@ def _missing_lanes(n_lanes: int) -> np.ndarray:
     missing = (target < 0) | (target >= n_lanes)
     missing.flags.writeable = False  # shared by every call
     return missing
-
-
-def _check_lanes(n_lanes: int) -> None:
-    if n_lanes < 1:
-        raise ValueError(f"n_lanes must be >= 1, got {n_lanes}")
 
 
 def ring_observations(
@@ -165,7 +160,7 @@ def scale_observation(obs_phys: np.ndarray, v_max_mps: float, sensing_range_m: f
     The lane index k maps to ``2k/(n_lanes-1) - 1`` (0 on a one-lane road). Values beyond the scale (a
     speed above v_max) are clipped to [-1, 1].
     """
-    _check_lanes(n_lanes)
+    check_lanes(n_lanes)
     obs = np.asarray(obs_phys, dtype=np.float64)
     scaled = obs / _scale_factors(obs, v_max_mps, sensing_range_m)
     scaled[..., I_K] = 2.0 * obs[..., I_K] / (n_lanes - 1) - 1.0 if n_lanes > 1 else 0.0
@@ -174,7 +169,7 @@ def scale_observation(obs_phys: np.ndarray, v_max_mps: float, sensing_range_m: f
 
 def unscale_observation(obs_scaled: np.ndarray, v_max_mps: float, sensing_range_m: float, n_lanes: int) -> np.ndarray:
     """Inverse of :func:`scale_observation` (float64, physical units; k is not rounded to an integer)."""
-    _check_lanes(n_lanes)
+    check_lanes(n_lanes)
     scaled = np.asarray(obs_scaled, dtype=np.float64)
     obs = scaled * _scale_factors(scaled, v_max_mps, sensing_range_m)
     obs[..., I_K] = (scaled[..., I_K] + 1.0) * 0.5 * (n_lanes - 1)

@@ -29,7 +29,7 @@ class RewardConfig:
 
     s0_m: float = 2.0  # IDM minimum gap in s*
     t_star_s: float = 1.0  # IDM time headway in s*
-    a_min_mps2: float = -1.0  # acceleration bounds in s*'s braking term
+    a_min_mps2: float = -1.0  # acceleration bounds: s*'s braking term, and the range the proto-action maps to
     a_max_mps2: float = 1.0
     r2_floor: float = -5.0  # R2 never falls below this (a near-zero gap stays finite)
     r3_scale: float = 130.0  # R3 multiplier

@@ -49,6 +49,7 @@ from character_rl.env.layout import (
     LEADER_LEFT,
     LEADER_RIGHT,
     LEADER_SAME,
+    check_lanes,
 )
 
 _DV0 = I_DV.start
@@ -119,11 +120,6 @@ def _as_obs(obs_phys: np.ndarray) -> np.ndarray:
     if obs.ndim != 2 or obs.shape[1] != I_K + 1:
         raise ValueError(f"obs_phys must have shape [n, {I_K + 1}], got {np.shape(obs_phys)}")
     return obs
-
-
-def _check_lanes(n_lanes: int) -> None:
-    if n_lanes < 1:
-        raise ValueError(f"n_lanes must be >= 1, got {n_lanes}")
 
 
 def _as_direction(values: np.ndarray, n: int, name: str) -> np.ndarray:
@@ -242,7 +238,7 @@ def lane_change_feasible(
     0 is always feasible, a missing lane never; otherwise the target lane's leader and follower gaps must be
     secure (module docstring). With ``sensing_range_m`` given, a gap at the range means nobody there.
     """
-    _check_lanes(n_lanes)
+    check_lanes(n_lanes)
     obs = _as_obs(obs_phys)
     d = _as_direction(direction, obs.shape[0], "direction")
     return _feasible(obs, d, n_lanes, _neighbours(obs, d)[1:], config, sensing_range_m)
@@ -263,7 +259,7 @@ def apply_safety(
     A refused lane change keeps the lane. An executed one caps the acceleration by the same-lane leader and
     by the target lane's leader, whichever is lower. The neighbours are gathered once for both checks.
     """
-    _check_lanes(n_lanes)
+    check_lanes(n_lanes)
     obs = _as_obs(obs_phys)
     n = obs.shape[0]
     asked = _as_direction(lane_change, n, "lane_change")

@@ -56,7 +56,7 @@ class InferenceSamples:
     obs_scaled: torch.Tensor  # [V, N, 14] the policy's view of the observation
     v_target_scaled: torch.Tensor  # [V, N] v*/v_max
     accel_observed: torch.Tensor  # [V, N]
-    accel_upper: torch.Tensor  # [V, N] cap on the executed acceleration (+inf: none)
+    accel_upper: torch.Tensor  # [V, N] cap on the executed acceleration (the safety cap or the speed limit's)
     accel_lower: torch.Tensor  # [V, N] floor of the executed acceleration (-inf: none)
     lane_observed: torch.Tensor  # [V, N] observed lane change in {-1, 0, +1}
     lane_feasible: torch.Tensor  # [V, N, 2] bool
@@ -161,9 +161,9 @@ def capped_or_free(mu: torch.Tensor, a: torch.Tensor, lower: torch.Tensor,
     """(NLL, whether "capped" explains it better) of observations ``a`` that may sit at an unseen cap, given
     the policy's means ``mu`` and the floors ``lower`` (all of one shape, scaled units): the better of
     censored at the observation ``a`` (the policy asked for at least ``a``) and the Gaussian density around
-    ``max(mu, lower)``. One is a probability and one a density (per scaled unit):
-    comparable at sigma = 0.4, where the density peaks at 1.0; the rule was chosen by measurement against
-    the exact density of min(request, Gaussian cap) (``docs/results.md``)."""
+    ``max(mu, lower)``. One is a probability and one a density (per scaled unit), which the rule compares as
+    they are: it was chosen by measurement against the exact density of min(request, Gaussian cap) at
+    sigma = 0.4, where the density peaks at 1.0 (at the default 0.3 it peaks at 1.33) (``docs/results.md``)."""
     capped = -torch.special.log_ndtr((mu - a) / sigma)
     free = 0.5 * math.log(2.0 * math.pi * sigma**2) + (a - torch.maximum(mu, lower)) ** 2 / (2.0 * sigma**2)
     return torch.minimum(capped, free), capped < free
