@@ -7,24 +7,40 @@ import functools
 import shlex
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, TextIO
+from typing import TYPE_CHECKING, NoReturn, TextIO
 
 if TYPE_CHECKING:
     from character_rl.inference.estimator import EstimatorConfig
     from character_rl.inference.smoothing import SmootherConfig
 
 
-def _seed(text: str) -> int:
-    """A ``--seed``: an integer >= 0 (numpy's seed sequences take no negative ones)."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be an integer >= 0, got {value}")
-    return value
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line, like every other error of the CLI."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"error: {message} (see {self.prog} --help)\n")
+
+
+def _integer(minimum: int) -> Callable[[str], int]:
+    """An argparse type: an integer >= ``minimum``."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {text!r}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"must be an integer >= {minimum}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {minimum}"
+    return parse
+
+
+_seed = _integer(0)  # numpy's seed sequences take no negative ones
+_count = _integer(1)
 
 
 def _scenario_ring(args: argparse.Namespace) -> int:
@@ -93,8 +109,10 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                    "with --resume and neither this nor --config, the run's own config.json")
     p.add_argument("--config", default=None, help="a TOML file overriding the preset key by key")
     p.add_argument("--out", required=True, help="run folder, e.g. runs/quick")
-    p.add_argument("--seed", type=_seed, default=None, help="overrides the config's seed")
-    p.add_argument("--workers", type=int, default=None, help="SUMO worker processes (0 = in-process)")
+    p.add_argument("--seed", type=_seed, default=None, help="overrides the config's seed (default: its own, 0 in the "
+                   "presets)")
+    p.add_argument("--workers", type=_integer(0), default=None,
+                   help="SUMO worker processes (0 = in-process; default: the config's, 0 in the presets)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.set_defaults(func=_train)
 
@@ -262,9 +280,9 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
     b.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
     b.add_argument("--values", type=float, nargs="+", default=[0, 1 / 3, 2 / 3, 1, 4 / 3, 5 / 3, 2],
-                   help="values of c_k to sweep (>= 5)")
+                   help="values of c_k to sweep, at least 5 (default 0 1/3 2/3 1 4/3 5/3 2)")
     b.add_argument("--seeds", type=int, default=3, help="seeds per value, at least 3 (default 3)")
-    b.add_argument("--steps", type=int, default=3000, help="steps per run (default 3000)")
+    b.add_argument("--steps", type=_count, default=3000, help="steps per run (default 3000)")
     b.add_argument("--along", type=float, nargs=3, default=None, metavar=("D1", "D2", "D3"),
                    help="sweep c = value * (D1, D2, D3) instead of each axis (a ray through C)")
     b.add_argument("--others", type=float, default=0.0,
@@ -277,11 +295,11 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
     r.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
     r.add_argument("--characters", default="random", help="CSV vehicle_id,c1,c2,c3,v_target, or 'random'")
-    r.add_argument("--agents", type=int, default=None,
+    r.add_argument("--agents", type=_count, default=None,
                    help="learning agents with random characters (default: the paper's scene, 21; "
                         "not with a characters file)")
-    r.add_argument("--episodes", type=int, default=1, help="episodes to drive, each with new characters (default 1)")
-    r.add_argument("--steps", type=int, default=3000, help="steps of 0.1 s per episode (default 3000)")
+    r.add_argument("--episodes", type=_count, default=1, help="episodes to drive, each with new characters (default 1)")
+    r.add_argument("--steps", type=_count, default=3000, help="steps of 0.1 s per episode (default 3000)")
     r.add_argument("--noise", type=float, default=0.0,
                    help="std of Gaussian noise on the scaled observations (default 0)")
     r.add_argument("--seed", type=_seed, default=0, help="seed of placement, characters and noise (default 0)")
@@ -305,11 +323,11 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     a = sub.add_parser("accuracy", help="inference accuracy: contours, estimated vs true, table vs noise (Fig. 8)")
     a.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
     a.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
-    a.add_argument("--episodes", type=int, default=10, help="episodes with random characters (default 10)")
-    a.add_argument("--noise-episodes", type=int, default=None,
+    a.add_argument("--episodes", type=_count, default=10, help="episodes with random characters (default 10)")
+    a.add_argument("--noise-episodes", type=_count, default=None,
                    help=f"of those, how many enter the noise table (default {DEFAULT_NOISE_EPISODES}, "
                         "at most --episodes)")
-    a.add_argument("--steps", type=int, default=3000,
+    a.add_argument("--steps", type=_count, default=3000,
                    help="steps per episode (default 3000: the paper's N = 3000 samples per agent)")
     a.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.01, 0.05, 0.1, 0.2, 0.3],
                    help="observation-noise std levels, scaled units (default 0 0.01 0.05 0.1 0.2 0.3)")
@@ -339,7 +357,7 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
     ring = kinds.add_parser("ring", help="the paper's closed multi-lane ring")
     ring.add_argument("--lanes", type=int, default=3, help="lanes, 1..6 (default 3)")
     ring.add_argument("--length", type=float, default=300.0, help="circumference in m (default 300)")
-    ring.add_argument("--vehicles", type=int, default=21, help="vehicles in the shipped population (default 21)")
+    ring.add_argument("--vehicles", type=_count, default=21, help="vehicles in the shipped population (default 21)")
     ring.add_argument("--speed-limit", type=float, default=10.0, help="m/s (default 10)")
     ring.add_argument("--seed", type=_seed, default=0, help="seed of the shipped placement (default 0)")
     ring.add_argument("--out", required=True, help="output folder")
@@ -361,13 +379,13 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--scenario", default=None, help="scenario folder (default: the shipped ring)")
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     p.add_argument("--seed", type=_seed, default=0, help="seed of placement and characters (default 0)")
-    p.add_argument("--steps", type=int, default=3000, help="steps of 0.1 s (default 3000)")
+    p.add_argument("--steps", type=_count, default=3000, help="steps of 0.1 s (default 3000)")
     p.set_defaults(func=_demo)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser."""
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="character-rl",
         description="Learning drivers with characters c = (c1, c2, c3) in SUMO traffic: build scenarios, train one "
                     "multi-character TD3 policy, drive with it, and infer every vehicle's character from its "

@@ -67,9 +67,18 @@ def read_characters_file(path: str | Path, env: EnvConfig) -> tuple[list[str], n
     if missing:
         raise ValueError(f"characters: {path} lacks column(s) {missing}; needs {list(CHARACTER_FILE_COLUMNS)}")
     ids = df["vehicle_id"].fillna("").str.strip()
-    if df.empty or ids.duplicated().any() or (ids == "").any():
-        raise ValueError(f"characters: {path} needs one row per learning agent, with distinct, non-empty vehicle_id "
-                         "values")
+    if df.empty:
+        raise ValueError(f"characters: {path} has no rows; it needs one row per learning agent")
+    if (ids == "").any():
+        raise ValueError(f"characters: {path} row {int(np.argmax(ids == '')) + 2} has no vehicle_id")
+    if ids.duplicated().any():
+        raise ValueError(f"characters: vehicle_id {ids[ids.duplicated()].iloc[0]!r} appears more than once in {path}; "
+                         "each learning agent needs one row")
+    columns = list(CHARACTER_FILE_COLUMNS)
+    if (short := df[columns].isna().any(axis=1)).any():
+        row = int(np.argmax(short))
+        raise ValueError(f"characters: {path} row {row + 2} (vehicle {ids.iloc[row]!r}) has no value for "
+                         f"{[c for c in columns if pd.isna(df[c].iloc[row])]}; every row needs {columns}")
     if clash := [v for v in ids if v.startswith("bg_")]:
         raise ValueError(f"characters: vehicle_id {clash[0]!r}: names starting with 'bg_' are the SUMO background "
                          "vehicles'")
@@ -218,8 +227,11 @@ def read_any_trajectories(path: str | Path, net: str | Path | None = None, v_tar
     if given := [name for name, value in (("--net", net), ("--target-velocity", v_target_mps)) if value is not None]:
         raise ValueError(f"{'/'.join(given)}: only for SUMO FCD input (.xml, .xml.gz); {path} is a trajectory table, "
                          "which carries its own network facts and v_target_mps: leave them out")
-    from character_rl.inference.schema import check_step_length, read_trajectories
+    from character_rl.inference.schema import SUFFIXES, check_step_length, read_trajectories
 
+    if path.suffix.lower() not in SUFFIXES:
+        raise ValueError(f"trajectories: {path} must be a trajectory table ({', '.join(SUFFIXES)}) or SUMO FCD "
+                         f"output (.xml, .xml.gz); got suffix {path.suffix.lower() or 'none'!r}")
     df, meta = read_trajectories(path)
     if policy is not None:
         step = policy_env_config(policy).step_length_s

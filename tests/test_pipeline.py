@@ -317,8 +317,9 @@ def test_rollout_checks_its_output_path_before_driving(tmp_path: Path, capsys: p
     ("rows", "message"),
     [
         ("agent_0,1.0,0.5,0.5,3.5\nagent_1,1.0,0.5,0.5,3.5\n", None),
-        ("agent_0,1.0,0.5,0.5,3.5\nagent_0,1.0,0.5,0.5,3.5\n", "distinct, non-empty vehicle_id"),
-        (",1.0,0.5,0.5,3.5\n", "distinct, non-empty vehicle_id"),
+        ("agent_0,1.0,0.5,0.5,3.5\nagent_0,1.0,0.5,0.5,3.5\n", "vehicle_id 'agent_0' appears more than once"),
+        (",1.0,0.5,0.5,3.5\n", "row 2 has no vehicle_id"),
+        ("agent_0,1.0,0.5,0.5,3.5\na1,1,1\n", r"row 3 \(vehicle 'a1'\) has no value for \['c3', 'v_target'\]"),
         ("bg_0,1.0,0.5,0.5,3.5\n", "'bg_0': names starting with 'bg_'"),
         ("agent_0,abc,0.5,0.5,3.5\n", "column 'c1' of .* must hold numbers, got 'abc'"),
         ("agent_0,1.0,0.5,0.5,3.5\nagent_1,3.0,0.5,0.5,3.5\n", r"c1..c3 must lie in C.*; vehicle 'agent_1' has "
@@ -342,6 +343,9 @@ def test_an_empty_characters_file_and_a_demo_too_short_to_infer_are_named(tmp_pa
     (tmp_path / "empty.csv").write_text("")
     with pytest.raises(ValueError, match="characters: cannot read"):
         read_characters_file(tmp_path / "empty.csv", EnvConfig())
+    (tmp_path / "header.csv").write_text("vehicle_id,c1,c2,c3,v_target\n")
+    with pytest.raises(ValueError, match=r"header\.csv has no rows"):
+        read_characters_file(tmp_path / "header.csv", EnvConfig())
     with pytest.raises(ValueError, match=r"steps: the demo .* needs at least 50 steps, got 5"):
         run_demo(tmp_path / "demo", steps=5)
     assert not (tmp_path / "demo").exists()

@@ -13,7 +13,13 @@ import sumolib
 
 from character_rl.cli import main
 from character_rl.env.core import EnvConfig
-from character_rl.scenario.population import BackgroundGroup, Population, VehicleType, place_on_ring
+from character_rl.scenario.population import (
+    BackgroundGroup,
+    Population,
+    VehicleType,
+    check_ring_capacity,
+    place_on_ring,
+)
 from character_rl.scenario.ring import RingGeometry, RingSpec, build_ring
 from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 
@@ -80,6 +86,16 @@ def test_placement_has_no_overlaps_and_respects_lane_restrictions() -> None:
         assert np.all(gaps >= 7.5)
 
 
+def test_a_population_too_big_for_the_ring_or_for_its_lanes_is_named_before_placement() -> None:
+    with pytest.raises(ValueError, match=r"vehicles: .* holds at most 105 vehicles .* has 130 \(21 learning agents "
+                                         r"\+ 109 SUMO cars\)"):
+        check_ring_capacity(Population(background=(BackgroundGroup(count=109),)), 300.0, 3)
+    kept = Population(background=(BackgroundGroup(count=30, lanes=(0,)), BackgroundGroup(count=5, lanes=(0, 1))))
+    with pytest.raises(ValueError, match=r"background: 30 SUMO cars are kept to lanes \[0\], which hold at most 23"):
+        check_ring_capacity(kept, 200.0, 3)
+    check_ring_capacity(kept, 300.0, 3)  # 35 per lane: room for all
+
+
 def test_placement_is_seeded() -> None:
     pop = Population()
     a = place_on_ring(pop, 300.0, 3, np.random.default_rng(1))
@@ -92,7 +108,8 @@ BAD = [
     (["ring", "--lanes", "0"], "lanes"),
     (["ring", "--lanes", "7"], "lanes"),
     (["ring", "--length", "-5"], "length"),
-    (["ring", "--length", "50"], "length"),
+    (["ring", "--length", "50"], "vehicles"),
+    (["ring", "--vehicles", "1000"], "vehicles"),
     (["roundabout", "--arms", "9"], "arms"),
     (["roundabout", "--arms", "-1"], "arms"),
     (["roundabout", "--radius", "0"], "radius"),

@@ -22,6 +22,7 @@ from character_rl.rl.policy import Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
 from character_rl.rl.td3 import TD3Config
 from character_rl.rl.train import UNRECORDED, TrainConfig, Trainer, config_changes, reproduce_recipe, run_config
+from character_rl.scenario.population import BackgroundGroup
 
 
 def tiny_config(**changes: object) -> TrainConfig:
@@ -275,7 +276,11 @@ def test_a_failing_worker_process_is_one_clear_error_before_anything_is_written(
     config = tiny_config(workers=1, env=replace(tiny_config().env, scenario=str(tmp_path / "no_scenario")))
     with pytest.raises(ValueError, match=r"^worker 1: .*no_scenario"):
         Trainer(config, tmp_path / "run", progress=False)
-    assert not (tmp_path / "run" / "config.json").exists()
+    assert not (tmp_path / "run").exists()  # the run never started: no folder left behind
+    crowded = tiny_config(env=replace(tiny_config().env, background=(BackgroundGroup(40, lanes=(0,)),)))
+    with pytest.raises(ValueError, match=r"^background: 40 SUMO cars are kept to lanes \[0\], which hold at most 35"):
+        Trainer(crowded, tmp_path / "crowded", progress=False)
+    assert not (tmp_path / "crowded").exists()
 
 
 def test_a_resume_with_other_learner_options_or_buffer_names_each_before_starting(tmp_path: Path) -> None:

@@ -37,7 +37,14 @@ from character_rl.env.reward import RewardConfig
 from character_rl.env.safety import SafetyConfig
 from character_rl.paths import default_scenario
 from character_rl.scenario.files import read_scenario
-from character_rl.scenario.population import AGENT_VTYPE, AgentGroup, BackgroundGroup, Population, place_on_ring
+from character_rl.scenario.population import (
+    AGENT_VTYPE,
+    AgentGroup,
+    BackgroundGroup,
+    Population,
+    check_ring_capacity,
+    place_on_ring,
+)
 from character_rl.scenario.ring import RingGeometry, route_id
 from character_rl.sim.session import Backend, LaneTable, SumoSession
 
@@ -228,6 +235,7 @@ class RingTraffic:
         self.sensing_range_m = float(self.geometry.length_m if sensing is None else sensing)
         self.population = config.population()
         self.population.validate_lanes(self.n_lanes)
+        check_ring_capacity(self.population, self.geometry.length_m, self.n_lanes)
         self.agent_ids = [f"agent_{i}" for i in range(config.n_agents)]
         self.sim = SumoSession(self.scenario / files["net"], [self.scenario / files["routes"]],
                                seed=config.seed, step_length_s=config.step_length_s, gui=gui,

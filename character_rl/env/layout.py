@@ -116,6 +116,9 @@ def policy_input(
 ) -> np.ndarray:
     """The 18-number policy input ``[o, scaled c, v*/v_max]`` for a batch ([n, 14], [n, 3], [n]) as float32."""
     obs_scaled = np.atleast_2d(obs_scaled)
+    if obs_scaled.ndim != 2 or obs_scaled.shape[1] != OBS_DIM:
+        raise ValueError(f"obs_scaled: expected [n, {OBS_DIM}] scaled observations (an env's observations are "
+                         f"already the [n, {POLICY_INPUT_DIM}] policy input), got shape {obs_scaled.shape}")
     n = obs_scaled.shape[0]
     out = np.empty((n, POLICY_INPUT_DIM), dtype=np.float32)
     out[:, :OBS_DIM] = obs_scaled

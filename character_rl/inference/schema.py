@@ -328,5 +328,8 @@ def read_trajectories(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, Traje
         if not first.startswith(prefix):
             raise ValueError(f"{str(source)!r}: first line must start with {prefix!r}")
         meta = TrajectoryMeta.from_json(first[len(prefix) :])
-        df = pd.read_csv(source, skiprows=1, dtype={"vehicle_id": str} | dict.fromkeys(NEIGHBOUR_COLUMNS, str))
+        try:
+            df = pd.read_csv(source, skiprows=1, dtype={"vehicle_id": str} | dict.fromkeys(NEIGHBOUR_COLUMNS, str))
+        except pd.errors.ParserError as exc:  # e.g. a row with more fields than the header
+            raise ValueError(f"{str(source)!r}: not a readable CSV table: {exc}") from None
     return validate_trajectories(df, meta), meta

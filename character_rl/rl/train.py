@@ -273,6 +273,7 @@ class Trainer:
         """``worker_factory`` makes the ``config.workers`` collectors (default: SUMO processes); ``command``, the
         command line that started the run, goes into the policy's provenance (on resume: the first one's)."""
         self.config = config
+        made_out = not Path(out).exists()
         self.out = output_folder(out)
         self.progress = progress
         ckpt_path = self.out / CHECKPOINT
@@ -326,6 +327,8 @@ class Trainer:
                 self._restore(ckpt, states)
         except BaseException:
             self._close_collectors()
+            if made_out and not any(self.out.iterdir()):  # a run that never started leaves no folder behind
+                self.out.rmdir()
             raise
         _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
         self.metrics = MetricsLog(self.out / METRICS, self.env_step if resume else None)

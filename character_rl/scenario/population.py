@@ -169,15 +169,25 @@ def min_spacing_m(vtype: VehicleType) -> float:
 
 
 def check_ring_capacity(population: Population, ring_length_m: float, n_lanes: int) -> None:
-    """Raise ValueError when the vehicles cannot fit on the ring without overlapping."""
+    """Raise ValueError when the vehicles cannot fit on the ring without overlapping, in all or in the lanes
+    their groups are kept to."""
     spacing = max(min_spacing_m(t) for t in population.vtypes())
-    capacity = int(ring_length_m // spacing) * n_lanes
-    if population.n_vehicles > capacity:
+    per_lane = int(ring_length_m // spacing)
+    if population.n_vehicles > per_lane * n_lanes:
         raise ValueError(
-            f"length: a {ring_length_m:g} m ring with {n_lanes} lane(s) holds at most {capacity} vehicles "
-            f"({spacing:g} m each), but the population has {population.n_vehicles}; use a longer ring "
-            "or fewer vehicles"
+            f"vehicles: a {ring_length_m:g} m ring with {n_lanes} lane(s) holds at most {per_lane * n_lanes} "
+            f"vehicles ({spacing:g} m each), but the population has {population.n_vehicles} "
+            f"({population.n_agents} learning agents + {population.n_background} SUMO cars); use fewer vehicles "
+            "or a longer ring"
         )
+    for lanes in {tuple(g.lanes) for g in population.background if g.lanes}:
+        kept = sum(g.count for g in population.background if g.lanes and set(g.lanes) <= set(lanes))
+        if kept > per_lane * len(lanes):
+            raise ValueError(
+                f"background: {kept} SUMO cars are kept to lanes {list(lanes)}, which hold at most "
+                f"{per_lane * len(lanes)} on a {ring_length_m:g} m ring ({spacing:g} m each); use fewer cars "
+                "there or allow them more lanes"
+            )
 
 
 def _place_lane(rng: np.random.Generator, n: int, ring_length_m: float, spacing_m: float) -> np.ndarray:
