@@ -408,6 +408,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; bad input (a bad value, a missing or unreadable file) prints one line
     ``error: ...`` and returns 2."""
     args = build_parser().parse_args(argv)
+    name = args.command
     args.command = shlex.join(["character-rl", *(sys.argv[1:] if argv is None else argv)])
     try:
         with warnings.catch_warnings():  # restores the warnings machinery on the way out
@@ -417,7 +418,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
+        resumable = {"behaviour": "the finished runs are kept", "accuracy": "the finished episodes are kept"}
+        hint = f"; {resumable[name]}: run the same command again to go on" if name in resumable else ""
+        print(f"interrupted{hint}", file=sys.stderr)
         return 130
 
 

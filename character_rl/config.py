@@ -120,7 +120,7 @@ def preset_path(name: str) -> Path:
                          f"--config FILE")
     if not path.exists():
         known = sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
-        raise ValueError(f"preset: unknown preset {name!r}; known presets: {known}")
+        raise ValueError(f"preset: unknown preset {name!r}; known presets: {', '.join(known)}")
     return path
 
 

@@ -125,21 +125,26 @@ def record_recordings(policy: Policy, env: EnvConfig, spec: RolloutSpec,
         env = replace(env, n_agents=len(names))
     core = RingTraffic(env)
     recs: list[Recording] = []
+    bar = tqdm(total=spec.episodes * spec.steps, desc="rollout", unit="step", disable=not progress)
     try:
-        for e in tqdm(range(spec.episodes), desc="rollout", unit="episode", disable=not progress):
+        for e in range(spec.episodes):
+            bar.set_postfix(episode=f"{e + 1}/{spec.episodes}", refresh=False)
             rng = np.random.default_rng([spec.seed, e])
             if names is None:
                 chars = env.character_space.sample(rng, env.n_agents)
                 v_target = np.full(env.n_agents, env.v_target_mps)
             else:
                 chars, v_target = chars_fixed, v_fixed
-            rec = drive(env, policy.act, chars, v_target, int(rng.integers(2**31 - 1)), spec.steps, core=core)
+            rec = drive(env, policy.act, chars, v_target, int(rng.integers(2**31 - 1)), spec.steps, core=core,
+                        on_step=bar.update)
+            bar.update((e + 1) * spec.steps - bar.n)  # an episode every agent left early still counts whole
             if names is not None:
                 rename = dict(zip(core.agent_ids, names, strict=True))
                 rec.vehicle_ids = [rename.get(v, v) for v in rec.vehicle_ids]
             recs.append(rec)
         meta = trajectory_meta(env, core.sensing_range_m, core.n_lanes, str(core.scenario))
     finally:
+        bar.close()
         core.close()
     return recs, meta
 

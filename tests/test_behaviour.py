@@ -142,6 +142,26 @@ def test_a_sweep_with_the_other_weights_inside_c_gives_them_to_every_run(default
         sweep_jobs(env, config, (1.0, 1.0, 1.0))
 
 
+def test_the_axis_sweeps_drive_their_common_zero_character_once_per_seed(default_scenario: Path) -> None:
+    env = replace(EnvConfig(), n_agents=3)
+    config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0, 1, 2), steps=12, warmup_steps=2)
+    calls = 0
+
+    def act(x: np.ndarray) -> np.ndarray:
+        nonlocal calls
+        calls += 1
+        return np.tile([0.2, 0.0], (len(x), 1))
+
+    runs = run_jobs(act, env, config, sweep_jobs(env, config), progress=False)
+    assert len(runs) == 3 * 5 * 3 and calls == (3 * 5 * 3 - 2 * 3) * 12  # c = 0: once per seed, not per axis
+    def zero_rows(k: int) -> pd.DataFrame:
+        rows = runs[(runs["value"] == 0.0) & (runs["component"] == k)]
+        return rows.drop(columns="component").sort_values("seed").reset_index(drop=True)
+
+    for k in (2, 3):  # the rows of c = 0 in every axis's sweep are the one episode's
+        pd.testing.assert_frame_equal(zero_rows(k), zero_rows(1))
+
+
 def test_the_sweep_needs_five_distinct_values() -> None:
     with pytest.raises(ValueError, match=r"at least 5 distinct values of c_k, got \[0.0, 1.0\]"):
         BehaviourConfig(values=(0.0, 1.0, 1.0, 1.0, 1.0))

@@ -536,7 +536,8 @@ def plot_vs_truth(binned: pd.DataFrame, estimates: pd.DataFrame, space: Characte
         ax.grid(alpha=0.3)
     n_runs = estimates["episode"].nunique()
     noise = ", ".join(f"{v:g}" for v in sorted(pd.unique(estimates["noise_std"])))
-    fig.suptitle(f"Estimated vs true character, {len(estimates)} agents in {n_runs} episodes, "
+    episodes = f"{n_runs} episode{'' if n_runs == 1 else 's'}"
+    fig.suptitle(f"Estimated vs true character, {len(estimates)} agents in {episodes}, "
                  f"observation noise std {noise}")
     fig.tight_layout()
     save_figure(fig, path)

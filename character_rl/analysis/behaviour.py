@@ -81,19 +81,26 @@ def summarise_run(rec: Recording, sensing_range_m: float, warmup_steps: int) -> 
 def run_jobs(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[Job], progress: bool = True,
              log: JobLog | None = None) -> pd.DataFrame:
     """One row per job ``(labels, c [3], seed)``: the labels and the summary of one episode in which every
-    learning agent has the character c. Jobs already in ``log`` are taken from it, new ones added to it."""
+    learning agent has the character c. Jobs already in ``log`` are taken from it, new ones added to it; a job
+    with the character and seed of one driven before in this call (the axis sweeps' common c = 0) reuses its
+    episode, which would come out the same."""
     env = replace(env, episode_steps=config.steps)
     done = {} if log is None else log.done
     keys = [JobLog.key(labels, seed) for labels, _, seed in jobs]
     todo = [(key, job) for key, job in zip(keys, jobs, strict=True) if key not in done]
     if todo:
         core = RingTraffic(env)
+        summaries: dict[tuple[tuple[float, ...], int], dict[str, float]] = {}
         try:
             for key, (labels, c, seed) in tqdm(todo, desc="behaviour sweep", unit="run", disable=not progress,
                                                initial=len(jobs) - len(todo), total=len(jobs)):
-                chars = np.tile(c, (env.n_agents, 1))
-                rec = drive(env, act, chars, np.full(env.n_agents, env.v_target_mps), seed, config.steps, core=core)
-                row = {**labels, "seed": seed, **summarise_run(rec, core.sensing_range_m, config.warmup_steps)}
+                episode = (tuple(float(x) for x in c), seed)
+                if episode not in summaries:
+                    chars = np.tile(c, (env.n_agents, 1))
+                    rec = drive(env, act, chars, np.full(env.n_agents, env.v_target_mps), seed, config.steps,
+                                core=core)
+                    summaries[episode] = summarise_run(rec, core.sensing_range_m, config.warmup_steps)
+                row = {**labels, "seed": seed, **summaries[episode]}
                 done[key] = row
                 if log is not None:
                     log.add(key, row)
@@ -196,11 +203,12 @@ _PANELS = (("speed_mps", "mean speed (m/s)"), ("follower_gap_m", "gap to followe
 
 
 def _panel(ax: Any, runs: pd.DataFrame, metric: str, label: str, xlabel: str) -> None:
-    """Mean of ``metric`` over seeds against ``value``, with a band of two standard deviations."""
+    """Mean of ``metric`` over seeds against ``value``, with a band of two standard deviations (cut at 0: every
+    metric is >= 0)."""
     g = runs.groupby("value")[metric]
     mean, std = g.mean(), g.std().fillna(0.0)
     ax.plot(mean.index, mean.values, "o-", color="tab:blue")
-    ax.fill_between(mean.index, mean - 2 * std, mean + 2 * std, color="tab:blue", alpha=0.2)
+    ax.fill_between(mean.index, (mean - 2 * std).clip(lower=0.0), mean + 2 * std, color="tab:blue", alpha=0.2)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(label)
     ax.grid(alpha=0.3)

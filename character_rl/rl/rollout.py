@@ -36,10 +36,12 @@ class Recording:
 
 
 def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: np.ndarray, seed: int,
-          steps: int | None = None, core: RingTraffic | None = None) -> Recording:
+          steps: int | None = None, core: RingTraffic | None = None,
+          on_step: Callable[[int], object] | None = None) -> Recording:
     """Play one episode of ``steps`` (default: the config's T) with ``act`` for the agents; record everything.
 
-    Pass an open ``core`` to reuse its SUMO session (libsumo allows one per process).
+    Pass an open ``core`` to reuse its SUMO session (libsumo allows one per process); ``on_step(1)`` is called
+    after every step (e.g. a progress bar's ``update``).
     """
     steps = config.episode_steps if steps is None else steps
     own = core is None
@@ -68,6 +70,8 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
             now_neighbours = core.all_vehicle_neighbours()
             neighbours[t + 1, rows] = np.where(now_neighbours >= 0, rows[now_neighbours], -1)
             x = r.inputs[~r.crashed]
+            if on_step is not None:
+                on_step(1)
         is_agent = np.zeros(n_veh, dtype=bool)
         is_agent[agent_rows] = True
         chars = np.full((n_veh, 3), np.nan)
