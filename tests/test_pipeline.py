@@ -177,6 +177,22 @@ def test_a_non_numeric_fcd_value_names_the_file_the_vehicle_and_the_time(fcd_run
                                f"{value!r}; it must be a finite number")
 
 
+def test_an_fcd_jump_over_two_lanes_in_one_step_is_read_as_one_lane_with_a_warning(fcd_run: tuple[Path, Path],
+                                                                                 tmp_path: Path) -> None:
+    fcd, net = fcd_run
+    text = fcd.read_text()
+    steps = [m.start() for m in re.finditer("<timestep ", text)]
+    middle = text[steps[50]:steps[51]]
+    outer = re.search(r'lane="(e\d+)_0"', middle)
+    assert outer is not None
+    jumped = tmp_path / "jump.xml"  # one car on lane 0 seen on lane 2 for one step: +2, then -2
+    jumped.write_text(text[:steps[50]] + middle.replace(outer.group(0), f'lane="{outer.group(1)}_2"', 1)
+                      + text[steps[51]:])
+    with pytest.warns(UserWarning, match=r"2 step\(s\) of .*jump.xml change two or more lanes at once"):
+        df, _ = read_fcd(jumped, net)
+    assert df["lane_change_observed"].abs().max() == 1
+
+
 def _expect_error(capsys: pytest.CaptureFixture[str], argv: list[str], out: Path, needle: str) -> None:
     assert main(argv) == 2
     err = capsys.readouterr().err

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import gzip
 import math
+import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import replace
 from pathlib import Path
@@ -143,5 +144,8 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
                     dt_s=dt, neighbours=neighbours)
     df = recording_frame(rec, 0, meta)
     df["time_s"] = times[df["step"].to_numpy()]  # SUMO's simulation time, which need not start at 0
+    if jumps := int((df["lane_change_observed"].abs() > 1).sum()):
+        warnings.warn(f"fcd: {jumps} step(s) of {path} change two or more lanes at once; the policy changes one lane "
+                      "per step, so each is read as one lane change that way", stacklevel=2)
     df["lane_change_observed"] = df["lane_change_observed"].clip(-1, 1)
     return validate_trajectories(df, meta), meta
