@@ -75,9 +75,10 @@ def _train(args: argparse.Namespace) -> int:
     from character_rl.config import load_config
     from character_rl.rl.train import TrainConfig, Trainer, config_changes, run_config
 
-    own = args.resume and args.preset is None and args.config is None  # resume with the run's own config
-    config = run_config(args.out) if own else load_config(TrainConfig, preset=args.preset or "quick",
-                                                          file=args.config)
+    if args.resume and args.preset is None:  # the run's own config, with --config's keys over it if given
+        config = run_config(args.out, file=args.config)
+    else:
+        config = load_config(TrainConfig, preset=args.preset or "quick", file=args.config)
     overrides = {k: v for k, v in (("seed", args.seed), ("workers", args.workers)) if v is not None}
     if overrides:
         from dataclasses import replace
@@ -87,11 +88,15 @@ def _train(args: argparse.Namespace) -> int:
         print("resuming with changes against the run's config.json: "
               + ", ".join(f"{k} {was!r} -> {now!r}" for k, (was, now) in changes.items()))
     trainer = Trainer(config, args.out, resume=args.resume, command=args.command)
-    if trainer.env_step >= config.total_env_steps:
-        print(f"the run is complete at {trainer.env_step:,} env steps (total_env_steps); to train on, resume with "
-              "a --config that raises total_env_steps")
     try:
-        trainer.run()
+        if not trainer.finished:
+            trainer.run()
+        elif trainer.env_step >= config.total_env_steps:
+            print(f"the run is complete at {trainer.env_step:,} env steps (total_env_steps); to train on, resume "
+                  "with a --config that raises total_env_steps")
+        else:
+            print(f"the run reached its time limit (max_wall_minutes = {config.max_wall_minutes:g}); to train on, "
+                  "resume with a --config that raises max_wall_minutes")
     finally:
         trainer.close()
     print(f"run folder: {args.out}")
@@ -296,8 +301,8 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
     r.add_argument("--characters", default="random", help="CSV vehicle_id,c1,c2,c3,v_target, or 'random'")
     r.add_argument("--agents", type=_count, default=None,
-                   help="learning agents with random characters (default: the paper's scene, 21; "
-                        "not with a characters file)")
+                   help="learning agents with random characters (default 21, the paper's |E|, beside the policy's "
+                        "SUMO cars; not with a characters file)")
     r.add_argument("--episodes", type=_count, default=1, help="episodes to drive, each with new characters (default 1)")
     r.add_argument("--steps", type=_count, default=3000, help="steps of 0.1 s per episode (default 3000)")
     r.add_argument("--noise", type=float, default=0.0,

@@ -124,9 +124,12 @@ def preset_path(name: str) -> Path:
     return path
 
 
-def load_config(cls: type[T], preset: str | None = None, file: Path | str | None = None) -> T:
-    """A ``cls`` from a preset, overridden key by key by ``file`` (both TOML)."""
-    data: dict[str, Any] = read_toml(preset_path(preset)) if preset else {}
+def load_config(cls: type[T], preset: str | None = None, file: Path | str | None = None,
+                base: dict[str, Any] | None = None) -> T:
+    """A ``cls`` from a preset (TOML) or from ``base`` (a config as a dict), overridden key by key by ``file``."""
+    if preset and base is not None:
+        raise ValueError("preset: give a preset or a base config, not both")
+    data: dict[str, Any] = base if base is not None else (read_toml(preset_path(preset)) if preset else {})
     if file:
         data = _merge(data, read_toml(file))
     return from_dict(cls, data)

@@ -28,7 +28,7 @@ from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording, drive
 
 CHARACTER_FILE_COLUMNS = ("vehicle_id", "c1", "c2", "c3", "v_target")
-PAPER_AGENTS = 21  # learning agents in the paper's scene (|E| = 21): rollout's and the demo's default
+PAPER_AGENTS = 21  # the paper's |E| = 21, as learning agents beside the policy's SUMO cars (rollout, demo default)
 
 
 def load_policy(path: str | Path | None) -> Policy:

@@ -16,7 +16,7 @@ import torch
 from character_rl.cli import main
 from character_rl.config import load_config
 from character_rl.env.core import EnvConfig
-from character_rl.rl.collect import LocalWorker, ProcessWorker
+from character_rl.rl.collect import CHARACTER_STREAM, EpisodeRunner, LocalWorker, ProcessWorker, episode_seed
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
@@ -196,6 +196,13 @@ def test_existing_run_without_resume_is_refused(tmp_path: Path) -> None:
         trainer.close()
     with pytest.raises(ValueError, match="--resume"):
         Trainer(tiny_config(), tmp_path / "run", progress=False)
+    with pytest.raises(ValueError, match="--resume: no checkpoint in"):
+        Trainer(tiny_config(), tmp_path / "none", resume=True, progress=False)
+    assert not (tmp_path / "none").exists()
+    stale = tmp_path / "run" / ".checkpoint.pt.x1y2.tmp"  # left by a checkpoint write a hard kill cut short
+    stale.write_bytes(b"partial")
+    Trainer(tiny_config(total_env_steps=40), tmp_path / "run", resume=True, progress=False).close()
+    assert not stale.exists() and (tmp_path / "run" / "checkpoint.pt").exists()
 
 
 def test_presets_load_and_paper_preset_has_appendix_values() -> None:
@@ -367,9 +374,18 @@ def test_resume_uses_the_runs_own_config_and_names_every_change(tmp_path: Path,
     changed = replace(config, total_env_steps=80, env=replace(config.env, n_agents=4))
     assert config_changes(run, changed) == {"env.n_agents": (6, 4), "total_env_steps": (40, 80)}
     # the CLI without --preset/--config takes the run's own config: nothing changes, nothing left to do
+    files = {name: (run / name).read_bytes() for name in ("checkpoint.pt", "policy.pt", "provenance.json")}
     assert main(["train", "--out", str(run), "--resume"]) == 0
     printed = capsys.readouterr().out
     assert "resuming with changes" not in printed and "the run is complete at 40 env steps" in printed
+    assert all((run / name).read_bytes() == data for name, data in files.items())  # a complete run is left as is
+    # --config over the run's own config (not over the quick preset): only its keys change
+    more = tmp_path / "more.toml"
+    more.write_text("total_env_steps = 80\n")
+    assert main(["train", "--out", str(run), "--resume", "--config", str(more)]) == 0
+    printed = capsys.readouterr().out
+    assert "resuming with changes against the run's config.json: total_env_steps 40 -> 80" in printed
+    assert run_config(run) == replace(config, total_env_steps=80) and "trained 80 env steps" in printed
     # the quick preset differs from this tiny run: every difference is named before the checkpoint refuses it
     assert main(["train", "--out", str(run), "--resume", "--preset", "quick"]) == 2
     captured = capsys.readouterr()
@@ -468,3 +484,17 @@ def test_a_preset_outside_a_source_checkout_says_where_presets_live(tmp_path: Pa
     monkeypatch.setattr("character_rl.config.PRESET_DIR", tmp_path / "site-packages" / "runners" / "configs")
     with pytest.raises(ValueError, match=r"^preset: the presets live in runners/configs/ .* --config FILE$"):
         preset_path("quick")
+
+
+def test_an_episodes_characters_come_from_their_own_stream_not_the_placements() -> None:
+    env = EnvConfig(n_agents=6, episode_steps=5)
+    runner = EpisodeRunner(env, seed=3, worker=1)
+    try:
+        runner.start_episode()
+        seed = episode_seed(3, 1, 0)
+        own = env.character_space.sample(np.random.default_rng([seed, CHARACTER_STREAM]), 6)
+        placements = env.character_space.sample(np.random.default_rng(seed), 6)  # what RingTraffic.reset draws from
+        np.testing.assert_array_equal(runner.core.characters, own)
+        assert not np.allclose(runner.core.characters, placements)
+    finally:
+        runner.core.close()

@@ -33,7 +33,7 @@ TRUTH_COLUMNS: tuple[str, ...] = (
     *(f"true_{c}" for c in CHARACTER_COLUMNS),
     *(f"abs_err_{c}" for c in CHARACTER_COLUMNS),
 )
-_SUMMARY_ROWS = 21  # the paper's scene of 21 vehicles (the demo's 21 agents), all on one screen
+_SUMMARY_ROWS = 21  # the demo's 21 agents (the paper's |E| = 21), all on one screen
 
 
 def _check_lengths(result: EstimateResult, vehicle_ids: Sequence[str], truth: np.ndarray | None) -> None:

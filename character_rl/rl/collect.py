@@ -26,6 +26,8 @@ from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM, REWARD_TERM_NAMES
 from character_rl.rl.rollout import ActFn
 
+CHARACTER_STREAM = 1  # tags the characters' random stream of an episode, apart from its placement's
+
 
 def episode_seed(run_seed: int, worker: int, episode: int) -> int:
     """The SUMO/placement seed of one episode, derived from the run seed."""
@@ -114,7 +116,7 @@ class EpisodeRunner:
     def start_episode(self) -> None:
         """Reset SUMO with this episode's seed and draw every agent's character from C."""
         seed = episode_seed(self.seed, self.worker, self.episode)
-        rng = np.random.default_rng(seed)
+        rng = np.random.default_rng([seed, CHARACTER_STREAM])  # not the placement's own stream (RingTraffic.reset)
         n = self.config.n_agents
         chars = self.config.character_space.sample(rng, n)
         self.core.reset(seed, chars, np.full(n, self.config.v_target_mps))

@@ -16,8 +16,8 @@ Two ways through a StackedMLP:
   every activation and gradient written into buffers of a :class:`Trace` that are reused from one update
   to the next, each layer input carrying a first column of ones so that a layer is a single ``bmm`` with
   its bias included. On a CPU the small-network update is bound by memory traffic and per-op
-  overhead rather than arithmetic; with it the TD3 update runs about 3x faster than a textbook autograd one
-  (``benchmarks/train_step.py``). Tests pin it to autograd.
+  overhead rather than arithmetic; with it the TD3 update runs 1.9-3.3x as fast as a textbook autograd one
+  (``benchmarks/train_step.py``, by machine and day; ``docs/results.md``). Tests pin it to autograd.
 """
 
 from __future__ import annotations

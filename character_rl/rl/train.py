@@ -1,19 +1,18 @@
 """The training command: multi-character TD3 against SUMO traffic, with progress, metrics, checkpoints, resume.
 
-A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` (one row per episode; the same
-scalars in ``tensorboard/`` when TensorBoard is installed: ``tensorboard --logdir runs``),
-``checkpoint.pt`` (learner, optimiser, replay buffer, counters, the actor's weight average if one is kept;
-written atomically), ``training_curve.png`` (metrics.csv's return, R1, R2 and lane-change requests against
-env steps, drawn when the run ends or stops), and at the end ``policy.pt`` + ``provenance.json``. Checkpoints
-are taken at the first episode boundary after every ``checkpoint_every`` env steps, at the end, and on
-SIGINT/SIGTERM. A resumed run continues from the last checkpoint; when that checkpoint sits on an episode
+A run folder holds ``config.json`` (the resolved config), ``metrics.csv`` (one row per episode; the same scalars in
+``tensorboard/`` when TensorBoard is installed: ``tensorboard --logdir runs``), ``checkpoint.pt`` (learner,
+optimiser, replay buffer, counters, the actor's weight average if one is kept; written atomically),
+``training_curve.png`` (metrics.csv's return, R1, R2 and lane-change requests against env steps, drawn when the run
+ends or stops), and at the end ``policy.pt`` + ``provenance.json``. Checkpoints are taken after every
+``checkpoint_every`` env steps (in-process at the next episode boundary; with workers, whose episodes need not end
+together, at the next round, so a run resumed after a hard kill starts each worker's next episode), at the end, and
+on SIGINT/SIGTERM. A resumed run continues from the last checkpoint; when that checkpoint sits on an episode
 boundary the resumed run is bit-identical to an uninterrupted one. So the first SIGINT/SIGTERM lets the running
-episode finish and stops there; a second one stops at once, and that episode's transitions are kept but it is
-not played to its end on resume. With workers the stop waits until every worker is between episodes, which they
-reach together when ``worker_chunk_steps`` divides ``episode_steps`` (the presets: 50 into 1000 and 3000) and
-no episode ends early (every agent crashed); else it comes after one episode length and cuts the workers'
-running episodes.
-"""
+episode finish and stops there; a second one stops at once, and that episode's transitions are kept but it is not
+played to its end on resume. With workers the stop waits until every worker is between episodes, which they reach
+together when ``worker_chunk_steps`` divides ``episode_steps`` (the presets: 50 into 1000 and 3000) and no episode
+ends early (every agent crashed); else it comes after one episode length and cuts the workers' running episodes."""
 
 from __future__ import annotations
 
@@ -39,7 +38,7 @@ from tqdm import tqdm
 
 from character_rl.analysis.training_curve import plot_training_curve
 from character_rl.atomic import atomic_output
-from character_rl.config import from_dict, to_dict
+from character_rl.config import load_config, to_dict
 from character_rl.env.core import EnvConfig
 from character_rl.paths import REPO_DIR, output_folder
 from character_rl.rl.collect import (
@@ -118,15 +117,17 @@ def _flat(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def run_config(out: str | os.PathLike[str]) -> TrainConfig:
-    """The config the run in ``out`` last ran with (its ``config.json``)."""
+def run_config(out: str | os.PathLike[str], file: str | os.PathLike[str] | None = None) -> TrainConfig:
+    """The config the run in ``out`` last ran with (its ``config.json``), overridden key by key by the TOML
+    ``file`` when given."""
     path = Path(out) / "config.json"
     if not path.exists():
         raise ValueError(f"--resume: no config.json in {out}")
     try:
-        return from_dict(TrainConfig, json.loads(path.read_text(encoding="utf-8")))
+        data = json.loads(path.read_text(encoding="utf-8"))
     except json.JSONDecodeError as err:
         raise ValueError(f"--resume: {path} is not valid JSON ({err})") from None
+    return load_config(TrainConfig, file=file, base=data)
 
 
 def config_changes(out: str | os.PathLike[str], config: TrainConfig) -> dict[str, tuple[Any, Any]]:
@@ -153,15 +154,22 @@ def _git(*args: str) -> str | None:
     return out.stdout if out.returncode == 0 else None
 
 
+def _own_repository() -> bool:
+    """Whether the package's folder is the top of a git repository (not an install inside someone else's)."""
+    top = (_git("rev-parse", "--show-toplevel") or "").strip()
+    return bool(top) and Path(top).resolve() == Path(REPO_DIR).resolve()
+
+
 def git_commit() -> str:
     """The repository's current commit, or ``NO_GIT``."""
-    return (_git("rev-parse", "HEAD") or "").strip() or NO_GIT
+    return ((_git("rev-parse", "HEAD") or "").strip() or NO_GIT) if _own_repository() else NO_GIT
 
 
 def git_tree_clean() -> bool:
     """Whether the package, the configs and pyproject.toml are as committed, with no untracked file among them
     (False too when git cannot tell)."""
-    return _git("status", "--porcelain", "--", "character_rl", "runners", "pyproject.toml") == ""
+    status = _git("status", "--porcelain", "--", "character_rl", "runners", "pyproject.toml")
+    return _own_repository() and status == ""
 
 
 UNRECORDED = "unrecorded"  # the commit of a run part that a checkpoint from before segment records ran
@@ -209,7 +217,9 @@ def _read_checkpoint(path: Path) -> dict[str, Any]:
 class MetricsLog:
     """metrics.csv, one row per episode, and the same numbers as TensorBoard scalars (``tensorboard/`` beside
     it, x = env step) when TensorBoard is installed; on resume, rows and events past the checkpoint (and a row
-    left unfinished) are dropped. Rows are appended as episodes end, not written atomically: a log."""
+    left unfinished) are dropped. Rows are appended as episodes end, not written atomically: a log. Its
+    ``episode`` counts the episodes of the collector that played it (with workers, each worker counts its own);
+    the ``*_rate`` columns are per agent-step (``lane_refused_rate``: refused requests per agent-step)."""
 
     def __init__(self, path: Path, keep_until_step: int | None) -> None:
         self.path = path
@@ -274,13 +284,15 @@ class Trainer:
         command line that started the run, goes into the policy's provenance (on resume: the first one's)."""
         self.config = config
         made_out = not Path(out).exists()
+        ckpt_path = Path(out) / CHECKPOINT
+        if resume and not ckpt_path.exists():
+            raise ValueError(f"--resume: no checkpoint in {out}")
         self.out = output_folder(out)
         self.progress = progress
-        ckpt_path = self.out / CHECKPOINT
-        if resume and not ckpt_path.exists():
-            raise ValueError(f"--resume: no checkpoint in {self.out}")
         if not resume and ckpt_path.exists():
             raise ValueError(f"out: {self.out} already holds a run; pass --resume to continue it, or another --out")
+        for stale in self.out.glob(f".{CHECKPOINT}.*.tmp"):  # a checkpoint write cut short by a hard kill
+            stale.unlink()
         torch.set_num_threads(config.torch_threads)
         torch.manual_seed(config.seed)
         self.td3 = TD3(config.td3, config.env.character_space, seed=config.seed)
@@ -297,6 +309,7 @@ class Trainer:
         self._signals = 0  # SIGINT/SIGTERM received: 1 = stop at the episode's end, 2 = stop now
         self._announced = False
         self.stop_signal: int | None = None  # the last signal received, if any
+        self._checkpointed_at = -1  # the env step of the last checkpoint this process wrote
         # the code (as this process starts, whatever is committed meanwhile) and config of each process that runs
         # a part of this run: the first, then each resume
         self._segments = [{"commit": git_commit(), "clean": git_tree_clean(), "config": to_dict(config)}]
@@ -330,7 +343,8 @@ class Trainer:
             if made_out and not any(self.out.iterdir()):  # a run that never started leaves no folder behind
                 self.out.rmdir()
             raise
-        _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
+        if not (resume and self.finished):  # a complete run keeps the config it ran with
+            _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
         self.metrics = MetricsLog(self.out / METRICS, self.env_step if resume else None)
 
     def _restore(self, ckpt: dict[str, Any], worker_states: list[dict[str, Any]]) -> None:
@@ -421,6 +435,7 @@ class Trainer:
             "average_actor_from": self.config.average_actor_from,
             "worker_states": [w.state() for w in self.workers], "command": self.command, "segments": self._segments,
         }, self.out / CHECKPOINT)
+        self._checkpointed_at = self.env_step
 
     def _handle_signal(self, signum: int, frame: FrameType | None) -> None:
         """Only flags (the loop reports them): a signal may arrive while the progress bar is being written."""
@@ -466,7 +481,8 @@ class Trainer:
                                file=sys.stderr)
                 if self._stop_from is not None and (tr.at_episode_boundary or self._stop_due):
                     break
-            self.checkpoint()
+            if self._checkpointed_at != self.env_step:  # not written again when the periodic one just was
+                self.checkpoint()
         finally:
             bar.close()
             for s, handler in old.items():
