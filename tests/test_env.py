@@ -145,16 +145,48 @@ def test_human_render_without_display_says_so(monkeypatch: pytest.MonkeyPatch) -
 
 def test_stable_baselines3_td3_trains_on_the_gymnasium_env() -> None:
     sb3 = pytest.importorskip("stable_baselines3")
-    env = RoundaboutEnv(episode_steps=500)
+    env = RoundaboutEnv(episode_steps=100)
     try:
-        model = sb3.TD3("MlpPolicy", env, learning_starts=200, batch_size=64, seed=0,
+        model = sb3.TD3("MlpPolicy", env, learning_starts=100, batch_size=64, seed=0,
                         policy_kwargs={"net_arch": [32, 32]}, verbose=0)
-        model.learn(total_timesteps=2000)
-        assert model.num_timesteps == 2000
+        model.learn(total_timesteps=300)
+        assert model.num_timesteps == 300
+        buffer = model.replay_buffer
+        # three episodes of exactly T = 100 steps, each ended by the time limit (truncated), none terminated
+        assert buffer.dones[:300].sum() == buffer.timeouts[:300].sum() == 3
+        assert np.flatnonzero(buffer.timeouts[:300, 0]).tolist() == [99, 199, 299]
+        assert np.ptp(buffer.rewards[:300]) > 0  # rewards that vary with the driving
         action, _ = model.predict(env.reset(seed=1)[0], deterministic=True)
         assert action.shape == (2,)
     finally:
         env.close()
+
+
+def test_episodes_truncate_at_exactly_t_steps_and_the_gym_reward_is_the_characters() -> None:
+    env = RoundaboutParallelEnv(episode_steps=5)
+    try:
+        env.reset(seed=0)
+        for t in range(1, 6):
+            actions = {a: np.zeros(2, dtype=np.float32) for a in env.agents}
+            _, _, terminations, truncations, _ = env.step(actions)
+            assert len(truncations) == 21 and all(truncations.values()) == (t == 5) and not any(terminations.values())
+        assert env.agents == []
+    finally:
+        env.close()
+    ego = RoundaboutEnv(episode_steps=5)
+    try:
+        _, info = ego.reset(seed=0, options={"character": [1.5, 0.5, 1.0]})
+        assert info["character"] == [1.5, 0.5, 1.0]
+        c = np.array([1.5, 0.5, 1.0])
+        ends = []
+        for _ in range(5):
+            _, reward, terminated, truncated, info = ego.step(np.array([0.5, 0.9], dtype=np.float32))
+            terms = info["reward_terms"]
+            assert reward == pytest.approx(c @ [terms["R1"], terms["R2"], terms["R3"]] + terms["r_fail"])
+            ends.append((terminated, truncated))
+        assert ends == [(False, False)] * 4 + [(False, True)]
+    finally:
+        ego.close()
 
 
 def _two_agent_result(clipped: bool = False) -> StepResult:

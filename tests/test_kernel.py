@@ -189,7 +189,8 @@ def _outcome(*args: np.ndarray | float) -> tuple[np.ndarray, ...]:
 def test_outcome_equals_the_reference_rewards_and_scaled_observations(seed: int) -> None:
     (position, lane, speed, length), ring_m, n_lanes, sensing_m = _ring_case(seed)
     rng = np.random.default_rng(2000 + seed)
-    reward = RewardConfig(s0_m=float(rng.uniform(0.0, 4.0)), r3_scale=float(rng.uniform(0.0, 200.0)))
+    reward = RewardConfig(s0_m=float(rng.uniform(0.0, 4.0)), r3_scale=float(rng.uniform(0.0, 200.0)),
+                          a_min_mps2=-float(rng.uniform(0.5, 3.0)), a_max_mps2=float(rng.uniform(0.5, 3.0)))
     obs_before = ring_observations(position, lane, speed, length, ring_m, n_lanes, sensing_m)
     moved = np.clip(lane + rng.integers(-1, 2, len(lane)), 0, n_lanes - 1)
     obs_all = ring_observations(position + rng.uniform(0.0, 1.5, len(lane)), moved,

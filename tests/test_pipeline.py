@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import gzip
 import re
 from dataclasses import asdict, replace
@@ -18,6 +19,7 @@ from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.env.safety import SafetyConfig
 from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD
+from character_rl.inference.export import accuracy_percent
 from character_rl.inference.fcd import read_fcd
 from character_rl.inference.schema import NEIGHBOUR_COLUMNS, read_trajectories, write_trajectories
 from character_rl.inference.smoothing import SmootherConfig
@@ -355,6 +357,14 @@ def test_a_characters_file_is_checked_before_driving(tmp_path: Path, rows: str, 
             read_characters_file(path, env)
 
 
+def test_the_demo_recovers_the_21_agents_characters_with_the_shipped_policy(tmp_path: Path) -> None:
+    table = pd.read_csv(run_demo(tmp_path / "demo", steps=400))
+    assert len(table) == 21 and set(table["vehicle_id"]) == {f"agent_{i}" for i in range(21)}
+    assert (tmp_path / "demo" / "trajectories.parquet").exists()
+    estimates, truth = table[["c1", "c2", "c3"]].to_numpy(), table[["true_c1", "true_c2", "true_c3"]].to_numpy()
+    assert accuracy_percent(estimates, truth, CharacterSpace()) > 90.0  # 96.7 % when written
+
+
 def test_an_empty_characters_file_and_a_demo_too_short_to_infer_are_named(tmp_path: Path) -> None:
     (tmp_path / "empty.csv").write_text("")
     with pytest.raises(ValueError, match="characters: cannot read"):
@@ -417,15 +427,35 @@ def test_an_output_folder_that_is_a_file_is_one_clear_error(command: str, tmp_pa
 
 
 def test_the_behaviour_command_writes_its_figure_and_says_how_many_trends_hold(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
+    import character_rl.analysis.behaviour as behaviour
+    import character_rl.pipeline as pipeline
+
+    # the command as it is, on a small scene: 4 agents (no SUMO cars), 5 steps of warm-up
+    small_env = pipeline.policy_env_config
+    monkeypatch.setattr(pipeline, "policy_env_config",
+                        lambda *a, **k: replace(small_env(*a, **k), n_agents=4, background=()))
+    monkeypatch.setattr(behaviour, "BehaviourConfig", functools.partial(behaviour.BehaviourConfig, warmup_steps=5))
     out = tmp_path / "b"
-    assert main(["behaviour", "--values", "0", "0.5", "1", "1.5", "2", "--steps", "310", "--others", "0.5",
+    assert main(["behaviour", "--values", "0", "0.5", "1", "1.5", "2", "--steps", "40", "--others", "0.5",
                  "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert re.search(r"^[0-3] of 3 trends hold \(Spearman \|rho\| >= 0.9, the paper's sign; the other two weights "
-                     r"at 0.5\)$", printed, flags=re.M), printed
+    held = re.search(r"^([0-3]) of 3 trends hold \(Spearman \|rho\| >= 0.9, the paper's sign; the other two "
+                     r"weights at 0.5\)$", printed, flags=re.M)
+    assert held is not None, printed
+    table = pd.read_csv(out / "behaviour_trends.csv")
+    assert int(held.group(1)) == int(table["holds"].sum()) and len(table) == 3  # the line tells the table's count
     runs = pd.read_csv(out / "behaviour_runs.csv")
-    assert len(runs) == 3 * 5 * 3 and len(pd.read_csv(out / "behaviour_trends.csv")) == 3
+    assert len(runs) == 3 * 5 * 3 and set(runs["seed"]) == {0, 1, 2}
+    for _, trend in table.iterrows():  # each verdict is the sweep means' Spearman rho against the paper's sign
+        means = runs[runs["component"] == trend["component"]].groupby("value")[trend["metric"]
+                    if trend["metric"] != "speed_error_mps" else "speed_mps"].mean()
+        if trend["metric"] == "speed_error_mps":
+            means = (means - 3.5).abs()
+        rho = means.rank().corr(pd.Series(means.index, index=means.index).rank())
+        assert trend["spearman_rho"] == pytest.approx(rho, nan_ok=True)  # NaN: a metric without spread
+        # (5 points: one pair out of order gives exactly 0.9, up to rounding)
+        assert trend["holds"] == (abs(rho) >= 0.9 - 1e-9 and np.sign(rho) == trend["expected_sign"])
     assert (out / "behaviour.png").stat().st_size > 10_000 and not (out / ".behaviour_progress.jsonl").exists()
 
 

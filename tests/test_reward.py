@@ -39,6 +39,13 @@ def test_follower_safety_term_hand_computed() -> None:
     np.testing.assert_allclose(r2, [0.0, 0.0, -3.0, -5.0])
 
 
+def test_the_braking_term_of_s_star_takes_the_root_of_the_acceleration_bounds_product() -> None:
+    # a in [-2, 2]: sqrt(|a_min a_max|) = 2, so s* = 2 + 4 * (1 + 2 / (2 * 2)) = 8 m and at a 4 m gap 1 - 4 = -3
+    # (without the root, 2 |a_min a_max| = 8: s* = 7 m and R2 = -2.06)
+    wide = RewardConfig(a_min_mps2=-2.0, a_max_mps2=2.0)
+    np.testing.assert_allclose(follower_safety_term(np.array([4.0, 8.0]), 4.0, 2.0, wide), [-3.0, 0.0])
+
+
 def test_slower_follower_needs_only_the_minimum_gap() -> None:
     # Follower at 2 m/s falling back at 4 m/s: the headway term 2*(1 - 2) < 0 is dropped, s* = s0 = 2 m.
     np.testing.assert_allclose(follower_safety_term(np.array([1.0, 2.0]), 2.0, -4.0, CONFIG), [-3.0, 0.0])

@@ -395,7 +395,9 @@ def test_resume_uses_the_runs_own_config_and_names_every_change(tmp_path: Path,
     assert "resuming with changes" in captured.out and "env.n_agents 6 -> 12" in captured.out, captured.out
 
 
-def test_the_command_line_goes_into_the_provenance(tmp_path: Path) -> None:
+def test_the_command_line_goes_into_the_provenance(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "c0ffee")  # also without a git checkout
+    monkeypatch.setattr("character_rl.rl.train.git_tree_clean", lambda: True)
     config = tmp_path / "tiny.toml"
     config.write_text("total_env_steps = 40\nlearning_starts = 64\nbuffer_capacity = 5000\n"
                       "[env]\nn_agents = 6\nepisode_steps = 40\n[td3]\nbatch_size = 32\nhidden = [16, 16]\n")
@@ -405,8 +407,8 @@ def test_the_command_line_goes_into_the_provenance(tmp_path: Path) -> None:
     assert provenance["command"] == f"character-rl train --config {config} --out {tmp_path / 'run'} --seed 2"
     assert provenance["seed"] == 2 and "torch thread(s)" in provenance["trained_on"]
     assert provenance["cpu_capability"] == torch.backends.cpu.get_cpu_capability()  # e.g. AVX2, AVX512
-    assert provenance["reproduce"].endswith(f"make install && .venv/bin/{provenance['command']}") or (
-        "uncommitted changes" in provenance["reproduce"])  # as the checkout the tests run in is
+    assert provenance["reproduce"].startswith("git checkout c0ffee")
+    assert provenance["reproduce"].endswith(f"make install && .venv/bin/{provenance['command']}")
 
 
 def test_the_reproduce_recipe_names_a_commit_only_when_it_holds_the_code() -> None:
@@ -512,3 +514,25 @@ def test_an_install_inside_another_git_repository_records_no_commit(tmp_path: Pa
     if (REPO_DIR / ".git").exists():  # a checkout is its own repository
         monkeypatch.setattr("character_rl.rl.train.REPO_DIR", REPO_DIR)
         assert len(train_module.git_commit()) == 40
+
+
+def test_collected_transitions_chain_and_the_time_limit_is_no_terminal() -> None:
+    runner = EpisodeRunner(EnvConfig(n_agents=6, episode_steps=40), seed=3)
+    rng = np.random.default_rng(0)
+    try:
+        tr = runner.run(lambda x: rng.uniform(-1, 1, (len(x), 2)), 40)
+    finally:
+        runner.close()
+    assert tr.obs.shape == (40 * 6, 18) and len(tr.episodes) == 1 and tr.at_episode_boundary
+    assert tr.done.sum() == 0  # truncated at T, not terminated: the critic bootstraps through it (TD3's time limit)
+    np.testing.assert_array_equal(tr.next_obs[:-6], tr.obs[6:])  # step t's next observation is step t+1's
+
+
+def test_a_trainer_gives_back_torchs_thread_count(tmp_path: Path) -> None:
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        Trainer(tiny_config(total_env_steps=40), tmp_path / "run", progress=False).close()  # trains on 1 thread
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

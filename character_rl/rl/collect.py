@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from character_rl.env.core import EnvConfig, RingTraffic
-from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM, REWARD_TERM_NAMES
+from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM, REWARD_TERM_NAMES
 from character_rl.rl.rollout import ActFn
 
 CHARACTER_STREAM = 1  # tags the characters' random stream of an episode, apart from its placement's
@@ -139,7 +139,7 @@ class EpisodeRunner:
         return self.episode + (0 if self.at_episode_boundary else 1)
 
     def run(self, act: ActFn, n_steps: int) -> Transitions:
-        """Play ``n_steps`` env steps with ``act`` (inputs [n, 18] -> proto-actions [n, 2])."""
+        """Play ``n_steps`` (>= 1) env steps with ``act`` (inputs [n, 18] -> proto-actions [n, 2])."""
         parts: list[tuple[np.ndarray, ...]] = []
         finished: list[dict[str, float]] = []
         for _ in range(n_steps):
@@ -157,11 +157,6 @@ class EpisodeRunner:
                 finished.append(self._stats.summary(self.episode, self.core.step_count, self.config.n_agents))
                 self.episode += 1
                 self._in_episode = False
-        if not parts:
-            empty = np.zeros((0, POLICY_INPUT_DIM), np.float32)
-            return Transitions(empty, np.zeros((0, ACTION_DIM), np.float32),
-                               np.zeros((0, N_REWARD_TERMS), np.float32), empty, np.zeros(0, np.float32), finished,
-                               self.at_episode_boundary)
         cols = list(zip(*parts, strict=True))
         return Transitions(*(np.concatenate(c) for c in cols), episodes=finished,
                            at_episode_boundary=self.at_episode_boundary)

@@ -293,7 +293,6 @@ class Trainer:
             raise ValueError(f"out: {self.out} already holds a run; pass --resume to continue it, or another --out")
         for stale in self.out.glob(f".{CHECKPOINT}.*.tmp"):  # a checkpoint write cut short by a hard kill
             stale.unlink()
-        torch.set_num_threads(config.torch_threads)
         torch.manual_seed(config.seed)
         self.td3 = TD3(config.td3, config.env.character_space, seed=config.seed)
         self.rng = np.random.default_rng([config.seed, 99])  # 99: the in-process collector's stream tag
@@ -325,6 +324,8 @@ class Trainer:
         # The simulation before the buffer: a scenario SUMO refuses fails before hundreds of MiB are taken.
         self.runner: EpisodeRunner | None = None
         self.workers: list[Worker] = []
+        self._threads_before = torch.get_num_threads()  # given back by close()
+        torch.set_num_threads(config.torch_threads)
         try:
             if config.workers == 0:
                 self.runner = EpisodeRunner(config.env, config.seed)
@@ -340,6 +341,7 @@ class Trainer:
                 self._restore(ckpt, states)
         except BaseException:
             self._close_collectors()
+            torch.set_num_threads(self._threads_before)
             if made_out and not any(self.out.iterdir()):  # a run that never started leaves no folder behind
                 self.out.rmdir()
             raise
@@ -553,9 +555,10 @@ class Trainer:
         return {k: float(np.mean([float(r[k]) for r in tail])) for k in keys if tail and k in tail[0]}
 
     def close(self) -> None:
-        """Stop the simulations and flush the metrics."""
+        """Stop the simulations, flush the metrics and give back torch's thread count."""
         self._close_collectors()
         self.metrics.close()
+        torch.set_num_threads(self._threads_before)
 
     def _close_collectors(self) -> None:
         if self.runner is not None:

@@ -86,7 +86,8 @@ AGENT_VTYPE = VehicleType(id="agent", car_follow_model="Krauss", color="1,0.2,0.
 the safety layer (`character_rl.env.safety`)."""
 
 BACKGROUND_VTYPE = VehicleType(id="background", accel_mps2=1.5, sigma=0.2, color="0.6,0.6,0.6")
-"""Default SUMO-driven background vehicle: IDM, mild driver imperfection."""
+"""Default SUMO-driven background vehicle: IDM. (SUMO's IDM has no driver imperfection, sigma being Krauss's, so
+with speed_dev 0 the background drives deterministically: an episode's randomness is its placement.)"""
 
 
 @dataclass(frozen=True)
