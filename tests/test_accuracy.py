@@ -231,6 +231,10 @@ def test_run_tables_have_their_columns_and_rows(tiny_run: tuple[dict[str, Any], 
     assert len(pd.read_csv(out / FILES["contours"])) == 3 * TINY.contour_grid**2
     assert set(pd.read_csv(out / FILES["ridge"])["direction"]) == {"scale", "across 1", "across 2"}
     assert set(pd.read_csv(out / FILES["vs_truth"])["component"]) == {"c1", "c2", "c3"}
+    # the noise level is the one the estimates were made at: the same agents, other estimates
+    first = estimates[estimates["episode"] == estimates["episode"].min()].set_index(["noise_std", "vehicle_id"])
+    clean, noisy = first.loc[0.0, ["c1", "c2", "c3"]], first.loc[0.1, ["c1", "c2", "c3"]]
+    assert list(clean.index) == list(noisy.index) and not np.allclose(clean.to_numpy(), noisy.to_numpy())
 
 
 def test_run_accuracies_are_finite_percentages(tiny_run: tuple[dict[str, Any], Path]) -> None:

@@ -237,8 +237,12 @@ def test_estimator_leaves_the_actor_as_it_was_and_rejects_bad_config() -> None:
     actor = random_actor(seed=1)
     df = synthetic_trajectories(actor, np.array([[1.0, 1.0, 1.0]]), n_steps=60, seed=6)
     target = samples_from_trajectories(df, META, EstimatorConfig(min_samples=10))
-    estimate_characters(actor, SPACE, target.samples, EstimatorConfig(iterations=3, restarts=2), progress=False)
-    assert all(p.requires_grad for p in actor.parameters())
+    weights = [p.detach().clone() for p in actor.parameters()]
+    for training in (True, False):
+        actor.train(training)
+        estimate_characters(actor, SPACE, target.samples, EstimatorConfig(iterations=3, restarts=2), progress=False)
+        assert all(p.requires_grad for p in actor.parameters()) and actor.training is training
+        assert all(torch.equal(p, w) for p, w in zip(actor.parameters(), weights, strict=True))
     with pytest.raises(ValueError, match=r"estimator\.restarts"):
         EstimatorConfig(restarts=0)
     with pytest.raises(ValueError, match=r"estimator\.lr"):

@@ -16,12 +16,17 @@ import torch
 from character_rl.cli import _estimator_config, _smoother_config, build_parser, main
 from character_rl.demo import run_demo
 from character_rl.env.core import EnvConfig
-from character_rl.env.layout import CharacterSpace
+from character_rl.env.layout import CharacterSpace, policy_input
 from character_rl.env.safety import SafetyConfig
 from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD
 from character_rl.inference.export import accuracy_percent
 from character_rl.inference.fcd import read_fcd
-from character_rl.inference.schema import NEIGHBOUR_COLUMNS, read_trajectories, write_trajectories
+from character_rl.inference.schema import (
+    NEIGHBOUR_COLUMNS,
+    OBS_SCALED_COLUMNS,
+    read_trajectories,
+    write_trajectories,
+)
 from character_rl.inference.smoothing import SmootherConfig
 from character_rl.pipeline import policy_env_config, read_any_trajectories, read_characters_file
 from character_rl.rl.networks import Actor
@@ -57,6 +62,17 @@ def test_rollout_records_every_vehicle_with_the_truth(trajectories: Path) -> Non
     assert df["vehicle_id"].nunique() == 6 and len(df) == 6 * 200
     assert df[["c1", "c2", "c3"]].notna().all().all()
     assert meta.dt_s == pytest.approx(0.1) and meta.n_lanes == 3
+
+
+def test_each_recorded_action_is_the_policys_on_the_same_rows_observation(trajectories: Path,
+                                                                          policy_file: Path) -> None:
+    df, meta = read_trajectories(trajectories)
+    policy = Policy.load(policy_file)
+    agents = df[df["is_agent"]]
+    x = policy_input(agents[list(OBS_SCALED_COLUMNS)].to_numpy(), agents[["c1", "c2", "c3"]].to_numpy(),
+                     agents["v_target_mps"].to_numpy(), meta.v_max_mps, policy.character_space)
+    recorded = agents[["accel_proto_commanded", "lane_proto_commanded"]].to_numpy()
+    np.testing.assert_allclose(policy.act(x), recorded, atol=1e-6)  # o_t and a_t on one row, not a step apart
 
 
 def test_rollout_names_every_slots_neighbour(trajectories: Path) -> None:

@@ -75,6 +75,22 @@ def test_traci_backend_runs_beside_libsumo(default_scenario: Path) -> None:
         assert fast.time_s == pytest.approx(slow.time_s) == pytest.approx(2.0)
 
 
+def test_both_backends_drive_the_same_episode_bit_for_bit() -> None:
+    from character_rl.env.core import EnvConfig, RingTraffic
+
+    observed = []
+    for backend in ("libsumo", "traci"):
+        core = RingTraffic(EnvConfig(n_agents=6, background=(BackgroundGroup(4),), backend=backend))
+        rng = np.random.default_rng(0)
+        try:
+            core.reset(5, rng.uniform(0, 2, (6, 3)), np.full(6, 3.5))
+            steps = [core.step(rng.uniform(-1, 1, (6, 2))).obs_phys.copy() for _ in range(100)]
+        finally:
+            core.close()
+        observed.append(np.stack(steps))
+    np.testing.assert_array_equal(observed[0], observed[1])
+
+
 def test_roundabout_flows_get_through(tmp_path: Path) -> None:
     out = build_roundabout(RoundaboutSpec(arms=4, demand_vph=600), tmp_path / "rb")
     files = read_scenario(out)["files"]

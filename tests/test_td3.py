@@ -106,10 +106,15 @@ class ReferenceTD3:
     def q(self, out: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         return (out * w).sum(-1, keepdim=True) if self.cfg.decomposed_critic else out
 
-    def update(self, b: Batch) -> None:  # target_noise must be 0: the reference draws no noise
+    def update(self, b: Batch, noise: torch.Tensor | None = None) -> None:
+        """One update; ``noise`` [B, 2] is the standard normal draw of target policy smoothing (none: no noise)."""
         cfg, w = self.cfg, self.weights(b.obs)
         with torch.no_grad():
-            q_next = self.critic_target(b.next_obs, self.actor_target(b.next_obs))
+            a_next = self.actor_target(b.next_obs)
+            if noise is not None:
+                smoothing = (noise * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
+                a_next = (a_next + smoothing).clamp(-1.0, 1.0)
+            q_next = self.critic_target(b.next_obs, a_next)
             smaller = torch.where(self.q(q_next, w)[0] <= self.q(q_next, w)[1], q_next[0], q_next[1])
             r = b.reward_terms if cfg.decomposed_critic else (b.reward_terms * w).sum(1, keepdim=True)
             y = r + cfg.gamma * (1 - b.done) * smaller
@@ -147,18 +152,22 @@ class ReferenceTD3:
     "options",
     [{}, {"decomposed_critic": True, "actor_preactivation_penalty": 0.1},
      {"actor_preactivation_penalty": 0.5, "actor_penalty_weights": (1.0, 0.0)},
-     {"lane_greedy_weight": 0.5}, {"lane_greedy_weight": 2.0, "decomposed_critic": True}],
-    ids=["plain", "decomposed+penalty", "acceleration-only-penalty", "greedy-lane", "greedy-lane+decomposed"],
+     {"lane_greedy_weight": 0.5}, {"lane_greedy_weight": 2.0, "decomposed_critic": True},
+     {"target_noise": 0.5, "target_noise_clip": 0.2}, {"target_noise": 0.3, "decomposed_critic": True}],
+    ids=["plain", "decomposed+penalty", "acceleration-only-penalty", "greedy-lane", "greedy-lane+decomposed",
+         "target-smoothing", "target-smoothing+decomposed"],
 )
 def test_update_equals_an_autograd_reference(options: dict) -> None:
-    config = TD3Config(hidden=(16, 16), target_noise=0.0, tau=0.05, **options)
+    config = TD3Config(**{"hidden": (16, 16), "target_noise": 0.0, "tau": 0.05, **options})
     td3 = TD3(config, CharacterSpace(low=(0.5, 0.0, 0.0), high=(1.5, 1.0, 2.0)), seed=1)
     reference = ReferenceTD3(td3)
     start = all_weights(td3)
     for step in range(5):
         batch = random_batch(64, seed=step)
+        draws = torch.Generator()
+        draws.set_state(td3._update_generator.get_state())  # the update's first draw is the smoothing noise
         td3.update(batch)
-        reference.update(batch)
+        reference.update(batch, torch.randn(64, 2, generator=draws) if config.target_noise > 0 else None)
     ours = all_weights(td3)
     theirs = [flat(m) for m in (reference.actor, reference.critic, reference.actor_target, reference.critic_target)]
     for s, a, b in zip(start, ours, theirs, strict=True):
