@@ -21,10 +21,11 @@ import argparse
 import json
 import subprocess
 import sys
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, as_completed, wait
 from pathlib import Path
 
 import pandas as pd
+from tqdm import tqdm
 
 from character_rl.paths import output_folder
 from character_rl.pipeline import write_csv
@@ -35,8 +36,9 @@ ACCURACY_ARGS = ("--episodes", "2", "--noise-episodes", "2", "--noise", "0", "0.
 
 
 def _cli(args: list[str], log: Path) -> None:
-    """Run ``character-rl ARGS`` with its output in ``log``; a failure names the log."""
-    with log.open("w") as out:
+    """Run ``character-rl ARGS`` with its output appended to ``log`` (a resumed step adds to it); a failure names
+    the log."""
+    with log.open("a") as out:
         done = subprocess.run([sys.executable, "-m", "character_rl.cli", *args], stdout=out, stderr=subprocess.STDOUT)
     if done.returncode != 0:
         raise RuntimeError(f"character-rl {' '.join(args)} failed (exit {done.returncode}); see {log}")
@@ -49,6 +51,15 @@ def train(run: Path, variant: str, seed: int) -> None:
     args = ["train", "--preset", "quick", "--config", str(HERE / "configs" / "ablation" / f"{variant}.toml"),
             "--seed", str(seed), "--out", str(run)]
     _cli(args + (["--resume"] if (run / "checkpoint.pt").exists() else []), run.with_suffix(".train.log"))
+
+
+def trained_steps(run: Path) -> int:
+    """The env steps of the last episode in ``run``'s metrics.csv (0 before the first)."""
+    try:
+        last = pd.read_csv(run / "metrics.csv", usecols=["env_step"])["env_step"]
+    except (FileNotFoundError, pd.errors.EmptyDataError, ValueError):
+        return 0
+    return int(last.iloc[-1]) if len(last) else 0
 
 
 def evaluate(run: Path) -> dict[str, object]:
@@ -83,11 +94,18 @@ def main() -> None:
     out = output_folder(args.out, "--out")
     runs = {(v, s): out / f"{v}_seed{s}" for v in args.variants for s in args.seeds}
     print(f"training {len(runs)} runs at once (runners/configs/ablation/*.toml: max_wall_minutes each) ...", flush=True)
-    with ThreadPoolExecutor(len(runs)) as pool:
-        list(pool.map(lambda key: train(runs[key], *key), runs))
+    with ThreadPoolExecutor(len(runs)) as pool, tqdm(desc="env steps trained, all runs", unit="step") as bar:
+        training = [pool.submit(train, runs[key], *key) for key in runs]
+        while wait(training, timeout=30).not_done:  # the runs' own progress is in their logs
+            bar.update(sum(trained_steps(run) for run in runs.values()) - bar.n)
+        for future in training:
+            future.result()
     print("evaluating (character-rl behaviour, character-rl accuracy) ...", flush=True)
     with ThreadPoolExecutor(args.parallel) as pool:
-        rows = list(pool.map(evaluate, runs.values()))
+        measured = {pool.submit(evaluate, run): key for key, run in runs.items()}
+        done = {measured[f]: f.result() for f in tqdm(as_completed(measured), total=len(measured), unit="policy",
+                                                        desc="policies measured")}
+    rows = [done[key] for key in runs]
     table = pd.DataFrame(rows, index=pd.MultiIndex.from_tuples(list(runs), names=["variant", "seed"])).reset_index()
     write_csv(table, out / "ablation.csv")
     print(markdown(table))

@@ -7,6 +7,7 @@ from pathlib import Path
 from types import ModuleType
 
 import numpy as np
+import pandas as pd
 import pytest
 import torch
 
@@ -54,3 +55,17 @@ def test_the_plain_learner_runs_42_products_per_actor_step(bench: ModuleType) ->
     for (a, b, out), (an, bn, on) in zip(products, bench.numpy_products(products), strict=True):
         assert out is None or np.shares_memory(on, out.numpy())
         np.testing.assert_allclose(np.matmul(an, bn), torch.bmm(a, b).numpy(), rtol=1e-4, atol=1e-5)
+
+
+def test_the_ablation_runner_reads_a_runs_progress_and_prints_its_table(tmp_path: Path) -> None:
+    path = Path(__file__).parents[1] / "runners" / "ablation.py"
+    spec = importlib.util.spec_from_file_location("ablation", path)
+    assert spec is not None and spec.loader is not None
+    ablation = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ablation)
+    assert ablation.trained_steps(tmp_path) == 0  # nothing trained yet
+    (tmp_path / "metrics.csv").write_text("env_step,episode\n1000,0\n2000,1\n")
+    assert ablation.trained_steps(tmp_path) == 2000
+    table = pd.DataFrame({"variant": ["plain"], "seed": [0], "rho_c1": [-0.9643]})
+    assert ablation.markdown(table).splitlines() == ["| variant | seed | rho_c1 |", "|---|---|---|",
+                                                     "| plain | 0 | -0.96 |"]

@@ -212,9 +212,9 @@ class TD3:
         torch.addcmul(self._c_mid, obs[:, _CHARACTER_SLICE], self._c_half, out=weights[:, :3])
         return weights
 
-    def rewards(self, batch: Batch) -> torch.Tensor:
-        """R = c . (R1, R2, R3) + r_fail of every transition, [B, 1]."""
-        return (batch.reward_terms * self.term_weights(batch.obs)).sum(1, keepdim=True)
+    def rewards(self, batch: Batch, weights: torch.Tensor | None = None) -> torch.Tensor:
+        """R = c . (R1, R2, R3) + r_fail of every transition, [B, 1] (``weights``: its :meth:`term_weights`)."""
+        return _weighted_sum(batch.reward_terms, self.term_weights(batch.obs) if weights is None else weights)
 
     def relabel(self, batch: Batch) -> Batch:
         """A copy of ``batch`` whose first round(relabel_fraction * B) rows have fresh characters c'.
@@ -238,7 +238,8 @@ class TD3:
 
     @torch.no_grad()
     def q_values(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """Both critics' Q(x, a), [2, B, 1] (for the decomposed critic, c . Psi[:3] + Psi[3])."""
+        """Both critics' Q(x, a), [2, B, 1] (for the decomposed critic, c . Psi[:3] + Psi[3]): for looking at
+        a learner; the update computes the same on its traced passes."""
         out = self.critic(obs, action)
         if self.config.decomposed_critic:
             return (out * self.term_weights(obs)).sum(-1, keepdim=True)
@@ -286,7 +287,7 @@ class TD3:
             q_sum = _weighted_sum(q_next, weights)
             smaller = torch.where(q_sum[0] <= q_sum[1], q_next[0], q_next[1])
             return torch.addcmul(terms, discount, smaller)
-        return torch.addcmul(_weighted_sum(terms, weights), discount, q_next.amin(0))
+        return torch.addcmul(self.rewards(batch, weights), discount, q_next.amin(0))
 
     def _update_critic(self, batch: Batch, y: torch.Tensor, weights: torch.Tensor, passes: _Passes) -> dict[str, float]:
         """Step both critics along the gradient of their summed mean squared TD errors against ``y``."""
