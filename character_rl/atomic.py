@@ -18,8 +18,9 @@ def _umask() -> int:
 
 @contextlib.contextmanager
 def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
-    """Yield a temporary path next to ``path`` (its folder created if missing); on success move it onto
-    ``path`` (with the permissions of a newly created file, not mkstemp's private 0600), on error delete it."""
+    """Yield a temporary path next to ``path`` (its folder created if missing); on success flush it to disk and
+    move it onto ``path`` (with the permissions of a newly created file, not mkstemp's private 0600), on error
+    delete it."""
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
@@ -27,6 +28,8 @@ def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
     tmp = Path(tmp_name)
     try:
         yield tmp
+        with open(tmp, "rb") as written:  # on disk before the rename makes it the file
+            os.fsync(written.fileno())
         os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, target)
     finally:

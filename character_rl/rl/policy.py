@@ -41,8 +41,6 @@ def save_atomic(obj: object, path: str | os.PathLike[str]) -> None:
     """``torch.save(obj, path)`` atomically (:func:`~character_rl.atomic.atomic_output`), creating the folder."""
     with atomic_output(path) as tmp, open(tmp, "wb") as f:
         torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
 
 
 def _plain_metadata(metadata: dict[str, Any]) -> dict[str, Any]:
