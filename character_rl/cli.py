@@ -280,10 +280,16 @@ def _add_estimator_options(p: argparse.ArgumentParser) -> None:
         group.add_argument(f"--{name.replace('_', '-')}", dest=name, type=tp, default=None, help=_ESTIMATOR_HELP[name])
 
 
+def _add_policy_options(p: argparse.ArgumentParser, scenario: bool) -> None:
+    """``--policy`` (and, for commands that drive, ``--scenario``), defaulting to the shipped ones."""
+    p.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
+    if scenario:
+        p.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
+
+
 def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     b = sub.add_parser("behaviour", help="behaviour against character (the paper's Figure 7)")
-    b.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
-    b.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
+    _add_policy_options(b, scenario=True)
     b.add_argument("--values", type=float, nargs="+", default=[0, 1 / 3, 2 / 3, 1, 4 / 3, 5 / 3, 2],
                    help="values of c_k to sweep, at least 5 (default 0 1/3 2/3 1 4/3 5/3 2)")
     b.add_argument("--seeds", type=int, default=3, help="seeds per value, at least 3 (default 3)")
@@ -297,8 +303,7 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     b.set_defaults(func=_behaviour)
 
     r = sub.add_parser("rollout", help="drive a scenario with a policy and record every vehicle's trajectory")
-    r.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
-    r.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
+    _add_policy_options(r, scenario=True)
     r.add_argument("--characters", default="random", help="CSV vehicle_id,c1,c2,c3,v_target, or 'random'")
     r.add_argument("--agents", type=_count, default=None,
                    help="learning agents with random characters (default 21, the paper's |E|, beside the policy's "
@@ -312,7 +317,7 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(func=_rollout)
 
     i = sub.add_parser("infer", help="estimate every vehicle's character from its trajectory; write a CSV")
-    i.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
+    _add_policy_options(i, scenario=False)
     i.add_argument("--trajectories", required=True, help="trajectory file (.parquet/.csv) or SUMO FCD output (.xml)")
     i.add_argument("--net", default=None, help="the ring's .net.xml (FCD input only)")
     i.add_argument("--target-velocity", type=float, default=None,
@@ -326,8 +331,7 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     i.set_defaults(func=_infer)
 
     a = sub.add_parser("accuracy", help="inference accuracy: contours, estimated vs true, table vs noise (Fig. 8)")
-    a.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
-    a.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
+    _add_policy_options(a, scenario=True)
     a.add_argument("--episodes", type=_count, default=10, help="episodes with random characters (default 10)")
     a.add_argument("--noise-episodes", type=_count, default=None,
                    help=f"of those, how many enter the noise table (default {DEFAULT_NOISE_EPISODES}, "
