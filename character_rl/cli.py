@@ -111,8 +111,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                               "that --resume goes on exactly; a second Ctrl-C stops at once. Metrics: metrics.csv "
                               "in --out, and TensorBoard events in --out/tensorboard when TensorBoard is installed.")
     p.add_argument("--preset", default=None, help="quick (default, 12-50 min on 2 cores, by the host) or paper; "
-                   "with --resume and neither this nor --config, the run's own config.json")
-    p.add_argument("--config", default=None, help="a TOML file overriding the preset key by key")
+                   "with --resume and no --preset, the run's own config.json (with --config's keys over it)")
+    p.add_argument("--config", default=None,
+                   help="a TOML file overriding the preset (on --resume, the run's config.json) key by key")
     p.add_argument("--out", required=True, help="run folder, e.g. runs/quick")
     p.add_argument("--seed", type=_seed, default=None, help="overrides the config's seed (default: its own, 0 in the "
                    "presets)")
@@ -269,7 +270,8 @@ _ESTIMATOR_HELP = {  # the defaults named here are EstimatorConfig's (tests/test
     "start_grid": "restarts start from the best points of a grid of this many points per component over C; "
                   "0: uniform random starts (default 4, at most 10)",
     "cap_margin_std": "with smoothed states: how many state std below its estimate the safety cap may lie, so that "
-                      "an acceleration near it counts as capped or free (default 0; 2 with --smooth vehicle)",
+                      "an acceleration near it counts as capped or free (default 0; 2 when the per-vehicle smoother "
+                      "supplies the states: --smooth vehicle, or a table without nb_* columns)",
 }
 
 

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import functools
 import warnings
 
 import numpy as np
@@ -33,7 +34,7 @@ from character_rl.inference.estimator import (
 from character_rl.inference.export import accuracy_percent
 from character_rl.inference.likelihood import negative_log_likelihood, unscale_character
 from character_rl.inference.schema import read_trajectories
-from character_rl.inference.smoothing import smooth_trajectories
+from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.pipeline import load_policy
 from character_rl.rl.policy import Policy
 
@@ -79,7 +80,9 @@ def main() -> None:
     df, meta = read_trajectories(args.trajectories)
     pooled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for episode in sorted(int(e) for e in df["episode"].unique()):
-        target = samples_from_trajectories(df, meta, episode=episode, smoother=smooth_trajectories)
+        # the per-vehicle smoother, whose segment offsets this models (the default pools the scene instead)
+        target = samples_from_trajectories(df, meta, episode=episode, smoother=functools.partial(
+            smooth_trajectories, config=SmootherConfig(scene=False)))
         agents = ~np.isnan(target.truth).any(axis=1)
         standard = estimate_characters(policy.actor, space, target.samples, EstimatorConfig(), progress=False).c_hat
         joint = with_offsets(policy, target, standard, args.steps, args.c_lr, args.offset_lr, EstimatorConfig().sigma)

@@ -1,7 +1,8 @@
-"""Behaviour against character (appendix H, Figure 7): sweep each c_k with the other two at 0.
+"""Behaviour against character (appendix H, Figure 7): sweep each c_k with the other two at ``others`` (0, as in
+Figure 7, by default), or c = value * d along a ray d through C.
 
-For every component k, value and seed, all learning agents get c = value * e_k and drive one episode with
-the policy; after a warm-up the run is summarised by the agents' mean speed (m/s), mean gap to the
+For every component k, value and seed, all learning agents get that c (e.g. value * e_k) and drive one episode
+with the policy; after a warm-up the run is summarised by the agents' mean speed (m/s), mean gap to the
 same-lane follower (m, over steps that have a follower within the sensing range), and executed lane changes
 per vehicle-minute. The figure shows the mean over seeds with a band of two standard deviations.
 """

@@ -1,8 +1,8 @@
 """Recorded episodes -> the trajectory table of :mod:`character_rl.inference.schema`.
 
 Observation noise (``noise_std``, on the scaled observations) models an imperfect observer: it perturbs
-the 14 observation values the estimator sees (``s_*`` and, consistently, ``o_*``; the lane index stays an
-integer). The observed actions come from the vehicles' true motion (speed difference / dt, lane
+the 13 continuous observation values the estimator sees (``s_*`` and, consistently, ``o_*``; the lane index is
+observed exactly). The observed actions come from the vehicles' true motion (speed difference / dt, lane
 difference): the noise stands for errors in what the observer knows of the surroundings, as in the paper's
 Table 1, not for a noisy accelerometer. Who the neighbours are (``nb_*``, when the recording knows) is
 observed exactly.
