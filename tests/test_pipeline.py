@@ -403,7 +403,7 @@ def test_the_estimator_options_help_names_estimatorconfigs_defaults() -> None:
         if value is not None:  # window: None, described in words
             assert re.search(rf"\(default {value:g}\b", _ESTIMATOR_HELP[name]), name
     assert f"at most {MAX_START_GRID}" in _ESTIMATOR_HELP["start_grid"]
-    assert f"{PER_VEHICLE_CAP_MARGIN_STD:g} with --smooth vehicle" in _ESTIMATOR_HELP["cap_margin_std"]
+    assert f"{PER_VEHICLE_CAP_MARGIN_STD:g} when the per-vehicle smoother" in _ESTIMATOR_HELP["cap_margin_std"]
 
 
 def test_infer_on_several_episodes_labels_each_summary_and_pools_them(trajectories: Path, policy_file: Path,
