@@ -136,13 +136,19 @@ def proto_actions(
     return out[..., 0], out[..., 1]
 
 
+def bounds_apart(samples: InferenceSamples, tol: float = 1e-3) -> torch.Tensor:
+    """Which samples [V, N] have bounds more than ``tol`` apart; where they meet, every request is executed as
+    the same acceleration, so the observation is neither censored nor ambiguous."""
+    return samples.accel_upper - samples.accel_lower > tol
+
+
 def censoring(samples: InferenceSamples, tol: float = 1e-3) -> tuple[torch.Tensor, torch.Tensor]:
     """Which samples [V, N] sit at the (exact) upper bound and which at the lower one (see the module
     docstring): ``tol`` (scaled units) is how close to a bound an observation must be to count as sitting at
     it."""
     a = samples.accel_observed
     upper, lower = samples.accel_upper, samples.accel_lower
-    open_interval = upper - lower > tol  # else every request is executed as the same acceleration
+    open_interval = bounds_apart(samples, tol)
     at_upper = (samples.accel_upper_low >= upper) & (upper < 1.0) & (a >= upper - tol) & open_interval
     at_lower = (lower > -1.0) & (a <= lower + tol) & ~at_upper & open_interval
     return at_upper, at_lower
@@ -153,7 +159,7 @@ def ambiguous(samples: InferenceSamples, at_lower: torch.Tensor, tol: float = 1e
     ``accel_upper_low`` (within ``tol``) where that lies below ``accel_upper`` (an uncertain cap), and not
     at the lower bound nor with bounds that meet."""
     a, low, upper = samples.accel_observed, samples.accel_upper_low, samples.accel_upper
-    return (low < upper) & (a >= low - tol) & ~at_lower & (upper - samples.accel_lower > tol)
+    return (low < upper) & (a >= low - tol) & ~at_lower & bounds_apart(samples, tol)
 
 
 def capped_or_free(mu: torch.Tensor, a: torch.Tensor, lower: torch.Tensor,
