@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from character_rl.env.layout import CharacterSpace
-from character_rl.rl.collect import collection_actions
+from character_rl.rl.collect import Exploration, collection_actions, explore
 from character_rl.rl.networks import Actor, StackedMLP, TwinCritic
 from character_rl.rl.replay import Batch, ReplayBuffer
 from character_rl.rl.td3 import LANE_BIN_CENTRES, TD3, TD3Config
@@ -288,12 +288,25 @@ def test_exploration_noise_is_per_dimension_and_clipped_to_the_bounds() -> None:
     x = np.random.default_rng(0).uniform(-1, 1, (200, 18)).astype(np.float32)
     with torch.no_grad():
         greedy = td3.actor(torch.from_numpy(x)).numpy()
-    noisy = collection_actions(td3.actor, x, (0.0, 5.0), np.random.default_rng(1), random_actions=False)
+    noisy = collection_actions(td3.actor, x, Exploration(0.0, 5.0), np.random.default_rng(1), random_actions=False)
     assert noisy.shape == (200, 2)
     np.testing.assert_allclose(noisy[:, 0], greedy[:, 0])  # sigma_acceleration = 0
     assert np.abs(noisy[:, 1]).max() <= 1.0 and (np.abs(noisy[:, 1]) == 1.0).mean() > 0.5
-    warm_up = collection_actions(td3.actor, x, (0.0, 5.0), np.random.default_rng(1), random_actions=True)
+    warm_up = collection_actions(td3.actor, x, Exploration(0.0, 5.0), np.random.default_rng(1), random_actions=True)
     assert np.abs(warm_up).max() <= 1.0 and abs(warm_up.mean()) < 0.1 and warm_up.std() > 0.5  # uniform in [-1, 1]
+
+
+def test_lane_epsilon_asks_for_a_random_side_on_its_share_of_steps_and_leaves_the_rest_as_before() -> None:
+    actions = np.random.default_rng(0).uniform(-0.3, 0.3, (20_000, 2))
+    plain = explore(actions, Exploration(0.1, 0.1), np.random.default_rng(1))
+    mixed = explore(actions, Exploration(0.1, 0.1, lane_epsilon=0.25), np.random.default_rng(1))
+    np.testing.assert_array_equal(mixed[:, 0], plain[:, 0])  # the same Gaussian draws come first
+    switched = mixed[:, 1] != plain[:, 1]
+    assert abs(switched.mean() - 0.25) < 0.02
+    assert set(np.round(mixed[switched, 1], 6)) == {-0.666667, 0.666667}  # the change bins' centres
+    assert abs((mixed[switched, 1] > 0).mean() - 0.5) < 0.03
+    with pytest.raises(ValueError, match=r"lane_epsilon: expected a number in \[0, 1\], got 1.5"):
+        TD3Config(lane_epsilon=1.5)
 
 
 # ----- determinism and checkpoints ----------------------------------------------------------------------

@@ -19,7 +19,14 @@ from character_rl.cli import main
 from character_rl.config import load_config
 from character_rl.env.core import EnvConfig
 from character_rl.paths import REPO_DIR
-from character_rl.rl.collect import CHARACTER_STREAM, EpisodeRunner, LocalWorker, ProcessWorker, episode_seed
+from character_rl.rl.collect import (
+    CHARACTER_STREAM,
+    EpisodeRunner,
+    Exploration,
+    LocalWorker,
+    ProcessWorker,
+    episode_seed,
+)
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
@@ -326,7 +333,7 @@ def test_any_worker_factory_stands_in_for_the_process_workers(tmp_path: Path) ->
 def test_a_worker_process_survives_the_terminals_ctrl_c(tmp_path: Path) -> None:
     """Ctrl-C reaches every process of the group; the worker leaves the stop to the trainer."""
     config = tiny_config()
-    worker = ProcessWorker(config.env, config.seed, 1, (0.1, 0.1), tuple(config.td3.hidden))
+    worker = ProcessWorker(config.env, config.seed, 1, Exploration(0.1, 0.1), tuple(config.td3.hidden))
     try:
         actor_state = Actor(config.td3.hidden).state_dict()
         worker.submit(actor_state, 5)
@@ -342,7 +349,7 @@ def test_a_worker_process_survives_the_terminals_ctrl_c(tmp_path: Path) -> None:
 def test_a_bug_in_a_worker_process_comes_back_with_its_traceback() -> None:
     """Not a bad input (ValueError) but a bug: the trainer gets the worker's traceback, not one tidy line."""
     config = tiny_config()
-    worker = ProcessWorker(config.env, config.seed, 1, (0.1, 0.1), tuple(config.td3.hidden))
+    worker = ProcessWorker(config.env, config.seed, 1, Exploration(0.1, 0.1), tuple(config.td3.hidden))
     try:
         worker._conn.send(("collect",))  # a request without its arguments: a TypeError in the worker
         with pytest.raises(RuntimeError, match=r"(?s)^worker 1: .*the worker's traceback:\nTraceback .*TypeError"):

@@ -25,6 +25,7 @@ import torch
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM, REWARD_TERM_NAMES
 from character_rl.rl.rollout import ActFn
+from character_rl.rl.td3 import LANE_BIN_CENTRES, TD3Config
 
 CHARACTER_STREAM = 1  # tags the characters' random stream of an episode, apart from its placement's
 
@@ -34,20 +35,42 @@ def episode_seed(run_seed: int, worker: int, episode: int) -> int:
     return int(np.random.SeedSequence([run_seed, worker, episode]).generate_state(1)[0] & 0x7FFFFFFF)
 
 
-def explore(actions: np.ndarray, sigma: tuple[float, float], rng: np.random.Generator) -> np.ndarray:
-    """Gaussian exploration noise per action dimension (sigma1 on acceleration, sigma2 on lane), clipped to [-1, 1]."""
-    noise = rng.normal(0.0, 1.0, size=actions.shape) * np.asarray(sigma, dtype=np.float64)
-    return np.clip(actions + noise, -1.0, 1.0)
+@dataclass(frozen=True)
+class Exploration:
+    """How a collector explores around the actor's proto-actions (proto-action units): Gaussian noise of std
+    ``sigma_acceleration`` (sigma1) and ``sigma_lane`` (sigma2), and, with probability ``lane_epsilon`` per
+    agent-step, a lane change to a side drawn at random (lane proto-action -2/3 or +2/3, a change bin's centre)
+    in place of the noisy lane output."""
+
+    sigma_acceleration: float
+    sigma_lane: float
+    lane_epsilon: float = 0.0
+
+    @classmethod
+    def of(cls, config: TD3Config) -> Exploration:
+        return cls(config.sigma_acceleration, config.sigma_lane, config.lane_epsilon)
 
 
-def collection_actions(actor: torch.nn.Module, x: np.ndarray, sigma: tuple[float, float], rng: np.random.Generator,
+def explore(actions: np.ndarray, exploration: Exploration, rng: np.random.Generator) -> np.ndarray:
+    """The actor's proto-actions [n, 2] with :class:`Exploration`'s noise, clipped to [-1, 1]. Without
+    ``lane_epsilon`` no further random numbers are drawn, so runs without it replay as before it existed."""
+    sigma = np.array([exploration.sigma_acceleration, exploration.sigma_lane])
+    out = np.clip(actions + rng.normal(0.0, 1.0, size=actions.shape) * sigma, -1.0, 1.0)
+    if exploration.lane_epsilon > 0.0:
+        switch = rng.random(len(out)) < exploration.lane_epsilon
+        side = rng.choice(np.array([LANE_BIN_CENTRES[0], LANE_BIN_CENTRES[2]]), size=len(out))
+        out[:, 1] = np.where(switch, side, out[:, 1])
+    return out
+
+
+def collection_actions(actor: torch.nn.Module, x: np.ndarray, exploration: Exploration, rng: np.random.Generator,
                        random_actions: bool) -> np.ndarray:
     """The proto-actions [n, 2] a collector plays for policy inputs ``x`` [n, 18]: uniform in [-1, 1] during the
     warm-up (``random_actions``), else the actor's with exploration noise (:func:`explore`)."""
     if random_actions:
         return rng.uniform(-1.0, 1.0, size=(len(x), ACTION_DIM))
     with torch.no_grad():
-        return explore(actor(torch.from_numpy(x)).numpy(), sigma, rng)
+        return explore(actor(torch.from_numpy(x)).numpy(), exploration, rng)
 
 
 @dataclass
@@ -183,10 +206,10 @@ class Worker(Protocol):
 
 
 class WorkerFactory(Protocol):
-    """Makes worker number ``worker`` (1, 2, ...) of a run: its env, run seed, exploration noise (sigma1,
-    sigma2) and the actor's hidden widths."""
+    """Makes worker number ``worker`` (1, 2, ...) of a run: its env, run seed, exploration and the actor's
+    hidden widths."""
 
-    def __call__(self, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
+    def __call__(self, config: EnvConfig, seed: int, worker: int, exploration: Exploration,
                  hidden: tuple[int, ...]) -> Worker: ...
 
 
@@ -197,13 +220,13 @@ class LocalWorker:
     one the same way. `submit` plays nothing until `result` is asked for.
     """
 
-    def __init__(self, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
+    def __init__(self, config: EnvConfig, seed: int, worker: int, exploration: Exploration,
                  hidden: tuple[int, ...]) -> None:
         from character_rl.rl.networks import Actor
 
         self.runner = EpisodeRunner(config, seed, worker)
         self.actor = Actor(hidden)
-        self.sigma = sigma
+        self.exploration = exploration
         self.rng = np.random.default_rng([seed, worker, 7])  # 7: this stream's tag, apart from the episodes' seeds
         self._job: tuple[int, bool] | None = None
 
@@ -215,7 +238,7 @@ class LocalWorker:
         if self._job is None:
             raise RuntimeError("result() without a submit()")
         (n_steps, random_actions), self._job = self._job, None
-        act = functools.partial(collection_actions, self.actor, sigma=self.sigma, rng=self.rng,
+        act = functools.partial(collection_actions, self.actor, exploration=self.exploration, rng=self.rng,
                                 random_actions=random_actions)
         return self.runner.run(act, n_steps)
 
@@ -243,7 +266,7 @@ class WorkerFailure:
     traceback: str = ""
 
 
-def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
+def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, exploration: Exploration,
                  hidden: tuple[int, ...]) -> None:
     """A worker process serving one `LocalWorker`: ``("collect", actor_state, n_steps, random_actions)`` is
     answered with Transitions, ``("state",)`` with its state, ``("restore", state)`` restores; None stops.
@@ -257,7 +280,7 @@ def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, si
     torch.set_num_threads(1)
     local: LocalWorker | None = None
     try:
-        local = LocalWorker(config, seed, worker, sigma, hidden)
+        local = LocalWorker(config, seed, worker, exploration, hidden)
         while (msg := conn.recv()) is not None:
             if msg[0] == "collect":
                 local.submit(*msg[1:])
@@ -282,11 +305,11 @@ def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, si
 class ProcessWorker:
     """A `LocalWorker` in a child process: `submit` returns at once, `result` waits for the transitions."""
 
-    def __init__(self, config: EnvConfig, seed: int, worker: int, sigma: tuple[float, float],
+    def __init__(self, config: EnvConfig, seed: int, worker: int, exploration: Exploration,
                  hidden: tuple[int, ...]) -> None:
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe()
-        self._proc = ctx.Process(target=_worker_main, args=(child, config, seed, worker, sigma, tuple(hidden)),
+        self._proc = ctx.Process(target=_worker_main, args=(child, config, seed, worker, exploration, tuple(hidden)),
                                  daemon=True)
         self._proc.start()
         child.close()

@@ -67,6 +67,8 @@ class TD3Config:
     hidden: tuple[int, ...] = (64, 64)  # hidden layer widths of actor and critics (ReLU)
     sigma_acceleration: float = 0.1  # exploration noise std on the acceleration proto-action (sigma1)
     sigma_lane: float = 0.6  # exploration noise std on the lane proto-action (sigma2)
+    # Per agent-step probability that a collector asks for a lane change to a random side instead (not the paper's)
+    lane_epsilon: float = 0.0
     relabel_fraction: float = 0.0  # share of each batch given fresh characters c' (drawn like C.sample)
     decomposed_critic: bool = False  # critic predicts one value per reward term
     actor_preactivation_penalty: float = 0.0  # weight of mean(pre-tanh actor output^2) in the actor loss
@@ -89,6 +91,7 @@ class TD3Config:
             _require(getattr(self, name) > 0.0, name, "a number > 0", getattr(self, name))
         ok_hidden = len(self.hidden) > 0 and all(isinstance(h, int) and h >= 1 for h in self.hidden)
         _require(ok_hidden, "hidden", "one or more layer widths, each an integer >= 1", self.hidden)
+        _require(0.0 <= self.lane_epsilon <= 1.0, "lane_epsilon", "a number in [0, 1]", self.lane_epsilon)
         _require(0.0 <= self.relabel_fraction <= 1.0, "relabel_fraction", "a number in [0, 1]", self.relabel_fraction)
         _require(isinstance(self.decomposed_critic, bool), "decomposed_critic", "true or false", self.decomposed_critic)
         penalty = self.actor_preactivation_penalty

@@ -43,6 +43,7 @@ from character_rl.env.core import EnvConfig
 from character_rl.paths import REPO_DIR, output_folder
 from character_rl.rl.collect import (
     EpisodeRunner,
+    Exploration,
     ProcessWorker,
     Transitions,
     Worker,
@@ -330,7 +331,7 @@ class Trainer:
             if config.workers == 0:
                 self.runner = EpisodeRunner(config.env, config.seed)
             for w in range(config.workers):
-                self.workers.append(worker_factory(config.env, config.seed, w + 1, self._sigma,
+                self.workers.append(worker_factory(config.env, config.seed, w + 1, self._exploration,
                                                    tuple(config.td3.hidden)))
             for worker in self.workers:  # answers once its simulation runs: a failing one fails here
                 worker.state()
@@ -374,13 +375,13 @@ class Trainer:
         print(f"resumed {self.out} at env step {self.env_step:,} (episode {self.episodes_done})")
 
     @property
-    def _sigma(self) -> tuple[float, float]:
-        return (self.config.td3.sigma_acceleration, self.config.td3.sigma_lane)
+    def _exploration(self) -> Exploration:
+        return Exploration.of(self.config.td3)
 
     # ---- acting -----------------------------------------------------------------------------------------
     def _act(self, x: np.ndarray) -> np.ndarray:
         warm_up = self.env_step < self.config.random_env_steps
-        return collection_actions(self.td3.actor, x, self._sigma, self.rng, warm_up)
+        return collection_actions(self.td3.actor, x, self._exploration, self.rng, warm_up)
 
     # ---- learning ---------------------------------------------------------------------------------------
     def _learn(self, env_steps: int) -> None:
