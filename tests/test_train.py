@@ -31,7 +31,15 @@ from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
 from character_rl.rl.td3 import TD3Config
-from character_rl.rl.train import UNRECORDED, TrainConfig, Trainer, config_changes, reproduce_recipe, run_config
+from character_rl.rl.train import (
+    CHECKPOINT,
+    UNRECORDED,
+    TrainConfig,
+    Trainer,
+    config_changes,
+    reproduce_recipe,
+    run_config,
+)
 from character_rl.scenario.population import BackgroundGroup
 
 
@@ -328,6 +336,66 @@ def test_any_worker_factory_stands_in_for_the_process_workers(tmp_path: Path) ->
             trainer.close()
         assert isinstance(trainer.workers[0], factory)
     assert torch.equal(weights[0], weights[1])
+
+
+def test_a_failing_simulation_in_process_checkpoints_the_steps_before_it(tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    config = tiny_config(checkpoint_every=10_000)
+    trainer = Trainer(config, tmp_path / "run", progress=False)
+    step, calls = trainer.runner.core.step, []
+
+    def failing_step(proto: np.ndarray) -> object:
+        calls.append(1)
+        if len(calls) == 50:
+            raise RuntimeError("SUMO lost a vehicle")
+        return step(proto)
+
+    monkeypatch.setattr(trainer.runner.core, "step", failing_step)
+    try:
+        with pytest.raises(RuntimeError, match="SUMO lost a vehicle"):
+            trainer.run()
+    finally:
+        trainer.close()
+    ckpt = torch.load(tmp_path / "run" / CHECKPOINT, weights_only=False)
+    assert ckpt["env_step"] == 49 and ckpt["runner_episode"] == 2  # episode 1 was running: resume at the next
+
+
+class _DyingWorker(ProcessWorker):
+    """Worker 2 of a run is killed as its third round starts (as by the kernel's out-of-memory killer)."""
+
+    def __init__(self, config: EnvConfig, seed: int, worker: int, exploration: Exploration,
+                 hidden: tuple[int, ...]) -> None:
+        super().__init__(config, seed, worker, exploration, hidden)
+        self.worker, self.rounds = worker, 0
+
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
+        self.rounds += 1
+        if self.worker == 2 and self.rounds == 3:
+            self._proc.kill()
+            self._proc.join()
+        super().submit(actor_state, n_steps, random_actions)
+
+
+def test_a_dying_worker_leaves_the_rounds_before_it_checkpointed_for_resume(tmp_path: Path,
+                                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    config = tiny_config(workers=2, worker_chunk_steps=20, total_env_steps=160, checkpoint_every=10_000)
+    trainer = Trainer(config, tmp_path / "run", progress=False, worker_factory=_DyingWorker)
+    try:
+        with pytest.raises(RuntimeError, match="died"):
+            trainer.run()
+    finally:
+        trainer.close()
+    assert "failed at env step 80; the run up to there is checkpointed" in capsys.readouterr().err
+    ckpt = torch.load(tmp_path / "run" / CHECKPOINT, weights_only=False)
+    assert ckpt["env_step"] == 80  # two rounds of two workers' 20 steps
+    assert [s["episode"] for s in ckpt["worker_states"]] == [1, 1]  # both had ended their first episode
+    resumed = Trainer(config, tmp_path / "run", resume=True, progress=False)
+    try:
+        assert resumed.env_step == 80 and len(resumed.buffer) == 80 * config.env.n_agents
+        resumed.run()
+    finally:
+        resumed.close()
+    assert resumed.env_step == 160 and (tmp_path / "run" / "policy.pt").exists()
 
 
 def test_a_worker_process_survives_the_terminals_ctrl_c(tmp_path: Path) -> None:

@@ -315,16 +315,24 @@ class ProcessWorker:
         child.close()
 
     def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
-        self._conn.send(("collect", {k: v.detach().clone() for k, v in actor_state.items()}, n_steps,
-                         random_actions))
+        self._send(("collect", {k: v.detach().clone() for k, v in actor_state.items()}, n_steps, random_actions))
+
+    def _send(self, message: tuple[Any, ...]) -> None:
+        try:
+            self._conn.send(message)
+        except OSError:  # BrokenPipeError: the process is gone
+            raise self._died() from None
+
+    def _died(self) -> RuntimeError:
+        self._proc.join(timeout=5)
+        return RuntimeError(f"a worker process died (exit code {self._proc.exitcode})")
 
     def _receive(self) -> Any:
         """The worker's next answer; its failure, or its death, as one error."""
         try:
             answer = self._conn.recv()
         except (EOFError, OSError):
-            self._proc.join(timeout=5)
-            raise RuntimeError(f"a worker process died (exit code {self._proc.exitcode})") from None
+            raise self._died() from None
         if isinstance(answer, WorkerFailure):
             if answer.bad_input:
                 raise ValueError(answer.message)
@@ -337,12 +345,12 @@ class ProcessWorker:
     def state(self) -> dict[str, Any]:
         """Where to resume this worker: the episode number and the exploration generator's state (waits until
         its simulation runs, so a failing one is an error here)."""
-        self._conn.send(("state",))
+        self._send(("state",))
         return self._receive()
 
     def restore(self, state: dict[str, Any]) -> None:
         """Continue from a :meth:`state` (of a worker with the same run seed and number)."""
-        self._conn.send(("restore", state))
+        self._send(("restore", state))
 
     def close(self) -> None:
         with contextlib.suppress(BrokenPipeError, OSError):

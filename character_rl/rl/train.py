@@ -6,13 +6,15 @@ optimiser, replay buffer, counters, the actor's weight average if one is kept; w
 ``training_curve.png`` (metrics.csv's return, R1, R2 and lane-change requests against env steps, drawn when the run
 ends or stops), and at the end ``policy.pt`` + ``provenance.json``. Checkpoints are taken after every
 ``checkpoint_every`` env steps (in-process at the next episode boundary; with workers, whose episodes need not end
-together, at the next round, so a run resumed after a hard kill starts each worker's next episode), at the end, and
-on SIGINT/SIGTERM. A resumed run continues from the last checkpoint; when that checkpoint sits on an episode
-boundary the resumed run is bit-identical to an uninterrupted one. So the first SIGINT/SIGTERM lets the running
-episode finish and stops there; a second one stops at once, and that episode's transitions are kept but it is not
-played to its end on resume. With workers the stop waits until every worker is between episodes, which they reach
-together when ``worker_chunk_steps`` divides ``episode_steps`` (the presets: 50 into 1000 and 3000) and no episode
-ends early (every agent crashed); else it comes after one episode length and cuts the workers' running episodes."""
+together, at the next round, so a run resumed after a hard kill starts each worker's next episode), at the end, on
+SIGINT/SIGTERM, and when the simulation fails (SUMO's error, a worker process that dies: what was learnt up to the
+failed step or round is kept). A resumed run continues from the last checkpoint; when that checkpoint sits on an
+episode boundary the resumed run is bit-identical to an uninterrupted one. So the first SIGINT/SIGTERM lets the
+running episode finish and stops there; a second one stops at once, and that episode's transitions are kept but it
+is not played to its end on resume. With workers the stop waits until every worker is between episodes, which they
+reach together when ``worker_chunk_steps`` divides ``episode_steps`` (the presets: 50 into 1000 and 3000) and no
+episode ends early (every agent crashed); else it comes after one episode length and cuts the workers' running
+episodes."""
 
 from __future__ import annotations
 
@@ -325,6 +327,7 @@ class Trainer:
         # The simulation before the buffer: a scenario SUMO refuses fails before hundreds of MiB are taken.
         self.runner: EpisodeRunner | None = None
         self.workers: list[Worker] = []
+        self._worker_states: list[dict[str, Any]] = []
         self._threads_before = torch.get_num_threads()  # given back by close()
         torch.set_num_threads(config.torch_threads)
         try:
@@ -333,8 +336,9 @@ class Trainer:
             for w in range(config.workers):
                 self.workers.append(worker_factory(config.env, config.seed, w + 1, self._exploration,
                                                    tuple(config.td3.hidden)))
-            for worker in self.workers:  # answers once its simulation runs: a failing one fails here
-                worker.state()
+            # each worker's position after the last round absorbed (for checkpoints, also when one has died);
+            # asking for it waits until its simulation runs, so a failing one fails here
+            self._worker_states = [worker.state() for worker in self.workers]
             need = ReplayBuffer.memory_bytes(config.buffer_capacity)
             print(f"replay buffer: {config.buffer_capacity:,} transitions, {need / 2**20:,.0f} MiB")
             self.buffer = ReplayBuffer(config.buffer_capacity, seed=config.seed)
@@ -371,7 +375,9 @@ class Trainer:
             self.runner.episode = ckpt["runner_episode"]
         for worker, state in zip(self.workers, worker_states, strict=True):
             worker.restore(state)
-            worker.state()  # a worker process answers after its restore: one that failed in it fails here
+        # a worker process answers after its restore: one that failed in it fails here
+        self._worker_states = [worker.state() for worker in self.workers]
+        self._checkpointed_at = self.env_step
         print(f"resumed {self.out} at env step {self.env_step:,} (episode {self.episodes_done})")
 
     @property
@@ -436,7 +442,7 @@ class Trainer:
             "next_checkpoint": self.next_checkpoint, "updates_owed": self._updates_owed,
             "runner_episode": runner_episode, "actor_average": self.actor_average, "n_averaged": self.n_averaged,
             "average_actor_from": self.config.average_actor_from,
-            "worker_states": [w.state() for w in self.workers], "command": self.command, "segments": self._segments,
+            "worker_states": self._worker_states, "command": self.command, "segments": self._segments,
         }, self.out / CHECKPOINT)
         self._checkpointed_at = self.env_step
 
@@ -464,10 +470,7 @@ class Trainer:
         try:
             while self.env_step < total and self._signals < 2:
                 t0 = time.perf_counter()
-                if self.runner is not None:
-                    tr, steps = self.runner.run(self._act, 1), 1
-                else:
-                    tr, steps = self._collect_from_workers()
+                tr, steps = self._collect()
                 self._absorb(tr, steps, bar)
                 self._learn(steps)
                 self.wall_s += time.perf_counter() - t0
@@ -512,6 +515,23 @@ class Trainer:
         limit = self.config.max_wall_minutes
         return limit is not None and self.wall_s >= 60.0 * limit
 
+    def _collect(self) -> tuple[Transitions, int]:
+        """One env step in-process, or one round of the workers; the transitions and the env steps played.
+
+        When the simulation fails (SUMO's error, a worker process that dies), what was absorbed before it is
+        checkpointed first, so that ``--resume`` loses only this step or round (each collector starts its next
+        episode, as after a hard kill)."""
+        try:
+            if self.runner is not None:
+                return self.runner.run(self._act, 1), 1
+            return self._collect_from_workers()
+        except Exception:
+            if self.env_step > 0 and self._checkpointed_at != self.env_step:
+                self.checkpoint()
+                tqdm.write(f"the simulation failed at env step {self.env_step:,}; the run up to there is "
+                           f"checkpointed in {self.out}: --resume continues it", file=sys.stderr)
+            raise
+
     def _collect_from_workers(self) -> tuple[Transitions, int]:
         """One round: every worker plays ``worker_chunk_steps`` env steps with the current actor."""
         n_steps = self.config.worker_chunk_steps
@@ -519,7 +539,9 @@ class Trainer:
         random_actions = self.env_step < self.config.random_env_steps  # the warm-up, as in-process
         for w in self.workers:
             w.submit(state, n_steps, random_actions)
-        return Transitions.concatenate([w.result() for w in self.workers]), n_steps * len(self.workers)
+        parts = [w.result() for w in self.workers]
+        self._worker_states = [w.state() for w in self.workers]
+        return Transitions.concatenate(parts), n_steps * len(self.workers)
 
     def policy(self) -> Policy:
         """The current actor (or, with ``average_actor_from``, its mean weights) as a Policy with provenance."""
