@@ -225,7 +225,7 @@ class RingTraffic:
         self.scenario = Path(config.scenario) if config.scenario else default_scenario()
         files = read_ring_scenario(self.scenario)["files"]
         self.geometry = RingGeometry.from_net(self.scenario / files["net"])
-        if abs(self.geometry.speed_limit_mps - config.v_max_mps) > 1e-6:
+        if not self.geometry.has_speed_limit(config.v_max_mps):
             raise ValueError(f"v_max_mps: must be the speed limit of the scenario {self.scenario} "
                              f"({self.geometry.speed_limit_mps:g} m/s; it scales the speed inputs and bounds the "
                              f"agents), got {config.v_max_mps:g}; or build a ring with --speed-limit "

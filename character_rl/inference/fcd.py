@@ -90,11 +90,11 @@ def _time_step(times: np.ndarray, path: Path, env: EnvConfig) -> float:
 
 def _check_speed_scale(geometry: RingGeometry, net: Path, env: EnvConfig) -> None:
     """``env``'s speed scale v_max (m/s) must be the speed limit of the ring ``net``."""
-    limit = geometry.speed_limit_mps
-    if abs(limit - env.v_max_mps) > 1e-6:
-        raise ValueError(f"fcd: {net} has a speed limit of {limit:g} m/s, but the policy was trained with "
-                         f"v_max = {env.v_max_mps:g} m/s (its config.env.v_max_mps, the scale of its speed inputs "
-                         f"and the observer's speed cap); build the ring with --speed-limit {env.v_max_mps:g}")
+    if not geometry.has_speed_limit(env.v_max_mps):
+        raise ValueError(f"fcd: {net} has a speed limit of {geometry.speed_limit_mps:g} m/s, but the policy was "
+                         f"trained with v_max = {env.v_max_mps:g} m/s (its config.env.v_max_mps, the scale of its "
+                         f"speed inputs and the observer's speed cap); build the ring with --speed-limit "
+                         f"{env.v_max_mps:g}")
 
 
 def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_target_mps: float | None = None,

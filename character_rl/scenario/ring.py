@@ -117,6 +117,10 @@ class RingGeometry:
         speed_limit = max(lane.getSpeed() for e in order for lane in e.getLanes())
         return cls(tuple(e.getID() for e in order), offsets, lengths, total, lanes.pop(), speed_limit)
 
+    def has_speed_limit(self, v_mps: float) -> bool:
+        """Whether ``v_mps`` is the ring's speed limit (to 1e-6 m/s): the speed scale v_max a policy needs here."""
+        return abs(self.speed_limit_mps - v_mps) <= 1e-6
+
     def locate(self, position_m: float) -> tuple[str, float]:
         """The edge and lane position (m) of a ring position."""
         position_m = position_m % self.length_m
