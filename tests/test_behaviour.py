@@ -95,21 +95,33 @@ def test_resampling_the_seeds_shows_how_far_a_verdict_rests_on_them() -> None:
     assert np.isnan(rhos[~np.isclose(rhos, -1.0)]).all()
 
 
+class _Driver:
+    """A policy stand-in: one proto-action (acceleration, lane) for every agent. Counts its calls, keeps the
+    scaled characters it was shown, and raises KeyboardInterrupt at call ``interrupt_at``."""
+
+    def __init__(self, action: tuple[float, float] = (0.0, 0.0), interrupt_at: int | None = None) -> None:
+        self.action, self.interrupt_at = np.array(action), interrupt_at
+        self.calls = 0
+        self.seen: list[np.ndarray] = []
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        self.calls += 1
+        if self.calls == self.interrupt_at:
+            raise KeyboardInterrupt
+        self.seen.append(x[:, 14:17].copy())
+        return np.tile(self.action, (len(x), 1))
+
+
 def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scenario: Path, tmp_path: Path) -> None:
     env = replace(EnvConfig(), n_agents=4)
     config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0, 1, 2), steps=30, warmup_steps=5)
-    seen: list[np.ndarray] = []
-
-    def act(x: np.ndarray) -> np.ndarray:
-        seen.append(x[:, 14:17].copy())
-        return np.zeros((len(x), 2))
-
+    act = _Driver()
     runs = run_jobs(act, env, config, sweep_jobs(env, config, (1.0, 0.5, 0.0)), progress=False)
     assert sorted(runs["value"]) == sorted(list(config.values) * 3)  # every value, 3 seeds each
     np.testing.assert_allclose(runs[["c1", "c2", "c3"]].to_numpy(), np.outer(runs["value"], [1.0, 0.5, 0.0]))
     assert np.all(np.isfinite(runs["speed_mps"])) and np.all(runs["lane_changes_per_min"] == 0.0)
     # The policy saw each run's character, scaled to [-1, 1] (C = [0, 2]^3): value 1 -> (0, -0.5, -1).
-    scaled = np.unique(np.concatenate(seen).round(6), axis=0)
+    scaled = np.unique(np.concatenate(act.seen).round(6), axis=0)
     assert [0.0, -0.5, -1.0] in scaled.tolist() and len(scaled) == len(config.values)
     plot(runs, tmp_path / "along.png", env.v_target_mps, direction=(1.0, 0.5, 0.0))
     assert (tmp_path / "along.png").stat().st_size > 10_000
@@ -126,16 +138,11 @@ def test_a_sweep_with_the_other_weights_inside_c_gives_them_to_every_run(default
     jobs = sweep_jobs(env, config)
     chars = {(labels["component"], labels["value"]): c.tolist() for labels, c, _ in jobs}
     assert chars[(1, 2.0)] == [2.0, 0.5, 0.5] and chars[(3, 0.0)] == [0.5, 0.5, 0.0]
-    seen: list[np.ndarray] = []
-
-    def act(x: np.ndarray) -> np.ndarray:
-        seen.append(x[:, 14:17].copy())
-        return np.zeros((len(x), 2))
-
+    act = _Driver()
     runs = run_jobs(act, env, config, sweep_jobs(env, config), progress=False)
     assert len(runs) == 3 * 5 * 3 and set(runs["component"]) == {1, 2, 3}
     # c2 = 1.5 with c1 = c3 = 0.5, scaled to [-1, 1] on C = [0, 2]^3: (-0.5, 0.5, -0.5)
-    assert [-0.5, 0.5, -0.5] in np.unique(np.concatenate(seen).round(6), axis=0).tolist()
+    assert [-0.5, 0.5, -0.5] in np.unique(np.concatenate(act.seen).round(6), axis=0).tolist()
     with pytest.raises(ValueError, match=r"^others: .* inside C"):
         sweep_jobs(env, replace(config, others=2.5))
     with pytest.raises(ValueError, match=r"^others: a sweep along a direction sets every component"):
@@ -145,15 +152,10 @@ def test_a_sweep_with_the_other_weights_inside_c_gives_them_to_every_run(default
 def test_the_axis_sweeps_drive_their_common_zero_character_once_per_seed(default_scenario: Path) -> None:
     env = replace(EnvConfig(), n_agents=3)
     config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0, 1, 2), steps=12, warmup_steps=2)
-    calls = 0
-
-    def act(x: np.ndarray) -> np.ndarray:
-        nonlocal calls
-        calls += 1
-        return np.tile([0.2, 0.0], (len(x), 1))
-
+    act = _Driver((0.2, 0.0))
     runs = run_jobs(act, env, config, sweep_jobs(env, config), progress=False)
-    assert len(runs) == 3 * 5 * 3 and calls == (3 * 5 * 3 - 2 * 3) * 12  # c = 0: once per seed, not per axis
+    assert len(runs) == 3 * 5 * 3 and act.calls == (3 * 5 * 3 - 2 * 3) * 12  # c = 0: once per seed, not per axis
+
     def zero_rows(k: int) -> pd.DataFrame:
         rows = runs[(runs["value"] == 0.0) & (runs["component"] == k)]
         return rows.drop(columns="component").sort_values("seed").reset_index(drop=True)
@@ -172,24 +174,16 @@ def test_the_sweep_needs_five_distinct_values() -> None:
 def test_an_interrupted_sweep_resumes_after_its_finished_runs(default_scenario: Path, tmp_path: Path) -> None:
     env = replace(EnvConfig(), n_agents=3)
     config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0, 1, 2), steps=20, warmup_steps=5)
-    calls = 0
-
-    def act(x: np.ndarray) -> np.ndarray:
-        nonlocal calls
-        calls += 1
-        if calls == 4 * 20 + 3:  # in the fifth run
-            raise KeyboardInterrupt
-        return np.tile([0.3, 0.0], (len(x), 1))
-
+    act = _Driver((0.3, 0.0), interrupt_at=4 * 20 + 3)  # in the fifth run
     path, fingerprint = tmp_path / "progress.jsonl", {"test": 1}
     jobs = sweep_jobs(env, config, (1.0, 0.0, 0.0))
     with pytest.raises(KeyboardInterrupt):
         run_jobs(act, env, config, jobs, progress=False, log=JobLog(path, fingerprint))
     log = JobLog(path, fingerprint)
     assert len(log.done) == 4
-    calls = -(10**6)  # no more interrupts
+    act.calls, act.interrupt_at = 0, None
     resumed = run_jobs(act, env, config, jobs, progress=False, log=log)
-    assert calls == -(10**6) + 11 * 20  # only the 11 runs left were driven
+    assert act.calls == 11 * 20  # only the 11 runs left were driven
     straight = run_jobs(act, env, config, jobs, progress=False)
     pd.testing.assert_frame_equal(resumed, straight)
 
