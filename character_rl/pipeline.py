@@ -239,9 +239,24 @@ def read_any_trajectories(path: str | Path, net: str | Path | None = None, v_tar
                          f"output (.xml, .xml.gz); got suffix {path.suffix.lower() or 'none'!r}")
     df, meta = read_trajectories(path)
     if policy is not None:
-        step = policy_env_config(policy).step_length_s
-        check_step_length(meta.dt_s, step, f"trajectories: {path}", f"record them with a step of {step:g} s")
+        env = policy_env_config(policy)
+        check_step_length(meta.dt_s, env.step_length_s, f"trajectories: {path}",
+                          f"record them with a step of {env.step_length_s:g} s")
+        _check_scales(meta, env, path)
     return df, meta
+
+
+def _check_scales(meta: TrajectoryMeta, env: EnvConfig, path: Path) -> None:
+    """A table's speed scale (m/s), acceleration bounds (m/s^2) and, where the policy fixed one, sensing range (m)
+    must be the policy's: they scale its inputs and its acceleration proto-action."""
+    pairs = [("v_max_mps", meta.v_max_mps, env.v_max_mps), ("a_min_mps2", meta.a_min_mps2, env.reward.a_min_mps2),
+             ("a_max_mps2", meta.a_max_mps2, env.reward.a_max_mps2)]
+    if env.sensing_range_m is not None:
+        pairs.append(("sensing_range_m", meta.sensing_range_m, env.sensing_range_m))
+    if wrong := [f"meta.{name} = {table:g} (the policy's: {own:g})" for name, table, own in pairs
+                 if abs(table - own) > 1e-9 * max(1.0, abs(own))]:
+        raise ValueError(f"trajectories: {path} has {', '.join(wrong)}; the policy's inputs and actions are scaled "
+                         "by these, so its recordings must share them: record with the env the policy was trained in")
 
 
 def write_csv(df: pd.DataFrame, path: str | Path) -> Path:

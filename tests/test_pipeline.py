@@ -179,20 +179,42 @@ def test_an_fcd_file_with_another_step_length_than_the_policys_is_refused(
                                                     "0.1 s (its config.env.step_length_s)")
 
 
-@pytest.mark.parametrize(("attribute", "value"), [("speed", "nan"), ("pos", "abc"), ("speed", "inf")])
-def test_a_non_numeric_fcd_value_names_the_file_the_vehicle_and_the_time(fcd_run: tuple[Path, Path], tmp_path: Path,
-                                                                          attribute: str, value: str) -> None:
-    fcd, net = fcd_run
+def _first_vehicle_with(fcd: Path, tmp_path: Path, attribute: str, value: str) -> tuple[Path, str, str]:
+    """A copy of ``fcd`` whose first vehicle has ``attribute="value"``; (its path, that time, that vehicle's id)."""
     text = fcd.read_text()
     first = re.search(rf'<timestep time="([^"]+)">\s*<vehicle id="([^"]+)"[^>]*? {attribute}="[^"]*"', text)
     assert first is not None
     bad = tmp_path / "bad.xml"
     bad.write_text(text[:first.start()] + re.sub(rf' {attribute}="[^"]*"', f' {attribute}="{value}"',
                                                   text[first.start():first.end()]) + text[first.end():])
+    return bad, first.group(1), first.group(2)
+
+
+@pytest.mark.parametrize(("attribute", "value"), [("speed", "nan"), ("pos", "abc"), ("speed", "inf")])
+def test_a_non_numeric_fcd_value_names_the_file_the_vehicle_and_the_time(fcd_run: tuple[Path, Path], tmp_path: Path,
+                                                                          attribute: str, value: str) -> None:
+    fcd, net = fcd_run
+    bad, time, vehicle = _first_vehicle_with(fcd, tmp_path, attribute, value)
     with pytest.raises(ValueError) as info:
         read_fcd(bad, net)
-    assert str(info.value) == (f"fcd: {bad}: vehicle {first.group(2)!r} at time {first.group(1)}: {attribute} is "
+    assert str(info.value) == (f"fcd: {bad}: vehicle {vehicle!r} at time {time}: {attribute} is "
                                f"{value!r}; it must be a finite number")
+
+
+@pytest.mark.parametrize(("attribute", "value", "needle"), [
+    ("lane", "e0_x", r"lane 'e0_x' is not '<edge>_<index>' with an integer index"),
+    ("lane", "e0_5", r"lane 'e0_5': the index must be in 0..2 \(the ring has 3 lanes\)"),
+    ("speed", "25", r"speed 25 m/s must be in \[0, v_max = 10\]; .* speedFactor=\"1\" speedDev=\"0\""),
+    ("speed", "-1", r"speed -1 m/s must be in \[0, v_max = 10\]"),
+])
+def test_an_fcd_lane_or_speed_off_the_ring_names_the_vehicle_and_the_time(fcd_run: tuple[Path, Path], tmp_path: Path,
+                                                                          attribute: str, value: str,
+                                                                          needle: str) -> None:
+    fcd, net = fcd_run
+    bad, time, vehicle = _first_vehicle_with(fcd, tmp_path, attribute, value)
+    with pytest.raises(ValueError, match=rf"^fcd: .*bad.xml: vehicle {re.escape(repr(vehicle))} at time "
+                                         rf"({re.escape(time)}|{float(time):g}): .*{needle}"):
+        read_fcd(bad, net)
 
 
 def test_an_fcd_jump_over_two_lanes_in_one_step_is_read_as_one_lane_with_a_warning(fcd_run: tuple[Path, Path],
@@ -262,6 +284,12 @@ def test_bad_inputs_give_clear_errors_and_no_csv(trajectories: Path, policy_file
     write_trajectories(df, replace(meta, dt_s=1.0), coarse)
     _expect_error(capsys, [*base, "--trajectories", str(coarse)], out,
                   "has time steps of 1 s, but the policy was trained with steps of 0.1 s")
+    # a table with another speed scale and acceleration bounds than the policy's
+    rescaled = tmp_path / "rescaled.parquet"
+    write_trajectories(df, replace(meta, v_max_mps=15.0, a_max_mps2=3.0), rescaled)
+    _expect_error(capsys, [*base, "--trajectories", str(rescaled)], out,
+                  "has meta.v_max_mps = 15 (the policy's: 10), meta.a_max_mps2 = 3 (the policy's: 1); the policy's "
+                  "inputs and actions are scaled by these")
     # FCD-only options with a trajectory table
     for option in (["--net", "ring.net.xml"], ["--target-velocity", "4"]):
         _expect_error(capsys, [*base, *option, "--trajectories", str(trajectories)], out,

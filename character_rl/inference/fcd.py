@@ -52,10 +52,27 @@ def _vehicle(v: ET.Element, time: str | None, path: Path) -> tuple[str, str, flo
     if missing := [name for name in _VEHICLE_ATTRIBUTES if name not in a]:
         raise ValueError(f"fcd: {path}: a <vehicle> at time {time} lacks the attribute(s) {missing}; need "
                          f"{list(_VEHICLE_ATTRIBUTES)} (SUMO's --fcd-output writes them)")
-    if "_" not in a["lane"]:
-        raise ValueError(f"fcd: {path}: lane {a['lane']!r} at time {time} is not '<edge>_<index>'")
+    if "_" not in a["lane"] or not a["lane"].rsplit("_", 1)[1].isdigit():
+        raise ValueError(f"fcd: {path}: vehicle {a['id']!r} at time {time}: lane {a['lane']!r} is not "
+                         "'<edge>_<index>' with an integer index")
     pos, speed = (_number(a[name], f"vehicle {a['id']!r} at time {time}: {name}", path) for name in ("pos", "speed"))
     return a["id"], a["lane"], pos, speed
+
+
+def _check_step(step: list[tuple[str, str, float, float]], lanes: np.ndarray, time: float, path: Path,
+                geometry: RingGeometry, v_max_mps: float) -> None:
+    """Every vehicle of one time step on one of the ring's lanes, at a speed in [0, v_max] (m/s): the policy's
+    inputs are speeds over v_max, and the observer model caps speeds there."""
+    if (lanes >= geometry.n_lanes).any():
+        i = int(np.argmax(lanes >= geometry.n_lanes))
+        raise ValueError(f"fcd: {path}: vehicle {step[i][0]!r} at time {time:g}: lane {step[i][1]!r}: the index "
+                         f"must be in 0..{geometry.n_lanes - 1} (the ring has {geometry.n_lanes} lanes)")
+    speeds = np.array([v[3] for v in step])
+    if ((speeds < 0.0) | (speeds > v_max_mps + 1e-6)).any():
+        i = int(np.argmax((speeds < 0.0) | (speeds > v_max_mps + 1e-6)))
+        raise ValueError(f"fcd: {path}: vehicle {step[i][0]!r} at time {time:g}: speed {speeds[i]:g} m/s must be "
+                         f"in [0, v_max = {v_max_mps:g}]; SUMO drives above a lane's limit by a vType's "
+                         "speedFactor/speedDev: give every vType speedFactor=\"1\" speedDev=\"0\"")
 
 
 def _parse(path: Path) -> tuple[np.ndarray, list[list[tuple[str, str, float, float]]]]:
@@ -130,9 +147,11 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
             hint = (" (junction-internal lanes: build the net with netconvert --no-internal-links, as character-rl "
                     "scenario ring does)" if any(e.startswith(":") for e in unknown) else "")
             raise ValueError(f"fcd: vehicles on edges {sorted(unknown)[:3]} that are not part of the ring {net}{hint}")
+        lane_index = np.array(lanes, dtype=np.int64)
+        _check_step(step, lane_index, float(times[t]), path, geometry, env.v_max_mps)
         rows = np.array([index[v[0]] for v in step], dtype=np.int64)
         pos = geometry.ring_position(list(edges), np.array([v[2] for v in step]))
-        obs[t, rows], who = ring_neighbours(pos, np.array(lanes, dtype=np.int64), np.array([v[3] for v in step]),
+        obs[t, rows], who = ring_neighbours(pos, lane_index, np.array([v[3] for v in step]),
                                             np.full(len(step), vehicle_length_m), geometry.length_m,
                                             geometry.n_lanes, sensing_range_m)
         neighbours[t, rows] = np.where(who >= 0, rows[who], -1)
