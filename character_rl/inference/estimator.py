@@ -11,9 +11,10 @@ is, or after ``iterations``. Each vehicle keeps the restart with the lowest NLL 
 
 Standard errors come from the curvature of the continuous (Gaussian/censored) part of the NLL in c at the
 estimate: ``se_k = sqrt((H^-1)_kk)``. The discrete part is a piecewise-linear penalty, not a density, and
-carries no curvature information. Directions in which H is flat or not positive (a ridge, an estimate on
-the boundary of C) give ``se = inf`` for every component they involve and ``hessian_ok = False``; a
-non-finite H gives NaN. Where the states are the smoother's estimates (``samples.obs_std``), their errors are
+carries no curvature information. Directions in which H is flat or not positive (a ridge) give ``se = inf``
+for every component they involve and ``hessian_ok = False``; a non-finite H gives NaN. An estimate on the
+boundary of C gets the curvature's se like any other (the likelihood's width there; the estimate itself
+cannot leave C). Where the states are the smoother's estimates (``samples.obs_std``), their errors are
 added by the delta method, ``se_k = sqrt((H^-1 + H^-1 S H^-1)_kk)`` (:func:`state_error_covariance`).
 
 Defaults were measured on the synthetic setup of ``tests/test_estimator.py`` (``synthetic_trajectories``:

@@ -130,7 +130,7 @@ def summary_table(
     lines.append(
         f"{len(vehicle_ids)} vehicle(s), converged {int(result.converged.sum())}, "
         f"mean NLL/sample {np.mean(result.nll_per_sample):.4f}, {n_bad} with a singular curvature (se = inf where "
-        "the likelihood is flat: a ridge, or an estimate on the edge of C)"
+        "the likelihood is flat or not curved upwards: a ridge)"
     )
     threshold = None if sigma is None else poor_fit_nll(sigma)
     if threshold is not None and (poor := result.nll_per_sample > threshold).any():

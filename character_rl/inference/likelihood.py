@@ -6,8 +6,8 @@ proto-actions ``(mu, a_bar^d) = actor([o_t, c scaled, v*/v_max])``:
 
 Continuous part (scaled acceleration units, noise std sigma: the estimator's default is 0.3, the authors'
 code's 0.4). The observer model is the safety layer and the road: the executed acceleration is
-``clamp(mu, lower, upper)`` where ``upper`` is the safety cap (+inf without a leader) and ``lower`` the
-deceleration that stops the car (speeds stay >= 0).
+``clamp(mu, lower, upper)`` where ``upper`` is the lower of the safety cap (+inf without a leader) and the
+acceleration that reaches v_max in one step, and ``lower`` the deceleration that stops the car (speeds stay >= 0).
 
 * observed at the upper bound (within ``tol``) where ``upper < 1`` (the policy could have asked for more):
   censored, ``-log P(a >= upper) = -log_ndtr((mu - upper) / sigma)``;
