@@ -1,9 +1,9 @@
 """Durable progress of a long command: finished jobs survive an interrupt, and the command resumes after them.
 
 A job log is a text file of JSON lines: the first is the run's *fingerprint* (everything its results depend on:
-settings, env, policy weights), each further line one finished job ``{"key": ..., "row": {...}}``, appended and
-flushed to disk as soon as the job ends. A log whose fingerprint differs from the run's is started over (its
-jobs belong to other settings); a last line cut short by the interrupt is dropped.
+settings, env, policy weights, the code's version), each further line one finished job ``{"key": ..., "row":
+{...}}``, appended and flushed to disk as soon as the job ends. A log whose fingerprint differs from the run's is
+started over (its jobs belong to other settings); a last line cut short by the interrupt is dropped.
 """
 
 from __future__ import annotations
@@ -18,13 +18,15 @@ import torch
 
 from character_rl.atomic import atomic_output
 from character_rl.config import to_dict
+from character_rl.provenance import code_version
 
 
 def fingerprint(weights: torch.Tensor, **settings: Any) -> dict[str, Any]:
-    """A run's fingerprint: a short SHA-256 of the policy's ``weights`` (``policy``) and every setting as plain
-    data (dataclasses as nested dicts)."""
+    """A run's fingerprint: a short SHA-256 of the policy's ``weights`` (``policy``), the code
+    (:func:`~character_rl.provenance.code_version`: another commit, or changes to it, start the log over) and
+    every setting as plain data (dataclasses as nested dicts)."""
     digest = hashlib.sha256(weights.detach().numpy().tobytes()).hexdigest()[:16]
-    return {"policy": digest, **{name: to_dict(value) for name, value in settings.items()}}
+    return {"policy": digest, "code": code_version(), **{name: to_dict(value) for name, value in settings.items()}}
 
 
 class JobLog:

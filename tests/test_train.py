@@ -6,7 +6,6 @@ import csv
 import json
 import os
 import signal
-import subprocess
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,11 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-import character_rl.rl.train as train_module
 from character_rl.cli import main
 from character_rl.config import load_config
 from character_rl.env.core import EnvConfig
-from character_rl.paths import REPO_DIR
 from character_rl.rl.collect import (
     CHARACTER_STREAM,
     EpisodeRunner,
@@ -578,17 +575,6 @@ def test_an_episodes_characters_come_from_their_own_stream_not_the_placements() 
         assert not np.allclose(runner.core.characters, placements)
     finally:
         runner.core.close()
-
-
-def test_an_install_inside_another_git_repository_records_no_commit(tmp_path: Path,
-                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
-    subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
-    (tmp_path / "site-packages").mkdir()
-    monkeypatch.setattr("character_rl.rl.train.REPO_DIR", tmp_path / "site-packages")
-    assert train_module.git_commit() == train_module.NO_GIT and not train_module.git_tree_clean()
-    if (REPO_DIR / ".git").exists():  # a checkout is its own repository
-        monkeypatch.setattr("character_rl.rl.train.REPO_DIR", REPO_DIR)
-        assert len(train_module.git_commit()) == 40
 
 
 def test_collected_transitions_chain_and_the_time_limit_is_no_terminal() -> None:

@@ -25,7 +25,6 @@ import os
 import platform
 import shutil
 import signal
-import subprocess
 import sys
 import time
 import warnings
@@ -42,7 +41,8 @@ from character_rl.analysis.training_curve import plot_training_curve
 from character_rl.atomic import atomic_output
 from character_rl.config import load_config, to_dict
 from character_rl.env.core import EnvConfig
-from character_rl.paths import REPO_DIR, output_folder
+from character_rl.paths import output_folder
+from character_rl.provenance import NO_GIT, git_commit, git_tree_clean
 from character_rl.rl.collect import (
     EpisodeRunner,
     Exploration,
@@ -142,37 +142,6 @@ def config_changes(out: str | os.PathLike[str], config: TrainConfig) -> dict[str
         return {}
     was, now = _flat(to_dict(run_config(out))), _flat(to_dict(config))
     return {k: (was.get(k), now.get(k)) for k in sorted(set(was) | set(now)) if was.get(k) != now.get(k)}
-
-
-NO_GIT = "unknown"  # the commit of code that is in no git repository
-
-
-def _git(*args: str) -> str | None:
-    """Standard output of ``git args`` in this repository (read-only: no optional locks), or None on failure."""
-    try:
-        out = subprocess.run(["git", "--no-optional-locks", "-C", str(REPO_DIR), *args], capture_output=True,
-                             text=True)
-    except OSError:
-        return None
-    return out.stdout if out.returncode == 0 else None
-
-
-def _own_repository() -> bool:
-    """Whether the package's folder is the top of a git repository (not an install inside someone else's)."""
-    top = (_git("rev-parse", "--show-toplevel") or "").strip()
-    return bool(top) and Path(top).resolve() == Path(REPO_DIR).resolve()
-
-
-def git_commit() -> str:
-    """The repository's current commit, or ``NO_GIT``."""
-    return ((_git("rev-parse", "HEAD") or "").strip() or NO_GIT) if _own_repository() else NO_GIT
-
-
-def git_tree_clean() -> bool:
-    """Whether the package, the configs and pyproject.toml are as committed, with no untracked file among them
-    (False too when git cannot tell)."""
-    status = _git("status", "--porcelain", "--", "character_rl", "runners", "pyproject.toml")
-    return _own_repository() and status == ""
 
 
 UNRECORDED = "unrecorded"  # the commit of a run part that a checkpoint from before segment records ran
