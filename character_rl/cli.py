@@ -202,6 +202,7 @@ def _estimator_config(args: argparse.Namespace, per_vehicle_states: bool = False
 
 def _infer(args: argparse.Namespace) -> int:
     from character_rl.inference.schema import check_output_path
+    from character_rl.joblog import JobLog, fingerprint
     from character_rl.pipeline import infer_characters, load_policy, read_any_trajectories, write_csv
 
     check_output_path(args.out, suffixes=(".csv",))
@@ -209,16 +210,27 @@ def _infer(args: argparse.Namespace) -> int:
     df, meta = read_any_trajectories(args.trajectories, net=args.net, v_target_mps=args.target_velocity,
                                      policy=policy)
     smoother, per_vehicle = None, False
-    if (config := _smoother_config(args)) is not None:
+    if (smoothing := _smoother_config(args)) is not None:
         from character_rl.inference.smoothing import pools_scene, smooth_trajectories
 
-        per_vehicle = not pools_scene(df, config)
-        if config.scene and per_vehicle:
+        per_vehicle = not pools_scene(df, smoothing)
+        if smoothing.scene and per_vehicle:
             print("note: the trajectories do not name the neighbours (nb_* columns): each vehicle is smoothed alone, "
                   "and its capped accelerations get the per-vehicle cap margin (docs/inference.md)")
-        smoother = functools.partial(smooth_trajectories, config=config)
-    table = infer_characters(policy, df, meta, _estimator_config(args, per_vehicle), smoother=smoother)
+        smoother = functools.partial(smooth_trajectories, config=smoothing)
+    config = _estimator_config(args, per_vehicle)
+    # Every finished episode is kept here: an interrupted run, started again the same way, goes on after them.
+    out = Path(args.out)
+    source = Path(args.trajectories).stat()
+    log = JobLog(out.with_name(f".{out.name}.progress.jsonl"),
+                 fingerprint(policy.actor.mlp.flat, estimator=config, smoother=smoothing,
+                             trajectories=[str(Path(args.trajectories).resolve()), source.st_size, source.st_mtime_ns],
+                             net=args.net, target_velocity=args.target_velocity))
+    if log.done:
+        print(f"resuming: {len(log.done)} episode(s) already estimated")
+    table = infer_characters(policy, df, meta, config, smoother=smoother, log=log)
     path = write_csv(table, args.out)
+    log.remove()
     print(f"characters of {len(table)} vehicle(s) written to {path}")
     return 0
 

@@ -24,6 +24,7 @@ from character_rl.inference.estimator import (
 from character_rl.inference.export import characters_frame, frame_arrays, summary_table, truth_line
 from character_rl.inference.record import recordings_frame, trajectory_meta
 from character_rl.inference.schema import TrajectoryMeta, check_output_path, numeric_column, write_trajectories
+from character_rl.joblog import JobLog
 from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording, drive
 
@@ -177,8 +178,10 @@ def torch_threads(n: int) -> Iterator[None]:
 
 def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig,
                      agents_only: bool = False, progress: bool = True,
-                     smoother: Smoother | None = None) -> pd.DataFrame:
+                     smoother: Smoother | None = None, log: JobLog | None = None) -> pd.DataFrame:
     """Every vehicle's estimated character, episode by episode (an `episode` column when there are several).
+    With ``log``, the episodes finished before an interrupt are taken from it and each new one is added as it
+    ends.
 
     Runs on torch's threads (one per core by default): the estimate's large matrix products use them all
     (21 vehicles x 3000 samples, 200 iterations: 3.7 s on 2 threads, 6.5 s on 1; ``benchmarks/inference.py``).
@@ -187,9 +190,16 @@ def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, con
     episodes = sorted(int(e) for e in pd.unique(df["episode"]))
     if not episodes:
         raise ValueError("trajectories: the table holds no rows")
-    for episode in episodes:
+    done = {} if log is None else log.done
+    for i, episode in enumerate(episodes):
+        label = f"episode {episode} ({i + 1} of {len(episodes)})" if len(episodes) > 1 else "the trajectories"
+        if (key := JobLog.key(episode)) in done:
+            frames.append(pd.DataFrame(done[key]["rows"]))
+            continue
         rows = df[df["episode"] == episode]
         ids = list(pd.unique(rows.loc[rows["is_agent"], "vehicle_id"])) if agents_only else None
+        if progress:
+            print(f"{label}: {'smoothing the states, then ' if smoother else ''}estimating the characters")
         target = samples_from_trajectories(rows, meta, config, episode=episode, vehicle_ids=ids, smoother=smoother)
         result = estimate_characters(policy.actor, policy.character_space, target.samples, config, progress)
         truth = target.truth if np.isfinite(target.truth).any() else None
@@ -197,9 +207,10 @@ def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, con
         if len(episodes) > 1:
             frame.insert(0, "episode", episode)
         frames.append(frame)
+        done[key] = {"rows": frame.to_dict(orient="records")}
+        if log is not None:
+            log.add(key, done[key])
         if progress:
-            if len(episodes) > 1:
-                print(f"episode {episode} ({len(frames)} of {len(episodes)})")
             print(summary_table(result, target.vehicle_ids, policy.character_space, truth, sigma=config.sigma))
     table = pd.concat(frames, ignore_index=True)
     if progress and len(episodes) > 1 and "true_c1" in table:

@@ -112,6 +112,34 @@ def test_infer_writes_one_row_per_vehicle_with_truth_and_errors(trajectories: Pa
     assert not pd.read_csv(alone)[["c1", "c2", "c3"]].equals(pd.read_csv(smoothed)[["c1", "c2", "c3"]])
 
 
+def test_an_interrupted_infer_goes_on_after_its_finished_episodes(policy_file: Path, tmp_path: Path,
+                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    import character_rl.pipeline as pipeline
+
+    table = tmp_path / "two.parquet"
+    assert main(["rollout", "--policy", str(policy_file), "--agents", "4", "--episodes", "2", "--steps", "80",
+                 "--seed", "2", "--out", str(table)]) == 0
+    straight, out = tmp_path / "straight.csv", tmp_path / "characters.csv"
+    base = ["infer", "--policy", str(policy_file), "--trajectories", str(table), *FAST, "--out"]
+    assert main([*base, str(straight)]) == 0
+    estimate, calls = pipeline.estimate_characters, []
+
+    def counted(*args: object, **kwargs: object) -> object:
+        calls.append(1)
+        if len(calls) == 2:  # Ctrl-C in the second episode
+            raise KeyboardInterrupt
+        return estimate(*args, **kwargs)
+
+    monkeypatch.setattr(pipeline, "estimate_characters", counted)
+    assert main([*base, str(out)]) == 130 and not out.exists()
+    log = tmp_path / ".characters.csv.progress.jsonl"
+    assert len(log.read_text().splitlines()) == 2  # the fingerprint and episode 0
+    calls[:] = [1, 1]  # no more interrupts
+    assert main([*base, str(out)]) == 0 and len(calls) == 3  # only episode 1 was estimated again
+    pd.testing.assert_frame_equal(pd.read_csv(out), pd.read_csv(straight))
+    assert set(pd.read_csv(out)["episode"]) == {0, 1} and not log.exists()
+
+
 def sumo_fcd(scenario: Path, out: Path, steps: int, step_length_s: float = 0.1) -> tuple[Path, Path]:
     """(FCD file, net) of a real SUMO run of ``steps`` steps on ``scenario``."""
     files = read_scenario(scenario)["files"]
