@@ -47,7 +47,7 @@ def small_table(n_steps: int = 4) -> pd.DataFrame:
             row = {"episode": 3, "step": step, "time_s": step * 0.1, "vehicle_id": vid, "is_agent": agent}
             row |= dict(zip(OBS_PHYS_COLUMNS, rng.uniform(0, 30, 14), strict=True))
             row |= dict(zip(OBS_SCALED_COLUMNS, rng.uniform(-1, 1, 14), strict=True))
-            row |= {"o_k": step % 3, "accel_observed_mps2": rng.normal(), "lane_change_observed": (-1, 0, 1)[step % 3]}
+            row |= {"o_k": step % 3, "accel_observed_mps2": rng.normal(), "lane_change_observed": (1, 1, -1)[step % 3]}
             row |= {"accel_proto_commanded": rng.uniform(-1, 1) if agent else np.nan}
             row |= {"lane_proto_commanded": rng.uniform(-1, 1) if agent else np.nan, "v_target_mps": 3.5}
             row |= dict(zip(("c1", "c2", "c3"), (1.2, 0.3, 0.4) if agent else (np.nan,) * 3, strict=True))
@@ -131,6 +131,16 @@ def test_lane_change_outside_minus_one_one_is_rejected(tmp_path: Path) -> None:
     df = small_table()
     df.loc[0, "lane_change_observed"] = 2
     with pytest.raises(ValueError, match=r"'lane_change_observed' must hold integers in -1..1, got 2"):
+        write_trajectories(df, META, tmp_path / "traj.csv")
+    assert_nothing_written(tmp_path)
+
+
+def test_a_lane_change_column_one_step_late_is_caught(tmp_path: Path) -> None:
+    """A backward difference (o_k(t) - o_k(t - 1)) puts every change a row late: the lanes say otherwise."""
+    df = small_table()
+    df["lane_change_observed"] = df.groupby("vehicle_id")["lane_change_observed"].shift(1).fillna(0).astype(int)
+    with pytest.raises(ValueError, match=r"'lane_change_observed' must be the lane change from each step to the next "
+                                         r".*vehicle '7' in episode 3 at step 0 has 0, its lanes say 1; 4 row"):
         write_trajectories(df, META, tmp_path / "traj.csv")
     assert_nothing_written(tmp_path)
 

@@ -172,7 +172,8 @@ def validate_trajectories(df: pd.DataFrame, meta: TrajectoryMeta) -> pd.DataFram
 
     Raises one ValueError naming the missing column(s), the column holding a non-numeric, NaN or infinite
     value, a non-integer step or episode, an ``is_agent`` that is not a boolean, an out-of-range lane or lane
-    change, or a duplicated (episode, vehicle_id, step).
+    change, a duplicated (episode, vehicle_id, step), or a lane change that is not the one to the next step's
+    lane.
     """
     if missing := [c for c in TRAJECTORY_COLUMNS if c not in df.columns]:
         raise ValueError(f"trajectories: missing column(s) {missing}")
@@ -192,6 +193,7 @@ def validate_trajectories(df: pd.DataFrame, meta: TrajectoryMeta) -> pd.DataFram
     out["is_agent"] = _booleans(out["is_agent"], "is_agent")
     if out.duplicated(["episode", "vehicle_id", "step"]).any():
         raise ValueError("trajectories: duplicated (episode, vehicle_id, step) rows")
+    _check_lane_changes_lead(out)
     neighbours = [c for c in NEIGHBOUR_COLUMNS if c in out.columns]
     if neighbours and len(neighbours) < len(NEIGHBOUR_COLUMNS):
         missing_slots = [c for c in NEIGHBOUR_COLUMNS if c not in neighbours]
@@ -205,6 +207,25 @@ def validate_trajectories(df: pd.DataFrame, meta: TrajectoryMeta) -> pd.DataFram
     float_columns = [c for c in numeric if c not in _INT_COLUMNS]
     out[float_columns] = out[float_columns].astype(np.float64)
     return out.reset_index(drop=True)
+
+
+def _check_lane_changes_lead(df: pd.DataFrame) -> None:
+    """``lane_change_observed`` of step t is the lane change from step t to t + 1: wherever a vehicle also has a
+    row at t + 1, it must be ``o_k(t + 1) - o_k(t)`` (clipped to one lane: the FCD reader reads a jump over two
+    lanes as one). The lane index is exact even in noisy recordings, so an action column one step late (a
+    backward difference) or early is caught here, naming the first row it fails on."""
+    ordered = df.sort_values(["episode", "vehicle_id", "step"])
+    following = ordered.groupby(["episode", "vehicle_id"], sort=False)[["step", "o_k"]].shift(-1)
+    has_next = (following["step"] == ordered["step"] + 1).to_numpy()
+    change = np.clip(following["o_k"].to_numpy() - ordered["o_k"].to_numpy(), -1, 1)
+    wrong = has_next & (ordered["lane_change_observed"].to_numpy() != change)
+    if wrong.any():
+        row = ordered.iloc[int(np.argmax(wrong))]
+        raise ValueError(f"trajectories: column 'lane_change_observed' must be the lane change from each step to "
+                         f"the next (o_k of step t + 1 minus o_k of step t): vehicle {row['vehicle_id']!r} in "
+                         f"episode {int(row['episode'])} at step {int(row['step'])} has "
+                         f"{int(row['lane_change_observed'])}, its lanes say {int(change[int(np.argmax(wrong))])}"
+                         f"; {int(wrong.sum())} row(s) disagree")
 
 
 def numeric_column(values: pd.Series, label: str) -> pd.Series:
