@@ -12,7 +12,7 @@ import pytest
 import sumolib
 
 from character_rl.cli import main
-from character_rl.env.core import EnvConfig
+from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.scenario.population import (
     BackgroundGroup,
     Population,
@@ -165,7 +165,12 @@ def test_broken_scenario_files_are_one_clear_error(tmp_path: Path, default_scena
 
     broken = tmp_path / "broken"
     shutil.copytree(default_scenario, broken)
-    files = read_scenario(broken)["files"]
+    record = read_scenario(broken)
+    files = record["files"]
+    without_routes = {**record, "files": {k: v for k, v in files.items() if k != "routes"}}
+    (broken / "scenario.json").write_text(json.dumps(without_routes))
+    with pytest.raises(ValueError, match=r"scenario.json names no routes file under 'files'"):
+        RingTraffic(EnvConfig(scenario=str(broken)))
     (broken / "scenario.json").write_text("{}")
     with pytest.raises(ValueError, match=r"is not a scenario record \(needs 'params' and 'files' with 'net'\)"):
         read_scenario(broken)

@@ -597,3 +597,13 @@ def test_a_trainer_gives_back_torchs_thread_count(tmp_path: Path) -> None:
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+@pytest.mark.parametrize(("changes", "needle"), [
+    ({"updates_per_env_step": float("nan")}, r"updates_per_env_step: must be a finite number >= 0, got nan"),
+    ({"updates_per_env_step": float("inf")}, r"updates_per_env_step: must be a finite number >= 0, got inf"),
+    ({"env": EnvConfig(seed=5)}, r"env.seed: training seeds every episode from the run's seed .* got 5"),
+])
+def test_a_training_option_that_cannot_work_is_refused_up_front(changes: dict[str, object], needle: str) -> None:
+    with pytest.raises(ValueError, match=needle):
+        tiny_config(**changes)

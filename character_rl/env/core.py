@@ -48,7 +48,7 @@ from character_rl.scenario.population import (
 from character_rl.scenario.ring import RingGeometry, route_id
 from character_rl.sim.session import Backend, LaneTable, SumoSession
 
-BACKSTOP_TOLERANCE_MPS2 = 0.05  # a realised acceleration further than this from the commanded one = backstop
+BACKSTOP_TOLERANCE_MPS2 = 0.05  # a realised acceleration further than this from the applied one (m/s^2) = backstop
 _NOISY_COLUMNS = [i for i in range(OBS_DIM) if i != I_K]  # what sensor noise touches: all but the lane index
 
 
@@ -71,7 +71,7 @@ class EnvConfig:
     initial_speed_mps: float = 0.0
     observation_noise_std: float = 0.0  # sensor noise on the agents' scaled observations (see RingTraffic)
     backend: str = "libsumo"  # or "traci": slower, but several may run in one process
-    seed: int = 0
+    seed: int = 0  # the envs' first reset without a seed; training seeds every episode from its run seed
 
     def __post_init__(self) -> None:
         if self.n_agents < 1:
@@ -205,6 +205,10 @@ def read_ring_scenario(scenario: Path) -> dict[str, Any]:
     if (kind := record["params"].get("kind")) != "ring":
         raise ValueError(f"scenario: the env drives ring scenarios; {scenario} is a {kind} (generated to run in "
                          "SUMO with its own traffic, not driven by learning agents)")
+    if missing := [name for name in ("net", "routes") if name not in record["files"]]:
+        raise ValueError(f"scenario: {scenario}'s scenario.json names no {' or '.join(missing)} file under 'files'; "
+                         "the env drives a ring from its net and its routes (make one with `character-rl scenario "
+                         "ring ...`)")
     return record
 
 

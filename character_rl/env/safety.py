@@ -10,10 +10,10 @@ Acceleration cap — SUMO's Krauss safe speed behind the leader::
     v_safe = -tau*b + sqrt((tau*b)^2 + v_l^2 + 2*b*g)    m/s
     cap    = max((v_safe - v) / dt, -emergency_decel)
 
-so the speed after one step stays at or below v_safe, and the layer never asks for braking harder than the
-emergency deceleration (as v_safe >= 0, nor for a negative speed). No leader (gap at the sensing range,
-when that is given) gives ``cap = +inf``. In a step that executes a lane change the cap is the lower of
-the caps behind the same-lane leader and behind the target lane's leader.
+so the speed after one step stays at or below v_safe unless that would take braking harder than the
+emergency deceleration, which the layer never asks for (as v_safe >= 0, nor for a negative speed). No leader
+(gap at the sensing range, when that is given) gives ``cap = +inf``. In a step that executes a lane change
+the cap is the lower of the caps behind the same-lane leader and behind the target lane's leader.
 
 Lane change into the lane ``k + direction`` (+1 = left, -1 = right) is feasible when that lane exists and::
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import os
 import platform
 import shutil
@@ -101,8 +102,11 @@ class TrainConfig:
             raise ValueError(f"workers: must be >= 0, got {self.workers}")
         if self.seed < 0:
             raise ValueError(f"seed: must be an integer >= 0, got {self.seed}")
-        if self.updates_per_env_step < 0:
-            raise ValueError(f"updates_per_env_step: must be >= 0, got {self.updates_per_env_step}")
+        if self.env.seed != 0:
+            raise ValueError(f"env.seed: training seeds every episode from the run's seed (the top-level seed), so "
+                             f"env.seed has no effect there; leave it out, got {self.env.seed}")
+        if not 0 <= self.updates_per_env_step < math.inf:
+            raise ValueError(f"updates_per_env_step: must be a finite number >= 0, got {self.updates_per_env_step}")
         if self.average_actor_from is not None and not 0 <= self.average_actor_from < self.total_env_steps:
             raise ValueError(f"average_actor_from: must be in [0, total_env_steps = {self.total_env_steps}), "
                              f"got {self.average_actor_from}")
