@@ -19,7 +19,7 @@ from character_rl.env import EnvConfig, RoundaboutEnv, RoundaboutParallelEnv
 from character_rl.env.core import RingTraffic, StepResult, step_info, step_infos
 from character_rl.env.layout import OBS_NAMES, policy_input
 from character_rl.env.safety import SafetyConfig
-from character_rl.scenario.population import BackgroundGroup
+from character_rl.scenario.population import BackgroundGroup, VehicleType
 
 
 @pytest.mark.filterwarnings("ignore:reset options")
@@ -352,3 +352,37 @@ def test_sumos_backstop_for_the_agents_follows_the_safety_layers_parameters() ->
                 vtype.getTau("agent"), vtype.getMaxSpeed("agent")) == (4.0, 3.0, 7.0, 1.5, 10.0)
     finally:
         core.close()
+
+
+def test_a_wide_safety_min_gap_spaces_the_agents_so_sumo_inserts_every_one() -> None:
+    """Placement spaces agents by the vType SUMO drives them with (its min gap is the safety layer's)."""
+    core = RingTraffic(EnvConfig(safety=SafetyConfig(min_gap_m=8.0)))
+    try:
+        assert core.population.agent_vtype.min_gap_m == 8.0
+        for seed in range(5):
+            core.reset(seed, np.ones((21, 3)), np.full(21, 3.5))
+            assert len(core.observations()[0]) == 21
+    finally:
+        core.close()
+
+
+@pytest.mark.parametrize(("vtype", "changes", "needle"), [
+    (VehicleType("x", car_follow_model="EIDM"), {}, r"background\[0\].vtype.car_follow_model: .* got 'EIDM'"),
+    (VehicleType("x", lane_change_model="SL2015"), {}, r"background\[0\].vtype.lane_change_model: .* 'SL2015'"),
+    (VehicleType("background", max_speed_mps=2.0), {}, r"background\[0\].vtype.id: 'background' is the scenario's"),
+    (VehicleType("x", max_speed_mps=2.0), {"initial_speed_mps": 3.0},
+     r"initial_speed_mps: must be at most every background car's max_speed_mps \(background\[0\].vtype: 2\), got 3"),
+])
+def test_a_background_vtype_the_env_cannot_drive_is_named(vtype: VehicleType, changes: dict[str, float],
+                                                          needle: str) -> None:
+    with pytest.raises(ValueError, match=needle):
+        EnvConfig(background=(BackgroundGroup(2, vtype),), **changes)  # type: ignore[arg-type]
+
+
+def test_vtype_speed_factors_and_ids_are_checked() -> None:
+    with pytest.raises(ValueError, match=r"vtype x: speed_factor must be a finite number > 0, got -1"):
+        VehicleType("x", speed_factor=-1.0)
+    with pytest.raises(ValueError, match=r"vtype x: speed_dev must be a finite number >= 0, got nan"):
+        VehicleType("x", speed_dev=float("nan"))
+    with pytest.raises(ValueError, match=r"background\[1\].vtype.id: 'x' names another vType already"):
+        EnvConfig(background=(BackgroundGroup(1, VehicleType("x")), BackgroundGroup(1, VehicleType("x", sigma=0.5))))

@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import warnings
 from collections.abc import Iterator, MutableMapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ from character_rl.paths import default_scenario
 from character_rl.scenario.files import read_scenario
 from character_rl.scenario.population import (
     AGENT_VTYPE,
+    BACKGROUND_VTYPE,
     AgentGroup,
     BackgroundGroup,
     Population,
@@ -95,14 +96,40 @@ class EnvConfig:
             raise ValueError(f"v_target_mps: must be <= v_max_mps ({self.v_max_mps}), got {self.v_target_mps}")
         if self.backend not in ("libsumo", "traci"):
             raise ValueError(f"backend: must be 'libsumo' or 'traci', got {self.backend!r}")
+        self._check_background()
+        self.population()  # one vType per id
         if self.lane_change_W != 1:
             # the actor's tanh lane output spans [-1, 1], whose bins for W >= 2 are still only -1, 0, +1
             raise ValueError(f"lane_change_W: only 1 is supported (one lane per step, the paper's setting), got "
                              f"{self.lane_change_W}")
 
     def population(self) -> Population:
+        """Who drives; the agents' vType follows v_max and the safety layer (SUMO's backstop keeps the layer's own
+        rule, and placement spaces the agents by the layer's min gap)."""
+        s = self.safety
+        agent = replace(AGENT_VTYPE, max_speed_mps=self.v_max_mps, min_gap_m=s.min_gap_m, decel_mps2=s.decel_mps2,
+                        emergency_decel_mps2=s.emergency_decel_mps2, tau_s=s.reaction_time_s)
         return Population(agents=(AgentGroup(self.n_agents, v_target_mps=self.v_target_mps),),
-                          background=self.background)
+                          background=self.background, agent_vtype=agent)
+
+    def _check_background(self) -> None:
+        """What the env can make of each background vType: it defines them in the running SUMO as copies of the
+        scenario's IDM or Krauss type (whose lane-change model, LC2013, they keep), under ids of their own, and
+        starts every car at ``initial_speed_mps``."""
+        for i, g in enumerate(self.background):
+            vt, name = g.vtype, f"background[{i}].vtype"
+            if vt.car_follow_model not in ("IDM", "Krauss"):
+                raise ValueError(f"{name}.car_follow_model: the env drives IDM or Krauss background cars, got "
+                                 f"{vt.car_follow_model!r} (other models: write them into a scenario's routes file)")
+            if vt.lane_change_model != "LC2013":
+                raise ValueError(f"{name}.lane_change_model: the env's background cars change lanes by LC2013, got "
+                                 f"{vt.lane_change_model!r}")
+            if vt.id in (AGENT_VTYPE.id, BACKGROUND_VTYPE.id) and vt != BACKGROUND_VTYPE:
+                raise ValueError(f"{name}.id: {vt.id!r} is the scenario's own type, which SUMO already knows (its "
+                                 "fields would be ignored); give the type another id")
+            if g.count and self.initial_speed_mps > vt.max_speed_mps:
+                raise ValueError(f"initial_speed_mps: must be at most every background car's max_speed_mps "
+                                 f"({name}: {vt.max_speed_mps:g}), got {self.initial_speed_mps:g}")
 
 
 class StepResult:
@@ -289,10 +316,10 @@ class RingTraffic:
         else:
             self.sim.reload(seed)
         self.characters, self.v_target = characters, v_target
-        safety = self.config.safety  # SUMO's backstop for the agents follows the safety layer's own rule
-        self.sim.tune_vtype(AGENT_VTYPE.id, max_speed_mps=self.config.v_max_mps, min_gap_m=safety.min_gap_m,
-                            decel_mps2=safety.decel_mps2, emergency_decel_mps2=safety.emergency_decel_mps2,
-                            tau_s=safety.reaction_time_s)
+        agent = self.population.agent_vtype  # SUMO's backstop for the agents follows the safety layer's own rule
+        self.sim.tune_vtype(agent.id, max_speed_mps=agent.max_speed_mps, min_gap_m=agent.min_gap_m,
+                            decel_mps2=agent.decel_mps2, emergency_decel_mps2=agent.emergency_decel_mps2,
+                            tau_s=agent.tau_s)
         for vtype in self.population.vtypes():
             self.sim.define_vtype(vtype)
         rng = np.random.default_rng(seed)

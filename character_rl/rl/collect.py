@@ -344,7 +344,7 @@ class ProcessWorker:
 
     def state(self) -> dict[str, Any]:
         """Where to resume this worker: the episode number and the exploration generator's state (waits until
-        its simulation runs, so a failing one is an error here)."""
+        its simulation is set up, so a worker whose scenario the env cannot drive is an error here)."""
         self._send(("state",))
         return self._receive()
 

@@ -297,7 +297,8 @@ class Trainer:
         if resume:  # what the checkpoint cannot resume with, before SUMO starts and the buffer is taken
             check_same_config(ckpt["td3"], config.td3)
             ReplayBuffer.check_capacity(ckpt["buffer"], config.buffer_capacity, "buffer_capacity")
-        # The simulation before the buffer: a scenario SUMO refuses fails before hundreds of MiB are taken.
+        # The simulation's set-up before the buffer: a scenario the env cannot drive (its files, lanes, room for
+        # the cars) fails before hundreds of MiB are taken. SUMO itself starts with the first episode.
         self.runner: EpisodeRunner | None = None
         self.workers: list[Worker] = []
         self._worker_states: list[dict[str, Any]] = []
@@ -310,7 +311,7 @@ class Trainer:
                 self.workers.append(worker_factory(config.env, config.seed, w + 1, self._exploration,
                                                    tuple(config.td3.hidden)))
             # each worker's position after the last round absorbed (for checkpoints, also when one has died);
-            # asking for it waits until its simulation runs, so a failing one fails here
+            # asking for it waits until its simulation is set up, so a scenario it cannot drive fails here
             self._worker_states = [worker.state() for worker in self.workers]
             need = ReplayBuffer.memory_bytes(config.buffer_capacity)
             print(f"replay buffer: {config.buffer_capacity:,} transitions, {need / 2**20:,.0f} MiB")

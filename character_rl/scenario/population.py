@@ -8,6 +8,7 @@ at seeded random, non-overlapping positions over the allowed lanes.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from xml.sax.saxutils import quoteattr
 
@@ -47,6 +48,10 @@ class VehicleType:
             raise ValueError(f"vtype {self.id}: min_gap_m must be >= 0, got {self.min_gap_m}")
         if not 0 <= self.sigma <= 1:
             raise ValueError(f"vtype {self.id}: sigma must be in [0, 1], got {self.sigma}")
+        if not 0 < self.speed_factor < math.inf:
+            raise ValueError(f"vtype {self.id}: speed_factor must be a finite number > 0, got {self.speed_factor}")
+        if not 0 <= self.speed_dev < math.inf:
+            raise ValueError(f"vtype {self.id}: speed_dev must be a finite number >= 0, got {self.speed_dev}")
         for name, known in (("car_follow_model", CAR_FOLLOW_MODELS), ("lane_change_model", LANE_CHANGE_MODELS)):
             if getattr(self, name) not in known:
                 raise ValueError(f"vtype {self.id}: {name} must be one of SUMO's {', '.join(known)}; "
@@ -125,6 +130,13 @@ class Population:
     agents: tuple[AgentGroup, ...] = (AgentGroup(21),)
     background: tuple[BackgroundGroup, ...] = ()
     agent_vtype: VehicleType = AGENT_VTYPE
+
+    def __post_init__(self) -> None:
+        seen = {self.agent_vtype.id: self.agent_vtype}
+        for i, g in enumerate(self.background):
+            if seen.setdefault(g.vtype.id, g.vtype) != g.vtype:
+                raise ValueError(f"background[{i}].vtype.id: {g.vtype.id!r} names another vType already (the agents' "
+                                 "or an earlier group's, with other fields); give each vType its own id")
 
     @property
     def n_agents(self) -> int:
