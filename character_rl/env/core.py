@@ -109,7 +109,7 @@ class EnvConfig:
         s = self.safety
         agent = replace(AGENT_VTYPE, max_speed_mps=self.v_max_mps, min_gap_m=s.min_gap_m, decel_mps2=s.decel_mps2,
                         emergency_decel_mps2=s.emergency_decel_mps2, tau_s=s.reaction_time_s)
-        return Population(agents=(AgentGroup(self.n_agents, v_target_mps=self.v_target_mps),),
+        return Population(agents=(AgentGroup(self.n_agents),),
                           background=self.background, agent_vtype=agent)
 
     def _check_background(self) -> None:

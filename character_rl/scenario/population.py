@@ -1,7 +1,7 @@
 """Who drives: learning agents and SUMO background vehicles, their vehicle types, and their placement.
 
-A population is declarative: groups of learning agents (each with a character c, or drawn from C every
-episode, and a target velocity v*) and groups of SUMO-driven background vehicles (a vType: IDM parameters,
+A population is declarative: groups of learning agents (their characters and target velocities are the
+env's, set at every reset) and groups of SUMO-driven background vehicles (a vType: IDM parameters,
 speed factor, lane-change model; optionally restricted to some lanes). `place_on_ring` puts them on a ring
 at seeded random, non-overlapping positions over the allowed lanes.
 """
@@ -97,17 +97,13 @@ with speed_dev 0 the background drives deterministically: an episode's randomnes
 
 @dataclass(frozen=True)
 class AgentGroup:
-    """``count`` learning agents; ``character`` None means drawn from C every episode."""
+    """``count`` learning agents (their characters and v* are the env's, set at every reset)."""
 
     count: int
-    character: tuple[float, float, float] | None = None
-    v_target_mps: float = 3.5
 
     def __post_init__(self) -> None:
         if self.count < 0:
             raise ValueError(f"agents.count must be >= 0, got {self.count}")
-        if self.v_target_mps <= 0:
-            raise ValueError(f"agents.v_target_mps must be > 0, got {self.v_target_mps}")
 
 
 @dataclass(frozen=True)
