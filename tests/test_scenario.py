@@ -65,6 +65,26 @@ def test_shipped_default_scenario_is_what_the_command_makes(tmp_path: Path, defa
     assert {k: v for k, v in again.items() if k != "command"} == {k: v for k, v in record.items() if k != "command"}
 
 
+def test_a_spec_with_fields_the_cli_lacks_records_the_library_call_that_rebuilds_it(tmp_path: Path) -> None:
+    import shlex
+    import subprocess
+    import sys
+
+    spec = RingSpec(n_edges=6, arc_points=8, length_m=250.0)
+    record = json.loads((build_ring(spec, tmp_path / "six") / "scenario.json").read_text())
+    argv = shlex.split(record["command"])
+    assert argv[:2] == ["python", "-c"] and "RingSpec(lanes=3, length_m=250.0" in argv[2]
+    subprocess.run([sys.executable, "-c", argv[2].replace(str(tmp_path / "six"), str(tmp_path / "again"))],
+                   check=True)
+    for name in record["files"].values():
+        assert _strip_generated((tmp_path / "six" / name).read_text()) == _strip_generated(
+            (tmp_path / "again" / name).read_text()), name
+    assert json.loads((build_ring(RingSpec(), tmp_path / "plain") / "scenario.json").read_text())[
+        "command"].startswith("character-rl scenario ring --lanes 3")
+    rb = json.loads((build_roundabout(RoundaboutSpec(duration_s=60.0), tmp_path / "rb") / "scenario.json").read_text())
+    assert "build_roundabout(RoundaboutSpec(" in rb["command"] and "duration_s=60.0" in rb["command"]
+
+
 def test_roundabout_has_sumo_roundabout_element(tmp_path: Path) -> None:
     out = build_roundabout(RoundaboutSpec(arms=4), tmp_path / "rb")
     root = ET.parse(out / "roundabout.net.xml").getroot()

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import shlex
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator
@@ -130,6 +132,17 @@ def read_scenario(root: Path | str) -> dict[str, Any]:
         raise ValueError(f"scenario: {path} is not a scenario record (needs 'params' and 'files' with 'net'); "
                          "rebuild the folder with `character-rl scenario ...`")
     return record
+
+
+def build_command(cli: list[str], spec: Any, cli_fields: set[str], builder: str, out: Path | str) -> str:
+    """The command that builds ``spec`` (a frozen dataclass of defaults) at ``out``: the CLI line ``cli`` when
+    every field that differs from its default is one the CLI takes (``cli_fields``), else the library call
+    ``builder(spec, out)`` run by ``python -c`` (a spec made in Python may set fields the CLI has no option for)."""
+    default = type(spec)()
+    if all(f.name in cli_fields or getattr(spec, f.name) == getattr(default, f.name) for f in dataclasses.fields(spec)):
+        return shlex.join(cli)
+    module, name = type(spec).__module__, type(spec).__name__
+    return shlex.join(["python", "-c", f"from {module} import {name}, {builder}; {builder}({spec!r}, {str(out)!r})"])
 
 
 def write_network(root: Path, name: str, nodes_xml: str, edges_xml: str,

@@ -9,7 +9,6 @@ circulate forever on looping routes (SUMO's route ``repeat``), one route startin
 from __future__ import annotations
 
 import math
-import shlex
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import numpy as np
 
 from character_rl.scenario.files import (
     arc_shape,
+    build_command,
     build_scenario,
     check_positive,
     check_range,
@@ -188,12 +188,12 @@ NETCONVERT_ARGS = ["--no-internal-links", "true", "--junctions.corner-detail", "
 
 
 def ring_command(spec: RingSpec, out: Path | str) -> str:
-    """The CLI command that builds this ring."""
-    return shlex.join(
-        ["character-rl", "scenario", "ring", "--lanes", str(spec.lanes), "--length", f"{spec.length_m:g}",
-         "--vehicles", str(spec.vehicles), "--speed-limit", f"{spec.speed_limit_mps:g}", "--seed", str(spec.seed),
-         "--out", str(out)]
-    )  # fmt: skip
+    """The command that builds this ring: the CLI's, or the library call when the spec sets a field the CLI has
+    no option for (:func:`~character_rl.scenario.files.build_command`)."""
+    cli = ["character-rl", "scenario", "ring", "--lanes", str(spec.lanes), "--length", f"{spec.length_m:g}",
+           "--vehicles", str(spec.vehicles), "--speed-limit", f"{spec.speed_limit_mps:g}", "--seed", str(spec.seed),
+           "--out", str(out)]  # fmt: skip
+    return build_command(cli, spec, {"lanes", "length_m", "vehicles", "speed_limit_mps", "seed"}, "build_ring", out)
 
 
 def build_ring(spec: RingSpec, out: Path | str, step_length_s: float = 0.1) -> Path:

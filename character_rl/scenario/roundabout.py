@@ -9,12 +9,12 @@ every other arm in equal shares.
 from __future__ import annotations
 
 import math
-import shlex
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from character_rl.scenario.files import (
     arc_shape,
+    build_command,
     build_scenario,
     check_positive,
     check_range,
@@ -120,12 +120,13 @@ def _routes_xml(spec: RoundaboutSpec) -> str:
 
 
 def roundabout_command(spec: RoundaboutSpec, out: Path | str) -> str:
-    """The CLI command that builds this roundabout."""
-    return shlex.join(
-        ["character-rl", "scenario", "roundabout", "--lanes", str(spec.lanes), "--radius", f"{spec.radius_m:g}",
-         "--arms", str(spec.arms), "--arm-length", f"{spec.arm_length_m:g}", "--demand", f"{spec.demand_vph:g}",
-         "--seed", str(spec.seed), "--out", str(out)]
-    )  # fmt: skip
+    """The command that builds this roundabout: the CLI's, or the library call when the spec sets a field the CLI
+    has no option for (:func:`~character_rl.scenario.files.build_command`)."""
+    cli = ["character-rl", "scenario", "roundabout", "--lanes", str(spec.lanes), "--radius", f"{spec.radius_m:g}",
+           "--arms", str(spec.arms), "--arm-length", f"{spec.arm_length_m:g}", "--demand", f"{spec.demand_vph:g}",
+           "--seed", str(spec.seed), "--out", str(out)]  # fmt: skip
+    return build_command(cli, spec, {"lanes", "radius_m", "arms", "arm_length_m", "demand_vph", "seed"},
+                         "build_roundabout", out)
 
 
 def build_roundabout(spec: RoundaboutSpec, out: Path | str, step_length_s: float = 0.1) -> Path:
