@@ -14,6 +14,7 @@ import sumolib
 from character_rl.cli import main
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.scenario.population import (
+    AgentGroup,
     BackgroundGroup,
     Population,
     VehicleType,
@@ -114,6 +115,22 @@ def test_a_population_too_big_for_the_ring_or_for_its_lanes_is_named_before_plac
     with pytest.raises(ValueError, match=r"background: 30 SUMO cars are kept to lanes \[0\], which hold at most 23"):
         check_ring_capacity(kept, 200.0, 3)
     check_ring_capacity(kept, 300.0, 3)  # 35 per lane: room for all
+
+
+def test_overlapping_lane_restrictions_are_placed_whenever_they_fit() -> None:
+    """15 cars on lanes (0, 1) and 15 on (1, 2), 10 places per lane: they fit only with 5 of each on lane 1."""
+    pop = Population(agents=(AgentGroup(0),), background=(BackgroundGroup(15, lanes=(0, 1)),
+                                                           BackgroundGroup(15, lanes=(1, 2))))
+    for seed in range(200):
+        placed = place_on_ring(pop, 90.0, 3, np.random.default_rng(seed))
+        assert np.bincount(placed.lane, minlength=3).tolist() == [10, 10, 10]
+        assert set(placed.lane[:15]) <= {0, 1} and set(placed.lane[15:]) <= {1, 2}
+    # On 4 lanes, 20 + 20 such cars need lanes 0-2 (30 places): the union of the two restrictions is named.
+    wide = Population(agents=(AgentGroup(0),), background=(BackgroundGroup(20, lanes=(0, 1)),
+                                                            BackgroundGroup(20, lanes=(1, 2))))
+    with pytest.raises(ValueError, match=r"background: 40 SUMO cars are kept to lanes \[0, 1, 2\], which hold at most "
+                                         r"30"):
+        check_ring_capacity(wide, 90.0, 4)
 
 
 def test_placement_is_seeded() -> None:

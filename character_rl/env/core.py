@@ -265,7 +265,6 @@ class RingTraffic:
         sensing = config.sensing_range_m
         self.sensing_range_m = float(self.geometry.length_m if sensing is None else sensing)
         self.population = config.population()
-        self.population.validate_lanes(self.n_lanes)
         check_ring_capacity(self.population, self.geometry.length_m, self.n_lanes)
         self.agent_ids = [f"agent_{i}" for i in range(config.n_agents)]
         self.sim = SumoSession(self.scenario / files["net"], [self.scenario / files["routes"]],

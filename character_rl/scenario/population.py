@@ -177,6 +177,27 @@ def min_spacing_m(vtype: VehicleType) -> float:
     return vtype.length_m + vtype.min_gap_m + 1.0
 
 
+def _overfull_lanes(demand: dict[tuple[int, ...], int], free: np.ndarray) -> tuple[int, ...] | None:
+    """A set of lanes that the vehicles kept to it cannot fit, or None when every vehicle can be given a lane
+    (Hall's condition: for every lane set S, the vehicles whose allowed lanes lie in S fit S's ``free`` places).
+    ``demand``: vehicles counted by their allowed lanes."""
+    n = len(free)
+    for mask in range(1, 1 << n):
+        lanes = tuple(ln for ln in range(n) if mask >> ln & 1)
+        if sum(c for allowed, c in demand.items() if set(allowed) <= set(lanes)) > free[list(lanes)].sum():
+            return lanes
+    return None
+
+
+def _lane_demand(population: Population, n_lanes: int) -> dict[tuple[int, ...], int]:
+    """Vehicles counted by the lanes they may take (agents: every lane)."""
+    demand = {tuple(range(n_lanes)): population.n_agents}
+    for g in population.background:
+        lanes = tuple(sorted(set(g.lanes))) if g.lanes else tuple(range(n_lanes))
+        demand[lanes] = demand.get(lanes, 0) + g.count
+    return demand
+
+
 def check_ring_capacity(population: Population, ring_length_m: float, n_lanes: int) -> None:
     """Raise ValueError when the vehicles cannot fit on the ring without overlapping, in all or in the lanes
     their groups are kept to."""
@@ -189,14 +210,15 @@ def check_ring_capacity(population: Population, ring_length_m: float, n_lanes: i
             f"({population.n_agents} learning agents + {population.n_background} SUMO cars); use fewer vehicles "
             "or a longer ring"
         )
-    for lanes in {tuple(g.lanes) for g in population.background if g.lanes}:
-        kept = sum(g.count for g in population.background if g.lanes and set(g.lanes) <= set(lanes))
-        if kept > per_lane * len(lanes):
-            raise ValueError(
-                f"background: {kept} SUMO cars are kept to lanes {list(lanes)}, which hold at most "
-                f"{per_lane * len(lanes)} on a {ring_length_m:g} m ring ({spacing:g} m each); use fewer cars "
-                "there or allow them more lanes"
-            )
+    population.validate_lanes(n_lanes)
+    demand = _lane_demand(population, n_lanes)
+    if (lanes := _overfull_lanes(demand, np.full(n_lanes, per_lane))) is not None:
+        kept = sum(c for allowed, c in demand.items() if set(allowed) <= set(lanes))
+        raise ValueError(
+            f"background: {kept} SUMO cars are kept to lanes {list(lanes)}, which hold at most "
+            f"{per_lane * len(lanes)} on a {ring_length_m:g} m ring ({spacing:g} m each); use fewer cars "
+            "there or allow them more lanes"
+        )
 
 
 def _place_lane(rng: np.random.Generator, n: int, ring_length_m: float, spacing_m: float) -> np.ndarray:
@@ -216,7 +238,6 @@ def place_on_ring(
     Vehicle ids: agents ``agent_0..``, background ``bg_0..`` (in group order).
     """
     check_ring_capacity(population, ring_length_m, n_lanes)
-    population.validate_lanes(n_lanes)
     spacing = max(min_spacing_m(t) for t in population.vtypes())
     per_lane = int(ring_length_m // spacing)
     ids: list[str] = [f"agent_{i}" for i in range(population.n_agents)]
@@ -229,16 +250,19 @@ def place_on_ring(
             types.append(g.vtype.id)
             allowed.append(g.lanes or tuple(range(n_lanes)))
             k += 1
-    # Restricted vehicles choose first, so lanes they need are not filled by the unrestricted ones.
+    # Restricted vehicles choose first, so lanes they need are not filled by the unrestricted ones; a lane is an
+    # option only if everyone still to choose can then be placed (with room to spare, every free lane is).
     order = sorted(range(len(ids)), key=lambda i: (len(allowed[i]), rng.random()))
     lane = np.empty(len(ids), dtype=np.int64)
-    load = np.zeros(n_lanes, dtype=np.int64)
+    free = np.full(n_lanes, per_lane, dtype=np.int64)
+    waiting = _lane_demand(population, n_lanes)
     for i in order:
-        options = [ln for ln in allowed[i] if load[ln] < per_lane]
-        if not options:
-            raise ValueError(f"lanes: no room left for {ids[i]} on lanes {allowed[i]}")
-        lane[i] = options[int(rng.integers(len(options)))]
-        load[lane[i]] += 1
+        mine = tuple(sorted(set(allowed[i])))
+        waiting[mine] -= 1
+        options = [ln for ln in allowed[i] if free[ln] > 0
+                   and _overfull_lanes(waiting, free - np.eye(n_lanes, dtype=np.int64)[ln]) is None]
+        lane[i] = options[int(rng.integers(len(options)))]  # check_ring_capacity: there is always one
+        free[lane[i]] -= 1
     position = np.empty(len(ids), dtype=np.float64)
     for ln in range(n_lanes):
         members = np.flatnonzero(lane == ln)
