@@ -47,7 +47,7 @@ from character_rl.scenario.population import (
     place_on_ring,
 )
 from character_rl.scenario.ring import RingGeometry, route_id
-from character_rl.sim.session import Backend, LaneTable, SumoSession
+from character_rl.sim.session import RUNTIME_VTYPE_BASES, Backend, LaneTable, SumoSession
 
 BACKSTOP_TOLERANCE_MPS2 = 0.05  # a realised acceleration further than this from the applied one (m/s^2) = backstop
 _NOISY_COLUMNS = [i for i in range(OBS_DIM) if i != I_K]  # what sensor noise touches: all but the lane index
@@ -118,7 +118,7 @@ class EnvConfig:
         starts every car at ``initial_speed_mps``."""
         for i, g in enumerate(self.background):
             vt, name = g.vtype, f"background[{i}].vtype"
-            if vt.car_follow_model not in ("IDM", "Krauss"):
+            if vt.car_follow_model not in RUNTIME_VTYPE_BASES:
                 raise ValueError(f"{name}.car_follow_model: the env drives IDM or Krauss background cars, got "
                                  f"{vt.car_follow_model!r} (other models: write them into a scenario's routes file)")
             if vt.lane_change_model != "LC2013":
@@ -232,8 +232,8 @@ def read_ring_scenario(scenario: Path) -> dict[str, Any]:
     if (kind := record["params"].get("kind")) != "ring":
         raise ValueError(f"scenario: the env drives ring scenarios; {scenario} is a {kind} (generated to run in "
                          "SUMO with its own traffic, not driven by learning agents)")
-    if missing := [name for name in ("net", "routes") if name not in record["files"]]:
-        raise ValueError(f"scenario: {scenario}'s scenario.json names no {' or '.join(missing)} file under 'files'; "
+    if "routes" not in record["files"]:  # read_scenario has checked the net
+        raise ValueError(f"scenario: {scenario}'s scenario.json names no routes file under 'files'; "
                          "the env drives a ring from its net and its routes (make one with `character-rl scenario "
                          "ring ...`)")
     return record
@@ -315,10 +315,7 @@ class RingTraffic:
         else:
             self.sim.reload(seed)
         self.characters, self.v_target = characters, v_target
-        agent = self.population.agent_vtype  # SUMO's backstop for the agents follows the safety layer's own rule
-        self.sim.tune_vtype(agent.id, max_speed_mps=agent.max_speed_mps, min_gap_m=agent.min_gap_m,
-                            decel_mps2=agent.decel_mps2, emergency_decel_mps2=agent.emergency_decel_mps2,
-                            tau_s=agent.tau_s)
+        self.sim.tune_vtype(self.population.agent_vtype)  # SUMO's backstop follows the safety layer's own rule
         for vtype in self.population.vtypes():
             self.sim.define_vtype(vtype)
         rng = np.random.default_rng(seed)

@@ -63,13 +63,13 @@ def _check_step(step: list[tuple[str, str, float, float]], lanes: np.ndarray, ti
                 geometry: RingGeometry, v_max_mps: float) -> None:
     """Every vehicle of one time step on one of the ring's lanes, at a speed in [0, v_max] (m/s): the policy's
     inputs are speeds over v_max, and the observer model caps speeds there."""
-    if (lanes >= geometry.n_lanes).any():
-        i = int(np.argmax(lanes >= geometry.n_lanes))
+    if (off_ring := lanes >= geometry.n_lanes).any():
+        i = int(np.argmax(off_ring))
         raise ValueError(f"fcd: {path}: vehicle {step[i][0]!r} at time {time:g}: lane {step[i][1]!r}: the index "
                          f"must be in 0..{geometry.n_lanes - 1} (the ring has {geometry.n_lanes} lanes)")
     speeds = np.array([v[3] for v in step])
-    if ((speeds < 0.0) | (speeds > v_max_mps + 1e-6)).any():
-        i = int(np.argmax((speeds < 0.0) | (speeds > v_max_mps + 1e-6)))
+    if (out_of_range := (speeds < 0.0) | (speeds > v_max_mps + 1e-6)).any():
+        i = int(np.argmax(out_of_range))
         raise ValueError(f"fcd: {path}: vehicle {step[i][0]!r} at time {time:g}: speed {speeds[i]:g} m/s must be "
                          f"in [0, v_max = {v_max_mps:g}]; SUMO drives above a lane's limit by a vType's "
                          "speedFactor/speedDev: give every vType speedFactor=\"1\" speedDev=\"0\"")

@@ -245,7 +245,7 @@ class TD3:
         a learner; the update computes the same on its traced passes."""
         out = self.critic(obs, action)
         if self.config.decomposed_critic:
-            return (out * self.term_weights(obs)).sum(-1, keepdim=True)
+            return _weighted_sum(out, self.term_weights(obs))
         return out
 
     # ----- learning ---------------------------------------------------------------------------------------

@@ -271,6 +271,7 @@ class Trainer:
             stale.unlink()
         torch.manual_seed(config.seed)
         self.td3 = TD3(config.td3, config.env.character_space, seed=config.seed)
+        self.exploration = Exploration.of(config.td3)  # the collectors' noise
         self.rng = np.random.default_rng([config.seed, 99])  # 99: the in-process collector's stream tag
         self.env_step = 0
         self.episodes_done = 0
@@ -308,7 +309,7 @@ class Trainer:
             if config.workers == 0:
                 self.runner = EpisodeRunner(config.env, config.seed)
             for w in range(config.workers):
-                self.workers.append(worker_factory(config.env, config.seed, w + 1, self._exploration,
+                self.workers.append(worker_factory(config.env, config.seed, w + 1, self.exploration,
                                                    tuple(config.td3.hidden)))
             # each worker's position after the last round absorbed (for checkpoints, also when one has died);
             # asking for it waits until its simulation is set up, so a scenario it cannot drive fails here
@@ -354,14 +355,10 @@ class Trainer:
         self._checkpointed_at = self.env_step
         print(f"resumed {self.out} at env step {self.env_step:,} (episode {self.episodes_done})")
 
-    @property
-    def _exploration(self) -> Exploration:
-        return Exploration.of(self.config.td3)
-
     # ---- acting -----------------------------------------------------------------------------------------
     def _act(self, x: np.ndarray) -> np.ndarray:
         warm_up = self.env_step < self.config.random_env_steps
-        return collection_actions(self.td3.actor, x, self._exploration, self.rng, warm_up)
+        return collection_actions(self.td3.actor, x, self.exploration, self.rng, warm_up)
 
     # ---- learning ---------------------------------------------------------------------------------------
     def _learn(self, env_steps: int) -> None:

@@ -31,6 +31,8 @@ SPEED_MODE_RAW = 0  # no checks at all: the command is applied as is (collisions
 # other drivers' speed and brake gaps (SUMO's backstop for the safety layer).
 LANE_CHANGE_MODE_AGENT = 512
 LANE_CHANGE_MODE_RAW = 0  # requested changes happen even into an occupied gap
+# The car-following models a vType can be defined with at run time: each a copy of the scenario's type of that model
+RUNTIME_VTYPE_BASES = {"IDM": BACKGROUND_VTYPE.id, "Krauss": AGENT_VTYPE.id}
 # A subscription reports these per vehicle: lane id (-> edge and lane index), lane position, speed.
 _SUBSCRIBED = (tc.VAR_LANE_ID, tc.VAR_LANEPOSITION, tc.VAR_SPEED)
 _read_subscription = operator.itemgetter(*_SUBSCRIBED)  # one vehicle's results -> (lane id, pos, speed)
@@ -378,22 +380,22 @@ class SumoSession:
             api.vehicle.remove(vehicle_id)
         self._roster = None
 
-    def tune_vtype(self, type_id: str, *, max_speed_mps: float, min_gap_m: float, decel_mps2: float,
-                   emergency_decel_mps2: float, tau_s: float) -> None:
-        """Set a loaded vType's speed cap (m/s), stopped gap (m), braking (m/s^2) and Krauss tau (s)."""
+    def tune_vtype(self, vtype: VehicleType) -> None:
+        """Give the loaded vType ``vtype.id`` the speed cap (m/s), stopped gap (m), braking (m/s^2) and Krauss
+        tau (s) of ``vtype``."""
         vt = self._require().vehicletype
-        vt.setMaxSpeed(type_id, max_speed_mps)
-        vt.setMinGap(type_id, min_gap_m)
-        vt.setDecel(type_id, decel_mps2)
-        vt.setEmergencyDecel(type_id, emergency_decel_mps2)
-        vt.setTau(type_id, tau_s)
+        vt.setMaxSpeed(vtype.id, vtype.max_speed_mps)
+        vt.setMinGap(vtype.id, vtype.min_gap_m)
+        vt.setDecel(vtype.id, vtype.decel_mps2)
+        vt.setEmergencyDecel(vtype.id, vtype.emergency_decel_mps2)
+        vt.setTau(vtype.id, vtype.tau_s)
 
     def define_vtype(self, vtype: VehicleType) -> None:
         """Make ``vtype`` known to the running simulation (copied from a route-file type of its car-following model)."""
         api = self._require()
         if vtype.id in api.vehicletype.getIDList():
             return
-        base = {"IDM": BACKGROUND_VTYPE.id, "Krauss": AGENT_VTYPE.id}.get(vtype.car_follow_model)
+        base = RUNTIME_VTYPE_BASES.get(vtype.car_follow_model)
         if base is None:
             raise ValueError(f"vtype {vtype.id}: car_follow_model must be IDM or Krauss, "
                              f"got {vtype.car_follow_model!r}")
@@ -401,9 +403,7 @@ class SumoSession:
         vt.copy(base, vtype.id)
         vt.setLength(vtype.id, vtype.length_m)
         vt.setAccel(vtype.id, vtype.accel_mps2)
-        self.tune_vtype(vtype.id, max_speed_mps=vtype.max_speed_mps, min_gap_m=vtype.min_gap_m,
-                        decel_mps2=vtype.decel_mps2, emergency_decel_mps2=vtype.emergency_decel_mps2,
-                        tau_s=vtype.tau_s)
+        self.tune_vtype(vtype)
         vt.setImperfection(vtype.id, vtype.sigma)
         vt.setSpeedFactor(vtype.id, vtype.speed_factor)
         vt.setSpeedDeviation(vtype.id, vtype.speed_dev)
