@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import math
 import re
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 
 import character_rl.analysis.accuracy as accuracy_module
 from character_rl.analysis.accuracy import (
@@ -33,10 +33,7 @@ from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig
 from character_rl.inference.export import coverage_percent
-from character_rl.inference.record import recordings_frame
-from character_rl.pipeline import RolloutSpec, record_rollouts
-from character_rl.rl.networks import Actor
-from character_rl.rl.policy import Policy
+from tests.helpers import small_policy
 
 SPACE = CharacterSpace()
 # Three vehicles: the first estimate points 45 degrees away from its truth, the other two are parallel to it.
@@ -201,14 +198,10 @@ TINY = AccuracyConfig(
 )
 
 
-def random_policy() -> Policy:
-    return Policy(Actor((16, 16), generator=torch.Generator().manual_seed(0)), CharacterSpace(), {"test": True})
-
-
 @pytest.fixture(scope="module")
 def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
     out = tmp_path_factory.mktemp("accuracy")
-    return run_accuracy(random_policy(), ENV, TINY, out, progress=False), out
+    return run_accuracy(small_policy(), ENV, TINY, out, progress=False), out
 
 
 def test_run_writes_every_file_and_nothing_else(tiny_run: tuple[dict[str, Any], Path]) -> None:
@@ -247,18 +240,31 @@ def test_run_accuracies_are_finite_percentages(tiny_run: tuple[dict[str, Any], P
     assert "paper %" in result["text"]
 
 
-def test_recorded_episodes_are_those_of_record_rollouts_with_the_same_seed() -> None:
-    config = AccuracyConfig(episodes=1, noise_episodes=1, steps=50, seed=3)
-    policy = random_policy()
-    recs, meta = record_episodes(policy, ENV, config, progress=False)
-    ours = recordings_frame(recs, meta)
-    theirs, _ = record_rollouts(policy, ENV, RolloutSpec(episodes=1, steps=50, seed=3), progress=False)
-    pd.testing.assert_frame_equal(ours, theirs)
+def test_recorded_episodes_give_every_agent_every_step_and_fresh_characters_in_c() -> None:
+    config = AccuracyConfig(episodes=2, noise_episodes=1, steps=50, seed=3)
+    recs, meta = record_episodes(small_policy(), ENV, config, progress=False)
+    assert len(recs) == 2 and meta.n_lanes == 3 and meta.dt_s == pytest.approx(0.1)
+    drawn = []
+    for rec in recs:
+        agents = rec.is_agent
+        assert sorted(np.asarray(rec.vehicle_ids)[agents]) == sorted(f"agent_{i}" for i in range(6))
+        assert rec.obs_phys.shape[:2] == (51, len(rec.vehicle_ids)) and rec.proto.shape[0] == 50
+        assert np.isfinite(rec.obs_phys[:, agents]).all() and np.isfinite(rec.proto[:, agents]).all()  # 50 each
+        chars = rec.characters[agents]
+        assert SPACE.contains(chars).all() and len(np.unique(chars, axis=0)) == 6  # uniform in C: all distinct
+        assert (rec.v_target_mps[agents] == 3.5).all()  # random characters keep the env's v*
+        drawn.append(chars)
+    assert not np.isin(drawn[0], drawn[1]).any()  # each episode draws its own
+    again, _ = record_episodes(small_policy(), ENV, config, progress=False)
+    for first, second in zip(recs, again, strict=True):  # the seed fixes them
+        np.testing.assert_array_equal(first.characters, second.characters)
+    other, _ = record_episodes(small_policy(), ENV, replace(config, seed=4), progress=False)
+    assert not np.isin(other[0].characters[other[0].is_agent], drawn[0]).any()
 
 
 def test_contour_agent_beyond_the_agents_is_refused_before_any_work(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"accuracy\.contour_agent"):
-        run_accuracy(random_policy(), ENV, AccuracyConfig(contour_agent=6), tmp_path, progress=False)
+        run_accuracy(small_policy(), ENV, AccuracyConfig(contour_agent=6), tmp_path, progress=False)
 
 
 def test_an_interrupted_run_resumes_after_its_finished_estimates(tiny_run: tuple[dict[str, Any], Path],
@@ -275,11 +281,11 @@ def test_an_interrupted_run_resumes_after_its_finished_estimates(tiny_run: tuple
 
     monkeypatch.setattr(accuracy_module, "_estimate_episode", interrupted)
     with pytest.raises(KeyboardInterrupt):
-        run_accuracy(random_policy(), ENV, TINY, tmp_path, progress=False)
+        run_accuracy(small_policy(), ENV, TINY, tmp_path, progress=False)
     assert (tmp_path / ".accuracy_progress.jsonl").exists()  # the first estimate is kept
     calls.clear()
     monkeypatch.setattr(accuracy_module, "_estimate_episode", lambda *a, **k: calls.append(a[3]) or estimate(*a, **k))
-    run_accuracy(random_policy(), ENV, TINY, tmp_path, progress=False)
+    run_accuracy(small_policy(), ENV, TINY, tmp_path, progress=False)
     assert len(calls) == 2  # of 3 estimates (1 episode at noise 0.1, 2 at 0), only the 2 not yet done
     _, straight = tiny_run
     name = FILES["estimates"]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 from pathlib import Path
 from types import ModuleType
 
@@ -13,16 +12,12 @@ import torch
 
 from character_rl.env.layout import CharacterSpace
 from character_rl.rl.td3 import TD3, TD3Config
+from tests.helpers import ROOT, load_script
 
 
 @pytest.fixture(scope="module")
 def bench() -> ModuleType:
-    path = Path(__file__).parents[1] / "benchmarks" / "train_step.py"
-    spec = importlib.util.spec_from_file_location("train_step", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_script(ROOT / "benchmarks" / "train_step.py")
 
 
 def test_rounds_are_interleaved_across_learners(bench: ModuleType) -> None:
@@ -58,11 +53,7 @@ def test_the_plain_learner_runs_42_products_per_actor_step(bench: ModuleType) ->
 
 
 def test_the_ablation_runner_reads_a_runs_progress_and_prints_its_table(tmp_path: Path) -> None:
-    path = Path(__file__).parents[1] / "runners" / "ablation.py"
-    spec = importlib.util.spec_from_file_location("ablation", path)
-    assert spec is not None and spec.loader is not None
-    ablation = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(ablation)
+    ablation = load_script(ROOT / "runners" / "ablation.py")
     assert ablation.trained_steps(tmp_path) == 0  # nothing trained yet
     (tmp_path / "metrics.csv").write_text("env_step,episode\n1000,0\n2000,1\n")
     assert ablation.trained_steps(tmp_path) == 2000

@@ -17,7 +17,7 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 import character_rl  # noqa: F401  (registers character_rl/Roundabout-v0)
 from character_rl.env import EnvConfig, RoundaboutEnv, RoundaboutParallelEnv
 from character_rl.env.core import RingTraffic, StepResult, step_info, step_infos
-from character_rl.env.layout import OBS_NAMES, policy_input
+from character_rl.env.layout import OBS_NAMES
 from character_rl.env.safety import SafetyConfig
 from character_rl.scenario.population import BackgroundGroup, VehicleType
 
@@ -44,11 +44,20 @@ def test_gymnasium_env_checker_passes() -> None:
         env.close()
 
 
-def test_gymnasium_make_finds_the_registered_env() -> None:
-    env = gymnasium.make("character_rl/Roundabout-v0", episode_steps=10)
+def test_gymnasium_make_finds_the_registered_env_and_it_truncates_at_episode_steps() -> None:
+    """The registered id builds the env with its kwargs: 7 steps, truncated on the 7th, none after."""
+    env = gymnasium.make("character_rl/Roundabout-v0", episode_steps=7)
     try:
         obs, _ = env.reset(seed=0)
         assert obs.shape == (18,)
+        ends = []
+        for _ in range(7):
+            obs, _, terminated, truncated, _ = env.step(np.zeros(2, dtype=np.float32))
+            ends.append((terminated, truncated))
+        assert obs.shape == (18,)
+        assert ends == [(False, False)] * 6 + [(False, True)]
+        with pytest.raises(RuntimeError, match="after the episode ended"):
+            env.step(np.zeros(2, dtype=np.float32))
     finally:
         env.close()
 
@@ -108,6 +117,43 @@ def test_safety_layer_on_random_agents_never_crash_and_sumo_rarely_intervenes() 
 def test_safety_layer_off_collisions_happen_and_end_those_agents() -> None:
     t = _random_drive(EnvConfig(safety=SafetyConfig(enabled=False)), steps=1500)
     assert t["crashed"] > 0
+
+
+def _floor_it_or_brake(agents: list[str]) -> dict[str, np.ndarray]:
+    """Full throttle for the even-numbered agents, full braking for the odd ones; no lane changes."""
+    return {a: np.array([1.0 if int(a.rsplit("_", 1)[1]) % 2 == 0 else -1.0, 0.0]) for a in agents}
+
+
+def test_safety_layer_off_a_crashed_agent_terminates_with_the_crash_penalty_and_leaves_the_env() -> None:
+    """With no safety layer, accelerating agents rear-end braking ones (seed 0: within ~3 s of sim)."""
+    env = RoundaboutParallelEnv(EnvConfig(safety=SafetyConfig(enabled=False)), episode_steps=300)
+    try:
+        # c = 0: an agent's reward is the last term alone, r_fail * failed + crash_penalty * crashed
+        env.reset(seed=0, options={"characters": dict.fromkeys(env.possible_agents, (0.0, 0.0, 0.0))})
+        crashed: list[str] = []
+        for _ in range(300):
+            before = list(env.agents)
+            _, rewards, terminations, truncations, infos = env.step(_floor_it_or_brake(before))
+            crashed = [a for a in before if terminations[a]]
+            if crashed:
+                break
+        assert crashed, "no collision in 300 steps (30 s) with the safety layer off"
+        survivors = [a for a in before if a not in crashed]
+        for a in crashed:
+            assert infos[a]["crashed"] and not truncations[a]
+            # the crash penalty: RewardConfig.crash_penalty = -10 (SPEC §5), no lane change asked for
+            assert infos[a]["reward_terms"]["r_fail"] == -10.0
+            assert rewards[a] == -10.0
+        assert all(rewards[a] == 0.0 and not terminations[a] for a in survivors)
+        assert env.agents == survivors and len(survivors) == 21 - len(crashed)
+        assert not set(crashed) & set(env.core.sim.api.vehicle.getIDList())  # type: ignore[union-attr]
+        with pytest.raises(ValueError, match="unknown or finished agent"):
+            env.step({**_floor_it_or_brake(survivors), crashed[0]: np.zeros(2)})
+        obs, rewards, terminations, truncations, _ = env.step(_floor_it_or_brake(survivors))
+        assert list(obs) == list(rewards) == list(terminations) == list(truncations) == survivors
+        assert not set(crashed) & set(env.agents)
+    finally:
+        env.close()
 
 
 def test_bad_actions_and_options_give_clear_errors() -> None:
@@ -230,19 +276,37 @@ def test_step_infos_warn_and_mark_clipped_actions() -> None:
 
 
 def test_policy_inputs_of_the_agents_use_their_character_and_target_velocity() -> None:
-    config = EnvConfig(n_agents=3)
-    core = RingTraffic(config)
+    """Columns 14:17 are c scaled from C = [0, 2]^3 to [-1, 1], 17 is v* / 10 m/s; 0:14 follow SUMO's state."""
+    core = RingTraffic(EnvConfig(n_agents=6))
     try:
-        chars = np.array([[0.0, 0.5, 1.0], [1.0, 1.0, 1.0], [2.0, 1.5, 0.5]])
-        v_target = np.array([3.0, 3.5, 4.0])
+        chars = np.array([[0.0, 0.5, 1.0], [1.0, 1.0, 1.0], [2.0, 1.5, 0.5],
+                          [0.2, 1.8, 2.0], [0.0, 0.0, 0.0], [2.0, 2.0, 2.0]])
+        v_target = np.array([3.0, 3.5, 4.0, 5.0, 2.0, 10.0])
+        c_scaled = [[-1.0, -0.5, 0.0], [0.0, 0.0, 0.0], [1.0, 0.5, -0.5],  # 2 (c - 0) / (2 - 0) - 1 = c - 1
+                    [-0.8, 0.8, 1.0], [-1.0, -1.0, -1.0], [1.0, 1.0, 1.0]]
+        v_ratio = [0.3, 0.35, 0.4, 0.5, 0.2, 1.0]
         core.reset(0, chars, v_target)
+        x = core.policy_inputs(core.observations()[1])
+        np.testing.assert_allclose(x[:, 14:17], c_scaled, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(x[:, 17], v_ratio, rtol=1e-6)
+        for _ in range(20):  # the step hands back the next inputs, with the same c and v*
+            result = core.step(np.tile([1.0, 0.0], (6, 1)))
+        np.testing.assert_allclose(result.inputs[:, 14:17], c_scaled, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(result.inputs[:, 17], v_ratio, rtol=1e-6)
+        # the observation part, against SUMO's own view: speed, lane, and the same-lane leader's gap and speed
+        vehicle = core.sim.api.vehicle  # type: ignore[union-attr]
+        speed = np.array([vehicle.getSpeed(a) for a in core.agent_ids])
+        lane = np.array([vehicle.getLaneIndex(a) for a in core.agent_ids])
+        leaders = [vehicle.getLeader(a, core.sensing_range_m) for a in core.agent_ids]
+        assert all(leader for leader, _ in leaders), leaders  # seed 0 puts no agent alone in its lane
+        # getLeader's distance leaves out the ego's minGap (2.5 m, the safety layer's)
+        gap = np.array([dist + 2.5 for _, dist in leaders])
+        dv = np.array([vehicle.getSpeed(leader) for leader, _ in leaders]) - speed
         phys, scaled = core.observations()
-        np.testing.assert_array_equal(phys, core.all_vehicle_observations()[1][core.agent_rows()])
-        expected = policy_input(scaled, chars, v_target, config.v_max_mps, config.character_space)
-        np.testing.assert_array_equal(core.policy_inputs(scaled), expected)
-        result = core.step(np.zeros((3, 2)))  # the step hands back the next inputs, same c and v*
-        np.testing.assert_array_equal(
-            result.inputs, policy_input(result.obs_scaled, chars, v_target, config.v_max_mps, config.character_space))
+        np.testing.assert_allclose(phys[:, [0, 2, 8, 13]], np.column_stack([speed, dv, gap, lane]), atol=1e-6)
+        expected = np.column_stack([speed / 10.0, dv / 10.0, gap / core.sensing_range_m, lane - 1.0])
+        np.testing.assert_allclose(scaled[:, [0, 2, 8, 13]], expected, atol=1e-6)
+        np.testing.assert_allclose(result.inputs[:, [0, 2, 8, 13]], expected, atol=1e-6)
     finally:
         core.close()
 

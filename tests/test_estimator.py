@@ -38,8 +38,6 @@ from character_rl.inference.estimator import (
     state_error_covariance,
 )
 from character_rl.inference.export import (
-    ESTIMATE_COLUMNS,
-    TRUTH_COLUMNS,
     accuracy_percent,
     characters_frame,
     natural_order,
@@ -49,20 +47,10 @@ from character_rl.inference.export import (
 from character_rl.inference.likelihood import poor_fit_nll
 from character_rl.inference.schema import STATE_STD_COLUMNS, TrajectoryMeta
 from character_rl.pipeline import write_csv
+from tests.helpers import DOCUMENTED_ESTIMATE_COLUMNS, DOCUMENTED_TRUTH_COLUMNS, meta_with
 
 SPACE = CharacterSpace()
-META = TrajectoryMeta(
-    dt_s=0.1,
-    v_max_mps=10.0,
-    sensing_range_m=300.0,
-    n_lanes=3,
-    a_min_mps2=-1.0,
-    a_max_mps2=1.0,
-    character_space=SPACE,
-    safety={},
-    source="rollout",
-    scenario="synthetic",
-)
+META = meta_with(safety={})  # the shared synthetic ring's facts, driven through the default safety layer
 
 
 def random_actor(seed: int, hidden: int = 32, c_gain: float = 4.0, obs_gain: float = 8.0) -> nn.Module:
@@ -320,9 +308,9 @@ TRUTH = np.array([[1.2, 1.0, 1.0], [0.0, 0.0, 0.4]])
 
 def test_characters_csv_has_exactly_the_documented_columns(tmp_path: Path) -> None:
     plain = pd.read_csv(write_csv(characters_frame(hand_result(), ["a", "b"]), tmp_path / "plain.csv"))
-    assert tuple(plain.columns) == ESTIMATE_COLUMNS
+    assert tuple(plain.columns) == DOCUMENTED_ESTIMATE_COLUMNS
     with_truth = pd.read_csv(write_csv(characters_frame(hand_result(), ["a", "b"], TRUTH), tmp_path / "truth.csv"))
-    assert tuple(with_truth.columns) == (*ESTIMATE_COLUMNS, *TRUTH_COLUMNS)
+    assert tuple(with_truth.columns) == (*DOCUMENTED_ESTIMATE_COLUMNS, *DOCUMENTED_TRUTH_COLUMNS)
     np.testing.assert_allclose(with_truth[["abs_err_c1", "abs_err_c3"]], [[0.2, 0.0], [0.0, 0.4]])
     assert np.isinf(with_truth.loc[1, "c3_se"]) and with_truth["converged"].tolist() == [True, False]
 

@@ -51,7 +51,7 @@ EXPECTED_NEIGHBOURS = {
 def test_hand_drawn_ring_has_hand_found_neighbours() -> None:
     pos, lane, speed, length = (np.array(column) for column in zip(*RING.values(), strict=True))
     obs, who = ring_neighbours(pos, lane, speed, length, 100.0, 3, 100.0)
-    np.testing.assert_array_equal(obs, _observe(RING))
+    np.testing.assert_allclose(obs, np.array(list(EXPECTED.values()), dtype=float))  # the hand-computed table
     np.testing.assert_array_equal(who, np.array(list(EXPECTED_NEIGHBOURS.values())))
     _, near = ring_neighbours(pos, lane, speed, length, 100.0, 3, 50.0)
     assert near[0, 4] == -1 and near[1, 0] == -1  # B behind A at 75 m, C ahead of B at 61 m: out of range
@@ -157,7 +157,7 @@ def _reference_observation(i, pos, lane, speed, length, ring_length, n_lanes, se
     return obs
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60)
 @given(
     n=st.integers(1, 12),
     n_lanes=st.integers(1, 4),
@@ -203,7 +203,7 @@ def test_scale_rejects_bad_input_naming_it() -> None:
         unscale_observation(np.zeros((2, 13)), 10.0, 100.0, 3)
 
 
-@settings(max_examples=100, deadline=None)
+@settings(max_examples=100)
 @given(
     obs=hnp.arrays(float, (4, OBS_DIM), elements=st.floats(-1, 1)),
     n_lanes=st.integers(1, 5),

@@ -11,7 +11,6 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
-import torch
 
 from character_rl.cli import _estimator_config, _smoother_config, build_parser, main
 from character_rl.demo import run_demo
@@ -31,22 +30,30 @@ from character_rl.inference.smoothing import SmootherConfig
 from character_rl.pipeline import policy_env_config, read_any_trajectories, read_characters_file
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
-from character_rl.scenario.files import read_scenario
 from character_rl.scenario.ring import RingSpec, build_ring
 from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
-from character_rl.sim.session import SumoSession
+from tests.helpers import DOCUMENTED_ESTIMATE_COLUMNS, scenario_session, small_policy
 
-ESTIMATE_COLUMNS = ["vehicle_id", "c1", "c2", "c3", "c1_se", "c2_se", "c3_se", "nll_per_sample", "n_samples",
-                    "iterations", "converged", "restarts"]
 FAST = ["--iterations", "60", "--restarts", "1"]
 
 
 @pytest.fixture(scope="module")
 def policy_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    actor = Actor((16, 16), generator=torch.Generator().manual_seed(0))
     path = tmp_path_factory.mktemp("policy") / "policy.pt"
-    Policy(actor, CharacterSpace(), {"config": {"env": {"n_agents": 6, "episode_steps": 200}}}).save(path)
+    small_policy({"config": {"env": {"n_agents": 6, "episode_steps": 200}}}).save(path)
     return path
+
+
+@pytest.fixture
+def small_scene(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The commands as they are, on a small scene: 4 agents (no SUMO cars); behaviour sweeps warm up 5 steps."""
+    import character_rl.analysis.behaviour as behaviour
+    import character_rl.pipeline as pipeline
+
+    small_env = pipeline.policy_env_config
+    monkeypatch.setattr(pipeline, "policy_env_config",
+                        lambda *a, **k: replace(small_env(*a, **k), n_agents=4, background=()))
+    monkeypatch.setattr(behaviour, "BehaviourConfig", functools.partial(behaviour.BehaviourConfig, warmup_steps=5))
 
 
 @pytest.fixture(scope="module")
@@ -94,7 +101,7 @@ def test_infer_writes_one_row_per_vehicle_with_truth_and_errors(trajectories: Pa
     assert main(["infer", "--policy", str(policy_file), "--trajectories", str(trajectories), *FAST,
                  "--out", str(out)]) == 0
     table = pd.read_csv(out)
-    assert list(table.columns[:12]) == ESTIMATE_COLUMNS
+    assert tuple(table.columns[:12]) == DOCUMENTED_ESTIMATE_COLUMNS
     assert {"true_c1", "abs_err_c3"} <= set(table.columns) and len(table) == 6
     assert table[["c1", "c2", "c3"]].apply(lambda c: c.between(0, 2)).all().all()
     smoothed = tmp_path / "smoothed.csv"
@@ -142,12 +149,10 @@ def test_an_interrupted_infer_goes_on_after_its_finished_episodes(policy_file: P
 
 def sumo_fcd(scenario: Path, out: Path, steps: int, step_length_s: float = 0.1) -> tuple[Path, Path]:
     """(FCD file, net) of a real SUMO run of ``steps`` steps on ``scenario``."""
-    files = read_scenario(scenario)["files"]
-    with SumoSession(scenario / files["net"], [scenario / files["routes"], scenario / files["vehicles"]],
-                     step_length_s=step_length_s, extra_args=["--fcd-output", str(out)]) as sim:
+    with scenario_session(scenario, step_length_s=step_length_s, extra_args=["--fcd-output", str(out)]) as sim:
         for _ in range(steps):
             sim.step()
-    return out, scenario / files["net"]
+    return out, sim.net_file
 
 
 @pytest.fixture(scope="module")
@@ -179,7 +184,12 @@ def test_fcd_from_a_real_sumo_run_gives_every_vehicle_an_estimate(fcd_run: tuple
     out = tmp_path / "characters.csv"
     assert main(["infer", "--policy", str(policy_file), "--trajectories", str(fcd), "--net", str(net), *FAST,
                  "--out", str(out)]) == 0
-    assert len(pd.read_csv(out)) == 21
+    table = pd.read_csv(out)
+    assert sorted(table["vehicle_id"]) == sorted(df["vehicle_id"].unique())  # every FCD vehicle, once
+    assert CharacterSpace().contains(table[["c1", "c2", "c3"]].to_numpy()).all()
+    assert np.isfinite(table["nll_per_sample"]).all()
+    # a sample per FCD time step but the last, whose acceleration would need the next one
+    assert (table["n_samples"] == fcd.read_text().count("<timestep ") - 1).all()
 
 
 def test_fcd_input_is_observed_through_the_policys_training_env(fcd_run: tuple[Path, Path]) -> None:
@@ -498,16 +508,9 @@ def test_an_output_folder_that_is_a_file_is_one_clear_error(command: str, tmp_pa
     assert blocking.read_text() == "keep me"
 
 
+@pytest.mark.usefixtures("small_scene")
 def test_the_behaviour_command_writes_its_figure_and_says_how_many_trends_hold(
-        tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch) -> None:
-    import character_rl.analysis.behaviour as behaviour
-    import character_rl.pipeline as pipeline
-
-    # the command as it is, on a small scene: 4 agents (no SUMO cars), 5 steps of warm-up
-    small_env = pipeline.policy_env_config
-    monkeypatch.setattr(pipeline, "policy_env_config",
-                        lambda *a, **k: replace(small_env(*a, **k), n_agents=4, background=()))
-    monkeypatch.setattr(behaviour, "BehaviourConfig", functools.partial(behaviour.BehaviourConfig, warmup_steps=5))
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     out = tmp_path / "b"
     assert main(["behaviour", "--values", "0", "0.5", "1", "1.5", "2", "--steps", "40", "--others", "0.5",
                  "--out", str(out)]) == 0
@@ -546,3 +549,103 @@ def test_a_missing_fcd_or_net_file_names_which(fcd_run: tuple[Path, Path], tmp_p
         read_fcd(fcd, tmp_path / "missing.net.xml")
     with pytest.raises(ValueError, match=r"^fcd: file not found"):
         read_fcd(tmp_path / "missing.xml", net)
+
+
+def test_rollout_with_a_characters_file_drives_its_rows_in_every_episode(policy_file: Path, tmp_path: Path) -> None:
+    rows = {"alice": (0.2, 1.5, 0.7, 3.0), "bob": (1.8, 0.1, 1.1, 4.5), "carol": (1.0, 1.0, 0.0, 2.5)}
+    chars = tmp_path / "characters.csv"
+    chars.write_text("vehicle_id,c1,c2,c3,v_target\n" + "".join(f"{v},{','.join(map(str, r))}\n"
+                                                                 for v, r in rows.items()))
+    out = tmp_path / "t.parquet"
+    assert main(["rollout", "--policy", str(policy_file), "--characters", str(chars), "--episodes", "2",
+                 "--steps", "50", "--seed", "4", "--out", str(out)]) == 0
+    df, meta = read_trajectories(out)
+    assert sorted(df["episode"].unique()) == [0, 1]
+    policy = Policy.load(policy_file)
+    for _, episode in df.groupby("episode"):
+        agents = episode[episode["is_agent"]]
+        assert set(agents["vehicle_id"]) == set(rows) and set(episode["vehicle_id"]) == set(rows)  # 3 agents only
+        assert agents.groupby("vehicle_id").size().to_dict() == dict.fromkeys(rows, 50)
+        for vehicle, (c1, c2, c3, v_target) in rows.items():
+            mine = agents[agents["vehicle_id"] == vehicle]
+            assert (mine[["c1", "c2", "c3", "v_target_mps"]].to_numpy() == [c1, c2, c3, v_target]).all()
+        # and the policy drove with them: each action is its answer to that row's c and v*
+        x = policy_input(agents[list(OBS_SCALED_COLUMNS)].to_numpy(), agents[["c1", "c2", "c3"]].to_numpy(),
+                         agents["v_target_mps"].to_numpy(), meta.v_max_mps, policy.character_space)
+        np.testing.assert_allclose(policy.act(x), agents[["accel_proto_commanded", "lane_proto_commanded"]],
+                                   atol=1e-6)
+
+
+def test_rollout_drives_a_two_lane_ring_built_in_a_folder(policy_file: Path, tmp_path: Path,
+                                                          capsys: pytest.CaptureFixture[str]) -> None:
+    scenario = build_ring(RingSpec(lanes=2, vehicles=4), tmp_path / "ring2")
+    out = tmp_path / "t.csv"
+    assert main(["rollout", "--policy", str(policy_file), "--scenario", str(scenario), "--agents", "4",
+                 "--steps", "50", "--out", str(out)]) == 0
+    assert f"trajectories written to {out}" in capsys.readouterr().out
+    df, meta = read_trajectories(out)
+    assert meta.n_lanes == 2 and Path(meta.scenario) == scenario
+    assert df["vehicle_id"].nunique() == 4 and len(df) == 4 * 50
+    assert set(df["o_k"]) <= {0, 1}
+    inner, outer = df[df["o_k"] == 1], df[df["o_k"] == 0]
+    assert len(inner) and len(outer)
+    # on two lanes, left of lane 1 is a wall (gap 0, dv 0) as right of lane 0 is: on three it would be a lane
+    assert (inner[["o_dp_lL", "o_dp_fL", "o_dv_lL", "o_dv_fL"]] == 0).all().all()
+    assert (outer[["o_dp_lR", "o_dp_fR", "o_dv_lR", "o_dv_fR"]] == 0).all().all()
+
+
+BEHAVIOUR_ALONG_COLUMNS = ["value", "c1", "c2", "c3", "seed", "speed_mps", "speed_error_mps", "follower_gap_m",
+                           "lane_changes_per_min"]
+
+
+@pytest.mark.usefixtures("small_scene")
+def test_the_behaviour_command_along_a_ray_writes_its_runs_and_figure(tmp_path: Path,
+                                                                     capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "b"
+    assert main(["behaviour", "--along", "1", "0.5", "0", "--values", "0", "0.5", "1", "1.5", "2", "--steps", "30",
+                 "--out", str(out)]) == 0
+    runs = pd.read_csv(out / "behaviour_along_runs.csv")
+    assert list(runs.columns) == BEHAVIOUR_ALONG_COLUMNS
+    assert len(runs) == 5 * 3 and sorted(runs["value"]) == sorted([0, 0.5, 1, 1.5, 2] * 3)
+    assert set(runs["seed"]) == {0, 1, 2}
+    np.testing.assert_allclose(runs[["c1", "c2", "c3"]].to_numpy(), np.outer(runs["value"], [1.0, 0.5, 0.0]))
+    assert np.isfinite(runs["speed_mps"]).all()
+    assert (out / "behaviour_along.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert sorted(p.name for p in out.iterdir()) == ["behaviour_along.png", "behaviour_along_runs.csv"]  # no log
+    assert f"wrote {out / 'behaviour_along_runs.csv'}, {out / 'behaviour_along.png'}" in capsys.readouterr().out
+
+
+def test_the_behaviour_command_refuses_fewer_than_three_seeds(tmp_path: Path,
+                                                              capsys: pytest.CaptureFixture[str]) -> None:
+    _expect_error(capsys, ["behaviour", "--seeds", "2", "--out", str(tmp_path / "b")], tmp_path / "b",
+                  "error: --seeds: need at least 3 seeds per value")
+
+
+ACCURACY_FILES = ["accuracy_contours.csv", "accuracy_contours.png", "accuracy_estimates.csv", "accuracy_paths.csv",
+                  "accuracy_ridge.csv", "accuracy_table.csv", "accuracy_vs_noise.png", "accuracy_vs_truth.csv",
+                  "accuracy_vs_truth.png"]
+
+
+@pytest.mark.usefixtures("small_scene")
+def test_the_accuracy_command_writes_every_table_and_figure(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    import character_rl.analysis.accuracy as accuracy
+
+    # small figure A: a 7 x 7 grid per panel and two 5-step paths
+    monkeypatch.setattr(accuracy, "AccuracyConfig", functools.partial(accuracy.AccuracyConfig, contour_grid=7,
+                                                                      path_starts=2, path_iterations=5))
+    out = tmp_path / "acc"
+    assert main(["accuracy", "--episodes", "1", "--steps", "60", "--noise", "0", *FAST, "--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ACCURACY_FILES  # and the progress log is gone
+    estimates = pd.read_csv(out / "accuracy_estimates.csv")
+    assert {"noise_std", "episode", "vehicle_id", "c1", "c2", "c3", "c1_se", "true_c1", "true_c2", "true_c3",
+            "direction_error_deg"} <= set(estimates.columns)
+    assert sorted(estimates["vehicle_id"]) == [f"agent_{i}" for i in range(4)]
+    assert (estimates["noise_std"] == 0).all() and (estimates["episode"] == 0).all()
+    assert CharacterSpace().contains(estimates[["true_c1", "true_c2", "true_c3"]].to_numpy()).all()
+    table = pd.read_csv(out / "accuracy_table.csv")
+    assert table["noise_std"].tolist() == [0.0] and table["n_vehicles"].tolist() == [4]
+    assert 0 <= table["accuracy_pct"].iloc[0] <= 100
+    assert len(pd.read_csv(out / "accuracy_contours.csv")) == 3 * 7 * 7
+    assert set(pd.read_csv(out / "accuracy_paths.csv")["iteration"]) == set(range(6))
+    assert "wrote " in capsys.readouterr().out

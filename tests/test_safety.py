@@ -140,7 +140,7 @@ def test_disabled_layer_passes_commands_through_except_off_the_road() -> None:
     np.testing.assert_array_equal(result.lane_refused, [False, True])
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=200)
 @given(
     v=st.floats(0, 15),
     gap=st.floats(0, 100),

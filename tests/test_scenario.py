@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+import subprocess
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import sumolib
 
 from character_rl.cli import main
 from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.inference.fcd import read_fcd
 from character_rl.scenario.population import (
     AgentGroup,
     BackgroundGroup,
@@ -23,6 +25,7 @@ from character_rl.scenario.population import (
 )
 from character_rl.scenario.ring import RingGeometry, RingSpec, build_ring
 from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
+from character_rl.sim.binaries import sumo_binary
 
 
 @pytest.mark.parametrize(("lanes", "length"), [(3, 300.0), (2, 500.0), (1, 120.0)])
@@ -94,6 +97,42 @@ def test_roundabout_has_sumo_roundabout_element(tmp_path: Path) -> None:
     flows = ET.parse(out / "roundabout.rou.xml").getroot().findall("flow")
     assert len(flows) == 12
     assert json.loads((out / "scenario.json").read_text())["params"]["kind"] == "roundabout"
+
+
+def _run_sumocfg(folder: Path, out: Path, *extra: str) -> None:
+    """Run the `sumo` binary on the folder's .sumocfg for 10 s of sim with FCD output to ``out``/f.xml."""
+    cfg = json.loads((folder / "scenario.json").read_text())["files"]["sumocfg"]
+    proc = subprocess.run([sumo_binary("sumo"), "-c", str(folder / cfg), "--end", "10",
+                           "--fcd-output", str(out / "f.xml"), *extra], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+
+
+def test_the_generated_ring_sumocfg_runs_in_sumo_and_its_fcd_reads_back(tmp_path: Path) -> None:
+    """The README tour: `sumo -c ring.sumocfg --fcd-output ...`, then the FCD reader finds the ring's 5 cars."""
+    ring = build_ring(RingSpec(lanes=2, length_m=200.0, vehicles=5), tmp_path / "ring")
+    _run_sumocfg(ring, tmp_path)
+    df, meta = read_fcd(tmp_path / "f.xml", ring / "ring.net.xml")
+    assert sorted(df["vehicle_id"].unique()) == [f"agent_{i}" for i in range(5)]
+    # 100 FCD steps (0.0 .. 9.9 s at the .sumocfg's 0.1 s); the last is only the state after step 98
+    assert meta.dt_s == pytest.approx(0.1) and meta.n_lanes == 2
+    assert df["step"].nunique() == 99 and len(df) == 5 * 99
+    assert df["time_s"].min() == 0.0 and df["time_s"].max() == pytest.approx(9.8)
+
+
+def test_the_generated_roundabout_sumocfg_runs_in_sumo(tmp_path: Path) -> None:
+    """Its flows insert cars on the arms; the FCD holds every car SUMO inserted, and the ring reader refuses it."""
+    rb = build_roundabout(RoundaboutSpec(demand_vph=1800.0), tmp_path / "rb")
+    _run_sumocfg(rb, tmp_path, "--statistic-output", str(tmp_path / "stats.xml"))
+    counts = ET.parse(tmp_path / "stats.xml").getroot().find("vehicles")
+    assert counts is not None
+    inserted = int(counts.get("inserted", "0"))
+    steps = ET.parse(tmp_path / "f.xml").getroot().findall("timestep")
+    ids = {v.get("id") for step in steps for v in step.iter("vehicle")}
+    assert len(steps) == 100 and inserted > 0 and len(ids) == inserted
+    flows = {f"f{a}_{b}" for a in range(4) for b in range(4) if a != b}
+    assert {vid.rsplit(".", 1)[0] for vid in ids} <= flows
+    with pytest.raises(ValueError, match="is not a ring"):
+        read_fcd(tmp_path / "f.xml", rb / "roundabout.net.xml")
 
 
 def test_placement_has_no_overlaps_and_respects_lane_restrictions() -> None:

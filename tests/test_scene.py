@@ -8,7 +8,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from character_rl.env.observation import ring_neighbours
 from character_rl.env.safety import SafetyConfig, acceleration_cap
 from character_rl.inference.record import recordings_frame
 from character_rl.inference.scene import (
@@ -21,12 +20,12 @@ from character_rl.inference.scene import (
     has_neighbours,
     scene_states,
 )
-from character_rl.inference.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS, TrajectoryMeta
+from character_rl.inference.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS, STATE_STD_COLUMNS, TrajectoryMeta
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.pipeline import RolloutSpec, policy_env_config, record_recordings
 from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording
-from tests.test_smoothing import DT, META, PER_VEHICLE, RING_M, ring_recording
+from tests.helpers import META, PER_VEHICLE, RING_M, drive_ring, meta_with, ring_recording
 
 SLOTS = [c[3:] for c in NEIGHBOUR_COLUMNS]
 
@@ -54,7 +53,7 @@ def test_two_cars_speeds_and_gaps_are_the_least_squares_of_what_both_saw() -> No
              "o_k": 0, **{f"o_{kind}_{s}": 0.0 for kind in ("dv", "dp") for s in SLOTS}, "o_dv_lS": dv, "o_dv_fS": dv,
              "o_dp_lS": ahead, "o_dp_fS": behind, **{f"nb_{s}": other if s in ("lS", "fS") else "" for s in SLOTS}}
             for vid, (v, dv, ahead, behind, other) in seen.items()]
-    meta = META.__class__(**{**META.__dict__, "n_lanes": 1})
+    meta = meta_with(n_lanes=1)
     states = scene_states(pd.DataFrame(rows), meta, noise_std=0.01)
     np.testing.assert_allclose(states.speed, [28 / 9, 26.9 / 9], rtol=1e-9)
     np.testing.assert_allclose(states.dv[:, [1, 4]], [[-1.1 / 9] * 2, [1.1 / 9] * 2], rtol=1e-9)
@@ -83,27 +82,15 @@ def test_a_noise_free_ring_is_pooled_exactly() -> None:
 def _synthetic(position: np.ndarray, lane: np.ndarray, speed: np.ndarray, n_lanes: int, steps: int,
                changes: dict[int, tuple[int, int]] | None = None) -> pd.DataFrame:
     """The noise-free trajectory table of cars at constant speed on a ring (lane changes: step -> (car, lane))."""
-    n, obs, neighbours = len(position), [], []
-    for step in range(steps + 1):
-        seen, who = ring_neighbours(position, lane, speed, np.full(n, 5.0), RING_M, n_lanes, RING_M)
-        obs.append(seen)
-        neighbours.append(who)
-        position = np.mod(position + speed * DT, RING_M)
-        if changes and step in changes:
-            car, to = changes[step]
-            lane[car] = to
-    recording = Recording(vehicle_ids=[f"car{i}" for i in range(n)], is_agent=np.ones(n, dtype=bool),
-                          characters=np.full((n, 3), np.nan), v_target_mps=np.full(n, 3.5), obs_phys=np.array(obs),
-                          proto=np.full((steps, n, 2), np.nan), dt_s=DT,
-                          neighbours=np.array(neighbours))
-    return recordings_frame([recording], META.__class__(**{**META.__dict__, "n_lanes": n_lanes}))
+    return recordings_frame([drive_ring(position, lane, speed, n_lanes, steps, changes=changes)],
+                            meta_with(n_lanes=n_lanes))
 
 
 def test_a_pair_that_meets_again_shares_one_block() -> None:
     # car0 follows car1 in lane 0; car2 cuts in between them at step 100 and leaves at step 200.
     clean = _synthetic(np.array([0.0, 60.0, 30.0]), np.array([0, 0, 1]), np.full(3, 3.0), 2, 300,
                        {100: (2, 0), 200: (2, 1)})
-    meta = META.__class__(**{**META.__dict__, "n_lanes": 2})
+    meta = meta_with(n_lanes=2)
     states = scene_states(clean, meta)
     ahead = (clean["vehicle_id"] == "car0").to_numpy()
     block = states.block[ahead, 1]  # car0's same-lane leader
@@ -118,7 +105,7 @@ def test_passing_a_car_alone_in_its_lane_keeps_the_pooling_exact() -> None:
     # Lane 1 holds one slow car; two cars in lane 0 pass it. To them it is leader and follower at once, and the
     # gap to it as a leader jumps by the ring's length as they pass: those slots are left to the smoother.
     clean = _synthetic(np.array([0.0, 150.0, 20.0]), np.array([0, 0, 1]), np.array([4.0, 4.0, 2.0]), 2, 300)
-    meta = META.__class__(**{**META.__dict__, "n_lanes": 2})
+    meta = meta_with(n_lanes=2)
     states = scene_states(clean, meta)
     first = (clean["vehicle_id"] == "car0").to_numpy()
     assert not states.settled[first][:, [0, 3]].any()  # the slow car, alone in lane 1, seen from car0
@@ -161,7 +148,20 @@ def test_a_vehicle_alone_is_pooled_with_nobody() -> None:
     alone = noisy[noisy["vehicle_id"] == "car0"].assign(**dict.fromkeys(NEIGHBOUR_COLUMNS, ""))
     states = scene_states(alone, META)
     assert not states.settled.any() and states.nobody.all() and np.isfinite(states.speed).all()
-    assert len(smooth_trajectories(alone, META)) == len(alone)
+    pooled, by_itself = smooth_trajectories(alone, META), smooth_trajectories(alone, META, PER_VEHICLE)
+    assert (pooled.index == alone.index).all()
+    # its own speed is what the per-vehicle smoother makes of its rows alone ...
+    np.testing.assert_allclose(pooled["o_v"], by_itself["o_v"], rtol=0, atol=1e-9)
+    assert (pooled["sd_v"] > 0).all()  # with its uncertainty (the scene estimates the noise its own way)
+    # ... and, named nobody, every slot is open road (the range, dv 0) or, right of lane 0, a wall: exact
+    assert (alone["o_k"] == 0).all()
+    open_road, wall = [s for s in SLOTS if not s.endswith("R")], [s for s in SLOTS if s.endswith("R")]
+    assert (pooled[[f"o_dp_{s}" for s in open_road]] == RING_M).all().all()
+    assert (pooled[[f"o_dp_{s}" for s in wall]] == 0.0).all().all()
+    assert (pooled[[f"o_dv_{s}" for s in SLOTS]] == 0.0).all().all()
+    assert (pooled[list(STATE_STD_COLUMNS)] == 0.0).all().all()
+    untouched = ["step", "vehicle_id", "accel_observed_mps2", "lane_change_observed", *NEIGHBOUR_COLUMNS]
+    pd.testing.assert_frame_equal(pooled[untouched], alone[untouched])
 
 
 def test_scene_pooling_without_neighbour_columns_is_refused_and_the_smoother_does_without() -> None:

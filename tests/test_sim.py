@@ -7,21 +7,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from character_rl.scenario.files import read_scenario
 from character_rl.scenario.population import BACKGROUND_VTYPE, BackgroundGroup, Population, place_on_ring
 from character_rl.scenario.ring import RingGeometry, route_id
 from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
-from character_rl.sim.session import SumoSession
-
-
-def _session(scenario: Path, seed: int = 0, with_vehicles: bool = True) -> SumoSession:
-    files = read_scenario(scenario)["files"]
-    routes = [scenario / files["routes"]] + ([scenario / files["vehicles"]] if with_vehicles else [])
-    return SumoSession(scenario / files["net"], routes, seed=seed)
+from tests.helpers import scenario_session
 
 
 def test_default_ring_runs_3000_steps_without_teleport_or_collision(default_scenario: Path) -> None:
-    with _session(default_scenario) as sim:
+    with scenario_session(default_scenario) as sim:
         sim.step()
         for vid in sim.api.vehicle.getIDList():
             sim.subscribe(vid)
@@ -40,7 +33,7 @@ def _trajectory(scenario: Path, seed: int, steps: int = 300) -> np.ndarray:
     pop = Population(agents=(), background=(BackgroundGroup(count=21, vtype=BACKGROUND_VTYPE),))
     placement = place_on_ring(pop, geometry.length_m, geometry.n_lanes, np.random.default_rng(seed))
     rows = []
-    with _session(scenario, seed=seed, with_vehicles=False) as sim:
+    with scenario_session(scenario, seed=seed, with_vehicles=False) as sim:
         for vid, lane, pos in zip(placement.vehicle_ids, placement.lane, placement.position_m, strict=True):
             edge, lane_pos = geometry.locate(float(pos))
             sim.add_vehicle(vid, route_id(edge), BACKGROUND_VTYPE.id, int(lane), lane_pos)
@@ -59,16 +52,12 @@ def test_same_seed_same_trajectories_other_seed_other(default_scenario: Path) ->
 
 
 def test_second_libsumo_session_is_refused(default_scenario: Path) -> None:
-    with _session(default_scenario), pytest.raises(RuntimeError, match="one simulation per process"):
-        _session(default_scenario).start()
+    with scenario_session(default_scenario), pytest.raises(RuntimeError, match="one simulation per process"):
+        scenario_session(default_scenario).start()
 
 
 def test_traci_backend_runs_beside_libsumo(default_scenario: Path) -> None:
-    files = read_scenario(default_scenario)["files"]
-    with _session(default_scenario) as fast, SumoSession(
-        default_scenario / files["net"], [default_scenario / files["routes"], default_scenario / files["vehicles"]],
-        backend="traci",
-    ) as slow:
+    with scenario_session(default_scenario) as fast, scenario_session(default_scenario, backend="traci") as slow:
         for _ in range(20):
             fast.step()
             slow.step()
@@ -93,9 +82,8 @@ def test_both_backends_drive_the_same_episode_bit_for_bit() -> None:
 
 def test_roundabout_flows_get_through(tmp_path: Path) -> None:
     out = build_roundabout(RoundaboutSpec(arms=4, demand_vph=600), tmp_path / "rb")
-    files = read_scenario(out)["files"]
     arrived = 0
-    with SumoSession(out / files["net"], [out / files["routes"]], seed=1) as sim:
+    with scenario_session(out, with_vehicles=False, seed=1) as sim:  # its traffic: the routes' flows
         for _ in range(3000):
             sim.step()
             arrived += sim.api.simulation.getArrivedNumber()
@@ -104,7 +92,7 @@ def test_roundabout_flows_get_through(tmp_path: Path) -> None:
 
 
 def test_read_vehicles_gives_typed_columns_and_a_row_index(default_scenario: Path) -> None:
-    with _session(default_scenario) as sim:
+    with scenario_session(default_scenario) as sim:
         sim.step()
         empty = sim.read_vehicles()  # nobody subscribed yet
         for vid in sim.api.vehicle.getIDList():

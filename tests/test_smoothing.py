@@ -9,10 +9,10 @@ import torch
 from torch import nn
 
 from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM, OBS_NAMES, CharacterSpace
-from character_rl.env.observation import ring_neighbours, scale_observation
+from character_rl.env.observation import scale_observation
 from character_rl.inference.estimator import EstimatorConfig, _curvatures, samples_from_trajectories
 from character_rl.inference.record import recordings_frame
-from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, STATE_STD_COLUMNS, TrajectoryMeta
+from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, STATE_STD_COLUMNS
 from character_rl.inference.smoothing import (
     SmootherConfig,
     _backward,
@@ -24,17 +24,12 @@ from character_rl.inference.smoothing import (
     smooth_trajectories,
 )
 from character_rl.rl.networks import Actor
-from character_rl.rl.rollout import Recording
+from tests.helpers import DT, META, PER_VEHICLE, RING_M, meta_with, ring_recording
 
-DT = 0.1
-RING_M = 300.0
-META = TrajectoryMeta(dt_s=DT, v_max_mps=10.0, sensing_range_m=RING_M, n_lanes=3, a_min_mps2=-1.0, a_max_mps2=1.0,
-                      character_space=CharacterSpace(), safety=None, source="rollout", scenario="synthetic")
-ONE_LANE = TrajectoryMeta(**{**META.__dict__, "n_lanes": 1})
+ONE_LANE = meta_with(n_lanes=1)
 SLOT_MODEL = _Model(np.array([[1.0, DT, DT * DT], [0.0, 1.0, DT], [0.0, 0.0, 1.0]]), np.array([0.0, 0.0, 1.0]),
                     np.array([1.0]))
 CONTINUOUS = [n for n in OBS_NAMES if n != "k"]
-PER_VEHICLE = SmootherConfig(scene=False)  # each vehicle's own rows alone, though the ring names the neighbours
 
 
 def single_lane_table(v_obs: np.ndarray, accel: np.ndarray, gap_m: float = RING_M) -> pd.DataFrame:
@@ -183,34 +178,6 @@ def test_noise_variance_comes_from_second_differences_inside_segments() -> None:
     estimate = _noise_variance(smooth + rng.normal(0.0, 0.5, (2000, 1)), start, 0.0)
     assert np.sqrt(estimate) == pytest.approx(0.5, rel=0.05)
     assert _noise_variance(np.zeros((2, 1)), start[:2], 1e-6) == 1e-6  # too short: the floor
-
-
-def ring_recording(steps: int = 400, seed: int = 0) -> Recording:
-    """Nine cars on a 3-lane 300 m ring (SUMO kinematics: move with the new speed): smooth accelerations,
-    three lanes of different pace, four lane changes; observations and who the neighbours are from the env's
-    own ``ring_neighbours``."""
-    rng = np.random.default_rng(seed)
-    n = 9
-    lane = np.repeat([0, 1, 2], 3)
-    position = rng.permutation(np.linspace(0.0, RING_M, n, endpoint=False)) + rng.uniform(0, 5, n)
-    speed = 2.0 + 1.5 * lane + rng.uniform(0.0, 0.5, n)
-    phase, period = rng.uniform(0, 2 * np.pi, n), rng.uniform(8.0, 20.0, n)
-    changes = {80: (0, 1), 150: (4, -1), 230: (8, -1), 300: (1, 1)}  # step: (car, direction)
-    obs, neighbours = [], []
-    for step in range(steps + 1):
-        seen, who = ring_neighbours(position, lane, speed, np.full(n, 5.0), RING_M, 3, RING_M)
-        obs.append(seen)
-        neighbours.append(who)
-        accel = 0.4 * np.sin(2 * np.pi * step * DT / period + phase)
-        speed = np.clip(speed + accel * DT, 0.0, 10.0)
-        position = np.mod(position + speed * DT, RING_M)
-        if step in changes:
-            car, direction = changes[step]
-            lane[car] += direction
-    return Recording(vehicle_ids=[f"car{i}" for i in range(n)], is_agent=np.ones(n, dtype=bool),
-                     characters=np.full((n, 3), np.nan), v_target_mps=np.full(n, 3.5), obs_phys=np.array(obs),
-                     proto=np.full((steps, n, 2), np.nan), dt_s=DT,
-                     neighbours=np.array(neighbours))
 
 
 def _rms(a: pd.DataFrame, b: pd.DataFrame, names: list[str]) -> float:

@@ -16,6 +16,7 @@ from character_rl.rl.collect import Exploration, collection_actions, explore
 from character_rl.rl.networks import Actor, StackedMLP, TwinCritic
 from character_rl.rl.replay import Batch, ReplayBuffer
 from character_rl.rl.td3 import LANE_BIN_CENTRES, TD3, TD3Config
+from tests.helpers import ROOT, flat, load_script
 
 SPACE = CharacterSpace()
 TINY = {"hidden": (8, 8), "batch_size": 32}
@@ -42,20 +43,8 @@ def random_batch(n: int, seed: int = 0) -> Batch:
 
 
 def filled_buffer(rows: int = 500, seed: int = 0) -> ReplayBuffer:
-    rng = np.random.default_rng(seed)
-    buffer = ReplayBuffer(rows, seed=seed)
-    buffer.add_batch(
-        rng.uniform(-1, 1, (rows, 18)),
-        rng.uniform(-1, 1, (rows, 2)),
-        rng.normal(size=(rows, 4)),
-        rng.uniform(-1, 1, (rows, 18)),
-        rng.random(rows) < 0.1,
-    )
-    return buffer
-
-
-def flat(module: nn.Module) -> torch.Tensor:
-    return torch.cat([p.detach().reshape(-1) for p in module.parameters()])
+    """``rows`` random transitions: the learner benchmark's own buffer."""
+    return load_script(ROOT / "benchmarks" / "train_step.py").filled_buffer(rows, seed)
 
 
 def all_weights(td3: TD3) -> list[torch.Tensor]:

@@ -38,6 +38,7 @@ from character_rl.rl.train import (
     run_config,
 )
 from character_rl.scenario.population import BackgroundGroup
+from tests.helpers import flat
 
 
 def tiny_config(**changes: object) -> TrainConfig:
@@ -68,10 +69,6 @@ def tensorboard_scalars(run: Path, tag: str) -> list[tuple[int, float]]:
     accumulator = pytest.importorskip("tensorboard.backend.event_processing.event_accumulator")
     events = accumulator.EventAccumulator(str(run / "tensorboard")).Reload()
     return [(e.step, e.value) for e in events.Scalars(tag)]
-
-
-def _weights(policy: Policy) -> torch.Tensor:
-    return torch.cat([p.detach().flatten() for p in policy.actor.parameters()])
 
 
 def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
@@ -110,7 +107,7 @@ def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) 
     """Weight averaging over the last 60 steps spans the interrupt: its running mean is checkpointed too."""
     straight = Trainer(tiny_config(average_actor_from=60), tmp_path / "straight", progress=False)
     try:
-        expected = _weights(straight.run())
+        expected = flat(straight.run().actor)
         live = straight.td3.actor.mlp.flat.detach().clone()
     finally:
         straight.close()
@@ -128,7 +125,7 @@ def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) 
         f.write("12,3")  # a row a hard kill cut short (env step 12 of 120...): dropped, not read as step 12
     second = Trainer(tiny_config(average_actor_from=60), tmp_path / "resumed", resume=True, progress=False)
     try:
-        got = _weights(second.run())
+        got = flat(second.run().actor)
     finally:
         second.close()
     assert torch.equal(expected, got)
@@ -172,14 +169,14 @@ def test_a_signal_during_the_time_limits_last_episode_still_lets_it_end(tmp_path
 def test_actor_average_is_the_running_mean_of_the_weights(tmp_path: Path) -> None:
     trainer = Trainer(tiny_config(average_actor_from=0), tmp_path / "run", progress=False)
     try:
-        flat = trainer.td3.actor.mlp.flat
-        snapshots = [torch.randn_like(flat) for _ in range(3)]
+        live = trainer.td3.actor.mlp.flat
+        snapshots = [torch.randn_like(live) for _ in range(3)]
         for weights in snapshots:
-            flat.data.copy_(weights)
+            live.data.copy_(weights)
             trainer._average_actor()
         assert trainer.actor_average.dtype == torch.float64
         assert torch.allclose(trainer.actor_average, torch.stack(snapshots).double().mean(0), atol=1e-12)
-        assert torch.equal(_weights(trainer.policy()), trainer.actor_average.float())
+        assert torch.equal(flat(trainer.policy().actor), trainer.actor_average.float())
     finally:
         trainer.close()
 
@@ -328,7 +325,7 @@ def test_any_worker_factory_stands_in_for_the_process_workers(tmp_path: Path) ->
     for name, factory in (("process", ProcessWorker), ("local", LocalWorker)):
         trainer = Trainer(config, tmp_path / name, progress=False, worker_factory=factory)
         try:
-            weights.append(_weights(trainer.run()))
+            weights.append(flat(trainer.run().actor))
         finally:
             trainer.close()
         assert isinstance(trainer.workers[0], factory)
@@ -481,6 +478,29 @@ def test_the_command_line_goes_into_the_provenance(tmp_path: Path, monkeypatch: 
     assert provenance["cpu_capability"] == torch.backends.cpu.get_cpu_capability()  # e.g. AVX2, AVX512
     assert provenance["reproduce"].startswith("git checkout c0ffee")
     assert provenance["reproduce"].endswith(f"make install && .venv/bin/{provenance['command']}")
+
+
+def test_the_train_command_exits_130_on_ctrl_c_with_a_checkpoint_that_resume_finishes(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    config = tmp_path / "tiny.toml"
+    config.write_text("total_env_steps = 120\nlearning_starts = 64\nbuffer_capacity = 5000\n"
+                      "[env]\nn_agents = 6\nepisode_steps = 40\n[td3]\nbatch_size = 32\nhidden = [16, 16]\n")
+    act, sent = Trainer._act, []
+
+    def act_and_interrupt(self: Trainer, x: np.ndarray) -> np.ndarray:
+        if self.env_step == 50 and not sent:  # a real SIGINT (Ctrl-C) in the second episode (steps 40-79)
+            sent.append(self.env_step)
+            os.kill(os.getpid(), signal.SIGINT)
+        return act(self, x)
+
+    monkeypatch.setattr(Trainer, "_act", act_and_interrupt)
+    run = tmp_path / "run"
+    assert main(["train", "--config", str(config), "--out", str(run)]) == 130  # 128 + SIGINT, as the shell says
+    assert sent == [50] and (run / "checkpoint.pt").exists() and not (run / "policy.pt").exists()
+    assert [float(r["env_step"]) for r in csv.DictReader((run / "metrics.csv").open())] == [40, 80]
+    assert main(["train", "--out", str(run), "--resume"]) == 0
+    assert [float(r["env_step"]) for r in csv.DictReader((run / "metrics.csv").open())] == [40, 80, 120]
+    assert Policy.load(run / "policy.pt").act(np.zeros((1, 18), dtype=np.float32)).shape == (1, 2)
 
 
 def test_the_reproduce_recipe_names_a_commit_only_when_it_holds_the_code() -> None:
