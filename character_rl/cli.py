@@ -87,7 +87,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.resume and (changes := config_changes(args.out, config)):
         print("resuming with changes against the run's config.json: "
               + ", ".join(f"{k} {was!r} -> {now!r}" for k, (was, now) in changes.items()))
-    trainer = Trainer(config, args.out, resume=args.resume, command=args.command)
+    trainer = Trainer(config, args.out, resume=args.resume, command=args.command, config_file=args.config)
     try:
         if not trainer.finished:
             trainer.run()
@@ -228,7 +228,12 @@ def _infer(args: argparse.Namespace) -> int:
                              net=args.net, target_velocity=args.target_velocity))
     if log.done:
         print(f"resuming: {len(log.done)} episode(s) already estimated")
-    table = infer_characters(policy, df, meta, config, smoother=smoother, log=log)
+    try:
+        table = infer_characters(policy, df, meta, config, smoother=smoother, log=log)
+    except ValueError:
+        if not log.done:  # refused input (nothing estimated): no log left behind
+            log.remove()
+        raise
     path = write_csv(table, args.out)
     log.remove()
     print(f"characters of {len(table)} vehicle(s) written to {path}")
@@ -307,7 +312,8 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--values", type=float, nargs="+", default=[0, 1 / 3, 2 / 3, 1, 4 / 3, 5 / 3, 2],
                    help="values of c_k to sweep, at least 5 (default 0 1/3 2/3 1 4/3 5/3 2)")
     b.add_argument("--seeds", type=int, default=3, help="seeds per value, at least 3 (default 3)")
-    b.add_argument("--steps", type=_count, default=3000, help="steps per run (default 3000)")
+    b.add_argument("--steps", type=_count, default=3000,
+                   help="steps per run, more than the 300 warm-up steps left out of the measures (default 3000)")
     b.add_argument("--along", type=float, nargs=3, default=None, metavar=("D1", "D2", "D3"),
                    help="sweep c = value * (D1, D2, D3) instead of each axis (a ray through C)")
     b.add_argument("--others", type=float, default=0.0,
@@ -441,7 +447,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        resumable = {"behaviour": "the finished runs are kept", "accuracy": "the finished episodes are kept"}
+        resumable = {"behaviour": "the finished runs are kept", "accuracy": "the finished episodes are kept",
+                     "infer": "the estimated episodes are kept"}
         hint = f"; {resumable[name]}: run the same command again to go on" if name in resumable else ""
         print(f"interrupted{hint}", file=sys.stderr)
         return 130

@@ -467,6 +467,8 @@ def test_resume_uses_the_runs_own_config_and_names_every_change(tmp_path: Path,
 def test_the_command_line_goes_into_the_provenance(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "c0ffee")  # also without a git checkout
     monkeypatch.setattr("character_rl.rl.train.git_tree_clean", lambda: True)
+    asked: list[str] = []  # the --config file, as if committed (a file of tmp_path is not: the next test)
+    monkeypatch.setattr("character_rl.rl.train.committed_file", lambda path: asked.append(str(path)) or True)
     config = tmp_path / "tiny.toml"
     config.write_text("total_env_steps = 40\nlearning_starts = 64\nbuffer_capacity = 5000\n"
                       "[env]\nn_agents = 6\nepisode_steps = 40\n[td3]\nbatch_size = 32\nhidden = [16, 16]\n")
@@ -478,6 +480,35 @@ def test_the_command_line_goes_into_the_provenance(tmp_path: Path, monkeypatch: 
     assert provenance["cpu_capability"] == torch.backends.cpu.get_cpu_capability()  # e.g. AVX2, AVX512
     assert provenance["reproduce"].startswith("git checkout c0ffee")
     assert provenance["reproduce"].endswith(f"make install && .venv/bin/{provenance['command']}")
+    assert asked == [str(config)]
+
+
+@pytest.mark.usefixtures("clean_commit_abc")
+def test_a_config_file_outside_the_commit_gives_no_recipe(tmp_path: Path) -> None:
+    config = tmp_path / "tiny.toml"  # not a file of the repository
+    config.write_text("total_env_steps = 40\nlearning_starts = 64\nbuffer_capacity = 5000\n"
+                      "[env]\nn_agents = 6\nepisode_steps = 40\n[td3]\nbatch_size = 32\nhidden = [16, 16]\n")
+    assert main(["train", "--config", str(config), "--out", str(tmp_path / "run")]) == 0
+    recipe = json.loads((tmp_path / "run" / "provenance.json").read_text())["reproduce"]
+    assert recipe == ("not from the commit alone: the command's --config file is not a committed file of abc "
+                      "(the run's config.json holds every setting)")
+
+
+@pytest.mark.usefixtures("clean_commit_abc")
+def test_a_run_resumed_from_a_mid_episode_checkpoint_says_it_is_not_bit_for_bit(tmp_path: Path) -> None:
+    """Two signals stop the run at once, in an episode; its resume starts the next episode."""
+    run, cmd = tmp_path / "run", f"character-rl train --out {tmp_path / 'run'}"
+    first = Trainer(tiny_config(), run, progress=False, command=cmd)
+    interrupt_at(first, {50, 51})
+    try:
+        first.run()
+    finally:
+        first.close()
+    assert first.env_step == 52 and not torch.load(run / "checkpoint.pt", weights_only=False)["at_episode_boundary"]
+    recipe = _resumed_provenance(run, tiny_config())["reproduce"]
+    assert recipe == ("not bit for bit: the run was resumed from a checkpoint written in the middle of an episode (a "
+                      "second Ctrl-C, a failed simulation, or a periodic one with workers), whose episode was dropped; "
+                      f"the nearest rerun: git checkout abc && make install && .venv/bin/{cmd}")
 
 
 def test_the_train_command_exits_130_on_ctrl_c_with_a_checkpoint_that_resume_finishes(
@@ -504,8 +535,10 @@ def test_the_train_command_exits_130_on_ctrl_c_with_a_checkpoint_that_resume_fin
 
 
 def test_the_reproduce_recipe_names_a_commit_only_when_it_holds_the_code() -> None:
-    def seg(commit: str = "abc", clean: bool = True, config: object = "A") -> dict[str, object]:
-        return {"commit": commit, "clean": clean, "config": config}
+    def seg(commit: str = "abc", clean: bool = True, config: object = "A", committed: bool = True,
+            mid_episode: bool = False) -> dict[str, object]:
+        return {"commit": commit, "clean": clean, "config": config, "config_file_committed": committed,
+                "resumed_mid_episode": mid_episode}
 
     cmd = "character-rl train --out r"
     assert reproduce_recipe([seg(), seg()], cmd) == f"git checkout abc && make install && .venv/bin/{cmd}"
@@ -519,6 +552,11 @@ def test_the_reproduce_recipe_names_a_commit_only_when_it_holds_the_code() -> No
         "not from one commit: the run started from abc and was resumed from def")
     assert "another config" in reproduce_recipe([seg(), seg(config="B")], cmd)
     assert "did not record its code" in reproduce_recipe([seg(commit=UNRECORDED, clean=False), seg()], cmd)
+    assert "--config file is not a committed file of abc" in reproduce_recipe([seg(committed=False), seg()], cmd)
+    assert reproduce_recipe([seg(), seg(committed=False)], cmd).startswith("git checkout")  # the first one's counts
+    assert reproduce_recipe([seg(), seg(mid_episode=True)], cmd).startswith("not bit for bit")
+    old = {"commit": "abc", "clean": True, "config": "A"}  # a run recorded before those two keys
+    assert reproduce_recipe([old, old], cmd).startswith("git checkout")
 
 
 def _interrupted_run(run: Path, command: str) -> None:

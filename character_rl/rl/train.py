@@ -43,7 +43,7 @@ from character_rl.atomic import atomic_output
 from character_rl.config import load_config, to_dict
 from character_rl.env.core import EnvConfig
 from character_rl.paths import output_folder
-from character_rl.provenance import NO_GIT, git_commit, git_tree_clean
+from character_rl.provenance import NO_GIT, committed_file, git_commit, git_tree_clean
 from character_rl.rl.collect import (
     EpisodeRunner,
     Exploration,
@@ -154,7 +154,8 @@ UNRECORDED = "unrecorded"  # the commit of a run part that a checkpoint from bef
 def reproduce_recipe(segments: list[dict[str, Any]], command: str | None) -> str:
     """How to rerun a training run bit for bit: its commit, installed, and its command (with the torch version
     and on a CPU of the capability its provenance records); or why that cannot give it back. ``segments``: one
-    ``{"commit", "clean", "config"}`` per process that ran a part of it (the first run, then each resume)."""
+    ``{"commit", "clean", "config", "config_file_committed", "resumed_mid_episode"}`` per process that ran a part
+    of it (the first run, then each resume; the last two keys may be missing from older runs)."""
     first = segments[0]
     commit = first["commit"]
     if commit == NO_GIT:
@@ -171,6 +172,13 @@ def reproduce_recipe(segments: list[dict[str, Any]], command: str | None) -> str
                 f"{', '.join(sorted({seg['commit'] for seg in segments[1:]} - {commit}))}")
     if any(seg["config"] != first["config"] for seg in segments):
         return f"not from one command: the run was resumed with another config (its config.json), at {commit}"
+    if not first.get("config_file_committed", True):
+        return (f"not from the commit alone: the command's --config file is not a committed file of {commit} "
+                "(the run's config.json holds every setting)")
+    if any(seg.get("resumed_mid_episode", False) for seg in segments):
+        return (f"not bit for bit: the run was resumed from a checkpoint written in the middle of an episode (a "
+                f"second Ctrl-C, a failed simulation, or a periodic one with workers), whose episode was dropped; "
+                f"the nearest rerun: git checkout {commit} && make install && .venv/bin/{command}")
     return f"git checkout {commit} && make install && .venv/bin/{command}"
 
 
@@ -255,9 +263,11 @@ class Trainer:
     """One training run in ``out``; `run()` trains until ``total_env_steps`` or an interrupt."""
 
     def __init__(self, config: TrainConfig, out: Path | str, resume: bool = False, progress: bool = True,
-                 worker_factory: WorkerFactory = ProcessWorker, command: str | None = None) -> None:
+                 worker_factory: WorkerFactory = ProcessWorker, command: str | None = None,
+                 config_file: str | os.PathLike[str] | None = None) -> None:
         """``worker_factory`` makes the ``config.workers`` collectors (default: SUMO processes); ``command``, the
-        command line that started the run, goes into the policy's provenance (on resume: the first one's)."""
+        command line that started the run, goes into the policy's provenance (on resume: the first one's), and
+        ``config_file``, the ``--config`` file it names, tells whether that command reruns from the commit."""
         self.config = config
         made_out = not Path(out).exists()
         ckpt_path = Path(out) / CHECKPOINT
@@ -288,7 +298,10 @@ class Trainer:
         self._checkpointed_at = -1  # the env step of the last checkpoint this process wrote
         # the code (as this process starts, whatever is committed meanwhile) and config of each process that runs
         # a part of this run: the first, then each resume
-        self._segments = [{"commit": git_commit(), "clean": git_tree_clean(), "config": to_dict(config)}]
+        self._segments = [{"commit": git_commit(), "clean": git_tree_clean(), "config": to_dict(config),
+                           "config_file_committed": config_file is None or committed_file(config_file),
+                           "resumed_mid_episode": False}]
+        self._at_episode_boundary = True  # every collector, after the last round
         self.command = command
         ckpt = _read_checkpoint(ckpt_path) if resume else {}
         states = (ckpt.get("worker_states") or []) if resume else [None] * config.workers
@@ -340,6 +353,9 @@ class Trainer:
         self.command = ckpt.get("command") or self.command
         # a checkpoint from before segments were kept: what ran first is unknown
         before = ckpt.get("segments") or [{"commit": UNRECORDED, "clean": False, "config": None}]
+        # a checkpoint written with an episode running (a second signal, a failed simulation, workers' periodic
+        # ones) resumes at the next episode: the run then departs from an uninterrupted one
+        self._segments[0]["resumed_mid_episode"] = not ckpt.get("at_episode_boundary", True)
         self._segments = before + self._segments
         self.actor_average, self.n_averaged = ckpt.get("actor_average"), ckpt.get("n_averaged", 0)
         if self.n_averaged and ckpt.get("average_actor_from") != self.config.average_actor_from:
@@ -414,6 +430,7 @@ class Trainer:
             "runner_episode": runner_episode, "actor_average": self.actor_average, "n_averaged": self.n_averaged,
             "average_actor_from": self.config.average_actor_from,
             "worker_states": self._worker_states, "command": self.command, "segments": self._segments,
+            "at_episode_boundary": self._at_episode_boundary,
         }, self.out / CHECKPOINT)
         self._checkpointed_at = self.env_step
 
@@ -442,6 +459,7 @@ class Trainer:
             while self.env_step < total and self._signals < 2:
                 t0 = time.perf_counter()
                 tr, steps = self._collect()
+                self._at_episode_boundary = tr.at_episode_boundary
                 self._absorb(tr, steps, bar)
                 self._learn(steps)
                 self.wall_s += time.perf_counter() - t0
@@ -498,6 +516,7 @@ class Trainer:
             return self._collect_from_workers()
         except Exception:
             if self.env_step > 0 and self._checkpointed_at != self.env_step:
+                self._at_episode_boundary = False  # the failed step's episode is dropped
                 self.checkpoint()
                 tqdm.write(f"the simulation failed at env step {self.env_step:,}; the run up to there is "
                            f"checkpointed in {self.out}: --resume continues it", file=sys.stderr)
