@@ -10,10 +10,11 @@ from pathlib import Path
 from typing import Any
 
 
-def _umask() -> int:
+def new_mode(base: int) -> int:
+    """The permission bits a newly created file (``base`` 0o666) or folder (0o777) gets: ``base`` less the umask."""
     mask = os.umask(0)
     os.umask(mask)
-    return mask
+    return base & ~mask
 
 
 @contextlib.contextmanager
@@ -30,7 +31,7 @@ def atomic_output(path: str | os.PathLike[str]) -> Iterator[Path]:
         yield tmp
         with open(tmp, "rb") as written:  # on disk before the rename makes it the file
             os.fsync(written.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
+        os.chmod(tmp, new_mode(0o666))
         os.replace(tmp, target)
     finally:
         tmp.unlink(missing_ok=True)

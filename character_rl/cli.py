@@ -16,7 +16,7 @@ if TYPE_CHECKING:
     from character_rl.inference.smoothing import SmootherConfig
 
 
-class _Parser(argparse.ArgumentParser):
+class Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line, like every other error of the CLI."""
 
     def error(self, message: str) -> NoReturn:
@@ -39,8 +39,8 @@ def _integer(minimum: int) -> Callable[[str], int]:
     return parse
 
 
-_seed = _integer(0)  # numpy's seed sequences take no negative ones
-_count = _integer(1)
+seed_arg = _integer(0)  # argparse type of a seed (numpy's seed sequences take no negative ones)
+count_arg = _integer(1)  # argparse type of a count (steps, episodes, processes)
 
 
 def _scenario_ring(args: argparse.Namespace) -> int:
@@ -115,8 +115,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default=None,
                    help="a TOML file overriding the preset (on --resume, the run's config.json) key by key")
     p.add_argument("--out", required=True, help="run folder, e.g. runs/quick")
-    p.add_argument("--seed", type=_seed, default=None, help="overrides the config's seed (default: its own, 0 in the "
-                   "presets)")
+    p.add_argument("--seed", type=seed_arg, default=None,
+                   help="overrides the config's seed (default: its own, 0 in the presets)")
     p.add_argument("--workers", type=_integer(0), default=None,
                    help="SUMO worker processes (0 = in-process; default: the config's, 0 in the presets)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
@@ -312,7 +312,7 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--values", type=float, nargs="+", default=[0, 1 / 3, 2 / 3, 1, 4 / 3, 5 / 3, 2],
                    help="values of c_k to sweep, at least 5 (default 0 1/3 2/3 1 4/3 5/3 2)")
     b.add_argument("--seeds", type=int, default=3, help="seeds per value, at least 3 (default 3)")
-    b.add_argument("--steps", type=_count, default=3000,
+    b.add_argument("--steps", type=count_arg, default=3000,
                    help="steps per run, more than the 300 warm-up steps left out of the measures (default 3000)")
     b.add_argument("--along", type=float, nargs=3, default=None, metavar=("D1", "D2", "D3"),
                    help="sweep c = value * (D1, D2, D3) instead of each axis (a ray through C)")
@@ -325,14 +325,15 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("rollout", help="drive a scenario with a policy and record every vehicle's trajectory")
     _add_policy_options(r, scenario=True)
     r.add_argument("--characters", default="random", help="CSV vehicle_id,c1,c2,c3,v_target, or 'random'")
-    r.add_argument("--agents", type=_count, default=None,
+    r.add_argument("--agents", type=count_arg, default=None,
                    help="learning agents with random characters (default 21, the paper's |E|, beside the policy's "
                         "SUMO cars; not with a characters file)")
-    r.add_argument("--episodes", type=_count, default=1, help="episodes to drive, each with new characters (default 1)")
-    r.add_argument("--steps", type=_count, default=3000, help="steps of 0.1 s per episode (default 3000)")
+    r.add_argument("--episodes", type=count_arg, default=1,
+                   help="episodes to drive, each with new characters (default 1)")
+    r.add_argument("--steps", type=count_arg, default=3000, help="steps of 0.1 s per episode (default 3000)")
     r.add_argument("--noise", type=float, default=0.0,
                    help="std of Gaussian noise on the scaled observations (default 0)")
-    r.add_argument("--seed", type=_seed, default=0, help="seed of placement, characters and noise (default 0)")
+    r.add_argument("--seed", type=seed_arg, default=0, help="seed of placement, characters and noise (default 0)")
     r.add_argument("--out", required=True, help="trajectory file (.parquet or .csv)")
     r.set_defaults(func=_rollout)
 
@@ -352,15 +353,15 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
 
     a = sub.add_parser("accuracy", help="inference accuracy: contours, estimated vs true, table vs noise (Fig. 8)")
     _add_policy_options(a, scenario=True)
-    a.add_argument("--episodes", type=_count, default=10, help="episodes with random characters (default 10)")
-    a.add_argument("--noise-episodes", type=_count, default=None,
+    a.add_argument("--episodes", type=count_arg, default=10, help="episodes with random characters (default 10)")
+    a.add_argument("--noise-episodes", type=count_arg, default=None,
                    help=f"of those, how many enter the noise table (default {DEFAULT_NOISE_EPISODES}, "
                         "at most --episodes)")
-    a.add_argument("--steps", type=_count, default=3000,
+    a.add_argument("--steps", type=count_arg, default=3000,
                    help="steps per episode (default 3000: the paper's N = 3000 samples per agent)")
     a.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.01, 0.05, 0.1, 0.2, 0.3],
                    help="observation-noise std levels, scaled units (default 0 0.01 0.05 0.1 0.2 0.3)")
-    a.add_argument("--seed", type=_seed, default=0,
+    a.add_argument("--seed", type=seed_arg, default=0,
                    help="seed of the episodes' placement, characters and noise (default 0)")
     _add_smooth_option(a, "every noise level on estimated states, as infer does (the default: 'scene')")
     _add_estimator_options(a)
@@ -386,9 +387,9 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
     ring = kinds.add_parser("ring", help="the paper's closed multi-lane ring")
     ring.add_argument("--lanes", type=int, default=3, help="lanes, 1..6 (default 3)")
     ring.add_argument("--length", type=float, default=300.0, help="circumference in m (default 300)")
-    ring.add_argument("--vehicles", type=_count, default=21, help="vehicles in the shipped population (default 21)")
+    ring.add_argument("--vehicles", type=count_arg, default=21, help="vehicles in the shipped population (default 21)")
     ring.add_argument("--speed-limit", type=float, default=10.0, help="m/s (default 10)")
-    ring.add_argument("--seed", type=_seed, default=0, help="seed of the shipped placement (default 0)")
+    ring.add_argument("--seed", type=seed_arg, default=0, help="seed of the shipped placement (default 0)")
     ring.add_argument("--out", required=True, help="output folder")
     ring.set_defaults(func=_scenario_ring)
     rb = kinds.add_parser("roundabout", help="a true roundabout with approach arms and SUMO flows")
@@ -397,7 +398,7 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
     rb.add_argument("--arms", type=int, default=4, help="approach arms, 0..8 (default 4)")
     rb.add_argument("--arm-length", type=float, default=150.0, help="m (default 150)")
     rb.add_argument("--demand", type=float, default=300.0, help="vehicles/hour entering per arm (default 300)")
-    rb.add_argument("--seed", type=_seed, default=0,
+    rb.add_argument("--seed", type=seed_arg, default=0,
                     help="SUMO's random seed in the .sumocfg: the flows' random departures (default 0)")
     rb.add_argument("--out", required=True, help="output folder")
     rb.set_defaults(func=_scenario_roundabout)
@@ -407,14 +408,14 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the pipeline on the shipped default scenario")
     p.add_argument("--scenario", default=None, help="scenario folder (default: the shipped ring)")
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    p.add_argument("--seed", type=_seed, default=0, help="seed of placement and characters (default 0)")
-    p.add_argument("--steps", type=_count, default=3000, help="steps of 0.1 s (default 3000)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="seed of placement and characters (default 0)")
+    p.add_argument("--steps", type=count_arg, default=3000, help="steps of 0.1 s (default 3000)")
     p.set_defaults(func=_demo)
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser."""
-    parser = _Parser(
+    parser = Parser(
         prog="character-rl",
         description="Learning drivers with characters c = (c1, c2, c3) in SUMO traffic: build scenarios, train one "
                     "multi-character TD3 policy, drive with it, and infer every vehicle's character from its "

@@ -21,12 +21,14 @@ import argparse
 import json
 import subprocess
 import sys
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor, as_completed, wait
 from pathlib import Path
 
 import pandas as pd
 from tqdm import tqdm
 
+from character_rl.cli import Parser, count_arg, seed_arg
 from character_rl.paths import output_folder
 from character_rl.pipeline import write_csv
 
@@ -84,15 +86,29 @@ def evaluate(run: Path) -> dict[str, object]:
     return row
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: Sequence[str] | None = None) -> None:
+    """Train, measure and tabulate every run; bad input is one line ``error: ...`` and exit code 2, before any
+    training starts."""
+    parser = Parser(prog=Path(__file__).name, description=__doc__,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", default="runs/ablation", help="output folder (default runs/ablation)")
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
-    parser.add_argument("--seeds", nargs="+", type=int, default=[0, 1], help="training seeds (default 0 1)")
-    parser.add_argument("--parallel", type=int, default=2, help="evaluations at once (default 2, one per core)")
-    args = parser.parse_args()
-    out = output_folder(args.out, "--out")
-    runs = {(v, s): out / f"{v}_seed{s}" for v in args.variants for s in args.seeds}
+    parser.add_argument("--seeds", nargs="+", type=seed_arg, default=[0, 1],
+                        help="training seeds, integers >= 0 (default 0 1)")
+    parser.add_argument("--parallel", type=count_arg, default=2, help="evaluations at once (default 2, one per core)")
+    args = parser.parse_args(argv)
+    if len(set(args.seeds)) < len(args.seeds):
+        parser.error(f"--seeds: each seed once (two runs of one seed would share a folder), got {args.seeds}")
+    try:
+        ablate(output_folder(args.out, "--out"), args.variants, args.seeds, args.parallel)
+    except (ValueError, OSError) as exc:
+        parser.error(str(exc))
+
+
+def ablate(out: Path, variants: Sequence[str], seeds: Sequence[int], parallel: int) -> None:
+    """Train every (variant, seed) at once into ``out``, measure the policies ``parallel`` at a time, write and
+    print the table (module docstring)."""
+    runs = {(v, s): out / f"{v}seed_arg{s}" for v in variants for s in seeds}
     print(f"training {len(runs)} runs at once (runners/configs/ablation/*.toml: max_wall_minutes each) ...", flush=True)
     with ThreadPoolExecutor(len(runs)) as pool, tqdm(desc="env steps trained, all runs", unit="step") as bar:
         training = [pool.submit(train, runs[key], *key) for key in runs]
@@ -101,7 +117,7 @@ def main() -> None:
         for future in training:
             future.result()
     print("evaluating (character-rl behaviour, character-rl accuracy) ...", flush=True)
-    with ThreadPoolExecutor(args.parallel) as pool:
+    with ThreadPoolExecutor(parallel) as pool:
         measured = {pool.submit(evaluate, run): key for key, run in runs.items()}
         done = {measured[f]: f.result() for f in tqdm(as_completed(measured), total=len(measured), unit="policy",
                                                         desc="policies measured")}

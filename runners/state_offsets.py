@@ -19,10 +19,14 @@ import argparse
 import dataclasses
 import functools
 import warnings
+from collections.abc import Sequence
+from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import torch
 
+from character_rl.cli import Parser, count_arg
 from character_rl.env.layout import OBS_DIM, CharacterSpace
 from character_rl.inference.estimator import (
     EstimatorConfig,
@@ -33,10 +37,11 @@ from character_rl.inference.estimator import (
 )
 from character_rl.inference.export import accuracy_percent
 from character_rl.inference.likelihood import negative_log_likelihood, unscale_character
-from character_rl.inference.schema import read_trajectories
+from character_rl.inference.schema import CHARACTER_COLUMNS, SUFFIXES, TrajectoryMeta
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
-from character_rl.pipeline import load_policy
+from character_rl.pipeline import load_policy, read_any_trajectories
 from character_rl.rl.policy import Policy
+from character_rl.scenario.files import check_positive, check_range
 
 
 def with_offsets(policy: Policy, target: TargetSamples, c_start: np.ndarray, steps: int, c_lr: float,
@@ -65,19 +70,45 @@ def with_offsets(policy: Policy, target: TargetSamples, c_start: np.ndarray, ste
     return unscale_character(u.detach(), space).numpy().astype(np.float64)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def main(argv: Sequence[str] | None = None) -> None:
+    """Run the experiment; bad input is one line ``error: ...`` and exit code 2, before any work."""
+    parser = Parser(prog=Path(__file__).name, description=__doc__,
+                     formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("trajectories", help="a trajectory file recorded with smoothing-ready noise (Parquet/CSV)")
     parser.add_argument("--policy", default=None, help="the policy that drove them (default: the shipped policy)")
-    parser.add_argument("--steps", type=int, default=300, help="Adam steps of the joint MAP (default 300)")
-    parser.add_argument("--c-lr", type=float, default=3e-3, help="learning rate of scaled c (default 3e-3)")
+    parser.add_argument("--steps", type=count_arg, default=300, help="Adam steps of the joint MAP (default 300)")
+    parser.add_argument("--c-lr", type=float, default=3e-3, help="learning rate of scaled c, > 0 (default 3e-3)")
     parser.add_argument("--offset-lr", type=float, default=0.05,
-                        help="learning rate of the offsets; 0 = the control run, c alone (default 0.05)")
-    args = parser.parse_args()
-    warnings.simplefilter("ignore", UserWarning)  # flat-curvature notices
+                        help="learning rate of the offsets, >= 0; 0 = the control run, c alone (default 0.05)")
+    args = parser.parse_args(argv)
+    try:
+        policy, df, meta = checked_inputs(args)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # flat-curvature notices
+            run(args, policy, df, meta)
+    except (ValueError, OSError) as exc:
+        parser.error(str(exc))
+
+
+def checked_inputs(args: argparse.Namespace) -> tuple[Policy, pd.DataFrame, TrajectoryMeta]:
+    """The options checked, the policy and the trajectories read (ValueError naming the bad one)."""
+    check_positive("--c-lr", args.c_lr)
+    check_range("--offset-lr", args.offset_lr, low=0.0)
+    path = Path(args.trajectories)
+    if path.suffix.lower() not in SUFFIXES:
+        raise ValueError(f"trajectories: {path} must be a trajectory table ({', '.join(SUFFIXES)}), got suffix "
+                         f"{path.suffix.lower() or 'none'!r}")
     policy = load_policy(args.policy)
+    df, meta = read_any_trajectories(path, policy=policy)
+    if not df[list(CHARACTER_COLUMNS)].notna().all(axis=1).any():
+        raise ValueError(f"trajectories: {path} holds no vehicle of known character (c1, c2, c3) to measure the "
+                         "accuracy on; record agents with character-rl rollout --agents 12 --noise 0.05 ...")
+    return policy, df, meta
+
+
+def run(args: argparse.Namespace, policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta) -> None:
+    """Estimate every episode both ways and print the accuracies (module docstring)."""
     space: CharacterSpace = policy.character_space
-    df, meta = read_trajectories(args.trajectories)
     pooled: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for episode in sorted(int(e) for e in df["episode"].unique()):
         # the per-vehicle smoother, whose segment offsets this models (the default pools the scene instead)

@@ -142,6 +142,33 @@ def test_load_of_a_missing_file_names_it(tmp_path) -> None:
         Policy.load(tmp_path / "missing.pt")
 
 
+def test_a_folder_given_as_the_policy_names_the_policy_file_in_it(tmp_path) -> None:
+    run = tmp_path / "runs" / "x"
+    run.mkdir(parents=True)
+    with pytest.raises(ValueError, match=r"^policy: .*x is a folder with no policy\.pt in it; give a policy file"):
+        Policy.load(run)
+    (run / "checkpoint.pt").write_bytes(b"")  # a training run that has not ended
+    with pytest.raises(ValueError) as info:
+        Policy.load(run)
+    assert str(info.value) == (f"policy: {run} is a folder, a training run without its policy.pt yet (checkpoint.pt "
+                               f"is no policy file): `character-rl train --resume --out {run}` finishes it")
+    trained_policy().save(run / "policy.pt")
+    with pytest.raises(ValueError) as info:
+        Policy.load(run)
+    assert str(info.value) == f"policy: {run} is a folder; its policy is {run / 'policy.pt'}"
+
+
+def test_the_cli_names_a_folder_given_as_the_policy_in_one_line(tmp_path, capsys) -> None:
+    from character_rl.cli import main
+
+    run = tmp_path / "run"
+    run.mkdir()
+    trained_policy().save(run / "policy.pt")
+    assert main(["rollout", "--policy", str(run), "--out", str(tmp_path / "t.parquet")]) == 2
+    assert capsys.readouterr().err == f"error: policy: {run} is a folder; its policy is {run / 'policy.pt'}\n"
+    assert not (tmp_path / "t.parquet").exists()
+
+
 def test_metadata_must_be_plain_data() -> None:
     with pytest.raises(ValueError, match="metadata"):
         Policy(Actor((8, 8)), SPACE, {"config": object()})

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 import re
+import stat
 import subprocess
 import xml.etree.ElementTree as ET
 from pathlib import Path
@@ -262,3 +264,17 @@ def test_broken_scenario_files_are_one_clear_error(tmp_path: Path, default_scena
         RingGeometry.from_net(broken / files["net"])
     with pytest.raises(ValueError, match=r"net: file not found"):
         RingGeometry.from_net(broken / "missing.net.xml")
+
+
+def test_a_scenario_folder_gets_the_mode_of_a_new_folder_not_a_private_one(tmp_path: Path) -> None:
+    out = tmp_path / "x" / "my_ring"
+    old = os.umask(0o027)
+    try:
+        assert main(["scenario", "ring", "--vehicles", "5", "--out", str(out)]) == 0
+        assert stat.S_IMODE(out.stat().st_mode) == 0o750  # 0777 less the umask, as mkdir makes it
+        os.umask(0o022)
+        assert main(["scenario", "ring", "--vehicles", "5", "--out", str(out)]) == 0  # replaced
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o755
+    assert not [p for p in out.parent.iterdir() if p != out]  # no temporary folder left beside it

@@ -25,11 +25,10 @@ from character_rl.rl.collect import (
     episode_seed,
 )
 from character_rl.rl.networks import Actor
-from character_rl.rl.policy import Policy
+from character_rl.rl.policy import RUN_CHECKPOINT, Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
 from character_rl.rl.td3 import TD3Config
 from character_rl.rl.train import (
-    CHECKPOINT,
     UNRECORDED,
     TrainConfig,
     Trainer,
@@ -350,7 +349,7 @@ def test_a_failing_simulation_in_process_checkpoints_the_steps_before_it(tmp_pat
             trainer.run()
     finally:
         trainer.close()
-    ckpt = torch.load(tmp_path / "run" / CHECKPOINT, weights_only=False)
+    ckpt = torch.load(tmp_path / "run" / RUN_CHECKPOINT, weights_only=False)
     assert ckpt["env_step"] == 49 and ckpt["runner_episode"] == 2  # episode 1 was running: resume at the next
 
 
@@ -380,7 +379,7 @@ def test_a_dying_worker_leaves_the_rounds_before_it_checkpointed_for_resume(tmp_
     finally:
         trainer.close()
     assert "failed at env step 80; the run up to there is checkpointed" in capsys.readouterr().err
-    ckpt = torch.load(tmp_path / "run" / CHECKPOINT, weights_only=False)
+    ckpt = torch.load(tmp_path / "run" / RUN_CHECKPOINT, weights_only=False)
     assert ckpt["env_step"] == 80  # two rounds of two workers' 20 steps
     assert [s["episode"] for s in ckpt["worker_states"]] == [1, 1]  # both had ended their first episode
     resumed = Trainer(config, tmp_path / "run", resume=True, progress=False)

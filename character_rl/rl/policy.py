@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shlex
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -35,6 +36,8 @@ if TYPE_CHECKING:
 FORMAT_NAME = "character-rl-policy"
 FORMAT_VERSION = 1
 TRAIN_HINT = "character-rl train --preset quick --out runs/quick"
+RUN_POLICY = "policy.pt"  # the policy file in a training run's folder
+RUN_CHECKPOINT = "checkpoint.pt"  # and its checkpoint, until the run ends
 
 
 def save_atomic(obj: object, path: str | os.PathLike[str]) -> None:
@@ -89,6 +92,8 @@ class Policy:
     def load(cls, path: str | os.PathLike[str]) -> Policy:
         """Read a policy file written by :meth:`save`; a clear ValueError for anything else."""
         path = Path(path)
+        if path.is_dir():
+            raise ValueError(_folder_given(path))
         if not path.is_file():
             raise FileNotFoundError(f"policy file not found: {path}")
         state = _read_policy_file(path)
@@ -150,6 +155,17 @@ def _read_policy_file(path: Path) -> dict[str, Any]:
             f"({__version__}) reads version {FORMAT_VERSION}"
         )
     return state
+
+
+def _folder_given(folder: Path) -> str:
+    """The error for a folder given as the policy file: the policy file in it, or what the folder lacks."""
+    if (folder / RUN_POLICY).is_file():
+        return f"policy: {folder} is a folder; its policy is {folder / RUN_POLICY}"
+    if (folder / RUN_CHECKPOINT).is_file():
+        resume = shlex.join(["character-rl", "train", "--resume", "--out", str(folder)])
+        return (f"policy: {folder} is a folder, a training run without its {RUN_POLICY} yet ({RUN_CHECKPOINT} is no "
+                f"policy file): `{resume}` finishes it")
+    return f"policy: {folder} is a folder with no {RUN_POLICY} in it; give a policy file, e.g. a run's {RUN_POLICY}"
 
 
 def _load_failure(exc: Exception) -> str:

@@ -53,12 +53,11 @@ from character_rl.rl.collect import (
     WorkerFactory,
     collection_actions,
 )
-from character_rl.rl.policy import Policy, save_atomic
+from character_rl.rl.policy import RUN_CHECKPOINT, RUN_POLICY, Policy, save_atomic
 from character_rl.rl.replay import ReplayBuffer
 from character_rl.rl.td3 import TD3, TD3Config, check_same_config
 from character_rl.sim.binaries import sumo_version
 
-CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.csv"
 TRAINING_CURVE = "training_curve.png"  # metrics.csv as a figure, drawn when a run ends or stops
 TENSORBOARD = "tensorboard"  # the run's TensorBoard event folder
@@ -270,14 +269,14 @@ class Trainer:
         ``config_file``, the ``--config`` file it names, tells whether that command reruns from the commit."""
         self.config = config
         made_out = not Path(out).exists()
-        ckpt_path = Path(out) / CHECKPOINT
+        ckpt_path = Path(out) / RUN_CHECKPOINT
         if resume and not ckpt_path.exists():
             raise ValueError(f"--resume: no checkpoint in {out}")
         self.out = output_folder(out)
         self.progress = progress
         if not resume and ckpt_path.exists():
             raise ValueError(f"out: {self.out} already holds a run; pass --resume to continue it, or another --out")
-        for stale in self.out.glob(f".{CHECKPOINT}.*.tmp"):  # a checkpoint write cut short by a hard kill
+        for stale in self.out.glob(f".{RUN_CHECKPOINT}.*.tmp"):  # a checkpoint write cut short by a hard kill
             stale.unlink()
         torch.manual_seed(config.seed)
         self.td3 = TD3(config.td3, config.env.character_space, seed=config.seed)
@@ -431,7 +430,7 @@ class Trainer:
             "average_actor_from": self.config.average_actor_from,
             "worker_states": self._worker_states, "command": self.command, "segments": self._segments,
             "at_episode_boundary": self._at_episode_boundary,
-        }, self.out / CHECKPOINT)
+        }, self.out / RUN_CHECKPOINT)
         self._checkpointed_at = self.env_step
 
     def _handle_signal(self, signum: int, frame: FrameType | None) -> None:
@@ -486,7 +485,7 @@ class Trainer:
         if self.episodes_done:
             plot_training_curve(self.out / METRICS, self.out / TRAINING_CURVE)
         if self.finished:
-            policy.save(self.out / "policy.pt")
+            policy.save(self.out / RUN_POLICY)
             _atomic_write_text(self.out / "provenance.json", json.dumps(policy.metadata, indent=2) + "\n")
             print(f"trained {self.env_step:,} env steps ({self.episodes_done} episodes, {self.td3.n_updates:,} "
                   f"updates) in {self.wall_s / 60:.1f} min; policy: {self.out / 'policy.pt'}")

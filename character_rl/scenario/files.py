@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import shlex
 import shutil
 import tempfile
@@ -13,6 +14,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from character_rl.atomic import new_mode
 from character_rl.sim.binaries import run_netconvert, sumo_version
 
 SCENARIO_FILE = "scenario.json"
@@ -54,10 +56,12 @@ def _make_temp_dir(out: Path) -> Path:
 
 @contextmanager
 def atomic_directory(out: Path) -> Iterator[Path]:
-    """Yield a temporary folder beside ``out``; on success it replaces ``out``, on failure it vanishes."""
+    """Yield a temporary folder beside ``out``; on success it replaces ``out`` (with the mode of a newly made folder,
+    0777 less the umask, not mkdtemp's private 0700), on failure it vanishes."""
     tmp = _make_temp_dir(out)
     try:
         yield tmp
+        os.chmod(tmp, new_mode(0o777))
         if out.exists():
             old = out.with_name(f".{out.name}.old")
             shutil.rmtree(old, ignore_errors=True)
