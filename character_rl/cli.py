@@ -136,7 +136,7 @@ def _behaviour(args: argparse.Namespace) -> int:
     )
     from character_rl.joblog import JobLog, fingerprint
     from character_rl.paths import output_folder
-    from character_rl.pipeline import load_policy, policy_env_config, write_csv
+    from character_rl.pipeline import check_scenario_fits, load_policy, policy_env_config, write_csv
 
     if args.seeds < MIN_SEEDS:
         raise ValueError(f"--seeds: need at least {MIN_SEEDS} seeds per value (Figure 7's spread), got {args.seeds}")
@@ -145,6 +145,7 @@ def _behaviour(args: argparse.Namespace) -> int:
     config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps,
                              others=args.others)
     jobs = sweep_jobs(env, config, args.along)  # checked against C before anything is written
+    check_scenario_fits(env)
     out = output_folder(args.out)
     # Every finished run is kept here: an interrupted sweep, run again with the same options, goes on after it.
     log = JobLog(out / ".behaviour_progress.jsonl",

@@ -19,6 +19,7 @@ from character_rl.paths import default_scenario, output_folder
 from character_rl.pipeline import (
     PAPER_AGENTS,
     RolloutSpec,
+    check_scenario_fits,
     infer_characters,
     load_policy,
     policy_env_config,
@@ -35,8 +36,9 @@ def run_demo(out: Path, scenario: Path | None = None, seed: int = 0, steps: int 
                          f"least {need} steps, got {steps}")
     scenario = scenario or default_scenario()
     policy = load_policy(None)
-    env = policy_env_config(policy, scenario=scenario, n_agents=PAPER_AGENTS, steps=steps)  # checks the scenario
-    out = output_folder(out)  # a file in the way fails now, not after the drive
+    env = policy_env_config(policy, scenario=scenario, n_agents=PAPER_AGENTS, steps=steps)
+    check_scenario_fits(env)  # the scenario takes the policy's traffic and the agents, before anything is made
+    out = output_folder(out)  # a file in the way or a read-only folder fails now, not after the drive
     print(f"1/3 driving {PAPER_AGENTS} agents with random characters (+{sum(g.count for g in env.background)} SUMO "
           f"vehicles) on {scenario.name} for {steps} steps with the shipped policy")
     df, meta = record_rollouts(policy, env, RolloutSpec(steps=steps, seed=seed))

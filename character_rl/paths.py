@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from pathlib import Path
 
 PACKAGE_DIR = Path(__file__).resolve().parent
@@ -31,5 +32,23 @@ def output_folder(path: str | os.PathLike[str], field: str = "out") -> Path:
     if blocking := next((p for p in (folder, *folder.parents) if p.exists() and not p.is_dir()), None):
         where = "" if blocking == folder else f", so the folder {folder} cannot be made"
         raise ValueError(f"{field}: {blocking} is a file{where}; give a folder")
+    check_writable_folder(folder, field)
     folder.mkdir(parents=True, exist_ok=True)
     return folder
+
+
+def check_writable_folder(folder: str | os.PathLike[str], field: str = "out") -> None:
+    """Files can be made in ``folder`` (or, where it is still missing, in its nearest existing parent, where it
+    will be made): tried by creating and deleting an empty temporary file there, so that a read-only or virtual
+    folder is a ValueError naming ``field`` before a long job, not after it. A file in the folder's place is left
+    to the caller's own message."""
+    existing = next(p for p in (Path(folder), *Path(folder).parents) if p.exists())  # the root always exists
+    if not existing.is_dir():
+        return
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".write-check.", dir=existing)
+    except OSError as exc:
+        raise ValueError(f"{field}: cannot write into the folder {existing} ({exc.strerror or exc}); give a path "
+                         "in a folder you can write to") from None
+    os.close(fd)
+    os.unlink(probe)

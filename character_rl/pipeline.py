@@ -22,11 +22,21 @@ from character_rl.inference.estimator import (
     samples_from_trajectories,
 )
 from character_rl.inference.export import characters_frame, frame_arrays, summary_table, truth_line
+from character_rl.inference.fcd import check_speed_scale, read_fcd
 from character_rl.inference.record import recordings_frame, trajectory_meta
-from character_rl.inference.schema import TrajectoryMeta, check_output_path, numeric_column, write_trajectories
+from character_rl.inference.schema import (
+    TrajectoryMeta,
+    check_output_path,
+    check_target_velocities,
+    numeric_column,
+    write_trajectories,
+)
 from character_rl.joblog import JobLog
+from character_rl.paths import default_scenario
 from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording, drive
+from character_rl.scenario.population import check_ring_capacity
+from character_rl.scenario.ring import RingGeometry
 
 CHARACTER_FILE_COLUMNS = ("vehicle_id", "c1", "c2", "c3", "v_target")
 PAPER_AGENTS = 21  # the paper's |E| = 21, as learning agents beside the policy's SUMO cars (rollout, demo default)
@@ -43,19 +53,51 @@ def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agen
 
     Training-only devices are switched off: sensor noise (the agents perceive the true states; add noise to
     recordings with ``--noise`` instead) and edge-heavy character draws (random characters are uniform in C).
+    Another ``scenario`` must fit the policy's traffic (:func:`check_scenario_fits`; the count of learning agents
+    is checked where it is final, as a characters file may set it), checked here, before any work or output.
     """
     raw = policy.metadata.get("config", {}).get("env")
     env = from_dict(EnvConfig, raw, "policy.env") if raw else EnvConfig()
     changes: dict[str, object] = {"observation_noise_std": 0.0,
                                   "character_space": replace(env.character_space, edge_share=0.0)}
     if scenario is not None:
-        read_ring_scenario(Path(scenario))  # a folder the env cannot drive fails here, before any work
         changes["scenario"] = str(scenario)
     if n_agents is not None:
         changes["n_agents"] = n_agents
     if steps is not None:
         changes["episode_steps"] = steps
-    return replace(env, **changes)
+    env = replace(env, **changes)
+    if scenario is not None:
+        check_scenario_fits(env, agents=False)
+    return env
+
+
+def check_scenario_fits(env: EnvConfig, agents: bool = True) -> None:
+    """``env`` (a policy's: its background traffic and speed scale) can drive its scenario folder (default: the
+    shipped ring): every background lane is one of the ring's lanes, its speed limit is v_max (m/s) and, with
+    ``agents``, all vehicles, the ``n_agents`` learning agents too, fit on it. Otherwise one ValueError naming
+    ``--scenario`` and what would fit, raised before any work or output; the env itself (:class:`RingTraffic`)
+    checks them only once driving starts."""
+    scenario = Path(env.scenario) if env.scenario else default_scenario()
+    files = read_ring_scenario(scenario)["files"]  # a folder the env cannot drive at all fails here
+    geometry = RingGeometry.from_net(scenario / files["net"])
+    n_lanes = geometry.n_lanes
+    for i, group in enumerate(env.background):
+        if beyond := [lane for lane in group.lanes or () if not 0 <= lane < n_lanes]:
+            need = max(max(g.lanes or (0,)) for g in env.background) + 1
+            raise ValueError(f"--scenario: {scenario} has {n_lanes} lane(s), 0..{n_lanes - 1}; the policy was "
+                             f"trained with background traffic on lane {beyond[0]} (background[{i}].lanes = "
+                             f"{list(group.lanes or ())}, {group.count} SUMO car(s), in its config.env): drive it on a "
+                             f"ring with at least {need} lanes (character-rl scenario ring --lanes {need}), or use a "
+                             "policy trained without background traffic there")
+    check_speed_scale(geometry, f"--scenario: {scenario}", env)
+    if not agents:
+        return
+    try:
+        check_ring_capacity(env.population(), geometry.length_m, n_lanes)
+    except ValueError as exc:
+        raise ValueError(f"--scenario: {scenario} cannot hold {env.n_agents} learning agent(s) beside the policy's "
+                         f"{sum(g.count for g in env.background)} SUMO car(s) ({exc})") from None
 
 
 def read_characters_file(path: str | Path, env: EnvConfig) -> tuple[list[str], np.ndarray, np.ndarray]:
@@ -92,9 +134,7 @@ def read_characters_file(path: str | Path, env: EnvConfig) -> tuple[list[str], n
     if (bad := ~(np.isfinite(chars).all(axis=1) & space.contains(chars))).any():
         raise ValueError(f"characters: c1..c3 must lie in C = [{list(space.low)}, {list(space.high)}]; vehicle "
                          f"{ids.iloc[int(np.argmax(bad))]!r} has {chars[bad][0].tolist()}")
-    if (bad := ~((v > 0) & (v <= env.v_max_mps))).any():
-        raise ValueError(f"characters: v_target must lie in (0, {env.v_max_mps}] m/s; vehicle "
-                         f"{ids.iloc[int(np.argmax(bad))]!r} has {v[bad][0]}")
+    check_target_velocities(v, env.v_max_mps, "characters", ids.tolist())
     return df["vehicle_id"].tolist(), chars, v
 
 
@@ -124,6 +164,7 @@ def record_recordings(policy: Policy, env: EnvConfig, spec: RolloutSpec,
     if spec.characters_file:
         names, chars_fixed, v_fixed = read_characters_file(spec.characters_file, env)
         env = replace(env, n_agents=len(names))
+    check_scenario_fits(env)
     core = RingTraffic(env)
     recs: list[Recording] = []
     bar = tqdm(total=spec.episodes * spec.steps, desc="rollout", unit="step", disable=not progress)
@@ -235,19 +276,17 @@ def read_any_trajectories(path: str | Path, net: str | Path | None = None, v_tar
     if path.suffix.lower() == ".xml" or path.name.lower().endswith(".xml.gz"):
         if net is None:
             raise ValueError("net: FCD input needs --net, the ring's .net.xml")
-        from character_rl.inference.fcd import read_fcd
-
         env = EnvConfig() if policy is None else replace(policy_env_config(policy),
                                                          character_space=policy.character_space)
         return read_fcd(path, net, env, v_target_mps=v_target_mps)
-    if given := [name for name, value in (("--net", net), ("--target-velocity", v_target_mps)) if value is not None]:
-        raise ValueError(f"{'/'.join(given)}: only for SUMO FCD input (.xml, .xml.gz); {path} is a trajectory table, "
-                         "which carries its own network facts and v_target_mps: leave them out")
     from character_rl.inference.schema import SUFFIXES, check_step_length, read_trajectories
 
     if path.suffix.lower() not in SUFFIXES:
         raise ValueError(f"trajectories: {path} must be a trajectory table ({', '.join(SUFFIXES)}) or SUMO FCD "
                          f"output (.xml, .xml.gz); got suffix {path.suffix.lower() or 'none'!r}")
+    if given := [name for name, value in (("--net", net), ("--target-velocity", v_target_mps)) if value is not None]:
+        raise ValueError(f"{'/'.join(given)}: only for SUMO FCD input (.xml, .xml.gz); {path} is a trajectory table, "
+                         "which carries its own network facts and v_target_mps: leave them out")
     df, meta = read_trajectories(path)
     if policy is not None:
         env = policy_env_config(policy)

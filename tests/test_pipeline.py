@@ -120,7 +120,8 @@ def test_infer_writes_one_row_per_vehicle_with_truth_and_errors(trajectories: Pa
 
 
 def test_an_interrupted_infer_goes_on_after_its_finished_episodes(policy_file: Path, tmp_path: Path,
-                                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+                                                                   monkeypatch: pytest.MonkeyPatch,
+                                                                   capsys: pytest.CaptureFixture[str]) -> None:
     import character_rl.pipeline as pipeline
 
     table = tmp_path / "two.parquet"
@@ -139,6 +140,8 @@ def test_an_interrupted_infer_goes_on_after_its_finished_episodes(policy_file: P
 
     monkeypatch.setattr(pipeline, "estimate_characters", counted)
     assert main([*base, str(out)]) == 130 and not out.exists()
+    assert capsys.readouterr().err.endswith(
+        "interrupted; the estimated episodes are kept: run the same command again to go on\n")
     log = tmp_path / ".characters.csv.progress.jsonl"
     assert len(log.read_text().splitlines()) == 2  # the fingerprint and episode 0
     calls[:] = [1, 1]  # no more interrupts
@@ -276,6 +279,7 @@ def _expect_error(capsys: pytest.CaptureFixture[str], argv: list[str], out: Path
     err = capsys.readouterr().err
     assert needle in err, err
     assert not out.exists()
+    assert not out.with_name(f".{out.name}.progress.jsonl").exists()  # infer's job log: not left behind either
 
 
 def test_bad_inputs_give_clear_errors_and_no_csv(trajectories: Path, policy_file: Path, tmp_path: Path,
@@ -649,3 +653,94 @@ def test_the_accuracy_command_writes_every_table_and_figure(tmp_path: Path, monk
     assert len(pd.read_csv(out / "accuracy_contours.csv")) == 3 * 7 * 7
     assert set(pd.read_csv(out / "accuracy_paths.csv")["iteration"]) == set(range(6))
     assert "wrote " in capsys.readouterr().out
+
+
+@pytest.fixture(scope="module")
+def unfit_rings(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """Rings the shipped policy's traffic does not fit: too few lanes, another speed limit, too short."""
+    folder = tmp_path_factory.mktemp("unfit")
+    specs = {"lanes": RingSpec(lanes=2, vehicles=4), "speed": RingSpec(speed_limit_mps=12.0, vehicles=4),
+             "length": RingSpec(length_m=40.0, vehicles=4)}
+    return {name: build_ring(spec, folder / name) for name, spec in specs.items()}
+
+
+UNFIT_NEEDLES = {
+    "lanes": "has 2 lane(s), 0..1; the policy was trained with background traffic on lane 2 (background[1].lanes = "
+             "[1, 2], 5 SUMO car(s), in its config.env): drive it on a ring with at least 3 lanes (character-rl "
+             "scenario ring --lanes 3), or use a policy trained without background traffic there",
+    "speed": "has a speed limit of 12 m/s, but the policy was trained with v_max = 10 m/s (its config.env.v_max_mps, "
+             "the scale of its speed inputs and the cap of every speed); build the ring with character-rl scenario "
+             "ring --speed-limit 10",
+    "length": "cannot hold {agents} learning agent(s) beside the policy's 9 SUMO car(s) (vehicles: a 40 m ring with 3 "
+              "lane(s) holds at most 12 vehicles (8.5 m each)",
+}
+
+
+@pytest.mark.parametrize(("command", "unfit"), [
+    ("demo", "lanes"), ("rollout", "lanes"), ("behaviour", "lanes"), ("accuracy", "lanes"), ("demo", "speed"),
+    ("demo", "length"), ("rollout", "length"), ("accuracy", "length"),
+])
+def test_a_scenario_the_policys_traffic_does_not_fit_is_refused_before_any_output(
+        command: str, unfit: str, unfit_rings: dict[str, Path], tmp_path: Path,
+        capsys: pytest.CaptureFixture[str]) -> None:
+    ring = unfit_rings[unfit]
+    out = tmp_path / ("t.parquet" if command == "rollout" else "out")
+    options = {"demo": ["--steps", "60"], "rollout": ["--steps", "60"], "behaviour": ["--steps", "400"],
+               "accuracy": ["--episodes", "1", "--steps", "60"]}[command]
+    assert main([command, "--scenario", str(ring), *options, "--out", str(out)]) == 2
+    printed = capsys.readouterr()
+    needle = UNFIT_NEEDLES[unfit].format(agents=12 if command == "accuracy" else 21)  # the policy's own; the default
+    assert printed.err.startswith(f"error: --scenario: {ring} {needle}"), printed.err
+    assert printed.err.count("\n") == 1, printed.err
+    assert printed.out == "" and not out.exists()  # nothing driven (demo's "1/3 driving ..."), no empty folder
+
+
+def test_a_characters_files_few_agents_may_drive_a_ring_too_short_for_the_default_count(
+        unfit_rings: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    chars = tmp_path / "chars.csv"
+    chars.write_text("vehicle_id,c1,c2,c3,v_target\nme,1,1,1,3\nyou,0,1,2,3\n")  # 2 + 9 SUMO cars fit on 40 m
+    out = tmp_path / "t.csv"
+    assert main(["rollout", "--characters", str(chars), "--scenario", str(unfit_rings["length"]), "--steps", "20",
+                 "--out", str(out)]) == 0, capsys.readouterr().err
+    assert set(read_trajectories(out)[0].query("is_agent")["vehicle_id"]) == {"me", "you"}
+
+
+def test_infer_refuses_a_target_velocity_above_the_policys_v_max_as_a_characters_file_does(
+        fcd_run: tuple[Path, Path], policy_file: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    fcd, net = fcd_run
+    out = tmp_path / "characters.csv"
+    rule = "v_target must lie in (0, 10.0] m/s (up to the policy's v_max_mps)"
+    for speed in ("50", "0"):
+        _expect_error(capsys, ["infer", "--policy", str(policy_file), "--trajectories", str(fcd), "--net", str(net),
+                               "--target-velocity", speed, "--out", str(out)], out,
+                      f"error: target velocity (--target-velocity): {rule}; got {float(speed)}\n")
+    chars = tmp_path / "chars.csv"
+    chars.write_text("vehicle_id,c1,c2,c3,v_target\nme,1,1,1,50\n")
+    with pytest.raises(ValueError, match=re.escape(f"characters: {rule}; vehicle 'me' has 50.0")):
+        read_characters_file(chars, EnvConfig())
+
+
+def test_a_trajectory_file_of_another_kind_is_named_by_its_suffix_before_the_fcd_only_options(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not trajectories")
+    out = tmp_path / "characters.csv"
+    for fcd_only in (["--net", "ring.net.xml"], ["--target-velocity", "4"], []):
+        _expect_error(capsys, ["infer", "--trajectories", str(bad), *fcd_only, "--out", str(out)], out,
+                      f"error: trajectories: {bad} must be a trajectory table (.parquet, .csv) or SUMO FCD output "
+                      "(.xml, .xml.gz); got suffix '.pt'\n")
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, a folder that takes no files")
+@pytest.mark.parametrize(("command", "out", "field"), [
+    (["rollout", "--steps", "20"], "/proc/t.parquet", "out: /proc/t.parquet"),
+    (["infer", "--trajectories", "missing.parquet"], "/proc/c.csv", "out: /proc/c.csv"),
+    (["demo", "--steps", "60"], "/proc/demo", "out"),
+    (["accuracy", "--episodes", "1", "--steps", "60"], "/proc/acc", "out"),
+])
+def test_an_output_in_a_folder_that_takes_no_files_is_one_error_before_any_work(
+        command: list[str], out: str, field: str, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main([*command, "--out", out]) == 2
+    err = capsys.readouterr().err  # one line: no progress bar of a drive before it
+    assert re.fullmatch(rf"error: {re.escape(field)}: cannot write into the folder /proc \([^)]+\); give a path in a "
+                        r"folder you can write to\n", err), err

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +22,7 @@ from character_rl.inference.schema import (
     TRAJECTORY_COLUMNS,
     TrajectoryMeta,
     add_observed_actions,
+    check_output_path,
     read_trajectories,
     write_trajectories,
 )
@@ -245,3 +248,70 @@ def test_metadata_without_a_schema_version_says_so() -> None:
     del raw["schema_version"]
     with pytest.raises(ValueError, match="schema_version: the file's metadata has none; this reader knows version 1"):
         TrajectoryMeta.from_json(json.dumps(raw))
+
+
+@pytest.mark.parametrize("drop", [["n_lanes"], ["dt_s", "n_lanes"]])
+def test_metadata_missing_a_required_field_names_it_and_the_required_ones(tmp_path: Path, drop: list[str]) -> None:
+    path = write_trajectories(small_table(), META, tmp_path / "traj.csv")
+    first, rest = path.read_text().split("\n", 1)
+    raw = json.loads(first.split(" ", 2)[2])
+    for name in drop:
+        del raw[name]
+    path.write_text(f"# {META_KEY} {json.dumps(raw)}\n{rest}")
+    needs = ["schema_version", "dt_s", "v_max_mps", "sensing_range_m", "n_lanes", "a_min_mps2", "a_max_mps2"]
+    with pytest.raises(ValueError) as caught:
+        read_trajectories(path)
+    assert str(caught.value) == (f"{str(path)!r}: trajectory metadata: missing field(s) {drop}; every file's metadata "
+                                 f"needs {needs} (docs/trajectories.md)")
+
+
+@pytest.mark.parametrize("damage", ["cut", "junk", "empty"])
+def test_a_parquet_file_that_is_not_one_is_named_as_such(tmp_path: Path, damage: str) -> None:
+    path = write_trajectories(small_table(), META, tmp_path / "traj.parquet")
+    data = path.read_bytes()
+    path.write_bytes({"cut": data[: len(data) // 2], "junk": b"not parquet at all", "empty": b""}[damage])
+    with pytest.raises(ValueError, match=rf"^{re.escape(repr(str(path)))}: not a readable Parquet trajectory table \("):
+        read_trajectories(path)
+
+
+def test_a_csv_cut_off_mid_row_is_called_truncated(tmp_path: Path) -> None:
+    path = write_trajectories(small_table(), META, tmp_path / "traj.csv")
+    text = path.read_text()
+    last = text.rstrip("\n").rsplit("\n", 1)[1]
+    path.write_text(text[: len(text) - 1 - len(last) // 2])  # half of the last row, without its line end
+    n_columns = len(TRAJECTORY_COLUMNS) + 1  # and the extra lane_id
+    n_fields = len(last[: len(last) - len(last) // 2].split(","))
+    with pytest.raises(ValueError, match=rf"the last row has {n_fields} of the header's {n_columns} fields and no "
+                                         r"line end: the file is cut off \(truncated\)"):
+        read_trajectories(path)
+    path.write_text(text.rstrip("\n"))  # a whole last row without a line end is a complete file
+    assert len(read_trajectories(path)[0]) == len(small_table())
+
+
+def test_a_binary_file_named_csv_is_named_as_not_text(tmp_path: Path) -> None:
+    path = tmp_path / "traj.csv"
+    path.write_bytes(b"\x89PNG\r\n\x1a\n\xff\xfe")
+    with pytest.raises(ValueError, match=r"traj.csv': not a text file; a CSV trajectory table starts with "
+                                         r"'# character-rl-trajectories '"):
+        read_trajectories(path)
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, a folder that takes no files")
+@pytest.mark.parametrize("name", ["t.parquet", "new/t.csv"])
+def test_an_output_path_in_a_folder_that_takes_no_files_is_refused_up_front(name: str) -> None:
+    target = Path("/proc") / name
+    with pytest.raises(ValueError, match=rf"^out: {re.escape(str(target))}: cannot write into the folder /proc \("):
+        check_output_path(target)
+
+
+@pytest.mark.skipif(os.name != "posix" or os.geteuid() == 0, reason="root writes into read-only folders")
+def test_an_output_path_in_a_read_only_folder_is_refused_up_front(tmp_path: Path) -> None:
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    folder.chmod(0o500)
+    try:
+        with pytest.raises(ValueError, match=r"cannot write into the folder .*ro \(Permission denied\)"):
+            check_output_path(folder / "t.csv")
+        assert list(folder.iterdir()) == []
+    finally:
+        folder.chmod(0o700)

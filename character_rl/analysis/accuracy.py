@@ -53,7 +53,14 @@ from character_rl.inference.schema import CHARACTER_COLUMNS, TrajectoryMeta
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.joblog import JobLog, fingerprint
 from character_rl.paths import output_folder
-from character_rl.pipeline import RolloutSpec, infer_characters, record_recordings, torch_threads, write_csv
+from character_rl.pipeline import (
+    RolloutSpec,
+    check_scenario_fits,
+    infer_characters,
+    record_recordings,
+    torch_threads,
+    write_csv,
+)
 from character_rl.rl.policy import Policy
 from character_rl.rl.rollout import Recording
 
@@ -606,6 +613,7 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
     """
     config = config or AccuracyConfig()
     _check_contour_agent(config, env.n_agents)
+    check_scenario_fits(env)  # before the output folder is made
     out = output_folder(out)
     space = policy.character_space
     # Every finished (level, episode) estimate is kept here: run again with the same settings, an interrupted

@@ -27,7 +27,13 @@ import pandas as pd
 from character_rl.env.core import EnvConfig
 from character_rl.env.observation import ring_neighbours
 from character_rl.inference.record import recording_frame, trajectory_meta
-from character_rl.inference.schema import STEP_TOLERANCE_S, TrajectoryMeta, check_step_length, validate_trajectories
+from character_rl.inference.schema import (
+    STEP_TOLERANCE_S,
+    TrajectoryMeta,
+    check_step_length,
+    check_target_velocities,
+    validate_trajectories,
+)
 from character_rl.rl.rollout import Recording
 from character_rl.scenario.ring import RingGeometry
 
@@ -105,13 +111,14 @@ def _time_step(times: np.ndarray, path: Path, env: EnvConfig) -> float:
     return float(dt[0])
 
 
-def _check_speed_scale(geometry: RingGeometry, net: Path, env: EnvConfig) -> None:
-    """``env``'s speed scale v_max (m/s) must be the speed limit of the ring ``net``."""
+def check_speed_scale(geometry: RingGeometry, where: str, env: EnvConfig) -> None:
+    """``env``'s speed scale v_max (m/s) must be the speed limit of the ring ``geometry``; ``where`` names the ring
+    (its option and file or folder) in the ValueError otherwise."""
     if not geometry.has_speed_limit(env.v_max_mps):
-        raise ValueError(f"fcd: {net} has a speed limit of {geometry.speed_limit_mps:g} m/s, but the policy was "
+        raise ValueError(f"{where} has a speed limit of {geometry.speed_limit_mps:g} m/s, but the policy was "
                          f"trained with v_max = {env.v_max_mps:g} m/s (its config.env.v_max_mps, the scale of its "
-                         f"speed inputs and the observer's speed cap); build the ring with --speed-limit "
-                         f"{env.v_max_mps:g}")
+                         f"speed inputs and the cap of every speed); build the ring with character-rl scenario ring "
+                         f"--speed-limit {env.v_max_mps:g}")
 
 
 def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_target_mps: float | None = None,
@@ -127,10 +134,9 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
         if not p.exists():
             raise ValueError(f"{field}: file not found: {p}")
     v_target_mps = env.v_target_mps if v_target_mps is None else v_target_mps
-    if not (np.isfinite(v_target_mps) and v_target_mps > 0):
-        raise ValueError(f"target velocity (--target-velocity): need a speed > 0 m/s, got {v_target_mps}")
+    check_target_velocities(v_target_mps, env.v_max_mps, "target velocity (--target-velocity)")
     geometry = RingGeometry.from_net(net)
-    _check_speed_scale(geometry, net, env)
+    check_speed_scale(geometry, f"fcd: {net}", env)
     sensing_range_m = env.sensing_range_m or geometry.length_m
     times, steps = _parse(path)
     dt = _time_step(times, path, env)

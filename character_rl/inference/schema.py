@@ -18,9 +18,10 @@ A vehicle's last step has no successor and therefore no row. File-level facts li
 
 from __future__ import annotations
 
+import csv
 import json
 import os
-from dataclasses import asdict, dataclass, field
+from dataclasses import MISSING, asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,6 +33,7 @@ import pyarrow.parquet as pq
 from character_rl.atomic import atomic_output
 from character_rl.env.layout import OBS_NAMES, CharacterSpace
 from character_rl.env.safety import SafetyConfig
+from character_rl.paths import check_writable_folder
 
 SCHEMA_VERSION = 1
 META_KEY = "character-rl-trajectories"
@@ -153,6 +155,11 @@ class TrajectoryMeta:
         known = set(cls.__dataclass_fields__)
         if unknown := sorted(set(raw) - known):
             raise ValueError(f"trajectory metadata: unknown fields {unknown}")
+        required = [name for name, f in cls.__dataclass_fields__.items()
+                    if f.default is MISSING and f.default_factory is MISSING]
+        if missing := [name for name in required if name not in raw]:
+            raise ValueError(f"trajectory metadata: missing field(s) {missing}; every file's metadata needs "
+                             f"{['schema_version', *required]} (docs/trajectories.md)")
         try:
             if (space := raw.pop("character_space", None)) is not None:
                 raw["character_space"] = CharacterSpace(low=tuple(space["low"]), high=tuple(space["high"]))
@@ -295,6 +302,19 @@ def check_step_length(dt_s: float, policy_step_s: float, where: str, fix: str) -
                          f"not be comparable; {fix}")
 
 
+def check_target_velocities(v_target_mps: float | np.ndarray, v_max_mps: float, field: str,
+                            vehicle_ids: list[str] | None = None) -> None:
+    """Every target velocity v* (m/s) in (0, ``v_max_mps``]: the policy was trained with v* up to its speed
+    scale v_max and sees v* / v_max. Otherwise a ValueError naming ``field`` and the first bad value (with its
+    vehicle, from ``vehicle_ids``)."""
+    values = np.atleast_1d(np.asarray(v_target_mps, dtype=np.float64))
+    if (bad := ~((values > 0) & (values <= v_max_mps))).any():  # NaN is bad too
+        i = int(np.argmax(bad))
+        who = "got" if vehicle_ids is None else f"vehicle {vehicle_ids[i]!r} has"
+        raise ValueError(f"{field}: v_target must lie in (0, {v_max_mps}] m/s (up to the policy's v_max_mps); "
+                         f"{who} {float(values[i])}")
+
+
 def _check_suffix(path: Path, suffixes: tuple[str, ...] = SUFFIXES, label: str = "trajectory path") -> str:
     """The lower-case suffix of ``path`` if it is one of ``suffixes``; else a ValueError naming ``label``."""
     suffix = path.suffix.lower()
@@ -305,13 +325,15 @@ def _check_suffix(path: Path, suffixes: tuple[str, ...] = SUFFIXES, label: str =
 
 def check_output_path(path: str | os.PathLike[str], suffixes: tuple[str, ...] = SUFFIXES) -> Path:
     """``path`` if a file ending in one of ``suffixes`` (default: the trajectory files') can be written there (no
-    folder in its place, no file where a folder must be): checked before a long job, not after it."""
+    folder in its place, no file where a folder must be, a folder that takes new files): checked before a long
+    job, not after it."""
     target = Path(path)
     if target.is_dir():
         raise ValueError(f"out: {target} is a folder; give a file name ending in {' or '.join(suffixes)}")
     _check_suffix(target, suffixes, "out:")
     if blocking := next((p for p in target.parents if p.exists() and not p.is_dir()), None):
         raise ValueError(f"out: {blocking} is a file, so {target} cannot be written")
+    check_writable_folder(target.parent, f"out: {target}")
     return target
 
 
@@ -336,21 +358,55 @@ def read_trajectories(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, Traje
     """Read and validate a trajectory file written by :func:`write_trajectories`: (table, metadata)."""
     source = Path(path)
     if _check_suffix(source) == ".parquet":
-        arrow = pq.read_table(source)
+        try:
+            arrow = pq.read_table(source)
+        except pa.ArrowException as exc:  # not Parquet at all, or cut off (no footer)
+            raise ValueError(f"{str(source)!r}: not a readable Parquet trajectory table ({exc})") from None
         raw = (arrow.schema.metadata or {}).get(META_KEY.encode())
         if raw is None:
             raise ValueError(f"{str(source)!r}: no {META_KEY!r} metadata; not a character-rl trajectory file")
-        meta = TrajectoryMeta.from_json(raw.decode())
+        meta = _file_meta(raw.decode(), source)
         df = arrow.to_pandas()
     else:
-        with source.open() as handle:
-            first = handle.readline()
         prefix = f"# {META_KEY} "
+        try:
+            with source.open(encoding="utf-8") as handle:
+                first = handle.readline()
+        except UnicodeDecodeError:
+            raise ValueError(f"{str(source)!r}: not a text file; a CSV trajectory table starts with "
+                             f"{prefix!r}") from None
         if not first.startswith(prefix):
             raise ValueError(f"{str(source)!r}: first line must start with {prefix!r}")
-        meta = TrajectoryMeta.from_json(first[len(prefix) :])
+        meta = _file_meta(first[len(prefix) :], source)
         try:
             df = pd.read_csv(source, skiprows=1, dtype={"vehicle_id": str} | dict.fromkeys(NEIGHBOUR_COLUMNS, str))
-        except pd.errors.ParserError as exc:  # e.g. a row with more fields than the header
+        # e.g. a row with more fields than the header, or nothing after the metadata line
+        except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
             raise ValueError(f"{str(source)!r}: not a readable CSV table: {exc}") from None
+        _check_last_row_complete(source, len(df.columns))
     return validate_trajectories(df, meta), meta
+
+
+def _file_meta(text: str, source: Path) -> TrajectoryMeta:
+    """The metadata JSON ``text`` of the file ``source``; a bad field is a ValueError naming the file."""
+    try:
+        return TrajectoryMeta.from_json(text)
+    except ValueError as exc:
+        raise ValueError(f"{str(source)!r}: {exc}") from None
+
+
+_TAIL_BYTES = 1 << 16  # far more than one row of the table (~2 kB)
+
+
+def _check_last_row_complete(source: Path, n_columns: int) -> None:
+    """A CSV table whose last line has no line end and fewer fields than the header's ``n_columns`` was cut off
+    mid-row (a copy or a write that stopped): a ValueError saying so, not the NaN the missing fields read as."""
+    with source.open("rb") as handle:
+        handle.seek(max(0, source.stat().st_size - _TAIL_BYTES))
+        tail = handle.read()
+    if not tail or tail.endswith((b"\n", b"\r")):
+        return
+    last = tail.splitlines()[-1].decode("utf-8", errors="replace")
+    if (n_fields := len(next(csv.reader([last]), []))) < n_columns:
+        raise ValueError(f"{str(source)!r}: the last row has {n_fields} of the header's {n_columns} fields and no "
+                         "line end: the file is cut off (truncated); copy or write it again in full")
