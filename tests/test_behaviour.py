@@ -84,7 +84,7 @@ def test_resampling_the_seeds_shows_how_far_a_verdict_rests_on_them() -> None:
     assert table.loc[2, "holds_in_resamples"] == 0.0  # the gap should grow; it falls in every resampling
     rhos = resampled_rhos(np.array(seeds), range(5), 4000, np.random.default_rng(1))
     assert set(np.round(rhos, 6)) == {-0.7, -1.0}
-    assert np.isnan(resampled_rhos(np.ones((5, 2)), range(5), 3, np.random.default_rng(0))).all()
+    assert (resampled_rhos(np.ones((5, 2)), range(5), 3, np.random.default_rng(0)) == 0.0).all()  # flat: no trend
     # A run without a result (NaN, e.g. no follower) is left out of its value's mean: with seed 1's last result
     # missing, the last mean is 0.1 (rho -1) whenever seed 0 is drawn at all, and a value without any result
     # (both draws seed 1) makes that draw's rho NaN.
@@ -93,6 +93,12 @@ def test_resampling_the_seeds_shows_how_far_a_verdict_rests_on_them() -> None:
     rhos = resampled_rhos(table, range(5), 4000, np.random.default_rng(2))
     assert np.mean(np.isclose(rhos, -1.0)) == pytest.approx(0.75, abs=0.03)  # both draws seed 1: no mean
     assert np.isnan(rhos[~np.isclose(rhos, -1.0)]).all()
+    # trends() leaves those draws out of the share: every draw with a result at every value holds
+    rows = [{"component": k, "value": float(v), "seed": i, m: x} for v, pair in enumerate(table.tolist())
+            for i, x in enumerate(pair)
+            for k, m in ((1, "speed_error_mps"), (2, "follower_gap_m"), (3, "lane_changes_per_min"))]
+    verdict = trends(pd.DataFrame(rows), draws=4000).set_index("component").loc[1]
+    assert verdict["holds_in_resamples"] == 1.0 and verdict["resamples_defined"] == pytest.approx(0.75, abs=0.03)
 
 
 class _Driver:

@@ -169,21 +169,24 @@ def resampled_rhos(table: np.ndarray, values: Sequence[float], draws: int, rng: 
 
     ``table`` is [value, seed]: one run's result per cell, NaN where a run gave none (e.g. no follower) or
     was not run. The seeds are resampled with replacement as whole columns, since a sweep runs the same seeds
-    (the same traffic) at every value; a value's mean skips NaN. Returns [draws], NaN where a resampling's
-    means are all equal or a value has no result.
+    (the same traffic) at every value; a value's mean skips NaN. Returns [draws]: 0 where a resampling's means
+    are all equal (no trend), NaN where a value has no result (no rho to speak of).
     """
     table = np.asarray(table, dtype=np.float64)
     picked = table[:, rng.integers(0, table.shape[1], size=(draws, table.shape[1]))]  # [value, draw, seed]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # a value whose drawn seeds are all NaN: mean NaN
         means = np.nanmean(picked, axis=2).T  # [draw, value]
-    return _rank_correlations(values, means)
+    complete = np.isfinite(means).all(axis=1)
+    return np.where(complete, np.nan_to_num(_rank_correlations(values, means), nan=0.0), np.nan)
 
 
 def trends(runs: pd.DataFrame, draws: int = 2000, seed: int = 0) -> pd.DataFrame:
     """Per component: the trend's metric, Spearman rho of the sweep means against c_k, whether it holds, and
     in what share of ``draws`` resamplings of the seeds (:func:`resampled_rhos`) it would hold: how far the
-    verdict rests on the seeds drawn (near 50 % when rho sits near the threshold either side)."""
+    verdict rests on the seeds drawn (near 50 % when rho sits near the threshold either side). That share is
+    over the resamplings with a result at every value (``resamples_defined``, their share of all ``draws``; 1
+    unless some runs gave none, e.g. no follower), NaN when none has."""
     rng = np.random.default_rng(seed)
     out = []
     for k, (metric, sign) in TRENDS.items():
@@ -192,10 +195,13 @@ def trends(runs: pd.DataFrame, draws: int = 2000, seed: int = 0) -> pd.DataFrame
         rho = spearman(means.index.to_list(), means.to_list())
         table = sweep_k.pivot_table(index="value", columns="seed", values=metric, aggfunc="mean", dropna=False)
         table = table.reindex(means.index)
-        held = sign * resampled_rhos(table.to_numpy(), means.index.to_list(), draws, rng) >= RHO_NEEDED - 1e-9
+        rhos = resampled_rhos(table.to_numpy(), means.index.to_list(), draws, rng)
+        defined = rhos[np.isfinite(rhos)]
         out.append({"component": k, "metric": metric, "expected_sign": sign, "spearman_rho": rho,
                     "holds": bool(np.isfinite(rho) and sign * rho >= RHO_NEEDED - 1e-9),
-                    "holds_in_resamples": float(held.mean())})
+                    "holds_in_resamples": float((sign * defined >= RHO_NEEDED - 1e-9).mean()) if len(defined)
+                    else float("nan"),
+                    "resamples_defined": len(defined) / draws})
     return pd.DataFrame(out)
 
 
