@@ -165,7 +165,7 @@ def _behaviour(args: argparse.Namespace) -> int:
     write_csv(table, out / "behaviour_trends.csv")
     plot(runs, out / "behaviour.png", env.v_target_mps, others=config.others)
     log.remove()
-    summary = runs.groupby(["component", "value"])[["speed_mps", "follower_gap_m", "lane_changes_per_min"]]
+    summary = runs.groupby(["component", "value"])[list(METRICS)]
     print(summary.mean().round(3).to_string())
     print(table.to_string(index=False))
     where = f"the other two weights at {config.others:g}" + (", as in Figure 7" if config.others == 0 else "")

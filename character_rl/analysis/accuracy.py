@@ -93,7 +93,7 @@ class AccuracyConfig:
     reports inference trouble (SPEC §1), reported apart. ``contour_agent``: which learning agent of episode 0
     figure A shows (position among the agents); ``contour_grid`` points per axis; ``path_starts`` Adam paths per
     panel of ``path_iterations`` steps, learning rate ``path_lr`` (character units) on a cosine schedule.
-    ``torch_threads`` while estimating: None = torch's default, one per core.
+    ``torch_threads`` while estimating: None = as many as torch has when the run starts.
     ``smoother``: if set, every noise level's table goes through
     :func:`character_rl.inference.smoothing.smooth_trajectories` before the estimate (None: raw observations);
     the recordings name the neighbours, so with ``SmootherConfig(scene=True)`` (the default) the states are

@@ -28,7 +28,10 @@ from character_rl.rl.rollout import ActFn, Recording, drive
 Job = tuple[dict[str, float], np.ndarray, int]
 """One run of a sweep: its labels, the character c [3] every learning agent gets, the seed."""
 
-METRICS = ("speed_mps", "follower_gap_m", "lane_changes_per_min")
+LABELS = {"speed_mps": "mean speed (m/s)", "follower_gap_m": "gap to follower (m)",
+          "lane_changes_per_min": "lane changes / vehicle-minute"}
+"""Figure 7's three metrics, in panel order, with their axis labels."""
+METRICS = tuple(LABELS)
 TRENDS = {1: ("speed_error_mps", -1), 2: ("follower_gap_m", +1), 3: ("lane_changes_per_min", -1)}
 """The paper's trend per component: (metric, expected sign of its Spearman correlation with c_k)."""
 RHO_NEEDED = 0.9  # |Spearman rho| a trend needs (issue #4); compared with a rounding tolerance
@@ -37,7 +40,7 @@ MIN_SEEDS = 3  # seeds per sweep value, at least (issue #4: Figure 7's spread)
 
 @dataclass(frozen=True)
 class BehaviourConfig:
-    """The sweep: values of c_k, seeds, episode length and warm-up (steps of 0.1 s), and the value ``others``
+    """The sweep: values of c_k, seeds, episode length and warm-up (env steps), and the value ``others``
     of the other two components while c_k is swept (Figure 7's: 0, an edge of C where the reward leaves much
     undetermined; a positive value probes the learnt trade-off inside C)."""
 
@@ -61,7 +64,9 @@ class BehaviourConfig:
 
 
 def summarise_run(rec: Recording, sensing_range_m: float, warmup_steps: int) -> dict[str, float]:
-    """Mean speed, follower gap and lane-change rate of the agents in one recorded episode."""
+    """The learning agents' behaviour in one recorded episode after its first ``warmup_steps`` steps: mean speed
+    (m/s), its distance |mean speed - v*| (m/s, the c1 trend's metric), mean gap to the follower (m, over the
+    steps that have one in sensing range) and lane changes per vehicle-minute (of the learning agents)."""
     obs = rec.obs_phys[warmup_steps:, rec.is_agent]
     speed = obs[..., OBS_INDEX["v"]]
     gap = obs[..., OBS_INDEX["dp_fS"]]
@@ -205,10 +210,6 @@ def trends(runs: pd.DataFrame, draws: int = 2000, seed: int = 0) -> pd.DataFrame
     return pd.DataFrame(out)
 
 
-_PANELS = (("speed_mps", "mean speed (m/s)"), ("follower_gap_m", "gap to follower (m)"),
-           ("lane_changes_per_min", "lane changes / vehicle-minute"))
-
-
 def _panel(ax: Any, runs: pd.DataFrame, metric: str, label: str, xlabel: str) -> None:
     """Mean of ``metric`` over seeds against ``value``, with a band of two standard deviations (cut at 0: every
     metric is >= 0)."""
@@ -229,7 +230,7 @@ def plot(runs: pd.DataFrame, path: Path, v_target_mps: float, direction: Sequenc
     plt = pyplot()
 
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
-    for k, (ax, (metric, label)) in enumerate(zip(axes, _PANELS, strict=True), start=1):
+    for k, (ax, (metric, label)) in enumerate(zip(axes, LABELS.items(), strict=True), start=1):
         if direction is None:
             names = [f"c{j}" for j in (1, 2, 3) if j != k]
             _panel(ax, runs[runs.component == k], metric, label, f"c{k} ({names[0]} = {names[1]} = {others:g})")

@@ -227,7 +227,9 @@ class LocalWorker:
         self.runner = EpisodeRunner(config, seed, worker)
         self.actor = Actor(hidden)
         self.exploration = exploration
-        self.rng = np.random.default_rng([seed, worker, 7])  # 7: this stream's tag, apart from the episodes' seeds
+        # the exploration noise's stream. Its key equals episode 7's SeedSequence key (episode_seed), but that
+        # episode uses only one number drawn from it, as a seed of new streams; kept so that runs repeat.
+        self.rng = np.random.default_rng([seed, worker, 7])
         self._job: tuple[int, bool] | None = None
 
     def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:

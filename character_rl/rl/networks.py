@@ -37,10 +37,18 @@ Layers = list[torch.Tensor]
 """Per layer a view ``[S, fan_out, 1 + fan_in]`` (the bias column, then the weights) into one flat tensor."""
 
 
-def _validated_sizes(input_dim: int, hidden: Sequence[int], output_dim: int) -> tuple[int, ...]:
-    if len(hidden) == 0 or any(int(h) != h or h < 1 for h in hidden):
+def check_hidden(hidden: Sequence[int]) -> tuple[int, ...]:
+    """The hidden layer widths as a tuple of ints; a ValueError unless one or more integers >= 1."""
+    def width(h: object) -> bool:
+        return isinstance(h, int | np.integer) and not isinstance(h, bool) and h >= 1
+
+    if len(hidden) == 0 or not all(width(h) for h in hidden):
         raise ValueError(f"hidden: need one or more layer widths, each an integer >= 1; got {tuple(hidden)}")
-    return (input_dim, *(int(h) for h in hidden), output_dim)
+    return tuple(int(h) for h in hidden)
+
+
+def _validated_sizes(input_dim: int, hidden: Sequence[int], output_dim: int) -> tuple[int, ...]:
+    return (input_dim, *check_hidden(hidden), output_dim)
 
 
 class StackedMLP(nn.Module):

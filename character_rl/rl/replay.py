@@ -110,7 +110,8 @@ class ReplayBuffer:
                              f"{capacity:,}")
 
     def state_dict(self) -> dict[str, np.ndarray]:
-        """Everything needed to resume, as numpy arrays (a training checkpoint keeps it with ``torch.save``)."""
+        """Everything needed to resume, as numpy arrays (a training checkpoint keeps it with ``torch.save``).
+        ``rows`` is a view of the buffer's own table, not a copy: save it before the next :meth:`add_batch`."""
         return {
             "rows": self._table[: self._size].numpy(),
             "position": np.int64(self._position),

@@ -34,6 +34,7 @@ from character_rl.rl.networks import (
     Trace,
     TracedPass,
     TwinCritic,
+    check_hidden,
     select_members,
 )
 from character_rl.rl.replay import Batch
@@ -89,8 +90,7 @@ class TD3Config:
             _require(getattr(self, name) >= 0.0, name, "a number >= 0", getattr(self, name))
         for name in ("actor_lr", "critic_lr"):
             _require(getattr(self, name) > 0.0, name, "a number > 0", getattr(self, name))
-        ok_hidden = len(self.hidden) > 0 and all(isinstance(h, int) and h >= 1 for h in self.hidden)
-        _require(ok_hidden, "hidden", "one or more layer widths, each an integer >= 1", self.hidden)
+        object.__setattr__(self, "hidden", check_hidden(self.hidden))
         _require(0.0 <= self.lane_epsilon <= 1.0, "lane_epsilon", "a number in [0, 1]", self.lane_epsilon)
         _require(0.0 <= self.relabel_fraction <= 1.0, "relabel_fraction", "a number in [0, 1]", self.relabel_fraction)
         _require(isinstance(self.decomposed_critic, bool), "decomposed_critic", "true or false", self.decomposed_critic)
@@ -253,9 +253,10 @@ class TD3:
     def update(self, batch: Batch) -> dict[str, float]:
         """One gradient update of the critics (and, every ``policy_delay`` calls, of the actor and targets).
 
-        Returns ``critic_loss`` (sum over both critics of the mean squared TD error, per term for the
-        decomposed critic), ``q_mean`` (mean Q of both critics on the batch) and, when the actor was
-        updated, ``actor_loss`` (-mean Q1(x, pi(x)) plus the pre-activation penalty).
+        Returns ``critic_loss`` (one number: the sum over both critics of the mean squared TD error, the mean
+        taken over the batch and, for the decomposed critic, its four terms), ``q_mean`` (mean Q of both critics
+        on the batch) and, when the actor was updated, ``actor_loss`` (-mean Q1(x, pi(x)) plus the pre-activation
+        penalty).
         """
         batch = self.relabel(batch)
         passes = self._passes_for(len(batch))
@@ -275,7 +276,9 @@ class TD3:
         return self._passes[batch_size]
 
     def _td_target(self, batch: Batch, weights: torch.Tensor, passes: _Passes) -> torch.Tensor:
-        """y = r + gamma (1 - done) Q_target(x', a' + clipped noise), [B, m] (m = 4 per term if decomposed)."""
+        """y = r + gamma (1 - done) min_i Q_target_i(x', a'), a' = pi_target(x') + clipped noise, [B, 1]; for
+        the decomposed critic, y = (R1, R2, R3, r_fail) + gamma (1 - done) Psi_target_j(x', a') [B, 4], where j is
+        the twin with the smaller c . Psi_target (it supplies the whole vector)."""
         cfg = self.config
         noise = torch.randn(len(batch), ACTION_DIM, generator=self._update_generator)
         noise.mul_(cfg.target_noise).clamp_(-cfg.target_noise_clip, cfg.target_noise_clip)

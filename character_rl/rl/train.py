@@ -278,7 +278,6 @@ class Trainer:
             raise ValueError(f"out: {self.out} already holds a run; pass --resume to continue it, or another --out")
         for stale in self.out.glob(f".{RUN_CHECKPOINT}.*.tmp"):  # a checkpoint write cut short by a hard kill
             stale.unlink()
-        torch.manual_seed(config.seed)
         self.td3 = TD3(config.td3, config.env.character_space, seed=config.seed)
         self.exploration = Exploration.of(config.td3)  # the collectors' noise
         self.rng = np.random.default_rng([config.seed, 99])  # 99: the in-process collector's stream tag
@@ -371,9 +370,13 @@ class Trainer:
         print(f"resumed {self.out} at env step {self.env_step:,} (episode {self.episodes_done})")
 
     # ---- acting -----------------------------------------------------------------------------------------
+    @property
+    def _warming_up(self) -> bool:
+        """Whether collection still plays uniformly random actions (the first ``random_env_steps``)."""
+        return self.env_step < self.config.random_env_steps
+
     def _act(self, x: np.ndarray) -> np.ndarray:
-        warm_up = self.env_step < self.config.random_env_steps
-        return collection_actions(self.td3.actor, x, self.exploration, self.rng, warm_up)
+        return collection_actions(self.td3.actor, x, self.exploration, self.rng, self._warming_up)
 
     # ---- learning ---------------------------------------------------------------------------------------
     def _learn(self, env_steps: int) -> None:
@@ -418,10 +421,8 @@ class Trainer:
     # ---- checkpoints ------------------------------------------------------------------------------------
     def checkpoint(self) -> None:
         """Write checkpoint.pt atomically (learner, buffer, counters)."""
-        runner_episode = 0
-        if self.runner is not None:
-            self.runner.abandon_episode()
-            runner_episode = self.runner.episode
+        # where the in-process collector resumes (the next episode if one is running); it plays on here
+        runner_episode = 0 if self.runner is None else self.runner.resume_episode
         save_atomic({
             "td3": self.td3.state_dict(), "buffer": self.buffer.state_dict(), "rng": self.rng.bit_generator.state,
             "env_step": self.env_step, "episodes_done": self.episodes_done, "wall_s": self.wall_s,
@@ -525,9 +526,8 @@ class Trainer:
         """One round: every worker plays ``worker_chunk_steps`` env steps with the current actor."""
         n_steps = self.config.worker_chunk_steps
         state = self.td3.actor.state_dict()
-        random_actions = self.env_step < self.config.random_env_steps  # the warm-up, as in-process
         for w in self.workers:
-            w.submit(state, n_steps, random_actions)
+            w.submit(state, n_steps, self._warming_up)
         parts = [w.result() for w in self.workers]
         self._worker_states = [w.state() for w in self.workers]
         return Transitions.concatenate(parts), n_steps * len(self.workers)
