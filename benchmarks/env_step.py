@@ -7,9 +7,10 @@ the random actions and building their dict is not); the info dicts are not read.
 Raw: the same SUMO session reloaded with the same seed through ``RingTraffic.reset``, so the same 21 cars
 are inserted at the same places with the same speed modes and lane-change modes (and no subscriptions:
 on libsumo the env reads the states by direct queries, ``SumoSession.poll_vehicles``). Then each
-step replays exactly the commands the env sent in that step, straight through libsumo: ``vehicle.setSpeed``
-for each of the 21 agents with the speed the env commanded, ``vehicle.changeLane`` for each lane change the
-safety layer approved, then ``simulationStep()``. Nothing is read back (reading the states is the env's
+step replays exactly the commands the env sent in that step, straight through libsumo's compiled functions
+(those the env itself calls, without libsumo's Python wrappers): ``vehicle.setSpeed`` for each of the 21 agents
+with the speed the env commanded, ``vehicle.changeLane`` for each lane change the safety layer approved, then
+``simulationStep()``. Nothing is read back (reading the states is the env's
 work). The commands are recorded in an untimed env run of the same seed just before the timed one: SUMO
 is deterministic, so the recorded run, the timed run and the replay drive the very same trajectories; the
 script checks that all three end in the same vehicle states.
@@ -20,7 +21,8 @@ to 2x within seconds, so short env and raw runs alternate ``--repeats`` times; e
 with the raw run right after it, and the medians are reported. Before the runs, one reset and one step
 are timed apart: the compiled kernels of ``character_rl.env.kernel`` are loaded from numba's cache there,
 or compiled on the first run after an install or an edit of that file.
-Run: .venv/bin/python benchmarks/env_step.py [--steps 1000] [--repeats 5]
+It ends with the verdict on the goal (met / NOT met). Run: .venv/bin/python benchmarks/env_step.py [--steps 1000]
+[--repeats 5]
 """
 
 from __future__ import annotations
@@ -32,8 +34,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from character_rl.cli import Parser, count_arg
 from character_rl.env import RoundaboutParallelEnv
 from character_rl.sim.session import SumoSession, VehicleStates
+
+GOAL_RATIO = 0.5  # the env at least half as fast as raw libsumo on the same SUMO work
 
 
 @dataclass
@@ -108,8 +113,12 @@ def run_raw(env: RoundaboutParallelEnv, log: CommandLog) -> tuple[Seconds, Vehic
     """Time of replaying ``log`` through libsumo on the episode the env just ran; the final vehicle states."""
     core = env.core
     core.reset(core.sim.seed, core.characters, core.v_target)
-    api = core.sim.api  # the one place outside sim/ that calls SUMO itself: this is the raw-libsumo yardstick
-    set_speed, change_lane, simulation_step = api.vehicle.setSpeed, api.vehicle.changeLane, api.simulationStep
+    # the one place outside sim/ that calls SUMO itself: this is the raw-libsumo yardstick, through the compiled
+    # functions the env's session calls too (sim/session.py)
+    import libsumo._libsumo as compiled
+
+    set_speed, change_lane, simulation_step = (compiled.vehicle_setSpeed, compiled.vehicle_changeLane,
+                                               compiled.simulation_step)
     duration_s = core.sim.step_length_s
     wall, cpu = time.perf_counter(), time.thread_time()
     for (ids, speeds), (movers, lanes) in zip(log.speeds, log.lane_changes, strict=True):
@@ -128,15 +137,14 @@ def same_states(a: VehicleStates, b: VehicleStates) -> bool:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--steps", type=int, default=1000, help="steps per run, at most one episode (3000)")
-    parser.add_argument("--repeats", type=int, default=5, help="alternating env / raw runs")
+    parser = Parser(prog="env_step.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--steps", type=count_arg, default=1000, help="steps per run, at most one episode (3000)")
+    parser.add_argument("--repeats", type=count_arg, default=5, help="alternating env / raw runs")
     args = parser.parse_args()
     env = RoundaboutParallelEnv()
-    if not 1 <= args.steps <= env.config.episode_steps:
-        raise SystemExit(f"--steps: must be in [1, {env.config.episode_steps}], got {args.steps}")
-    if args.repeats < 1:
-        raise SystemExit(f"--repeats: must be >= 1, got {args.repeats}")
+    if args.steps > env.config.episode_steps:
+        env.close()
+        parser.error(f"--steps: must be in [1, {env.config.episode_steps}], got {args.steps}")
     env_runs, raw_runs, identical = [], [], True
     try:
         first_s = first_calls(env)
@@ -160,9 +168,14 @@ def main() -> None:
     print(f"env  RoundaboutParallelEnv(), {len(env.possible_agents)} agents  {1e6 / env_us:7.0f} steps/s  "
           f"({env_us:5.0f} us/step)")
     print(f"raw  libsumo, the same commands         {1e6 / raw_us:7.0f} steps/s  ({raw_us:5.0f} us/step)")
-    print(f"ratio env / raw (median of the runs)    {ratio:7.2f}   (goal >= 0.5)")
+    print(f"ratio env / raw (median of the runs)    {ratio:7.2f}")
     print(f"ratio in CPU time (median of the runs)  {cpu_ratio:7.2f}")
     print(f"raw replay reproduced the env's final states: {'yes' if identical else 'NO'}")
+    if not identical:  # the two sides did different SUMO work: no ratio to judge
+        verdict = "NOT judged (the replay did other work than the env)"
+    else:
+        verdict = "met" if ratio >= GOAL_RATIO else "NOT met"
+    print(f"goal: env / raw >= {GOAL_RATIO:g} (median wall-time ratio): {verdict}")
 
 
 if __name__ == "__main__":

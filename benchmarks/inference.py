@@ -21,7 +21,6 @@ Run: .venv/bin/python benchmarks/inference.py [--policy P] [--steps 3000] [--veh
 
 from __future__ import annotations
 
-import argparse
 import time
 import warnings
 from dataclasses import replace
@@ -31,6 +30,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from character_rl.cli import Parser, count_arg
 from character_rl.inference.estimator import (
     EstimatorConfig,
     TargetSamples,
@@ -42,6 +42,7 @@ from character_rl.pipeline import RolloutSpec, load_policy, policy_env_config, r
 from character_rl.rl.policy import Policy
 
 PAPER_BUDGET = EstimatorConfig(lr=1e-3, iterations=200, restarts=1, lr_final=1e-12, start_grid=0)
+GOAL_SIZE = (21, 3000)  # (vehicles, samples per vehicle) the goals are set for: the paper's size
 GOALS_S = {
     "paper budget (200 it x 1 restart)": (PAPER_BUDGET, 5.0),
     "default EstimatorConfig": (EstimatorConfig(), 30.0),
@@ -73,22 +74,29 @@ def time_estimate(policy: Policy, target: TargetSamples, config: EstimatorConfig
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = Parser(prog="inference.py", description=__doc__.splitlines()[0])
     parser.add_argument("--policy", type=Path, default=None, help="policy file (default: the shipped policy)")
-    parser.add_argument("--steps", type=int, default=3000, help="rollout steps = samples per vehicle")
-    parser.add_argument("--vehicles", type=int, default=21)
-    parser.add_argument("--threads", type=int, default=torch.get_num_threads(),
+    parser.add_argument("--steps", type=count_arg, default=GOAL_SIZE[1],
+                        help=f"rollout steps = samples per vehicle (default {GOAL_SIZE[1]})")
+    parser.add_argument("--vehicles", type=count_arg, default=GOAL_SIZE[0],
+                        help=f"target vehicles (default {GOAL_SIZE[0]})")
+    parser.add_argument("--threads", type=count_arg, default=torch.get_num_threads(),
                         help="torch threads while estimating (default: one per core)")
     args = parser.parse_args()
-    policy = load_policy(args.policy)
+    try:
+        policy = load_policy(args.policy)
+    except (ValueError, OSError) as exc:
+        parser.error(str(exc))
     target = rollout_targets(policy, args.steps, args.vehicles)
     torch.set_num_threads(args.threads)
     n = target.samples.n_samples.numpy()
+    at_goal_size = (target.samples.n_vehicles, int(n.min())) == GOAL_SIZE
     print(f"{target.samples.n_vehicles} vehicles x {int(np.median(n))} samples (min {n.min()}), "
           f"{args.threads} torch thread(s)")
     for name, (config, goal_s) in GOALS_S.items():
         r = time_estimate(policy, target, config)
-        verdict = "met" if r["seconds"] < goal_s else "NOT met"
+        verdict = ("met" if r["seconds"] < goal_s else "NOT met") if at_goal_size else (
+            f"not judged (the goal is for {GOAL_SIZE[0]} x {GOAL_SIZE[1]})")
         print(f"{name:<36} {r['seconds']:7.1f} s  {r['steps']:4d} steps  {r['us_per_row_step']:.2f} us/row-step  "
               f"accuracy {r['accuracy_pct']:.1f} %  goal < {goal_s:.0f} s: {verdict}")
 

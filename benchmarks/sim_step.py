@@ -6,9 +6,9 @@ Run: .venv/bin/python benchmarks/sim_step.py [--steps 3000]
 
 from __future__ import annotations
 
-import argparse
 import time
 
+from character_rl.cli import Parser, count_arg
 from character_rl.paths import default_scenario
 from character_rl.scenario.files import read_scenario
 from character_rl.sim.session import SumoSession
@@ -31,8 +31,8 @@ def steps_per_second(backend: str, steps: int) -> float:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--steps", type=int, default=3000)
+    parser = Parser(prog="sim_step.py", description=__doc__)
+    parser.add_argument("--steps", type=count_arg, default=3000, help="steps per backend (default 3000)")
     args = parser.parse_args()
     fast = steps_per_second("libsumo", args.steps)
     slow = steps_per_second("traci", args.steps)

@@ -48,6 +48,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from character_rl.cli import Parser, count_arg, integer_at_least
 from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM, CharacterSpace
 from character_rl.rl.replay import Batch, ReplayBuffer
 from character_rl.rl.td3 import TD3, TD3Config
@@ -223,15 +224,18 @@ def training_throughput(env_steps: int) -> tuple[float, float, int]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--updates", type=int, default=100, help="updates per timed round")
-    parser.add_argument("--rounds", type=int, default=15)
-    parser.add_argument("--buffer-rows", type=int, default=200_000)
-    parser.add_argument("--train-steps", type=int, default=2000,
+    parser = Parser(prog="train_step.py", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--updates", type=count_arg, default=100, help="updates per timed round")
+    parser.add_argument("--rounds", type=count_arg, default=15)
+    parser.add_argument("--buffer-rows", type=count_arg, default=200_000,
+                        help=f"transitions in the buffer sampled from, at least the batch of {GOAL_BATCH}")
+    parser.add_argument("--train-steps", type=integer_at_least(0), default=2000,
                         help="env steps of the end-to-end training run (0 skips it)")
-    parser.add_argument("--threads", type=int, default=1,
+    parser.add_argument("--threads", type=count_arg, default=1,
                         help="torch threads (default 1: in training the other core runs SUMO)")
     args = parser.parse_args()
+    if args.buffer_rows < GOAL_BATCH:
+        parser.error(f"--buffer-rows: need at least {GOAL_BATCH} (the largest batch), got {args.buffer_rows}")
     torch.set_num_threads(args.threads)
     buffer = filled_buffer(args.buffer_rows)
     print(f"TD3 learner, {args.threads} torch thread(s) (numpy's BLAS: OPENBLAS_NUM_THREADS = "

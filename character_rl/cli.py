@@ -23,7 +23,7 @@ class Parser(argparse.ArgumentParser):
         self.exit(2, f"error: {message} (see {self.prog} --help)\n")
 
 
-def _integer(minimum: int) -> Callable[[str], int]:
+def integer_at_least(minimum: int) -> Callable[[str], int]:
     """An argparse type: an integer >= ``minimum``."""
 
     def parse(text: str) -> int:
@@ -39,8 +39,8 @@ def _integer(minimum: int) -> Callable[[str], int]:
     return parse
 
 
-seed_arg = _integer(0)  # argparse type of a seed (numpy's seed sequences take no negative ones)
-count_arg = _integer(1)  # argparse type of a count (steps, episodes, processes)
+seed_arg = integer_at_least(0)  # argparse type of a seed (numpy's seed sequences take no negative ones)
+count_arg = integer_at_least(1)  # argparse type of a count (steps, episodes, processes)
 
 
 def _scenario_ring(args: argparse.Namespace) -> int:
@@ -117,7 +117,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="run folder, e.g. runs/quick")
     p.add_argument("--seed", type=seed_arg, default=None,
                    help="overrides the config's seed (default: its own, 0 in the presets)")
-    p.add_argument("--workers", type=_integer(0), default=None,
+    p.add_argument("--workers", type=integer_at_least(0), default=None,
                    help="SUMO worker processes (0 = in-process; default: the config's, 0 in the presets)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.set_defaults(func=_train)

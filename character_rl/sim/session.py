@@ -74,6 +74,7 @@ class _VehicleCalls:
     change_lane: Callable[[str, int, float], None]
     collided: Callable[[], list[str]]
     roster_moved: Callable[[], bool]  # did vehicles depart, arrive or teleport in the last step?
+    simulation_step: Callable[[], object]
 
     @classmethod
     def of(cls, api: ModuleType, backend: Backend) -> _VehicleCalls:
@@ -94,10 +95,10 @@ class _VehicleCalls:
 
             return cls(compiled.vehicle_getIDList, compiled.vehicle_getLaneID, compiled.vehicle_getLanePosition,
                        compiled.vehicle_getSpeed, compiled.vehicle_setSpeed, compiled.vehicle_changeLane, collided,
-                       roster_moved)
+                       roster_moved, compiled.simulation_step)
         v, sim = api.vehicle, api.simulation
         return cls(v.getIDList, v.getLaneID, v.getLanePosition, v.getSpeed, v.setSpeed, v.changeLane,
-                   lambda: list(sim.getCollidingVehiclesIDList()), lambda: True)
+                   lambda: list(sim.getCollidingVehiclesIDList()), lambda: True, api.simulationStep)
 
 
 class Backend(str, Enum):
@@ -281,8 +282,8 @@ class SumoSession:
 
     def step(self) -> list[str]:
         """Advance one step; return the ids of vehicles that collided during it."""
-        api, calls = self._require(), self._vehicle_calls()
-        api.simulationStep()
+        calls = self._vehicle_calls()
+        calls.simulation_step()
         self.collisions = calls.collided()
         if self.collisions or calls.roster_moved():
             self._roster = None
