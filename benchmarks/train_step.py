@@ -107,7 +107,7 @@ class TextbookTD3:
             noise = (torch.randn_like(b.action) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
             xa = torch.cat([b.next_obs, (actor_t(b.next_obs) + noise).clamp(-1.0, 1.0)], 1)
             r = (c * b.reward_terms[:, :3]).sum(1, keepdim=True) + b.reward_terms[:, 3:]
-            y = r + cfg.gamma * (1 - b.done) * torch.min(q1_t(xa), q2_t(xa))
+            y = r + cfg.gamma * (1 - b.terminated) * torch.min(q1_t(xa), q2_t(xa))
         xa = torch.cat([b.obs, b.action], 1)
         loss = nn.functional.mse_loss(self.q1(xa), y) + nn.functional.mse_loss(self.q2(xa), y)
         self.critic_opt.zero_grad()

@@ -61,12 +61,12 @@ def test_batch_fields_keep_each_transition_together() -> None:
     batch = buffer.sample(64)
     ids = batch.obs[:, 0]
     assert batch.obs.shape == (64, 18) and batch.next_obs.shape == (64, 18)
-    assert batch.action.shape == (64, 2) and batch.reward_terms.shape == (64, 4) and batch.done.shape == (64, 1)
+    assert batch.action.shape == (64, 2) and batch.reward_terms.shape == (64, 4) and batch.terminated.shape == (64, 1)
     assert batch.obs.dtype == torch.float32
     torch.testing.assert_close(batch.next_obs[:, 0], ids + 0.5)
     torch.testing.assert_close(batch.action, torch.stack([ids, -ids], dim=1))
     torch.testing.assert_close(batch.reward_terms, torch.stack([ids, 2 * ids, 3 * ids, -ids], dim=1))
-    torch.testing.assert_close(batch.done[:, 0], (ids % 2 == 1).float())
+    torch.testing.assert_close(batch.terminated[:, 0], (ids % 2 == 1).float())
 
 
 def test_sampling_is_reproducible_from_the_seed() -> None:

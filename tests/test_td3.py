@@ -38,7 +38,7 @@ def random_batch(n: int, seed: int = 0) -> Batch:
         action=torch.rand(n, 2, generator=g) * 2 - 1,
         reward_terms=torch.randn(n, 4, generator=g),
         next_obs=torch.rand(n, 18, generator=g) * 2 - 1,
-        done=(torch.rand(n, 1, generator=g) < 0.2).float(),
+        terminated=(torch.rand(n, 1, generator=g) < 0.2).float(),
     )
 
 
@@ -106,7 +106,7 @@ class ReferenceTD3:
             q_next = self.critic_target(b.next_obs, a_next)
             smaller = torch.where(self.q(q_next, w)[0] <= self.q(q_next, w)[1], q_next[0], q_next[1])
             r = b.reward_terms if cfg.decomposed_critic else (b.reward_terms * w).sum(1, keepdim=True)
-            y = r + cfg.gamma * (1 - b.done) * smaller
+            y = r + cfg.gamma * (1 - b.terminated) * smaller
         loss = ((self.critic(b.obs, b.action) - y) ** 2).mean(dim=(1, 2)).sum()
         self.critic_opt.zero_grad()
         loss.backward()
@@ -207,7 +207,7 @@ def test_rewards_are_the_character_weighted_terms_hand_computed() -> None:
     obs = batch.obs.clone()
     obs[:, 14:17] = torch.tensor([[1.0, -1.0, 0.0], [0.0, 0.0, 0.0]])  # c = (1.5, 0, 1) and (1, 0.5, 1)
     terms = torch.tensor([[1.0, -2.0, 0.5, -0.1], [1.0, -2.0, 0.5, -0.1]])
-    r = td3.rewards(Batch(obs, batch.action, terms, batch.next_obs, batch.done))
+    r = td3.rewards(Batch(obs, batch.action, terms, batch.next_obs, batch.terminated))
     # 1.5 * 1 + 0 * -2 + 1 * 0.5 - 0.1 = 1.9;  1 * 1 + 0.5 * -2 + 1 * 0.5 - 0.1 = 0.4
     torch.testing.assert_close(r, torch.tensor([[1.9], [0.4]]))
 

@@ -642,7 +642,7 @@ def test_collected_transitions_chain_and_the_time_limit_is_no_terminal() -> None
     finally:
         runner.close()
     assert tr.obs.shape == (40 * 6, 18) and len(tr.episodes) == 1 and tr.at_episode_boundary
-    assert tr.done.sum() == 0  # truncated at T, not terminated: the critic bootstraps through it (TD3's time limit)
+    assert tr.terminated.sum() == 0  # truncated at T, not terminated: the critic bootstraps through it (time limit)
     np.testing.assert_array_equal(tr.next_obs[:-6], tr.obs[6:])  # step t's next observation is step t+1's
 
 

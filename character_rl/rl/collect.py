@@ -81,14 +81,14 @@ class Transitions:
     action: np.ndarray
     terms: np.ndarray
     next_obs: np.ndarray
-    done: np.ndarray
+    terminated: np.ndarray  # 1.0 where the agent crashed (not the time limit)
     episodes: list[dict[str, float]] = field(default_factory=list)
     at_episode_boundary: bool = True  # no episode left running (of every collector, once concatenated)
 
     @classmethod
     def concatenate(cls, parts: list[Transitions]) -> Transitions:
         return cls(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("obs", "action", "terms", "next_obs",
-                                                                                "done")),
+                                                                                "terminated")),
                    episodes=[e for p in parts for e in p.episodes],
                    at_episode_boundary=all(p.at_episode_boundary for p in parts))
 

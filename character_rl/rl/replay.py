@@ -19,8 +19,8 @@ _OBS = slice(0, POLICY_INPUT_DIM)
 _ACTION = slice(_OBS.stop, _OBS.stop + ACTION_DIM)
 _TERMS = slice(_ACTION.stop, _ACTION.stop + N_REWARD_TERMS)
 _NEXT_OBS = slice(_TERMS.stop, _TERMS.stop + POLICY_INPUT_DIM)
-_DONE = slice(_NEXT_OBS.stop, _NEXT_OBS.stop + 1)
-ROW_WIDTH = _DONE.stop
+_TERMINATED = slice(_NEXT_OBS.stop, _NEXT_OBS.stop + 1)
+ROW_WIDTH = _TERMINATED.stop
 """float32 numbers per stored transition (43)."""
 
 
@@ -32,7 +32,7 @@ class Batch:
     action: torch.Tensor  # [B, 2] proto-action taken (with exploration noise)
     reward_terms: torch.Tensor  # [B, 4] (R1, R2, R3, r_fail)
     next_obs: torch.Tensor  # [B, 18] policy input x'
-    done: torch.Tensor  # [B, 1] 1.0 where the episode terminated (not truncated)
+    terminated: torch.Tensor  # [B, 1] 1.0 where the episode terminated (a crash; not the time limit)
 
     def __len__(self) -> int:
         return self.obs.shape[0]
@@ -99,7 +99,7 @@ class ReplayBuffer:
             raise ValueError("sample: the replay buffer is empty; add transitions first")
         index = torch.randint(self._size, (batch_size,), generator=self._generator)
         rows = self._table.index_select(0, index)
-        return Batch(rows[:, _OBS], rows[:, _ACTION], rows[:, _TERMS], rows[:, _NEXT_OBS], rows[:, _DONE])
+        return Batch(rows[:, _OBS], rows[:, _ACTION], rows[:, _TERMS], rows[:, _NEXT_OBS], rows[:, _TERMINATED])
 
     @staticmethod
     def check_capacity(state: dict[str, np.ndarray], capacity: int, field: str = "capacity") -> None:

@@ -276,8 +276,8 @@ class TD3:
         return self._passes[batch_size]
 
     def _td_target(self, batch: Batch, weights: torch.Tensor, passes: _Passes) -> torch.Tensor:
-        """y = r + gamma (1 - done) min_i Q_target_i(x', a'), a' = pi_target(x') + clipped noise, [B, 1]; for
-        the decomposed critic, y = (R1, R2, R3, r_fail) + gamma (1 - done) Psi_target_j(x', a') [B, 4], where j is
+        """y = r + gamma (1 - terminated) min_i Q_target_i(x', a'), a' = pi_target(x') + clipped noise, [B, 1]; for
+        the decomposed critic, y = (R1, R2, R3, r_fail) + gamma (1 - terminated) Psi_target_j(x', a') [B, 4], where j is
         the twin with the smaller c . Psi_target (it supplies the whole vector)."""
         cfg = self.config
         noise = torch.randn(len(batch), ACTION_DIM, generator=self._update_generator)
@@ -286,7 +286,7 @@ class TD3:
         pre = passes.actor_target.forward()[0]
         torch.clamp(torch.tanh(pre).add_(noise), _ACTION_LOW, _ACTION_HIGH, out=passes.action)
         q_next = passes.critic_target.forward()
-        discount = (1.0 - batch.done).mul_(cfg.gamma)
+        discount = (1.0 - batch.terminated).mul_(cfg.gamma)
         terms = batch.reward_terms
         if cfg.decomposed_critic:
             # The twin with the smaller Q = c . Psi supplies the whole vector Psi of the target.

@@ -403,7 +403,7 @@ class Trainer:
             self.actor_average.add_(flat - self.actor_average, alpha=1.0 / self.n_averaged)
 
     def _absorb(self, tr: Transitions, env_steps: int, bar: tqdm | None) -> None:
-        self.buffer.add_batch(tr.obs, tr.action, tr.terms, tr.next_obs, tr.done)
+        self.buffer.add_batch(tr.obs, tr.action, tr.terms, tr.next_obs, tr.terminated)
         self.env_step += env_steps
         for ep in tr.episodes:
             self.episodes_done += 1
