@@ -302,13 +302,7 @@ class Trainer:
         self._at_episode_boundary = True  # every collector, after the last round
         self.command = command
         ckpt = _read_checkpoint(ckpt_path) if resume else {}
-        states = (ckpt.get("worker_states") or []) if resume else [None] * config.workers
-        if len(states) != config.workers:
-            raise ValueError(f"workers: the checkpoint was written with {len(states)} worker(s); resume with "
-                             f"--workers {len(states)}, got {config.workers}")
-        if resume:  # what the checkpoint cannot resume with, before SUMO starts and the buffer is taken
-            check_same_config(ckpt["td3"], config.td3)
-            ReplayBuffer.check_capacity(ckpt["buffer"], config.buffer_capacity, "buffer_capacity")
+        states = self._check_resumable(ckpt) if resume else [None] * config.workers
         # The simulation's set-up before the buffer: a scenario the env cannot drive (its files, lanes, room for
         # the cars) fails before hundreds of MiB are taken. SUMO itself starts with the first episode.
         self.runner: EpisodeRunner | None = None
@@ -317,14 +311,7 @@ class Trainer:
         self._threads_before = torch.get_num_threads()  # given back by close()
         torch.set_num_threads(config.torch_threads)
         try:
-            if config.workers == 0:
-                self.runner = EpisodeRunner(config.env, config.seed)
-            for w in range(config.workers):
-                self.workers.append(worker_factory(config.env, config.seed, w + 1, self.exploration,
-                                                   tuple(config.td3.hidden)))
-            # each worker's position after the last round absorbed (for checkpoints, also when one has died);
-            # asking for it waits until its simulation is set up, so a scenario it cannot drive fails here
-            self._worker_states = [worker.state() for worker in self.workers]
+            self._start_collectors(worker_factory)
             need = ReplayBuffer.memory_bytes(config.buffer_capacity)
             print(f"replay buffer: {config.buffer_capacity:,} transitions, {need / 2**20:,.0f} MiB")
             self.buffer = ReplayBuffer(config.buffer_capacity, seed=config.seed)
@@ -339,6 +326,30 @@ class Trainer:
         if not (resume and self.finished):  # a complete run keeps the config it ran with
             _atomic_write_text(self.out / "config.json", json.dumps(to_dict(config), indent=2) + "\n")
         self.metrics = MetricsLog(self.out / METRICS, self.env_step if resume else None)
+
+    def _check_resumable(self, ckpt: dict[str, Any]) -> list[dict[str, Any]]:
+        """The workers' states of a checkpoint this run's config can resume (same worker count, learner options
+        and buffer capacity: refused before SUMO starts and the buffer is taken)."""
+        config = self.config
+        states = ckpt.get("worker_states") or []
+        if len(states) != config.workers:
+            raise ValueError(f"workers: the checkpoint was written with {len(states)} worker(s); resume with "
+                             f"--workers {len(states)}, got {config.workers}")
+        check_same_config(ckpt["td3"], config.td3)
+        ReplayBuffer.check_capacity(ckpt["buffer"], config.buffer_capacity, "buffer_capacity")
+        return states
+
+    def _start_collectors(self, worker_factory: WorkerFactory) -> None:
+        """The in-process collector, or ``config.workers`` worker processes and their positions."""
+        config = self.config
+        if config.workers == 0:
+            self.runner = EpisodeRunner(config.env, config.seed)
+        for w in range(config.workers):
+            self.workers.append(worker_factory(config.env, config.seed, w + 1, self.exploration,
+                                               tuple(config.td3.hidden)))
+        # each worker's position after the last round absorbed (for checkpoints, also when one has died); asking
+        # for it waits until its simulation is set up, so a scenario it cannot drive fails here
+        self._worker_states = [worker.state() for worker in self.workers]
 
     def _restore(self, ckpt: dict[str, Any], worker_states: list[dict[str, Any]]) -> None:
         """Take the learner, buffer, counters and collectors' positions from a checkpoint."""
