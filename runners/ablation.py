@@ -101,14 +101,14 @@ def main(argv: Sequence[str] | None = None) -> None:
         parser.error(f"--seeds: each seed once (two runs of one seed would share a folder), got {args.seeds}")
     try:
         ablate(output_folder(args.out, "--out"), args.variants, args.seeds, args.parallel)
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, RuntimeError) as exc:  # RuntimeError: a job that failed, its log named
         parser.error(str(exc))
 
 
 def ablate(out: Path, variants: Sequence[str], seeds: Sequence[int], parallel: int) -> None:
     """Train every (variant, seed) at once into ``out``, measure the policies ``parallel`` at a time, write and
     print the table (module docstring)."""
-    runs = {(v, s): out / f"{v}seed_arg{s}" for v in variants for s in seeds}
+    runs = {(v, s): out / f"{v}_seed{s}" for v in variants for s in seeds}
     print(f"training {len(runs)} runs at once (runners/configs/ablation/*.toml: max_wall_minutes each) ...", flush=True)
     with ThreadPoolExecutor(len(runs)) as pool, tqdm(desc="env steps trained, all runs", unit="step") as bar:
         training = [pool.submit(train, runs[key], *key) for key in runs]

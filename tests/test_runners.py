@@ -105,3 +105,30 @@ def test_state_offsets_refuses_trajectories_without_a_known_character(
     write_trajectories(recording_frame(ring_recording(steps=30), 0, META), META, path)  # characters unknown
     assert _one_error(script, [str(path)], capsys).startswith(
         f"error: trajectories: {path} holds no vehicle of known character")
+
+
+def test_the_ablation_trains_each_variant_and_seed_in_its_own_folder_and_tabulates_them(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """The work itself stood in for: which runs go where, and the table written from their measures."""
+    ablation = _ablation()
+    trained: list[tuple[str, str, int]] = []
+    monkeypatch.setattr(ablation, "train", lambda run, variant, seed: trained.append((run.name, variant, seed)))
+    monkeypatch.setattr(ablation, "evaluate", lambda run: {"rho_c1": float(len(run.name))})
+    ablation.main(["--out", str(tmp_path / "abl"), "--variants", "plain", "decomposed", "--seeds", "0", "3"])
+    assert sorted(trained) == [("decomposed_seed0", "decomposed", 0), ("decomposed_seed3", "decomposed", 3),
+                               ("plain_seed0", "plain", 0), ("plain_seed3", "plain", 3)]
+    table = (tmp_path / "abl" / "ablation.csv").read_text().splitlines()
+    assert table == ["variant,seed,rho_c1", "plain,0,11.0", "plain,3,11.0", "decomposed,0,16.0", "decomposed,3,16.0"]
+    assert "| plain | 0 | 11.00 |" in capsys.readouterr().out
+
+
+def test_a_failed_ablation_job_is_one_error_line_naming_its_log(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    ablation = _ablation()
+    monkeypatch.setattr(ablation.sys, "executable", "false")  # every character-rl job "fails" at once
+    with pytest.raises(SystemExit) as info:
+        ablation.main(["--out", str(tmp_path / "abl"), "--variants", "plain", "--seeds", "0"])
+    err = capsys.readouterr().err.splitlines()  # the progress bar's lines, then the one error
+    assert info.value.code == 2 and not [line for line in err if "Traceback" in line]
+    assert err[-1].startswith("error: character-rl train ") and "failed (exit 1); see " in err[-1]
+    assert err[-1].endswith(f"{tmp_path / 'abl' / 'plain_seed0.train.log'} (see ablation.py --help)")
