@@ -82,19 +82,21 @@ def check_scenario_fits(env: EnvConfig, agents: bool = True) -> None:
     files = read_ring_scenario(scenario)["files"]  # a folder the env cannot drive at all fails here
     geometry = RingGeometry.from_net(scenario / files["net"])
     n_lanes = geometry.n_lanes
-    for i, group in enumerate(env.background):
-        if beyond := [lane for lane in group.lanes or () if not 0 <= lane < n_lanes]:
-            need = max(max(g.lanes or (0,)) for g in env.background) + 1
-            raise ValueError(f"--scenario: {scenario} has {n_lanes} lane(s), 0..{n_lanes - 1}; the policy was "
-                             f"trained with background traffic on lane {beyond[0]} (background[{i}].lanes = "
-                             f"{list(group.lanes or ())}, {group.count} SUMO car(s), in its config.env): drive it on a "
-                             f"ring with at least {need} lanes (character-rl scenario ring --lanes {need}), or use a "
-                             "policy trained without background traffic there")
+    population = env.population()
+    if (beyond := population.lane_beyond(n_lanes)) is not None:
+        i, lane = beyond
+        group = env.background[i]
+        need = max(max(g.lanes or (0,)) for g in env.background) + 1
+        raise ValueError(f"--scenario: {scenario} has {n_lanes} lane(s), 0..{n_lanes - 1}; the policy was "
+                         f"trained with background traffic on lane {lane} (background[{i}].lanes = "
+                         f"{list(group.lanes or ())}, {group.count} SUMO car(s), in its config.env): drive it on a "
+                         f"ring with at least {need} lanes (character-rl scenario ring --lanes {need}), or use a "
+                         "policy trained without background traffic there")
     check_speed_scale(geometry, f"--scenario: {scenario}", env)
     if not agents:
         return
     try:
-        check_ring_capacity(env.population(), geometry.length_m, n_lanes)
+        check_ring_capacity(population, geometry.length_m, n_lanes)
     except ValueError as exc:
         raise ValueError(f"--scenario: {scenario} cannot hold {env.n_agents} learning agent(s) beside the policy's "
                          f"{sum(g.count for g in env.background)} SUMO car(s) ({exc})") from None

@@ -154,12 +154,15 @@ class Population:
                 out.append(g.vtype)
         return out
 
+    def lane_beyond(self, n_lanes: int) -> tuple[int, int] | None:
+        """The first (background group index, lane) naming a lane a road of ``n_lanes`` does not have, or None."""
+        return next(((i, lane) for i, g in enumerate(self.background) for lane in g.lanes or ()
+                     if not 0 <= lane < n_lanes), None)
+
     def validate_lanes(self, n_lanes: int) -> None:
         """Raise ValueError when a background group names a lane the road does not have."""
-        for i, g in enumerate(self.background):
-            for lane in g.lanes or ():
-                if not 0 <= lane < n_lanes:
-                    raise ValueError(f"background[{i}].lanes: lane {lane} outside 0..{n_lanes - 1}")
+        if (beyond := self.lane_beyond(n_lanes)) is not None:
+            raise ValueError(f"background[{beyond[0]}].lanes: lane {beyond[1]} outside 0..{n_lanes - 1}")
 
 
 @dataclass(frozen=True)

@@ -60,8 +60,8 @@ class LaneTable(dict[str, int]):
 
 @dataclass(frozen=True)
 class _VehicleCalls:
-    """The per-step SUMO calls: the per-vehicle ones of a read and of a command, the collisions of the step
-    and whether it may have changed the set of vehicles. On libsumo these are its compiled functions
+    """The per-step SUMO calls: the per-vehicle ones of a read and of a command, the step itself, the collisions
+    of the step and whether it may have changed the set of vehicles. On libsumo these are its compiled functions
     themselves (``libsumo._libsumo``), skipping the Python wrapper libsumo puts around each (~0.1 us a
     call, a few hundred calls a step); over TraCI, the connection's methods (and, as each call is a round
     trip there, no cheap checks: the set of vehicles is read anew every time)."""
