@@ -16,6 +16,7 @@ import torch
 from character_rl.cli import main
 from character_rl.config import load_config
 from character_rl.env.core import EnvConfig
+from character_rl.env.layout import CharacterSpace
 from character_rl.rl.collect import (
     CHARACTER_STREAM,
     EpisodeRunner,
@@ -100,6 +101,29 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     returns = tensorboard_scalars(run, "train/return_per_agent")
     assert [step for step, _ in returns] == [40, 80, 120]
     assert [value for _, value in returns] == pytest.approx([float(r["return_per_agent"]) for r in rows])
+
+
+def test_a_curriculum_run_collects_and_relabels_from_the_growing_box(tmp_path: Path) -> None:
+    space = CharacterSpace(curriculum_start=0.5, curriculum_episodes=2)  # episodes 0, 1, 2: C's middle 1/2, 3/4, all
+    trainer = Trainer(tiny_config(env=EnvConfig(n_agents=6, episode_steps=40, character_space=space)),
+                      tmp_path / "run", progress=False)
+    shares = []
+    learn = trainer._learn
+
+    def learn_and_note(env_steps: int) -> None:
+        learn(env_steps)
+        shares.append(trainer.td3.relabel_share)
+
+    trainer._learn = learn_and_note  # type: ignore[method-assign]
+    try:
+        trainer.run()
+    finally:
+        trainer.close()
+    c = np.abs(trainer.buffer.state_dict()["rows"][:, 14:17])  # scaled characters, in episode order
+    per_episode = [c[k * 240 : (k + 1) * 240].max() for k in range(3)]
+    assert per_episode[0] <= 0.5 and per_episode[1] <= 0.75 and per_episode[2] > 0.75
+    # learning after env step t follows the episode the collector plays next (the 40th step ends episode 0)
+    assert shares == [0.5] * 39 + [0.75] * 40 + [1.0] * 41
 
 
 def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) -> None:

@@ -64,11 +64,18 @@ class CharacterSpace:
     at its lower bound with this probability, else it is uniform. With the default 0 the draws are
     uniform in C, which puts no mass on the faces and axes of C, where Figure 7's sweeps drive
     (c = value * e_k).
+
+    ``curriculum_start`` and ``curriculum_episodes`` make the training draws a curriculum from the inside
+    of C outward: in a collector's episode e the draws come from C shrunk about its centre to the share
+    ``curriculum_start + (1 - curriculum_start) * min(1, e / curriculum_episodes)`` of its width (the same
+    random numbers, scaled), then from all of C. Off by default (episodes 0: every draw from all of C).
     """
 
     low: tuple[float, float, float] = (0.0, 0.0, 0.0)
     high: tuple[float, float, float] = (2.0, 2.0, 2.0)
     edge_share: float = 0.0
+    curriculum_start: float = 1.0
+    curriculum_episodes: int = 0
 
     def __post_init__(self) -> None:
         if len(self.low) != 3 or len(self.high) != 3:
@@ -78,6 +85,12 @@ class CharacterSpace:
                 raise ValueError(f"character_space: c{k} needs low < high, got [{lo}, {hi}]")
         if not 0.0 <= self.edge_share <= 1.0:
             raise ValueError(f"character_space.edge_share: must be a number in [0, 1], got {self.edge_share}")
+        if not 0.0 < self.curriculum_start <= 1.0:
+            raise ValueError(f"character_space.curriculum_start: must be a share of C's width in (0, 1], got "
+                             f"{self.curriculum_start}")
+        if self.curriculum_episodes < 0:
+            raise ValueError(f"character_space.curriculum_episodes: must be an integer >= 0 (0: no curriculum), "
+                             f"got {self.curriculum_episodes}")
 
     @property
     def low_array(self) -> np.ndarray:
@@ -92,13 +105,24 @@ class CharacterSpace:
         c = np.asarray(c, dtype=np.float64)
         return np.all((c >= self.low_array - atol) & (c <= self.high_array + atol), axis=-1)
 
-    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+    def sample(self, rng: np.random.Generator, n: int, episode: int | None = None) -> np.ndarray:
         """``n`` characters drawn from C, shape [n, 3]: uniform, each component at its lower bound with
-        probability ``edge_share``."""
+        probability ``edge_share``; in a training collector's ``episode``, from the curriculum's box."""
         c = rng.uniform(self.low_array, self.high_array, size=(n, 3))
         if self.edge_share > 0.0:
             c = np.where(rng.random((n, 3)) < self.edge_share, self.low_array, c)
+        share = 1.0 if episode is None else self.curriculum_share(episode)
+        if share < 1.0:
+            mid = (self.low_array + self.high_array) / 2
+            c = mid + share * (c - mid)
         return c
+
+    def curriculum_share(self, episode: int) -> float:
+        """The share of C's width (about its centre) that a collector's ``episode`` draws characters from."""
+        if self.curriculum_episodes == 0:
+            return 1.0
+        grown = min(1.0, episode / self.curriculum_episodes)
+        return self.curriculum_start + (1.0 - self.curriculum_start) * grown
 
     def scale(self, c: np.ndarray) -> np.ndarray:
         """Map c from C to [-1, 1] per component (the network's view of c)."""

@@ -137,11 +137,11 @@ class EpisodeRunner:
         self._inputs = np.zeros((0, POLICY_INPUT_DIM), dtype=np.float32)  # the alive agents' policy inputs
 
     def start_episode(self) -> None:
-        """Reset SUMO with this episode's seed and draw every agent's character from C."""
+        """Reset SUMO with this episode's seed and draw every agent's character from C (or the curriculum's box)."""
         seed = episode_seed(self.seed, self.worker, self.episode)
         rng = np.random.default_rng([seed, CHARACTER_STREAM])  # not the placement's own stream (RingTraffic.reset)
         n = self.config.n_agents
-        chars = self.config.character_space.sample(rng, n)
+        chars = self.config.character_space.sample(rng, n, episode=self.episode)
         self.core.reset(seed, chars, np.full(n, self.config.v_target_mps))
         self._inputs = self.core.policy_inputs(self.core.observations()[1])
         self._stats = EpisodeStats()

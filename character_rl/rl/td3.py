@@ -207,6 +207,9 @@ class TD3:
         self._c_half = torch.tensor((high - low) / 2, dtype=torch.float32)
         self._passes: dict[int, _Passes] = {}
         self.n_updates = 0
+        # The share of C's width (about its centre) relabelled characters come from: below 1 while training
+        # follows a curriculum (CharacterSpace.curriculum_share), set by the trainer before each update.
+        self.relabel_share = 1.0
 
     # ----- rewards and characters ---------------------------------------------------------------------
     def term_weights(self, obs: torch.Tensor) -> torch.Tensor:
@@ -223,9 +226,9 @@ class TD3:
         """A copy of ``batch`` whose first round(relabel_fraction * B) rows have fresh characters c'.
 
         c' is drawn like :meth:`CharacterSpace.sample` draws (uniform in C is uniform in [-1, 1] after
-        scaling; a component at its lower bound with probability ``edge_share``, -1 scaled) and replaces
-        the scaled character in both x and x'; the reward follows, since it is always recomputed from the
-        terms. Rows are in random order already.
+        scaling; a component at its lower bound with probability ``edge_share``, -1 scaled; within the
+        curriculum's box, ``relabel_share`` times that) and replaces the scaled character in both x and x';
+        the reward follows, since it is always recomputed from the terms. Rows are in random order already.
         """
         n = round(self.config.relabel_fraction * len(batch))
         if n == 0:
@@ -234,6 +237,8 @@ class TD3:
         if self.character_space.edge_share > 0.0:
             at_edge = torch.rand(n, 3, generator=self._update_generator) < self.character_space.edge_share
             c_scaled.masked_fill_(at_edge, -1.0)
+        if self.relabel_share < 1.0:
+            c_scaled.mul_(self.relabel_share)
         obs, next_obs = batch.obs.clone(), batch.next_obs.clone()
         obs[:n, _CHARACTER_SLICE] = c_scaled
         next_obs[:n, _CHARACTER_SLICE] = c_scaled

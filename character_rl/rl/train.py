@@ -391,6 +391,7 @@ class Trainer:
 
     # ---- learning ---------------------------------------------------------------------------------------
     def _learn(self, env_steps: int) -> None:
+        self.td3.relabel_share = self.config.env.character_space.curriculum_share(self._collector_episode)
         if len(self.buffer) < self.config.learning_starts:
             return
         self._updates_owed += env_steps * self.config.updates_per_env_step
@@ -402,6 +403,13 @@ class Trainer:
             self.last_update.update(self.td3.update(self.buffer.sample(self.config.td3.batch_size)))
             if start is not None and self.env_step > start:
                 self._average_actor()
+
+    @property
+    def _collector_episode(self) -> int:
+        """The episode the collectors play (the least advanced worker's), for the character curriculum."""
+        if self.runner is not None:
+            return self.runner.episode
+        return min((s["episode"] for s in self._worker_states), default=0)
 
     def _average_actor(self) -> None:
         """Fold the actor's current weights into their running mean (stochastic weight averaging), kept in
