@@ -17,7 +17,8 @@ machine's BLAS, so it bounds the rate it can reach here; printed beside the goal
 torch (MKL) and through numpy (OpenBLAS, on as many threads), since on some CPUs (AMD's) one library's kernels
 are much faster than the other's. (Fresh contiguous operands
 would not do: MKL takes the [2, 512, 65] x [2, 65, 1] head product 4-8x slower contiguous than in the
-learner's layout.)
+learner's layout.) Then the same products timed where they really run, inside real updates (each ``torch.bmm``
+call's own wall time, summed): what the update would reach if everything else in it cost nothing.
 
 Last, a real training run of ``--train-steps`` env steps with the quick preset (SUMO traffic, collection and
 learning in one process) gives agent-steps per second and gradient updates per second end to end.
@@ -148,23 +149,52 @@ def updates_per_second(
 Product = tuple[torch.Tensor, torch.Tensor, "torch.Tensor | None"]
 
 
+class WatchedProducts:
+    """While active (``with``), every ``torch.bmm``: its operands and output buffer (None where bmm allocates;
+    the caller's own tensors, so that a replay reads the same memory) when ``keep``, and their summed wall time."""
+
+    def __init__(self, keep: bool = True) -> None:
+        self.keep = keep
+        self.products: list[Product] = []
+        self.seconds = 0.0
+
+    def __enter__(self) -> WatchedProducts:
+        real = self._real = torch.bmm
+
+        def watched(a: torch.Tensor, b: torch.Tensor, *, out: torch.Tensor | None = None) -> torch.Tensor:
+            start = time.perf_counter()
+            result = real(a, b, out=out)
+            self.seconds += time.perf_counter() - start
+            if self.keep:
+                self.products.append((a, b, out))
+            return result
+
+        torch.bmm = watched  # type: ignore[assignment]
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        torch.bmm = self._real
+
+
 def learner_products(learner: TD3, buffer: ReplayBuffer, batch_size: int) -> list[Product]:
-    """Every ``torch.bmm`` of ``policy_delay`` updates of ``learner`` (one actor step): its operands and output
-    buffer (None where bmm allocates), the learner's own tensors, so that a replay reads the same memory."""
-    products: list[Product] = []
-    real = torch.bmm
-
-    def recording(a: torch.Tensor, b: torch.Tensor, *, out: torch.Tensor | None = None) -> torch.Tensor:
-        products.append((a, b, out))
-        return real(a, b, out=out)
-
-    torch.bmm = recording  # type: ignore[assignment]
-    try:
+    """Every ``torch.bmm`` of ``policy_delay`` updates of ``learner`` (one actor step), on its own tensors."""
+    with WatchedProducts() as watch:
         for _ in range(learner.config.policy_delay):
             learner.update(buffer.sample(batch_size))
-    finally:
-        torch.bmm = real
-    return products
+    return watch.products
+
+
+def products_in_updates(learner: TD3, buffer: ReplayBuffer, batch_size: int, n_updates: int, rounds: int) -> float:
+    """Best rate over ``rounds`` (updates/s) that the products allow as they run inside ``n_updates`` real updates
+    (sample + update; only the products' own wall time counted): what the update would reach if everything
+    else in it cost nothing."""
+    best = 0.0
+    for _ in range(rounds):
+        with WatchedProducts(keep=False) as watch:
+            for _ in range(n_updates):
+                learner.update(buffer.sample(batch_size))
+        best = max(best, n_updates / watch.seconds)
+    return best
 
 
 BLAS_LIBRARIES = ("torch", "numpy")
@@ -262,12 +292,16 @@ def main() -> None:
         print(f"{f'products alone ({blas} BLAS)':30s} {GOAL_BATCH:5d} {rate:8.0f} {1e3 / rate:7.3f}"
               f"   ({len(products)} products per {plain.config.policy_delay} updates, {fma / 1e6:.1f} M multiply-adds"
               f" per update: {fma * rate / 1e9:.1f} G/s)")
+    inside = products_in_updates(plain, buffer, GOAL_BATCH, args.updates, args.rounds)
+    print(f"{'products inside the update':30s} {GOAL_BATCH:5d} {inside:8.0f} {1e3 / inside:7.3f}"
+          "   (their own time in real updates of the plain learner: its rate if all else cost nothing)")
     bound = max(bounds.values())
     met = all(rate >= GOAL_UPDATES_PER_S for rate in goal_rates)
     print(
         f"goal: >= {GOAL_UPDATES_PER_S:.0f} updates/s at batch {GOAL_BATCH} (best round, every variant): "
         f"{'met' if met else 'NOT met'} (slowest variant {min(goal_rates):.0f}/s); the products alone allow at most "
-        f"{bound:.0f}/s on this machine, with the faster of the two BLAS libraries"
+        f"{bound:.0f}/s on this machine, with the faster of the two BLAS libraries, and {inside:.0f}/s as they run "
+        "inside the update"
     )
     # The goal as SPEC §7 derives it, 3x a straightforward update, against the yardstick of this very run: a
     # ratio the host's speed of the day cancels out of.

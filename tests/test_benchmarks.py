@@ -3,6 +3,7 @@ every script's refusal of bad input."""
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from types import ModuleType
 
@@ -51,6 +52,18 @@ def test_the_plain_learner_runs_42_products_per_actor_step(bench: ModuleType) ->
     for (a, b, out), (an, bn, on) in zip(products, bench.numpy_products(products), strict=True):
         assert out is None or np.shares_memory(on, out.numpy())
         np.testing.assert_allclose(np.matmul(an, bn), torch.bmm(a, b).numpy(), rtol=1e-4, atol=1e-5)
+
+
+def test_the_products_timed_inside_updates_are_a_part_of_their_time_and_bmm_is_given_back(bench: ModuleType) -> None:
+    learner, buffer, real = TD3(TD3Config(batch_size=16), CharacterSpace(), seed=0), bench.filled_buffer(64), torch.bmm
+    start = time.perf_counter()
+    with bench.WatchedProducts(keep=False) as watch:
+        for _ in range(4):
+            learner.update(buffer.sample(16))
+    elapsed = time.perf_counter() - start
+    assert torch.bmm is real and watch.products == []
+    assert 0 < watch.seconds < elapsed  # 84 products, each timed by itself, within the updates' own time
+    assert 0 < bench.products_in_updates(learner, buffer, 16, n_updates=2, rounds=2) < float("inf")
 
 
 def test_the_ablation_runner_reads_a_runs_progress_and_prints_its_table(tmp_path: Path) -> None:
