@@ -68,7 +68,7 @@ class CharacterSpace:
     ``curriculum_start`` and ``curriculum_episodes`` make the training draws a curriculum from the inside
     of C outward: in a collector's episode e the draws come from C shrunk about its centre to the share
     ``curriculum_start + (1 - curriculum_start) * min(1, e / curriculum_episodes)`` of its width (the same
-    random numbers, scaled), then from all of C. Off by default (episodes 0: every draw from all of C).
+    random numbers, scaled), then from all of C. Off by default (curriculum_episodes = 0: all of C throughout).
     """
 
     low: tuple[float, float, float] = (0.0, 0.0, 0.0)
