@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import contextlib
-from collections.abc import Iterator
 from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
-import torch
 from tqdm import tqdm
 
 from character_rl.atomic import atomic_output
@@ -208,17 +205,6 @@ def rollout_to_file(policy: Policy, env: EnvConfig, spec: RolloutSpec, out: str 
     check_output_path(out)
     df, meta = record_rollouts(policy, env, spec, progress)
     return write_trajectories(df, meta, out)
-
-
-@contextlib.contextmanager
-def torch_threads(n: int) -> Iterator[None]:
-    """Run the block with ``n`` torch intra-op threads; restore the previous count afterwards."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig,

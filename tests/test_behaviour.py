@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 from character_rl.analysis.behaviour import (
     BehaviourConfig,
@@ -22,6 +23,7 @@ from character_rl.analysis.behaviour import (
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import OBS_DIM, OBS_INDEX
 from character_rl.joblog import JobLog
+from character_rl.rl.policy import torch_threads
 from character_rl.rl.rollout import Recording
 
 
@@ -109,12 +111,14 @@ class _Driver:
         self.action, self.interrupt_at = np.array(action), interrupt_at
         self.calls = 0
         self.seen: list[np.ndarray] = []
+        self.threads: set[int] = set()  # torch's thread counts while acting
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         self.calls += 1
         if self.calls == self.interrupt_at:
             raise KeyboardInterrupt
         self.seen.append(x[:, 14:17].copy())
+        self.threads.add(torch.get_num_threads())
         return np.tile(self.action, (len(x), 1))
 
 
@@ -122,7 +126,9 @@ def test_sweep_along_a_ray_drives_real_sumo_with_scaled_characters(default_scena
     env = replace(EnvConfig(), n_agents=4)
     config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0, 1, 2), steps=30, warmup_steps=5)
     act = _Driver()
-    runs = run_jobs(act, env, config, sweep_jobs(env, config, (1.0, 0.5, 0.0)), progress=False)
+    with torch_threads(2):
+        runs = run_jobs(act, env, config, sweep_jobs(env, config, (1.0, 0.5, 0.0)), progress=False)
+        assert act.threads == {1} and torch.get_num_threads() == 2  # the policy acts on one thread, then given back
     assert sorted(runs["value"]) == sorted(list(config.values) * 3)  # every value, 3 seeds each
     np.testing.assert_allclose(runs[["c1", "c2", "c3"]].to_numpy(), np.outer(runs["value"], [1.0, 0.5, 0.0]))
     assert np.all(np.isfinite(runs["speed_mps"])) and np.all(runs["lane_changes_per_min"] == 0.0)

@@ -58,10 +58,9 @@ from character_rl.pipeline import (
     check_scenario_fits,
     infer_characters,
     record_recordings,
-    torch_threads,
     write_csv,
 )
-from character_rl.rl.policy import Policy
+from character_rl.rl.policy import Policy, torch_threads
 from character_rl.rl.rollout import Recording
 
 PAPER_TABLE1: dict[float, float] = {0.01: 99.6, 0.05: 98.3, 0.1: 91.8, 0.2: 81.1, 0.3: 69.5}

@@ -13,10 +13,12 @@ A policy file is a ``torch.save``-d dict of tensors and plain data, read back wi
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
 import shlex
+from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -44,6 +46,17 @@ def save_atomic(obj: object, path: str | os.PathLike[str]) -> None:
     """``torch.save(obj, path)`` atomically (:func:`~character_rl.atomic.atomic_output`), creating the folder."""
     with atomic_output(path) as tmp, open(tmp, "wb") as f:
         torch.save(obj, f)
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run the block with ``n`` torch intra-op threads; restore the previous count afterwards."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _plain_metadata(metadata: dict[str, Any]) -> dict[str, Any]:
