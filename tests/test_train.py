@@ -38,7 +38,7 @@ from character_rl.rl.train import (
     run_config,
 )
 from character_rl.scenario.population import BackgroundGroup
-from tests.helpers import flat
+from tests.helpers import ROOT, flat
 
 
 def tiny_config(**changes: object) -> TrainConfig:
@@ -249,6 +249,13 @@ def test_presets_load_and_paper_preset_has_appendix_values() -> None:
     assert paper.total_env_steps == 3500 * 3000 and paper.env.episode_steps == 3000
     quick = load_config(TrainConfig, preset="quick")
     assert quick.env.background, "the quick preset trains against SUMO traffic"
+
+
+@pytest.mark.parametrize("variant", sorted(p.name for p in (ROOT / "runners/configs/variants").glob("*.toml")))
+def test_every_variant_config_loads_over_the_quick_preset_and_changes_it(variant: str) -> None:
+    quick = load_config(TrainConfig, preset="quick")
+    changed = load_config(TrainConfig, preset="quick", file=ROOT / "runners/configs/variants" / variant)
+    assert changed != quick and changed.total_env_steps == quick.total_env_steps
 
 
 def test_bad_config_gives_one_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
