@@ -126,7 +126,6 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 def _behaviour(args: argparse.Namespace) -> int:
     from character_rl.analysis.behaviour import (
         METRICS,
-        MIN_SEEDS,
         RHO_NEEDED,
         BehaviourConfig,
         plot,
@@ -138,12 +137,13 @@ def _behaviour(args: argparse.Namespace) -> int:
     from character_rl.paths import output_folder
     from character_rl.pipeline import check_scenario_fits, load_policy, policy_env_config, write_csv
 
-    if args.seeds < MIN_SEEDS:
-        raise ValueError(f"--seeds: need at least {MIN_SEEDS} seeds per value (Figure 7's spread), got {args.seeds}")
+    try:
+        config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps,
+                                 others=args.others)
+    except ValueError as exc:  # it names its field, and each of the fields set here is the flag of that name
+        raise ValueError(f"--{exc}") from None
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
-    config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps,
-                             others=args.others)
     jobs = sweep_jobs(env, config, args.along)  # checked against C before anything is written
     check_scenario_fits(env)
     out = output_folder(args.out)

@@ -619,10 +619,14 @@ def test_the_behaviour_command_along_a_ray_writes_its_runs_and_figure(tmp_path: 
     assert f"wrote {out / 'behaviour_along_runs.csv'}, {out / 'behaviour_along.png'}" in capsys.readouterr().out
 
 
-def test_the_behaviour_command_refuses_fewer_than_three_seeds(tmp_path: Path,
-                                                              capsys: pytest.CaptureFixture[str]) -> None:
-    _expect_error(capsys, ["behaviour", "--seeds", "2", "--out", str(tmp_path / "b")], tmp_path / "b",
-                  "error: --seeds: need at least 3 seeds per value")
+@pytest.mark.parametrize(("options", "needle"), [
+    (["--seeds", "2"], "error: --seeds: need at least 3 distinct seeds per value (Figure 7's spread), got 2"),
+    (["--values", "0", "1", "1", "2"], "error: --values: need at least 5 distinct values of c_k, got [0.0, 1.0, 2.0]"),
+    (["--steps", "300"], "error: --steps: must exceed the warm-up of 300 steps (behaviour.warmup_steps), got 300"),
+])
+def test_the_behaviour_command_refuses_a_sweep_too_small_naming_the_flag(
+        options: list[str], needle: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    _expect_error(capsys, ["behaviour", *options, "--out", str(tmp_path / "b")], tmp_path / "b", needle)
 
 
 ACCURACY_FILES = ["accuracy_contours.csv", "accuracy_contours.png", "accuracy_estimates.csv", "accuracy_paths.csv",
