@@ -42,6 +42,22 @@ def test_act_is_deterministic_and_takes_one_row_or_a_batch() -> None:
         policy.act(np.zeros((5, 17)))
 
 
+def test_act_gives_the_actors_own_numbers_to_the_bit_and_follows_new_weights() -> None:
+    policy = Policy.default()
+    rng = np.random.default_rng(1)
+    for rows in (1, 12, 21, 700):
+        x = rng.uniform(-1, 1, (rows, 18)).astype(np.float32)
+        with torch.no_grad():
+            np.testing.assert_array_equal(policy.act(x), policy.actor(torch.from_numpy(x)).numpy())
+    other = trained_policy()
+    policy = trained_policy()
+    policy.actor.load_state_dict(Actor((8, 8), generator=torch.Generator().manual_seed(9)).state_dict())  # in place
+    assert not np.array_equal(policy.act(OBS), other.act(OBS))
+    np.testing.assert_array_equal(policy.act(OBS), policy.actor(torch.from_numpy(OBS)).numpy())
+    policy.actor.mlp.flat = torch.nn.Parameter(other.actor.mlp.flat.detach().clone())  # replaced
+    np.testing.assert_array_equal(policy.act(OBS), other.act(OBS))
+
+
 def test_actor_is_frozen_but_differentiable_with_respect_to_the_character() -> None:
     policy = trained_policy()
     x = torch.as_tensor(OBS).requires_grad_(True)

@@ -78,15 +78,25 @@ class StackedMLP(nn.Module):
             offset += numel
         return views
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """Autograd pass: x [B, input] -> [S, B, output]."""
-        h = x.unsqueeze(0).expand(self.n_stack, *x.shape)
-        layers = self.layers(self.flat)
-        for k, layer in enumerate(layers):
-            h = torch.baddbmm(layer[:, None, :, 0], h, layer[:, :, 1:].transpose(1, 2))
-            if k < len(layers) - 1:
+    def operands(self) -> list[tuple[torch.Tensor, torch.Tensor]]:
+        """Per layer, the views of ``flat`` that :meth:`evaluate` multiplies with: (bias [S, 1, out], weights
+        transposed [S, in, out]). Valid while ``flat`` is changed only in place; made once, they spare a small
+        batch's pass its per-call view ops (a frozen policy's ``act`` keeps them)."""
+        return [(layer[:, None, :, 0], layer[:, :, 1:].transpose(1, 2)) for layer in self.layers(self.flat)]
+
+    @staticmethod
+    def evaluate(operands: list[tuple[torch.Tensor, torch.Tensor]], x: torch.Tensor) -> torch.Tensor:
+        """The pass on :meth:`operands`: x [B, input] -> [S, B, output]."""
+        h = x.unsqueeze(0).expand(operands[0][0].shape[0], *x.shape)
+        for k, (bias, weights_t) in enumerate(operands):
+            h = torch.baddbmm(bias, h, weights_t)
+            if k < len(operands) - 1:
                 h = torch.relu(h)
         return h
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Autograd pass: x [B, input] -> [S, B, output]."""
+        return self.evaluate(self.operands(), x)
 
 
 def select_members(layers: Layers, members: slice) -> Layers:

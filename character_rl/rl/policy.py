@@ -29,7 +29,7 @@ from character_rl import __version__
 from character_rl.atomic import atomic_output
 from character_rl.env.layout import CharacterSpace
 from character_rl.paths import DEFAULT_POLICY
-from character_rl.rl.networks import Actor, as_policy_input
+from character_rl.rl.networks import Actor, StackedMLP, as_policy_input
 from character_rl.rl.td3 import character_space_from_state, character_space_state
 
 if TYPE_CHECKING:
@@ -79,12 +79,18 @@ class Policy:
         self.actor = actor.eval().requires_grad_(False)
         self.character_space = character_space
         self.metadata = _plain_metadata(metadata or {})
+        # made once (again only if the actor's parameters are replaced, not changed in place): a rollout's act
+        # on a row per agent runs twice as fast without the per-call view ops
+        self._operands, self._operands_of = self.actor.mlp.operands(), self.actor.mlp.flat
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
-        """Proto-actions (acceleration, lane) for policy inputs ``obs`` [B, 18] -> [B, 2] (or [18] -> [2])."""
+        """Proto-actions (acceleration, lane) for policy inputs ``obs`` [B, 18] -> [B, 2] (or [18] -> [2]); the
+        same numbers as ``actor(obs)``, to the bit."""
         x, single = as_policy_input(obs)
-        out = self.actor(x).numpy()
+        if self._operands_of is not self.actor.mlp.flat:
+            self._operands, self._operands_of = self.actor.mlp.operands(), self.actor.mlp.flat
+        out = torch.tanh(StackedMLP.evaluate(self._operands, x)[0]).numpy()
         return out[0] if single else out
 
     def save(self, path: str | os.PathLike[str]) -> None:
