@@ -312,7 +312,7 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     _add_policy_options(b, scenario=True)
     b.add_argument("--values", type=float, nargs="+", default=[0, 1 / 3, 2 / 3, 1, 4 / 3, 5 / 3, 2],
                    help="values of c_k to sweep, at least 5 (default 0 1/3 2/3 1 4/3 5/3 2)")
-    b.add_argument("--seeds", type=int, default=3, help="seeds per value, at least 3 (default 3)")
+    b.add_argument("--seeds", type=count_arg, default=3, help="seeds per value, at least 3 (default 3)")
     b.add_argument("--steps", type=count_arg, default=3000,
                    help="steps per run, more than the 300 warm-up steps left out of the measures (default 3000)")
     b.add_argument("--along", type=float, nargs=3, default=None, metavar=("D1", "D2", "D3"),

@@ -58,7 +58,7 @@ def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agen
     env = from_dict(EnvConfig, raw, "policy.env") if raw else EnvConfig()
     changes: dict[str, object] = {"observation_noise_std": 0.0,
                                   "character_space": replace(env.character_space, edge_share=0.0,
-                                                            curriculum_start=1.0, curriculum_episodes=0)}
+                                                            curriculum_start=1.0, curriculum_env_steps=0)}
     if scenario is not None:
         changes["scenario"] = str(scenario)
     if n_agents is not None:

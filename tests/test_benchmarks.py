@@ -63,6 +63,10 @@ def test_the_products_timed_inside_updates_are_a_part_of_their_time_and_bmm_is_g
     elapsed = time.perf_counter() - start
     assert torch.bmm is real and watch.products == []
     assert 0 < watch.seconds < elapsed  # 84 products, each timed by itself, within the updates' own time
+    with bench.WatchedProducts() as kept:
+        for _ in range(4):
+            learner.update(buffer.sample(16))
+    assert len(kept.products) == 84 and kept.seconds > 0
     assert 0 < bench.products_in_updates(learner, buffer, 16, n_updates=2, rounds=2) < float("inf")
 
 

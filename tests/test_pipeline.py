@@ -629,6 +629,12 @@ def test_the_behaviour_command_refuses_a_sweep_too_small_naming_the_flag(
     _expect_error(capsys, ["behaviour", *options, "--out", str(tmp_path / "b")], tmp_path / "b", needle)
 
 
+def test_a_seed_count_below_one_is_refused_naming_what_was_typed(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit):
+        main(["behaviour", "--seeds", "-1", "--out", "unused"])
+    assert "error: argument --seeds: must be an integer >= 1, got -1" in capsys.readouterr().err
+
+
 ACCURACY_FILES = ["accuracy_contours.csv", "accuracy_contours.png", "accuracy_estimates.csv", "accuracy_paths.csv",
                   "accuracy_ridge.csv", "accuracy_table.csv", "accuracy_vs_noise.png", "accuracy_vs_truth.csv",
                   "accuracy_vs_truth.png"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
@@ -56,6 +58,11 @@ def test_act_gives_the_actors_own_numbers_to_the_bit_and_follows_new_weights() -
     np.testing.assert_array_equal(policy.act(OBS), policy.actor(torch.from_numpy(OBS)).numpy())
     policy.actor.mlp.flat = torch.nn.Parameter(other.actor.mlp.flat.detach().clone())  # replaced
     np.testing.assert_array_equal(policy.act(OBS), other.act(OBS))
+    twin = copy.deepcopy(other)  # its views are copies too: they must not stand for the copy's own weights
+    twin.actor.load_state_dict(Actor((8, 8), generator=torch.Generator().manual_seed(9)).state_dict())
+    np.testing.assert_array_equal(twin.act(OBS), twin.actor(torch.from_numpy(OBS)).numpy())
+    other.actor.mlp.flat.data = twin.actor.mlp.flat.detach().clone()  # new memory under the same Parameter
+    np.testing.assert_array_equal(other.act(OBS), twin.act(OBS))
 
 
 def test_actor_is_frozen_but_differentiable_with_respect_to_the_character() -> None:

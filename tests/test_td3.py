@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import copy
 import io
+import re
 
 import numpy as np
 import pytest
@@ -254,28 +255,31 @@ def test_edge_share_puts_that_share_of_components_at_the_lower_bound_in_draws_an
 
 
 def test_the_curriculum_draws_from_a_box_about_the_centre_that_grows_to_all_of_c() -> None:
-    space = CharacterSpace(low=(0.0, 0.0, 1.0), high=(2.0, 1.0, 3.0), curriculum_start=0.5, curriculum_episodes=4)
-    assert [space.curriculum_share(e) for e in (0, 2, 4, 9)] == [0.5, 0.75, 1.0, 1.0]
-    first = space.sample(np.random.default_rng(1), 5000, episode=0)
+    space = CharacterSpace(low=(0.0, 0.0, 1.0), high=(2.0, 1.0, 3.0), curriculum_start=0.5, curriculum_env_steps=400)
+    assert [space.curriculum_share(s) for s in (0, 200, 400, 900)] == [0.5, 0.75, 1.0, 1.0]
+    first = space.sample(np.random.default_rng(1), 5000, share=0.5)
     np.testing.assert_allclose(first.min(axis=0), [0.5, 0.25, 1.5], atol=0.01)  # C's middle half
     np.testing.assert_allclose(first.max(axis=0), [1.5, 0.75, 2.5], atol=0.01)
-    halfway = space.sample(np.random.default_rng(1), 5000, episode=2)  # the same numbers, scaled by 3/4
+    halfway = space.sample(np.random.default_rng(1), 5000, share=0.75)  # the same numbers, scaled by 3/4
     np.testing.assert_allclose(halfway - [1.0, 0.5, 2.0], 1.5 * (first - [1.0, 0.5, 2.0]), atol=1e-12)
     uniform = CharacterSpace(low=(0.0, 0.0, 1.0), high=(2.0, 1.0, 3.0)).sample(np.random.default_rng(1), 5000)
-    for episode in (4, None):
-        grown = space.sample(np.random.default_rng(1), 5000, episode=episode)
-        np.testing.assert_array_equal(grown, uniform)  # all of C, bit for bit; and without an episode, always
+    np.testing.assert_array_equal(space.sample(np.random.default_rng(1), 5000), uniform)  # share 1: C, to the bit
     td3 = TD3(TD3Config(**TINY, relabel_fraction=1.0), SPACE, seed=0)
     td3.relabel_share = 0.25
     c = SPACE.unscale(td3.relabel(random_batch(4000)).obs[:, 14:17].numpy())
     assert c.min() >= 0.75 - 1e-6 and c.max() <= 1.25 + 1e-6 and c.max() - c.min() > 0.49
 
 
-@pytest.mark.parametrize(("field", "value"), [("curriculum_start", 0.0), ("curriculum_start", 1.5),
-                                               ("curriculum_episodes", -1)])
-def test_a_bad_curriculum_is_refused_naming_its_field(field: str, value: float) -> None:
-    with pytest.raises(ValueError, match=f"character_space.{field}: must be"):
-        CharacterSpace(**{field: value})
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"curriculum_start": 0.0, "curriculum_env_steps": 10}, "curriculum_start: must be a share of C's width in (0, 1]"),
+    ({"curriculum_start": 1.5}, "curriculum_start: must be a share of C's width in (0, 1]"),
+    ({"curriculum_env_steps": -1}, "curriculum_env_steps: must be an integer >= 0"),
+    ({"curriculum_start": 0.5}, "curriculum_start and curriculum_env_steps: set both"),
+    ({"curriculum_env_steps": 100}, "curriculum_start and curriculum_env_steps: set both"),
+])
+def test_a_bad_curriculum_is_refused_naming_its_fields(changes: dict[str, float], message: str) -> None:
+    with pytest.raises(ValueError, match=re.escape(f"character_space.{message}")):
+        CharacterSpace(**changes)
 
 
 def test_uniform_draws_are_unchanged_by_the_edge_share_field() -> None:

@@ -103,32 +103,43 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     assert [value for _, value in returns] == pytest.approx([float(r["return_per_agent"]) for r in rows])
 
 
-def test_a_curriculum_run_collects_and_relabels_from_the_growing_box(tmp_path: Path) -> None:
-    space = CharacterSpace(curriculum_start=0.5, curriculum_episodes=2)  # episodes 0, 1, 2: C's middle 1/2, 3/4, all
-    trainer = Trainer(tiny_config(env=EnvConfig(n_agents=6, episode_steps=40, character_space=space)),
-                      tmp_path / "run", progress=False)
-    shares = []
+CURRICULUM_ENV = EnvConfig(n_agents=6, episode_steps=40,
+                           character_space=CharacterSpace(curriculum_start=0.5, curriculum_env_steps=80))
+
+
+@pytest.mark.parametrize("workers", [0, 2])
+def test_a_curriculum_run_collects_and_relabels_from_the_growing_box(tmp_path: Path, workers: int) -> None:
+    # in-process, episodes start at env steps 0, 40, 80; two workers play an episode each per round, the rounds
+    # starting at env steps 0, 80, 160: C's middle 1/2, 3/4 and all of it, or 1/2, all, all
+    config = tiny_config(env=CURRICULUM_ENV, workers=workers, worker_chunk_steps=40,
+                         total_env_steps=240 if workers else 120)
+    trainer = Trainer(config, tmp_path / "run", progress=False)  # with workers, two SUMO worker processes
+    shares: list[tuple[int, float]] = []
     learn = trainer._learn
 
     def learn_and_note(env_steps: int) -> None:
         learn(env_steps)
-        shares.append(trainer.td3.relabel_share)
+        shares.append((trainer.env_step, trainer.td3.relabel_share))
 
     trainer._learn = learn_and_note  # type: ignore[method-assign]
     try:
         trainer.run()
     finally:
         trainer.close()
-    c = np.abs(trainer.buffer.state_dict()["rows"][:, 14:17])  # scaled characters, in episode order
-    per_episode = [c[k * 240 : (k + 1) * 240].max() for k in range(3)]
-    assert per_episode[0] <= 0.5 and per_episode[1] <= 0.75 and per_episode[2] > 0.75
-    # learning after env step t follows the episode the collector plays next (the 40th step ends episode 0)
-    assert shares == [0.5] * 39 + [0.75] * 40 + [1.0] * 41
+    c = np.abs(trainer.buffer.state_dict()["rows"][:, 14:17])  # scaled characters, in the order collected
+    widest = [float(c[k * 240 : (k + 1) * 240].max()) for k in range(len(c) // 240)]  # per episode of 6 agents
+    boxes = [0.5, 0.75, 1.0] if not workers else [0.5, 0.5, 1.0, 1.0, 1.0, 1.0]
+    assert all(w <= box for w, box in zip(widest, boxes, strict=True))
+    assert widest[-1] > 0.75 and widest[0] > 0.4  # the last episodes reach past the middle 3/4, the first fill theirs
+    # relabelling follows the run's env step: C's middle half at step 0, growing to all of C at step 80
+    assert shares == [(step, 0.5 + 0.5 * min(1.0, step / 80)) for step, _ in shares] and shares[-1][1] == 1.0
 
 
-def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) -> None:
-    """Weight averaging over the last 60 steps spans the interrupt: its running mean is checkpointed too."""
-    straight = Trainer(tiny_config(average_actor_from=60), tmp_path / "straight", progress=False)
+@pytest.mark.parametrize("env", [EnvConfig(n_agents=6, episode_steps=40), CURRICULUM_ENV], ids=["plain", "curriculum"])
+def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path, env: EnvConfig) -> None:
+    """Weight averaging over the last 60 steps spans the interrupt: its running mean is checkpointed too (and the
+    character curriculum's box, which follows the run's env step)."""
+    straight = Trainer(tiny_config(average_actor_from=60, env=env), tmp_path / "straight", progress=False)
     try:
         expected = flat(straight.run().actor)
         live = straight.td3.actor.mlp.flat.detach().clone()
@@ -136,7 +147,7 @@ def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) 
         straight.close()
     assert not torch.equal(expected, live), "the saved policy is the weights' mean, not the last weights"
     assert straight.n_averaged == 60  # one update per env step after step 60
-    first = Trainer(tiny_config(average_actor_from=60), tmp_path / "resumed", progress=False)
+    first = Trainer(tiny_config(average_actor_from=60, env=env), tmp_path / "resumed", progress=False)
     interrupt_at(first, {50})  # a real SIGINT in the middle of the second episode (steps 40-79)
     try:
         first.run()  # plays that episode to its end, checkpoints there and stops
@@ -146,7 +157,7 @@ def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) 
     assert not (tmp_path / "resumed" / "policy.pt").exists()
     with (tmp_path / "resumed" / "metrics.csv").open("a") as f:
         f.write("12,3")  # a row a hard kill cut short (env step 12 of 120...): dropped, not read as step 12
-    second = Trainer(tiny_config(average_actor_from=60), tmp_path / "resumed", resume=True, progress=False)
+    second = Trainer(tiny_config(average_actor_from=60, env=env), tmp_path / "resumed", resume=True, progress=False)
     try:
         got = flat(second.run().actor)
     finally:
@@ -392,12 +403,13 @@ class _DyingWorker(ProcessWorker):
         super().__init__(config, seed, worker, exploration, hidden)
         self.worker, self.rounds = worker, 0
 
-    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False,
+               character_share: float = 1.0) -> None:
         self.rounds += 1
         if self.worker == 2 and self.rounds == 3:
             self._proc.kill()
             self._proc.join()
-        super().submit(actor_state, n_steps, random_actions)
+        super().submit(actor_state, n_steps, random_actions, character_share)
 
 
 def test_a_dying_worker_leaves_the_rounds_before_it_checkpointed_for_resume(tmp_path: Path,

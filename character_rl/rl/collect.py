@@ -3,7 +3,8 @@
 `EpisodeRunner` drives one `RingTraffic` (one SUMO) through episodes; characters are drawn per agent per
 episode from C, and every episode's seed follows from (run seed, worker, episode), so a run replays exactly.
 `ProcessWorker` runs an `EpisodeRunner` in its own process (libsumo allows one SUMO per process); its whole
-interface (`Worker`) is `submit(actor_state, n_steps, random_actions)` / `result()`, `state()` / `restore(state)`
+interface (`Worker`) is `submit(actor_state, n_steps, random_actions, character_share)` / `result()`, `state()` /
+`restore(state)`
 for checkpoints and `close()`, small enough for a Ray actor to stand in for it: the trainer takes any
 `WorkerFactory`.
 """
@@ -135,13 +136,15 @@ class EpisodeRunner:
         self._in_episode = False
         self._stats = EpisodeStats()
         self._inputs = np.zeros((0, POLICY_INPUT_DIM), dtype=np.float32)  # the alive agents' policy inputs
+        self.character_share = 1.0  # the curriculum's box for the next episodes' draws (set by the trainer)
 
     def start_episode(self) -> None:
-        """Reset SUMO with this episode's seed and draw every agent's character from C (or the curriculum's box)."""
+        """Reset SUMO with this episode's seed and draw every agent's character from C (the curriculum's box when
+        ``character_share`` is below 1)."""
         seed = episode_seed(self.seed, self.worker, self.episode)
         rng = np.random.default_rng([seed, CHARACTER_STREAM])  # not the placement's own stream (RingTraffic.reset)
         n = self.config.n_agents
-        chars = self.config.character_space.sample(rng, n, episode=self.episode)
+        chars = self.config.character_space.sample(rng, n, self.character_share)
         self.core.reset(seed, chars, np.full(n, self.config.v_target_mps))
         self._inputs = self.core.policy_inputs(self.core.observations()[1])
         self._stats = EpisodeStats()
@@ -190,11 +193,13 @@ class EpisodeRunner:
 
 class Worker(Protocol):
     """What the learner needs of a collector: start running steps with given actor weights (or uniformly random
-    actions, the learner's warm-up) and later take their transitions (so that all workers run at once, like a
-    Ray actor's ``.remote`` call and ``ray.get``); say where it stands, for a checkpoint; start again from
-    there; stop."""
+    actions, the learner's warm-up; episodes starting in them draw characters from the curriculum's
+    ``character_share`` of C) and later take their transitions (so that all workers run at once, like a Ray
+    actor's ``.remote`` call and ``ray.get``); say where it stands, for a checkpoint; start again from there;
+    stop."""
 
-    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None: ...
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False,
+               character_share: float = 1.0) -> None: ...
 
     def result(self) -> Transitions: ...
 
@@ -232,8 +237,10 @@ class LocalWorker:
         self.rng = np.random.default_rng([seed, worker, 7])
         self._job: tuple[int, bool] | None = None
 
-    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False,
+               character_share: float = 1.0) -> None:
         self.actor.load_state_dict(actor_state)
+        self.runner.character_share = character_share
         self._job = (n_steps, random_actions)
 
     def result(self) -> Transitions:
@@ -270,7 +277,8 @@ class WorkerFailure:
 
 def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, exploration: Exploration,
                  hidden: tuple[int, ...]) -> None:
-    """A worker process serving one `LocalWorker`: ``("collect", actor_state, n_steps, random_actions)`` is
+    """A worker process serving one `LocalWorker`: ``("collect", actor_state, n_steps, random_actions,
+    character_share)`` is
     answered with Transitions, ``("state",)`` with its state, ``("restore", state)`` restores; None stops.
     Once anything fails (SUMO refusing the scenario, say), every later message is answered with a
     `WorkerFailure` until the trainer stops the worker.
@@ -316,8 +324,10 @@ class ProcessWorker:
         self._proc.start()
         child.close()
 
-    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
-        self._send(("collect", {k: v.detach().clone() for k, v in actor_state.items()}, n_steps, random_actions))
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False,
+               character_share: float = 1.0) -> None:
+        self._send(("collect", {k: v.detach().clone() for k, v in actor_state.items()}, n_steps, random_actions,
+                    character_share))
 
     def _send(self, message: tuple[Any, ...]) -> None:
         try:

@@ -79,17 +79,17 @@ class Policy:
         self.actor = actor.eval().requires_grad_(False)
         self.character_space = character_space
         self.metadata = _plain_metadata(metadata or {})
-        # made once (again only if the actor's parameters are replaced, not changed in place): a rollout's act
-        # on a row per agent runs twice as fast without the per-call view ops
-        self._operands, self._operands_of = self.actor.mlp.operands(), self.actor.mlp.flat
+        # made once, and again whenever the parameters' memory is no longer the one they view (a copied policy,
+        # replaced parameters): a rollout's act on a row per agent runs twice as fast without per-call view ops
+        self._operands, self._operands_of = self.actor.mlp.operands(), self.actor.mlp.flat.data_ptr()
 
     @torch.no_grad()
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Proto-actions (acceleration, lane) for policy inputs ``obs`` [B, 18] -> [B, 2] (or [18] -> [2]); the
         same numbers as ``actor(obs)``, to the bit."""
         x, single = as_policy_input(obs)
-        if self._operands_of is not self.actor.mlp.flat:
-            self._operands, self._operands_of = self.actor.mlp.operands(), self.actor.mlp.flat
+        if self._operands_of != self.actor.mlp.flat.data_ptr():
+            self._operands, self._operands_of = self.actor.mlp.operands(), self.actor.mlp.flat.data_ptr()
         out = torch.tanh(StackedMLP.evaluate(self._operands, x)[0]).numpy()
         return out[0] if single else out
 

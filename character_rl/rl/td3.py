@@ -208,7 +208,7 @@ class TD3:
         self._passes: dict[int, _Passes] = {}
         self.n_updates = 0
         # The share of C's width (about its centre) relabelled characters come from: below 1 while training
-        # follows a curriculum (CharacterSpace.curriculum_share), set by the trainer before each update.
+        # follows a curriculum (CharacterSpace.curriculum_share), set by the trainer before its updates.
         self.relabel_share = 1.0
 
     # ----- rewards and characters ---------------------------------------------------------------------

@@ -391,7 +391,7 @@ class Trainer:
 
     # ---- learning ---------------------------------------------------------------------------------------
     def _learn(self, env_steps: int) -> None:
-        self.td3.relabel_share = self.config.env.character_space.curriculum_share(self._collector_episode)
+        self.td3.relabel_share = self._character_share
         if len(self.buffer) < self.config.learning_starts:
             return
         self._updates_owed += env_steps * self.config.updates_per_env_step
@@ -405,11 +405,9 @@ class Trainer:
                 self._average_actor()
 
     @property
-    def _collector_episode(self) -> int:
-        """The episode the collectors play (the least advanced worker's), for the character curriculum."""
-        if self.runner is not None:
-            return self.runner.episode
-        return min((s["episode"] for s in self._worker_states), default=0)
+    def _character_share(self) -> float:
+        """The curriculum's share of C (about its centre) that characters are drawn from now, by the run's env step."""
+        return self.config.env.character_space.curriculum_share(self.env_step)
 
     def _average_actor(self) -> None:
         """Fold the actor's current weights into their running mean (stochastic weight averaging), kept in
@@ -531,6 +529,7 @@ class Trainer:
         episode, as after a hard kill)."""
         try:
             if self.runner is not None:
+                self.runner.character_share = self._character_share
                 return self.runner.run(self._act, 1), 1
             return self._collect_from_workers()
         except Exception:
@@ -546,7 +545,7 @@ class Trainer:
         n_steps = self.config.worker_chunk_steps
         state = self.td3.actor.state_dict()
         for w in self.workers:
-            w.submit(state, n_steps, self._warming_up)
+            w.submit(state, n_steps, self._warming_up, self._character_share)
         parts = [w.result() for w in self.workers]
         self._worker_states = [w.state() for w in self.workers]
         return Transitions.concatenate(parts), n_steps * len(self.workers)
