@@ -31,6 +31,7 @@ from tqdm import tqdm
 from character_rl.cli import Parser, count_arg, seed_arg
 from character_rl.paths import output_folder
 from character_rl.pipeline import write_csv
+from character_rl.rl.policy import RUN_CHECKPOINT, RUN_POLICY
 
 HERE = Path(__file__).resolve().parent
 VARIANTS = ("plain", "relabel", "decomposed", "both")
@@ -48,11 +49,11 @@ def _cli(args: list[str], log: Path) -> None:
 
 def train(run: Path, variant: str, seed: int) -> None:
     """The quick preset with ``variant``'s config and ``seed`` into ``run`` (resumed if interrupted)."""
-    if (run / "policy.pt").exists():
+    if (run / RUN_POLICY).exists():
         return
     args = ["train", "--preset", "quick", "--config", str(HERE / "configs" / "ablation" / f"{variant}.toml"),
             "--seed", str(seed), "--out", str(run)]
-    _cli(args + (["--resume"] if (run / "checkpoint.pt").exists() else []), run.with_suffix(".train.log"))
+    _cli(args + (["--resume"] if (run / RUN_CHECKPOINT).exists() else []), run.with_suffix(".train.log"))
 
 
 def trained_steps(run: Path) -> int:
@@ -66,7 +67,7 @@ def trained_steps(run: Path) -> int:
 
 def evaluate(run: Path) -> dict[str, object]:
     """Behaviour trends and inference accuracy of the policy in ``run`` (each measured once, then read back)."""
-    policy = str(run / "policy.pt")
+    policy = str(run / RUN_POLICY)
     if not (run / "behaviour" / "behaviour_trends.csv").exists():
         _cli(["behaviour", "--policy", policy, "--out", str(run / "behaviour")], run.with_suffix(".behaviour.log"))
     if not (run / "accuracy" / "accuracy_table.csv").exists():

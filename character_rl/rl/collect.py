@@ -4,9 +4,8 @@
 episode from C, and every episode's seed follows from (run seed, worker, episode), so a run replays exactly.
 `ProcessWorker` runs an `EpisodeRunner` in its own process (libsumo allows one SUMO per process); its whole
 interface (`Worker`) is `submit(actor_state, n_steps, random_actions, character_share)` / `result()`, `state()` /
-`restore(state)`
-for checkpoints and `close()`, small enough for a Ray actor to stand in for it: the trainer takes any
-`WorkerFactory`.
+`restore(state)` for checkpoints and `close()`, small enough for a Ray actor to stand in for it: the trainer takes
+any `WorkerFactory`.
 """
 
 from __future__ import annotations
@@ -278,8 +277,8 @@ class WorkerFailure:
 def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, exploration: Exploration,
                  hidden: tuple[int, ...]) -> None:
     """A worker process serving one `LocalWorker`: ``("collect", actor_state, n_steps, random_actions,
-    character_share)`` is
-    answered with Transitions, ``("state",)`` with its state, ``("restore", state)`` restores; None stops.
+    character_share)`` is answered with Transitions, ``("state",)`` with its state, ``("restore", state)``
+    restores; None stops.
     Once anything fails (SUMO refusing the scenario, say), every later message is answered with a
     `WorkerFailure` until the trainer stops the worker.
 

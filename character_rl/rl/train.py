@@ -506,7 +506,7 @@ class Trainer:
             policy.save(self.out / RUN_POLICY)
             _atomic_write_text(self.out / "provenance.json", json.dumps(policy.metadata, indent=2) + "\n")
             print(f"trained {self.env_step:,} env steps ({self.episodes_done} episodes, {self.td3.n_updates:,} "
-                  f"updates) in {self.wall_s / 60:.1f} min; policy: {self.out / 'policy.pt'}")
+                  f"updates) in {self.wall_s / 60:.1f} min; policy: {self.out / RUN_POLICY}")
         else:
             print(f"stopped at env step {self.env_step:,}; continue with --resume")
         return policy
