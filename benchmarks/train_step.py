@@ -4,8 +4,9 @@ Each timed update is a full learner step: sample a batch from a filled replay bu
 (critics every step, actor and soft target updates every ``policy_delay`` steps), for the plain learner, with
 character relabelling, with the decomposed critic, and with both. The machine is shared with other work, so
 every variant is timed in many short rounds, interleaved across the variants; the best round (the learner's
-own speed) and the median round are reported, and, as a yardstick measured in the same rounds, a textbook
-autograd TD3 update (CleanRL style: nn.Linear networks, two separate critics, torch.optim.Adam). Goal (SPEC
+own speed) and the median round are reported, and, as a yardstick measured in the same rounds, the textbook
+autograd TD3 update (:class:`~character_rl.rl.td3_reference.ReferenceTD3`: the same algorithm with autograd and
+torch.optim.Adam, which the tests hold the learner equal to). Goal (SPEC
 §7): >= 1000 updates/s at batch 512, i.e. 3x the straightforward update SPEC timed at 3.1 ms; both are
 printed, the rate and the ratio to this run's yardstick (which the host's speed of the day cancels out of).
 
@@ -40,19 +41,17 @@ if __name__ == "__main__":
     os.environ.setdefault("OPENBLAS_NUM_THREADS", (_given or ["1"])[-1])
 
 import argparse
-import copy
-import itertools
 import time
 from collections.abc import Callable
 
 import numpy as np
 import torch
-from torch import nn
 
 from character_rl.cli import Parser, count_arg, integer_at_least
 from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM, CharacterSpace
 from character_rl.rl.replay import Batch, ReplayBuffer
 from character_rl.rl.td3 import TD3, TD3Config
+from character_rl.rl.td3_reference import ReferenceTD3
 
 GOAL_UPDATES_PER_S = 1000.0
 GOAL_RATIO = 3.0  # the same goal as a speed-up over the straightforward update (SPEC §7: 3.1 ms -> 1000/s)
@@ -78,52 +77,6 @@ def filled_buffer(rows: int, seed: int = 0) -> ReplayBuffer:
         rng.random(rows) < 0.001,
     )
     return buffer
-
-
-def _mlp(sizes: tuple[int, ...], out: nn.Module | None = None) -> nn.Sequential:
-    layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(itertools.pairwise(sizes)):
-        layers += [nn.Linear(a, b), nn.ReLU()] if i < len(sizes) - 2 else [nn.Linear(a, b)]
-    return nn.Sequential(*layers, *([out] if out else []))
-
-
-class TextbookTD3:
-    """The yardstick: a straightforward autograd TD3 update (plain critic, paper hyperparameters)."""
-
-    def __init__(self, config: TD3Config, space: CharacterSpace) -> None:
-        self.cfg = config
-        self.actor = _mlp((POLICY_INPUT_DIM, *config.hidden, ACTION_DIM), nn.Tanh())
-        self.q1, self.q2 = (_mlp((POLICY_INPUT_DIM + ACTION_DIM, *config.hidden, 1)) for _ in range(2))
-        self.targets = [copy.deepcopy(m).requires_grad_(False) for m in (self.actor, self.q1, self.q2)]
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr)
-        self.critic_opt = torch.optim.Adam([*self.q1.parameters(), *self.q2.parameters()], lr=config.critic_lr)
-        self.mid = torch.tensor((space.low_array + space.high_array) / 2, dtype=torch.float32)
-        self.half = torch.tensor((space.high_array - space.low_array) / 2, dtype=torch.float32)
-        self.n = 0
-
-    def update(self, b: Batch) -> None:
-        cfg, (actor_t, q1_t, q2_t) = self.cfg, self.targets
-        c = self.mid + b.obs[:, 14:17] * self.half
-        with torch.no_grad():
-            noise = (torch.randn_like(b.action) * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
-            xa = torch.cat([b.next_obs, (actor_t(b.next_obs) + noise).clamp(-1.0, 1.0)], 1)
-            r = (c * b.reward_terms[:, :3]).sum(1, keepdim=True) + b.reward_terms[:, 3:]
-            y = r + cfg.gamma * (1 - b.terminated) * torch.min(q1_t(xa), q2_t(xa))
-        xa = torch.cat([b.obs, b.action], 1)
-        loss = nn.functional.mse_loss(self.q1(xa), y) + nn.functional.mse_loss(self.q2(xa), y)
-        self.critic_opt.zero_grad()
-        loss.backward()
-        self.critic_opt.step()
-        self.n += 1
-        if self.n % cfg.policy_delay == 0:
-            actor_loss = -self.q1(torch.cat([b.obs, self.actor(b.obs)], 1)).mean()
-            self.actor_opt.zero_grad()
-            actor_loss.backward()
-            self.actor_opt.step()
-            with torch.no_grad():
-                for online, target in zip((self.actor, self.q1, self.q2), self.targets, strict=True):
-                    for p, tp in zip(online.parameters(), target.parameters(), strict=True):
-                        tp.lerp_(p, cfg.tau)
 
 
 def updates_per_second(
@@ -277,7 +230,7 @@ def main() -> None:
         for batch in (GOAL_BATCH, 128):
             config = TD3Config(batch_size=batch, **(overrides or {}))  # type: ignore[arg-type]
             space = CharacterSpace()
-            learner = TD3(config, space, seed=0) if overrides is not None else TextbookTD3(config, space)
+            learner = TD3(config, space, seed=0) if overrides is not None else ReferenceTD3.new(config, space)
             learners[(name, batch)] = learner.update
     measured = updates_per_second(learners, buffer, args.updates, args.rounds)
     for (name, batch), (best, median) in measured.items():

@@ -72,36 +72,15 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _train(args: argparse.Namespace) -> int:
-    from character_rl.config import load_config
-    from character_rl.rl.train import TrainConfig, Trainer, config_changes, run_config
+    from character_rl.analysis.training_curve import plot_run_curve
+    from character_rl.rl.train import run_train, train_config
 
-    if args.resume and args.preset is None:  # the run's own config, with --config's keys over it if given
-        config = run_config(args.out, file=args.config)
-    else:
-        config = load_config(TrainConfig, preset=args.preset or "quick", file=args.config)
-    overrides = {k: v for k, v in (("seed", args.seed), ("workers", args.workers)) if v is not None}
-    if overrides:
-        from dataclasses import replace
-
-        config = replace(config, **overrides)
-    if args.resume and (changes := config_changes(args.out, config)):
-        print("resuming with changes against the run's config.json: "
-              + ", ".join(f"{k} {was!r} -> {now!r}" for k, (was, now) in changes.items()))
-    trainer = Trainer(config, args.out, resume=args.resume, command=args.command, config_file=args.config)
-    try:
-        if not trainer.finished:
-            trainer.run()
-        elif trainer.env_step >= config.total_env_steps:
-            print(f"the run is complete at {trainer.env_step:,} env steps (total_env_steps); to train on, resume "
-                  "with a --config that raises total_env_steps")
-        else:
-            print(f"the run reached its time limit (max_wall_minutes = {config.max_wall_minutes:g}); to train on, "
-                  "resume with a --config that raises max_wall_minutes")
-    finally:
-        trainer.close()
+    config = train_config(args.preset, args.config, args.out, args.resume, seed=args.seed, workers=args.workers)
+    outcome = run_train(config, args.out, resume=args.resume, command=args.command, config_file=args.config)
+    plot_run_curve(args.out)
     print(f"run folder: {args.out}")
-    if trainer.stop_signal is not None and not trainer.finished:
-        return 128 + trainer.stop_signal  # the shell's exit code for a stop by that signal
+    if outcome.stop_signal is not None and not outcome.finished:
+        return 128 + outcome.stop_signal  # the shell's exit code for a stop by that signal
     return 0
 
 

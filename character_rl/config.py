@@ -59,9 +59,30 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     return value
 
 
+RETIRED_OPTIONS: dict[str, Any] = {
+    "edge_share": 0.0, "curriculum_start": 1.0, "curriculum_env_steps": 0, "lane_epsilon": 0.0,
+    "lane_greedy_weight": 0.0, "actor_penalty_weights": [1.0, 1.0], "average_actor_from": None,
+}
+"""Training variants tried and removed (git tag ``experiments-2026-12``), with the value that switched each off.
+Configs written while they existed (run folders, policy provenance) still load where they hold that value."""
+
+
+def _drop_retired(data: dict[str, Any], fields: dict[str, Any], where: str) -> dict[str, Any]:
+    """``data`` without the retired options that hold their off value; one ValueError for one that does not."""
+    kept = {}
+    for key, value in data.items():
+        if key in fields or key not in RETIRED_OPTIONS:
+            kept[key] = value
+        elif to_dict(value) != RETIRED_OPTIONS[key]:
+            raise ValueError(f"{where}.{key}: this training variant was removed (tried and not kept: "
+                             f"docs/results.md); `git checkout experiments-2026-12` has it; got {value!r}")
+    return kept
+
+
 def from_dict(cls: type[T], data: dict[str, Any], where: str = "config") -> T:
     """Build dataclass ``cls`` from ``data``; unknown keys and bad values give one clear ValueError."""
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    data = _drop_retired(data, fields, where)
     unknown = sorted(set(data) - set(fields))
     if unknown:
         raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(fields)}")

@@ -49,16 +49,13 @@ def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agen
     """The env the policy was trained in (its traffic mix), optionally on another scenario or agent count.
 
     Training-only devices are switched off: sensor noise (the agents perceive the true states; add noise to
-    recordings with ``--noise`` instead) and edge-heavy or curriculum character draws (random characters are
-    uniform in C).
+    recordings with ``--noise`` instead).
     Another ``scenario`` must fit the policy's traffic (:func:`check_scenario_fits`; the count of learning agents
     is checked where it is final, as a characters file may set it), checked here, before any work or output.
     """
     raw = policy.metadata.get("config", {}).get("env")
     env = from_dict(EnvConfig, raw, "policy.env") if raw else EnvConfig()
-    changes: dict[str, object] = {"observation_noise_std": 0.0,
-                                  "character_space": replace(env.character_space, edge_share=0.0,
-                                                            curriculum_start=1.0, curriculum_env_steps=0)}
+    changes: dict[str, object] = {"observation_noise_std": 0.0}
     if scenario is not None:
         changes["scenario"] = str(scenario)
     if n_agents is not None:

@@ -369,12 +369,12 @@ def test_infer_checks_its_output_path_before_any_work(tmp_path: Path, capsys: py
 
 
 def test_the_policy_env_keeps_the_traffic_mix_but_not_training_devices() -> None:
-    trained = {"n_agents": 6, "observation_noise_std": 0.01, "character_space": {"edge_share": 0.3},
+    trained = {"n_agents": 6, "observation_noise_std": 0.01,
                "background": [{"count": 2, "lanes": [0]}]}
     policy = Policy(Actor((8,)), CharacterSpace(), {"config": {"env": trained}})
     env = policy_env_config(policy, n_agents=4)
     assert env.n_agents == 4 and len(env.background) == 1 and env.background[0].count == 2
-    assert env.observation_noise_std == 0.0 and env.character_space.edge_share == 0.0
+    assert env.observation_noise_std == 0.0
 
 
 def test_estimator_options_reach_the_estimator_config() -> None:

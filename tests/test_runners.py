@@ -35,14 +35,15 @@ def _one_error(script: ModuleType, argv: list[str], capsys: pytest.CaptureFixtur
 
 
 def test_every_runner_is_covered_here() -> None:
-    assert [p.name for p in RUNNERS] == ["ablation.py", "state_offsets.py"]
+    assert [p.name for p in RUNNERS] == ["ablation.py", "learner_hash.py", "state_offsets.py"]
 
 
 @pytest.mark.parametrize("script", RUNNERS, ids=lambda p: p.name)
 def test_a_runner_run_as_a_script_prints_one_error_line_and_no_traceback(tmp_path: Path, script: Path) -> None:
     blocker = tmp_path / "afile"
     blocker.write_text("")
-    bad = {"ablation.py": ["--out", str(blocker)], "state_offsets.py": [str(tmp_path / "nope.parquet")]}
+    bad = {"ablation.py": ["--out", str(blocker)], "learner_hash.py": ["--updates", "0"],
+           "state_offsets.py": [str(tmp_path / "nope.parquet")]}
     done = subprocess.run([sys.executable, str(script), *bad[script.name]], capture_output=True, text=True,
                           cwd=tmp_path, timeout=60)
     assert done.returncode == 2 and done.stdout == ""
@@ -132,3 +133,12 @@ def test_a_failed_ablation_job_is_one_error_line_naming_its_log(tmp_path: Path, 
     assert info.value.code == 2 and not [line for line in err if "Traceback" in line]
     assert err[-1].startswith("error: character-rl train ") and "failed (exit 1); see " in err[-1]
     assert err[-1].endswith(f"{tmp_path / 'abl' / 'plain_seed0.train.log'} (see ablation.py --help)")
+
+
+def test_the_learner_fingerprint_repeats_and_tells_learners_apart() -> None:
+    fingerprint = load_script(ROOT / "runners" / "learner_hash.py").fingerprint
+    from character_rl.rl.td3 import TD3Config
+    config = TD3Config(hidden=(8,), batch_size=16)
+    first = fingerprint(config, 3)
+    assert fingerprint(config, 3) == first and len(first) == 64
+    assert fingerprint(config, 4) != first and fingerprint(TD3Config(hidden=(8,), batch_size=16, tau=0.5), 3) != first

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import copy
 import io
-import re
 
 import numpy as np
 import pytest
@@ -13,10 +12,11 @@ import torch
 from torch import nn
 
 from character_rl.env.layout import CharacterSpace
-from character_rl.rl.collect import Exploration, collection_actions, explore
+from character_rl.rl.collect import Exploration, collection_actions
 from character_rl.rl.networks import Actor, StackedMLP, TwinCritic
 from character_rl.rl.replay import Batch, ReplayBuffer
-from character_rl.rl.td3 import LANE_BIN_CENTRES, TD3, TD3Config
+from character_rl.rl.td3 import TD3, TD3Config
+from character_rl.rl.td3_reference import ReferenceTD3
 from tests.helpers import ROOT, flat, load_script
 
 SPACE = CharacterSpace()
@@ -77,92 +77,34 @@ def test_actor_and_twin_critic_shapes() -> None:
 # ----- the hand-written update against autograd ---------------------------------------------------------
 
 
-class ReferenceTD3:
-    """Textbook TD3 with autograd and torch.optim.Adam on copies of a learner's networks."""
-
-    def __init__(self, td3: TD3) -> None:
-        self.cfg, self.space = td3.config, td3.character_space
-        self.actor, self.critic = copy.deepcopy(td3.actor), copy.deepcopy(td3.critic)
-        self.actor_target, self.critic_target = copy.deepcopy(td3.actor_target), copy.deepcopy(td3.critic_target)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=self.cfg.actor_lr)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=self.cfg.critic_lr)
-        self.n = 0
-
-    def weights(self, obs: torch.Tensor) -> torch.Tensor:
-        low, high = (torch.tensor(b, dtype=torch.float32) for b in (self.space.low, self.space.high))
-        c = low + (obs[:, 14:17] + 1) / 2 * (high - low)
-        return torch.cat([c, torch.ones(len(obs), 1)], dim=1)
-
-    def q(self, out: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        return (out * w).sum(-1, keepdim=True) if self.cfg.decomposed_critic else out
-
-    def update(self, b: Batch, noise: torch.Tensor | None = None) -> None:
-        """One update; ``noise`` [B, 2] is the standard normal draw of target policy smoothing (none: no noise)."""
-        cfg, w = self.cfg, self.weights(b.obs)
-        with torch.no_grad():
-            a_next = self.actor_target(b.next_obs)
-            if noise is not None:
-                smoothing = (noise * cfg.target_noise).clamp(-cfg.target_noise_clip, cfg.target_noise_clip)
-                a_next = (a_next + smoothing).clamp(-1.0, 1.0)
-            q_next = self.critic_target(b.next_obs, a_next)
-            smaller = torch.where(self.q(q_next, w)[0] <= self.q(q_next, w)[1], q_next[0], q_next[1])
-            r = b.reward_terms if cfg.decomposed_critic else (b.reward_terms * w).sum(1, keepdim=True)
-            y = r + cfg.gamma * (1 - b.terminated) * smaller
-        loss = ((self.critic(b.obs, b.action) - y) ** 2).mean(dim=(1, 2)).sum()
-        self.critic_opt.zero_grad()
-        loss.backward()
-        self.critic_opt.step()
-        self.n += 1
-        if self.n % cfg.policy_delay:
-            return
-        pre = self.actor.preactivation(b.obs)
-        a = torch.tanh(pre)
-        w_pre = torch.tensor(cfg.actor_penalty_weights)
-        penalty = cfg.actor_preactivation_penalty * (w_pre * pre**2).mean()
-        if cfg.lane_greedy_weight == 0.0:
-            actor_loss = -self.q(self.critic(b.obs, a), w)[0].mean() + penalty
-        else:  # the lane output is regressed onto the best bin's centre and gets no slope from Q1
-            centres = torch.tensor(LANE_BIN_CENTRES)
-            with torch.no_grad():
-                q_bins = torch.cat([self.q(self.critic(b.obs, torch.stack([a[:, 0], torch.full_like(a[:, 0], m)], 1)),
-                                           w)[0] for m in centres], dim=1)
-            target = centres[q_bins.argmax(1)]
-            q1 = self.q(self.critic(b.obs, torch.stack([a[:, 0], a[:, 1].detach()], 1)), w)[0]
-            actor_loss = -q1.mean() + penalty + cfg.lane_greedy_weight * ((a[:, 1] - target) ** 2).mean()
-        self.actor_opt.zero_grad()
-        actor_loss.backward()
-        self.actor_opt.step()
-        with torch.no_grad():
-            for online, target in ((self.actor, self.actor_target), (self.critic, self.critic_target)):
-                for p, tp in zip(online.parameters(), target.parameters(), strict=True):
-                    tp.lerp_(p, cfg.tau)
-
-
 @pytest.mark.parametrize(
     "options",
-    [{}, {"decomposed_critic": True, "actor_preactivation_penalty": 0.1},
-     {"actor_preactivation_penalty": 0.5, "actor_penalty_weights": (1.0, 0.0)},
-     {"lane_greedy_weight": 0.5}, {"lane_greedy_weight": 2.0, "decomposed_critic": True},
-     {"target_noise": 0.5, "target_noise_clip": 0.2}, {"target_noise": 0.3, "decomposed_critic": True}],
-    ids=["plain", "decomposed+penalty", "acceleration-only-penalty", "greedy-lane", "greedy-lane+decomposed",
-         "target-smoothing", "target-smoothing+decomposed"],
+    [{}, {"decomposed_critic": True, "actor_preactivation_penalty": 0.1}, {"actor_preactivation_penalty": 0.5},
+     {"target_noise": 0.5, "target_noise_clip": 0.2}, {"target_noise": 0.3, "decomposed_critic": True},
+     {"relabel_fraction": 0.5, "target_noise": 0.2}, {"relabel_fraction": 0.7, "decomposed_critic": True}],
+    ids=["plain", "decomposed+penalty", "penalty", "target-smoothing", "target-smoothing+decomposed",
+         "relabelled+smoothing", "relabelled+decomposed"],
 )
-def test_update_equals_an_autograd_reference(options: dict) -> None:
+def test_update_equals_the_autograd_reference(options: dict) -> None:
     config = TD3Config(**{"hidden": (16, 16), "target_noise": 0.0, "tau": 0.05, **options})
     td3 = TD3(config, CharacterSpace(low=(0.5, 0.0, 0.0), high=(1.5, 1.0, 2.0)), seed=1)
-    reference = ReferenceTD3(td3)
+    reference = ReferenceTD3.from_learner(td3)
     start = all_weights(td3)
     for step in range(5):
         batch = random_batch(64, seed=step)
-        draws = torch.Generator()
-        draws.set_state(td3._update_generator.get_state())  # the update's first draw is the smoothing noise
         td3.update(batch)
-        reference.update(batch, torch.randn(64, 2, generator=draws) if config.target_noise > 0 else None)
+        reference.update(batch)
     ours = all_weights(td3)
     theirs = [flat(m) for m in (reference.actor, reference.critic, reference.actor_target, reference.critic_target)]
     for s, a, b in zip(start, ours, theirs, strict=True):
         assert not torch.equal(s, a)
         torch.testing.assert_close(a - s, b - s, rtol=1e-4, atol=1e-7)
+
+
+def test_a_new_reference_starts_where_a_new_learner_does() -> None:
+    config = TD3Config(**TINY)
+    reference, td3 = ReferenceTD3.new(config, SPACE, seed=4), TD3(config, SPACE, seed=4)
+    assert torch.equal(flat(reference.actor), flat(td3.actor)) and torch.equal(flat(reference.critic), flat(td3.critic))
 
 
 def test_repeated_updates_lower_the_critic_loss_on_a_fixed_batch() -> None:
@@ -240,53 +182,9 @@ def test_relabelled_characters_cover_the_character_space() -> None:
     np.testing.assert_allclose(c.mean(axis=0), [1.0, 1.0, 1.0], atol=0.05)
 
 
-def test_edge_share_puts_that_share_of_components_at_the_lower_bound_in_draws_and_relabels() -> None:
-    space = CharacterSpace(low=(0.5, 0.0, 0.0), high=(1.5, 1.0, 2.0), edge_share=0.3)
-    drawn = space.sample(np.random.default_rng(0), 20_000)
-    td3 = TD3(TD3Config(**TINY, relabel_fraction=1.0), space, seed=0)
-    relabelled = space.unscale(td3.relabel(random_batch(20_000)).obs[:, 14:17].numpy())
-    for c in (drawn, relabelled):
-        assert space.contains(c).all()
-        at_low = np.isclose(c, space.low_array)
-        np.testing.assert_allclose(at_low.mean(axis=0), [0.3, 0.3, 0.3], atol=0.015)
-        inside = c[:, 2][~at_low[:, 2]]  # the rest stays uniform on [0, 2]: mean 1
-        assert abs(inside.mean() - 1.0) < 0.03
-        assert np.isclose(at_low.all(axis=1).mean(), 0.3**3, atol=0.01)  # components drawn independently
-
-
-def test_the_curriculum_draws_from_a_box_about_the_centre_that_grows_to_all_of_c() -> None:
-    space = CharacterSpace(low=(0.0, 0.0, 1.0), high=(2.0, 1.0, 3.0), curriculum_start=0.5, curriculum_env_steps=400)
-    assert [space.curriculum_share(s) for s in (0, 200, 400, 900)] == [0.5, 0.75, 1.0, 1.0]
-    first = space.sample(np.random.default_rng(1), 5000, share=0.5)
-    np.testing.assert_allclose(first.min(axis=0), [0.5, 0.25, 1.5], atol=0.01)  # C's middle half
-    np.testing.assert_allclose(first.max(axis=0), [1.5, 0.75, 2.5], atol=0.01)
-    halfway = space.sample(np.random.default_rng(1), 5000, share=0.75)  # the same numbers, scaled by 3/4
-    np.testing.assert_allclose(halfway - [1.0, 0.5, 2.0], 1.5 * (first - [1.0, 0.5, 2.0]), atol=1e-12)
-    uniform = CharacterSpace(low=(0.0, 0.0, 1.0), high=(2.0, 1.0, 3.0)).sample(np.random.default_rng(1), 5000)
-    np.testing.assert_array_equal(space.sample(np.random.default_rng(1), 5000), uniform)  # share 1: C, to the bit
-    td3 = TD3(TD3Config(**TINY, relabel_fraction=1.0), SPACE, seed=0)
-    td3.relabel_share = 0.25
-    c = SPACE.unscale(td3.relabel(random_batch(4000)).obs[:, 14:17].numpy())
-    assert c.min() >= 0.75 - 1e-6 and c.max() <= 1.25 + 1e-6 and c.max() - c.min() > 0.49
-
-
-@pytest.mark.parametrize(("changes", "message"), [
-    ({"curriculum_start": 0.0, "curriculum_env_steps": 10}, "curriculum_start: must be a share of C's width in (0, 1]"),
-    ({"curriculum_start": 1.5}, "curriculum_start: must be a share of C's width in (0, 1]"),
-    ({"curriculum_env_steps": -1}, "curriculum_env_steps: must be an integer >= 0"),
-    ({"curriculum_start": 0.5}, "curriculum_start and curriculum_env_steps: set both"),
-    ({"curriculum_env_steps": 100}, "curriculum_start and curriculum_env_steps: set both"),
-])
-def test_a_bad_curriculum_is_refused_naming_its_fields(changes: dict[str, float], message: str) -> None:
-    with pytest.raises(ValueError, match=re.escape(f"character_space.{message}")):
-        CharacterSpace(**changes)
-
-
-def test_uniform_draws_are_unchanged_by_the_edge_share_field() -> None:
+def test_characters_are_drawn_uniformly_in_c() -> None:
     rng_a, rng_b = np.random.default_rng(5), np.random.default_rng(5)
     np.testing.assert_array_equal(CharacterSpace().sample(rng_a, 7), rng_b.uniform(0.0, 2.0, size=(7, 3)))
-    with pytest.raises(ValueError, match="edge_share"):
-        CharacterSpace(edge_share=1.5)
 
 
 def test_decomposed_critic_q_is_character_weighted_psi_plus_psi_fail() -> None:
@@ -312,19 +210,6 @@ def test_exploration_noise_is_per_dimension_and_clipped_to_the_bounds() -> None:
     assert np.abs(noisy[:, 1]).max() <= 1.0 and (np.abs(noisy[:, 1]) == 1.0).mean() > 0.5
     warm_up = collection_actions(td3.actor, x, Exploration(0.0, 5.0), np.random.default_rng(1), random_actions=True)
     assert np.abs(warm_up).max() <= 1.0 and abs(warm_up.mean()) < 0.1 and warm_up.std() > 0.5  # uniform in [-1, 1]
-
-
-def test_lane_epsilon_asks_for_a_random_side_on_its_share_of_steps_and_leaves_the_rest_as_before() -> None:
-    actions = np.random.default_rng(0).uniform(-0.3, 0.3, (20_000, 2))
-    plain = explore(actions, Exploration(0.1, 0.1), np.random.default_rng(1))
-    mixed = explore(actions, Exploration(0.1, 0.1, lane_epsilon=0.25), np.random.default_rng(1))
-    np.testing.assert_array_equal(mixed[:, 0], plain[:, 0])  # the same Gaussian draws come first
-    switched = mixed[:, 1] != plain[:, 1]
-    assert abs(switched.mean() - 0.25) < 0.02
-    assert set(np.round(mixed[switched, 1], 6)) == {-0.666667, 0.666667}  # the change bins' centres
-    assert abs((mixed[switched, 1] > 0).mean() - 0.5) < 0.03
-    with pytest.raises(ValueError, match=r"lane_epsilon: expected a number in \[0, 1\], got 1.5"):
-        TD3Config(lane_epsilon=1.5)
 
 
 # ----- determinism and checkpoints ----------------------------------------------------------------------
@@ -377,7 +262,7 @@ def test_load_state_dict_refuses_another_config() -> None:
     ("field", "value"),
     [("gamma", 1.0), ("tau", 0.0), ("policy_delay", 0), ("batch_size", 2.5), ("target_noise", -0.1),
      ("actor_lr", 0.0), ("hidden", ()), ("relabel_fraction", 1.5), ("sigma_lane", -1.0),
-     ("actor_preactivation_penalty", -1.0), ("lane_greedy_weight", -0.5)],
+     ("actor_preactivation_penalty", -1.0)],
 )  # fmt: skip
 def test_config_errors_name_the_field(field: str, value: object) -> None:
     with pytest.raises(ValueError, match=field):

@@ -7,6 +7,9 @@ from pathlib import Path
 import pandas as pd
 
 from character_rl.atomic import pyplot, save_figure
+from character_rl.rl.run_folder import METRICS
+
+TRAINING_CURVE = "training_curve.png"  # a run folder's metrics.csv as a figure
 
 PANELS = (
     ("return_per_agent", "return per agent and episode"),
@@ -34,3 +37,12 @@ def plot_training_curve(metrics_csv: Path | str, out_png: Path | str, window: in
     fig.tight_layout()
     save_figure(fig, out_png, dpi=110)
     return Path(out_png)
+
+
+def plot_run_curve(run: Path | str) -> Path | None:
+    """The training curve of the run folder ``run`` (``training_curve.png`` beside its metrics.csv), or None while
+    no episode has ended."""
+    metrics = Path(run) / METRICS
+    if not metrics.exists() or metrics.stat().st_size == 0 or pd.read_csv(metrics).empty:
+        return None
+    return plot_training_curve(metrics, Path(run) / TRAINING_CURVE)

@@ -58,25 +58,11 @@ def check_lanes(n_lanes: int) -> None:
 
 @dataclass(frozen=True)
 class CharacterSpace:
-    """The box C of characters: c_k in [low_k, high_k] for k = 1..3 (dimensionless weights).
-
-    ``edge_share`` shapes the draws of :meth:`sample` (training and random episodes): each component sits
-    at its lower bound with this probability, else it is uniform. With the default 0 the draws are
-    uniform in C, which puts no mass on the faces and axes of C, where Figure 7's sweeps drive
-    (c = value * e_k).
-
-    ``curriculum_start`` and ``curriculum_env_steps`` make the training draws a curriculum from the inside
-    of C outward: an episode that starts at the run's env step s (all collectors together) draws from C
-    shrunk about its centre to the share ``curriculum_start + (1 - curriculum_start) * min(1, s /
-    curriculum_env_steps)`` of its width (the same random numbers, scaled), and relabelling follows; after
-    that, from all of C. Off by default (1 and 0: all of C throughout); set both or neither.
-    """
+    """The box C of characters: c_k in [low_k, high_k] for k = 1..3 (dimensionless weights); training and
+    random episodes draw characters uniformly in it."""
 
     low: tuple[float, float, float] = (0.0, 0.0, 0.0)
     high: tuple[float, float, float] = (2.0, 2.0, 2.0)
-    edge_share: float = 0.0
-    curriculum_start: float = 1.0
-    curriculum_env_steps: int = 0
 
     def __post_init__(self) -> None:
         if len(self.low) != 3 or len(self.high) != 3:
@@ -84,18 +70,6 @@ class CharacterSpace:
         for k, (lo, hi) in enumerate(zip(self.low, self.high, strict=True), start=1):
             if not lo < hi:
                 raise ValueError(f"character_space: c{k} needs low < high, got [{lo}, {hi}]")
-        if not 0.0 <= self.edge_share <= 1.0:
-            raise ValueError(f"character_space.edge_share: must be a number in [0, 1], got {self.edge_share}")
-        if not 0.0 < self.curriculum_start <= 1.0:
-            raise ValueError(f"character_space.curriculum_start: must be a share of C's width in (0, 1], got "
-                             f"{self.curriculum_start}")
-        if self.curriculum_env_steps < 0:
-            raise ValueError(f"character_space.curriculum_env_steps: must be an integer >= 0 (0: no curriculum), "
-                             f"got {self.curriculum_env_steps}")
-        if (self.curriculum_start < 1.0) != (self.curriculum_env_steps > 0):
-            raise ValueError(f"character_space.curriculum_start and curriculum_env_steps: set both (a start share "
-                             f"below 1 and env steps > 0) or neither; got {self.curriculum_start} and "
-                             f"{self.curriculum_env_steps}")
 
     @property
     def low_array(self) -> np.ndarray:
@@ -110,24 +84,9 @@ class CharacterSpace:
         c = np.asarray(c, dtype=np.float64)
         return np.all((c >= self.low_array - atol) & (c <= self.high_array + atol), axis=-1)
 
-    def sample(self, rng: np.random.Generator, n: int, share: float = 1.0) -> np.ndarray:
-        """``n`` characters drawn from C, shape [n, 3]: uniform, each component at its lower bound with
-        probability ``edge_share``; from C shrunk about its centre to ``share`` of its width (the curriculum's
-        box, :meth:`curriculum_share`) when below 1."""
-        c = rng.uniform(self.low_array, self.high_array, size=(n, 3))
-        if self.edge_share > 0.0:
-            c = np.where(rng.random((n, 3)) < self.edge_share, self.low_array, c)
-        if share < 1.0:
-            mid = (self.low_array + self.high_array) / 2
-            c = mid + share * (c - mid)
-        return c
-
-    def curriculum_share(self, env_step: int) -> float:
-        """The share of C's width (about its centre) that training draws characters from at the run's ``env_step``."""
-        if self.curriculum_env_steps == 0:
-            return 1.0
-        grown = min(1.0, env_step / self.curriculum_env_steps)
-        return self.curriculum_start + (1.0 - self.curriculum_start) * grown
+    def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
+        """``n`` characters drawn uniformly from C, shape [n, 3]."""
+        return rng.uniform(self.low_array, self.high_array, size=(n, 3))
 
     def scale(self, c: np.ndarray) -> np.ndarray:
         """Map c from C to [-1, 1] per component (the network's view of c)."""

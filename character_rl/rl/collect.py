@@ -3,7 +3,7 @@
 `EpisodeRunner` drives one `RingTraffic` (one SUMO) through episodes; characters are drawn per agent per
 episode from C, and every episode's seed follows from (run seed, worker, episode), so a run replays exactly.
 `ProcessWorker` runs an `EpisodeRunner` in its own process (libsumo allows one SUMO per process); its whole
-interface (`Worker`) is `submit(actor_state, n_steps, random_actions, character_share)` / `result()`, `state()` /
+interface (`Worker`) is `submit(actor_state, n_steps, random_actions)` / `result()`, `state()` /
 `restore(state)` for checkpoints and `close()`, small enough for a Ray actor to stand in for it: the trainer takes
 any `WorkerFactory`.
 """
@@ -25,7 +25,7 @@ import torch
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM, REWARD_TERM_NAMES
 from character_rl.rl.rollout import ActFn
-from character_rl.rl.td3 import LANE_BIN_CENTRES, TD3Config
+from character_rl.rl.td3 import TD3Config
 
 CHARACTER_STREAM = 1  # tags the characters' random stream of an episode, apart from its placement's
 
@@ -35,32 +35,31 @@ def episode_seed(run_seed: int, worker: int, episode: int) -> int:
     return int(np.random.SeedSequence([run_seed, worker, episode]).generate_state(1)[0] & 0x7FFFFFFF)
 
 
+def noise_stream_key(seed: int, worker: int) -> list[int]:
+    """The key of a collector's exploration-noise stream: ``[seed, 99]`` in the trainer's process (worker 0),
+    ``[seed, worker, 7]`` in worker process ``worker``. The latter equals episode 7's SeedSequence key
+    (:func:`episode_seed`), but that episode uses only one number drawn from it, as a seed of new streams; both
+    kept so that runs repeat."""
+    return [seed, 99] if worker == 0 else [seed, worker, 7]
+
+
 @dataclass(frozen=True)
 class Exploration:
     """How a collector explores around the actor's proto-actions (proto-action units): Gaussian noise of std
-    ``sigma_acceleration`` (sigma1) and ``sigma_lane`` (sigma2), and, with probability ``lane_epsilon`` per
-    agent-step, a lane change to a side drawn at random (lane proto-action -2/3 or +2/3, a change bin's centre)
-    in place of the noisy lane output."""
+    ``sigma_acceleration`` (sigma1) and ``sigma_lane`` (sigma2)."""
 
     sigma_acceleration: float
     sigma_lane: float
-    lane_epsilon: float = 0.0
 
     @classmethod
     def of(cls, config: TD3Config) -> Exploration:
-        return cls(config.sigma_acceleration, config.sigma_lane, config.lane_epsilon)
+        return cls(config.sigma_acceleration, config.sigma_lane)
 
 
 def explore(actions: np.ndarray, exploration: Exploration, rng: np.random.Generator) -> np.ndarray:
-    """The actor's proto-actions [n, 2] with :class:`Exploration`'s noise, clipped to [-1, 1]. Without
-    ``lane_epsilon`` no further random numbers are drawn, so runs without it replay as before it existed."""
+    """The actor's proto-actions [n, 2] with :class:`Exploration`'s noise, clipped to [-1, 1]."""
     sigma = np.array([exploration.sigma_acceleration, exploration.sigma_lane])
-    out = np.clip(actions + rng.normal(0.0, 1.0, size=actions.shape) * sigma, -1.0, 1.0)
-    if exploration.lane_epsilon > 0.0:
-        switch = rng.random(len(out)) < exploration.lane_epsilon
-        side = rng.choice(np.array([LANE_BIN_CENTRES[0], LANE_BIN_CENTRES[2]]), size=len(out))
-        out[:, 1] = np.where(switch, side, out[:, 1])
-    return out
+    return np.clip(actions + rng.normal(0.0, 1.0, size=actions.shape) * sigma, -1.0, 1.0)
 
 
 def collection_actions(actor: torch.nn.Module, x: np.ndarray, exploration: Exploration, rng: np.random.Generator,
@@ -82,6 +81,7 @@ class Transitions:
     terms: np.ndarray
     next_obs: np.ndarray
     terminated: np.ndarray  # 1.0 where the agent crashed (not the time limit)
+    env_steps: int  # env steps played (of every collector, once concatenated)
     episodes: list[dict[str, float]] = field(default_factory=list)
     at_episode_boundary: bool = True  # no episode left running (of every collector, once concatenated)
 
@@ -89,7 +89,7 @@ class Transitions:
     def concatenate(cls, parts: list[Transitions]) -> Transitions:
         return cls(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("obs", "action", "terms", "next_obs",
                                                                                 "terminated")),
-                   episodes=[e for p in parts for e in p.episodes],
+                   env_steps=sum(p.env_steps for p in parts), episodes=[e for p in parts for e in p.episodes],
                    at_episode_boundary=all(p.at_episode_boundary for p in parts))
 
     def __len__(self) -> int:
@@ -135,15 +135,13 @@ class EpisodeRunner:
         self._in_episode = False
         self._stats = EpisodeStats()
         self._inputs = np.zeros((0, POLICY_INPUT_DIM), dtype=np.float32)  # the alive agents' policy inputs
-        self.character_share = 1.0  # the curriculum's box for the next episodes' draws (set by the trainer)
 
     def start_episode(self) -> None:
-        """Reset SUMO with this episode's seed and draw every agent's character from C (the curriculum's box when
-        ``character_share`` is below 1)."""
+        """Reset SUMO with this episode's seed and draw every agent's character from C."""
         seed = episode_seed(self.seed, self.worker, self.episode)
         rng = np.random.default_rng([seed, CHARACTER_STREAM])  # not the placement's own stream (RingTraffic.reset)
         n = self.config.n_agents
-        chars = self.config.character_space.sample(rng, n, self.character_share)
+        chars = self.config.character_space.sample(rng, n)
         self.core.reset(seed, chars, np.full(n, self.config.v_target_mps))
         self._inputs = self.core.policy_inputs(self.core.observations()[1])
         self._stats = EpisodeStats()
@@ -183,7 +181,7 @@ class EpisodeRunner:
                 self.episode += 1
                 self._in_episode = False
         cols = list(zip(*parts, strict=True))
-        return Transitions(*(np.concatenate(c) for c in cols), episodes=finished,
+        return Transitions(*(np.concatenate(c) for c in cols), env_steps=n_steps, episodes=finished,
                            at_episode_boundary=self.at_episode_boundary)
 
     def close(self) -> None:
@@ -192,13 +190,11 @@ class EpisodeRunner:
 
 class Worker(Protocol):
     """What the learner needs of a collector: start running steps with given actor weights (or uniformly random
-    actions, the learner's warm-up; episodes starting in them draw characters from the curriculum's
-    ``character_share`` of C) and later take their transitions (so that all workers run at once, like a Ray
+    actions, the learner's warm-up) and later take their transitions (so that all workers run at once, like a Ray
     actor's ``.remote`` call and ``ray.get``); say where it stands, for a checkpoint; start again from there;
     stop."""
 
-    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False,
-               character_share: float = 1.0) -> None: ...
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None: ...
 
     def result(self) -> Transitions: ...
 
@@ -231,15 +227,11 @@ class LocalWorker:
         self.runner = EpisodeRunner(config, seed, worker)
         self.actor = Actor(hidden)
         self.exploration = exploration
-        # the exploration noise's stream. Its key equals episode 7's SeedSequence key (episode_seed), but that
-        # episode uses only one number drawn from it, as a seed of new streams; kept so that runs repeat.
-        self.rng = np.random.default_rng([seed, worker, 7])
+        self.rng = np.random.default_rng(noise_stream_key(seed, worker))
         self._job: tuple[int, bool] | None = None
 
-    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False,
-               character_share: float = 1.0) -> None:
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
         self.actor.load_state_dict(actor_state)
-        self.runner.character_share = character_share
         self._job = (n_steps, random_actions)
 
     def result(self) -> Transitions:
@@ -276,8 +268,8 @@ class WorkerFailure:
 
 def _worker_main(conn: Connection, config: EnvConfig, seed: int, worker: int, exploration: Exploration,
                  hidden: tuple[int, ...]) -> None:
-    """A worker process serving one `LocalWorker`: ``("collect", actor_state, n_steps, random_actions,
-    character_share)`` is answered with Transitions, ``("state",)`` with its state, ``("restore", state)``
+    """A worker process serving one `LocalWorker`: ``("collect", actor_state, n_steps, random_actions)`` is
+    answered with Transitions, ``("state",)`` with its state, ``("restore", state)``
     restores; None stops.
     Once anything fails (SUMO refusing the scenario, say), every later message is answered with a
     `WorkerFailure` until the trainer stops the worker.
@@ -323,10 +315,8 @@ class ProcessWorker:
         self._proc.start()
         child.close()
 
-    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False,
-               character_share: float = 1.0) -> None:
-        self._send(("collect", {k: v.detach().clone() for k, v in actor_state.items()}, n_steps, random_actions,
-                    character_share))
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
+        self._send(("collect", {k: v.detach().clone() for k, v in actor_state.items()}, n_steps, random_actions))
 
     def _send(self, message: tuple[Any, ...]) -> None:
         try:

@@ -130,15 +130,11 @@ class Policy:
         return cls(actor, space, state.get("metadata", {}))
 
     @classmethod
-    def from_td3(cls, td3: TD3, metadata: dict[str, Any] | None = None,
-                 actor_flat: torch.Tensor | None = None) -> Policy:
-        """A frozen copy of a learner's actor, or of the actor with the flat weights ``actor_flat`` (e.g. their
-        running mean). ``metadata`` is added to the provenance recorded here (TD3 config, number of updates,
+    def from_td3(cls, td3: TD3, metadata: dict[str, Any] | None = None) -> Policy:
+        """A frozen copy of a learner's actor. ``metadata`` is added to the provenance recorded here (TD3 config, number of updates,
         package versions); its keys win, except ``versions``, which is merged into the package versions."""
         actor = Actor(td3.config.hidden)
         actor.load_state_dict(td3.actor.state_dict())
-        if actor_flat is not None:
-            actor.mlp.flat.data.copy_(actor_flat)
         provenance = {
             "td3_config": dataclasses.asdict(td3.config),
             "n_updates": td3.n_updates,

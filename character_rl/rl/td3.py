@@ -7,9 +7,7 @@ The reward is rebuilt from the stored terms, R = c . (R1, R2, R3) + r_fail, with
   :meth:`CharacterSpace.sample` draws them (in both x and x'), and its reward is recomputed from the terms with c';
 - **decomposed critic** (``decomposed_critic``): each critic predicts Psi(x, a) in R^4, the discounted sum of
   every term, with Q = c . Psi[:3] + Psi[3] and one TD target per term;
-- **greedy lane bins** (``lane_greedy_weight``): the lane proto-action is regressed onto the centre of the
-  post-processor bin (W = 1) that critic 1 rates best at the actor's acceleration, instead of following the
-  critic's slope, which is flat inside a bin.
+- **pre-activation penalty** (``actor_preactivation_penalty``): mean(pre-tanh actor output^2) in the actor loss.
 
 TD3 as in Fujimoto et al. (2018): twin critics with the smaller target, target policy smoothing, and every
 ``policy_delay`` critic updates one actor update followed by a soft update (rate tau) of both targets.
@@ -26,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from character_rl.env.action import lane_bin_centres
+from character_rl.config import from_dict
 from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, OBS_DIM, POLICY_INPUT_DIM, CharacterSpace
 from character_rl.rl.networks import (
     Actor,
@@ -43,9 +41,6 @@ _CHARACTER_SLICE = slice(OBS_DIM, OBS_DIM + 3)  # columns of the scaled characte
 _ACTION_COLUMNS = slice(POLICY_INPUT_DIM, POLICY_INPUT_DIM + ACTION_DIM)  # of the critic's input [x, a]
 _ACTION_LOW = torch.full((1, ACTION_DIM), -1.0)  # per-dimension proto-action bounds (acceleration, lane)
 _ACTION_HIGH = torch.full((1, ACTION_DIM), 1.0)
-LANE_BIN_CENTRES = lane_bin_centres(1)
-"""Centres of the post-processor's three lane bins for W = 1 ([-1, -1/3), [-1/3, 1/3), [1/3, 1]): -2/3, 0, 2/3."""
-_LANE_BIN_CENTRES = torch.tensor(LANE_BIN_CENTRES)
 
 
 def _require(ok: bool, name: str, allowed: str, value: object) -> None:
@@ -68,16 +63,9 @@ class TD3Config:
     hidden: tuple[int, ...] = (64, 64)  # hidden layer widths of actor and critics (ReLU)
     sigma_acceleration: float = 0.1  # exploration noise std on the acceleration proto-action (sigma1)
     sigma_lane: float = 0.6  # exploration noise std on the lane proto-action (sigma2)
-    # Per agent-step probability that a collector asks for a lane change to a random side instead (not the paper's)
-    lane_epsilon: float = 0.0
     relabel_fraction: float = 0.0  # share of each batch given fresh characters c' (drawn like C.sample)
     decomposed_critic: bool = False  # critic predicts one value per reward term
     actor_preactivation_penalty: float = 0.0  # weight of mean(pre-tanh actor output^2) in the actor loss
-    # Per output (acceleration, lane) multipliers of that penalty: (1, 0) pulls only an indifferent driver's
-    # acceleration toward zero and leaves its lane choice to the critic.
-    actor_penalty_weights: tuple[float, float] = (1.0, 1.0)
-    # Weight w of the greedy lane loss w * mean (a_lane - centre of the best bin)^2; 0 = the plain DPG slope.
-    lane_greedy_weight: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(self.hidden))
@@ -91,15 +79,10 @@ class TD3Config:
         for name in ("actor_lr", "critic_lr"):
             _require(getattr(self, name) > 0.0, name, "a number > 0", getattr(self, name))
         object.__setattr__(self, "hidden", check_hidden(self.hidden))
-        _require(0.0 <= self.lane_epsilon <= 1.0, "lane_epsilon", "a number in [0, 1]", self.lane_epsilon)
         _require(0.0 <= self.relabel_fraction <= 1.0, "relabel_fraction", "a number in [0, 1]", self.relabel_fraction)
         _require(isinstance(self.decomposed_critic, bool), "decomposed_critic", "true or false", self.decomposed_critic)
         penalty = self.actor_preactivation_penalty
         _require(penalty >= 0.0, "actor_preactivation_penalty", "a number >= 0", penalty)
-        object.__setattr__(self, "actor_penalty_weights", tuple(float(w) for w in self.actor_penalty_weights))
-        ok_weights = len(self.actor_penalty_weights) == 2 and min(self.actor_penalty_weights) >= 0.0
-        _require(ok_weights, "actor_penalty_weights", "two numbers >= 0", self.actor_penalty_weights)
-        _require(self.lane_greedy_weight >= 0.0, "lane_greedy_weight", "a number >= 0", self.lane_greedy_weight)
 
 
 class FlatAdam:
@@ -201,15 +184,11 @@ class TD3:
         self._actor = _Learned(self.actor.mlp, self.actor_target.mlp, config.actor_lr)
         self._critic = _Learned(self.critic.mlp, self.critic_target.mlp, config.critic_lr)
         self._update_generator = _generator(update_seed)
-        self._penalty_weights = torch.tensor(config.actor_penalty_weights, dtype=torch.float32).unsqueeze(0)
         low, high = character_space.low_array[None], character_space.high_array[None]
         self._c_mid = torch.tensor((low + high) / 2, dtype=torch.float32)  # [1, 3]
         self._c_half = torch.tensor((high - low) / 2, dtype=torch.float32)
         self._passes: dict[int, _Passes] = {}
         self.n_updates = 0
-        # The share of C's width (about its centre) relabelled characters come from: below 1 while training
-        # follows a curriculum (CharacterSpace.curriculum_share), set by the trainer before its updates.
-        self.relabel_share = 1.0
 
     # ----- rewards and characters ---------------------------------------------------------------------
     def term_weights(self, obs: torch.Tensor) -> torch.Tensor:
@@ -226,19 +205,13 @@ class TD3:
         """A copy of ``batch`` whose first round(relabel_fraction * B) rows have fresh characters c'.
 
         c' is drawn like :meth:`CharacterSpace.sample` draws (uniform in C is uniform in [-1, 1] after
-        scaling; a component at its lower bound with probability ``edge_share``, -1 scaled; within the
-        curriculum's box, ``relabel_share`` times that) and replaces the scaled character in both x and x';
-        the reward follows, since it is always recomputed from the terms. Rows are in random order already.
+        scaling) and replaces the scaled character in both x and x'; the reward follows, since it is always
+        recomputed from the terms. Rows are in random order already.
         """
         n = round(self.config.relabel_fraction * len(batch))
         if n == 0:
             return batch
         c_scaled = torch.rand(n, 3, generator=self._update_generator).mul_(2.0).sub_(1.0)
-        if self.character_space.edge_share > 0.0:
-            at_edge = torch.rand(n, 3, generator=self._update_generator) < self.character_space.edge_share
-            c_scaled.masked_fill_(at_edge, -1.0)
-        if self.relabel_share < 1.0:
-            c_scaled.mul_(self.relabel_share)
         obs, next_obs = batch.obs.clone(), batch.next_obs.clone()
         obs[:n, _CHARACTER_SLICE] = c_scaled
         next_obs[:n, _CHARACTER_SLICE] = c_scaled
@@ -323,8 +296,6 @@ class TD3:
         # tanh into a contiguous tensor, then one copy: written straight into the strided action columns it
         # takes ~10x as long (the same values either way).
         action = passes.action.copy_(torch.tanh(pre))
-        greedy = self.config.lane_greedy_weight
-        lane_target = self._best_lane_bin(weights, passes) if greedy > 0.0 else None
         q1 = passes.critic1.forward()
         if self.config.decomposed_critic:
             q1_value, grad_q1 = _weighted_sum(q1, weights), weights.mul(-1.0 / n).unsqueeze(0)
@@ -332,36 +303,15 @@ class TD3:
             q1_value, grad_q1 = q1, torch.full_like(q1, -1.0 / n)
         grad_action = passes.critic1.backward(grad_q1, input_columns=_ACTION_COLUMNS)[0]  # type: ignore[index]
         loss = -float(q1_value.mean())
-        if lane_target is not None:
-            # The lane column follows w * mean (a_lane - target)^2 instead of -dQ1/da_lane.
-            miss = action[:, 1] - lane_target
-            torch.mul(miss, 2.0 * greedy / n, out=grad_action[:, 1])
-            loss += greedy * float(miss.square().mean())
         grad_pre = grad_action.mul_(1.0 - action.square())
         penalty = self.config.actor_preactivation_penalty
         if penalty > 0.0:
-            # d/dpre of penalty * mean over the B x 2 entries of w_d pre^2 (pre is [B, 2], one column per output)
-            w = self._penalty_weights
-            grad_pre.addcmul_(w, pre, value=penalty / n)
-            loss += penalty * float((w * pre.square()).mean())
+            # d/dpre of penalty * mean over the B x 2 entries of pre^2 (pre is [B, 2], one column per output)
+            grad_pre.add_(pre, alpha=penalty / n)
+            loss += penalty * float(pre.square().mean())
         passes.actor.backward(grad_pre.unsqueeze(0), self._actor.grad_layers)
         self._actor.step()
         return loss
-
-    def _best_lane_bin(self, weights: torch.Tensor, passes: _Passes) -> torch.Tensor:
-        """Per row, the centre of the lane bin with the highest Q1(x, (a_acc, centre)), [B].
-
-        Evaluates critic 1 once per bin on the passes' input matrix and leaves its action columns as found.
-        """
-        lane = passes.action[:, 1].clone()
-        values = []
-        for centre in LANE_BIN_CENTRES:
-            passes.action[:, 1] = centre
-            q1 = passes.critic1.forward()[0]
-            values.append(_weighted_sum(q1, weights) if self.config.decomposed_critic else q1.clone())
-        passes.action[:, 1] = lane
-        best = torch.cat(values, dim=1).argmax(dim=1)
-        return _LANE_BIN_CENTRES[best]
 
     # ----- checkpoints --------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, object]:
@@ -397,7 +347,7 @@ class TD3:
 def check_same_config(state: dict[str, object], config: TD3Config) -> None:
     """One ValueError naming every ``td3.*`` option in which ``config`` differs from the checkpoint's learner
     ``state`` (a :meth:`TD3.state_dict`), with both values: a learner resumes only with its own options."""
-    saved = TD3Config(**state["config"])  # type: ignore[arg-type]
+    saved = from_dict(TD3Config, state["config"], "checkpoint td3")  # type: ignore[arg-type]
     changed = [f"td3.{f.name} (checkpoint {getattr(saved, f.name)!r}, now {getattr(config, f.name)!r})"
                for f in dataclasses.fields(TD3Config) if getattr(saved, f.name) != getattr(config, f.name)]
     if changed:
