@@ -28,8 +28,10 @@ install-dev: $(VENV)/.installed-dev
 demo: install
 	$(BIN)/character-rl demo
 
-# pytest exits 5 when it collects no test; that is not a failure of the suite.
+# mypy checks the package's types first (configured in pyproject.toml); pytest exits 5 when it collects no
+# test, which is not a failure of the suite.
 test: install-dev
+	$(BIN)/python -m mypy
 	$(BIN)/python -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
 
 lint: install-dev

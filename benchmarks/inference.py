@@ -38,8 +38,9 @@ from character_rl.inference.estimator import (
     samples_from_trajectories,
 )
 from character_rl.inference.export import accuracy_percent
-from character_rl.pipeline import RolloutSpec, load_policy, policy_env_config, record_rollouts
 from character_rl.rl.policy import Policy
+from character_rl.rl.policy_env import load_policy, policy_env_config
+from character_rl.trajectories.rollout import RolloutSpec, record_rollouts
 
 PAPER_BUDGET = EstimatorConfig(lr=1e-3, iterations=200, restarts=1, lr_final=1e-12, start_grid=0)
 GOAL_SIZE = (21, 3000)  # (vehicles, samples per vehicle) the goals are set for: the paper's size

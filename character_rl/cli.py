@@ -112,9 +112,11 @@ def _behaviour(args: argparse.Namespace) -> int:
         sweep_jobs,
         trends,
     )
+    from character_rl.atomic import write_csv
     from character_rl.joblog import JobLog, fingerprint
     from character_rl.paths import output_folder
-    from character_rl.pipeline import check_scenario_fits, load_policy, policy_env_config, write_csv
+    from character_rl.rl.policy_env import load_policy, policy_env_config
+    from character_rl.scenario import load as load_scenario
 
     try:
         config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps,
@@ -124,7 +126,7 @@ def _behaviour(args: argparse.Namespace) -> int:
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
     jobs = sweep_jobs(env, config, args.along)  # checked against C before anything is written
-    check_scenario_fits(env)
+    load_scenario(env.scenario).check(env, "--scenario")
     out = output_folder(args.out)
     # Every finished run is kept here: an interrupted sweep, run again with the same options, goes on after it.
     log = JobLog(out / ".behaviour_progress.jsonl",
@@ -154,7 +156,8 @@ def _behaviour(args: argparse.Namespace) -> int:
 
 
 def _rollout(args: argparse.Namespace) -> int:
-    from character_rl.pipeline import PAPER_AGENTS, RolloutSpec, load_policy, policy_env_config, rollout_to_file
+    from character_rl.rl.policy_env import load_policy, policy_env_config
+    from character_rl.trajectories.rollout import PAPER_AGENTS, RolloutSpec, rollout_to_file
 
     chars = None if args.characters == "random" else args.characters
     if chars is not None and args.agents is not None:
@@ -181,9 +184,12 @@ def _estimator_config(args: argparse.Namespace, per_vehicle_states: bool = False
 
 
 def _infer(args: argparse.Namespace) -> int:
-    from character_rl.inference.schema import check_output_path
+    from character_rl.atomic import write_csv
+    from character_rl.inference.infer import infer_characters
     from character_rl.joblog import JobLog, fingerprint
-    from character_rl.pipeline import infer_characters, load_policy, read_any_trajectories, write_csv
+    from character_rl.rl.policy_env import load_policy
+    from character_rl.trajectories.read import read_any_trajectories
+    from character_rl.trajectories.schema import check_output_path
 
     check_output_path(args.out, suffixes=(".csv",))
     policy = load_policy(args.policy)
@@ -233,7 +239,7 @@ def _smoother_config(args: argparse.Namespace) -> SmootherConfig | None:
 
 def _accuracy(args: argparse.Namespace) -> int:
     from character_rl.analysis.accuracy import AccuracyConfig, run_accuracy
-    from character_rl.pipeline import load_policy, policy_env_config
+    from character_rl.rl.policy_env import load_policy, policy_env_config
 
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)

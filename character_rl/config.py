@@ -8,6 +8,7 @@ clear error for an unknown key or a bad value.
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 import types
 import typing
@@ -29,16 +30,17 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     """``value`` as type ``tp`` (dataclasses, tuples of dataclasses, optionals, scalars)."""
     origin = typing.get_origin(tp)
     if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        members = [a for a in typing.get_args(tp) if a is not type(None)]
         if value is None:
             return None
-        return _convert(args[0], value, where)
+        return _convert(members[0], value, where)
     if dataclasses.is_dataclass(tp):
-        if isinstance(value, tp):
+        cls = typing.cast("type[Any]", tp)  # a type hint: a dataclass type, never an instance
+        if isinstance(value, cls):
             return value
         if not isinstance(value, dict):
             raise ValueError(f"{where}: expected a table, got {value!r}")
-        return from_dict(tp, value, where)
+        return from_dict(cls, value, where)
     if origin is tuple:
         args = typing.get_args(tp)
         if not isinstance(value, list | tuple):
@@ -59,33 +61,13 @@ def _convert(tp: Any, value: Any, where: str) -> Any:
     return value
 
 
-RETIRED_OPTIONS: dict[str, Any] = {
-    "edge_share": 0.0, "curriculum_start": 1.0, "curriculum_env_steps": 0, "lane_epsilon": 0.0,
-    "lane_greedy_weight": 0.0, "actor_penalty_weights": [1.0, 1.0], "average_actor_from": None,
-}
-"""Training variants tried and removed (git tag ``experiments-2026-12``), with the value that switched each off.
-Configs written while they existed (run folders, policy provenance) still load where they hold that value."""
-
-
-def _drop_retired(data: dict[str, Any], fields: dict[str, Any], where: str) -> dict[str, Any]:
-    """``data`` without the retired options that hold their off value; one ValueError for one that does not."""
-    kept = {}
-    for key, value in data.items():
-        if key in fields or key not in RETIRED_OPTIONS:
-            kept[key] = value
-        elif to_dict(value) != RETIRED_OPTIONS[key]:
-            raise ValueError(f"{where}.{key}: this training variant was removed (tried and not kept: "
-                             f"docs/results.md); `git checkout experiments-2026-12` has it; got {value!r}")
-    return kept
-
-
 def from_dict(cls: type[T], data: dict[str, Any], where: str = "config") -> T:
     """Build dataclass ``cls`` from ``data``; unknown keys and bad values give one clear ValueError."""
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
-    data = _drop_retired(data, fields, where)
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(fields)}")
+        raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(fields)} (options removed from "
+                         "character-rl: docs/results.md, 'Tried and not kept')")
     missing = [f.name for f in fields.values() if f.name not in data and f.default is dataclasses.MISSING
                and f.default_factory is dataclasses.MISSING]
     if missing:
@@ -121,7 +103,7 @@ def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def read_toml(path: Path | str) -> dict[str, Any]:
+def read_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
     """A TOML file as a dict; clear error when missing or malformed."""
     path = Path(path)
     if not path.exists():
@@ -145,7 +127,7 @@ def preset_path(name: str) -> Path:
     return path
 
 
-def load_config(cls: type[T], preset: str | None = None, file: Path | str | None = None,
+def load_config(cls: type[T], preset: str | None = None, file: str | os.PathLike[str] | None = None,
                 base: dict[str, Any] | None = None) -> T:
     """A ``cls`` from a preset (TOML) or from ``base`` (a config as a dict), overridden key by key by ``file``."""
     if preset and base is not None:

@@ -12,20 +12,15 @@ import functools
 import time
 from pathlib import Path
 
+from character_rl.atomic import write_csv
 from character_rl.inference.estimator import EstimatorConfig
-from character_rl.inference.schema import write_trajectories
+from character_rl.inference.infer import infer_characters
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.paths import default_scenario, output_folder
-from character_rl.pipeline import (
-    PAPER_AGENTS,
-    RolloutSpec,
-    check_scenario_fits,
-    infer_characters,
-    load_policy,
-    policy_env_config,
-    record_rollouts,
-    write_csv,
-)
+from character_rl.rl.policy_env import load_policy, policy_env_config
+from character_rl.scenario import load as load_scenario
+from character_rl.trajectories.rollout import PAPER_AGENTS, RolloutSpec, record_rollouts
+from character_rl.trajectories.schema import write_trajectories
 
 
 def run_demo(out: Path, scenario: Path | None = None, seed: int = 0, steps: int = 3000) -> Path:
@@ -37,7 +32,7 @@ def run_demo(out: Path, scenario: Path | None = None, seed: int = 0, steps: int 
     scenario = scenario or default_scenario()
     policy = load_policy(None)
     env = policy_env_config(policy, scenario=scenario, n_agents=PAPER_AGENTS, steps=steps)
-    check_scenario_fits(env)  # the scenario takes the policy's traffic and the agents, before anything is made
+    load_scenario(env.scenario).check(env, "--scenario")  # the policy's traffic and the agents fit, before any output
     out = output_folder(out)  # a file in the way or a read-only folder fails now, not after the drive
     print(f"1/3 driving {PAPER_AGENTS} agents with random characters (+{sum(g.count for g in env.background)} SUMO "
           f"vehicles) on {scenario.name} for {steps} steps with the shipped policy")

@@ -28,9 +28,9 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
+from character_rl.atomic import write_csv
 from character_rl.cli import Parser, count_arg, seed_arg
 from character_rl.paths import output_folder
-from character_rl.pipeline import write_csv
 from character_rl.rl.policy import RUN_CHECKPOINT, RUN_POLICY
 
 HERE = Path(__file__).resolve().parent

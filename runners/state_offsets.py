@@ -37,11 +37,12 @@ from character_rl.inference.estimator import (
 )
 from character_rl.inference.export import accuracy_percent
 from character_rl.inference.likelihood import negative_log_likelihood, unscale_character
-from character_rl.inference.schema import CHARACTER_COLUMNS, SUFFIXES, TrajectoryMeta
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
-from character_rl.pipeline import load_policy, read_any_trajectories
 from character_rl.rl.policy import Policy
+from character_rl.rl.policy_env import load_policy
 from character_rl.scenario.files import check_positive, check_range
+from character_rl.trajectories.read import read_any_trajectories
+from character_rl.trajectories.schema import CHARACTER_COLUMNS, SUFFIXES, TrajectoryMeta
 
 
 def with_offsets(policy: Policy, target: TargetSamples, c_start: np.ndarray, steps: int, c_lr: float,

@@ -17,13 +17,13 @@ from torch import nn
 
 from character_rl.env.layout import CharacterSpace
 from character_rl.env.observation import ring_neighbours
-from character_rl.inference.schema import TrajectoryMeta
 from character_rl.inference.smoothing import SmootherConfig
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
-from character_rl.rl.rollout import Recording
 from character_rl.scenario.files import read_scenario
 from character_rl.sim.session import SumoSession
+from character_rl.trajectories.drive import Recording
+from character_rl.trajectories.schema import TrajectoryMeta
 
 ROOT = Path(__file__).resolve().parents[1]
 

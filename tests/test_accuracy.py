@@ -13,21 +13,16 @@ import pandas as pd
 import pytest
 
 import character_rl.analysis.accuracy as accuracy_module
-from character_rl.analysis.accuracy import (
-    FILES,
+from character_rl.analysis.accuracy import FILES, AccuracyConfig, record_episodes, run_accuracy
+from character_rl.analysis.landscape import ridge_directions, segment_in_box, start_points
+from character_rl.analysis.metrics import (
     PAPER_TABLE1,
-    AccuracyConfig,
     accuracy_metrics,
     binned_vs_truth,
     direction_accuracy_percent,
     direction_mae,
     format_table,
     noise_table,
-    record_episodes,
-    ridge_directions,
-    run_accuracy,
-    segment_in_box,
-    start_points,
 )
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace

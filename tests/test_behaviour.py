@@ -24,7 +24,7 @@ from character_rl.env.core import EnvConfig
 from character_rl.env.layout import OBS_DIM, OBS_INDEX
 from character_rl.joblog import JobLog
 from character_rl.rl.policy import torch_threads
-from character_rl.rl.rollout import Recording
+from character_rl.trajectories.drive import Recording
 
 
 def recording(speed: np.ndarray, follower_gap: np.ndarray, lane: np.ndarray) -> Recording:

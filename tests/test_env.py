@@ -16,10 +16,12 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import character_rl  # noqa: F401  (registers character_rl/Roundabout-v0)
 from character_rl.env import EnvConfig, RoundaboutEnv, RoundaboutParallelEnv
-from character_rl.env.core import RingTraffic, StepResult, step_info, step_infos
+from character_rl.env.core import RingTraffic, StepResult
 from character_rl.env.layout import OBS_NAMES
+from character_rl.env.parallel_env import step_info, step_infos
 from character_rl.env.safety import SafetyConfig
-from character_rl.scenario.population import BackgroundGroup, VehicleType
+from character_rl.scenario.population import BackgroundGroup
+from character_rl.sim.vtype import VehicleType
 
 
 @pytest.mark.filterwarnings("ignore:reset options")

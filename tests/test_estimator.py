@@ -11,6 +11,7 @@ import pytest
 import torch
 from torch import nn
 
+from character_rl.atomic import write_csv
 from character_rl.env.action import acceleration_from_proto, post_process
 from character_rl.env.layout import (
     I_DP,
@@ -45,8 +46,7 @@ from character_rl.inference.export import (
     truth_line,
 )
 from character_rl.inference.likelihood import poor_fit_nll
-from character_rl.inference.schema import STATE_STD_COLUMNS, TrajectoryMeta
-from character_rl.pipeline import write_csv
+from character_rl.trajectories.schema import STATE_STD_COLUMNS, TrajectoryMeta
 from tests.helpers import DOCUMENTED_ESTIMATE_COLUMNS, DOCUMENTED_TRUTH_COLUMNS, meta_with
 
 SPACE = CharacterSpace()

@@ -19,19 +19,21 @@ from character_rl.env.layout import CharacterSpace, policy_input
 from character_rl.env.safety import SafetyConfig
 from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD
 from character_rl.inference.export import accuracy_percent
-from character_rl.inference.fcd import read_fcd
-from character_rl.inference.schema import (
+from character_rl.inference.smoothing import SmootherConfig
+from character_rl.rl.networks import Actor
+from character_rl.rl.policy import Policy
+from character_rl.rl.policy_env import policy_env_config
+from character_rl.scenario.ring import RingSpec, build_ring
+from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
+from character_rl.trajectories.fcd import read_fcd
+from character_rl.trajectories.read import read_any_trajectories
+from character_rl.trajectories.rollout import read_characters_file
+from character_rl.trajectories.schema import (
     NEIGHBOUR_COLUMNS,
     OBS_SCALED_COLUMNS,
     read_trajectories,
     write_trajectories,
 )
-from character_rl.inference.smoothing import SmootherConfig
-from character_rl.pipeline import policy_env_config, read_any_trajectories, read_characters_file
-from character_rl.rl.networks import Actor
-from character_rl.rl.policy import Policy
-from character_rl.scenario.ring import RingSpec, build_ring
-from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 from tests.helpers import DOCUMENTED_ESTIMATE_COLUMNS, scenario_session, small_policy
 
 FAST = ["--iterations", "60", "--restarts", "1"]
@@ -48,10 +50,10 @@ def policy_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def small_scene(monkeypatch: pytest.MonkeyPatch) -> None:
     """The commands as they are, on a small scene: 4 agents (no SUMO cars); behaviour sweeps warm up 5 steps."""
     import character_rl.analysis.behaviour as behaviour
-    import character_rl.pipeline as pipeline
+    import character_rl.rl.policy_env as policy_env
 
-    small_env = pipeline.policy_env_config
-    monkeypatch.setattr(pipeline, "policy_env_config",
+    small_env = policy_env.policy_env_config
+    monkeypatch.setattr(policy_env, "policy_env_config",
                         lambda *a, **k: replace(small_env(*a, **k), n_agents=4, background=()))
     monkeypatch.setattr(behaviour, "BehaviourConfig", functools.partial(behaviour.BehaviourConfig, warmup_steps=5))
 
@@ -122,7 +124,7 @@ def test_infer_writes_one_row_per_vehicle_with_truth_and_errors(trajectories: Pa
 def test_an_interrupted_infer_goes_on_after_its_finished_episodes(policy_file: Path, tmp_path: Path,
                                                                    monkeypatch: pytest.MonkeyPatch,
                                                                    capsys: pytest.CaptureFixture[str]) -> None:
-    import character_rl.pipeline as pipeline
+    import character_rl.inference.infer as infer
 
     table = tmp_path / "two.parquet"
     assert main(["rollout", "--policy", str(policy_file), "--agents", "4", "--episodes", "2", "--steps", "80",
@@ -130,7 +132,7 @@ def test_an_interrupted_infer_goes_on_after_its_finished_episodes(policy_file: P
     straight, out = tmp_path / "straight.csv", tmp_path / "characters.csv"
     base = ["infer", "--policy", str(policy_file), "--trajectories", str(table), *FAST, "--out"]
     assert main([*base, str(straight)]) == 0
-    estimate, calls = pipeline.estimate_characters, []
+    estimate, calls = infer.estimate_characters, []
 
     def counted(*args: object, **kwargs: object) -> object:
         calls.append(1)
@@ -138,7 +140,7 @@ def test_an_interrupted_infer_goes_on_after_its_finished_episodes(policy_file: P
             raise KeyboardInterrupt
         return estimate(*args, **kwargs)
 
-    monkeypatch.setattr(pipeline, "estimate_characters", counted)
+    monkeypatch.setattr(infer, "estimate_characters", counted)
     assert main([*base, str(out)]) == 130 and not out.exists()
     assert capsys.readouterr().err.endswith(
         "interrupted; the estimated episodes are kept: run the same command again to go on\n")

@@ -9,8 +9,8 @@ from types import ModuleType
 
 import pytest
 
-from character_rl.inference.record import recording_frame
-from character_rl.inference.schema import write_trajectories
+from character_rl.trajectories.schema import write_trajectories
+from character_rl.trajectories.table import recording_frame
 from tests.helpers import META, ROOT, load_script, ring_recording, small_policy
 
 RUNNERS = sorted((ROOT / "runners").glob("*.py"))

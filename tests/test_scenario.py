@@ -16,18 +16,19 @@ import sumolib
 
 from character_rl.cli import main
 from character_rl.env.core import EnvConfig, RingTraffic
-from character_rl.inference.fcd import read_fcd
+from character_rl.scenario import load
 from character_rl.scenario.population import (
     AgentGroup,
     BackgroundGroup,
     Population,
-    VehicleType,
     check_ring_capacity,
     place_on_ring,
 )
-from character_rl.scenario.ring import RingGeometry, RingSpec, build_ring
+from character_rl.scenario.ring import RingGeometry, RingScenario, RingSpec, build_ring
 from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 from character_rl.sim.binaries import sumo_binary
+from character_rl.sim.vtype import VehicleType
+from character_rl.trajectories.fcd import read_fcd
 
 
 @pytest.mark.parametrize(("lanes", "length"), [(3, 300.0), (2, 500.0), (1, 120.0)])
@@ -278,3 +279,88 @@ def test_a_scenario_folder_gets_the_mode_of_a_new_folder_not_a_private_one(tmp_p
         os.umask(old)
     assert stat.S_IMODE(out.stat().st_mode) == 0o755
     assert not [p for p in out.parent.iterdir() if p != out]  # no temporary folder left beside it
+
+
+def _hand_made_ring(lanes: int = 3, length_m: float = 300.0, speed_limit_mps: float = 10.0) -> RingScenario:
+    """A ring scenario made by hand, without files: one edge of ``length_m``."""
+    geometry = RingGeometry(("e0",), {"e0": 0.0}, {"e0": length_m}, length_m, lanes, speed_limit_mps)
+    return RingScenario(Path("hand/made"), Path("hand/made/ring.net.xml"), (), None, geometry)
+
+
+def test_load_reads_a_ring_folder_into_its_files_and_geometry(default_scenario: Path) -> None:
+    ring = load(default_scenario)
+    assert isinstance(ring, RingScenario) and ring.path == default_scenario and load(None) == load("") == ring
+    assert ring.net == default_scenario / "ring.net.xml" and ring.sumocfg == default_scenario / "ring.sumocfg"
+    assert ring.route_files == (default_scenario / "ring.rou.xml",)  # the vTypes and routes, not the vehicles
+    assert ring.geometry == RingGeometry.from_net(ring.net) and ring.geometry.n_lanes == 3
+    ring.check(EnvConfig())  # the default env drives the default ring
+    bare = RingScenario.from_net(ring.net)
+    assert bare.path == bare.net == ring.net and bare.route_files == () and bare.geometry == ring.geometry
+
+
+def test_load_refuses_what_is_not_a_ring_scenario_in_one_clear_error(tmp_path: Path) -> None:
+    with pytest.raises(ValueError) as info:
+        load(tmp_path)
+    assert str(info.value) == (f"scenario: {tmp_path} has no scenario.json; make one with `character-rl scenario "
+                               "ring ...`")
+    (tmp_path / "scenario.json").write_text(json.dumps({"params": {"kind": "roundabout"}, "files": {"net": "x"}}))
+    with pytest.raises(ValueError) as info:
+        load(tmp_path)
+    assert str(info.value) == (f"scenario: the env drives ring scenarios; {tmp_path} is a roundabout (generated to run "
+                               "in SUMO with its own traffic, not driven by learning agents)")
+    (tmp_path / "scenario.json").write_text(json.dumps({"params": {"kind": "ring"}, "files": {"net": "x"}}))
+    with pytest.raises(ValueError) as info:
+        load(tmp_path)
+    assert str(info.value).startswith(f"scenario: {tmp_path}'s scenario.json names no routes file under 'files'")
+    (tmp_path / "scenario.json").write_text(json.dumps({"params": {"kind": "ring"},
+                                                        "files": {"net": "x.net.xml", "routes": "x.rou.xml"}}))
+    with pytest.raises(ValueError, match=r"^net: file not found: .*x\.net\.xml$"):
+        load(tmp_path)
+
+
+def _check_error(ring: RingScenario, env: EnvConfig, given_as: str | None = None, **parts: bool) -> str:
+    """The one line of the ValueError ``ring.check`` raises."""
+    with pytest.raises(ValueError) as info:
+        ring.check(env, given_as, **parts)
+    assert "\n" not in str(info.value)
+    return str(info.value)
+
+
+def test_check_names_the_speed_limit_the_env_needs_in_the_envs_or_the_policys_terms() -> None:
+    fast = _hand_made_ring(speed_limit_mps=13.9)
+    assert _check_error(fast, EnvConfig()) == (
+        "v_max_mps: must be the speed limit of the scenario hand/made (13.9 m/s; it scales the speed inputs and bounds "
+        "the agents), got 10; or build a ring with --speed-limit 10")
+    assert _check_error(fast, EnvConfig(), "fcd", traffic=False) == (
+        "fcd: hand/made has a speed limit of 13.9 m/s, but the policy was trained with v_max = 10 m/s (its "
+        "config.env.v_max_mps, the scale of its speed inputs and the cap of every speed); build the ring with "
+        "character-rl scenario ring --speed-limit 10")
+    _hand_made_ring(speed_limit_mps=10.0 + 1e-7).check(EnvConfig())  # within 1e-6 m/s is the same limit
+
+
+def test_check_names_a_background_lane_the_ring_lacks_and_the_lanes_it_would_need() -> None:
+    narrow = _hand_made_ring(lanes=2)
+    env = EnvConfig(n_agents=3, background=(BackgroundGroup(2), BackgroundGroup(4, lanes=(1, 3))))
+    assert _check_error(narrow, env) == "background[1].lanes: lane 3 outside 0..1"
+    assert _check_error(narrow, env, "--scenario", agents=False) == (
+        "--scenario: hand/made has 2 lane(s), 0..1; the policy was trained with background traffic on lane 3 "
+        "(background[1].lanes = [1, 3], 4 SUMO car(s), in its config.env): drive it on a ring with at least 4 lanes "
+        "(character-rl scenario ring --lanes 4), or use a policy trained without background traffic there")
+    narrow.check(env, "fcd", traffic=False)  # FCD: the file's vehicles, not the env's traffic
+
+
+def test_check_names_the_rings_capacity_and_the_vehicles_it_was_asked_to_hold() -> None:
+    short = _hand_made_ring(lanes=2, length_m=40.0)  # 4 cars of 8.5 m a lane
+    env = EnvConfig(n_agents=6, background=(BackgroundGroup(3),))
+    assert _check_error(short, env) == (
+        "vehicles: a 40 m ring with 2 lane(s) holds at most 8 vehicles (8.5 m each), but the population has 9 (6 "
+        "learning agents + 3 SUMO cars); use fewer vehicles or a longer ring")
+    assert _check_error(short, env, "--scenario") == (
+        "--scenario: hand/made cannot hold 6 learning agent(s) beside the policy's 3 SUMO car(s) (vehicles: a 40 m "
+        "ring with 2 lane(s) holds at most 8 vehicles (8.5 m each), but the population has 9 (6 learning agents + 3 "
+        "SUMO cars); use fewer vehicles or a longer ring)")
+    short.check(env, "--scenario", agents=False)  # the agents' count is not final yet
+    kept = EnvConfig(n_agents=1, background=(BackgroundGroup(5, lanes=(0,)),))
+    assert _check_error(short, kept) == (
+        "background: 5 SUMO cars are kept to lanes [0], which hold at most 4 on a 40 m ring (8.5 m each); use fewer "
+        "cars there or allow them more lanes")

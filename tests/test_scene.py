@@ -9,7 +9,6 @@ import pandas as pd
 import pytest
 
 from character_rl.env.safety import SafetyConfig, acceleration_cap
-from character_rl.inference.record import recordings_frame
 from character_rl.inference.scene import (
     _CapRows,
     _fitted,
@@ -20,11 +19,13 @@ from character_rl.inference.scene import (
     has_neighbours,
     scene_states,
 )
-from character_rl.inference.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS, STATE_STD_COLUMNS, TrajectoryMeta
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
-from character_rl.pipeline import RolloutSpec, policy_env_config, record_recordings
 from character_rl.rl.policy import Policy
-from character_rl.rl.rollout import Recording
+from character_rl.rl.policy_env import policy_env_config
+from character_rl.trajectories.drive import Recording
+from character_rl.trajectories.rollout import RolloutSpec, record_recordings
+from character_rl.trajectories.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS, STATE_STD_COLUMNS, TrajectoryMeta
+from character_rl.trajectories.table import recordings_frame
 from tests.helpers import META, PER_VEHICLE, RING_M, drive_ring, meta_with, ring_recording
 
 SLOTS = [c[3:] for c in NEIGHBOUR_COLUMNS]

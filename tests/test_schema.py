@@ -13,7 +13,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from character_rl.env.layout import CharacterSpace
-from character_rl.inference.schema import (
+from character_rl.trajectories.schema import (
     META_KEY,
     NEIGHBOUR_COLUMNS,
     OBS_PHYS_COLUMNS,

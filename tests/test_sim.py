@@ -39,7 +39,7 @@ def _trajectory(scenario: Path, seed: int, steps: int = 300) -> np.ndarray:
             sim.add_vehicle(vid, route_id(edge), BACKGROUND_VTYPE.id, int(lane), lane_pos)
         for _ in range(steps):
             sim.step()
-            s = sim.read_vehicles()
+            s = sim.vehicles()
             order = np.argsort(s.ids)
             rows.append(np.concatenate([s.lane_position_m[order], s.speed_mps[order], s.lane_index[order]]))
     return np.array(rows)

@@ -11,8 +11,6 @@ from torch import nn
 from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM, OBS_NAMES, CharacterSpace
 from character_rl.env.observation import scale_observation
 from character_rl.inference.estimator import EstimatorConfig, _curvatures, samples_from_trajectories
-from character_rl.inference.record import recordings_frame
-from character_rl.inference.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, STATE_STD_COLUMNS
 from character_rl.inference.smoothing import (
     SmootherConfig,
     _backward,
@@ -24,6 +22,8 @@ from character_rl.inference.smoothing import (
     smooth_trajectories,
 )
 from character_rl.rl.networks import Actor
+from character_rl.trajectories.schema import OBS_PHYS_COLUMNS, OBS_SCALED_COLUMNS, STATE_STD_COLUMNS
+from character_rl.trajectories.table import recordings_frame
 from tests.helpers import DT, META, PER_VEHICLE, RING_M, meta_with, ring_recording
 
 ONE_LANE = meta_with(n_lanes=1)

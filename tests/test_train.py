@@ -13,32 +13,36 @@ import numpy as np
 import pytest
 import torch
 
+from character_rl.analysis.training_curve import TRAINING_CURVE
 from character_rl.cli import main
 from character_rl.config import load_config
 from character_rl.env.core import EnvConfig
-from character_rl.env.layout import CharacterSpace
 from character_rl.rl.collect import (
     CHARACTER_STREAM,
     EpisodeRunner,
     Exploration,
     LocalWorker,
     ProcessWorker,
+    Transitions,
     episode_seed,
 )
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import RUN_CHECKPOINT, Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
-from character_rl.rl.td3 import TD3Config
-from character_rl.rl.train import (
+from character_rl.rl.run_folder import (
     UNRECORDED,
-    TrainConfig,
-    Trainer,
+    RunFolder,
     config_changes,
+    read_checkpoint,
     reproduce_recipe,
     run_config,
 )
+from character_rl.rl.td3 import TD3Config
+from character_rl.rl.train import TrainConfig, Trainer, TrainOutcome, run_train, train_config
 from character_rl.scenario.population import BackgroundGroup
-from tests.helpers import ROOT, flat
+from tests.helpers import flat
+
+PNG = b"\x89PNG\r\n\x1a\n"
 
 
 def tiny_config(**changes: object) -> TrainConfig:
@@ -53,15 +57,16 @@ def tiny_config(**changes: object) -> TrainConfig:
 
 
 def interrupt_at(trainer: Trainer, steps: set[int], signum: int = signal.SIGINT) -> None:
-    """Send this process ``signum`` when the trainer acts at each of the env ``steps``."""
-    act = trainer._act
+    """Send this process ``signum`` as the trainer collects the round after each of the env ``steps`` (in-process:
+    while env step ``step + 1`` is played)."""
+    collect = trainer._collect
 
-    def act_and_interrupt(x: np.ndarray) -> np.ndarray:
+    def collect_and_interrupt() -> Transitions:
         if trainer.env_step in steps:
             os.kill(os.getpid(), signum)
-        return act(x)
+        return collect()
 
-    trainer._act = act_and_interrupt  # type: ignore[method-assign]
+    trainer._collect = collect_and_interrupt  # type: ignore[method-assign]
 
 
 def tensorboard_scalars(run: Path, tag: str) -> list[tuple[int, float]]:
@@ -74,11 +79,11 @@ def tensorboard_scalars(run: Path, tag: str) -> list[tuple[int, float]]:
 def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "commit-at-start")
-    monkeypatch.setattr("character_rl.rl.train.git_tree_clean", lambda: True)
+    monkeypatch.setattr("character_rl.rl.run_folder.git_commit", lambda: "commit-at-start")
+    monkeypatch.setattr("character_rl.rl.run_folder.git_tree_clean", lambda: True)
     # learning from step 65: every episode ends after an odd number of updates, a critic-only one
     trainer = Trainer(tiny_config(learning_starts=65), tmp_path / "run", progress=False)
-    monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "committed-while-training")
+    monkeypatch.setattr("character_rl.rl.run_folder.git_commit", lambda: "committed-while-training")
     try:
         trainer.run()
     finally:
@@ -86,7 +91,6 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     run = tmp_path / "run"
     rows = list(csv.DictReader((run / "metrics.csv").open()))
     assert len(rows) == 3 and float(rows[-1]["env_step"]) == 120
-    assert (run / "training_curve.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert {"return_per_agent", "R1_mean", "R2_mean", "lane_request_rate", "critic_loss"} <= set(rows[-1])
     # every episode ended after updates, so each row carries the last actor update's loss (not NaN)
     assert all(np.isfinite(float(r["actor_loss"])) and np.isfinite(float(r["critic_loss"])) for r in rows[1:])
@@ -103,51 +107,16 @@ def test_tiny_run_writes_metrics_checkpoint_policy_and_provenance(
     assert [value for _, value in returns] == pytest.approx([float(r["return_per_agent"]) for r in rows])
 
 
-CURRICULUM_ENV = EnvConfig(n_agents=6, episode_steps=40,
-                           character_space=CharacterSpace(curriculum_start=0.5, curriculum_env_steps=80))
-
-
-@pytest.mark.parametrize("workers", [0, 2])
-def test_a_curriculum_run_collects_and_relabels_from_the_growing_box(tmp_path: Path, workers: int) -> None:
-    # in-process, episodes start at env steps 0, 40, 80; two workers play an episode each per round, the rounds
-    # starting at env steps 0, 80, 160: C's middle 1/2, 3/4 and all of it, or 1/2, all, all
-    config = tiny_config(env=CURRICULUM_ENV, workers=workers, worker_chunk_steps=40,
-                         total_env_steps=240 if workers else 120)
-    trainer = Trainer(config, tmp_path / "run", progress=False)  # with workers, two SUMO worker processes
-    shares: list[tuple[int, float]] = []
-    learn = trainer._learn
-
-    def learn_and_note(env_steps: int) -> None:
-        learn(env_steps)
-        shares.append((trainer.env_step, trainer.td3.relabel_share))
-
-    trainer._learn = learn_and_note  # type: ignore[method-assign]
-    try:
-        trainer.run()
-    finally:
-        trainer.close()
-    c = np.abs(trainer.buffer.state_dict()["rows"][:, 14:17])  # scaled characters, in the order collected
-    widest = [float(c[k * 240 : (k + 1) * 240].max()) for k in range(len(c) // 240)]  # per episode of 6 agents
-    boxes = [0.5, 0.75, 1.0] if not workers else [0.5, 0.5, 1.0, 1.0, 1.0, 1.0]
-    assert all(w <= box for w, box in zip(widest, boxes, strict=True))
-    assert widest[-1] > 0.75 and widest[0] > 0.4  # the last episodes reach past the middle 3/4, the first fill theirs
-    # relabelling follows the run's env step: C's middle half at step 0, growing to all of C at step 80
-    assert shares == [(step, 0.5 + 0.5 * min(1.0, step / 80)) for step, _ in shares] and shares[-1][1] == 1.0
-
-
-@pytest.mark.parametrize("env", [EnvConfig(n_agents=6, episode_steps=40), CURRICULUM_ENV], ids=["plain", "curriculum"])
-def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path, env: EnvConfig) -> None:
-    """Weight averaging over the last 60 steps spans the interrupt: its running mean is checkpointed too (and the
-    character curriculum's box, which follows the run's env step)."""
-    straight = Trainer(tiny_config(average_actor_from=60, env=env), tmp_path / "straight", progress=False)
+def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path) -> None:
+    """Learner, buffer, counters and the in-process collector's episode and noise stream are all checkpointed."""
+    straight = Trainer(tiny_config(), tmp_path / "straight", progress=False)
     try:
         expected = flat(straight.run().actor)
         live = straight.td3.actor.mlp.flat.detach().clone()
     finally:
         straight.close()
-    assert not torch.equal(expected, live), "the saved policy is the weights' mean, not the last weights"
-    assert straight.n_averaged == 60  # one update per env step after step 60
-    first = Trainer(tiny_config(average_actor_from=60, env=env), tmp_path / "resumed", progress=False)
+    assert torch.equal(expected, live), "the saved policy is the learner's actor as it ended"
+    first = Trainer(tiny_config(), tmp_path / "resumed", progress=False)
     interrupt_at(first, {50})  # a real SIGINT in the middle of the second episode (steps 40-79)
     try:
         first.run()  # plays that episode to its end, checkpoints there and stops
@@ -157,7 +126,7 @@ def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path, 
     assert not (tmp_path / "resumed" / "policy.pt").exists()
     with (tmp_path / "resumed" / "metrics.csv").open("a") as f:
         f.write("12,3")  # a row a hard kill cut short (env step 12 of 120...): dropped, not read as step 12
-    second = Trainer(tiny_config(average_actor_from=60, env=env), tmp_path / "resumed", resume=True, progress=False)
+    second = Trainer(tiny_config(), tmp_path / "resumed", resume=True, progress=False)
     try:
         got = flat(second.run().actor)
     finally:
@@ -166,8 +135,6 @@ def test_interrupted_and_resumed_run_ends_with_the_same_weights(tmp_path: Path, 
     rows = list(csv.DictReader((tmp_path / "resumed" / "metrics.csv").open()))
     assert [float(r["env_step"]) for r in rows] == [40, 80, 120]
     assert [step for step, _ in tensorboard_scalars(tmp_path / "resumed", "train/episode")] == [40, 80, 120]
-    provenance = json.loads((tmp_path / "resumed" / "provenance.json").read_text())
-    assert provenance["actor_average"] == {"from_env_step": 60, "updates": straight.n_averaged}
 
 
 def test_a_second_signal_stops_at_once_and_the_run_resumes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -198,33 +165,6 @@ def test_a_signal_during_the_time_limits_last_episode_still_lets_it_end(tmp_path
         trainer.close()
     assert trainer.env_step == 40 and trainer.finished  # the first signal waits for the episode's end, as ever
     assert (tmp_path / "run" / "policy.pt").exists()  # a finished (timed-out) run saves its policy
-
-
-def test_actor_average_is_the_running_mean_of_the_weights(tmp_path: Path) -> None:
-    trainer = Trainer(tiny_config(average_actor_from=0), tmp_path / "run", progress=False)
-    try:
-        live = trainer.td3.actor.mlp.flat
-        snapshots = [torch.randn_like(live) for _ in range(3)]
-        for weights in snapshots:
-            live.data.copy_(weights)
-            trainer._average_actor()
-        assert trainer.actor_average.dtype == torch.float64
-        assert torch.allclose(trainer.actor_average, torch.stack(snapshots).double().mean(0), atol=1e-12)
-        assert torch.equal(flat(trainer.policy().actor), trainer.actor_average.float())
-    finally:
-        trainer.close()
-
-
-def test_average_actor_from_outside_the_run_is_refused(tmp_path: Path) -> None:
-    with pytest.raises(ValueError, match=r"^average_actor_from: must be in"):
-        tiny_config(average_actor_from=120)
-    first = Trainer(tiny_config(total_env_steps=80, average_actor_from=40), tmp_path / "run", progress=False)
-    try:
-        first.run()
-    finally:
-        first.close()
-    with pytest.raises(ValueError, match=r"^average_actor_from: the checkpoint averaged .* from env step 40"):
-        Trainer(tiny_config(average_actor_from=None), tmp_path / "run", resume=True, progress=False)
 
 
 def test_only_one_lane_per_step_is_supported() -> None:
@@ -260,13 +200,6 @@ def test_presets_load_and_paper_preset_has_appendix_values() -> None:
     assert paper.total_env_steps == 3500 * 3000 and paper.env.episode_steps == 3000
     quick = load_config(TrainConfig, preset="quick")
     assert quick.env.background, "the quick preset trains against SUMO traffic"
-
-
-@pytest.mark.parametrize("variant", sorted(p.name for p in (ROOT / "runners/configs/variants").glob("*.toml")))
-def test_every_variant_config_loads_over_the_quick_preset_and_changes_it(variant: str) -> None:
-    quick = load_config(TrainConfig, preset="quick")
-    changed = load_config(TrainConfig, preset="quick", file=ROOT / "runners/configs/variants" / variant)
-    assert changed != quick and changed.total_env_steps == quick.total_env_steps
 
 
 def test_bad_config_gives_one_clear_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -329,7 +262,7 @@ def test_worker_processes_warm_up_randomly_and_resume_at_new_episodes(tmp_path: 
     assert [int(float(r["episode"])) for r in rows] == [0, 1, 2, 3]  # the resumed worker went on at episode 2
     with pytest.raises(ValueError, match=r"written with 1 worker\(s\); resume with --workers 1, got 0"):
         Trainer(replace(config, workers=0, total_env_steps=240), tmp_path / "run", resume=True, progress=False)
-    assert run_config(tmp_path / "run").workers == 1  # the refused resume left the run's config as it was
+    assert run_config(TrainConfig, tmp_path / "run").workers == 1  # the refused resume left the run's config as it was
 
 
 def test_a_failing_worker_process_is_one_clear_error_before_anything_is_written(tmp_path: Path) -> None:
@@ -369,7 +302,7 @@ def test_any_worker_factory_stands_in_for_the_process_workers(tmp_path: Path) ->
             weights.append(flat(trainer.run().actor))
         finally:
             trainer.close()
-        assert isinstance(trainer.workers[0], factory)
+        assert isinstance(trainer.collectors[0], factory)
     assert torch.equal(weights[0], weights[1])
 
 
@@ -377,7 +310,9 @@ def test_a_failing_simulation_in_process_checkpoints_the_steps_before_it(tmp_pat
                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
     config = tiny_config(checkpoint_every=10_000)
     trainer = Trainer(config, tmp_path / "run", progress=False)
-    step, calls = trainer.runner.core.step, []
+    (collector,) = trainer.collectors
+    assert isinstance(collector, LocalWorker)  # in-process collection is worker 0, in this process
+    step, calls = collector.runner.core.step, []
 
     def failing_step(proto: np.ndarray) -> object:
         calls.append(1)
@@ -385,14 +320,15 @@ def test_a_failing_simulation_in_process_checkpoints_the_steps_before_it(tmp_pat
             raise RuntimeError("SUMO lost a vehicle")
         return step(proto)
 
-    monkeypatch.setattr(trainer.runner.core, "step", failing_step)
+    monkeypatch.setattr(collector.runner.core, "step", failing_step)
     try:
         with pytest.raises(RuntimeError, match="SUMO lost a vehicle"):
             trainer.run()
     finally:
         trainer.close()
     ckpt = torch.load(tmp_path / "run" / RUN_CHECKPOINT, weights_only=False)
-    assert ckpt["env_step"] == 49 and ckpt["runner_episode"] == 2  # episode 1 was running: resume at the next
+    assert ckpt["env_step"] == 49 and not ckpt["at_episode_boundary"]
+    assert ckpt["workers"] == 0 and [s["episode"] for s in ckpt["worker_states"]] == [2]  # 1 was running: the next
 
 
 class _DyingWorker(ProcessWorker):
@@ -403,13 +339,12 @@ class _DyingWorker(ProcessWorker):
         super().__init__(config, seed, worker, exploration, hidden)
         self.worker, self.rounds = worker, 0
 
-    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False,
-               character_share: float = 1.0) -> None:
+    def submit(self, actor_state: dict[str, torch.Tensor], n_steps: int, random_actions: bool = False) -> None:
         self.rounds += 1
         if self.worker == 2 and self.rounds == 3:
             self._proc.kill()
             self._proc.join()
-        super().submit(actor_state, n_steps, random_actions, character_share)
+        super().submit(actor_state, n_steps, random_actions)
 
 
 def test_a_dying_worker_leaves_the_rounds_before_it_checkpointed_for_resume(tmp_path: Path,
@@ -483,7 +418,7 @@ def test_resume_uses_the_runs_own_config_and_names_every_change(tmp_path: Path,
         trainer.run()
     finally:
         trainer.close()
-    assert run_config(run) == config  # config.json reads back as the run's config
+    assert run_config(TrainConfig, run) == config  # config.json reads back as the run's config
     assert config_changes(run, config) == {}
     changed = replace(config, total_env_steps=80, env=replace(config.env, n_agents=4))
     assert config_changes(run, changed) == {"env.n_agents": (6, 4), "total_env_steps": (40, 80)}
@@ -499,18 +434,49 @@ def test_resume_uses_the_runs_own_config_and_names_every_change(tmp_path: Path,
     assert main(["train", "--out", str(run), "--resume", "--config", str(more)]) == 0
     printed = capsys.readouterr().out
     assert "resuming with changes against the run's config.json: total_env_steps 40 -> 80" in printed
-    assert run_config(run) == replace(config, total_env_steps=80) and "trained 80 env steps" in printed
+    assert run_config(TrainConfig, run) == replace(config, total_env_steps=80) and "trained 80 env steps" in printed
     # the quick preset differs from this tiny run: every difference is named before the checkpoint refuses it
     assert main(["train", "--out", str(run), "--resume", "--preset", "quick"]) == 2
     captured = capsys.readouterr()
     assert "resuming with changes" in captured.out and "env.n_agents 6 -> 12" in captured.out, captured.out
 
 
+def test_train_config_takes_the_preset_or_the_runs_own_config_then_the_options_given(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run, quick = tmp_path / "run", load_config(TrainConfig, preset="quick")
+    assert train_config(None, None, run, False, seed=None, workers=None) == quick  # None: an option not given
+    assert train_config("paper", None, run, False, seed=4, workers=None) == replace(
+        load_config(TrainConfig, preset="paper"), seed=4)
+    often = tmp_path / "often.toml"
+    often.write_text("checkpoint_every = 77\n")
+    assert train_config(None, often, run, False, workers=2) == replace(quick, checkpoint_every=77, workers=2)
+    assert not run.exists()  # nothing read or written for a new run
+    RunFolder(run, tiny_config(), False, None, None).write_config(tiny_config())  # a run's own config.json
+    # a resume without --preset takes it, --config's keys over it, the options over both, and names each change
+    got = train_config(None, often, run, True, seed=7, workers=None)
+    assert got == tiny_config(checkpoint_every=77, seed=7)
+    assert capsys.readouterr().out == ("resuming with changes against the run's config.json: checkpoint_every "
+                                       "40 -> 77, seed 3 -> 7\n")
+    assert train_config(None, None, run, True, seed=None) == tiny_config() and capsys.readouterr().out == ""
+
+
+def test_run_train_trains_once_and_then_says_how_a_finished_run_trains_on(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run, config = tmp_path / "run", tiny_config(max_wall_minutes=1e-9)  # out of time at once: one episode
+    assert run_train(config, run, progress=False) == TrainOutcome(finished=True, stop_signal=None)
+    assert "trained 40 env steps" in capsys.readouterr().out and (run / "policy.pt").exists()
+    files = {name: (run / name).read_bytes() for name in ("checkpoint.pt", "policy.pt", "provenance.json")}
+    assert run_train(config, run, resume=True, progress=False) == TrainOutcome(finished=True, stop_signal=None)
+    assert ("the run reached its time limit (max_wall_minutes = 1e-09); to train on, resume with a --config that "
+            "raises max_wall_minutes") in capsys.readouterr().out
+    assert all((run / name).read_bytes() == data for name, data in files.items())  # a finished run is left as is
+
+
 def test_the_command_line_goes_into_the_provenance(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "c0ffee")  # also without a git checkout
-    monkeypatch.setattr("character_rl.rl.train.git_tree_clean", lambda: True)
+    monkeypatch.setattr("character_rl.rl.run_folder.git_commit", lambda: "c0ffee")  # also without a git checkout
+    monkeypatch.setattr("character_rl.rl.run_folder.git_tree_clean", lambda: True)
     asked: list[str] = []  # the --config file, as if committed (a file of tmp_path is not: the next test)
-    monkeypatch.setattr("character_rl.rl.train.committed_file", lambda path: asked.append(str(path)) or True)
+    monkeypatch.setattr("character_rl.rl.run_folder.committed_file", lambda path: asked.append(str(path)) or True)
     config = tmp_path / "tiny.toml"
     config.write_text("total_env_steps = 40\nlearning_starts = 64\nbuffer_capacity = 5000\n"
                       "[env]\nn_agents = 6\nepisode_steps = 40\n[td3]\nbatch_size = 32\nhidden = [16, 16]\n")
@@ -523,6 +489,7 @@ def test_the_command_line_goes_into_the_provenance(tmp_path: Path, monkeypatch: 
     assert provenance["reproduce"].startswith("git checkout c0ffee")
     assert provenance["reproduce"].endswith(f"make install && .venv/bin/{provenance['command']}")
     assert asked == [str(config)]
+    assert (tmp_path / "run" / TRAINING_CURVE).read_bytes()[:8] == PNG  # the train command draws the run's curve
 
 
 @pytest.mark.usefixtures("clean_commit_abc")
@@ -558,19 +525,20 @@ def test_the_train_command_exits_130_on_ctrl_c_with_a_checkpoint_that_resume_fin
     config = tmp_path / "tiny.toml"
     config.write_text("total_env_steps = 120\nlearning_starts = 64\nbuffer_capacity = 5000\n"
                       "[env]\nn_agents = 6\nepisode_steps = 40\n[td3]\nbatch_size = 32\nhidden = [16, 16]\n")
-    act, sent = Trainer._act, []
+    collect, sent = Trainer._collect, []
 
-    def act_and_interrupt(self: Trainer, x: np.ndarray) -> np.ndarray:
+    def collect_and_interrupt(self: Trainer) -> Transitions:
         if self.env_step == 50 and not sent:  # a real SIGINT (Ctrl-C) in the second episode (steps 40-79)
             sent.append(self.env_step)
             os.kill(os.getpid(), signal.SIGINT)
-        return act(self, x)
+        return collect(self)
 
-    monkeypatch.setattr(Trainer, "_act", act_and_interrupt)
+    monkeypatch.setattr(Trainer, "_collect", collect_and_interrupt)
     run = tmp_path / "run"
     assert main(["train", "--config", str(config), "--out", str(run)]) == 130  # 128 + SIGINT, as the shell says
     assert sent == [50] and (run / "checkpoint.pt").exists() and not (run / "policy.pt").exists()
     assert [float(r["env_step"]) for r in csv.DictReader((run / "metrics.csv").open())] == [40, 80]
+    assert (run / TRAINING_CURVE).read_bytes()[:8] == PNG  # drawn for a stopped run too
     assert main(["train", "--out", str(run), "--resume"]) == 0
     assert [float(r["env_step"]) for r in csv.DictReader((run / "metrics.csv").open())] == [40, 80, 120]
     assert Policy.load(run / "policy.pt").act(np.zeros((1, 18), dtype=np.float32)).shape == (1, 2)
@@ -623,8 +591,8 @@ def _resumed_provenance(run: Path, config: TrainConfig) -> dict[str, object]:
 
 @pytest.fixture
 def clean_commit_abc(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr("character_rl.rl.train.git_commit", lambda: "abc")
-    monkeypatch.setattr("character_rl.rl.train.git_tree_clean", lambda: True)
+    monkeypatch.setattr("character_rl.rl.run_folder.git_commit", lambda: "abc")
+    monkeypatch.setattr("character_rl.rl.run_folder.git_tree_clean", lambda: True)
 
 
 @pytest.mark.usefixtures("clean_commit_abc")
@@ -652,6 +620,21 @@ def test_a_run_resumed_otherwise_or_from_an_old_checkpoint_says_why_it_has_no_re
         old.close()
     assert provenance["git_commit"] == UNRECORDED
     assert "did not record its code" in provenance["reproduce"]
+
+
+def test_a_checkpoint_of_the_earlier_layout_is_refused_naming_the_version_that_resumes_it(tmp_path: Path) -> None:
+    """Before collection went through a worker, an in-process checkpoint held the collector's state as
+    ``runner_episode`` and ``rng`` and had no ``workers``; its learner's config holds options removed since."""
+    run = tmp_path / "run"
+    _interrupted_run(run, f"character-rl train --out {run}")
+    ckpt = torch.load(run / RUN_CHECKPOINT, weights_only=False)
+    (state,) = ckpt.pop("worker_states")
+    del ckpt["workers"]
+    ckpt.update(runner_episode=state["episode"], rng=state["rng"], worker_states=[])
+    torch.save(ckpt, run / RUN_CHECKPOINT)
+    with pytest.raises(ValueError, match=r"^--resume: .* from before tag experiments-2026-12; resume it with that "
+                                         r"version \(git checkout experiments-2026-12\)$"):
+        read_checkpoint(run / RUN_CHECKPOINT)
 
 
 def test_a_preset_outside_a_source_checkout_says_where_presets_live(tmp_path: Path,
@@ -684,7 +667,7 @@ def test_collected_transitions_chain_and_the_time_limit_is_no_terminal() -> None
         tr = runner.run(lambda x: rng.uniform(-1, 1, (len(x), 2)), 40)
     finally:
         runner.close()
-    assert tr.obs.shape == (40 * 6, 18) and len(tr.episodes) == 1 and tr.at_episode_boundary
+    assert tr.obs.shape == (40 * 6, 18) and tr.env_steps == 40 and len(tr.episodes) == 1 and tr.at_episode_boundary
     assert tr.terminated.sum() == 0  # truncated at T, not terminated: the critic bootstraps through it (time limit)
     np.testing.assert_array_equal(tr.next_obs[:-6], tr.obs[6:])  # step t's next observation is step t+1's
 

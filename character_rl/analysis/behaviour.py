@@ -23,7 +23,8 @@ from character_rl.atomic import pyplot, save_figure
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import OBS_INDEX
 from character_rl.joblog import JobLog
-from character_rl.rl.rollout import ActFn, Recording, drive
+from character_rl.rl.policy import ActFn
+from character_rl.trajectories.drive import Recording, drive
 
 Job = tuple[dict[str, float], np.ndarray, int]
 """One run of a sweep: its labels, the character c [3] every learning agent gets, the seed."""

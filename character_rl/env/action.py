@@ -8,8 +8,12 @@ the 2W+1 integer lane actions -W..W (for W = 1: -1 = one lane right, 0 = keep, +
 from __future__ import annotations
 
 import numbers
+from collections.abc import Callable
+from typing import TypeVar, overload
 
 import numpy as np
+
+_Scalar = TypeVar("_Scalar", int, float)
 
 # Proto-actions this close (in bins) below a bin edge go to the upper bin: round-off in computing an edge
 # such as 1/3 must not flip the bin; real policy outputs are never that close by design.
@@ -21,7 +25,9 @@ def _clip(x: np.ndarray, low: float, high: float) -> np.ndarray:
     return np.minimum(np.maximum(x, low), high)
 
 
-def _like_input(proto: object, result: np.ndarray, kind: type) -> object:
+def _like_input(
+    proto: np.ndarray | float, result: np.ndarray, kind: Callable[[np.ndarray], _Scalar]
+) -> np.ndarray | _Scalar:
     """``result`` as a Python ``kind`` when ``proto`` was a scalar, else as the array."""
     if isinstance(proto, np.ndarray) or np.ndim(proto) > 0:
         return result
@@ -39,6 +45,10 @@ def lane_bin_centres(W: int = 1) -> tuple[float, ...]:
     return tuple((k + 0.5) / scale - shift for k in range(-W, W + 1))
 
 
+@overload
+def post_process(proto: np.ndarray, W: int = 1) -> np.ndarray: ...
+@overload
+def post_process(proto: float, W: int = 1) -> int: ...
 def post_process(proto: np.ndarray | float, W: int = 1) -> np.ndarray | int:
     """The post-processor g(a, W) = min(floor((2W+1)/(2W) * (a + W/(2W+1))), W) on a clipped to [-W, W].
 
@@ -61,6 +71,10 @@ def _check_bounds(a_min_mps2: float, a_max_mps2: float) -> None:
         raise ValueError(f"a_min_mps2 must be < a_max_mps2, got [{a_min_mps2}, {a_max_mps2}]")
 
 
+@overload
+def acceleration_from_proto(proto: np.ndarray, a_min_mps2: float, a_max_mps2: float) -> np.ndarray: ...
+@overload
+def acceleration_from_proto(proto: float, a_min_mps2: float, a_max_mps2: float) -> float: ...
 def acceleration_from_proto(proto: np.ndarray | float, a_min_mps2: float, a_max_mps2: float) -> np.ndarray | float:
     """Acceleration (m/s^2) from the proto-action: [-1, 1] -> [a_min, a_max] linearly, clipped to [-1, 1]."""
     _check_bounds(a_min_mps2, a_max_mps2)
@@ -68,6 +82,10 @@ def acceleration_from_proto(proto: np.ndarray | float, a_min_mps2: float, a_max_
     return _like_input(proto, a_min_mps2 + (a + 1.0) * 0.5 * (a_max_mps2 - a_min_mps2), float)
 
 
+@overload
+def proto_from_acceleration(accel_mps2: np.ndarray, a_min_mps2: float, a_max_mps2: float) -> np.ndarray: ...
+@overload
+def proto_from_acceleration(accel_mps2: float, a_min_mps2: float, a_max_mps2: float) -> float: ...
 def proto_from_acceleration(accel_mps2: np.ndarray | float, a_min_mps2: float, a_max_mps2: float) -> np.ndarray | float:
     """Inverse of :func:`acceleration_from_proto`, not clipped: accelerations outside the bounds (the safety
     layer braking harder) map outside [-1, 1]."""

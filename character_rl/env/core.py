@@ -3,21 +3,16 @@
 Per step: proto-actions -> (acceleration, lane change) -> safety layer -> SUMO -> new state -> the
 six-neighbour observations -> the reward terms. The math is that of the numpy functions in action.py,
 observation.py, safety.py and reward.py, computed by the compiled kernels of :mod:`character_rl.env.kernel`
-(one call before SUMO's step, two after it, instead of a few hundred numpy calls of ~1 us each on a few
-dozen numbers). What changes only when an agent leaves or the set of vehicles changes (the alive agents'
-ids and rows, vehicle lengths, the c and v* part of the policy inputs) is kept between steps. The
-PettingZoo and Gymnasium classes only translate to and from their dict / single-agent APIs.
-``benchmarks/env_step.py`` measures a step against raw libsumo doing the same SUMO work.
+(one call before SUMO's step, two after it). What changes only when an agent leaves or the set of vehicles
+changes (the alive agents' ids and rows, vehicle lengths, the c and v* part of the policy inputs) is kept
+between steps. The PettingZoo and Gymnasium classes only translate to and from their dict / single-agent APIs
+(``parallel_env`` builds the info dicts). ``benchmarks/env_step.py`` measures a step against raw libsumo.
 """
 
 from __future__ import annotations
 
 import math
-import warnings
-from collections.abc import Iterator, MutableMapping
 from dataclasses import dataclass, field, replace
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -26,28 +21,25 @@ from character_rl.env.layout import (
     ACTION_DIM,
     I_K,
     OBS_DIM,
-    OBS_NAMES,
     POLICY_INPUT_DIM,
-    REWARD_TERM_NAMES,
     CharacterSpace,
     policy_input,
 )
 from character_rl.env.observation import scale_observation
 from character_rl.env.reward import RewardConfig
 from character_rl.env.safety import SafetyConfig
-from character_rl.paths import default_scenario
-from character_rl.scenario.files import read_scenario
+from character_rl.scenario import load
 from character_rl.scenario.population import (
     AGENT_VTYPE,
     BACKGROUND_VTYPE,
+    RUNTIME_VTYPE_BASES,
     AgentGroup,
     BackgroundGroup,
     Population,
-    check_ring_capacity,
     place_on_ring,
 )
-from character_rl.scenario.ring import RingGeometry, route_id
-from character_rl.sim.session import RUNTIME_VTYPE_BASES, Backend, LaneTable, SumoSession
+from character_rl.scenario.ring import route_id
+from character_rl.sim.session import LaneTable, SumoSession
 
 BACKSTOP_TOLERANCE_MPS2 = 0.05  # a realised acceleration further than this from the applied one (m/s^2) = backstop
 _NOISY_COLUMNS = [i for i in range(OBS_DIM) if i != I_K]  # what sensor noise touches: all but the lane index
@@ -226,19 +218,6 @@ class StepResult:
         return self._command_flags[2]
 
 
-def read_ring_scenario(scenario: Path) -> dict[str, Any]:
-    """The ``scenario.json`` record of a scenario folder the env can drive (a ring); one ValueError otherwise."""
-    record = read_scenario(scenario)
-    if (kind := record["params"].get("kind")) != "ring":
-        raise ValueError(f"scenario: the env drives ring scenarios; {scenario} is a {kind} (generated to run in "
-                         "SUMO with its own traffic, not driven by learning agents)")
-    if "routes" not in record["files"]:  # read_scenario has checked the net
-        raise ValueError(f"scenario: {scenario}'s scenario.json names no routes file under 'files'; "
-                         "the env drives a ring from its net and its routes (make one with `character-rl scenario "
-                         "ring ...`)")
-    return record
-
-
 class RingTraffic:
     """Learning agents (``agent_0..``) and SUMO background vehicles on a ring scenario, via one SumoSession.
 
@@ -253,25 +232,16 @@ class RingTraffic:
 
     def __init__(self, config: EnvConfig, *, gui: bool = False) -> None:
         self.config = config
-        self.scenario = Path(config.scenario) if config.scenario else default_scenario()
-        files = read_ring_scenario(self.scenario)["files"]
-        self.geometry = RingGeometry.from_net(self.scenario / files["net"])
-        if not self.geometry.has_speed_limit(config.v_max_mps):
-            raise ValueError(f"v_max_mps: must be the speed limit of the scenario {self.scenario} "
-                             f"({self.geometry.speed_limit_mps:g} m/s; it scales the speed inputs and bounds the "
-                             f"agents), got {config.v_max_mps:g}; or build a ring with --speed-limit "
-                             f"{config.v_max_mps:g}")
+        self.scenario = load(config.scenario)
+        self.scenario.check(config)
+        self.geometry = self.scenario.geometry
         self.n_lanes = self.geometry.n_lanes
         sensing = config.sensing_range_m
         self.sensing_range_m = float(self.geometry.length_m if sensing is None else sensing)
         self.population = config.population()
-        check_ring_capacity(self.population, self.geometry.length_m, self.n_lanes)
         self.agent_ids = [f"agent_{i}" for i in range(config.n_agents)]
-        self.sim = SumoSession(self.scenario / files["net"], [self.scenario / files["routes"]],
-                               seed=config.seed, step_length_s=config.step_length_s, gui=gui,
-                               backend="traci" if gui else config.backend)
-        # libsumo: read by direct queries (cheaper than subscriptions); TraCI: by subscription (one round trip)
-        self._poll = self.sim.backend is Backend.LIBSUMO
+        self.sim = SumoSession(self.scenario.net, self.scenario.route_files, seed=config.seed,
+                               step_length_s=config.step_length_s, gui=gui, backend="traci" if gui else config.backend)
         self.characters = np.zeros((config.n_agents, 3))
         self._perception_rng = np.random.default_rng(config.seed)  # re-seeded by every reset
         self.v_target = np.full(config.n_agents, config.v_target_mps)
@@ -317,15 +287,14 @@ class RingTraffic:
         self.characters, self.v_target = characters, v_target
         self.sim.tune_vtype(self.population.agent_vtype)  # SUMO's backstop follows the safety layer's own rule
         for vtype in self.population.vtypes():
-            self.sim.define_vtype(vtype)
+            self.sim.define_vtype(vtype, RUNTIME_VTYPE_BASES[vtype.car_follow_model])
         rng = np.random.default_rng(seed)
         placement = place_on_ring(self.population, self.geometry.length_m, self.n_lanes, rng)
-        for vid, vtype, lane, pos in zip(placement.vehicle_ids, placement.type_ids, placement.lane,
-                                         placement.position_m, strict=True):
+        for vid, type_id, lane, pos in zip(placement.vehicle_ids, placement.type_ids, placement.lane,
+                                           placement.position_m, strict=True):
             edge, lane_pos = self.geometry.locate(float(pos))
-            self.sim.add_vehicle(vid, route_id(edge), vtype, int(lane), lane_pos, self.config.initial_speed_mps,
-                                 subscribe=not self._poll)
-            if vtype == AGENT_VTYPE.id:
+            self.sim.add_vehicle(vid, route_id(edge), type_id, int(lane), lane_pos, self.config.initial_speed_mps)
+            if type_id == AGENT_VTYPE.id:
                 self.sim.control(vid, backstop=self.config.safety.enabled)
         self.sim.step()
         self.alive[:] = True
@@ -342,7 +311,7 @@ class RingTraffic:
 
     def _observe(self) -> bool:
         """Read every vehicle and compute all observations; True when the set of vehicles changed."""
-        state = self.sim.poll_vehicles() if self._poll else self.sim.read_vehicles()
+        state = self.sim.vehicles()
         changed = state.ids != self._vehicle_ids
         if changed:
             self._vehicle_ids, self._index = state.ids, state.index
@@ -358,7 +327,8 @@ class RingTraffic:
         """Ring offset (m) and lane index of every lane code (code 0, no lane, has no position: NaN)."""
         off_ring = sorted(set(lanes.edge[1:]) - set(self.geometry.edge_offset_m))
         if off_ring:
-            raise RuntimeError(f"vehicles on edge(s) {off_ring}, which are not part of the ring of {self.scenario}")
+            raise RuntimeError(f"vehicles on edge(s) {off_ring}, which are not part of the ring of "
+                               f"{self.scenario.path}")
         self._code_offset_m = np.array([np.nan] + [self.geometry.edge_offset_m[e] for e in lanes.edge[1:]])
         self._code_lane = np.array(lanes.index, dtype=np.int64)
 
@@ -466,83 +436,3 @@ class RingTraffic:
 
     def close(self) -> None:
         self.sim.close()
-
-
-def obs_info(obs_phys_row: np.ndarray) -> dict[str, float]:
-    """The 14 physical observation values of one agent keyed by the SPEC's names (m, m/s; k as lane index)."""
-    return dict(zip(OBS_NAMES, obs_phys_row.tolist(), strict=True))
-
-
-def step_info(result: StepResult, i: int) -> dict[str, Any]:
-    """The ``info`` dict of agent row ``i`` after a step."""
-    info: dict[str, Any] = {
-        "obs_physical": obs_info(result.obs_phys[i]),
-        "accel_commanded": float(result.accel_commanded[i]),
-        "accel_applied": float(result.accel_applied[i]),
-        "accel_realised": float(result.accel_realised[i]),
-        "lane_change": {
-            "requested": int(result.lane_requested[i]),
-            "executed": int(result.lane_executed[i]),
-            "refused": bool(result.lane_refused[i]),
-        },
-        "safety_interventions": {
-            "accel_capped": bool(result.accel_capped[i]),
-            "lane_refused": bool(result.lane_refused[i]),  # an unsafe gap, or no lane that way
-            "backstop_accel": bool(result.backstop_accel[i]),
-            "backstop_lane": bool(result.backstop_lane[i]),
-        },
-        "reward_terms": dict(zip(REWARD_TERM_NAMES, result.terms[i].tolist(), strict=True)),
-        "crashed": bool(result.crashed[i]),
-    }
-    if result.clipped[i]:
-        info["warning"] = "action outside [-1, 1] was clipped"
-    return info
-
-
-class StepInfo(MutableMapping[str, Any]):
-    """One agent's ``info`` after a step (the dict of :func:`step_info`), built on first use.
-
-    Building 21 nested info dicts costs more than a SUMO step, and most training loops never read them, so
-    each agent gets this stand-in: it reads, writes, iterates and compares as that dict; ``dict(info)`` is
-    a plain dict, and pickling or copying it gives one.
-    """
-
-    __slots__ = ("_data", "_result", "_row")
-
-    def __init__(self, result: StepResult, row: int) -> None:
-        self._result = result
-        self._row = row
-        self._data: dict[str, Any] | None = None
-
-    def _dict(self) -> dict[str, Any]:
-        if self._data is None:
-            self._data = step_info(self._result, self._row)
-        return self._data
-
-    def __getitem__(self, key: str) -> Any:
-        return self._dict()[key]
-
-    def __setitem__(self, key: str, value: Any) -> None:
-        self._dict()[key] = value
-
-    def __delitem__(self, key: str) -> None:
-        del self._dict()[key]
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._dict())
-
-    def __len__(self) -> int:
-        return len(self._dict())
-
-    def __repr__(self) -> str:
-        return repr(self._dict())
-
-    def __reduce__(self) -> tuple[type, tuple[dict[str, Any]]]:
-        return dict, (self._dict(),)
-
-
-def step_infos(result: StepResult, agents: list[str]) -> dict[str, StepInfo]:
-    """Every agent's ``info`` after a step (``agents`` in the rows' order); warns when an action was clipped."""
-    if result.n_clipped:
-        warnings.warn("action outside [-1, 1] was clipped to the action space", stacklevel=3)
-    return {agent: StepInfo(result, i) for i, agent in enumerate(agents)}

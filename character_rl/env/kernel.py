@@ -1,32 +1,13 @@
-"""Compiled twins of the per-step math of :class:`~character_rl.env.core.RingTraffic` (numba).
+"""Compiled twins (numba) of the per-step math of :class:`~character_rl.env.core.RingTraffic`.
 
-The numpy functions of :mod:`~character_rl.env.observation`, :mod:`~character_rl.env.safety`,
-:mod:`~character_rl.env.reward` and :mod:`~character_rl.env.action` are the documented reference. On a
-ring of a few dozen vehicles each of their numpy calls costs its fixed ~1 us whatever the size, and one
-step makes a few hundred of them; these kernels do the same math in plain loops, one call per phase:
-
-* :func:`ring_observations` -- every vehicle's physical observation [N, 14] (:func:`lane_observations`:
-  the same from SUMO's lane codes and lane positions);
-* :func:`command` -- proto-actions -> commanded acceleration and lane change -> safety layer -> the speed
-  sent to SUMO;
-* :func:`outcome` -- what the step did: realised acceleration, executed lane change, SUMO's backstops,
-  the reward terms and rewards, the scaled observations.
-
-Each is a thin Python function that allocates the output arrays and passes them to its compiled
-``_..._into`` twin: numba hands an array it returns back to Python at ~0.5 us each, one passed in at
-~0.1 us. For the same reason :func:`command` and :func:`outcome` pack their results into one array per
-dtype, one row or column per quantity, which the caller slices into views.
-
-They perform the same floating-point operations in the same order as the reference, so their results
-are bit-identical to it, except the character-weighted reward sum (equal within 1e-12; numpy's einsum
-may sum in another order). ``tests/test_kernel.py`` checks this on random rings and on SUMO traffic.
-
-Compiled once per machine (``cache=True``, into ``__pycache__`` beside this file, or numba's user cache
-when that is read-only): the first call after an install or an edit of this file compiles for ~5 s, later
-processes load the cached machine code in ~0.3 s.
-
-The configuration reaches the kernels as one float vector, built by :func:`pack_constants`, whose slots
-are the module constants below.
+The numpy functions of :mod:`~character_rl.env.observation`, ``safety``, ``reward`` and ``action`` are the
+documented reference; on a few dozen vehicles each numpy call costs its fixed overhead, so these kernels do
+the same math in plain loops, one call per phase: :func:`ring_observations` / :func:`lane_observations`,
+:func:`command` (proto-actions -> safety layer -> the speed sent to SUMO) and :func:`outcome` (what the step
+did, rewards, scaled observations). Each thin wrapper allocates its outputs and passes them to the compiled
+``_..._into`` twin. Same operations in the same order, so bit-identical to the reference (the weighted reward
+sum within 1e-12); ``tests/test_kernel.py`` checks it. Compiled once per machine (``cache=True``); the
+configuration arrives as one float vector (:func:`pack_constants`).
 """
 
 from __future__ import annotations

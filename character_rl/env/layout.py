@@ -1,25 +1,10 @@
 """The fixed layouts every layer shares: the 14-number observation, the 18-number policy input, C.
 
-Observation (SPEC §3, appendix G.2), index by index::
-
-    0  v      own speed                       m/s      scaled by v_max
-    1  dv_lL  leader, left lane:  v_x - v     m/s      scaled by v_max
-    2  dv_lS  leader, same lane
-    3  dv_lR  leader, right lane
-    4  dv_fL  follower, left lane
-    5  dv_fS  follower, same lane
-    6  dv_fR  follower, right lane
-    7  dp_lL  bumper-to-bumper gap to the left-lane leader   m, >= 0   scaled by the sensing range
-    8  dp_lS
-    9  dp_lR
-    10 dp_fL
-    11 dp_fS
-    12 dp_fR
-    13 k      lane index (0 = rightmost/outermost)            scaled to [-1, 1]
-
-Policy input: ``[o (14, scaled), c scaled to [-1, 1] (3), v*/v_max (1)]`` = 18 numbers.
-Action: ``[acceleration proto-action, lane proto-action]``, both in [-1, 1].
-Reward terms, stored in that order everywhere: ``(R1, R2, R3, r_fail)``.
+Observation (SPEC §3, appendix G.2): own speed, the relative speeds ``v_x - v`` of the leaders and followers
+in the left, same and right lanes, the six bumper-to-bumper gaps in the same order, then the lane index
+(0 = rightmost); :data:`OBS_NAMES` names them, ``docs/math.md`` tabulates units and scales. Policy input:
+``[o (14, scaled), c scaled to [-1, 1] (3), v*/v_max (1)]``. Action: ``[acceleration, lane]`` proto-actions in
+[-1, 1]. Reward terms, in this order everywhere: ``(R1, R2, R3, r_fail)``.
 """
 
 from __future__ import annotations

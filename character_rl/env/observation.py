@@ -1,29 +1,11 @@
 """The 14-number observation of every vehicle on a closed multi-lane ring (SPEC §3, appendix G.2).
 
-Layout and index names come from :mod:`character_rl.env.layout`. :func:`ring_observations` returns the
-observation in physical units (m/s, metres, lane index); :func:`scale_observation` maps it to the [-1, 1]
-numbers the policy sees and :func:`unscale_observation` maps those back.
-
-Geometry: every lane of the ring has the same length ``L``, so an arc position is comparable across lanes.
-Positions are FRONT bumpers and are taken modulo ``L``. For the ego and each of its three lanes
-(left = lane + 1, same, right = lane - 1):
-
-* leader: the other vehicle of that lane with the smallest forward distance ``d = (p_x - p_ego) mod L``;
-  a vehicle exactly alongside (``d = 0``) is a leader. Gap ``= max(d - length_x, 0)``.
-* follower: the other vehicle of that lane with the smallest backward distance ``b = (p_ego - p_x) mod L``
-  among those with ``b > 0``. Gap ``= max(b - length_ego, 0)``.
-* ``dv_x = v_x - v_ego``. One vehicle alone in a lane is both leader and follower (it is a ring).
-
-Missing neighbours and missing lanes:
-
-* no vehicle in an existing lane, or its gap beyond the sensing range: gap = sensing range, dv = 0
-  (open road ahead / behind);
-* a lane that does not exist (left of the innermost lane, right of lane 0): gap = 0, dv = 0 (a wall,
-  which makes a lane change there look as bad as it is).
-
-``RingTraffic`` computes the observations with the compiled twins of :func:`ring_neighbours` and
-:func:`scale_observation` in :mod:`character_rl.env.kernel`; ``tests/test_kernel.py`` checks they agree
-bit for bit, so a change to the math here needs the same change there.
+:func:`ring_observations` gives it in physical units (m/s, m, lane index), :func:`scale_observation` maps it to
+the policy's [-1, 1] and :func:`unscale_observation` back. In each of its three lanes a vehicle's leader is the
+nearest vehicle ahead (alongside counts as ahead) and its follower the nearest behind, positions modulo the
+ring's length; nobody within the sensing range is open road (gap = range, dv = 0) and a missing lane is a wall
+(gap 0, dv 0). ``RingTraffic`` runs the compiled twins in :mod:`character_rl.env.kernel`, held bit-identical
+to these by ``tests/test_kernel.py``. The rules in full: ``docs/math.md``.
 """
 
 from __future__ import annotations

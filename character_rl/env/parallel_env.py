@@ -9,7 +9,7 @@ or are drawn from C with the reset seed.
 from __future__ import annotations
 
 import warnings
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping, MutableMapping
 from dataclasses import replace
 from typing import Any
 
@@ -17,10 +17,90 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from character_rl.env.core import EnvConfig, RingTraffic, obs_info, step_infos
-from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM
+from character_rl.env.core import EnvConfig, RingTraffic, StepResult
+from character_rl.env.layout import ACTION_DIM, OBS_NAMES, POLICY_INPUT_DIM, REWARD_TERM_NAMES
 
 AgentID = str
+
+
+def obs_info(obs_phys_row: np.ndarray) -> dict[str, float]:
+    """The 14 physical observation values of one agent keyed by the SPEC's names (m, m/s; k as lane index)."""
+    return dict(zip(OBS_NAMES, obs_phys_row.tolist(), strict=True))
+
+
+def step_info(result: StepResult, i: int) -> dict[str, Any]:
+    """The ``info`` dict of agent row ``i`` after a step."""
+    info: dict[str, Any] = {
+        "obs_physical": obs_info(result.obs_phys[i]),
+        "accel_commanded": float(result.accel_commanded[i]),
+        "accel_applied": float(result.accel_applied[i]),
+        "accel_realised": float(result.accel_realised[i]),
+        "lane_change": {
+            "requested": int(result.lane_requested[i]),
+            "executed": int(result.lane_executed[i]),
+            "refused": bool(result.lane_refused[i]),
+        },
+        "safety_interventions": {
+            "accel_capped": bool(result.accel_capped[i]),
+            "lane_refused": bool(result.lane_refused[i]),  # an unsafe gap, or no lane that way
+            "backstop_accel": bool(result.backstop_accel[i]),
+            "backstop_lane": bool(result.backstop_lane[i]),
+        },
+        "reward_terms": dict(zip(REWARD_TERM_NAMES, result.terms[i].tolist(), strict=True)),
+        "crashed": bool(result.crashed[i]),
+    }
+    if result.clipped[i]:
+        info["warning"] = "action outside [-1, 1] was clipped"
+    return info
+
+
+class StepInfo(MutableMapping[str, Any]):
+    """One agent's ``info`` after a step (the dict of :func:`step_info`), built on first use.
+
+    Building 21 nested info dicts costs more than a SUMO step, and most training loops never read them, so
+    each agent gets this stand-in: it reads, writes, iterates and compares as that dict; ``dict(info)`` is
+    a plain dict, and pickling or copying it gives one.
+    """
+
+    __slots__ = ("_data", "_result", "_row")
+
+    def __init__(self, result: StepResult, row: int) -> None:
+        self._result = result
+        self._row = row
+        self._data: dict[str, Any] | None = None
+
+    def _dict(self) -> dict[str, Any]:
+        if self._data is None:
+            self._data = step_info(self._result, self._row)
+        return self._data
+
+    def __getitem__(self, key: str) -> Any:
+        return self._dict()[key]
+
+    def __setitem__(self, key: str, value: Any) -> None:
+        self._dict()[key] = value
+
+    def __delitem__(self, key: str) -> None:
+        del self._dict()[key]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._dict())
+
+    def __len__(self) -> int:
+        return len(self._dict())
+
+    def __repr__(self) -> str:
+        return repr(self._dict())
+
+    def __reduce__(self) -> tuple[type, tuple[dict[str, Any]]]:
+        return dict, (self._dict(),)
+
+
+def step_infos(result: StepResult, agents: list[str]) -> dict[str, StepInfo]:
+    """Every agent's ``info`` after a step (``agents`` in the rows' order); warns when an action was clipped."""
+    if result.n_clipped:
+        warnings.warn("action outside [-1, 1] was clipped to the action space", stacklevel=3)
+    return {agent: StepInfo(result, i) for i, agent in enumerate(agents)}
 
 
 def _parse_per_agent(options: Mapping[str, Any], key: str, agents: list[str], width: int) -> dict[str, np.ndarray]:

@@ -1,36 +1,12 @@
-"""The safety layer ("ADAS", SPEC §6) as a pure function of the physical observation.
+"""The safety layer ("ADAS", SPEC §6) as a pure function of the physical observation [n, 14].
 
 The env applies it to every commanded action; the character estimator reuses it as its model of what an
-observer sees. All inputs are physical observations [n, 14] (layout in :mod:`character_rl.env.layout`).
-
-Acceleration cap — SUMO's Krauss safe speed behind the leader::
-
-    g      = max(dp_l - min_gap, 0)                      net gap, m
-    v_l    = max(v + dv_l, 0)                            leader speed, m/s
-    v_safe = -tau*b + sqrt((tau*b)^2 + v_l^2 + 2*b*g)    m/s
-    cap    = max((v_safe - v) / dt, -emergency_decel)
-
-so the speed after one step stays at or below v_safe unless that would take braking harder than the
-emergency deceleration, which the layer never asks for (as v_safe >= 0, nor for a negative speed). No leader
-(gap at the sensing range, when that is given) gives ``cap = +inf``. In a step that executes a lane change
-the cap is the lower of the caps behind the same-lane leader and behind the target lane's leader.
-
-Lane change into the lane ``k + direction`` (+1 = left, -1 = right) is feasible when that lane exists and::
-
-    dp_l >= lead_gap_min   + secure_gap(v,   v_l)    (the ego behind the target lane's leader)
-    dp_f >= follow_gap_min + secure_gap(v_f, v)      (the target lane's follower behind the ego)
-
-with the Krauss secure gap ``secure_gap(v_back, v_front) = max(0, h*v_back + (v_back^2 - v_front^2)/(2b))``
-(``h = lane_change_headway_s``; with h = tau and the minimum gaps = min_gap this is exactly the Krauss
-condition v_back <= v_safe): with both gaps secure, neither the ego nor its new follower has to brake
-because of the change. ``v_f = v + dv_f``, ``v_l = v + dv_l``: a follower closing in (``dv_f > 0``)
-needs a larger gap. Refused lane changes earn r_fail (see :mod:`character_rl.env.reward`).
-
-With ``enabled=False`` there is no cap and every lane change into an existing lane is executed; a lane
-change into a missing lane is still refused (nobody drives off the road).
-
-``RingTraffic.step`` applies the layer through the compiled twin in :mod:`character_rl.env.kernel`;
-``tests/test_kernel.py`` checks the two agree, so a change to the math here needs the same change there.
+observer sees. The acceleration is capped at SUMO's Krauss safe speed behind the leader (behind both leaders in
+a step that changes lanes), never below the emergency deceleration; a lane change is feasible when the target
+lane exists and both the gap to its leader and its follower's gap are at least a minimum plus the Krauss
+secure gap, so nobody has to brake for it. Refused changes earn r_fail. With ``enabled=False`` there is no cap
+and only missing lanes are refused. The formulas: ``docs/math.md``; the compiled twin in
+:mod:`character_rl.env.kernel` is held equal to this by ``tests/test_kernel.py``.
 """
 
 from __future__ import annotations
@@ -122,7 +98,7 @@ def _as_obs(obs_phys: np.ndarray) -> np.ndarray:
     return obs
 
 
-def _as_direction(values: np.ndarray, n: int, name: str) -> np.ndarray:
+def _as_direction(values: np.ndarray | int, n: int, name: str) -> np.ndarray:
     d = np.asarray(values)
     if d.shape != (n,):
         d = np.broadcast_to(d, (n,))
@@ -227,7 +203,7 @@ def _feasible(obs: np.ndarray, d: np.ndarray, n_lanes: int, target_lane: np.ndar
 
 def lane_change_feasible(
     obs_phys: np.ndarray,
-    direction: np.ndarray,
+    direction: np.ndarray | int,
     n_lanes: int,
     config: SafetyConfig,
     *,

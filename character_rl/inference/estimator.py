@@ -1,56 +1,12 @@
 """Batched maximum-likelihood estimate of every target vehicle's character (SPEC §8, Algorithm 2).
 
-All targets and all restarts are optimised together: the free variable is ``u`` [restarts, V, 3], the
-character in the network's scaled coordinates ([-1, 1] per component, ``c = CharacterSpace.unscale(u)``),
-kept inside C by clamping after each Adam step. The actor is frozen. Every (restart, vehicle) row has its
-own step size (a per-row multiplier on Adam's step): when the row's best NLL per sample has improved by less
-than ``tol`` for ``patience`` iterations in a row (an NLL that oscillates, as the piecewise-constant lane
-term makes it, is no progress), the row goes back to its best iterate and its step size shrinks by
-``lr_decay``; once it is below ``lr_final`` the row is converged and frozen. The run stops when every row
-is, or after ``iterations``. Each vehicle keeps the restart with the lowest NLL seen.
-
-Standard errors come from the curvature of the continuous (Gaussian/censored) part of the NLL in c at the
-estimate: ``se_k = sqrt((H^-1)_kk)``. The discrete part is a piecewise-linear penalty, not a density, and
-carries no curvature information. Directions in which H is flat or not positive (a ridge) give ``se = inf``
-for every component they involve and ``hessian_ok = False``; a non-finite H gives NaN. An estimate on the
-boundary of C gets the curvature's se like any other (the likelihood's width there; the estimate itself
-cannot leave C). Where the states are the smoother's estimates (``samples.obs_std``), their errors are
-added by the delta method, ``se_k = sqrt((H^-1 + H^-1 S H^-1)_kk)`` (:func:`state_error_covariance`).
-
-Defaults were measured on the synthetic setup of ``tests/test_estimator.py`` (``synthetic_trajectories``:
-iid observations driven through the real safety layer, which caps about 20 % of the accelerations) with a
-random 18-64-64-2 ReLU/tanh actor, 21 vehicles x 500 noise-free samples, 3 seeds, accuracy as in SPEC §8;
-"rugged" amplifies the actor's c inputs 12x instead of 4x:
-
-=====================================================  ==============  ==============
-setting                                                smooth          rugged
-=====================================================  ==============  ==============
-paper: lr 1e-3, 200 iterations, 1 start                69.0-71.6 %     67.0-70.0 %
-[code]: lr 1e-2, 2000 iterations, 1 start              99.4-99.6 %     97.9-99.8 %
-defaults but 1 restart                                 98.9-99.6 %     95.4-99.7 %
-defaults (4 restarts), ~120-150 iterations             99.5-99.6 %     99.8 %
-defaults with tol 1e-6, patience 50 (~290 iterations)  99.5-99.6 %     99.8 %
-defaults with sigma 0.1                                99.9 %          99.97 %
-=====================================================  ==============  ==============
-
-That table was measured with uniform random starts and sigma 0.4 (the authors' code). The default sigma is now 0.3,
-chosen later on the trained policy with scene-pooled states (``character-rl accuracy --smooth``, 72 agents per
-level): 99.46 -> 99.54 % at noise 0.01 and 98.20 -> 98.27 % at 0.05 on the reported episodes, better at every level
-with the same calibration, and on 72 fresh agents (``--seed 1``) 99.06 -> 99.25 % and 97.62 -> 97.80 %. The grid
-starts (``start_grid = 4``: the restarts begin at the best of 64 cell centres) were chosen later on the trained
-policy (``character-rl accuracy``): noise-free, 120 agents, 96.3 -> 99.0 %; smoothed at noise 0.01, 72 agents, 93.4
--> 95.7 % (grid 0 against 4). There the random starts' errors were starts ending on a shelf of the likelihood (the
-NLL at the truth was lower).
-
-The error left at those settings is the bias of sigma = 0.4 on noise-free data (censored samples pull the
-mean up against a broad density; the NLL at the estimate is below the NLL at the truth), not the optimiser.
-With Gaussian noise of std 0.2 / 0.4 on the observed accelerations: 93.6-96.2 % / 86.9-92.5 %, and the truth
-fell within +-2 se for 100 % / 94-100 % of the components (calibrated when sigma matches the noise,
-conservative when it exceeds it). Time, with the toolkit's actor (:mod:`~character_rl.inference.fast_nll`): about
-0.26-0.29 us per Adam step and (restart x vehicle x sample) on the 2 cores here; 21 vehicles x 3000 samples take
-3.7 s for 200 steps of 1 restart and 13.1 s with the defaults on 2026-12-12 (``benchmarks/inference.py``; 12.3 s
-and 32.6 s on 2026-12-16's ~3x slower machine). Other actor modules
-go through autograd, about 10x slower.
+All targets and all restarts are optimised together by Adam on ``u`` [restarts, V, 3], the character in the
+network's scaled coordinates, clamped into C after each step; the actor is frozen. Each (restart, vehicle) row
+has its own step size, shrunk when its NLL stops improving, and is frozen once converged; each vehicle keeps its
+best restart. Standard errors come from the curvature of the continuous part of the NLL at the estimate (plus
+the smoothed states' errors by the delta method, when the table carries them); a flat or non-positive
+curvature gives ``se = inf``. The toolkit's own actor runs through :mod:`~character_rl.inference.fast_nll`, any
+other actor module through autograd. The whole method: ``docs/inference.md``.
 """
 
 from __future__ import annotations
@@ -84,7 +40,8 @@ from character_rl.env.layout import (
 from character_rl.env.safety import acceleration_cap, lane_change_feasible
 from character_rl.inference.fast_nll import ActorNLL
 from character_rl.inference.likelihood import InferenceSamples, negative_log_likelihood, unscale_character
-from character_rl.inference.schema import (
+from character_rl.rl.networks import Actor
+from character_rl.trajectories.schema import (
     CHARACTER_COLUMNS,
     OBS_PHYS_COLUMNS,
     OBS_SCALED_COLUMNS,
@@ -93,7 +50,6 @@ from character_rl.inference.schema import (
     STATE_STD_COLUMNS,
     TrajectoryMeta,
 )
-from character_rl.rl.networks import Actor
 
 Smoother = Callable[[pd.DataFrame, TrajectoryMeta], pd.DataFrame]
 """Hook for noisy observations (SPEC §8, errors in variables): a function returning the trajectory table
@@ -113,24 +69,14 @@ MAX_START_GRID = 10
 
 @dataclass(frozen=True)
 class EstimatorConfig:
-    """Knobs of the estimate. ``lr`` is in scaled character units (C maps to [-1, 1] per component).
+    """Knobs of the estimate; ``lr`` in scaled character units, ``sigma`` and ``cap_tol`` in scaled acceleration units.
 
-    Each restart of each vehicle starts with step size ``lr``, multiplied by ``lr_decay`` after every
-    ``patience`` iterations without an improvement of the NLL per sample larger than ``tol``; it has
-    converged when its step size falls below ``lr_final``. ``iterations`` caps the Adam steps.
-    ``window``: use the last N samples of each vehicle, and a vehicle with fewer is an error (``--window``);
-    None (the default): the last :data:`PAPER_WINDOW` (the paper's N = 3000), all of a shorter trajectory.
-    Fewer than ``min_samples`` is an error either way. ``sigma`` and ``cap_tol`` are in scaled acceleration
-    units. ``tol`` is the change of the NLL per sample that counts as no improvement. ``start_grid``: the
-    restarts start from the best points (lowest NLL) of a grid of that many points per component over C (cell
-    centres); 0 for uniform random starts. ``cap_margin_std``: for trajectories whose states carry a std
-    (``sd_*`` columns, from the smoother), the cap may be taken as uncertain: an observation at or above the
-    cap computed with the leaders' gaps and relative speeds that many std lower may have been capped or not
-    (:mod:`~character_rl.inference.likelihood`); 0 takes the cap as exact. 0 is the measured best for
-    scene-pooled states (the cap pins the gaps it held), :data:`PER_VEHICLE_CAP_MARGIN_STD` for the
-    per-vehicle smoother's (``--smooth vehicle`` sets it).
-
-    Defaults chosen by measurement: see the module docstring.
+    A row's step size starts at ``lr`` and is multiplied by ``lr_decay`` after ``patience`` iterations without an
+    improvement of the NLL per sample above ``tol``; the row has converged below ``lr_final``; ``iterations`` caps
+    the steps. ``window``: the last N samples per vehicle (None: the paper's 3000, or all of a shorter trajectory);
+    fewer than ``min_samples`` is an error. ``start_grid``: restarts begin at the best cell centres of a grid over C
+    (0: uniform random starts). ``cap_margin_std``: with smoothed states, how many std below the computed safety cap
+    an observation may have been capped (0: the cap is exact). Each option in full: ``docs/inference.md``.
     """
 
     lr: float = 0.05
@@ -365,7 +311,11 @@ def _curvatures(
         hessian, mixed = h_u * du_dc[:, None] * du_dc[None, :], None if mixed_u is None else mixed_u * du_dc
     else:
         hessian, mixed = _autograd_curvatures(actor, c_hat, samples, space, config)
-    state = None if mixed is None else state_error_covariance(mixed, samples.obs_std, samples.obs_segment)
+    state = None
+    if mixed is not None:  # only for estimated states, which carry both obs_std and obs_segment
+        obs_std, obs_segment = samples.obs_std, samples.obs_segment
+        assert obs_std is not None and obs_segment is not None
+        state = state_error_covariance(mixed, obs_std, obs_segment)
     return hessian.numpy(), state
 
 
@@ -429,7 +379,7 @@ def standard_errors(hessians: np.ndarray, state_covariance: np.ndarray | None = 
     component with a share in it gets ``inf``. A non-finite Hessian gives NaN. ``ok`` is False in both cases.
     """
     h = np.asarray(hessians, dtype=np.float64)
-    finite = np.isfinite(h).all(axis=(1, 2))
+    finite = np.asarray(np.isfinite(h).all(axis=(1, 2)), dtype=np.bool_)  # [V]
     h = np.where(finite[:, None, None], 0.5 * (h + np.swapaxes(h, 1, 2)), np.eye(3))
     eigenvalues, vectors = np.linalg.eigh(h)
     scale = np.maximum(np.abs(eigenvalues).max(axis=1, keepdims=True), np.finfo(np.float64).tiny)

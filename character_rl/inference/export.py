@@ -17,7 +17,7 @@ import pandas as pd
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimateResult
 from character_rl.inference.likelihood import poor_fit_nll
-from character_rl.inference.schema import CHARACTER_COLUMNS
+from character_rl.trajectories.schema import CHARACTER_COLUMNS
 
 ESTIMATE_COLUMNS: tuple[str, ...] = (
     "vehicle_id",

@@ -1,31 +1,12 @@
-"""The NLL of :mod:`~character_rl.inference.likelihood` and its gradient in c, for the toolkit's own actor,
-without autograd through the network: the estimator's inner loop.
+"""The NLL of :mod:`~character_rl.inference.likelihood` and its gradient in c for the toolkit's own actor, without
+autograd through the network: the estimator's inner loop.
 
-The estimate evaluates one frozen ReLU MLP on every (restart, vehicle, sample) row hundreds of times, with
-only the three character inputs changing. So:
-
-* the first layer's response to the parts of the input that never change (the observation, v*, the
-  bias) is computed once, ``P = W_obs o + W_v v* + b`` [V, N, H]; an iteration adds ``W_c u`` per
-  (restart, vehicle) row, ``u`` the character in the network's scaled coordinates;
-* the hidden layers' matrix products stay with torch (MKL): every width 64 is a multiple of the vector
-  width, so no column of ones carries a bias (a 65th column cost 15-30 % more per product); the rows are
-  split evenly over torch's threads as one batched product, which runs each part on its own thread
-  (MKL's own threading of one tall product [63 k, 64] x [64, 64] kept about 1.2 of 2 cores busy: 7.0 ->
-  5.9 ms, ``_product``);
-* everything between the products runs in compiled loops (numba, in parallel over blocks of samples),
-  each reading and writing its [rows x samples, H] arrays once: the first layer's ``relu(P + W_c u)``;
-  the *head* -- the last hidden layer's bias and ReLU, the output layer, tanh, the per-sample NLL of
-  :func:`~character_rl.inference.likelihood.continuous_nll` and
-  :func:`~character_rl.inference.likelihood.discrete_nll` (censoring, uncertain caps and lane consistency:
-  the samples are classified once by the same :func:`censoring` and :func:`ambiguous`) and its
-  derivative back to the last hidden pre-activation; and the ReLU-masked sum over samples of the first
-  layer's gradient. The torch ops they replace made a pass over memory each (measured 37 -> 20-22 ms per
-  call at 21 x 3000 rows, ``docs/results.md``);
-* only the rows still optimising are evaluated, in chunks that bound the buffers' memory.
-
-The network runs in float32, the per-sample NLL in float64. ``tests/test_fast_nll.py`` checks values and
-gradients against autograd through :func:`~character_rl.inference.likelihood.negative_log_likelihood`.
-Compiled once per machine (``cache=True``, like :mod:`character_rl.env.kernel`).
+Only the three character inputs change between iterations, so the first layer's response to the rest is
+computed once; the hidden products stay with torch (MKL), split over its threads; everything between them (the
+first layer's ReLU, the head with the per-sample NLL and its derivative, the masked gradient sums) runs in
+compiled numba loops that pass over memory once. Only the rows still optimising are evaluated, in chunks that
+bound memory. float32 network, float64 NLL; ``tests/test_fast_nll.py`` holds it to autograd. Details:
+``docs/inference.md``.
 """
 
 from __future__ import annotations
@@ -114,8 +95,8 @@ def _masked_sum(g: np.ndarray, act: np.ndarray, n: int, out: np.ndarray) -> None
 
 
 @njit(cache=True, fastmath=_FAST)
-def _sample_nll(kind: int, mu: float, lane: float, a: float, lower: float, upper: float, bound: float,
-                lane_observed: float, right_ok: bool, left_ok: bool, sigma: float, log_norm: float
+def _sample_nll(kind: int, mu: float | np.float32, lane: float | np.float32, a: float, lower: float, upper: float,
+                bound: float, lane_observed: float, right_ok: bool, left_ok: bool, sigma: float, log_norm: float
                 ) -> tuple[float, float, float]:
     """(NLL, d/d mu, d/d lane) of one sample given the proto-actions (mu, lane), by ``kind``: the density
     around clamp(mu, lower, upper), censored at ``bound`` (above or below), or capped-or-free with
@@ -246,7 +227,8 @@ class ActorNLL:
         nll = torch.full(u.shape[:-1], torch.nan, dtype=u.dtype)
         grad = torch.zeros_like(u)
         restart, vehicle = active.nonzero(as_tuple=True)
-        numba.set_num_threads(min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+        # numba.config sets its settings at import (globals().update), invisible to its type information
+        numba.set_num_threads(min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))  # type: ignore[attr-defined]
         for start in range(0, restart.numel(), self.chunk):
             r, v = restart[start:start + self.chunk], vehicle[start:start + self.chunk]
             nll[r, v], grad[r, v] = self._rows(u[r, v], v)

@@ -1,32 +1,11 @@
 """The negative log-likelihood of a character given observed behaviour (SPEC §8, appendix E/F), in torch.
 
-Batched over vehicles: samples are padded to ``[V, N]`` with a mask, characters are ``[..., V, 3]``
-(leading dimensions, e.g. restarts, broadcast). Per sample ``t`` of vehicle ``j``, with the policy's
-proto-actions ``(mu, a_bar^d) = actor([o_t, c scaled, v*/v_max])``:
-
-Continuous part (scaled acceleration units, noise std sigma: the estimator's default is 0.3, the authors'
-code's 0.4). The observer model is the safety layer and the road: the executed acceleration is
-``clamp(mu, lower, upper)`` where ``upper`` is the lower of the safety cap (+inf without a leader) and the
-acceleration that reaches v_max in one step, and ``lower`` the deceleration that stops the car (speeds stay >= 0).
-
-* observed at the upper bound (within ``tol``) where ``upper < 1`` (the policy could have asked for more):
-  censored, ``-log P(a >= upper) = -log_ndtr((mu - upper) / sigma)``;
-* observed at the lower bound (within ``tol``) where ``lower > -1``: ``-log P(a <= lower)``, likewise;
-* otherwise the Gaussian density ``0.5 ln(2 pi sigma^2) + (a - m)^2 / (2 sigma^2)`` with the model mean
-  ``m = clamp(mu, lower, upper)``. Where the bounds meet (``upper - lower <= tol``: a car stopped behind a
-  stopped leader) every request gives the same acceleration, so the sample says nothing about mu: it stays
-  a density sample, whose clamped mean makes it constant in mu, never a censored one.
-
-Where the cap itself is uncertain (computed from estimated states: ``accel_upper_low``, the lowest
-plausible cap, lies below ``upper``), an observation at or above the lowest plausible cap may have been
-capped or not: its NLL is the smaller of the two explanations, censored at ``a`` (``-log P(X >= a)``) or the
-Gaussian density around ``mu`` (the latent "capped" profiled out per sample).
-
-Discrete part (appendix F with the signs fixed and the safety layer added): with ``d = g(a_bar^d)`` the
-requested lane change, the observation ``a^d*`` is consistent when ``d == a^d*``, or when ``a^d* = 0`` and
-the requested direction ``d != 0`` was infeasible (the layer refused it: "requested or kept"). An
-inconsistent sample costs ``|a^d* - a_bar^d|``; the indicator is piecewise constant in c, so the
-gradient comes from the distance alone.
+Batched over vehicles (samples padded to [V, N] with a mask; characters [..., V, 3], leading dimensions such as
+restarts broadcast). The continuous part models the observer as the safety layer and the road: the executed
+acceleration is the policy's mean clamped to [lower, upper], a Gaussian density inside, censored at a bound the
+policy could have exceeded, and the smaller of both explanations where the cap itself is uncertain. The discrete
+part (appendix F, signs fixed) charges an inconsistent lane observation ``|a^d* - a_bar^d|``, where a kept lane
+is consistent with a refused request. The formulas: ``docs/inference.md``.
 """
 
 from __future__ import annotations
@@ -136,6 +115,13 @@ def proto_actions(
     return out[..., 0], out[..., 1]
 
 
+def _upper_low(samples: InferenceSamples) -> torch.Tensor:
+    """``samples.accel_upper_low``, never None once built: ``__post_init__`` fills it with ``accel_upper``."""
+    low = samples.accel_upper_low
+    assert low is not None, "InferenceSamples.__post_init__ sets accel_upper_low"
+    return low
+
+
 def bounds_apart(samples: InferenceSamples, tol: float = 1e-3) -> torch.Tensor:
     """Which samples [V, N] have bounds more than ``tol`` apart; where they meet, every request is executed as
     the same acceleration, so the observation is neither censored nor ambiguous."""
@@ -149,7 +135,7 @@ def censoring(samples: InferenceSamples, tol: float = 1e-3) -> tuple[torch.Tenso
     a = samples.accel_observed
     upper, lower = samples.accel_upper, samples.accel_lower
     open_interval = bounds_apart(samples, tol)
-    at_upper = (samples.accel_upper_low >= upper) & (upper < 1.0) & (a >= upper - tol) & open_interval
+    at_upper = (_upper_low(samples) >= upper) & (upper < 1.0) & (a >= upper - tol) & open_interval
     at_lower = (lower > -1.0) & (a <= lower + tol) & ~at_upper & open_interval
     return at_upper, at_lower
 
@@ -158,7 +144,7 @@ def ambiguous(samples: InferenceSamples, at_lower: torch.Tensor, tol: float = 1e
     """Which samples [V, N] may or may not have been capped: at or above the lowest plausible cap
     ``accel_upper_low`` (within ``tol``) where that lies below ``accel_upper`` (an uncertain cap), and not
     at the lower bound nor with bounds that meet."""
-    a, low, upper = samples.accel_observed, samples.accel_upper_low, samples.accel_upper
+    a, low, upper = samples.accel_observed, _upper_low(samples), samples.accel_upper
     return (low < upper) & (a >= low - tol) & ~at_lower & bounds_apart(samples, tol)
 
 

@@ -1,37 +1,12 @@
-"""Scene pooling: every vehicle's states from what all the vehicles of one episode observed (SPEC §8, errors
-in variables).
+"""Scene pooling: every vehicle's states from what all the vehicles of one episode observed (SPEC §8).
 
-When a trajectory table names each slot's neighbour (``nb_*``, :data:`~character_rl.inference.schema.NEIGHBOUR_COLUMNS`)
-and holds the neighbours' own rows, the same physical quantities are observed many times over: a vehicle's
-speed by itself and, as a relative speed, by each of its neighbours; a gap by the vehicle behind (a leader
-slot) and the one in front (a follower slot). The observed accelerations are exact (the recorder's noise
-model, :mod:`character_rl.inference.record`), so each vehicle's speed is its integrated acceleration ``I``
-plus one unknown offset ``b`` per series (a contiguous run of one vehicle's rows), and its position the
-integral of that. SUMO moves with the new speed, ``x_{t+1} = x_t + v_{t+1} dt``, which holds to 1e-13 m in
-rollouts. Every observation is then linear in the offsets (noise ``e``):
-
-* own speed: ``v_obs - I = b_s + e``;
-* relative speed to neighbour ``n``: ``dv_obs - (I_n - I_s) = b_n - b_s + e``;
-* gap from ``back`` to ``front``: ``dp_obs - (Q_front - Q_back) = C_k + (b_front - b_back) t dt + e``, with
-  ``Q`` the integral of ``I`` (m) and one constant ``C_k`` per block: a contiguous stretch of steps in which
-  the pair are neighbours in some slot of either (within it the ring's winding cannot change).
-
-Weighted least squares (weights 1/noise variance, per kind: speeds, gaps) over all of them, with the block
-constants eliminated (each gap row enters through its deviation from the block's mean step), gives the
-offsets [S] and their covariance; the gaps follow. Rows the model does not fit are left out and the fit
-repeated: a gap that is 0 in truth (a car alongside overlaps; the observation clamps at 0) or within 3
-noise std of the sensing range (clipped by the recorder's noise), a speed within 3 std of a clip bound.
-The noise std per kind is estimated from the residuals (median absolute deviation) unless given.
-
-Where the trajectories were driven with the safety layer, its Krauss cap bounds every agent's leader gap from
-below: the gap is at least what the agent's executed acceleration implies, and equal to it where the cap held the
-car. The fit's blocks are raised onto that bound, or lowered onto a capped run, and the capped rows enter one more
-least squares as near-exact gap observations (:func:`_cap_pinned`).
-
-A slot is *settled* by the scene when its neighbour's row at that step is in the table (and its block kept
-some rows); a slot whose neighbour is "" holds nobody (or is a wall), exactly. Everything else is left to
-the per-vehicle smoother (:mod:`character_rl.inference.smoothing`), which calls this module when the
-table names the neighbours.
+When a trajectory table names each slot's neighbour (``nb_*``) and holds the neighbours' own rows, each speed
+and gap is observed several times over. With exact accelerations, every vehicle's speed is its integrated
+acceleration plus one unknown offset per series, and every observation is linear in those offsets; weighted
+least squares over all of them (rows the model cannot fit left out, the noise per kind from the residuals)
+gives the offsets, their covariance and the gaps. The safety layer's cap bounds agents' leader gaps from below
+and pins the gaps it held. Slots the scene cannot settle are left to :mod:`~character_rl.inference.smoothing`.
+The model in full: ``docs/inference.md``.
 """
 
 from __future__ import annotations
@@ -54,8 +29,8 @@ from character_rl.env.layout import (
     LEADER_SAME,
 )
 from character_rl.env.safety import SafetyConfig
-from character_rl.inference.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS, TrajectoryMeta
-from character_rl.inference.series import MAD_TO_STD, NOISE_FLOOR, Series, integrated
+from character_rl.trajectories.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS, TrajectoryMeta
+from character_rl.trajectories.series import MAD_TO_STD, NOISE_FLOOR, Series, integrated
 
 _MAX_PASSES = 12  # least-squares passes at most (:func:`_fitted`)
 _FOLLOWER = np.isin(np.arange(6), (FOLLOWER_LEFT, FOLLOWER_SAME, FOLLOWER_RIGHT))

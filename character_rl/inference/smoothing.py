@@ -1,69 +1,13 @@
 """State smoothing of noisy trajectories before character inference (SPEC §8, errors in variables).
 
-The noisy observation is also the actor's input, so noise on it biases the estimate; the states behind
-it are smooth in time. :func:`smooth_trajectories` estimates them per (episode, vehicle) over the whole
-trajectory and rebuilds the 13 continuous observation values in ``o_*`` and ``s_*``; it fits the
-estimator's hook (``samples_from_trajectories(..., smoother=smooth_trajectories)``). Trusted as exact,
-as the recorder's noise model has them (:mod:`character_rl.inference.record`) and as the estimator
-itself does: the lane index ``o_k`` and the observed actions, above all
-``accel_observed_mps2 = (v_{t+1} - v_t) / dt``.
-
-Own speed (m/s): ``v_t = v_0 + dt * sum_{tau < t} a_tau``, the integrated observed acceleration; the one
-unknown ``v_0`` per series is the mean residual ``v_obs - integral`` over the samples whose observation
-cannot have been clipped at +-v_max (more than 3 noise std inside), or their median if there are none,
-then moved into the range that keeps ``0 <= v_t <= v_max`` at every step (a series that starts at rest,
-as the env's episodes do, pins it from below).
-
-Neighbour slots: per slot a Kalman filter and Rauch-Tung-Striebel smoother on the state ``(g, r, alpha)``:
-the gap ``g`` (m), ``r = s dv`` (m/s) and ``alpha = s a_x`` (m/s^2, the neighbour's acceleration), with
-``s = +1`` for leaders and ``-1`` for followers, so that (SUMO moves with the new speed)::
-
-    g_{t+1} = g_t + r_{t+1} dt,   r_{t+1} = r_t + (alpha_t - s a_t) dt,   alpha_{t+1} = alpha_t + w_t
-
-with the ego's observed acceleration ``a_t`` as known input and ``w`` the neighbour's change of
-acceleration per step (std from ``jerk_grid_mps2``, per series the likeliest for it). ``g`` and ``r`` are
-observed with white noise; the gap borrows precision from the relative speed, observed 30x more finely
-in scaled units.
-
-Segments (new neighbour identity): each series starts one; the ego's lane changes start one in every
-slot (all neighbours change); so does a jump of the gap or speed, found two ways: online, where the
-forward innovation's squared Mahalanobis distance exceeds ``online_jump_sigma**2``, and two-sided, where
-the forward prediction from the past and a backward filter's estimate from the present and future differ
-by more than ``jump_sigma**2`` (the largest within ``jump_window`` steps; ``jump_rounds`` times), which
-finds jumps of a few noise std with the evidence of both sides. The online test is the looser one: one
-step's innovation beyond 3.5 std is as often noise as a new neighbour, and each false segment start
-throws away the gap level learnt so far (at noise 0.01 the online test at 3.5 std started twice as many
-segments as there are neighbour changes). The model is time-invariant, so covariances and gains depend
-only on the steps since a segment began: they are tabulated once (Joseph-form updates), and every pass
-over time is vectorised over all series.
-
-Estimated from the data: the observation noise variance per group (own speed, relative speeds, gaps) from
-the median absolute third difference inside segments with the known input removed (robust to jumps;
-``noise_std`` in scaled units overrides it; at least ``NOISE_FLOOR``), and the jerk std of each series (one
-vehicle's slot over its trajectory: agents drive smoothly, SUMO's IDM cars dawdle) by the robust likelihood
-of its innovations (a jump counting as ``online_jump_sigma**2``). Known exactly: a slot whose lane does not
-exist (the ego in an edge lane) is a wall, gap 0 and dv 0. Nobody in range: the recorder's noise clips a gap
-at the sensing range (scaled 1), so a segment whose observed gaps sit at the range in at least
-``empty_share`` of its rows (for a segment of one or two rows, an outlier's: of the rows within
-``_EMPTY_HALF_WIDTH`` steps) gets gap = the sensing range and dv 0.
-
-Scene pooling: where the table names every slot's neighbour (``nb_*``) and ``SmootherConfig.scene`` is on
-(the default), the own speeds and every slot whose neighbour has a row at that step come instead from
-:mod:`character_rl.inference.scene`, which pools what all vehicles observed of each other, and a slot naming
-nobody is a wall or empty road exactly; the rest (neighbours without rows of their own) stays as above.
-
-Also written: the smoothed std of each slot's gap and relative speed (``STATE_STD_COLUMNS``, from the RTS
-covariance recursion; 0 for walls and empty slots), which the estimator's observer model turns into an
-uncertain safety cap.
-
-Measured with the shipped policy (12 agents + 9 background cars, 6 episodes x 3000 steps, 72 agents per
-level, default estimator), accuracy (%) at noise std 0.01 / 0.05 / 0.1 / 0.2 / 0.3: scene-pooled (the
-default, ``character-rl accuracy --smooth``) 99.5 / 98.3 / 96.7 / 93.8 / 90.4; each vehicle alone
-(``--smooth vehicle``, measured with sigma 0.4) 98.3 / 92.7 / 86.3 / 79.2 / 67.7; noise-free 99.8
-(paper: 99.6 / 98.3 / 91.8 / 81.1 / 69.5; ``docs/results.md``). The policy is sensitive to its own speed:
-for an earlier one a constant offset of std 0.0016 (scaled; std / sqrt(1000) at 0.05) alone cost 12
-points on noise-free data. Measured: 0.9 s for 63,000 rows (3 episodes x 21 vehicles x 1000 steps), 4.2 s
-for 126,000.
+The noisy observation is also the actor's input, so noise on it biases the estimate; the states behind it are
+smooth in time. :func:`smooth_trajectories` estimates them per (episode, vehicle) and rebuilds the 13 continuous
+observation values: the own speed as the integrated (exactly observed) acceleration plus one offset per series,
+each neighbour slot by a Kalman filter and Rauch-Tung-Striebel smoother on (gap, relative speed, neighbour
+acceleration), restarted where the neighbour changes (lane changes, and jumps found online and two-sided). Noise
+and jerk levels are estimated from the data. Where the table names the neighbours, the scene pooling of
+:mod:`~character_rl.inference.scene` supplies what it can. It also writes each slot's smoothed std, which the
+estimator's observer model uses. The model in full: ``docs/inference.md``.
 """
 
 from __future__ import annotations
@@ -87,7 +31,7 @@ from character_rl.env.layout import (
 )
 from character_rl.env.observation import scale_observation
 from character_rl.inference.scene import has_neighbours, scene_states
-from character_rl.inference.schema import (
+from character_rl.trajectories.schema import (
     OBS_PHYS_COLUMNS,
     OBS_SCALED_COLUMNS,
     SEGMENT_COLUMNS,
@@ -95,7 +39,7 @@ from character_rl.inference.schema import (
     STATE_STD_COLUMNS,
     TrajectoryMeta,
 )
-from character_rl.inference.series import MAD_TO_STD, NOISE_FLOOR, Series, integrated
+from character_rl.trajectories.series import MAD_TO_STD, NOISE_FLOOR, Series, integrated
 
 _SLOT_SIGN = np.where(np.isin(np.arange(6), (LEADER_LEFT, LEADER_SAME, LEADER_RIGHT)), 1.0, -1.0)
 _SLOT_LEFT = np.isin(np.arange(6), (LEADER_LEFT, FOLLOWER_LEFT))
@@ -111,25 +55,12 @@ _NEEDED = ("episode", "step", "vehicle_id", *OBS_PHYS_COLUMNS, "accel_observed_m
 class SmootherConfig:
     """Knobs of :func:`smooth_trajectories`.
 
-    ``jerk_grid_mps2``: candidate std of a neighbour's change of acceleration per step (m/s^2), the
-    likeliest for each series is used. ``jump_sigma``: the two-sided difference (Mahalanobis, in its own
-    std) that starts a new segment; ``online_jump_sigma``: the same for one step's innovation in the
-    forward filter; ``jump_window``: steps within which a two-sided jump must be the largest; ``jump_rounds``:
-    passes of the two-sided test. ``noise_std``: the observation noise std in scaled units, None to
-    estimate it. ``empty_share``: share of a segment's gaps at the sensing range that means nobody is in
-    range. ``scene``: when the table names the neighbours (``nb_*``), take the own speeds and every slot
-    whose neighbour has rows from :mod:`character_rl.inference.scene`, which pools all vehicles'
-    observations (False: each vehicle's own rows alone, as without those columns).
-
-    ``jump_sigma = 3.5`` by measurement (inference accuracy, the earlier policy trained without sensor
-    noise, two recording sets): it beat 3, 4, 4.5, 5 and 6 by 1-2 points at noise 0.05-0.2 and tied at
-    0.01; more segments than the Gaussian model asks for help because the model misses some jumps. Two
-    rounds with a 30-step window were within the run-to-run spread (about +-1.5 points on 24 agents).
-
-    ``online_jump_sigma = 5`` with the jerk std chosen per series, by measurement (the earlier policy, 72
-    agents at noise 0.01 and 0.05, 36 at 0.1 and 0.2, the default estimator): accuracy 92.4 / 83.9 /
-    85.2 / 76.8 % against 91.7 / 82.5 / 82.1 / 77.6 % with one pooled jerk std and the online test at 3.5
-    std; the per-series choice alone gave 91.9 / 83.2 / 82.8 / 77.6 %.
+    ``jerk_grid_mps2``: candidate std of a neighbour's change of acceleration per step (m/s^2), the likeliest per
+    series is used. ``jump_sigma`` / ``online_jump_sigma``: the two-sided difference and the one-step innovation
+    (Mahalanobis, in std) that start a new segment; ``jump_window``, ``jump_rounds``: the two-sided test's window
+    (steps) and passes. ``noise_std``: the observation noise std in scaled units (None: estimated). ``empty_share``:
+    the share of a segment's gaps at the sensing range that means nobody is in range. ``scene``: pool all vehicles'
+    observations where the table names the neighbours. The defaults were chosen by measurement (``docs/notebook.md``).
     """
 
     jerk_grid_mps2: tuple[float, ...] = (1e-4, 1e-3, 3e-3, 0.01, 0.03, 0.1, 0.3)
@@ -202,7 +133,7 @@ class _Gains:
         """The tables of the candidates ``members`` alone."""
         return _Gains(*(getattr(self, name)[members] for name in self.__dataclass_fields__))
 
-    def rows(self, choice: np.ndarray, since: np.ndarray) -> np.ndarray:
+    def rows(self, choice: np.ndarray, since: np.ndarray | int) -> np.ndarray:
         """Rows of the flattened [G * K] tables for candidate ``choice`` [S] at ``since`` [..., S] steps."""
         return choice * (self.last + 1) + np.minimum(since, self.last)
 
@@ -337,8 +268,9 @@ def _likeliest(model: _Model, gains: _Gains, y: np.ndarray, b: np.ndarray, start
     """Per series [S], the process-noise candidate of ``gains`` (one per variance) with the best robust
     likelihood of the series' innovations."""
     n_candidates = gains.gain.shape[0]
-    tiled = [np.tile(a, (1, n_candidates, *([1] * (a.ndim - 2)))) for a in (y, b, start)]
-    nll = _forward(model, gains, np.repeat(np.arange(n_candidates), y.shape[1]), *tiled, jump_d2, score=True).nll
+    y_tiled, b_tiled, start_tiled = (np.tile(a, (1, n_candidates, *([1] * (a.ndim - 2)))) for a in (y, b, start))
+    nll = _forward(model, gains, np.repeat(np.arange(n_candidates), y.shape[1]), y_tiled, b_tiled, start_tiled,
+                   jump_d2, score=True).nll
     return nll.reshape(n_candidates, -1).argmin(axis=0)
 
 
@@ -415,8 +347,8 @@ def _slot_noise(y: np.ndarray, b: np.ndarray, start: np.ndarray, meta: Trajector
                 config: SmootherConfig) -> np.ndarray:
     """Noise variances (m^2, (m/s)^2) of the slots' observed gaps and s * dv, [2]."""
     scales = (meta.sensing_range_m, meta.v_max_mps)
-    given = [_given_std(config, scale) for scale in scales]
-    if given[0] is not None:
+    given = [std for std in (_given_std(config, scale) for scale in scales) if std is not None]
+    if given:  # config.noise_std is set, so every channel's std is given
         variances = [std**2 for std in given]
     else:
         free = y - np.cumsum(b[..., : y.shape[-1]], axis=0)
@@ -451,7 +383,7 @@ def _nobody_in_range(observed_gap: np.ndarray, since: np.ndarray, range_m: float
     ``_SHORT_SEGMENT`` rows (an outlier that started one) the share over ``_EMPTY_HALF_WIDTH`` steps either
     side decides. A gap at the range is nobody there, and the recorder's noise clips at the range."""
     at_range = (observed_gap >= range_m * (1.0 - 1e-9)).reshape(len(since), -1)
-    segment = np.cumsum(since == 0, axis=0).reshape(at_range.shape)
+    segment: np.ndarray = np.cumsum(since == 0, axis=0).reshape(at_range.shape)  # the stubs' reshape says 0-d
     ids = np.unique(segment + segment.max() * np.arange(segment.shape[1]), return_inverse=True)[1].reshape(
         segment.shape)
     length = np.bincount(ids.ravel())[ids]

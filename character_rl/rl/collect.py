@@ -24,7 +24,7 @@ import torch
 
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM, REWARD_TERM_NAMES
-from character_rl.rl.rollout import ActFn
+from character_rl.rl.policy import ActFn
 from character_rl.rl.td3 import TD3Config
 
 CHARACTER_STREAM = 1  # tags the characters' random stream of an episode, apart from its placement's
@@ -87,8 +87,10 @@ class Transitions:
 
     @classmethod
     def concatenate(cls, parts: list[Transitions]) -> Transitions:
-        return cls(*(np.concatenate([getattr(p, k) for p in parts]) for k in ("obs", "action", "terms", "next_obs",
-                                                                                "terminated")),
+        def joined(name: str) -> np.ndarray:
+            return np.concatenate([getattr(p, name) for p in parts])
+
+        return cls(joined("obs"), joined("action"), joined("terms"), joined("next_obs"), joined("terminated"),
                    env_steps=sum(p.env_steps for p in parts), episodes=[e for p in parts for e in p.episodes],
                    at_episode_boundary=all(p.at_episode_boundary for p in parts))
 
@@ -180,8 +182,8 @@ class EpisodeRunner:
                 finished.append(self._stats.summary(self.episode, self.core.step_count, self.config.n_agents))
                 self.episode += 1
                 self._in_episode = False
-        cols = list(zip(*parts, strict=True))
-        return Transitions(*(np.concatenate(c) for c in cols), env_steps=n_steps, episodes=finished,
+        obs, action, terms, next_obs, terminated = (np.concatenate(c) for c in zip(*parts, strict=True))
+        return Transitions(obs, action, terms, next_obs, terminated, env_steps=n_steps, episodes=finished,
                            at_episode_boundary=self.at_episode_boundary)
 
     def close(self) -> None:

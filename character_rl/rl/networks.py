@@ -1,23 +1,12 @@
 """The multi-character actor pi(x) and the fused twin critics Q(x, a) (SPEC §7, appendix C.1).
 
-``x`` is the 18-number policy input of :mod:`character_rl.env.layout` (observation, scaled character,
-v*/v_max); ``a`` is the 2-number proto-action.
-
-Both networks are a :class:`StackedMLP`: ``S`` ReLU MLPs of identical shape evaluated together by one
-batched matrix product per layer on weights stacked along a leading axis (S = 1 for the actor, S = 2 for
-the twin critics). A layer's parameters are one matrix ``[S, fan_out, 1 + fan_in]`` whose first column is
-the bias, and all layers of a network sit in one flat tensor (one Adam update, one soft-update kernel).
-
-Two ways through a StackedMLP:
-
-- ``forward`` — ordinary autograd ([B, features]): the shipped :class:`~character_rl.rl.policy.Policy`,
-  the character estimator differentiating w.r.t. c, tests;
-- :class:`TracedPass` — the learner's hand-written forward and backward ([S, B, features]): no autograd,
-  every activation and gradient written into buffers of a :class:`Trace` that are reused from one update
-  to the next, each layer input carrying a first column of ones so that a layer is a single ``bmm`` with
-  its bias included. On a CPU the small-network update is bound by memory traffic and per-op
-  overhead rather than arithmetic; with it the TD3 update runs 1.9-3.3x as fast as a textbook autograd one
-  (``benchmarks/train_step.py``, by machine and day; ``docs/results.md``). Tests pin it to autograd.
+``x`` is the 18-number policy input of :mod:`character_rl.env.layout`, ``a`` the 2-number proto-action. Both
+networks are a :class:`StackedMLP`: ``S`` ReLU MLPs of one shape evaluated together by one batched matrix
+product per layer (S = 1 for the actor, 2 for the twin critics), every layer a matrix ``[S, fan_out, 1 + fan_in]``
+whose first column is the bias, all layers in one flat tensor (one Adam update, one soft update). Two ways
+through it: ``forward``, ordinary autograd (the shipped policy, the estimator, the reference TD3), and
+:class:`TracedPass`, the learner's hand-written forward and backward on buffers reused between updates, which
+the tests hold equal to autograd.
 """
 
 from __future__ import annotations
@@ -40,7 +29,7 @@ Layers = list[torch.Tensor]
 def check_hidden(hidden: Sequence[int]) -> tuple[int, ...]:
     """The hidden layer widths as a tuple of ints; a ValueError unless one or more integers >= 1."""
     def width(h: object) -> bool:
-        return isinstance(h, int | np.integer) and not isinstance(h, bool) and h >= 1
+        return isinstance(h, int | np.integer) and not isinstance(h, bool) and bool(h >= 1)
 
     if len(hidden) == 0 or not all(width(h) for h in hidden):
         raise ValueError(f"hidden: need one or more layer widths, each an integer >= 1; got {tuple(hidden)}")

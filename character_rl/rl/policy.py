@@ -18,7 +18,7 @@ import dataclasses
 import json
 import os
 import shlex
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -40,6 +40,7 @@ FORMAT_VERSION = 1
 TRAIN_HINT = "character-rl train --preset quick --out runs/quick"
 RUN_POLICY = "policy.pt"  # the policy file in a training run's folder
 RUN_CHECKPOINT = "checkpoint.pt"  # and its checkpoint, until the run ends
+ActFn = Callable[[np.ndarray], np.ndarray]  # a policy's act: inputs [n, 18] -> proto-actions [n, 2]
 
 
 def save_atomic(obj: object, path: str | os.PathLike[str]) -> None:
@@ -131,8 +132,9 @@ class Policy:
 
     @classmethod
     def from_td3(cls, td3: TD3, metadata: dict[str, Any] | None = None) -> Policy:
-        """A frozen copy of a learner's actor. ``metadata`` is added to the provenance recorded here (TD3 config, number of updates,
-        package versions); its keys win, except ``versions``, which is merged into the package versions."""
+        """A frozen copy of a learner's actor. ``metadata`` is added to the provenance recorded here (TD3 config,
+        number of updates, package versions); its keys win, except ``versions``, which is merged into the package
+        versions."""
         actor = Actor(td3.config.hidden)
         actor.load_state_dict(td3.actor.state_dict())
         provenance = {

@@ -32,6 +32,7 @@ METRICS = "metrics.csv"
 PROVENANCE = "provenance.json"
 TENSORBOARD = "tensorboard"  # the run's TensorBoard event folder
 UNRECORDED = "unrecorded"  # the commit of a run part that a checkpoint from before segment records ran
+EARLIER_LAYOUT_TAG = "experiments-2026-12"  # the last commit whose checkpoints and configs have the earlier layout
 CHECKPOINT_KEYS = ("td3", "buffer", "env_step", "episodes_done", "wall_s", "next_checkpoint", "updates_owed",
                    "workers", "worker_states")
 
@@ -104,17 +105,15 @@ def reproduce_recipe(segments: list[dict[str, Any]], command: str | None) -> str
 
 
 def read_checkpoint(path: Path) -> dict[str, Any]:
-    """A training checkpoint written by :meth:`RunFolder.save_checkpoint`; anything else is one clear ValueError.
-    A checkpoint of an in-process run from before collection went through a worker gets its collector's state
-    under ``worker_states`` like any other."""
+    """A training checkpoint written by :meth:`RunFolder.save_checkpoint`; anything else is one clear ValueError
+    (a checkpoint of an earlier layout names the version that resumes it)."""
     try:
         ckpt = torch.load(path, weights_only=False)
     except Exception as err:  # torch raises pickle, zip and runtime errors alike for a file that is not one
         raise ValueError(f"--resume: {path} is not a training checkpoint ({str(err).splitlines()[0][:80]})") from None
-    if isinstance(ckpt, dict) and "workers" not in ckpt and "worker_states" in ckpt:
-        ckpt["workers"] = len(ckpt["worker_states"])
-        if ckpt["workers"] == 0 and "runner_episode" in ckpt:
-            ckpt["worker_states"] = [{"episode": ckpt.pop("runner_episode"), "rng": ckpt.pop("rng")}]
+    if isinstance(ckpt, dict) and "td3" in ckpt and "workers" not in ckpt:
+        raise ValueError(f"--resume: {path} was written by a character-rl from before tag {EARLIER_LAYOUT_TAG}; "
+                         f"resume it with that version (git checkout {EARLIER_LAYOUT_TAG})")
     if not isinstance(ckpt, dict) or (missing := [k for k in CHECKPOINT_KEYS if k not in ckpt]):
         raise ValueError(f"--resume: {path} is not a training checkpoint (a policy file? it lacks "
                          f"{missing if isinstance(ckpt, dict) else 'everything'})")
@@ -217,11 +216,12 @@ class MetricsLog:
             path.unlink()
 
     def write(self, row: dict[str, float]) -> None:
-        new = self.fields is None
-        if new:
-            self.fields = list(row)
+        fields = self.fields
+        new = fields is None
+        if fields is None:
+            fields = self.fields = list(row)
         with self.path.open("a", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=self.fields, extrasaction="ignore")
+            w = csv.DictWriter(f, fieldnames=fields, extrasaction="ignore")
             if new:
                 w.writeheader()
             w.writerow(row)

@@ -1,17 +1,11 @@
 """Multi-character TD3 (SPEC §7, appendix C.1, Algorithm 1): one actor and one twin critic for every character.
 
-The reward is rebuilt from the stored terms, R = c . (R1, R2, R3) + r_fail, with c read from the policy input
-(columns 14:17, scaled to [-1, 1]) and unscaled with the character space. Beside the paper's plain form:
-
-- **character relabelling** (``relabel_fraction``): part of every batch gets characters c' drawn like
-  :meth:`CharacterSpace.sample` draws them (in both x and x'), and its reward is recomputed from the terms with c';
-- **decomposed critic** (``decomposed_critic``): each critic predicts Psi(x, a) in R^4, the discounted sum of
-  every term, with Q = c . Psi[:3] + Psi[3] and one TD target per term;
-- **pre-activation penalty** (``actor_preactivation_penalty``): mean(pre-tanh actor output^2) in the actor loss.
-
-TD3 as in Fujimoto et al. (2018): twin critics with the smaller target, target policy smoothing, and every
-``policy_delay`` critic updates one actor update followed by a soft update (rate tau) of both targets.
-The update runs the hand-written pass of :mod:`character_rl.rl.networks` on reused buffers.
+The reward is rebuilt from the stored terms, R = c . (R1, R2, R3) + r_fail, with c read from the policy input.
+Beside the paper's plain form: character relabelling (``relabel_fraction``), the decomposed critic
+(``decomposed_critic``: Psi(x, a) in R^4, Q = c . Psi[:3] + Psi[3]) and a pre-activation penalty in the actor
+loss. TD3 as in Fujimoto et al. (2018). The update runs the hand-written passes of
+:mod:`character_rl.rl.networks` on reused buffers; :mod:`character_rl.rl.td3_reference` states the same
+algorithm with autograd, and the tests hold the two equal.
 """
 
 from __future__ import annotations

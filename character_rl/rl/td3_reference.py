@@ -1,18 +1,11 @@
 """Multi-character TD3 written the textbook way: autograd and ``torch.optim.Adam`` on the learner's networks.
 
-This is the readable statement of the algorithm that :class:`~character_rl.rl.td3.TD3` computes with its
-hand-written passes: the tests hold the fast learner equal to it update by update (from the same networks and
-random stream, :meth:`ReferenceTD3.from_learner`), and ``benchmarks/train_step.py`` times it as the yardstick of
-the learner's speed. One update (SPEC §7, Fujimoto et al. 2018), for a batch of transitions (x, a, terms, x'):
-
-1. relabel: the first round(relabel_fraction * B) rows get characters c' uniform in C, in both x and x';
-2. critics: y = r + gamma (1 - terminated) Q_target_j(x', clip(pi_target(x') + clip(noise))), j the twin with
-   the smaller value; minimise sum over both critics of mean (Q_i(x, a) - y)^2;
-3. every ``policy_delay`` updates: minimise -mean Q1(x, pi(x)) + penalty * mean(pre-tanh output^2), then move
-   both targets by tau toward the online networks.
-
-With the decomposed critic a critic's output is Psi in R^4 (one discounted sum per reward term), Q = c . Psi[:3] +
-Psi[3], and y is the vector of terms plus the discounted Psi_target of the twin with the smaller Q.
+The readable statement of what :class:`~character_rl.rl.td3.TD3` computes with its hand-written passes: the tests
+hold the fast learner equal to it update by update (same networks and random stream,
+:meth:`ReferenceTD3.from_learner`), and ``benchmarks/train_step.py`` times it as the yardstick of the learner's
+speed. One update: relabel part of the batch with characters uniform in C; fit both critics to the clipped
+double-Q target with target policy smoothing; every ``policy_delay`` updates, step the actor along Q1 and move
+both targets by tau. The update in formulas: ``docs/math.md``.
 """
 
 from __future__ import annotations

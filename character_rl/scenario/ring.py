@@ -30,6 +30,7 @@ from character_rl.scenario.population import (
     BACKGROUND_VTYPE,
     AgentGroup,
     Population,
+    TrafficConfig,
     check_ring_capacity,
     place_on_ring,
 )
@@ -133,6 +134,66 @@ class RingGeometry:
         """Ring positions (m) from edge ids and lane positions."""
         offsets = np.array([self.edge_offset_m[e] for e in edge], dtype=np.float64)
         return np.mod(offsets + np.asarray(lane_position_m, dtype=np.float64), self.length_m)
+
+
+@dataclass(frozen=True)
+class RingScenario:
+    """A ring the env can drive (:func:`character_rl.scenario.load`): the folder it was read from (``path``; a bare
+    net file for SUMO FCD, :meth:`from_net`), its files and its geometry."""
+
+    path: Path
+    net: Path
+    route_files: tuple[Path, ...]  # what the env starts SUMO with: the vTypes and looping routes (none: a bare net)
+    sumocfg: Path | None  # what `sumo -c` opens: net, routes and the default vehicles
+    geometry: RingGeometry
+
+    @classmethod
+    def read(cls, root: Path, files: dict[str, str]) -> RingScenario:
+        """The ring of the scenario folder ``root``, whose scenario.json names ``files`` (the net among them)."""
+        if "routes" not in files:
+            raise ValueError(f"scenario: {root}'s scenario.json names no routes file under 'files'; the env drives a "
+                             "ring from its net and its routes (make one with `character-rl scenario ring ...`)")
+        net, cfg = root / files["net"], root / files["sumocfg"] if "sumocfg" in files else None
+        return cls(root, net, (root / files["routes"],), cfg, RingGeometry.from_net(net))
+
+    @classmethod
+    def from_net(cls, net: Path) -> RingScenario:
+        """The ring of a bare net file (SUMO FCD's): geometry, no routes."""
+        return cls(net, net, (), None, RingGeometry.from_net(net))
+
+    def check(self, env: TrafficConfig, given_as: str | None = None, *, traffic: bool = True,
+              agents: bool = True) -> None:
+        """One ValueError unless ``env`` can drive here: its v_max (m/s) is the ring's speed limit and, with
+        ``traffic``, its background groups keep to the ring's lanes and, with ``agents`` too (their count final),
+        all its vehicles fit. ``given_as`` names how a user gave the ring (``--scenario``, ``fcd``): ``env`` is then
+        a policy's and the error speaks of it; without, the error names the env's own field (and a missing lane
+        comes up in the capacity's terms)."""
+        g, population, v = self.geometry, env.population(), env.v_max_mps
+        where = f"{given_as}: {self.path}" if given_as else None
+        if traffic and where and (beyond := population.lane_beyond(g.n_lanes)) is not None:
+            (i, lane), groups = beyond, population.background
+            need = max(max(b.lanes or (0,)) for b in groups) + 1
+            raise ValueError(f"{where} has {g.n_lanes} lane(s), 0..{g.n_lanes - 1}; the policy was trained with "
+                             f"background traffic on lane {lane} (background[{i}].lanes = {list(groups[i].lanes or ())}"
+                             f", {groups[i].count} SUMO car(s), in its config.env): drive it on a ring with at least "
+                             f"{need} lanes (character-rl scenario ring --lanes {need}), or use a policy trained "
+                             "without background traffic there")
+        if not g.has_speed_limit(v):
+            raise ValueError(
+                f"{where} has a speed limit of {g.speed_limit_mps:g} m/s, but the policy was trained with v_max = "
+                f"{v:g} m/s (its config.env.v_max_mps, the scale of its speed inputs and the cap of every speed); "
+                f"build the ring with character-rl scenario ring --speed-limit {v:g}" if where else
+                f"v_max_mps: must be the speed limit of the scenario {self.path} ({g.speed_limit_mps:g} m/s; it "
+                f"scales the speed inputs and bounds the agents), got {v:g}; or build a ring with --speed-limit {v:g}")
+        if not (traffic and agents):
+            return
+        try:
+            check_ring_capacity(population, g.length_m, g.n_lanes)
+        except ValueError as exc:
+            if where is None:
+                raise
+            raise ValueError(f"{where} cannot hold {population.n_agents} learning agent(s) beside the policy's "
+                             f"{population.n_background} SUMO car(s) ({exc})") from None
 
 
 def _plain_xml(spec: RingSpec) -> tuple[str, str]:

@@ -2,7 +2,9 @@
 
 libsumo (the default) runs SUMO inside this process and is fast, but allows one simulation per process;
 TraCI runs SUMO as a separate program and can open sumo-gui so a user can watch. Both expose the same
-module-level API, so the session holds whichever one it uses as ``self.api``.
+module-level API, so the session holds whichever one it uses as ``self.api``, and reads the vehicles the way
+that backend does cheaper (:meth:`SumoSession.vehicles`). It knows nothing of scenarios: files, vTypes and
+route ids are its callers'.
 """
 
 from __future__ import annotations
@@ -20,8 +22,8 @@ from types import ModuleType, TracebackType
 import numpy as np
 import traci.constants as tc
 
-from character_rl.scenario.population import AGENT_VTYPE, BACKGROUND_VTYPE, VehicleType
 from character_rl.sim.binaries import sumo_binary
+from character_rl.sim.vtype import VehicleType
 
 # Speed mode bits (SUMO's TraCI docs): 1 safe speed, 2 max accel, 4 max decel, 8 right of way, 16 red lights.
 # Agents keep SUMO's safe-speed check as a backstop, but their acceleration bounds are the env's, not the vType's.
@@ -31,8 +33,6 @@ SPEED_MODE_RAW = 0  # no checks at all: the command is applied as is (collisions
 # other drivers' speed and brake gaps (SUMO's backstop for the safety layer).
 LANE_CHANGE_MODE_AGENT = 512
 LANE_CHANGE_MODE_RAW = 0  # requested changes happen even into an occupied gap
-# The car-following models a vType can be defined with at run time: each a copy of the scenario's type of that model
-RUNTIME_VTYPE_BASES = {"IDM": BACKGROUND_VTYPE.id, "Krauss": AGENT_VTYPE.id}
 # A subscription reports these per vehicle: lane id (-> edge and lane index), lane position, speed.
 _SUBSCRIBED = (tc.VAR_LANE_ID, tc.VAR_LANEPOSITION, tc.VAR_SPEED)
 _read_subscription = operator.itemgetter(*_SUBSCRIBED)  # one vehicle's results -> (lane id, pos, speed)
@@ -62,9 +62,8 @@ class LaneTable(dict[str, int]):
 class _VehicleCalls:
     """The per-step SUMO calls: the per-vehicle ones of a read and of a command, the step itself, the collisions
     of the step and whether it may have changed the set of vehicles. On libsumo these are its compiled functions
-    themselves (``libsumo._libsumo``), skipping the Python wrapper libsumo puts around each (~0.1 us a
-    call, a few hundred calls a step); over TraCI, the connection's methods (and, as each call is a round
-    trip there, no cheap checks: the set of vehicles is read anew every time)."""
+    themselves (``libsumo._libsumo``), skipping the Python wrapper libsumo puts around each; over TraCI, the
+    connection's methods (each a round trip, so no cheap checks: the set of vehicles is read anew every time)."""
 
     id_list: Callable[[], tuple[str, ...]]
     lane_id: Callable[[str], str]
@@ -295,13 +294,13 @@ class SumoSession:
 
     # ---- vehicles ---------------------------------------------------------------------------------------
     def add_vehicle(self, vehicle_id: str, route_id: str, type_id: str, lane: int, lane_position_m: float,
-                    speed_mps: float = 0.0, *, subscribe: bool = True) -> None:
-        """Insert a vehicle now at an exact lane and position, and (unless told not to) subscribe to its state."""
+                    speed_mps: float = 0.0) -> None:
+        """Insert a vehicle now at an exact lane and position; over TraCI, subscribe to its state (:meth:`vehicles`)."""
         api = self._require()
         api.vehicle.add(vehicle_id, route_id, typeID=type_id, depart="now", departLane=str(int(lane)),
                         departPos=f"{lane_position_m:.3f}", departSpeed=f"{speed_mps:.3f}")
         self._roster = None
-        if subscribe:
+        if self.backend is Backend.TRACI:
             self.subscribe(vehicle_id)
 
     def subscribe(self, vehicle_id: str) -> None:
@@ -322,6 +321,11 @@ class SumoSession:
         api.vehicle.setSpeedMode(vehicle_id, speed_mode)
         api.vehicle.setLaneChangeMode(vehicle_id, lane_mode)
 
+    def vehicles(self) -> VehicleStates:
+        """The state of every vehicle, ids sorted, read the backend's cheaper way: on libsumo by direct queries
+        (:meth:`poll_vehicles`), over TraCI by the subscriptions :meth:`add_vehicle` made (:meth:`read_vehicles`)."""
+        return self.poll_vehicles() if self.backend is Backend.LIBSUMO else self.read_vehicles()
+
     def read_vehicles(self) -> VehicleStates:
         """The state of every subscribed vehicle still in the simulation, ids sorted (one call, no per-vehicle
         queries: the way to read many vehicles over TraCI)."""
@@ -335,11 +339,8 @@ class SumoSession:
         """The state of every vehicle in the simulation, ids sorted, by direct queries (3 per vehicle: lane
         id, lane position, speed). The ids are SUMO's list read again only after a step in which vehicles
         departed, arrived, teleported or collided (or one was added or removed here); until then every
-        poll shares that one list, which is not to be modified.
-
-        On libsumo this is cheaper than subscriptions, whose results SUMO assembles in every step whether
-        read or not (~14 us a step less for 21 vehicles, read included); over TraCI each query is a round
-        trip, so use subscriptions and :meth:`read_vehicles` there.
+        poll shares that one list, which is not to be modified. On libsumo this is cheaper than subscriptions,
+        whose results SUMO assembles in every step whether read or not; over TraCI each query is a round trip.
         """
         calls = self._vehicle_calls()
         if self._roster is None:
@@ -391,15 +392,12 @@ class SumoSession:
         vt.setEmergencyDecel(vtype.id, vtype.emergency_decel_mps2)
         vt.setTau(vtype.id, vtype.tau_s)
 
-    def define_vtype(self, vtype: VehicleType) -> None:
-        """Make ``vtype`` known to the running simulation (copied from a route-file type of its car-following model)."""
+    def define_vtype(self, vtype: VehicleType, base: str) -> None:
+        """Make ``vtype`` known to the running simulation, as a copy of the loaded type ``base`` (a route-file type
+        of its car-following model, whose other fields, such as the lane-change model, it keeps)."""
         api = self._require()
         if vtype.id in api.vehicletype.getIDList():
             return
-        base = RUNTIME_VTYPE_BASES.get(vtype.car_follow_model)
-        if base is None:
-            raise ValueError(f"vtype {vtype.id}: car_follow_model must be IDM or Krauss, "
-                             f"got {vtype.car_follow_model!r}")
         vt = api.vehicletype
         vt.copy(base, vtype.id)
         vt.setLength(vtype.id, vtype.length_m)

@@ -1,15 +1,11 @@
 """SUMO FCD output -> the trajectory table, so that characters of SUMO-driven vehicles can be estimated.
 
-Any SUMO run on a ring scenario with ``--fcd-output FILE`` will do. From every time step's vehicles (lane,
-lane position, speed) this rebuilds the ring positions, the six-neighbour observations of every vehicle and
-who its neighbours are (:func:`character_rl.env.observation.ring_neighbours`), and the observed actions. The
-network must be a closed ring (checked by :class:`character_rl.scenario.ring.RingGeometry`; built without
-junction-internal lanes, ``netconvert --no-internal-links``). SUMO's FCD carries no vehicle lengths: all vehicles
-are taken to be ``vehicle_length_m`` long (SUMO's default passenger car, 5 m).
-
-The observer model is the env the policy was trained in (``env``, from the policy's metadata: its step length,
-which the FCD file must have, safety layer, acceleration bounds, character space and sensing range); a policy
-without that metadata gets :class:`~character_rl.env.core.EnvConfig`'s defaults.
+Any SUMO run on a ring scenario with ``--fcd-output FILE`` will do (docs/inference.md lists what is checked).
+From every time step's vehicles (lane, lane position, speed) this rebuilds the ring positions, the six-neighbour
+observations of every vehicle and who its neighbours are (:func:`character_rl.env.observation.ring_neighbours`),
+and the observed actions. SUMO's FCD carries no vehicle lengths: all vehicles are taken to be
+``vehicle_length_m`` long (SUMO's default passenger car, 5 m). The observer model is the env the policy was
+trained in (``env``, from the policy's metadata; without it :class:`~character_rl.env.core.EnvConfig`'s defaults).
 """
 
 from __future__ import annotations
@@ -26,16 +22,16 @@ import pandas as pd
 
 from character_rl.env.core import EnvConfig
 from character_rl.env.observation import ring_neighbours
-from character_rl.inference.record import recording_frame, trajectory_meta
-from character_rl.inference.schema import (
+from character_rl.scenario.ring import RingGeometry, RingScenario
+from character_rl.trajectories.drive import Recording
+from character_rl.trajectories.schema import (
     STEP_TOLERANCE_S,
     TrajectoryMeta,
     check_step_length,
     check_target_velocities,
     validate_trajectories,
 )
-from character_rl.rl.rollout import Recording
-from character_rl.scenario.ring import RingGeometry
+from character_rl.trajectories.table import recording_frame, trajectory_meta
 
 _VEHICLE_ATTRIBUTES = ("id", "lane", "pos", "speed")
 
@@ -111,16 +107,6 @@ def _time_step(times: np.ndarray, path: Path, env: EnvConfig) -> float:
     return float(dt[0])
 
 
-def check_speed_scale(geometry: RingGeometry, where: str, env: EnvConfig) -> None:
-    """``env``'s speed scale v_max (m/s) must be the speed limit of the ring ``geometry``; ``where`` names the ring
-    (its option and file or folder) in the ValueError otherwise."""
-    if not geometry.has_speed_limit(env.v_max_mps):
-        raise ValueError(f"{where} has a speed limit of {geometry.speed_limit_mps:g} m/s, but the policy was "
-                         f"trained with v_max = {env.v_max_mps:g} m/s (its config.env.v_max_mps, the scale of its "
-                         f"speed inputs and the cap of every speed); build the ring with character-rl scenario ring "
-                         f"--speed-limit {env.v_max_mps:g}")
-
-
 def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_target_mps: float | None = None,
              vehicle_length_m: float = 5.0) -> tuple[pd.DataFrame, TrajectoryMeta]:
     """The trajectory table (episode 0, truth unknown) and its metadata from an FCD file on ring ``net``.
@@ -135,8 +121,9 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
             raise ValueError(f"{field}: file not found: {p}")
     v_target_mps = env.v_target_mps if v_target_mps is None else v_target_mps
     check_target_velocities(v_target_mps, env.v_max_mps, "target velocity (--target-velocity)")
-    geometry = RingGeometry.from_net(net)
-    check_speed_scale(geometry, f"fcd: {net}", env)
+    ring = RingScenario.from_net(net)
+    ring.check(env, "fcd", traffic=False)  # the speed scale; the vehicles are the file's
+    geometry = ring.geometry
     sensing_range_m = env.sensing_range_m or geometry.length_m
     times, steps = _parse(path)
     dt = _time_step(times, path, env)

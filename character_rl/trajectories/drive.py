@@ -15,9 +15,7 @@ import numpy as np
 
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import ACTION_DIM, N_NEIGHBOURS, OBS_DIM
-from character_rl.rl.policy import torch_threads
-
-ActFn = Callable[[np.ndarray], np.ndarray]
+from character_rl.rl.policy import ActFn, torch_threads
 
 
 @dataclass

@@ -1,4 +1,4 @@
-"""Recorded episodes -> the trajectory table of :mod:`character_rl.inference.schema`.
+"""Recorded episodes -> the trajectory table of :mod:`character_rl.trajectories.schema`.
 
 Observation noise (``noise_std``, on the scaled observations) models an imperfect observer: it perturbs
 the 13 continuous observation values the estimator sees (``s_*`` and, consistently, ``o_*``; the lane index is
@@ -19,8 +19,8 @@ import pandas as pd
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import OBS_INDEX, OBS_NAMES
 from character_rl.env.observation import scale_observation, unscale_observation
-from character_rl.inference.schema import NEIGHBOUR_COLUMNS, TrajectoryMeta
-from character_rl.rl.rollout import Recording
+from character_rl.trajectories.drive import Recording
+from character_rl.trajectories.schema import NEIGHBOUR_COLUMNS, TrajectoryMeta
 
 
 def trajectory_meta(env: EnvConfig, sensing_range_m: float, n_lanes: int, scenario: str) -> TrajectoryMeta:

@@ -1,19 +1,12 @@
 """Recorded trajectories: a long table, one row per (episode, vehicle, step), versioned (docs/trajectories.md).
 
-A row holds what an observer of one vehicle sees at step ``t`` and what it did between ``t`` and ``t + 1``:
-
-* keys: ``episode, step, time_s, vehicle_id, is_agent``;
-* the 14 observation values in physical units ``o_<name>`` (m/s and metres, ``o_k`` the integer lane) and
-  the same 14 scaled to [-1, 1] as the policy saw them, ``s_<name>`` (names from ``layout.OBS_NAMES``);
-* the observed action: ``accel_observed_mps2 = (v_{t+1} - v_t) / dt`` and
-  ``lane_change_observed = k_{t+1} - k_t`` in {-1, 0, +1};
-* the commanded proto-actions ``accel_proto_commanded, lane_proto_commanded`` in [-1, 1] (NaN for
-  SUMO-driven vehicles), the target velocity ``v_target_mps`` and the true character ``c1, c2, c3`` (NaN
-  when unknown).
-
-A vehicle's last step has no successor and therefore no row. File-level facts live in
-:class:`TrajectoryMeta`: Parquet key-value metadata under :data:`META_KEY`, or for CSV a first line
-``# character-rl-trajectories {json}``. Extra columns are kept after the schema's own.
+A row holds what an observer of one vehicle sees at step ``t`` and what it did between ``t`` and ``t + 1``: the
+keys (:data:`KEY_COLUMNS`), the 14 observation values in physical units ``o_<name>`` and scaled to [-1, 1] as the
+policy saw them ``s_<name>``, the observed action (``accel_observed_mps2 = (v_{t+1} - v_t) / dt``,
+``lane_change_observed = k_{t+1} - k_t``), the commanded proto-actions (NaN for SUMO-driven vehicles), the target
+velocity and the true character (NaN when unknown). A vehicle's last step has no successor and therefore no row.
+File-level facts live in :class:`TrajectoryMeta`: Parquet key-value metadata under :data:`META_KEY`, or for CSV a
+first line ``# character-rl-trajectories {json}``. Extra columns are kept after the schema's own.
 """
 
 from __future__ import annotations
@@ -255,7 +248,7 @@ def _booleans(values: pd.Series, column: str) -> pd.Series:
     def one(value: object) -> bool:
         key = value.strip().lower() if isinstance(value, str) else value
         try:
-            return _BOOLEANS[key]  # type: ignore[index]
+            return _BOOLEANS[key]
         except (KeyError, TypeError):
             raise ValueError(f"trajectories: column {column!r} must hold true/false or 1/0, got {value!r}") from None
 
