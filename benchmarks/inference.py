@@ -31,13 +31,9 @@ import pandas as pd
 import torch
 
 from character_rl.cli import Parser, count_arg
-from character_rl.inference.estimator import (
-    EstimatorConfig,
-    TargetSamples,
-    estimate_characters,
-    samples_from_trajectories,
-)
+from character_rl.inference.estimator import EstimatorConfig, estimate_characters
 from character_rl.inference.export import accuracy_percent
+from character_rl.inference.samples import TargetSamples, samples_from_trajectories
 from character_rl.rl.policy import Policy
 from character_rl.rl.policy_env import load_policy, policy_env_config
 from character_rl.trajectories.rollout import RolloutSpec, record_rollouts

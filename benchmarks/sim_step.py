@@ -9,7 +9,7 @@ from __future__ import annotations
 import time
 
 from character_rl.cli import Parser, count_arg
-from character_rl.paths import default_scenario
+from character_rl.scenario import default_scenario
 from character_rl.scenario.files import read_scenario
 from character_rl.sim.session import SumoSession
 

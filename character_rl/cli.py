@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import functools
 import shlex
 import sys
 import warnings
@@ -12,6 +11,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, NoReturn, TextIO
 
 if TYPE_CHECKING:
+    from character_rl.analysis.accuracy import AccuracyResult
+    from character_rl.analysis.behaviour import BehaviourResult
     from character_rl.inference.estimator import EstimatorConfig
     from character_rl.inference.smoothing import SmootherConfig
 
@@ -103,20 +104,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _behaviour(args: argparse.Namespace) -> int:
-    from character_rl.analysis.behaviour import (
-        METRICS,
-        RHO_NEEDED,
-        BehaviourConfig,
-        plot,
-        run_jobs,
-        sweep_jobs,
-        trends,
-    )
-    from character_rl.atomic import write_csv
-    from character_rl.joblog import JobLog, fingerprint
-    from character_rl.paths import output_folder
+    from character_rl.analysis.behaviour import BehaviourConfig, run_behaviour
     from character_rl.rl.policy_env import load_policy, policy_env_config
-    from character_rl.scenario import load as load_scenario
 
     try:
         config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps,
@@ -125,49 +114,23 @@ def _behaviour(args: argparse.Namespace) -> int:
         raise ValueError(f"--{exc}") from None
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
-    jobs = sweep_jobs(env, config, args.along)  # checked against C before anything is written
-    load_scenario(env.scenario).check(env, "--scenario")
-    out = output_folder(args.out)
-    # Every finished run is kept here: an interrupted sweep, run again with the same options, goes on after it.
-    log = JobLog(out / ".behaviour_progress.jsonl",
-                 fingerprint(policy.actor.mlp.flat, config=config, env=env, along=args.along))
-    if log.done:
-        print(f"resuming: {len(log.done)} run(s) already done in {out}")
-    runs = run_jobs(policy.act, env, config, jobs, log=log)
-    if args.along is not None:
-        write_csv(runs, out / "behaviour_along_runs.csv")
-        plot(runs, out / "behaviour_along.png", env.v_target_mps, direction=args.along)
-        log.remove()
-        print(runs.groupby("value")[list(METRICS)].agg(["mean", "std"]).round(3).to_string())
-        print(f"wrote {out / 'behaviour_along_runs.csv'}, {out / 'behaviour_along.png'}")
-        return 0
-    write_csv(runs, out / "behaviour_runs.csv")
-    table = trends(runs)
-    write_csv(table, out / "behaviour_trends.csv")
-    plot(runs, out / "behaviour.png", env.v_target_mps, others=config.others)
-    log.remove()
-    summary = runs.groupby(["component", "value"])[list(METRICS)]
-    print(summary.mean().round(3).to_string())
-    print(table.to_string(index=False))
-    where = f"the other two weights at {config.others:g}" + (", as in Figure 7" if config.others == 0 else "")
-    print(f"{int(table['holds'].sum())} of 3 trends hold (Spearman |rho| >= {RHO_NEEDED:g}, the paper's sign; {where})")
-    print(f"wrote {out / 'behaviour_runs.csv'}, {out / 'behaviour_trends.csv'}, {out / 'behaviour.png'}")
+    _print_result(run_behaviour(policy, env, config, args.along, args.out))
     return 0
 
 
-def _rollout(args: argparse.Namespace) -> int:
-    from character_rl.rl.policy_env import load_policy, policy_env_config
-    from character_rl.trajectories.rollout import PAPER_AGENTS, RolloutSpec, rollout_to_file
+def _print_result(result: BehaviourResult | AccuracyResult) -> None:
+    """A job's text, then the files it wrote."""
+    print(result.text)
+    print("wrote " + ", ".join(str(p) for p in result.files.values()))
 
-    chars = None if args.characters == "random" else args.characters
-    if chars is not None and args.agents is not None:
-        raise ValueError("--agents: a characters file sets the learning agents (one per row); give one or the other")
-    policy = load_policy(args.policy)
-    agents = PAPER_AGENTS if args.agents is None else args.agents
-    env = policy_env_config(policy, scenario=args.scenario, n_agents=agents, steps=args.steps)
-    spec = RolloutSpec(episodes=args.episodes, steps=args.steps, characters_file=chars, noise_std=args.noise,
-                       seed=args.seed)
-    path = rollout_to_file(policy, env, spec, args.out)
+
+def _rollout(args: argparse.Namespace) -> int:
+    from character_rl.rl.policy_env import load_policy
+    from character_rl.trajectories.rollout import RolloutSpec, run_rollout
+
+    spec = RolloutSpec(episodes=args.episodes, steps=args.steps, noise_std=args.noise, seed=args.seed,
+                       characters_file=None if args.characters == "random" else args.characters)
+    path = run_rollout(load_policy(args.policy), spec, args.out, scenario=args.scenario, agents=args.agents)
     print(f"trajectories written to {path}")
     return 0
 
@@ -175,54 +138,22 @@ def _rollout(args: argparse.Namespace) -> int:
 def _estimator_config(args: argparse.Namespace, per_vehicle_states: bool = False) -> EstimatorConfig:
     """The estimator settings given on the command line; ``per_vehicle_states``: the states come from the
     per-vehicle smoother, whose uncertain cap takes a margin unless ``--cap-margin-std`` says otherwise."""
-    from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD, EstimatorConfig
+    from character_rl.inference.estimator import EstimatorConfig
+    from character_rl.inference.infer import estimator_for_states
 
     given = {k: getattr(args, k) for k, _ in _ESTIMATOR_OPTIONS if getattr(args, k) is not None}
-    if per_vehicle_states:
-        given.setdefault("cap_margin_std", PER_VEHICLE_CAP_MARGIN_STD)
-    return EstimatorConfig(**given)
+    return estimator_for_states(EstimatorConfig(**given), per_vehicle_states, args.cap_margin_std is None)
 
 
 def _infer(args: argparse.Namespace) -> int:
-    from character_rl.atomic import write_csv
-    from character_rl.inference.infer import infer_characters
-    from character_rl.joblog import JobLog, fingerprint
+    from character_rl.inference.infer import InferConfig, run_infer
     from character_rl.rl.policy_env import load_policy
-    from character_rl.trajectories.read import read_any_trajectories
-    from character_rl.trajectories.schema import check_output_path
 
-    check_output_path(args.out, suffixes=(".csv",))
-    policy = load_policy(args.policy)
-    df, meta = read_any_trajectories(args.trajectories, net=args.net, v_target_mps=args.target_velocity,
-                                     policy=policy)
-    smoother, per_vehicle = None, False
-    if (smoothing := _smoother_config(args)) is not None:
-        from character_rl.inference.smoothing import pools_scene, smooth_trajectories
-
-        per_vehicle = not pools_scene(df, smoothing)
-        if smoothing.scene and per_vehicle:
-            print("note: the trajectories do not name the neighbours (nb_* columns): each vehicle is smoothed alone, "
-                  "and its capped accelerations get the per-vehicle cap margin (docs/inference.md)")
-        smoother = functools.partial(smooth_trajectories, config=smoothing)
-    config = _estimator_config(args, per_vehicle)
-    # Every finished episode is kept here: an interrupted run, started again the same way, goes on after them.
-    out = Path(args.out)
-    source = Path(args.trajectories).stat()
-    log = JobLog(out.with_name(f".{out.name}.progress.jsonl"),
-                 fingerprint(policy.actor.mlp.flat, estimator=config, smoother=smoothing,
-                             trajectories=[str(Path(args.trajectories).resolve()), source.st_size, source.st_mtime_ns],
-                             net=args.net, target_velocity=args.target_velocity))
-    if log.done:
-        print(f"resuming: {len(log.done)} episode(s) already estimated")
-    try:
-        table = infer_characters(policy, df, meta, config, smoother=smoother, log=log)
-    except ValueError:
-        if not log.done:  # refused input (nothing estimated): no log left behind
-            log.remove()
-        raise
-    path = write_csv(table, args.out)
-    log.remove()
-    print(f"characters of {len(table)} vehicle(s) written to {path}")
+    config = InferConfig(trajectories=args.trajectories, out=args.out, net=args.net,
+                         target_velocity=args.target_velocity, estimator=_estimator_config(args),
+                         smoother=_smoother_config(args), auto_cap_margin=args.cap_margin_std is None)
+    result = run_infer(load_policy(args.policy), config)
+    print(f"characters of {len(result.table)} vehicle(s) written to {result.path}")
     return 0
 
 
@@ -249,9 +180,7 @@ def _accuracy(args: argparse.Namespace) -> int:
                             steps=args.steps, noise_levels=tuple(args.noise), seed=args.seed,
                             estimator=_estimator_config(args, smoother is not None and not smoother.scene),
                             smoother=smoother)
-    result = run_accuracy(policy, env, config, out=args.out)
-    print(result["text"])
-    print("wrote " + ", ".join(str(p) for p in result["files"].values()))
+    _print_result(run_accuracy(policy, env, config, out=args.out))
     return 0
 
 

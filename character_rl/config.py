@@ -8,6 +8,7 @@ clear error for an unknown key or a bad value.
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 import types
@@ -101,6 +102,14 @@ def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     for key, value in override.items():
         out[key] = _merge(out[key], value) if isinstance(value, dict) and isinstance(out.get(key), dict) else value
     return out
+
+
+def read_json(path: Path, where: str) -> Any:
+    """The JSON document in ``path``; a file that is not JSON is one ValueError naming ``where``."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{where}: {path} is not valid JSON ({err})") from None
 
 
 def read_toml(path: str | os.PathLike[str]) -> dict[str, Any]:

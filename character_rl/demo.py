@@ -16,8 +16,9 @@ from character_rl.atomic import write_csv
 from character_rl.inference.estimator import EstimatorConfig
 from character_rl.inference.infer import infer_characters
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
-from character_rl.paths import default_scenario, output_folder
+from character_rl.paths import output_folder
 from character_rl.rl.policy_env import load_policy, policy_env_config
+from character_rl.scenario import default_scenario
 from character_rl.scenario import load as load_scenario
 from character_rl.trajectories.rollout import PAPER_AGENTS, RolloutSpec, record_rollouts
 from character_rl.trajectories.schema import write_trajectories

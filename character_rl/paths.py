@@ -13,18 +13,6 @@ DEFAULT_SCENARIO = REPO_DIR / "sumo_nets" / DEFAULT_SCENARIO_NAME
 DEFAULT_POLICY = PACKAGE_DIR / "assets" / "policy.pt"
 
 
-def default_scenario() -> Path:
-    """The shipped default ring; built once into the user cache when the package runs outside its repo."""
-    if (DEFAULT_SCENARIO / "scenario.json").exists():
-        return DEFAULT_SCENARIO
-    from character_rl.scenario.ring import RingSpec, build_ring
-
-    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "character-rl" / DEFAULT_SCENARIO_NAME
-    if not (cache / "scenario.json").exists():
-        build_ring(RingSpec(), cache)
-    return cache
-
-
 def output_folder(path: str | os.PathLike[str], field: str = "out") -> Path:
     """``path`` as a folder to write into, created if missing; a file in its place (or in place of one of its
     parents) is a ``ValueError`` naming ``field``, raised before any long work."""

@@ -28,15 +28,10 @@ import torch
 
 from character_rl.cli import Parser, count_arg
 from character_rl.env.layout import OBS_DIM, CharacterSpace
-from character_rl.inference.estimator import (
-    EstimatorConfig,
-    TargetSamples,
-    estimate_characters,
-    samples_from_trajectories,
-    state_error_groups,
-)
+from character_rl.inference.estimator import EstimatorConfig, estimate_characters, state_error_groups
 from character_rl.inference.export import accuracy_percent
 from character_rl.inference.likelihood import negative_log_likelihood, unscale_character
+from character_rl.inference.samples import TargetSamples, samples_from_trajectories
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.rl.policy import Policy
 from character_rl.rl.policy_env import load_policy

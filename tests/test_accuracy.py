@@ -13,7 +13,13 @@ import pandas as pd
 import pytest
 
 import character_rl.analysis.accuracy as accuracy_module
-from character_rl.analysis.accuracy import FILES, AccuracyConfig, record_episodes, run_accuracy
+from character_rl.analysis.accuracy import (
+    FILES,
+    AccuracyConfig,
+    AccuracyResult,
+    record_episodes,
+    run_accuracy,
+)
 from character_rl.analysis.landscape import ridge_directions, segment_in_box, start_points
 from character_rl.analysis.metrics import (
     PAPER_TABLE1,
@@ -194,18 +200,18 @@ TINY = AccuracyConfig(
 
 
 @pytest.fixture(scope="module")
-def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[dict[str, Any], Path]:
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> tuple[AccuracyResult, Path]:
     out = tmp_path_factory.mktemp("accuracy")
     return run_accuracy(small_policy(), ENV, TINY, out, progress=False), out
 
 
-def test_run_writes_every_file_and_nothing_else(tiny_run: tuple[dict[str, Any], Path]) -> None:
+def test_run_writes_every_file_and_nothing_else(tiny_run: tuple[AccuracyResult, Path]) -> None:
     result, out = tiny_run
     assert sorted(p.name for p in out.iterdir()) == sorted(FILES.values())
-    assert {k: p.name for k, p in result["files"].items()} == FILES
+    assert {k: p.name for k, p in result.files.items()} == FILES
 
 
-def test_run_tables_have_their_columns_and_rows(tiny_run: tuple[dict[str, Any], Path]) -> None:
+def test_run_tables_have_their_columns_and_rows(tiny_run: tuple[AccuracyResult, Path]) -> None:
     _, out = tiny_run
     estimates = pd.read_csv(out / FILES["estimates"])
     assert {"noise_std", "episode", "vehicle_id", "c1", "true_c1", "c1_se", "direction_error_deg"} <= set(estimates)
@@ -225,14 +231,14 @@ def test_run_tables_have_their_columns_and_rows(tiny_run: tuple[dict[str, Any], 
     assert list(clean.index) == list(noisy.index) and not np.allclose(clean.to_numpy(), noisy.to_numpy())
 
 
-def test_run_accuracies_are_finite_percentages(tiny_run: tuple[dict[str, Any], Path]) -> None:
+def test_run_accuracies_are_finite_percentages(tiny_run: tuple[AccuracyResult, Path]) -> None:
     result, _ = tiny_run
-    values = [row[k] for row in result["table"] for k in ("accuracy_pct", "direction_accuracy_pct")]
-    values += [result["all_episodes"]["accuracy_pct"]]
+    values = [row[k] for row in result.table for k in ("accuracy_pct", "direction_accuracy_pct")]
+    values += [result.all_episodes["accuracy_pct"]]
     assert all(np.isfinite(v) and 0 <= v <= 100 for v in values)
-    assert result["all_episodes"]["n_vehicles"] == 12
-    assert result["contour_vehicle"] == "agent_0"
-    assert "paper %" in result["text"]
+    assert result.all_episodes["n_vehicles"] == 12
+    assert result.contour_vehicle == "agent_0"
+    assert "paper %" in result.text
 
 
 def test_recorded_episodes_give_every_agent_every_step_and_fresh_characters_in_c() -> None:
@@ -262,7 +268,7 @@ def test_contour_agent_beyond_the_agents_is_refused_before_any_work(tmp_path: Pa
         run_accuracy(small_policy(), ENV, AccuracyConfig(contour_agent=6), tmp_path, progress=False)
 
 
-def test_an_interrupted_run_resumes_after_its_finished_estimates(tiny_run: tuple[dict[str, Any], Path],
+def test_an_interrupted_run_resumes_after_its_finished_estimates(tiny_run: tuple[AccuracyResult, Path],
                                                                  tmp_path: Path, monkeypatch: pytest.MonkeyPatch
                                                                  ) -> None:
     estimate = accuracy_module._estimate_episode

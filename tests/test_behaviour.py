@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from character_rl.analysis.behaviour import (
     BehaviourConfig,
     plot,
     resampled_rhos,
+    run_behaviour,
     run_jobs,
     spearman,
     summarise_run,
@@ -25,6 +27,7 @@ from character_rl.env.layout import OBS_DIM, OBS_INDEX
 from character_rl.joblog import JobLog
 from character_rl.rl.policy import torch_threads
 from character_rl.trajectories.drive import Recording
+from tests.helpers import small_policy
 
 
 def recording(speed: np.ndarray, follower_gap: np.ndarray, lane: np.ndarray) -> Recording:
@@ -198,6 +201,24 @@ def test_an_interrupted_sweep_resumes_after_its_finished_runs(default_scenario: 
     assert act.calls == 11 * 20  # only the 11 runs left were driven
     straight = run_jobs(act, env, config, jobs, progress=False)
     pd.testing.assert_frame_equal(resumed, straight)
+
+
+def test_the_behaviour_job_is_a_library_call_that_checks_the_sweep_before_writing(default_scenario: Path,
+                                                                                  tmp_path: Path) -> None:
+    policy, env = small_policy(), replace(EnvConfig(), n_agents=3)
+    config = BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0, 1, 2), steps=12, warmup_steps=2)
+    with pytest.raises(ValueError, match="inside C"):  # 2 x 1.5 = 3 > 2
+        run_behaviour(policy, env, config, (1.5, 0.0, 0.0), tmp_path / "refused", progress=False)
+    assert not (tmp_path / "refused").exists()
+    out = tmp_path / "b"
+    result = run_behaviour(policy, env, config, None, out, progress=False)
+    assert [p.name for p in result.files.values()] == ["behaviour_runs.csv", "behaviour_trends.csv", "behaviour.png"]
+    assert sorted(p.name for p in out.iterdir()) == sorted(p.name for p in result.files.values())  # no log left
+    assert len(result.runs) == len(pd.read_csv(result.files["runs"])) == 3 * 5 * 3
+    assert re.search(r"^[0-3] of 3 trends hold \(.*, as in Figure 7\)$", result.text, flags=re.M), result.text
+    along = run_behaviour(policy, env, config, (1.0, 0.5, 0.0), out, progress=False)
+    assert [p.name for p in along.files.values()] == ["behaviour_along_runs.csv", "behaviour_along.png"]
+    assert len(along.runs) == 5 * 3 and "speed_mps" in along.text
 
 
 def test_a_job_log_keeps_whole_lines_of_its_own_run_only(tmp_path: Path) -> None:

@@ -34,7 +34,6 @@ from character_rl.inference.estimator import (
     _objective,
     _starts,
     estimate_characters,
-    samples_from_trajectories,
     standard_errors,
     state_error_covariance,
 )
@@ -46,6 +45,7 @@ from character_rl.inference.export import (
     truth_line,
 )
 from character_rl.inference.likelihood import poor_fit_nll
+from character_rl.inference.samples import samples_from_trajectories
 from character_rl.trajectories.schema import STATE_STD_COLUMNS, TrajectoryMeta
 from tests.helpers import DOCUMENTED_ESTIMATE_COLUMNS, DOCUMENTED_TRUTH_COLUMNS, meta_with
 

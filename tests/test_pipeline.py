@@ -7,6 +7,7 @@ import gzip
 import re
 from dataclasses import asdict, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -17,8 +18,9 @@ from character_rl.demo import run_demo
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace, policy_input
 from character_rl.env.safety import SafetyConfig
-from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD
+from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD, EstimatorConfig
 from character_rl.inference.export import accuracy_percent
+from character_rl.inference.infer import InferConfig, run_infer
 from character_rl.inference.smoothing import SmootherConfig
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
@@ -27,7 +29,7 @@ from character_rl.scenario.ring import RingSpec, build_ring
 from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 from character_rl.trajectories.fcd import read_fcd
 from character_rl.trajectories.read import read_any_trajectories
-from character_rl.trajectories.rollout import read_characters_file
+from character_rl.trajectories.rollout import RolloutSpec, read_characters_file, run_rollout
 from character_rl.trajectories.schema import (
     NEIGHBOUR_COLUMNS,
     OBS_SCALED_COLUMNS,
@@ -150,6 +152,38 @@ def test_an_interrupted_infer_goes_on_after_its_finished_episodes(policy_file: P
     assert main([*base, str(out)]) == 0 and len(calls) == 3  # only episode 1 was estimated again
     pd.testing.assert_frame_equal(pd.read_csv(out), pd.read_csv(straight))
     assert set(pd.read_csv(out)["episode"]) == {0, 1} and not log.exists()
+
+
+@pytest.mark.filterwarnings("ignore:character inference. the curvature")  # 80 steps: flat fits
+def test_rollout_and_infer_are_library_calls(policy_file: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    import character_rl.inference.infer as infer
+
+    policy = Policy.load(policy_file)
+    chars = tmp_path / "chars.csv"
+    chars.write_text("vehicle_id,c1,c2,c3,v_target\nme,1,1,1,3.5\n")
+    with pytest.raises(ValueError, match=r"^--agents: a characters file sets the learning agents"):
+        run_rollout(policy, RolloutSpec(characters_file=str(chars)), tmp_path / "refused.parquet", agents=3)
+    path = run_rollout(policy, RolloutSpec(steps=80, seed=4), tmp_path / "t.parquet", agents=3, progress=False)
+    df, _ = read_trajectories(path)
+    assert df.loc[df["is_agent"], "vehicle_id"].nunique() == 3
+    margins, estimate = [], infer.infer_characters
+
+    def seen(*args: Any, **kwargs: Any) -> pd.DataFrame:
+        margins.append(args[3].cap_margin_std)  # args: policy, df, meta, config
+        return estimate(*args, **kwargs)
+
+    monkeypatch.setattr(infer, "infer_characters", seen)
+    config = InferConfig(path, tmp_path / "c.csv", estimator=EstimatorConfig(iterations=60, restarts=1),
+                         smoother=SmootherConfig(scene=False))
+    result = run_infer(policy, config, progress=False)
+    assert result.path == tmp_path / "c.csv" and len(pd.read_csv(result.path)) == len(result.table)
+    assert set(result.table["vehicle_id"]) == set(df["vehicle_id"])
+    run_infer(policy, replace(config, auto_cap_margin=False), progress=False)
+    run_infer(policy, replace(config, smoother=SmootherConfig()), progress=False)  # pooled over the scene
+    assert margins == [PER_VEHICLE_CAP_MARGIN_STD, 0.0, 0.0]
+    assert capsys.readouterr().out == "" and sorted(p.name for p in tmp_path.iterdir()) == [
+        "c.csv", "chars.csv", "t.parquet"]  # no progress log left
 
 
 def sumo_fcd(scenario: Path, out: Path, steps: int, step_length_s: float = 0.1) -> tuple[Path, Path]:

@@ -10,7 +10,8 @@ from torch import nn
 
 from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM, OBS_NAMES, CharacterSpace
 from character_rl.env.observation import scale_observation
-from character_rl.inference.estimator import EstimatorConfig, _curvatures, samples_from_trajectories
+from character_rl.inference.estimator import EstimatorConfig, _curvatures
+from character_rl.inference.samples import samples_from_trajectories
 from character_rl.inference.smoothing import (
     SmootherConfig,
     _backward,

@@ -13,7 +13,7 @@ C the metrics per level (:mod:`~character_rl.analysis.metrics`); :data:`FILES` a
 from __future__ import annotations
 
 import warnings
-from collections.abc import Sequence
+from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -178,14 +178,22 @@ def _write_outputs(out: Path, estimates: pd.DataFrame, table: pd.DataFrame, binn
     return files
 
 
-def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None = None,
-                 out: str | Path = "accuracy", progress: bool = True) -> dict[str, Any]:
-    """Record, estimate and write figure A, figure B and table C (module docstring) into ``out``.
+@dataclass(frozen=True)
+class AccuracyResult:
+    """What :func:`run_accuracy` found: ``text`` (table C as text), ``files`` (name -> path), ``table`` (rows of
+    table C as dicts), ``all_episodes`` (the metrics of the lowest noise level over every episode, figure B's data)
+    and ``contour_vehicle`` (figure A's)."""
 
-    Returns ``files`` (name -> path), ``table`` (rows of table C as dicts), ``all_episodes`` (the metrics
-    of the lowest noise level over every episode, figure B's data), ``contour_vehicle`` and ``text`` (table C
-    as text).
-    """
+    text: str
+    files: dict[str, Path]
+    table: list[dict[Hashable, Any]]
+    all_episodes: dict[str, Any]
+    contour_vehicle: str
+
+
+def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None = None,
+                 out: str | Path = "accuracy", progress: bool = True) -> AccuracyResult:
+    """Record, estimate and write figure A, figure B and table C (module docstring) into ``out``."""
     config = config or AccuracyConfig()
     check_contour_agent(config, env.n_agents)
     load_scenario(env.scenario).check(env, "--scenario")  # before the output folder is made
@@ -207,11 +215,11 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
     binned = binned_vs_truth(figure_b, space, config.bins)
     files = _write_outputs(out, estimates, table, binned, land, figure_b, config, space)
     log.remove()
-    return {
-        "files": files,
-        "table": table.to_dict(orient="records"),
-        "all_episodes": {"noise_std": config.levels[0], "episodes": config.episodes,
-                         **metrics_of(figure_b, space, config.weak_c2_from)},
-        "contour_vehicle": land.vehicle_id,
-        "text": format_table(table, config.weak_c2_from),
-    }
+    return AccuracyResult(
+        text=format_table(table, config.weak_c2_from),
+        files=files,
+        table=table.to_dict(orient="records"),
+        all_episodes={"noise_std": config.levels[0], "episodes": config.episodes,
+                      **metrics_of(figure_b, space, config.weak_c2_from)},
+        contour_vehicle=land.vehicle_id,
+    )

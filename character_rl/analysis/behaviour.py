@@ -19,11 +19,13 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from character_rl.atomic import pyplot, save_figure
+from character_rl.atomic import pyplot, save_figure, write_csv
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import OBS_INDEX
-from character_rl.joblog import JobLog
-from character_rl.rl.policy import ActFn
+from character_rl.joblog import JobLog, fingerprint
+from character_rl.paths import output_folder
+from character_rl.rl.policy import ActFn, Policy
+from character_rl.scenario import load as load_scenario
 from character_rl.trajectories.drive import Recording, drive
 
 Job = tuple[dict[str, float], np.ndarray, int]
@@ -152,6 +154,55 @@ def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[floa
                          f"{list(direction)} x {max(config.values, key=abs):g} does not")
     return [({"value": v, "c1": c[0], "c2": c[1], "c3": c[2]}, c, s)
             for v, c in zip(config.values, chars, strict=True) for s in config.seeds]
+
+
+@dataclass(frozen=True)
+class BehaviourResult:
+    """What :func:`run_behaviour` found: every run's summary, the text to show (the means per value; for the axis
+    sweeps also the trend table and how many trends hold) and the files written, by name."""
+
+    runs: pd.DataFrame
+    text: str
+    files: dict[str, Path]
+
+
+def run_behaviour(policy: Policy, env: EnvConfig, config: BehaviourConfig, along: Sequence[float] | None,
+                  out: str | Path, progress: bool = True) -> BehaviourResult:
+    """The ``behaviour`` job: drive the sweep of :func:`sweep_jobs` (each c_k, or along the ray ``along``) with
+    ``policy`` in ``env`` and write the runs, the trends (axis sweeps) and the figure into the folder ``out``.
+
+    The sweep and the scenario are checked before anything is written. Every finished run is kept in a log in
+    ``out`` until the outputs are written: an interrupted sweep, run again with the same arguments, goes on after it.
+    """
+    jobs = sweep_jobs(env, config, along)  # checked against C before anything is written
+    load_scenario(env.scenario).check(env, "--scenario")
+    folder = output_folder(out)
+    log = JobLog(folder / ".behaviour_progress.jsonl",
+                 fingerprint(policy.actor.mlp.flat, config=config, env=env, along=along))
+    if log.done and progress:
+        print(f"resuming: {len(log.done)} run(s) already done in {folder}")
+    runs = run_jobs(policy.act, env, config, jobs, progress=progress, log=log)
+    if along is not None:
+        files = {"runs": folder / "behaviour_along_runs.csv", "figure": folder / "behaviour_along.png"}
+        write_csv(runs, files["runs"])
+        plot(runs, files["figure"], env.v_target_mps, direction=along)
+        log.remove()
+        return BehaviourResult(runs, runs.groupby("value")[list(METRICS)].agg(["mean", "std"]).round(3).to_string(),
+                               files)
+    files = {"runs": folder / "behaviour_runs.csv", "trends": folder / "behaviour_trends.csv",
+             "figure": folder / "behaviour.png"}
+    write_csv(runs, files["runs"])
+    table = trends(runs)
+    write_csv(table, files["trends"])
+    plot(runs, files["figure"], env.v_target_mps, others=config.others)
+    log.remove()
+    where = f"the other two weights at {config.others:g}" + (", as in Figure 7" if config.others == 0 else "")
+    text = "\n".join([
+        runs.groupby(["component", "value"])[list(METRICS)].mean().round(3).to_string(),
+        table.to_string(index=False),
+        f"{int(table['holds'].sum())} of 3 trends hold (Spearman |rho| >= {RHO_NEEDED:g}, the paper's sign; {where})",
+    ])
+    return BehaviourResult(runs, text, files)
 
 
 def _rank_correlations(x: Sequence[float], ys: np.ndarray) -> np.ndarray:

@@ -16,8 +16,9 @@ import torch
 from tqdm import tqdm
 
 from character_rl.env.layout import CharacterSpace
-from character_rl.inference.estimator import EstimatorConfig, TargetSamples, samples_from_trajectories
+from character_rl.inference.estimator import EstimatorConfig
 from character_rl.inference.likelihood import negative_log_likelihood
+from character_rl.inference.samples import TargetSamples, samples_from_trajectories
 from character_rl.rl.policy import Policy
 from character_rl.trajectories.drive import Recording
 from character_rl.trajectories.schema import CHARACTER_COLUMNS, TrajectoryMeta

@@ -3,19 +3,22 @@ optional state smoother, then :mod:`~character_rl.inference.estimator`), into on
 
 from __future__ import annotations
 
+import functools
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
 import numpy as np
 import pandas as pd
 
-from character_rl.inference.estimator import (
-    EstimatorConfig,
-    Smoother,
-    estimate_characters,
-    samples_from_trajectories,
-)
+from character_rl.atomic import write_csv
+from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD, EstimatorConfig, estimate_characters
 from character_rl.inference.export import characters_frame, frame_arrays, summary_table, truth_line
-from character_rl.joblog import JobLog
+from character_rl.inference.samples import Smoother, samples_from_trajectories
+from character_rl.inference.smoothing import SmootherConfig, pools_scene, smooth_trajectories
+from character_rl.joblog import JobLog, fingerprint
 from character_rl.rl.policy import Policy
-from character_rl.trajectories.schema import TrajectoryMeta
+from character_rl.trajectories.read import read_any_trajectories
+from character_rl.trajectories.schema import TrajectoryMeta, check_output_path
 
 
 def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, config: EstimatorConfig,
@@ -60,3 +63,71 @@ def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, con
         print(f"all {len(episodes)} episodes, {len(table)} vehicle(s): "
               f"{truth_line(c_hat, se, truth, policy.character_space)}")
     return table
+
+
+def estimator_for_states(config: EstimatorConfig, per_vehicle_states: bool,
+                         auto_cap_margin: bool = True) -> EstimatorConfig:
+    """``config`` for states of the per-vehicle smoother (``per_vehicle_states``), whose uncertain cap takes the
+    margin :data:`PER_VEHICLE_CAP_MARGIN_STD` unless ``auto_cap_margin`` is False (a margin chosen by the user)."""
+    if per_vehicle_states and auto_cap_margin:
+        return replace(config, cap_margin_std=PER_VEHICLE_CAP_MARGIN_STD)
+    return config
+
+
+@dataclass(frozen=True)
+class InferConfig:
+    """An ``infer`` job: the trajectory file (a table, .parquet/.csv, or SUMO FCD output, .xml, with its ``net`` and
+    the v* assumed for every vehicle, ``target_velocity``; None: the policy's), the output CSV, the estimator's
+    settings and the state smoother (None: the observations as they are). ``auto_cap_margin``: the estimator's
+    ``cap_margin_std`` is left to the job (:func:`estimator_for_states`)."""
+
+    trajectories: str | Path
+    out: str | Path
+    net: str | Path | None = None
+    target_velocity: float | None = None
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
+    smoother: SmootherConfig | None = field(default_factory=SmootherConfig)
+    auto_cap_margin: bool = True
+
+
+@dataclass(frozen=True)
+class InferResult:
+    """The characters table :func:`run_infer` wrote, and where."""
+
+    table: pd.DataFrame
+    path: Path
+
+
+def run_infer(policy: Policy, config: InferConfig, progress: bool = True) -> InferResult:
+    """The ``infer`` job: read ``config.trajectories``, estimate every vehicle's character with ``policy`` and write
+    the table to ``config.out`` (checked before any work). Every finished episode is kept in a log beside ``out``
+    until the table is written: an interrupted run, started again the same way, goes on after them."""
+    check_output_path(config.out, suffixes=(".csv",))
+    df, meta = read_any_trajectories(config.trajectories, net=config.net, v_target_mps=config.target_velocity,
+                                     policy=policy)
+    smoother, per_vehicle = None, False
+    if config.smoother is not None:
+        per_vehicle = not pools_scene(df, config.smoother)
+        if config.smoother.scene and per_vehicle and progress:
+            print("note: the trajectories do not name the neighbours (nb_* columns): each vehicle is smoothed alone, "
+                  "and its capped accelerations get the per-vehicle cap margin (docs/inference.md)")
+        smoother = functools.partial(smooth_trajectories, config=config.smoother)
+    estimator = estimator_for_states(config.estimator, per_vehicle, config.auto_cap_margin)
+    out, source = Path(config.out), Path(config.trajectories)
+    stat = source.stat()
+    log = JobLog(out.with_name(f".{out.name}.progress.jsonl"),
+                 fingerprint(policy.actor.mlp.flat, estimator=estimator, smoother=config.smoother,
+                             trajectories=[str(source.resolve()), stat.st_size, stat.st_mtime_ns],
+                             net=None if config.net is None else str(config.net),
+                             target_velocity=config.target_velocity))
+    if log.done and progress:
+        print(f"resuming: {len(log.done)} episode(s) already estimated")
+    try:
+        table = infer_characters(policy, df, meta, estimator, progress=progress, smoother=smoother, log=log)
+    except ValueError:
+        if not log.done:  # refused input (nothing estimated): no log left behind
+            log.remove()
+        raise
+    path = write_csv(table, out)
+    log.remove()
+    return InferResult(table, path)

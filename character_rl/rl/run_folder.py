@@ -22,7 +22,7 @@ import numpy as np
 import torch
 
 from character_rl.atomic import atomic_output
-from character_rl.config import load_config, to_dict
+from character_rl.config import load_config, read_json, to_dict
 from character_rl.paths import output_folder
 from character_rl.provenance import NO_GIT, committed_file, git_commit, git_tree_clean
 from character_rl.rl.policy import RUN_CHECKPOINT, RUN_POLICY, Policy, save_atomic
@@ -55,11 +55,7 @@ def run_config(cls: type[Any], out: str | os.PathLike[str], file: str | os.PathL
     path = Path(out) / CONFIG
     if not path.exists():
         raise ValueError(f"--resume: no {CONFIG} in {out}")
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"--resume: {path} is not valid JSON ({err})") from None
-    return load_config(cls, file=file, base=data)
+    return load_config(cls, file=file, base=read_json(path, "--resume"))
 
 
 def config_changes(out: str | os.PathLike[str], config: Any) -> dict[str, tuple[Any, Any]]:

@@ -4,13 +4,24 @@ geometry and ``check(env)``, the one test that an env config can drive there."""
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
-from character_rl.paths import default_scenario
+from character_rl.paths import DEFAULT_SCENARIO, DEFAULT_SCENARIO_NAME
 from character_rl.scenario.files import read_scenario
-from character_rl.scenario.ring import RingScenario
+from character_rl.scenario.ring import RingScenario, RingSpec, build_ring
 
 _KINDS = {"ring": RingScenario.read}
+
+
+def default_scenario() -> Path:
+    """The shipped default ring; built once into the user cache when the package runs outside its repo."""
+    if (DEFAULT_SCENARIO / "scenario.json").exists():
+        return DEFAULT_SCENARIO
+    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "character-rl" / DEFAULT_SCENARIO_NAME
+    if not (cache / "scenario.json").exists():
+        build_ring(RingSpec(), cache)
+    return cache
 
 
 def load(path: Path | str | None = None) -> RingScenario:

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from character_rl.atomic import new_mode
+from character_rl.config import read_json
 from character_rl.sim.binaries import run_netconvert, sumo_version
 
 SCENARIO_FILE = "scenario.json"
@@ -127,10 +128,7 @@ def read_scenario(root: Path | str) -> dict[str, Any]:
     path = Path(root) / SCENARIO_FILE
     if not path.exists():
         raise ValueError(f"scenario: {root} has no {SCENARIO_FILE}; make one with `character-rl scenario ring ...`")
-    try:
-        record = json.loads(path.read_text(encoding="utf-8"))
-    except json.JSONDecodeError as err:
-        raise ValueError(f"scenario: {path} is not valid JSON ({err})") from None
+    record = read_json(path, "scenario")
     if (not isinstance(record, dict) or not isinstance(record.get("params"), dict)
             or not isinstance(record.get("files"), dict) or "net" not in record["files"]):
         raise ValueError(f"scenario: {path} is not a scenario record (needs 'params' and 'files' with 'net'); "

@@ -13,6 +13,7 @@ from tqdm import tqdm
 
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.rl.policy import Policy
+from character_rl.rl.policy_env import policy_env_config
 from character_rl.scenario import load as load_scenario
 from character_rl.trajectories.drive import Recording, drive
 from character_rl.trajectories.schema import (
@@ -132,3 +133,15 @@ def rollout_to_file(policy: Policy, env: EnvConfig, spec: RolloutSpec, out: str 
     check_output_path(out)
     df, meta = record_rollouts(policy, env, spec, progress)
     return write_trajectories(df, meta, out)
+
+
+def run_rollout(policy: Policy, spec: RolloutSpec, out: str | Path, scenario: str | Path | None = None,
+                agents: int | None = None, progress: bool = True) -> Path:
+    """The ``rollout`` job: drive ``spec`` with ``policy`` in its env (on ``scenario``, None: the policy's) with
+    ``agents`` learning agents (None: :data:`PAPER_AGENTS`; a characters file sets them itself) and write the
+    trajectories to ``out`` (Parquet or CSV by suffix)."""
+    if spec.characters_file is not None and agents is not None:
+        raise ValueError("--agents: a characters file sets the learning agents (one per row); give one or the other")
+    env = policy_env_config(policy, scenario=scenario, n_agents=PAPER_AGENTS if agents is None else agents,
+                            steps=spec.steps)
+    return rollout_to_file(policy, env, spec, out, progress)
