@@ -28,11 +28,11 @@ install-dev: $(VENV)/.installed-dev
 demo: install
 	$(BIN)/character-rl demo
 
-# mypy checks the package's types first (configured in pyproject.toml); pytest exits 5 when it collects no
-# test, which is not a failure of the suite.
+# mypy checks the package's types first (configured in pyproject.toml), then pytest runs the suite. pytest's
+# exit status passes through as is: 5, no test collected, is a failure too (the project has tests).
 test: install-dev
 	$(BIN)/python -m mypy
-	$(BIN)/python -m pytest -q; rc=$$?; if [ $$rc -eq 5 ]; then echo "no tests collected"; exit 0; fi; exit $$rc
+	$(BIN)/python -m pytest -q
 
 lint: install-dev
 	$(BIN)/ruff check character_rl tests benchmarks runners

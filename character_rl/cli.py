@@ -8,7 +8,7 @@ import sys
 import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, NoReturn, TextIO
+from typing import TYPE_CHECKING, Any, NoReturn, TextIO
 
 if TYPE_CHECKING:
     from character_rl.analysis.accuracy import AccuracyResult
@@ -38,6 +38,28 @@ def integer_at_least(minimum: int) -> Callable[[str], int]:
 
     parse.__name__ = f"integer >= {minimum}"
     return parse
+
+
+def version_text() -> str:
+    """What ``character-rl --version`` prints: this package's version, SUMO's and torch's."""
+    from importlib import metadata
+
+    from character_rl import __version__
+    from character_rl.sim.binaries import sumo_version
+
+    return f"character-rl {__version__} (SUMO {sumo_version()}, torch {metadata.version('torch')})"
+
+
+class _VersionAction(argparse.Action):
+    """``--version``: print :func:`version_text` and exit; worked out only when asked (it runs ``sumo --version``)."""
+
+    def __init__(self, option_strings: list[str], dest: str, help: str | None = None) -> None:
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, help=help)
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any,
+                 option_string: str | None = None) -> NoReturn:
+        print(version_text())
+        parser.exit()
 
 
 seed_arg = integer_at_least(0)  # argparse type of a seed (numpy's seed sequences take no negative ones)
@@ -335,6 +357,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Learning drivers with characters c = (c1, c2, c3) in SUMO traffic: build scenarios, train one "
                     "multi-character TD3 policy, drive with it, and infer every vehicle's character from its "
                     "trajectory. 'character-rl demo' runs the whole pipeline on the shipped defaults.")
+    parser.add_argument("--version", action=_VersionAction, help="print the versions of character-rl, SUMO and torch")
     sub = parser.add_subparsers(dest="command", required=True)
     _add_scenario(sub)
     _add_demo(sub)

@@ -16,7 +16,7 @@ import typing
 from pathlib import Path
 from typing import Any, TypeVar
 
-from character_rl.paths import REPO_DIR
+from character_rl.paths import PACKAGE_DIR
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -24,7 +24,7 @@ else:  # pragma: no cover
     import tomli as tomllib
 
 T = TypeVar("T")
-PRESET_DIR = REPO_DIR / "runners" / "configs"
+PRESET_DIR = PACKAGE_DIR / "presets"  # shipped in the package: `--preset NAME` works in any install
 
 
 def _convert(tp: Any, value: Any, where: str) -> Any:
@@ -124,16 +124,11 @@ def read_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
 
 
 def preset_path(name: str) -> Path:
-    """The TOML file of a named preset (``quick``, ``paper``)."""
-    path = PRESET_DIR / f"{name}.toml"
-    if not PRESET_DIR.is_dir():
-        raise ValueError(f"preset: the presets live in runners/configs/ of a source checkout, which this install "
-                         f"({REPO_DIR}) lacks: install the checkout with `make demo` or `pip install -e .`, or give "
-                         f"--config FILE")
-    if not path.exists():
-        known = sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+    """The TOML file of a named preset (``quick``, ``paper``: the files of ``character_rl/presets/``)."""
+    known = sorted(p.stem for p in PRESET_DIR.glob("*.toml"))
+    if name not in known:
         raise ValueError(f"preset: unknown preset {name!r}; known presets: {', '.join(known)}")
-    return path
+    return PRESET_DIR / f"{name}.toml"
 
 
 def load_config(cls: type[T], preset: str | None = None, file: str | os.PathLike[str] | None = None,

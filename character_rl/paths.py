@@ -13,6 +13,16 @@ DEFAULT_SCENARIO = REPO_DIR / "sumo_nets" / DEFAULT_SCENARIO_NAME
 DEFAULT_POLICY = PACKAGE_DIR / "assets" / "policy.pt"
 
 
+def user_cache() -> Path:
+    """This version's folder in the user's cache, ``$XDG_CACHE_HOME/character-rl/<version>`` (without
+    XDG_CACHE_HOME: ``~/.cache/character-rl/<version>``), where an install outside its repo builds what it needs
+    on first use; safe to delete, since whatever is missing is built again."""
+    from character_rl import __version__
+
+    root = os.environ.get("XDG_CACHE_HOME") or ""
+    return (Path(root) if os.path.isabs(root) else Path.home() / ".cache") / "character-rl" / __version__
+
+
 def output_folder(path: str | os.PathLike[str], field: str = "out") -> Path:
     """``path`` as a folder to write into, created if missing; a file in its place (or in place of one of its
     parents) is a ``ValueError`` naming ``field``, raised before any long work."""

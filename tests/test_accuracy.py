@@ -231,11 +231,28 @@ def test_run_tables_have_their_columns_and_rows(tiny_run: tuple[AccuracyResult, 
     assert list(clean.index) == list(noisy.index) and not np.allclose(clean.to_numpy(), noisy.to_numpy())
 
 
-def test_run_accuracies_are_finite_percentages(tiny_run: tuple[AccuracyResult, Path]) -> None:
-    result, _ = tiny_run
-    values = [row[k] for row in result.table for k in ("accuracy_pct", "direction_accuracy_pct")]
-    values += [result.all_episodes["accuracy_pct"]]
-    assert all(np.isfinite(v) and 0 <= v <= 100 for v in values)
+def _spec_accuracy(rows: pd.DataFrame) -> tuple[float, float]:
+    """SPEC §8 by hand from the estimates file, C = [0, 2]^3: 100 (1 - mean |c_hat - c| / 2), and the same of the
+    unit vectors c/|c| over a width of 1 (C's components lie on one side of 0), over the rows with a direction."""
+    est = rows[["c1", "c2", "c3"]].to_numpy()
+    true = rows[["true_c1", "true_c2", "true_c3"]].to_numpy()
+    norms = np.linalg.norm(est, axis=1, keepdims=True), np.linalg.norm(true, axis=1, keepdims=True)
+    directed = ((norms[0] > 0) & (norms[1] > 0))[:, 0]  # the zero vector has no direction: left out
+    unit_error = np.abs(est[directed] / norms[0][directed] - true[directed] / norms[1][directed])
+    return 100 * (1 - np.abs(est - true).mean() / 2), 100 * (1 - unit_error.mean())
+
+
+def test_run_accuracies_are_the_spec_formula_of_the_estimates_it_wrote(tiny_run: tuple[AccuracyResult, Path]) -> None:
+    """Table C's row of a noise level holds the accuracy of that level's estimates over the first noise_episodes
+    episodes, Figure B's over every episode of the lowest level (their values computed here from the file)."""
+    result, out = tiny_run
+    estimates = pd.read_csv(out / FILES["estimates"])
+    for row in result.table:
+        level = estimates[(estimates["noise_std"] == row["noise_std"]) & (estimates["episode"] < TINY.noise_episodes)]
+        assert row["n_vehicles"] == len(level) == 6
+        assert (row["accuracy_pct"], row["direction_accuracy_pct"]) == pytest.approx(_spec_accuracy(level), abs=1e-9)
+    lowest = estimates[estimates["noise_std"] == 0.0]
+    assert result.all_episodes["accuracy_pct"] == pytest.approx(_spec_accuracy(lowest)[0], abs=1e-9)
     assert result.all_episodes["n_vehicles"] == 12
     assert result.contour_vehicle == "agent_0"
     assert "paper %" in result.text

@@ -4,8 +4,9 @@ every script's refusal of bad input."""
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
-from types import ModuleType
+from types import ModuleType, SimpleNamespace
 
 import numpy as np
 import pandas as pd
@@ -22,19 +23,29 @@ def bench() -> ModuleType:
     return load_script(ROOT / "benchmarks" / "train_step.py")
 
 
-def test_rounds_are_interleaved_across_learners(bench: ModuleType) -> None:
+def test_rounds_are_interleaved_across_learners(bench: ModuleType, monkeypatch: pytest.MonkeyPatch) -> None:
+    """On a clock that only the updates move: a's update takes 10 ms in round 1 and 20 ms in round 2, b's 40 ms."""
     calls: list[str] = []
+    clock = [0.0]
+    monkeypatch.setattr(bench, "time", SimpleNamespace(perf_counter=lambda: clock[0]))
+
+    def update_of(name: str) -> Callable[[object], None]:
+        def update(batch: object) -> None:
+            calls.append(name)
+            clock[0] += 0.04 if name == "b" else (0.01 if calls.count("a") <= 203 else 0.02)
+        return update
+
     buffer = bench.filled_buffer(64)
-    updates = {(name, 8): (lambda batch, name=name: calls.append(name)) for name in ("a", "b")}
+    updates = {(name, 8): update_of(name) for name in ("a", "b")}
     rates = bench.updates_per_second(updates, buffer, n_updates=3, rounds=2)
-    assert set(rates) == {("a", 8), ("b", 8)}
-    assert all(best >= median > 0 for best, median in rates.values())
+    # (best, median) updates/s: a 3 / 0.03 s = 100 and 3 / 0.06 s = 50; b 3 / 0.12 s = 25 in both rounds
+    assert rates == {("a", 8): pytest.approx((100.0, 75.0)), ("b", 8): pytest.approx((25.0, 25.0))}
     # 200 warm-up updates each, then round 1 of a and of b, then round 2 of both.
     assert calls[:400] == ["a"] * 200 + ["b"] * 200
     assert calls[400:] == ["a"] * 3 + ["b"] * 3 + ["a"] * 3 + ["b"] * 3
 
 
-def test_the_plain_learner_runs_42_products_per_actor_step(bench: ModuleType) -> None:
+def test_the_plain_learner_runs_42_products_per_actor_step(bench: ModuleType, monkeypatch: pytest.MonkeyPatch) -> None:
     # A critic-only update: actor target and critic target forward (3 + 3), critic forward (3), critic backward
     # (3 weight gradients, 2 hidden-input gradients) = 14. The actor step adds critic 1 forward (3), its backward
     # to the action only (2 hidden + 1 input), the actor forward (3) and backward (3 + 2) = 14: 14 + 14 + 14.
@@ -46,8 +57,10 @@ def test_the_plain_learner_runs_42_products_per_actor_step(bench: ModuleType) ->
     # transposed views of the networks' flat parameters.
     weights = {net.mlp.flat.untyped_storage().data_ptr() for net in (learner.actor, learner.critic)}
     assert sum(b.untyped_storage().data_ptr() in weights and not b.is_contiguous() for _, b, _ in products) >= 9
+    ticks = iter([0.0, 0.5, 1.0, 2.0])  # the torch replay's round takes 0.5 s, the numpy one's 1 s
+    monkeypatch.setattr(bench, "time", SimpleNamespace(perf_counter=lambda: next(ticks)))
     rates = bench.products_per_second(products, 2, rounds=1)
-    assert set(rates) == {"torch", "numpy"} and min(rates.values()) > 0
+    assert rates == {"torch": pytest.approx(100 * 2 / 0.5), "numpy": pytest.approx(100 * 2 / 1.0)}  # updates/s
     # the numpy replay computes the same products, on the same memory
     for (a, b, out), (an, bn, on) in zip(products, bench.numpy_products(products), strict=True):
         assert out is None or np.shares_memory(on, out.numpy())

@@ -6,6 +6,7 @@ import importlib.util
 import json
 import pickle
 import sys
+from collections import Counter
 from pathlib import Path
 
 import gymnasium
@@ -90,7 +91,8 @@ def _random_drive(config: EnvConfig, steps: int, seed: int = 0) -> dict[str, flo
     rng = np.random.default_rng(seed)
     try:
         core.reset(seed, config.character_space.sample(rng, config.n_agents), np.full(config.n_agents, 3.5))
-        totals = {"agent_steps": 0, "crashed": 0, "refused": 0, "refused_with_r_fail": 0, "close": 0}
+        totals = {"agent_steps": 0, "crashed": 0, "refused": 0, "refused_with_r_fail": 0, "close": 0,
+                  "backstop_accel": 0, "approved": 0, "overridden": 0}
         for _ in range(steps):
             n = int(core.alive.sum())
             if n == 0:
@@ -102,6 +104,9 @@ def _random_drive(config: EnvConfig, steps: int, seed: int = 0) -> dict[str, flo
             totals["refused"] += int(asked_refused.sum())
             totals["refused_with_r_fail"] += int(np.sum(asked_refused & (r.terms[:, 3] == config.reward.r_fail)))
             totals["close"] += int(np.sum(np.abs(r.accel_realised - r.accel_applied) <= 0.05))
+            totals["backstop_accel"] += int(r.backstop_accel.sum())
+            totals["approved"] += int(np.sum((r.lane_requested != 0) & ~r.lane_refused))
+            totals["overridden"] += int(r.backstop_lane.sum())
         return totals
     finally:
         core.close()
@@ -112,13 +117,68 @@ def test_safety_layer_on_random_agents_never_crash_and_sumo_rarely_intervenes() 
     assert t["agent_steps"] == 21 * 3000
     assert t["crashed"] == 0
     assert t["refused"] > 0 and t["refused_with_r_fail"] == t["refused"]
-    # The realised acceleration equals the safety layer's output on >= 99 % of agent-steps (SUMO's backstop idle).
-    assert t["close"] / t["agent_steps"] >= 0.99
+    # SUMO's backstop with both on (runners/safety_counts.py, 3 seeds x 3000 steps: 35 of 189,000 agent-steps):
+    # it changed the applied acceleration on 10 of these 63,000 agent-steps; the bound is 0.05 %
+    assert t["close"] == t["agent_steps"] - t["backstop_accel"]
+    assert t["backstop_accel"] / t["agent_steps"] <= 0.0005
+    # and refused 450 of the 14,941 lane changes the layer approved (3.0 %; issue 33, point 3: 92 % of them a
+    # second agent changing into the same lane within 20 m in the same step, docs/results.md); the bound is 4 %
+    assert t["approved"] > 10_000 and t["overridden"] / t["approved"] <= 0.04
 
 
 def test_safety_layer_off_collisions_happen_and_end_those_agents() -> None:
     t = _random_drive(EnvConfig(safety=SafetyConfig(enabled=False)), steps=1500)
     assert t["crashed"] > 0
+
+
+def _collisions_without_sumos_checks(layer: bool, steps: int, one_lane_change_per_step: bool) -> Counter[str]:
+    """Random agents (seed 0) with SUMO's own checks off (speed mode 0, lane-change mode 0): the kinds of their
+    collisions. With ``one_lane_change_per_step`` only one agent a step (in turn) may ask for a lane change."""
+    core = RingTraffic(EnvConfig(safety=SafetyConfig(enabled=layer), sumo_checks=False))
+    rng = np.random.default_rng(0)
+    kinds: Counter[str] = Counter()
+    try:
+        core.reset(0, core.config.character_space.sample(rng, 21), np.full(21, 3.5))
+        vehicle = core.sim.api.vehicle  # type: ignore[union-attr]
+        assert (vehicle.getSpeedMode("agent_0"), vehicle.getLaneChangeMode("agent_0")) == (0, 0)
+        for t in range(steps):
+            ids = list(core._alive_ids)
+            if not ids:
+                break
+            lane = core.observations()[0][:, 13]
+            proto = rng.uniform(-1, 1, size=(len(ids), 2))
+            if one_lane_change_per_step:
+                proto[np.arange(len(ids)) != t % len(ids), 1] = 0.0
+            r = core.step(proto)
+            assert not r.backstop_accel.any()  # nothing of SUMO's acts on the agents
+            row = {a: i for i, a in enumerate(ids)}
+            for c in core.sim.api.simulation.getCollisions() if r.crashed.any() else ():  # type: ignore[union-attr]
+                i, j = row[c.collider], row[c.victim]  # agents only: there is no background traffic
+                di, dj = r.lane_requested[i], r.lane_requested[j]
+                if di and dj and lane[i] + di == lane[j] + dj:
+                    kinds["both into one lane"] += 1
+                else:
+                    kinds["lane change" if di or dj else "no lane change"] += 1
+        return kinds
+    finally:
+        core.close()
+
+
+def test_the_safety_layer_alone_keeps_apart_agents_that_change_lanes_one_at_a_time() -> None:
+    """The layer apart from SUMO: with SUMO's checks off and one lane-change request a step, the layer gives no
+    collision in 3000 steps of 21 random agents; without the layer the same driving collides within 300 steps."""
+    assert _collisions_without_sumos_checks(True, 3000, one_lane_change_per_step=True) == Counter()
+    assert _collisions_without_sumos_checks(False, 300, one_lane_change_per_step=True).total() > 0
+
+
+def test_without_sumos_checks_the_layers_only_collisions_are_two_agents_merging_into_one_lane() -> None:
+    """The layer judges each agent's lane change on the state before the step: two agents that change into the same
+    lane in one step (from both sides of it) are each approved, and only SUMO's lane-change check (mode 512, which
+    changes the vehicles one after the other) stops the second. Every collision under the layer alone is of that
+    kind (seed 0: 9 in 1500 steps); without the layer the others come too (6 of 8 in 300 steps)."""
+    kinds = _collisions_without_sumos_checks(True, 1500, one_lane_change_per_step=False)
+    assert kinds["both into one lane"] > 0 and set(kinds) == {"both into one lane"}
+    assert set(_collisions_without_sumos_checks(False, 300, one_lane_change_per_step=False)) - {"both into one lane"}
 
 
 def _floor_it_or_brake(agents: list[str]) -> dict[str, np.ndarray]:

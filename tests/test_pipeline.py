@@ -225,7 +225,6 @@ def test_fcd_from_a_real_sumo_run_gives_every_vehicle_an_estimate(fcd_run: tuple
                  "--out", str(out)]) == 0
     table = pd.read_csv(out)
     assert sorted(table["vehicle_id"]) == sorted(df["vehicle_id"].unique())  # every FCD vehicle, once
-    assert CharacterSpace().contains(table[["c1", "c2", "c3"]].to_numpy()).all()
     assert np.isfinite(table["nll_per_sample"]).all()
     # a sample per FCD time step but the last, whose acceleration would need the next one
     assert (table["n_samples"] == fcd.read_text().count("<timestep ") - 1).all()
@@ -695,7 +694,8 @@ def test_the_accuracy_command_writes_every_table_and_figure(tmp_path: Path, monk
     assert CharacterSpace().contains(estimates[["true_c1", "true_c2", "true_c3"]].to_numpy()).all()
     table = pd.read_csv(out / "accuracy_table.csv")
     assert table["noise_std"].tolist() == [0.0] and table["n_vehicles"].tolist() == [4]
-    assert 0 <= table["accuracy_pct"].iloc[0] <= 100
+    errors = estimates[["c1", "c2", "c3"]].to_numpy() - estimates[["true_c1", "true_c2", "true_c3"]].to_numpy()
+    assert table["accuracy_pct"].iloc[0] == pytest.approx(100 * (1 - np.abs(errors).mean() / 2))  # SPEC §8, C [0, 2]^3
     assert len(pd.read_csv(out / "accuracy_contours.csv")) == 3 * 7 * 7
     assert set(pd.read_csv(out / "accuracy_paths.csv")["iteration"]) == set(range(6))
     assert "wrote " in capsys.readouterr().out

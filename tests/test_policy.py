@@ -220,7 +220,9 @@ def test_the_shipped_policy_carries_its_provenance_file() -> None:
     from character_rl.paths import DEFAULT_POLICY
 
     metadata = Policy.default().metadata
-    assert metadata == json.loads((DEFAULT_POLICY.parent / "provenance.json").read_text())
+    record = json.loads((DEFAULT_POLICY.parent / "provenance.json").read_text())
+    # beside the metadata, what runners/shipped_provenance.py adds: the file's facts and what is not recorded
+    assert {k: v for k, v in record.items() if k not in ("policy_file", "not_recorded")} == metadata
     assert metadata["command"].startswith("character-rl train --preset quick")
     assert {"config", "seed", "versions", "git_commit", "wall_s", "final_metrics", "reproduce",
             "cpu_capability"} <= set(metadata)

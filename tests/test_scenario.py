@@ -303,11 +303,13 @@ def test_load_refuses_what_is_not_a_ring_scenario_in_one_clear_error(tmp_path: P
         load(tmp_path)
     assert str(info.value) == (f"scenario: {tmp_path} has no scenario.json; make one with `character-rl scenario "
                                "ring ...`")
-    (tmp_path / "scenario.json").write_text(json.dumps({"params": {"kind": "roundabout"}, "files": {"net": "x"}}))
+    (tmp_path / "scenario.json").write_text(json.dumps({"params": {"kind": "hill"}, "files": {"net": "x"}}))
     with pytest.raises(ValueError) as info:
         load(tmp_path)
-    assert str(info.value) == (f"scenario: the env drives ring scenarios; {tmp_path} is a roundabout (generated to run "
-                               "in SUMO with its own traffic, not driven by learning agents)")
+    assert str(info.value) == f"scenario: the env drives ring and roundabout scenarios; {tmp_path} is a hill"
+    (tmp_path / "scenario.json").write_text(json.dumps({"params": {"kind": "roundabout"}, "files": {"net": "x"}}))
+    with pytest.raises(ValueError, match=r"^net: file not found: .*x$"):
+        load(tmp_path)
     (tmp_path / "scenario.json").write_text(json.dumps({"params": {"kind": "ring"}, "files": {"net": "x"}}))
     with pytest.raises(ValueError) as info:
         load(tmp_path)

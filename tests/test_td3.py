@@ -11,12 +11,14 @@ import pytest
 import torch
 from torch import nn
 
+from character_rl.config import load_config
 from character_rl.env.layout import CharacterSpace
 from character_rl.rl.collect import Exploration, collection_actions
 from character_rl.rl.networks import Actor, StackedMLP, TwinCritic
 from character_rl.rl.replay import Batch, ReplayBuffer
 from character_rl.rl.td3 import TD3, TD3Config
 from character_rl.rl.td3_reference import ReferenceTD3
+from character_rl.rl.train import TrainConfig
 from tests.helpers import ROOT, flat, load_script
 
 SPACE = CharacterSpace()
@@ -275,3 +277,54 @@ def test_config_defaults_are_the_papers() -> None:
     assert (cfg.actor_lr, cfg.critic_lr, cfg.hidden, cfg.sigma_acceleration, cfg.sigma_lane) == (
         5e-4, 5e-4, (64, 64), 0.1, 0.6
     )  # fmt: skip
+
+
+# ----- learning: a trivial task with a known optimum ---------------------------------------------------
+
+
+def _bandit_terms(x: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """A one-step task whose best action depends on c: R1 = -(a0 - 0.5)^2, R2 = -(a0 + 0.5)^2, R3 = -(a1 - x0)^2,
+    r_fail = 0. For c = (c1, c2, c3) the best a0 is 0.5 (c1 - c2) / (c1 + c2), the best a1 is x0."""
+    return np.stack([-(a[:, 0] - 0.5) ** 2, -(a[:, 0] + 0.5) ** 2, -(a[:, 1] - x[:, 0]) ** 2, np.zeros(len(x))], 1)
+
+
+def _bandit_regret(x: np.ndarray, a: np.ndarray) -> float:
+    """Mean over the states ``x`` of R(best action) - R(a), R = c . (R1, R2, R3) (c unscaled from C = [0, 2]^3)."""
+    c = x[:, 14:17].astype(np.float64) + 1.0
+    best = np.stack([0.5 * (c[:, 0] - c[:, 1]) / np.maximum(c[:, 0] + c[:, 1], 1e-9), x[:, 0]], 1)
+
+    def reward(action: np.ndarray) -> np.ndarray:
+        return (_bandit_terms(x, action)[:, :3] * c).sum(1)
+
+    return float(np.mean(reward(best) - reward(a)))
+
+
+def learn_the_bandit(config: TD3Config, updates: int = 1500, seed: int = 0) -> float:
+    """TD3 on the one-step task (every transition terminal, states uniform in [-1, 1]^18): 1000 uniformly random
+    actions, then per update 4 transitions of the actor with its exploration noise; the regret of the deterministic
+    actor on 4000 fresh states."""
+    rng = np.random.default_rng(seed)
+    td3 = TD3(config, SPACE, seed=seed)
+    buffer = ReplayBuffer(1000 + 4 * updates, seed=seed)
+    exploration = Exploration.of(config)
+
+    def add(x: np.ndarray, a: np.ndarray) -> None:
+        buffer.add_batch(x, a, _bandit_terms(x, a), x, np.ones(len(x)))
+
+    add(rng.uniform(-1, 1, (1000, 18)).astype(np.float32), rng.uniform(-1, 1, (1000, 2)))
+    for _ in range(updates):
+        x = rng.uniform(-1, 1, (4, 18)).astype(np.float32)
+        add(x, collection_actions(td3.actor, x, exploration, rng, random_actions=False))
+        td3.update(buffer.sample(config.batch_size))
+    test_states = np.random.default_rng(99).uniform(-1, 1, (4000, 18)).astype(np.float32)
+    with torch.no_grad():
+        return _bandit_regret(test_states, td3.actor(torch.from_numpy(test_states)).numpy())
+
+
+@pytest.mark.parametrize("preset", ["plain", "quick"])
+def test_td3_learns_a_character_dependent_one_step_task(preset: str) -> None:
+    """The learner learns (as SB3's identity-env tests): 1500 updates take the regret from 1.42 (random actions) and
+    0.41 (a = 0) to 0.022-0.025 (plain) and 0.0065-0.0069 (the quick preset's options), seeds 0-2. The best action
+    depends on c: the same actor with the scaled c zeroed in its input has regret 0.093-0.113, so 0.05 needs c."""
+    config = TD3Config() if preset == "plain" else load_config(TrainConfig, preset="quick").td3
+    assert learn_the_bandit(config) <= 0.05

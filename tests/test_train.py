@@ -637,13 +637,13 @@ def test_a_checkpoint_of_the_earlier_layout_is_refused_naming_the_version_that_r
         read_checkpoint(run / RUN_CHECKPOINT)
 
 
-def test_a_preset_outside_a_source_checkout_says_where_presets_live(tmp_path: Path,
-                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_presets_ship_in_the_package_and_only_their_names_find_them() -> None:
     from character_rl.config import preset_path
+    from character_rl.paths import PACKAGE_DIR
 
-    monkeypatch.setattr("character_rl.config.PRESET_DIR", tmp_path / "site-packages" / "runners" / "configs")
-    with pytest.raises(ValueError, match=r"^preset: the presets live in runners/configs/ .* --config FILE$"):
-        preset_path("quick")
+    assert preset_path("quick") == PACKAGE_DIR / "presets" / "quick.toml"  # in the wheel too (tests/test_install.py)
+    with pytest.raises(ValueError, match=r"^preset: unknown preset '\.\./presets/quick'; known presets: .*\bquick$"):
+        preset_path("../presets/quick")
 
 
 def test_an_episodes_characters_come_from_their_own_stream_not_the_placements() -> None:
@@ -690,3 +690,35 @@ def test_a_trainer_gives_back_torchs_thread_count(tmp_path: Path) -> None:
 def test_a_training_option_that_cannot_work_is_refused_up_front(changes: dict[str, object], needle: str) -> None:
     with pytest.raises(ValueError, match=needle):
         tiny_config(**changes)
+
+
+def test_ctrl_c_and_resume_with_two_worker_processes_end_with_the_uninterrupted_runs_weights(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """``train --workers 2``: a SIGINT in the second round (each worker 20 steps into its first 40-step episode)
+    stops the run after that round, with both workers between episodes; ``--resume`` then plays rounds 3 and 4 and
+    ends with the very weights of the run that was never interrupted."""
+    config = tmp_path / "tiny.toml"
+    config.write_text("total_env_steps = 160\nlearning_starts = 64\nrandom_env_steps = 10\nbuffer_capacity = 5000\n"
+                      "checkpoint_every = 40\nworker_chunk_steps = 20\nseed = 3\n"
+                      "[env]\nn_agents = 6\nepisode_steps = 40\n"
+                      "[td3]\nbatch_size = 32\nhidden = [16, 16]\nrelabel_fraction = 0.5\ndecomposed_critic = true\n")
+    straight, run = tmp_path / "straight", tmp_path / "run"
+    assert main(["train", "--config", str(config), "--out", str(straight), "--workers", "2"]) == 0
+    collect, sent = Trainer._collect, []
+
+    def collect_and_interrupt(self: Trainer) -> Transitions:
+        if self.env_step == 40 and not sent:  # round 2 of 4 (2 workers x 20 env steps a round)
+            sent.append(self.env_step)
+            os.kill(os.getpid(), signal.SIGINT)
+        return collect(self)
+
+    monkeypatch.setattr(Trainer, "_collect", collect_and_interrupt)
+    assert main(["train", "--config", str(config), "--out", str(run), "--workers", "2"]) == 130
+    ckpt = torch.load(run / RUN_CHECKPOINT, weights_only=False)
+    assert sent == [40] and ckpt["env_step"] == 80 and ckpt["at_episode_boundary"]
+    assert [s["episode"] for s in ckpt["worker_states"]] == [1, 1] and not (run / "policy.pt").exists()
+    assert main(["train", "--out", str(run), "--resume"]) == 0
+    assert torch.equal(flat(Policy.load(run / "policy.pt").actor), flat(Policy.load(straight / "policy.pt").actor))
+    rows = csv.DictReader((run / "metrics.csv").open())
+    episodes = [(int(float(r["env_step"])), int(float(r["episode"]))) for r in rows]
+    assert episodes == [(80, 0), (80, 0), (160, 1), (160, 1)]  # each worker's episodes 0 and 1, none replayed

@@ -38,7 +38,7 @@ from character_rl.scenario.population import (
     Population,
     place_on_ring,
 )
-from character_rl.scenario.ring import route_id
+from character_rl.scenario.ring import RingScenario, route_id
 from character_rl.sim.session import LaneTable, SumoSession
 
 BACKSTOP_TOLERANCE_MPS2 = 0.05  # a realised acceleration further than this from the applied one (m/s^2) = backstop
@@ -56,11 +56,16 @@ class EnvConfig:
     step_length_s: float = 0.1
     v_max_mps: float = 10.0
     v_target_mps: float = 3.5
-    sensing_range_m: float | None = None  # None = the ring's circumference
+    sensing_range_m: float | None = None  # None = the ring's circumference (a roundabout's: its circulating ring's)
+    laps: int = 0  # roundabout trips: extra full circles before the exit (RoundaboutScenario.check: 0..MAX_LAPS)
     lane_change_W: int = 1
     character_space: CharacterSpace = field(default_factory=CharacterSpace)
     reward: RewardConfig = field(default_factory=RewardConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    # SUMO's own checks on the agents (speed mode 25, lane-change mode 512, sim/session.py): None = with the safety
+    # layer (on when it is on, off when it is off); False with the layer on leaves the layer alone to keep the
+    # agents safe (the test of the layer apart from SUMO), True with it off keeps SUMO's checks without the layer
+    sumo_checks: bool | None = None
     initial_speed_mps: float = 0.0
     observation_noise_std: float = 0.0  # sensor noise on the agents' scaled observations (see RingTraffic)
     backend: str = "libsumo"  # or "traci": slower, but several may run in one process
@@ -86,6 +91,8 @@ class EnvConfig:
                              f"got {self.initial_speed_mps}")
         if self.v_target_mps > self.v_max_mps:
             raise ValueError(f"v_target_mps: must be <= v_max_mps ({self.v_max_mps}), got {self.v_target_mps}")
+        if isinstance(self.laps, bool) or not isinstance(self.laps, int) or self.laps < 0:
+            raise ValueError(f"laps: must be an integer >= 0 (extra circles per roundabout trip), got {self.laps!r}")
         if self.backend not in ("libsumo", "traci"):
             raise ValueError(f"backend: must be 'libsumo' or 'traci', got {self.backend!r}")
         self._check_background()
@@ -94,6 +101,11 @@ class EnvConfig:
             # the actor's tanh lane output spans [-1, 1], whose bins for W >= 2 are still only -1, 0, +1
             raise ValueError(f"lane_change_W: only 1 is supported (one lane per step, the paper's setting), got "
                              f"{self.lane_change_W}")
+
+    @property
+    def sumo_checks_on(self) -> bool:
+        """Whether SUMO keeps its safe-speed and lane-change gap checks on the agents (``sumo_checks``)."""
+        return self.safety.enabled if self.sumo_checks is None else self.sumo_checks
 
     def population(self) -> Population:
         """Who drives; the agents' vType follows v_max and the safety layer (SUMO's backstop keeps the layer's own
@@ -132,13 +144,15 @@ class StepResult:
     """
 
     __slots__ = ("_command_flags", "_command_lanes", "_command_real", "_lane_executed", "_outcome_flags",
-                 "_outcome_real", "inputs", "n_clipped", "n_crashed")
+                 "_outcome_real", "inputs", "n_clipped", "n_crashed", "world")
 
     def __init__(self, inputs: np.ndarray, n_crashed: int, n_clipped: int, command_real: np.ndarray,
                  command_lanes: np.ndarray, command_flags: np.ndarray, outcome_real: np.ndarray,
-                 lane_executed: np.ndarray, outcome_flags: np.ndarray) -> None:
+                 lane_executed: np.ndarray, outcome_flags: np.ndarray,
+                 world: dict[str, np.ndarray] | None = None) -> None:
         self.inputs = inputs  # [n, 18] float32 policy inputs at t+1 (scaled observation, the reset's c and v*)
         self.n_crashed, self.n_clipped = n_crashed, n_clipped
+        self.world = world  # per-agent [n] arrays of what a world beyond the ring adds (env/network.py)
         self._command_real, self._command_lanes, self._command_flags = command_real, command_lanes, command_flags
         self._outcome_real, self._lane_executed, self._outcome_flags = outcome_real, lane_executed, outcome_flags
 
@@ -234,10 +248,9 @@ class RingTraffic:
         self.config = config
         self.scenario = load(config.scenario)
         self.scenario.check(config)
-        self.geometry = self.scenario.geometry
-        self.n_lanes = self.geometry.n_lanes
+        self.n_lanes, default_range_m = self._world_shape()
         sensing = config.sensing_range_m
-        self.sensing_range_m = float(self.geometry.length_m if sensing is None else sensing)
+        self.sensing_range_m = float(default_range_m if sensing is None else sensing)
         self.population = config.population()
         self.agent_ids = [f"agent_{i}" for i in range(config.n_agents)]
         self.sim = SumoSession(self.scenario.net, self.scenario.route_files, seed=config.seed,
@@ -266,12 +279,33 @@ class RingTraffic:
         self._alive_inputs = self._inputs
         self._nobody = np.zeros(config.n_agents, dtype=bool)
 
+    def _world_shape(self) -> tuple[int, float]:
+        """The world's lane count (which scales ``k``) and default sensing range (m); the ring's geometry."""
+        if not isinstance(self.scenario, RingScenario):
+            raise ValueError(f"scenario: {self.scenario.path} is a roundabout, which the envs (RoundaboutParallelEnv, "
+                             "RoundaboutEnv) and the trainer's collectors drive; this command drives rings only")
+        self.geometry = self.scenario.geometry
+        return self.geometry.n_lanes, self.geometry.length_m
+
     # ---- episode ----------------------------------------------------------------------------------------
     def reset(self, seed: int, characters: np.ndarray, v_target: np.ndarray) -> None:
         """Start an episode: SUMO reloaded with ``seed``, everyone placed at random, no overlaps.
 
         ``characters`` [n_agents, 3], ``v_target`` [n_agents] (m/s, > 0).
         """
+        self._begin_episode(seed, characters, v_target)
+        rng = np.random.default_rng(seed)
+        placement = place_on_ring(self.population, self.geometry.length_m, self.n_lanes, rng)
+        for vid, type_id, lane, pos in zip(placement.vehicle_ids, placement.type_ids, placement.lane,
+                                           placement.position_m, strict=True):
+            edge, lane_pos = self.geometry.locate(float(pos))
+            self.sim.add_vehicle(vid, route_id(edge), type_id, int(lane), lane_pos, self.config.initial_speed_mps)
+            if type_id == AGENT_VTYPE.id:
+                self.sim.control(vid, backstop=self.config.sumo_checks_on)
+        self._finish_reset(seed)
+
+    def _begin_episode(self, seed: int, characters: np.ndarray, v_target: np.ndarray) -> None:
+        """Check the episode's characters and v*, (re)start SUMO with ``seed`` and define the vTypes."""
         n = len(self.agent_ids)
         characters = np.array(characters, dtype=np.float64)
         v_target = np.array(v_target, dtype=np.float64)
@@ -285,17 +319,16 @@ class RingTraffic:
         else:
             self.sim.reload(seed)
         self.characters, self.v_target = characters, v_target
-        self.sim.tune_vtype(self.population.agent_vtype)  # SUMO's backstop follows the safety layer's own rule
+        self._prepare_agent_vtype()
         for vtype in self.population.vtypes():
             self.sim.define_vtype(vtype, RUNTIME_VTYPE_BASES[vtype.car_follow_model])
-        rng = np.random.default_rng(seed)
-        placement = place_on_ring(self.population, self.geometry.length_m, self.n_lanes, rng)
-        for vid, type_id, lane, pos in zip(placement.vehicle_ids, placement.type_ids, placement.lane,
-                                           placement.position_m, strict=True):
-            edge, lane_pos = self.geometry.locate(float(pos))
-            self.sim.add_vehicle(vid, route_id(edge), type_id, int(lane), lane_pos, self.config.initial_speed_mps)
-            if type_id == AGENT_VTYPE.id:
-                self.sim.control(vid, backstop=self.config.safety.enabled)
+
+    def _prepare_agent_vtype(self) -> None:  # SUMO's backstop follows the safety layer's own rule
+        """Give the scenario's agent vType the safety layer's parameters."""
+        self.sim.tune_vtype(self.population.agent_vtype)
+
+    def _finish_reset(self, seed: int) -> None:
+        """After placement: SUMO's first step, the first observations, every agent on the road."""
         self.sim.step()
         self.alive[:] = True
         self.step_count = 0
@@ -334,13 +367,17 @@ class RingTraffic:
 
     def _refresh_agents(self) -> None:
         """Recompute what depends on who is alive and on the snapshot's row order."""
-        self._alive_idx = self.alive.nonzero()[0]
+        self._alive_idx = self._driving().nonzero()[0]
         self._alive_ids = [self.agent_ids[i] for i in self._alive_idx]
         self._agent_rows = np.array([self._index[a] for a in self._alive_ids], dtype=np.int64)
         self._alive_characters = self.characters[self._alive_idx]
         self._alive_v_target = self.v_target[self._alive_idx]
         self._alive_inputs = self._inputs[self._alive_idx]
         self._nobody = np.zeros(len(self._alive_idx), dtype=bool)  # collided, in a step without collisions
+
+    def _driving(self) -> np.ndarray:
+        """Which agents drive in the next step (bool [n_agents]): on the ring, the alive ones."""
+        return self.alive
 
     def agent_rows(self) -> np.ndarray:
         """Rows of the alive agents in the current vehicle snapshot."""
@@ -385,8 +422,7 @@ class RingTraffic:
         """Apply proto-actions [n_alive, 2] of the alive agents for one step of ``step_length_s``."""
         proto = self._check_shape(proto)
         obs_now = self._obs_phys_all[self._agent_rows]
-        command_real, command_lanes, command_flags, n_bad, n_clipped = kernel.command(
-            obs_now, proto, self._constants)
+        command_real, command_lanes, command_flags, n_bad, n_clipped = self._command(obs_now, proto)
         if n_bad:
             finite = np.isfinite(proto).all(axis=1).tolist()
             bad = [a for a, ok in zip(self._alive_ids, finite, strict=True) if not ok]
@@ -400,15 +436,36 @@ class RingTraffic:
         rows = self._rows_after() if changed else self._agent_rows
         inputs = self._alive_inputs.copy()
         outcome_real, lane_executed, outcome_flags, n_crashed = kernel.outcome(
-            self._obs_phys_all, rows, obs_now, command_real[2], lane_change, command_flags[1], crashed_now,
-            self._alive_characters, self._alive_v_target, self._constants, inputs)
+            self._obs_phys_all, rows, self._lane_reference(obs_now, rows), command_real[2], lane_change,
+            command_flags[1], crashed_now, self._alive_characters, self._alive_v_target, self._constants, inputs)
         self._perceive(inputs)
         result = StepResult(inputs, n_crashed, n_clipped, command_real, command_lanes, command_flags, outcome_real,
                             lane_executed, outcome_flags)
-        if changed or n_crashed:
+        self._after_step(result, changed)
+        return result
+
+    def _command(self, obs_now: np.ndarray, proto: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
+        """Proto-actions -> the safety layer's commands (:func:`~character_rl.env.kernel.command`)."""
+        return kernel.command(obs_now, proto, self._constants)
+
+    def _lane_reference(self, obs_now: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """The observations before the step whose lane index ``k``, subtracted from the new one, is the agent's
+        executed lane change (on the ring: ``obs_now`` itself, every lane having the same index all around)."""
+        return obs_now
+
+    def _after_step(self, result: StepResult, changed: bool) -> None:
+        """Take the crashed agents out (on a world with trips: end and start trips)."""
+        if changed or result.n_crashed:
             self.alive[self._alive_idx[result.crashed]] = False
             self._refresh_agents()
-        return result
+
+    def next_inputs(self, result: StepResult) -> np.ndarray:
+        """The policy inputs [n, 18] of the agents of :meth:`agent_ids_driving` after ``result`` (the uncrashed)."""
+        return result.inputs[~result.crashed]
+
+    def agent_ids_driving(self) -> list[str]:
+        """The agents whose proto-actions the next :meth:`step` takes, in its rows' order."""
+        return list(self._alive_ids)
 
     def _check_shape(self, proto: np.ndarray) -> np.ndarray:
         """The proto-actions [n_alive, 2] as a float64 array, checked for shape (the kernel finds NaN / inf)."""

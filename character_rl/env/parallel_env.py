@@ -17,8 +17,9 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from character_rl.env.core import EnvConfig, RingTraffic, StepResult
+from character_rl.env.core import EnvConfig, StepResult
 from character_rl.env.layout import ACTION_DIM, OBS_NAMES, POLICY_INPUT_DIM, REWARD_TERM_NAMES
+from character_rl.env.network import make_traffic, world_info
 
 AgentID = str
 
@@ -49,6 +50,8 @@ def step_info(result: StepResult, i: int) -> dict[str, Any]:
         "reward_terms": dict(zip(REWARD_TERM_NAMES, result.terms[i].tolist(), strict=True)),
         "crashed": bool(result.crashed[i]),
     }
+    if result.world is not None:
+        info.update(world_info(result.world, i))
     if result.clipped[i]:
         info["warning"] = "action outside [-1, 1] was clipped"
     return info
@@ -129,7 +132,7 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
             raise ValueError(f"render_mode: one of None, 'human'; got {render_mode!r}")
         self.config = replace(config or EnvConfig(), **overrides)
         self.render_mode = render_mode
-        self.core = RingTraffic(self.config, gui=render_mode == "human")
+        self.core = make_traffic(self.config, gui=render_mode == "human")
         self.possible_agents = list(self.core.agent_ids)
         self.agents: list[str] = []
         self._agent_set: frozenset[str] = frozenset()  # of agents, to check an action dict's keys quickly
@@ -137,6 +140,7 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         self._act_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
         self._np_random = np.random.default_rng(self.config.seed)
         self._next_seed: int | None = None
+        self._last_obs: dict[str, np.ndarray] = {}
 
     def observation_space(self, agent: AgentID) -> spaces.Box:
         return self._obs_space
@@ -173,6 +177,7 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         phys, scaled = self.core.observations()
         x = self.core.policy_inputs(scaled)
         obs = {a: x[i] for i, a in enumerate(self.agents)}
+        self._last_obs = obs
         infos = {a: {"obs_physical": obs_info(phys[i]), "character": chars[i].tolist(),
                      "target_velocity": float(v_target[i])} for i, a in enumerate(self.agents)}
         return obs, infos
@@ -183,34 +188,53 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         if not self.agents:
             raise RuntimeError("step() called with no alive agents: call reset() first")
         before = self.agents
-        result = self.core.step(self._proto_actions(actions))
+        driving = self.core.agent_ids_driving()
+        result = self.core.step(self._proto_actions(actions, driving))
         truncated = self.core.truncated
-        obs = dict(zip(before, result.inputs, strict=True))
-        rew = dict(zip(before, result.reward.tolist(), strict=True))
-        term = dict(zip(before, result.crashed.tolist(), strict=True))
+        obs = dict(zip(driving, result.inputs, strict=True))
+        rew = dict(zip(driving, result.reward.tolist(), strict=True))
+        term = dict(zip(driving, result.crashed.tolist(), strict=True))
         trunc = dict.fromkeys(before, truncated)
-        infos = step_infos(result, before)
+        infos: dict[str, Any] = step_infos(result, driving)
+        if len(driving) != len(before) or result.world is not None:
+            self._between_trips(before, driving, result, obs, rew, term, infos)
         if truncated:
             self._set_agents([])
         elif result.n_crashed:
             self._set_agents([a for a in before if not term[a]])
         return obs, rew, term, trunc, infos
 
+    def _between_trips(self, before: list[str], driving: list[str], result: StepResult, obs: dict, rew: dict,
+                       term: dict, infos: dict) -> None:
+        """On a roundabout: an agent between two trips (off the road, its action ignored) keeps its last
+        observation, earns 0 and its info says ``trip.acted`` False; one whose new trip reached the road in this
+        step gets that trip's first observation."""
+        nxt = self.core.agent_ids_driving()
+        obs.update(zip(nxt, self.core.next_inputs(result), strict=True))
+        for a in before:
+            if a not in rew:
+                obs.setdefault(a, self._last_obs[a])
+                rew[a], term[a] = 0.0, False
+                infos[a] = {"trip": {"acted": False, "on_road": a in nxt}}
+        self._last_obs = obs
+
     def _set_agents(self, agents: list[AgentID]) -> None:
         self.agents, self._agent_set = agents, frozenset(agents)
 
-    def _proto_actions(self, actions: dict[AgentID, np.ndarray]) -> np.ndarray:
-        """The alive agents' actions as one [n, 2] array, with a clear error naming any bad agent."""
+    def _proto_actions(self, actions: dict[AgentID, np.ndarray], driving: list[AgentID]) -> np.ndarray:
+        """The driving agents' actions as one [n, 2] array (of ``driving``, the alive agents on the road), with a
+        clear error naming any bad agent."""
         if actions.keys() != self._agent_set:
             extra = set(actions) - set(self.agents)
             if extra:
                 raise ValueError(f"actions: unknown or finished agent id(s) {sorted(extra)}")
             raise ValueError(f"actions: no action for agent(s) {[a for a in self.agents if a not in actions]}")
         try:
-            proto = np.array(list(map(actions.__getitem__, self.agents)), dtype=np.float64)
+            proto = np.array(list(map(actions.__getitem__, driving)), dtype=np.float64) if driving else \
+                np.zeros((0, ACTION_DIM))  # a roundabout's agents all between trips
         except ValueError:  # ragged shapes: found and named below
             proto = np.empty(0)
-        if proto.shape != (len(self.agents), ACTION_DIM):
+        if proto.shape != (len(driving), ACTION_DIM):
             for a in self.agents:
                 act = np.asarray(actions[a], dtype=np.float64)
                 if act.shape != (ACTION_DIM,):

@@ -1,7 +1,9 @@
 """Experience collection: episodes of learning agents against SUMO traffic, in-process or in worker processes.
 
-`EpisodeRunner` drives one `RingTraffic` (one SUMO) through episodes; characters are drawn per agent per
-episode from C, and every episode's seed follows from (run seed, worker, episode), so a run replays exactly.
+`EpisodeRunner` drives one traffic engine (`make_traffic`: one SUMO) through episodes; characters are drawn per
+agent per episode from C, and every episode's seed follows from (run seed, worker, episode), so a run replays
+exactly. On a roundabout a trip's end is no crash: its last transition is stored with ``terminated`` 0 (the
+learner bootstraps from its final observation) and the agent's next trip starts a new chain.
 `ProcessWorker` runs an `EpisodeRunner` in its own process (libsumo allows one SUMO per process); its whole
 interface (`Worker`) is `submit(actor_state, n_steps, random_actions)` / `result()`, `state()` /
 `restore(state)` for checkpoints and `close()`, small enough for a Ray actor to stand in for it: the trainer takes
@@ -22,8 +24,9 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
-from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.core import EnvConfig
 from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM, REWARD_TERM_NAMES
+from character_rl.env.network import make_traffic
 from character_rl.rl.policy import ActFn
 from character_rl.rl.td3 import TD3Config
 
@@ -80,7 +83,7 @@ class Transitions:
     action: np.ndarray
     terms: np.ndarray
     next_obs: np.ndarray
-    terminated: np.ndarray  # 1.0 where the agent crashed (not the time limit)
+    terminated: np.ndarray  # 1.0 where the agent crashed (not the time limit, not a roundabout trip's end)
     env_steps: int  # env steps played (of every collector, once concatenated)
     episodes: list[dict[str, float]] = field(default_factory=list)
     at_episode_boundary: bool = True  # no episode left running (of every collector, once concatenated)
@@ -132,7 +135,7 @@ class EpisodeRunner:
         self.config = config
         self.seed = seed
         self.worker = worker
-        self.core = RingTraffic(config)
+        self.core = make_traffic(config)
         self.episode = 0
         self._in_episode = False
         self._stats = EpisodeStats()
@@ -177,7 +180,7 @@ class EpisodeRunner:
                           r.crashed.astype(np.float32)))
             self._stats.add(r.reward, r.terms, r.lane_requested, r.lane_refused, r.accel_capped, r.crashed,
                             r.obs_phys[:, 0])
-            self._inputs = r.inputs[~r.crashed]
+            self._inputs = self.core.next_inputs(r)  # who drives next (module docstring)
             if self.core.step_count >= self.config.episode_steps or not self.core.alive.any():
                 finished.append(self._stats.summary(self.episode, self.core.step_count, self.config.n_agents))
                 self.episode += 1

@@ -35,9 +35,9 @@ def _csr(pairs: list[tuple[int, int]], n: int) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True, eq=False)
 class LaneGraph:
-    """Every lane of a network (index 0..L-1): id, length (m), edge, index within the edge (0 = rightmost),
-    whether it is a junction's internal lane, its left and right lanes (-1: none) and its successors and
-    predecessors by connection (CSR: ``succ[succ_ptr[l]:succ_ptr[l + 1]]``). Compared and hashed by
+    """Every lane of a network (index 0..L-1): id, length (m), speed limit (m/s), edge, index within the edge
+    (0 = rightmost), whether it is a junction's internal lane, its left and right lanes (-1: none) and its
+    successors and predecessors by connection (CSR: ``succ[succ_ptr[l]:succ_ptr[l + 1]]``). Compared and hashed by
     identity, so that searches can cache what they derive from one graph."""
 
     lane_ids: tuple[str, ...]
@@ -45,6 +45,7 @@ class LaneGraph:
     lane_edge: np.ndarray
     lane_index: np.ndarray
     length_m: np.ndarray
+    speed_mps: np.ndarray
     internal: np.ndarray
     left: np.ndarray
     right: np.ndarray
@@ -58,8 +59,8 @@ class LaneGraph:
     def __post_init__(self) -> None:
         object.__setattr__(self, "_lane_of", {lane: i for i, lane in enumerate(self.lane_ids)})
         object.__setattr__(self, "_edge_of", {edge: i for i, edge in enumerate(self.edge_ids)})
-        for name in ("lane_edge", "lane_index", "length_m", "internal", "left", "right", "succ_ptr", "succ",
-                     "pred_ptr", "pred"):
+        for name in ("lane_edge", "lane_index", "length_m", "speed_mps", "internal", "left", "right", "succ_ptr",
+                     "succ", "pred_ptr", "pred"):
             getattr(self, name).flags.writeable = False
 
     @property
@@ -112,6 +113,7 @@ def read_lane_graph(net_file: Path | str) -> LaneGraph:
     lane_edge: list[int] = []
     lane_index: list[int] = []
     length: list[float] = []
+    speed: list[float] = []
     internal: list[bool] = []
     by_edge: dict[str, dict[int, int]] = {}
     try:
@@ -128,6 +130,7 @@ def read_lane_graph(net_file: Path | str) -> LaneGraph:
                 lane_edge.append(len(edge_ids) - 1)
                 lane_index.append(int(lane.attrib["index"]))
                 length.append(float(lane.attrib["length"]))
+                speed.append(float(lane.attrib["speed"]))
                 internal.append(function == "internal")
         lane_of = {lane: i for i, lane in enumerate(lane_ids)}
         links: list[tuple[int, int]] = []
@@ -155,5 +158,6 @@ def read_lane_graph(net_file: Path | str) -> LaneGraph:
     pred_ptr, pred = _csr([(b, a) for a, b in links], n)
     return LaneGraph(lane_ids=tuple(lane_ids), edge_ids=tuple(edge_ids),
                      lane_edge=np.array(lane_edge, dtype=np.int64), lane_index=np.array(lane_index, dtype=np.int64),
-                     length_m=np.array(length, dtype=np.float64), internal=np.array(internal, dtype=bool),
+                     length_m=np.array(length, dtype=np.float64), speed_mps=np.array(speed, dtype=np.float64),
+                     internal=np.array(internal, dtype=bool),
                      left=left, right=right, succ_ptr=succ_ptr, succ=succ, pred_ptr=pred_ptr, pred=pred)

@@ -3,7 +3,8 @@
 Ring nodes sit on a circle of ``radius``; the circulating edges between them are arcs, driven
 counter-clockwise. Each arm is a two-way road of ``arm_length`` from an outer node to its ring node.
 Background flows (``demand`` vehicles/hour per arm, Poisson arrivals) enter on every arm and leave on
-every other arm in equal shares.
+every other arm in equal shares. :class:`RoundaboutScenario` is a built one as the env drives it: its files,
+its lane graph and its arms, and ``check(env)``.
 """
 
 from __future__ import annotations
@@ -23,10 +24,13 @@ from character_rl.scenario.files import (
     write_network,
     write_text,
 )
-from character_rl.scenario.population import BACKGROUND_VTYPE
+from character_rl.scenario.lane_graph import LaneGraph, read_lane_graph
+from character_rl.scenario.population import BACKGROUND_VTYPE, TrafficConfig, min_spacing_m
 from character_rl.scenario.ring import MAX_LANES
 
 MAX_ARMS = 8
+MAX_LAPS = 5  # extra full circles a trip may make (EnvConfig.laps)
+ENTRY_MARGIN_M = 30.0  # the last metres of an entry arm, kept free of agents at reset (room to queue at the yield)
 LANE_WIDTH_M = 3.2
 NAME = "roundabout"
 
@@ -141,3 +145,109 @@ def build_roundabout(spec: RoundaboutSpec, out: Path | str, step_length_s: float
                         roundabout_command(spec, out), netconvert, sumo_seed=spec.seed)
 
     return build_scenario(out, build)
+
+
+@dataclass(frozen=True)
+class Arm:
+    """One approach arm: its entry edge (towards the ring), exit edge (away from it) and the index of its ring
+    node (the ring edge ``ring_edges[node]`` leaves that node)."""
+
+    entry: str
+    exit: str
+    node: int
+
+
+@dataclass(frozen=True)
+class RoundaboutScenario:
+    """A roundabout the env can drive (:func:`character_rl.scenario.load`): its folder, files, lane graph, arms,
+    circulating edges in driving order, speed limit (m/s) and spec (lengths in m).
+
+    Learning agents make trips from an entry arm around the ring to an exit arm (``laps`` extra circles) among
+    the SUMO flows of its routes file; :meth:`route` gives a trip's edges."""
+
+    path: Path
+    net: Path
+    route_files: tuple[Path, ...]
+    sumocfg: Path | None
+    spec: RoundaboutSpec
+    graph: LaneGraph
+    arms: tuple[Arm, ...]
+    ring_edges: tuple[str, ...]
+    speed_limit_mps: float
+
+    @classmethod
+    def read(cls, root: Path, files: dict[str, str], params: dict[str, object]) -> RoundaboutScenario:
+        """The roundabout of the scenario folder ``root`` (its scenario.json's ``files`` and ``params``)."""
+        fields = {f: params[f] for f in RoundaboutSpec.__dataclass_fields__ if f in params}
+        spec = RoundaboutSpec(**fields)  # type: ignore[arg-type]
+        if spec.arms < 2:
+            raise ValueError(f"scenario: {root} is a roundabout with {spec.arms} arm(s); learning agents' trips need "
+                             "at least 2 (character-rl scenario roundabout --arms 2..8)")
+        net = root / files["net"]
+        graph = read_lane_graph(net)
+        arms = tuple(Arm(f"in{a}", f"out{a}", node) for a, node in enumerate(_arm_nodes(spec)))
+        ring = tuple(f"c{i}" for i in range(spec.n_ring_nodes))
+        for edge in (*ring, *(a.entry for a in arms), *(a.exit for a in arms)):
+            graph.edge(edge)  # ValueError when the net is not this generator's
+        routes = tuple(root / files[k] for k in ("routes",) if k in files)
+        cfg = root / files["sumocfg"] if "sumocfg" in files else None
+        return cls(root, net, routes, cfg, spec, graph, arms, ring, spec.speed_limit_mps)
+
+    @property
+    def n_lanes(self) -> int:
+        """Lanes of the widest edge (the lane index ``k`` is scaled by it)."""
+        return int(self.graph.lane_index.max()) + 1
+
+    @property
+    def circumference_m(self) -> float:
+        """Length of the ring's outer lane, junctions included (m)."""
+        g = self.graph
+        outer = [i for i in range(g.n_lanes) if g.lane_index[i] == 0 and g.edge_ids[g.lane_edge[i]] in self.ring_edges]
+        through = {int(s) for i in outer for s in g.successors(i) if g.internal[s]
+                   and any(g.edge_ids[g.lane_edge[t]] in self.ring_edges for t in g.successors(int(s)))}
+        return float(sum(g.length_m[i] for i in outer) + sum(g.length_m[i] for i in through))
+
+    def entry_length_m(self) -> float:
+        """Length of an entry arm's lane 0 (m)."""
+        return float(self.graph.length_m[self.graph.lane(f"{self.arms[0].entry}_0")])
+
+    def agents_per_arm(self, spacing_m: float) -> int:
+        """Agents one entry arm holds at reset, ``spacing_m`` apart, clear of its last ``ENTRY_MARGIN_M``."""
+        length = self.entry_length_m()
+        return max(int((length - ENTRY_MARGIN_M) // spacing_m), 0)  # on lane 0
+
+    def route(self, origin: int, exit_arm: int, laps: int = 0) -> tuple[str, ...]:
+        """The edges of a trip from arm ``origin`` to arm ``exit_arm`` with ``laps`` extra circles (the same arm:
+        one full circle)."""
+        n = len(self.ring_edges)
+        start, end = self.arms[origin].node, self.arms[exit_arm].node
+        count = (end - start) % n or n
+        ring = [self.ring_edges[(start + k) % n] for k in range(count + laps * n)]
+        return (self.arms[origin].entry, *ring, self.arms[exit_arm].exit)
+
+    def check(self, env: TrafficConfig, given_as: str | None = None, *, traffic: bool = True,
+              agents: bool = True) -> None:
+        """One ValueError unless ``env`` can drive here: v_max (m/s) is the speed limit, ``laps`` is in
+        0..MAX_LAPS, there are no background groups (the flows of the routes file are the background) and, with
+        ``agents``, the learning agents fit on the entry arms at reset."""
+        where = f"{given_as}: {self.path}" if given_as else f"scenario {self.path}"
+        v = env.v_max_mps
+        if abs(self.speed_limit_mps - v) > 1e-6:
+            raise ValueError(f"v_max_mps: must be the speed limit of the {where} ({self.speed_limit_mps:g} m/s), got "
+                             f"{v:g}; or build it with RoundaboutSpec(speed_limit_mps={v:g})")
+        laps = getattr(env, "laps", 0)
+        if not (isinstance(laps, int) and 0 <= laps <= MAX_LAPS):
+            raise ValueError(f"laps: must be an integer in 0..{MAX_LAPS} (extra circles per trip), got {laps!r}")
+        population = env.population()
+        if traffic and population.n_background:
+            raise ValueError(f"background: a roundabout's background traffic is its SUMO flows (--demand); the env "
+                             f"places no background groups there, got {population.n_background} car(s)")
+        if not (traffic and agents):
+            return
+        spacing = min_spacing_m(population.agent_vtype)
+        room = self.agents_per_arm(spacing) * len(self.arms)
+        if population.n_agents > room:
+            raise ValueError(f"n_agents: the {where} has {len(self.arms)} entry arm(s) of {self.spec.arm_length_m:g} m,"
+                             f" which hold at most {room} learning agents at reset ({spacing:g} m each, the last "
+                             f"{ENTRY_MARGIN_M:g} m kept free), got {population.n_agents}; use fewer agents, longer "
+                             "arms (--arm-length) or more arms (--arms)")

@@ -33,6 +33,7 @@ SPEED_MODE_RAW = 0  # no checks at all: the command is applied as is (collisions
 # other drivers' speed and brake gaps (SUMO's backstop for the safety layer).
 LANE_CHANGE_MODE_AGENT = 512
 LANE_CHANGE_MODE_RAW = 0  # requested changes happen even into an occupied gap
+LANE_CHANGE_STRATEGIC = 1  # bit of SUMO's strategic changes (to follow the route) unless they conflict with ours
 # A subscription reports these per vehicle: lane id (-> edge and lane index), lane position, speed.
 _SUBSCRIBED = (tc.VAR_LANE_ID, tc.VAR_LANEPOSITION, tc.VAR_SPEED)
 _read_subscription = operator.itemgetter(*_SUBSCRIBED)  # one vehicle's results -> (lane id, pos, speed)
@@ -169,6 +170,7 @@ class SumoSession:
         self.extra_args = list(extra_args)
         self.api: ModuleType | None = None
         self._lengths: dict[str, float] = {}
+        self._routes: set[str] = set()  # routes added at run time (gone after a reload)
         self.lanes = LaneTable()
         self._calls: _VehicleCalls | None = None
         self._roster: list[str] | None = None  # the sorted vehicle ids, while no step can have changed them
@@ -272,6 +274,7 @@ class SumoSession:
     def _reset_bookkeeping(self) -> None:
         self._roster = None
         self._lengths.clear()
+        self._routes.clear()
         self.collisions = []
 
     # ---- time -------------------------------------------------------------------------------------------
@@ -307,11 +310,12 @@ class SumoSession:
         """Have every step report this vehicle's edge, lane position, lane index and speed."""
         self._require().vehicle.subscribe(vehicle_id, _SUBSCRIBED)
 
-    def control(self, vehicle_id: str, backstop: bool = True) -> None:
+    def control(self, vehicle_id: str, backstop: bool = True, strategic: bool = False) -> None:
         """Hand a vehicle's speed and lane choice to us.
 
         With ``backstop``, SUMO keeps its safe-speed and lane-change gap checks; without, every command is
-        applied as is.
+        applied as is. With ``strategic``, SUMO still changes lanes where the vehicle's route needs a lane
+        (lane-change mode bit 1: unless that conflicts with a request of ours).
         """
         api = self._require()
         if backstop:
@@ -319,7 +323,18 @@ class SumoSession:
         else:
             speed_mode, lane_mode = SPEED_MODE_RAW, LANE_CHANGE_MODE_RAW
         api.vehicle.setSpeedMode(vehicle_id, speed_mode)
-        api.vehicle.setLaneChangeMode(vehicle_id, lane_mode)
+        api.vehicle.setLaneChangeMode(vehicle_id, lane_mode | (LANE_CHANGE_STRATEGIC if strategic else 0))
+
+    def add_route(self, route_id: str, edges: Sequence[str]) -> None:
+        """Make the route ``route_id`` (edge ids in driving order) known to the running simulation, once."""
+        api = self._require()
+        if route_id not in self._routes:
+            api.route.add(route_id, list(edges))
+            self._routes.add(route_id)
+
+    def route_of(self, vehicle_id: str) -> tuple[str, ...]:
+        """The edges of a vehicle's route."""
+        return tuple(self._require().vehicle.getRoute(vehicle_id))
 
     def vehicles(self) -> VehicleStates:
         """The state of every vehicle, ids sorted, read the backend's cheaper way: on libsumo by direct queries
