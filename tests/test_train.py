@@ -30,7 +30,6 @@ from character_rl.rl.networks import Actor
 from character_rl.rl.policy import RUN_CHECKPOINT, Policy
 from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
 from character_rl.rl.run_folder import (
-    UNRECORDED,
     RunFolder,
     config_changes,
     read_checkpoint,
@@ -561,12 +560,9 @@ def test_the_reproduce_recipe_names_a_commit_only_when_it_holds_the_code() -> No
     assert reproduce_recipe([seg(), seg(commit="def")], cmd) == (
         "not from one commit: the run started from abc and was resumed from def")
     assert "another config" in reproduce_recipe([seg(), seg(config="B")], cmd)
-    assert "did not record its code" in reproduce_recipe([seg(commit=UNRECORDED, clean=False), seg()], cmd)
     assert "--config file is not a committed file of abc" in reproduce_recipe([seg(committed=False), seg()], cmd)
     assert reproduce_recipe([seg(), seg(committed=False)], cmd).startswith("git checkout")  # the first one's counts
     assert reproduce_recipe([seg(), seg(mid_episode=True)], cmd).startswith("not bit for bit")
-    old = {"commit": "abc", "clean": True, "config": "A"}  # a run recorded before those two keys
-    assert reproduce_recipe([old, old], cmd).startswith("git checkout")
 
 
 def _interrupted_run(run: Path, command: str) -> None:
@@ -604,22 +600,17 @@ def test_a_run_resumed_as_it_was_keeps_its_first_commands_recipe(tmp_path: Path)
 
 
 @pytest.mark.usefixtures("clean_commit_abc")
-def test_a_run_resumed_otherwise_or_from_an_old_checkpoint_says_why_it_has_no_recipe(tmp_path: Path) -> None:
+def test_a_run_resumed_otherwise_says_why_it_has_no_recipe(tmp_path: Path) -> None:
     run = tmp_path / "run"
     _interrupted_run(run, f"character-rl train --out {run}")
     ckpt = torch.load(run / "checkpoint.pt", weights_only=False)
     longer = tiny_config(total_env_steps=160)
     recipe = _resumed_provenance(run, longer)["reproduce"]
     assert recipe == "not from one command: the run was resumed with another config (its config.json), at abc"
-    # a checkpoint from before segment records: the code it ran is unknown
+    # a checkpoint from before segment records is one of the earlier layout
     torch.save({k: v for k, v in ckpt.items() if k != "segments"}, run / "checkpoint.pt")
-    old = Trainer(longer, run, resume=True, progress=False)
-    try:
-        provenance = old.policy().metadata
-    finally:
-        old.close()
-    assert provenance["git_commit"] == UNRECORDED
-    assert "did not record its code" in provenance["reproduce"]
+    with pytest.raises(ValueError, match=r"up to tag experiments-2026-12, commit dc1f3c9; resume it with that"):
+        Trainer(longer, run, resume=True, progress=False)
 
 
 def test_a_checkpoint_of_the_earlier_layout_is_refused_naming_the_version_that_resumes_it(tmp_path: Path) -> None:
@@ -632,8 +623,8 @@ def test_a_checkpoint_of_the_earlier_layout_is_refused_naming_the_version_that_r
     del ckpt["workers"]
     ckpt.update(runner_episode=state["episode"], rng=state["rng"], worker_states=[])
     torch.save(ckpt, run / RUN_CHECKPOINT)
-    with pytest.raises(ValueError, match=r"^--resume: .* from before tag experiments-2026-12; resume it with that "
-                                         r"version \(git checkout experiments-2026-12\)$"):
+    with pytest.raises(ValueError, match=r"^--resume: .* up to tag experiments-2026-12, commit dc1f3c9; resume it "
+                                         r"with that version \(git checkout dc1f3c9\)$"):
         read_checkpoint(run / RUN_CHECKPOINT)
 
 

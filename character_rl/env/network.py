@@ -30,7 +30,7 @@ RIGHT_OF_WAY_ZONE_M = 40.0  # the last metres of an entry arm, where SUMO's yiel
 ROUTE_HORIZON = 12  # route edges ahead given to the neighbour search
 SUMO_DEFAULT_VTYPE = "DEFAULT_VEHTYPE"  # SUMO's built-in Krauss type, the base of the agents' type here
 REFUSED_BY = ("", "safety", "no_lane", "junction", "route")  # codes of StepResult.world["refused_by"]
-LIMITED_BY = ("", "right_of_way", "speed_limit", "sumo_safe_speed")  # why SUMO realised less than applied
+LIMITED_BY = ("", "right_of_way", "speed_limit", "sumo_safe_speed", "lane_end")  # why SUMO realised less
 _SAFETY, _NO_LANE, _JUNCTION, _ROUTE = 1, 2, 3, 4
 
 
@@ -291,7 +291,10 @@ class NetworkTraffic(RingTraffic):
         for i in np.flatnonzero(limited).tolist():
             lane = int(self._lanes_before[i])
             v_applied = self._speed_before[i] + result.accel_applied[i] * self.config.step_length_s
-            if v_applied > self._speed_limit_ahead(lane, int(self._hint_before[i])) + 1e-6:
+            nxt = int(self._hint_before[i])
+            if not self.graph.internal[lane] and nxt >= 0 and nxt not in self._next_edges[lane]:
+                reason[i] = 4  # its lane does not lead on along the route: SUMO brakes before its end
+            elif v_applied > self._speed_limit_ahead(lane, nxt) + 1e-6:
                 reason[i] = 2
             else:
                 reason[i] = 1 if self._in_yield_zone(lane, float(self._pos_before[i])) else 3

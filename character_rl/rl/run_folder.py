@@ -31,10 +31,9 @@ CONFIG = "config.json"
 METRICS = "metrics.csv"
 PROVENANCE = "provenance.json"
 TENSORBOARD = "tensorboard"  # the run's TensorBoard event folder
-UNRECORDED = "unrecorded"  # the commit of a run part that a checkpoint from before segment records ran
-EARLIER_LAYOUT_TAG = "experiments-2026-12"  # the last commit whose checkpoints and configs have the earlier layout
+EARLIER_LAYOUT = "tag experiments-2026-12, commit dc1f3c9"  # the last code whose checkpoints have the earlier layout
 CHECKPOINT_KEYS = ("td3", "buffer", "env_step", "episodes_done", "wall_s", "next_checkpoint", "updates_owed",
-                   "workers", "worker_states")
+                   "workers", "worker_states", "at_episode_boundary", "command", "segments")
 
 
 def atomic_write_text(path: Path, text: str) -> None:
@@ -73,13 +72,11 @@ def reproduce_recipe(segments: list[dict[str, Any]], command: str | None) -> str
     """How to rerun a training run bit for bit: its commit, installed, and its command (with the torch version
     and on a CPU of the capability its provenance records); or why that cannot give it back. ``segments``: one
     ``{"commit", "clean", "config", "config_file_committed", "resumed_mid_episode"}`` per process that ran a part
-    of it (the first run, then each resume; the last two keys may be missing from older runs)."""
+    of it (the first run, then each resume)."""
     first = segments[0]
     commit = first["commit"]
     if commit == NO_GIT:
         return "not from a commit alone: the code the run started from was in no git repository"
-    if commit == UNRECORDED:
-        return "not from a commit alone: the run was resumed from a checkpoint that did not record its code"
     if (dirty := next((seg for seg in segments if not seg["clean"]), None)) is not None:
         part = "started" if dirty is first else "was resumed"
         return f"not from a commit alone: the run {part} from {dirty['commit']} with uncommitted changes"
@@ -90,10 +87,10 @@ def reproduce_recipe(segments: list[dict[str, Any]], command: str | None) -> str
                 f"{', '.join(sorted({seg['commit'] for seg in segments[1:]} - {commit}))}")
     if any(seg["config"] != first["config"] for seg in segments):
         return f"not from one command: the run was resumed with another config (its config.json), at {commit}"
-    if not first.get("config_file_committed", True):
+    if not first["config_file_committed"]:
         return (f"not from the commit alone: the command's --config file is not a committed file of {commit} "
                 "(the run's config.json holds every setting)")
-    if any(seg.get("resumed_mid_episode", False) for seg in segments):
+    if any(seg["resumed_mid_episode"] for seg in segments):
         return (f"not bit for bit: the run was resumed from a checkpoint written in the middle of an episode (a "
                 f"second Ctrl-C, a failed simulation, or a periodic one with workers), whose episode was dropped; "
                 f"the nearest rerun: git checkout {commit} && make install && .venv/bin/{command}")
@@ -107,9 +104,9 @@ def read_checkpoint(path: Path) -> dict[str, Any]:
         ckpt = torch.load(path, weights_only=False)
     except Exception as err:  # torch raises pickle, zip and runtime errors alike for a file that is not one
         raise ValueError(f"--resume: {path} is not a training checkpoint ({str(err).splitlines()[0][:80]})") from None
-    if isinstance(ckpt, dict) and "td3" in ckpt and "workers" not in ckpt:
-        raise ValueError(f"--resume: {path} was written by a character-rl from before tag {EARLIER_LAYOUT_TAG}; "
-                         f"resume it with that version (git checkout {EARLIER_LAYOUT_TAG})")
+    if isinstance(ckpt, dict) and "td3" in ckpt and any(k not in ckpt for k in CHECKPOINT_KEYS):
+        raise ValueError(f"--resume: {path} was written by a character-rl up to {EARLIER_LAYOUT}; resume it "
+                         "with that version (git checkout dc1f3c9)")
     if not isinstance(ckpt, dict) or (missing := [k for k in CHECKPOINT_KEYS if k not in ckpt]):
         raise ValueError(f"--resume: {path} is not a training checkpoint (a policy file? it lacks "
                          f"{missing if isinstance(ckpt, dict) else 'everything'})")
@@ -142,13 +139,11 @@ class RunFolder:
     def read_checkpoint(self) -> dict[str, Any]:
         """The run's checkpoint; the provenance of the processes that wrote it is taken over from it."""
         ckpt = read_checkpoint(self.path / RUN_CHECKPOINT)
-        self.command = ckpt.get("command") or self.command
-        # a checkpoint from before segments were kept: what ran first is unknown
-        before = ckpt.get("segments") or [{"commit": UNRECORDED, "clean": False, "config": None}]
+        self.command = ckpt["command"] or self.command
         # a checkpoint written with an episode running (a second signal, a failed simulation, workers' periodic
         # ones) resumes at the next episode: the run then departs from an uninterrupted one
-        self.segments[0]["resumed_mid_episode"] = not ckpt.get("at_episode_boundary", True)
-        self.segments = before + self.segments
+        self.segments[0]["resumed_mid_episode"] = not ckpt["at_episode_boundary"]
+        self.segments = ckpt["segments"] + self.segments
         return ckpt
 
     def save_checkpoint(self, state: dict[str, Any]) -> None:
