@@ -67,8 +67,9 @@ def from_dict(cls: type[T], data: dict[str, Any], where: str = "config") -> T:
     fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(fields)} (options removed from "
-                         "character-rl: docs/results.md, 'Tried and not kept')")
+        raise ValueError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(fields)} (a config "
+                         "written up to tag experiments-2026-12, commit dc1f3c9, may hold options removed since: "
+                         "docs/results.md, 'Tried and not kept')")
     missing = [f.name for f in fields.values() if f.name not in data and f.default is dataclasses.MISSING
                and f.default_factory is dataclasses.MISSING]
     if missing:

@@ -10,7 +10,7 @@ from tests.helpers import ROOT
 PACKAGE = ROOT / "character_rl"
 LAYERS = ("sim", "scenario", "env", "rl", "trajectories", "inference", "analysis")
 """The data flow, upstream first: a package imports only from itself and the packages before it."""
-UTILITIES = {"config", "atomic", "joblog", "provenance", "paths"}  # modules every layer may use; they use none
+UTILITIES = {"config", "atomic", "joblog", "provenance", "paths"}  # every layer may use them; they use no layer
 
 
 def _imports(path: Path) -> list[str]:

@@ -37,8 +37,8 @@ LABELS = {"speed_mps": "mean speed (m/s)", "follower_gap_m": "gap to follower (m
 METRICS = tuple(LABELS)
 TRENDS = {1: ("speed_error_mps", -1), 2: ("follower_gap_m", +1), 3: ("lane_changes_per_min", -1)}
 """The paper's trend per component: (metric, expected sign of its Spearman correlation with c_k)."""
-RHO_NEEDED = 0.9  # |Spearman rho| a trend needs (issue #4); compared with a rounding tolerance
-MIN_SEEDS = 3  # seeds per sweep value, at least (issue #4: Figure 7's spread)
+RHO_NEEDED = 0.9  # |Spearman rho| a trend needs; compared with a rounding tolerance
+MIN_SEEDS = 3  # seeds per sweep value, at least: a spread needs several (Figure 7 shows one)
 
 
 @dataclass(frozen=True)

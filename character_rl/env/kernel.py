@@ -242,8 +242,8 @@ def command(obs: np.ndarray, proto: np.ndarray, c: np.ndarray
 @njit(cache=True)
 def _command_into(obs: np.ndarray, proto: np.ndarray, c: np.ndarray, real: np.ndarray, lanes: np.ndarray,
                   flags: np.ndarray) -> tuple[int, int]:
-    """:func:`command`, written into the arrays given (numba hands a returned array back to Python at
-    ~0.5 us each, a passed one at ~0.1 us); returns the numbers of rows with a NaN or inf and clipped."""
+    """:func:`command`, written into the arrays given (numba hands a returned array back to Python at several
+    times the cost of a passed one); returns the numbers of rows with a NaN or inf and clipped."""
     accel_cmd, v_cmd, applied = real[0], real[1], real[2]
     asked, executed, target = lanes[0], lanes[1], lanes[2]
     capped, refused, clipped = flags[0], flags[1], flags[2]

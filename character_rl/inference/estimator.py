@@ -263,7 +263,7 @@ def _curvatures(
     """At ``c_hat``, in float64: the 3x3 Hessians [V, 3, 3] of each vehicle's continuous NLL in c, and where
     the states are estimates (``samples.obs_std``) the covariance [V, 3, 3] of the NLL's gradient that their
     errors cause (:func:`state_error_covariance`), else None. For the toolkit's own actor from
-    :meth:`ActorNLL.hessian <character_rl.inference.fast_nll.ActorNLL.hessian>` (one pass, 20x faster), for any
+    :meth:`ActorNLL.hessian <character_rl.inference.fast_nll.ActorNLL.hessian>` (one pass, much faster), for any
     other module by autograd twice through the reference NLL."""
     if isinstance(actor, Actor):
         u = torch.as_tensor(space.scale(c_hat), dtype=torch.float64)

@@ -55,7 +55,7 @@ def _censored(z: float) -> tuple[float, float]:
 
 @njit(cache=True, fastmath=_FAST)
 def _tanh32(x: float) -> np.float32:
-    """tanh in float64 from exp, rounded to float32 (absolute error ~1e-16): libm's tanh took 2.5x longer."""
+    """tanh in float64 from exp, rounded to float32 (absolute error ~1e-16): faster than libm's."""
     if abs(x) > 20.0:
         return np.float32(1.0 if x > 0.0 else -1.0)
     return np.float32(1.0 - 2.0 / (math.exp(2.0 * np.float64(x)) + 1.0))
@@ -86,7 +86,7 @@ def _masked_sum(g: np.ndarray, act: np.ndarray, n: int, out: np.ndarray) -> None
             r = k * n + s
             for j in range(width):
                 partial[b, j] += g[r, j] if act[r, j] > 0.0 else np.float32(0.0)
-    for k in range(n_rows):  # plain loops: an array expression here made numba's parallel loop 4x slower
+    for k in range(n_rows):  # plain loops: an array expression here slows numba's parallel loop
         for j in range(width):
             total = 0.0
             for b in range(k * n_blocks, (k + 1) * n_blocks):

@@ -4,10 +4,10 @@
 agent per episode from C, and every episode's seed follows from (run seed, worker, episode), so a run replays
 exactly. On a roundabout a trip's end is no crash: its last transition is stored with ``terminated`` 0 (the
 learner bootstraps from its final observation) and the agent's next trip starts a new chain.
-`ProcessWorker` runs an `EpisodeRunner` in its own process (libsumo allows one SUMO per process); its whole
-interface (`Worker`) is `submit(actor_state, n_steps, random_actions)` / `result()`, `state()` /
-`restore(state)` for checkpoints and `close()`, small enough for a Ray actor to stand in for it: the trainer takes
-any `WorkerFactory`.
+`LocalWorker` plays an `EpisodeRunner` in this process, `ProcessWorker` a `LocalWorker` in its own process
+(libsumo allows one SUMO per process); their whole interface (`Worker`) is `submit(actor_state, n_steps,
+random_actions)` / `result()`, `state()` / `restore(state)` for checkpoints and `close()`, small enough for a Ray
+actor to stand in for it: the trainer takes any `WorkerFactory`.
 """
 
 from __future__ import annotations

@@ -81,7 +81,7 @@ class Policy:
         self.character_space = character_space
         self.metadata = _plain_metadata(metadata or {})
         # made once, and again whenever the parameters' memory is no longer the one they view (a copied policy,
-        # replaced parameters): a rollout's act on a row per agent runs twice as fast without per-call view ops
+        # replaced parameters): a rollout's act on a row per agent is faster without per-call view ops
         self._operands, self._operands_of = self.actor.mlp.operands(), self.actor.mlp.flat.data_ptr()
 
     @torch.no_grad()

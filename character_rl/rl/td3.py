@@ -167,7 +167,7 @@ class TD3:
     def __init__(self, config: TD3Config, character_space: CharacterSpace, seed: int = 0) -> None:
         self.config = config
         self.character_space = character_space
-        # Three states as ever, so that a seed still gives the same networks and updates; the third is unused.
+        # Three states, so that a seed gives the networks and updates it always gave; the third is unused.
         init_seed, update_seed, _ = np.random.SeedSequence(seed).generate_state(3)
         init = _generator(init_seed)
         n_outputs = N_REWARD_TERMS if config.decomposed_critic else 1
@@ -288,7 +288,7 @@ class TD3:
         n = weights.shape[0]
         pre = passes.actor.forward()[0]
         # tanh into a contiguous tensor, then one copy: written straight into the strided action columns it
-        # takes ~10x as long (the same values either way).
+        # takes far longer (the same values either way).
         action = passes.action.copy_(torch.tanh(pre))
         q1 = passes.critic1.forward()
         if self.config.decomposed_critic:

@@ -1,8 +1,7 @@
 """The lane graph of a SUMO network: every lane, its side-by-side neighbours and its connections, as arrays.
 
-:func:`read_lane_graph` parses a ``.net.xml`` into a :class:`LaneGraph` of plain numpy arrays, the input of
-the neighbour search in :mod:`character_rl.env.neighbours`. Lanes are numbered 0..L-1 in file order, normal
-and internal (junction) lanes alike; lengths are in metres.
+:func:`read_lane_graph` parses a ``.net.xml`` into a :class:`LaneGraph` (input of :mod:`character_rl.env.neighbours`);
+lanes are numbered 0..L-1 in file order, normal and internal (junction) lanes alike; lengths in metres.
 
 Left, same and right: on one edge (normal or internal) lane ``i`` has lane ``i + 1`` on its left and
 ``i - 1`` on its right (SUMO counts lane 0 from the right), as on the ring; the outermost lanes have none

@@ -41,8 +41,7 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
 
     Pass an open ``core`` to reuse its SUMO session (libsumo allows one per process); ``on_step(1)`` is called
     after every step (e.g. a progress bar's ``update``). ``act`` runs on one torch thread: on a row per agent,
-    one is the fastest, and more only spin against whatever else the machine runs (3x as slow beside one
-    busy core; two sweeps at once, each on two threads, ran 40x as slow).
+    one is the fastest, and more only spin against whatever else the machine runs.
     """
     steps = config.episode_steps if steps is None else steps
     own = core is None
