@@ -89,8 +89,8 @@ def _scenario_roundabout(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from character_rl.demo import run_demo
 
-    run_demo(out=Path(args.out), scenario=Path(args.scenario) if args.scenario else None, seed=args.seed,
-             steps=args.steps)
+    run_demo(out=Path(args.out), scenario=Path(args.scenario) if args.scenario else None,
+             **_given(args, "seed", "steps"))
     return 0
 
 
@@ -129,15 +129,27 @@ def _behaviour(args: argparse.Namespace) -> int:
     from character_rl.analysis.behaviour import BehaviourConfig, run_behaviour
     from character_rl.rl.policy_env import load_policy, policy_env_config
 
+    given = _given(args, "steps", "others")
+    if args.values is not None:
+        given["values"] = tuple(args.values)
+    if args.seeds is not None:
+        given["seeds"] = tuple(range(args.seeds))
     try:
-        config = BehaviourConfig(values=tuple(args.values), seeds=tuple(range(args.seeds)), steps=args.steps,
-                                 others=args.others)
+        config = BehaviourConfig(**given)
     except ValueError as exc:  # it names its field, and each of the fields set here is the flag of that name
         raise ValueError(f"--{exc}") from None
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
     _print_result(run_behaviour(policy, env, config, args.along, args.out))
     return 0
+
+
+def _given(args: argparse.Namespace, *names: str, **renamed: str) -> dict[str, Any]:
+    """The options given on the command line, by the config field of the same name (``renamed``: field=option);
+    an option left out (None) is left to the config's own default (--help names it; tests/test_pipeline.py checks
+    that the two agree)."""
+    fields = {**{name: name for name in names}, **renamed}
+    return {field: getattr(args, option) for field, option in fields.items() if getattr(args, option) is not None}
 
 
 def _print_result(result: BehaviourResult | AccuracyResult) -> None:
@@ -150,21 +162,19 @@ def _rollout(args: argparse.Namespace) -> int:
     from character_rl.rl.policy_env import load_policy
     from character_rl.trajectories.rollout import RolloutSpec, run_rollout
 
-    spec = RolloutSpec(episodes=args.episodes, steps=args.steps, noise_std=args.noise, seed=args.seed,
+    spec = RolloutSpec(**_given(args, "episodes", "steps", "seed", noise_std="noise"),
                        characters_file=None if args.characters == "random" else args.characters)
     path = run_rollout(load_policy(args.policy), spec, args.out, scenario=args.scenario, agents=args.agents)
     print(f"trajectories written to {path}")
     return 0
 
 
-def _estimator_config(args: argparse.Namespace, per_vehicle_states: bool = False) -> EstimatorConfig:
-    """The estimator settings given on the command line; ``per_vehicle_states``: the states come from the
-    per-vehicle smoother, whose uncertain cap takes a margin unless ``--cap-margin-std`` says otherwise."""
+def _estimator_config(args: argparse.Namespace) -> EstimatorConfig:
+    """The estimator settings given on the command line (the job itself gives the per-vehicle smoother's states
+    their cap margin unless ``--cap-margin-std`` is given: ``auto_cap_margin``)."""
     from character_rl.inference.estimator import EstimatorConfig
-    from character_rl.inference.infer import estimator_for_states
 
-    given = {k: getattr(args, k) for k, _ in _ESTIMATOR_OPTIONS if getattr(args, k) is not None}
-    return estimator_for_states(EstimatorConfig(**given), per_vehicle_states, args.cap_margin_std is None)
+    return EstimatorConfig(**_given(args, *(name for name, _ in _ESTIMATOR_OPTIONS)))
 
 
 def _infer(args: argparse.Namespace) -> int:
@@ -196,17 +206,15 @@ def _accuracy(args: argparse.Namespace) -> int:
 
     policy = load_policy(args.policy)
     env = policy_env_config(policy, scenario=args.scenario)
-    smoother = _smoother_config(args)
-    noise_episodes = min(DEFAULT_NOISE_EPISODES, args.episodes) if args.noise_episodes is None else args.noise_episodes
-    config = AccuracyConfig(episodes=args.episodes, noise_episodes=noise_episodes,
-                            steps=args.steps, noise_levels=tuple(args.noise), seed=args.seed,
-                            estimator=_estimator_config(args, smoother is not None and not smoother.scene),
-                            smoother=smoother)
+    given = _given(args, "episodes", "noise_episodes", "steps", "seed")
+    if args.noise is not None:
+        given["noise_levels"] = tuple(args.noise)
+    config = AccuracyConfig(**given, estimator=_estimator_config(args), smoother=_smoother_config(args),
+                            auto_cap_margin=args.cap_margin_std is None)
     _print_result(run_accuracy(policy, env, config, out=args.out))
     return 0
 
 
-DEFAULT_NOISE_EPISODES = 3  # accuracy: episodes in the noise table
 _ESTIMATOR_OPTIONS: tuple[tuple[str, type], ...] = (
     ("lr", float), ("iterations", int), ("window", int), ("sigma", float), ("restarts", int), ("start_grid", int),
     ("cap_margin_std", float),
@@ -246,14 +254,16 @@ def _add_policy_options(p: argparse.ArgumentParser, scenario: bool) -> None:
 def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     b = sub.add_parser("behaviour", help="behaviour against character (the paper's Figure 7)")
     _add_policy_options(b, scenario=True)
-    b.add_argument("--values", type=float, nargs="+", default=[0, 1 / 3, 2 / 3, 1, 4 / 3, 5 / 3, 2],
+    # Options left out (default None) take their config's default, which the help texts name (checked by
+    # tests/test_pipeline.py; importing the configs to format them would cost seconds on every start).
+    b.add_argument("--values", type=float, nargs="+", default=None,
                    help="values of c_k to sweep, at least 5 (default 0 1/3 2/3 1 4/3 5/3 2)")
-    b.add_argument("--seeds", type=count_arg, default=3, help="seeds per value, at least 3 (default 3)")
-    b.add_argument("--steps", type=count_arg, default=3000,
+    b.add_argument("--seeds", type=count_arg, default=None, help="seeds per value, at least 3 (default 3)")
+    b.add_argument("--steps", type=count_arg, default=None,
                    help="steps per run, more than the 300 warm-up steps left out of the measures (default 3000)")
     b.add_argument("--along", type=float, nargs=3, default=None, metavar=("D1", "D2", "D3"),
                    help="sweep c = value * (D1, D2, D3) instead of each axis (a ray through C)")
-    b.add_argument("--others", type=float, default=0.0,
+    b.add_argument("--others", type=float, default=None,
                    help="the other two weights while one is swept (default 0, Figure 7's: an edge of C; a positive "
                         "value probes the learnt trade-off inside C)")
     b.add_argument("--out", required=True, help="output folder")
@@ -265,12 +275,12 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--agents", type=count_arg, default=None,
                    help="learning agents with random characters (default 21, the paper's |E|, beside the policy's "
                         "SUMO cars; not with a characters file)")
-    r.add_argument("--episodes", type=count_arg, default=1,
+    r.add_argument("--episodes", type=count_arg, default=None,
                    help="episodes to drive, each with new characters (default 1)")
-    r.add_argument("--steps", type=count_arg, default=3000, help="steps of 0.1 s per episode (default 3000)")
-    r.add_argument("--noise", type=float, default=0.0,
+    r.add_argument("--steps", type=count_arg, default=None, help="steps of 0.1 s per episode (default 3000)")
+    r.add_argument("--noise", type=float, default=None,
                    help="std of Gaussian noise on the scaled observations (default 0)")
-    r.add_argument("--seed", type=seed_arg, default=0, help="seed of placement, characters and noise (default 0)")
+    r.add_argument("--seed", type=seed_arg, default=None, help="seed of placement, characters and noise (default 0)")
     r.add_argument("--out", required=True, help="trajectory file (.parquet or .csv)")
     r.set_defaults(func=_rollout)
 
@@ -290,15 +300,14 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
 
     a = sub.add_parser("accuracy", help="inference accuracy: contours, estimated vs true, table vs noise (Fig. 8)")
     _add_policy_options(a, scenario=True)
-    a.add_argument("--episodes", type=count_arg, default=10, help="episodes with random characters (default 10)")
+    a.add_argument("--episodes", type=count_arg, default=None, help="episodes with random characters (default 10)")
     a.add_argument("--noise-episodes", type=count_arg, default=None,
-                   help=f"of those, how many enter the noise table (default {DEFAULT_NOISE_EPISODES}, "
-                        "at most --episodes)")
-    a.add_argument("--steps", type=count_arg, default=3000,
+                   help="of those, how many enter the noise table (default 3, at most --episodes)")
+    a.add_argument("--steps", type=count_arg, default=None,
                    help="steps per episode (default 3000: the paper's N = 3000 samples per agent)")
-    a.add_argument("--noise", type=float, nargs="+", default=[0.0, 0.01, 0.05, 0.1, 0.2, 0.3],
+    a.add_argument("--noise", type=float, nargs="+", default=None,
                    help="observation-noise std levels, scaled units (default 0 0.01 0.05 0.1 0.2 0.3)")
-    a.add_argument("--seed", type=seed_arg, default=0,
+    a.add_argument("--seed", type=seed_arg, default=None,
                    help="seed of the episodes' placement, characters and noise (default 0)")
     _add_smooth_option(a, "every noise level on estimated states, as infer does (the default: 'scene')")
     _add_estimator_options(a)
@@ -345,8 +354,8 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("demo", help="run the pipeline on the shipped default scenario")
     p.add_argument("--scenario", default=None, help="scenario folder (default: the shipped ring)")
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    p.add_argument("--seed", type=seed_arg, default=0, help="seed of placement and characters (default 0)")
-    p.add_argument("--steps", type=count_arg, default=3000, help="steps of 0.1 s (default 3000)")
+    p.add_argument("--seed", type=seed_arg, default=None, help="seed of placement and characters (default 0)")
+    p.add_argument("--steps", type=count_arg, default=None, help="steps of 0.1 s (default 3000)")
     p.set_defaults(func=_demo)
 
 
@@ -358,7 +367,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "multi-character TD3 policy, drive with it, and infer every vehicle's character from its "
                     "trajectory. 'character-rl demo' runs the whole pipeline on the shipped defaults.")
     parser.add_argument("--version", action=_VersionAction, help="print the versions of character-rl, SUMO and torch")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="subcommand", required=True)
     _add_scenario(sub)
     _add_demo(sub)
     _add_train(sub)
@@ -376,7 +385,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; bad input (a bad value, a missing or unreadable file) prints one line
     ``error: ...`` and returns 2."""
     args = build_parser().parse_args(argv)
-    name = args.command
+    name = args.subcommand
     args.command = shlex.join(["character-rl", *(sys.argv[1:] if argv is None else argv)])
     try:
         with warnings.catch_warnings():  # restores the warnings machinery on the way out

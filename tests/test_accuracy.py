@@ -14,6 +14,7 @@ import pytest
 
 import character_rl.analysis.accuracy as accuracy_module
 from character_rl.analysis.accuracy import (
+    DEFAULT_NOISE_EPISODES,
     FILES,
     AccuracyConfig,
     AccuracyResult,
@@ -187,6 +188,19 @@ def test_start_points_are_the_inset_corners_then_random_inside() -> None:
 def test_config_names_the_bad_field(changes: dict[str, object], field: str) -> None:
     with pytest.raises(ValueError, match=re.escape(f"accuracy.{field}")):
         AccuracyConfig(**changes)
+
+
+def test_the_noise_table_takes_three_episodes_or_all_unless_told() -> None:
+    """A library call's config needs no noise_episodes: it resolves to min(3, episodes), as the CLI's default."""
+    config = AccuracyConfig(episodes=2)
+    assert config.noise_episodes == 2
+    assert AccuracyConfig().noise_episodes == AccuracyConfig(episodes=7).noise_episodes == DEFAULT_NOISE_EPISODES == 3
+    assert replace(config, steps=100).noise_episodes == 2
+    frames = [_estimates(TRUTH, C_HAT, noise_std=s, episode=e) for s in (0.0, 0.1) for e in (0, 1)]
+    table = noise_table(pd.concat(frames), SPACE, config)
+    assert table["episodes"].tolist() == [2, 2] and table["n_vehicles"].tolist() == [6, 6]
+    recs, _ = record_episodes(small_policy(), ENV, replace(config, steps=50), progress=False)
+    assert len(recs) == 2
 
 
 # --------------------------------------------------------------------------------------------------------

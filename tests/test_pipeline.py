@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import argparse
 import functools
 import gzip
+import inspect
 import re
 from dataclasses import asdict, replace
+from fractions import Fraction
 from pathlib import Path
 from typing import Any
 
@@ -13,6 +16,8 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from character_rl.analysis.accuracy import DEFAULT_NOISE_EPISODES, AccuracyConfig
+from character_rl.analysis.behaviour import BehaviourConfig
 from character_rl.cli import _estimator_config, _smoother_config, build_parser, main
 from character_rl.demo import run_demo
 from character_rl.env.core import EnvConfig
@@ -20,7 +25,7 @@ from character_rl.env.layout import CharacterSpace, policy_input
 from character_rl.env.safety import SafetyConfig
 from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD, EstimatorConfig
 from character_rl.inference.export import accuracy_percent
-from character_rl.inference.infer import InferConfig, run_infer
+from character_rl.inference.infer import InferConfig, estimator_for_states, run_infer
 from character_rl.inference.smoothing import SmootherConfig
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy
@@ -437,11 +442,61 @@ def test_smoothing_over_the_scene_is_the_default_and_no_smooth_turns_it_off(
 
 def test_the_per_vehicle_smoothers_states_take_the_cap_margin_unless_one_is_given() -> None:
     plain = build_parser().parse_args(["infer", "--trajectories", "t", "--out", "c", "--smooth", "vehicle"])
-    assert _estimator_config(plain).cap_margin_std == 0.0  # scene-pooled (or exact) states: the cap as computed
-    assert _estimator_config(plain, per_vehicle_states=True).cap_margin_std == PER_VEHICLE_CAP_MARGIN_STD
-    assert _estimator_config(build_parser().parse_args(
-        ["infer", "--trajectories", "t", "--out", "c", "--cap-margin-std", "1"]), per_vehicle_states=True
-    ).cap_margin_std == 1.0
+    assert _estimator_config(plain).cap_margin_std == 0.0  # the CLI passes what was given; the job decides
+    assert estimator_for_states(_estimator_config(plain), True).cap_margin_std == PER_VEHICLE_CAP_MARGIN_STD
+    assert estimator_for_states(EstimatorConfig(cap_margin_std=1.0), True, auto_cap_margin=False).cap_margin_std == 1.0
+    # accuracy decides it as infer does: the per-vehicle smoother's states take the margin unless one is given
+    vehicle = SmootherConfig(scene=False)
+    assert AccuracyConfig(smoother=vehicle).states_estimator.cap_margin_std == PER_VEHICLE_CAP_MARGIN_STD
+    for config in (AccuracyConfig(), AccuracyConfig(smoother=SmootherConfig()),
+                   AccuracyConfig(smoother=vehicle, estimator=EstimatorConfig(cap_margin_std=1.0),
+                                  auto_cap_margin=False)):
+        assert config.states_estimator == config.estimator
+
+
+def _option_help(command: str, option: str) -> str:
+    """The --help text of ``command``'s ``option``."""
+    parser = build_parser()
+    sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction)).choices[command]
+    return next(a.help for a in sub._actions if option in a.option_strings and a.help)
+
+
+def test_the_commands_help_names_their_configs_defaults() -> None:
+    """Options left out take their config's default (the parser's is None), which --help names."""
+    behaviour, rollout, accuracy = BehaviourConfig(), RolloutSpec(), AccuracyConfig()
+    demo = {k: p.default for k, p in inspect.signature(run_demo).parameters.items()}
+
+    def fractions(values: tuple[float, ...]) -> str:
+        return " ".join(str(Fraction(v).limit_denominator(10)) for v in values)
+
+    assert behaviour.seeds == tuple(range(len(behaviour.seeds)))  # what --seeds N gives
+    expected = {
+        ("behaviour", "--values"): f"(default {fractions(behaviour.values)})",
+        ("behaviour", "--seeds"): f"(default {len(behaviour.seeds)})",
+        ("behaviour", "--steps"): f"the {behaviour.warmup_steps} warm-up steps left out of the measures "
+                                  f"(default {behaviour.steps})",
+        ("behaviour", "--others"): f"(default {behaviour.others:g},",
+        ("rollout", "--episodes"): f"(default {rollout.episodes})",
+        ("rollout", "--steps"): f"(default {rollout.steps})",
+        ("rollout", "--noise"): f"(default {rollout.noise_std:g})",
+        ("rollout", "--seed"): f"(default {rollout.seed})",
+        ("accuracy", "--episodes"): f"(default {accuracy.episodes})",
+        ("accuracy", "--noise-episodes"): f"(default {DEFAULT_NOISE_EPISODES}, at most --episodes)",
+        ("accuracy", "--steps"): f"(default {accuracy.steps}:",
+        ("accuracy", "--noise"): f"(default {' '.join(f'{s:g}' for s in accuracy.noise_levels)})",
+        ("accuracy", "--seed"): f"(default {accuracy.seed})",
+        ("demo", "--seed"): f"(default {demo['seed']})",
+        ("demo", "--steps"): f"(default {demo['steps']})",
+    }
+    for (command, option), text in expected.items():
+        assert text in _option_help(command, option), (command, option)
+    for command, option in expected:  # left to the config
+        assert getattr(build_parser().parse_args([command, "--out", "o"]), option[2:].replace("-", "_")) is None
+
+
+def test_the_subcommand_and_the_command_line_are_apart() -> None:
+    args = build_parser().parse_args(["demo", "--steps", "60"])
+    assert args.subcommand == "demo" and "command" not in vars(args)
 
 
 def test_rollout_checks_its_output_path_before_driving(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -31,7 +31,7 @@ from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig
 from character_rl.inference.export import direction_error_deg
-from character_rl.inference.infer import infer_characters
+from character_rl.inference.infer import estimator_for_states, infer_characters
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.joblog import JobLog, fingerprint
 from character_rl.paths import output_folder
@@ -54,6 +54,7 @@ FILES: dict[str, str] = {
     "vs_noise_png": "accuracy_vs_noise.png",
 }
 _CURVATURE_WARNING = "character inference: the curvature"
+DEFAULT_NOISE_EPISODES = 3  # episodes in the noise table when AccuracyConfig.noise_episodes is None (at most all)
 
 
 @dataclass(frozen=True)
@@ -61,18 +62,22 @@ class AccuracyConfig:
     """What the accuracy run does. Steps are of the env's step length (0.1 s); characters in C's units.
 
     The lowest of ``noise_levels`` (std on the scaled observations) is estimated on all ``episodes``
-    (figure B); every level, for the table, on the first ``noise_episodes``. ``bins``: bins of the true
-    value per component in figure B. ``weak_c2_from``: the low edge of the region c2 >= 1.2 where the paper
+    (figure B); every level, for the table, on the first ``noise_episodes`` (None, the default: resolved on
+    construction to ``min(DEFAULT_NOISE_EPISODES, episodes)``, 3 or all). ``bins``: bins of the true value per
+    component in figure B. ``weak_c2_from``: the low edge of the region c2 >= 1.2 where the paper
     reports inference trouble (SPEC §1), reported apart. ``contour_agent``: which learning agent of episode 0
     figure A shows (position among the agents); ``contour_grid`` points per axis; ``path_starts`` Adam paths per
     panel of ``path_iterations`` steps, learning rate ``path_lr`` (character units) on a cosine schedule.
     ``torch_threads`` while estimating: None = as many as torch has when the run starts. ``smoother``: if set,
     every noise level's table is smoothed before the estimate (None: raw observations; docs/inference.md says
-    which estimator settings go with which smoother). ``steps`` (3000) gives every agent the paper's N = 3000.
+    which estimator settings go with which smoother). ``auto_cap_margin``: the estimator's ``cap_margin_std`` is
+    left to the run, as ``infer`` does (:func:`~character_rl.inference.infer.estimator_for_states`: the per-vehicle
+    smoother's states take a margin; False: ``estimator`` as given). ``steps`` (3000) gives every agent the
+    paper's N = 3000.
     """
 
     episodes: int = 10
-    noise_episodes: int = 3
+    noise_episodes: int | None = None
     steps: int = 3000
     noise_levels: tuple[float, ...] = (0.0, 0.01, 0.05, 0.1, 0.2, 0.3)
     bins: int = 8
@@ -86,17 +91,20 @@ class AccuracyConfig:
     seed: int = 0
     estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
     smoother: SmootherConfig | None = None
+    auto_cap_margin: bool = True
 
     def __post_init__(self) -> None:
+        if self.noise_episodes is None and isinstance(self.episodes, int | float):  # a bad one is refused below
+            object.__setattr__(self, "noise_episodes", min(DEFAULT_NOISE_EPISODES, self.episodes))
         minimum = {"episodes": 1, "noise_episodes": 1, "steps": 2, "bins": 1, "contour_agent": 0,
                    "contour_grid": 3, "path_starts": 1, "path_iterations": 1, "torch_threads": 1}
         for name, low in minimum.items():
             value = getattr(self, name)
             if value is None and name == "torch_threads":
                 continue
-            if int(value) != value or value < low:
+            if value is None or int(value) != value or value < low:
                 raise ValueError(f"accuracy.{name} must be an integer >= {low}, got {value}")
-        if self.noise_episodes > self.episodes:
+        if self.noise_count > self.episodes:
             raise ValueError(f"accuracy.noise_episodes ({self.noise_episodes}) must not exceed episodes "
                              f"({self.episodes})")
         levels = self.noise_levels
@@ -110,6 +118,19 @@ class AccuracyConfig:
         if (window := self.estimator.window) is not None and window > self.steps:
             raise ValueError(f"estimator.window (--window) = {window} exceeds accuracy.steps ({self.steps}), the "
                              f"samples each agent gives: give --window {self.steps} or less, or leave it out")
+
+    @property
+    def noise_count(self) -> int:
+        """``noise_episodes`` as resolved on construction."""
+        assert self.noise_episodes is not None
+        return self.noise_episodes
+
+    @property
+    def states_estimator(self) -> EstimatorConfig:
+        """The estimator settings the run uses: ``estimator`` with the per-vehicle smoother's cap margin when
+        ``smoother`` smooths each vehicle alone and ``auto_cap_margin`` is set."""
+        per_vehicle = self.smoother is not None and not self.smoother.scene
+        return estimator_for_states(self.estimator, per_vehicle, self.auto_cap_margin)
 
     @property
     def levels(self) -> tuple[float, ...]:
@@ -139,7 +160,7 @@ def estimate_noise_levels(policy: Policy, recs: Sequence[Recording], meta: Traje
     ``log``, the (level, episode) estimates finished before an interrupt are taken from it and each new one is
     added as it ends."""
     levels = config.levels
-    counts = [len(recs) if i == 0 else config.noise_episodes for i in range(len(levels))]
+    counts = [len(recs) if i == 0 else config.noise_count for i in range(len(levels))]
     done = {} if log is None else log.done
     frames = []
     with tqdm(total=sum(counts), desc="character inference", unit="episode", disable=not progress) as bar:
@@ -195,6 +216,7 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
                  out: str | Path = "accuracy", progress: bool = True) -> AccuracyResult:
     """Record, estimate and write figure A, figure B and table C (module docstring) into ``out``."""
     config = config or AccuracyConfig()
+    config = replace(config, estimator=config.states_estimator)  # the cap margin the states take, as infer's
     check_contour_agent(config, env.n_agents)
     load_scenario(env.scenario).check(env, "--scenario")  # before the output folder is made
     out = output_folder(out)
