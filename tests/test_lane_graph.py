@@ -65,6 +65,11 @@ def test_the_lane_graph_links_lanes_side_by_side_and_through_junctions(fork: Lan
     assert [graph.lane_ids[s] for s in graph.successors(graph.lane(":r1_1_0"))] == ["out1_0"]
     assert graph.internal[graph.lane(":r1_2_1")] and not graph.internal[c0]
     assert graph.lane_ids[graph.left[c0]] == "c0_1" and graph.right[c0] == -1
+    # the yielding links' internal lanes: the entries' (and nothing on a net without internal lanes)
+    yielding = {graph.lane_ids[i] for i in np.flatnonzero(graph.yields)}
+    net = roundabout / "roundabout.net.xml"
+    assert yielding and yielding == {lane for lane in _minor_lanes(net) if lane.startswith(":")}
+    assert not fork.yields.any()
 
 
 def test_bad_nets_raise_one_clear_error(tmp_path: Path) -> None:
@@ -108,6 +113,10 @@ def test_the_route_picks_the_branch_ahead(fork: LaneGraph) -> None:
     # left of the left lane: a wall; car 0 follows the bc car 20 m back, and the bd car only without a route
     assert obs[0, I_DP][0] == 0.0 and who[0, 0] == -1 and who[1, 4] == 0 and obs[1, I_DP][4] == pytest.approx(20.0)
     assert who[2, 4] == -1 and lane_graph_neighbours(*args)[1][2, 4] == 0
+    # a car just turned onto bd whose rear is still on ab_1 leads car 0 on its way to bc (by its rear, as in SUMO)
+    pos = np.array([end - 5.0, 20.0, 2.0])
+    obs, who = lane_graph_neighbours(fork, lane, pos, np.zeros(3), np.full(3, 5.0), R, route=to_bc)
+    assert who[0, 1] == 2 and obs[0, I_DP][1] == pytest.approx(5.0 + 2.0 - 5.0)
 
 
 def test_the_ring_gives_todays_numbers_on_sumo_states(default_scenario: Path) -> None:

@@ -35,8 +35,9 @@ def _one_error(script: ModuleType, argv: list[str], capsys: pytest.CaptureFixtur
 
 
 def test_every_runner_is_covered_here() -> None:
-    assert [p.name for p in RUNNERS] == ["ablation.py", "learner_hash.py", "roundabout_check.py", "safety_counts.py",
-                                         "shipped_provenance.py", "state_offsets.py"]
+    assert [p.name for p in RUNNERS] == ["ablation.py", "learner_hash.py", "neighbour_agreement.py",
+                                         "roundabout_check.py", "safety_counts.py", "shipped_provenance.py",
+                                         "state_offsets.py"]
 
 
 @pytest.mark.parametrize("script", RUNNERS, ids=lambda p: p.name)
@@ -45,6 +46,7 @@ def test_a_runner_run_as_a_script_prints_one_error_line_and_no_traceback(tmp_pat
     blocker.write_text("")
     bad = {"ablation.py": ["--out", str(blocker)], "learner_hash.py": ["--updates", "0"],
            "safety_counts.py": ["--steps", "0"], "roundabout_check.py": ["--laps", "9"],
+           "neighbour_agreement.py": ["--scenario", str(tmp_path / "nope")],
            "shipped_provenance.py": ["--policy", str(tmp_path / "nope.pt")],
            "state_offsets.py": [str(tmp_path / "nope.parquet")]}
     done = subprocess.run([sys.executable, str(script), *bad[script.name]], capture_output=True, text=True,

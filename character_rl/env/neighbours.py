@@ -7,7 +7,11 @@ vehicle ahead (alongside counts as ahead) and the follower the nearest behind; n
 range is open road (gap = range, dv = 0), a lane that does not exist is a wall (gap 0, dv 0). These are
 :func:`~character_rl.env.observation.ring_observations`' conventions: on a closed ring the two agree.
 Continuation, see :func:`lane_graph_neighbours`: ahead along the ego's route when one is given, else every
-branch; behind over every upstream branch (with routes: of the vehicles headed onto the ego's lane).
+branch; behind over every upstream branch (with routes: of the vehicles headed onto the ego's lane). As SUMO's
+``getLeader`` / ``getFollower`` (docs/math.md): a leader is also seen by its rear, where that is still on the
+way (and the way back from its lane is unambiguous), and on a junction's internal lane merging into the way; a
+follower is not looked for past a yielding link's stop line, nor on the yielding links of junctions further
+back than the first (unless the ego itself is on a yielding link).
 """
 
 from __future__ import annotations
@@ -38,17 +42,22 @@ def _paths(graph: LaneGraph, reach_m: float, downstream: bool) -> tuple[np.ndarr
     for start in range(graph.n_lanes):
         limit = graph.length_m[start] + reach_m if downstream else reach_m
         found: list[_Path] = [(start, 0.0, ())]
-        stack = list(found)
+        # and whether a normal lane other than the start lane is on the way
+        stack: list[tuple[int, float, tuple[int, ...], bool]] = [(start, 0.0, (), False)]
         while stack:
-            lane, offset, edges = stack.pop()
+            lane, offset, edges, passed = stack.pop()
             if downstream:
                 nxt, grow = graph.successors(lane), graph.length_m[lane]
                 if offset + grow >= limit:
                     continue
-            else:
+            else:  # yielding links (unless the start lane yields too): not back past their stop line, and
+                # only the first junction's, those the ego has just come through (as SUMO's getFollower)
                 nxt, grow = graph.predecessors(lane), 0.0
-                if offset >= limit:
+                passed = passed or (lane != start and not graph.internal[lane])
+                if offset >= limit or (graph.yields[lane] and not graph.yields[start]):
                     continue
+                if passed and not graph.yields[start]:
+                    nxt = nxt[~graph.yields[nxt]]
             for other in nxt:
                 step = float(grow if downstream else graph.length_m[other])
                 if downstream:  # the normal edges the ego enters, in order
@@ -57,7 +66,7 @@ def _paths(graph: LaneGraph, reach_m: float, downstream: bool) -> tuple[np.ndarr
                     entered = edges if graph.internal[lane] else (int(graph.lane_edge[lane]), *edges)
                 path = (int(other), offset + max(step, 1e-6), entered)
                 found.append(path)
-                stack.append(path)
+                stack.append((*path, passed))
             if len(found) > MAX_PATHS:
                 raise ValueError(f"sensing_range_m: more than {MAX_PATHS} lane paths within {reach_m:g} m of lane "
                                  f"{graph.lane_ids[start]!r}; use a shorter sensing range")
@@ -80,6 +89,50 @@ def _reach(sensing_range_m: float, length: np.ndarray) -> float:
     """The path search's reach (m): the range plus the longest vehicle, rounded up to 10 m (fewer cache keys)."""
     longest = float(length.max()) if length.size else 0.0
     return 10.0 * math.ceil((sensing_range_m + longest) / 10.0 + 1e-9)
+
+
+@functools.lru_cache(maxsize=16)
+def _merging(graph: LaneGraph) -> dict[int, tuple[int, ...]]:
+    """Per internal lane, the other internal lanes that end on its one successor lane (they merge there)."""
+    into: dict[int, list[int]] = {}
+    for lane in np.flatnonzero(graph.internal).tolist():
+        nxt = graph.successors(lane)
+        if len(nxt) == 1:
+            into.setdefault(int(nxt[0]), []).append(lane)
+    return {lane: tuple(o for o in group if o != lane) for group in into.values() if len(group) > 1 for lane in group}
+
+
+def _rear_copies(graph: LaneGraph, lane: np.ndarray, p: np.ndarray, length: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Candidates of the leader search [M]: vehicle index, lane and front position (m) along that lane; the
+    vehicles themselves, a copy of each vehicle on a junction's internal lane on every internal lane that merges
+    with it, as far from that lane's end as it is from its own (SUMO's leaders on merging foe lanes), then, for a
+    vehicle whose rear reaches back past its lane's start, a copy on the lane
+    before (its only predecessor: on a junction's internal lane, or a lane with one way in), at that lane's
+    length plus its position, and so on while the rear reaches further back."""
+    n = lane.shape[0]
+    of, on, at = list(range(n)), lane.tolist(), p.tolist()
+    merging = _merging(graph)
+    for j in np.flatnonzero(graph.internal[lane]).tolist():
+        here = int(lane[j])
+        for other in merging.get(here, ()):
+            of.append(j)
+            on.append(other)
+            at.append(float(p[j] + graph.length_m[other] - graph.length_m[here]))
+    for j in np.flatnonzero(p < length).tolist():
+        here, front = int(lane[j]), float(p[j])
+        while front < length[j]:
+            before = graph.predecessors(here)
+            if len(before) != 1:
+                break
+            here = int(before[0])
+            front += float(graph.length_m[here])
+            of.append(j)
+            on.append(here)
+            at.append(front)
+    if len(of) == n:
+        return np.arange(n), lane, p
+    return np.array(of, dtype=np.int64), np.array(on, dtype=np.int64), np.array(at, dtype=np.float64)
 
 
 def _check(graph: LaneGraph, arrays: tuple[np.ndarray, ...], lane: np.ndarray, sensing_range_m: float,
@@ -135,8 +188,12 @@ def lane_graph_neighbours(graph: LaneGraph, lane: np.ndarray, position_m: np.nda
     missing = target < 0
     start = np.where(missing, lane, target)  # a wall's row is computed on the ego's lane and blanked below
     others, same_pos = lane[None, :], p[None, :] == p[:, None]  # [1, N], [N, N]
-    not_self = ~np.eye(n, dtype=bool)
 
+    # Leaders are also seen by their rear: a copy of each vehicle on every lane its rear still reaches back onto
+    # (where the way back is unambiguous), at its front's distance along that lane's continuation.
+    cand_of, cand_lane, cand_pos = _rear_copies(graph, lane, p, length)
+    ahead_others = cand_lane[None, :]
+    ahead_usable = np.broadcast_to(cand_of[None, :] != np.arange(n)[:, None], (3, n, len(cand_of)))
     nearest_parts: list[np.ndarray] = []
     dist_parts: list[np.ndarray] = []
     for downstream in (True, False):
@@ -155,12 +212,13 @@ def lane_graph_neighbours(graph: LaneGraph, lane: np.ndarray, position_m: np.nda
                 w = wanted[None, None, None, :, :]
                 pe5 = pe[:, :, :, None, :]
                 follows_route = np.all((pe5 < 0) | (w < 0) | (pe5 == w), axis=4)
-        on_path = pl[..., None] == others[None, None]  # [3, N, P, N]: candidate j's lane is this path's
-        if downstream:
-            d = off[..., None] + p[None, None, None, :] - p[None, :, None, None]
-            root_ok = p[None, :] >= p[:, None]  # on the start lane itself: ahead or alongside
-            usable = np.broadcast_to(not_self, (3, n, n))
+        if downstream:  # candidates: the vehicles and their rears' copies, [3, N, P, M]
+            on_path = pl[..., None] == ahead_others[None, None]
+            d = off[..., None] + cand_pos[None, None, None, :] - p[None, :, None, None]
+            root_ok = cand_pos[None, :] >= p[:, None]  # on the start lane itself: ahead or alongside
+            usable = ahead_usable
         else:
+            on_path = pl[..., None] == others[None, None]  # [3, N, P, N]: candidate j's lane is this path's
             d = off[..., None] + p[None, :, None, None] - p[None, None, None, :]
             root_ok = p[None, :] < p[:, None]  # strictly behind: alongside is a leader
             usable = ~((lane[None, :] == start[:, :, None]) & same_pos[None])  # [3, N, N], self included
@@ -168,9 +226,10 @@ def lane_graph_neighbours(graph: LaneGraph, lane: np.ndarray, position_m: np.nda
         if follows_route is not None:
             on_path &= follows_route
         d = np.where(on_path & usable[..., None, :], d, np.inf)
-        flat = d.reshape(3, n, -1)  # [3, N, P*N]
+        m = d.shape[3]
+        flat = d.reshape(3, n, -1)  # [3, N, P*M]
         best = flat.argmin(axis=2)
-        nearest_parts.append(best % n)
+        nearest_parts.append(cand_of[best % m] if downstream else best % n)
         dist_parts.append(np.take_along_axis(flat, best[..., None], axis=2)[..., 0])
     nearest, nearest_dist = np.stack(nearest_parts), np.stack(dist_parts)  # [2, 3, N]: leaders, followers
     gap = np.maximum(nearest_dist - np.where(_IS_LEADER, length[nearest], length), 0.0)

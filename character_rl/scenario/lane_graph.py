@@ -8,7 +8,9 @@ Left, same and right: on one edge (normal or internal) lane ``i`` has lane ``i +
 (-1, a wall to the observation). Across a junction lanes are linked only by connections: a connection with
 an internal lane (``via``) links the incoming lane to that internal lane and the internal lane on to the
 outgoing lane (or the next internal lane); without internal links (``--no-internal-links``, the ring) it
-links the two normal lanes directly. Pedestrian crossings and walking areas are left out.
+links the two normal lanes directly. Pedestrian crossings and walking areas are left out. ``yields`` marks the
+internal lanes of the links that must yield (a connection whose state is lower case, e.g. 'm': a roundabout's
+entries).
 """
 
 from __future__ import annotations
@@ -35,9 +37,10 @@ def _csr(pairs: list[tuple[int, int]], n: int) -> tuple[np.ndarray, np.ndarray]:
 @dataclass(frozen=True, eq=False)
 class LaneGraph:
     """Every lane of a network (index 0..L-1): id, length (m), speed limit (m/s), edge, index within the edge
-    (0 = rightmost), whether it is a junction's internal lane, its left and right lanes (-1: none) and its
-    successors and predecessors by connection (CSR: ``succ[succ_ptr[l]:succ_ptr[l + 1]]``). Compared and hashed by
-    identity, so that searches can cache what they derive from one graph."""
+    (0 = rightmost), whether it is a junction's internal lane, whether it is on a yielding link (``yields``, see
+    the module), its left and right lanes (-1: none) and its successors and predecessors by connection (CSR:
+    ``succ[succ_ptr[l]:succ_ptr[l + 1]]``). Compared and hashed by identity, so that searches can cache what they
+    derive from one graph."""
 
     lane_ids: tuple[str, ...]
     edge_ids: tuple[str, ...]
@@ -52,6 +55,7 @@ class LaneGraph:
     succ: np.ndarray
     pred_ptr: np.ndarray
     pred: np.ndarray
+    yields: np.ndarray
     _lane_of: dict[str, int] = field(init=False, repr=False)
     _edge_of: dict[str, int] = field(init=False, repr=False)
 
@@ -59,7 +63,7 @@ class LaneGraph:
         object.__setattr__(self, "_lane_of", {lane: i for i, lane in enumerate(self.lane_ids)})
         object.__setattr__(self, "_edge_of", {edge: i for i, edge in enumerate(self.edge_ids)})
         for name in ("lane_edge", "lane_index", "length_m", "speed_mps", "internal", "left", "right", "succ_ptr",
-                     "succ", "pred_ptr", "pred"):
+                     "succ", "pred_ptr", "pred", "yields"):
             getattr(self, name).flags.writeable = False
 
     @property
@@ -133,6 +137,7 @@ def read_lane_graph(net_file: Path | str) -> LaneGraph:
                 internal.append(function == "internal")
         lane_of = {lane: i for i, lane in enumerate(lane_ids)}
         links: list[tuple[int, int]] = []
+        yielding: set[int] = set()
         for conn in root.iter("connection"):
             source = by_edge.get(conn.attrib["from"], {}).get(int(conn.attrib["fromLane"]))
             if source is None:
@@ -141,6 +146,8 @@ def read_lane_graph(net_file: Path | str) -> LaneGraph:
             target = lane_of.get(via) if via else by_edge.get(conn.attrib["to"], {}).get(int(conn.attrib["toLane"]))
             if target is not None:
                 links.append((source, target))
+                if via and conn.get("state", "M").islower():
+                    yielding.add(target)
     except (KeyError, ValueError) as exc:
         raise ValueError(f"net: {path} is not a SUMO network (bad edge, lane or connection: {exc})") from None
     if not lane_ids:
@@ -159,4 +166,5 @@ def read_lane_graph(net_file: Path | str) -> LaneGraph:
                      lane_edge=np.array(lane_edge, dtype=np.int64), lane_index=np.array(lane_index, dtype=np.int64),
                      length_m=np.array(length, dtype=np.float64), speed_mps=np.array(speed, dtype=np.float64),
                      internal=np.array(internal, dtype=bool),
-                     left=left, right=right, succ_ptr=succ_ptr, succ=succ, pred_ptr=pred_ptr, pred=pred)
+                     left=left, right=right, succ_ptr=succ_ptr, succ=succ, pred_ptr=pred_ptr, pred=pred,
+                     yields=np.isin(np.arange(n), sorted(yielding)))
