@@ -39,7 +39,7 @@ from character_rl.scenario.population import (
     place_on_ring,
 )
 from character_rl.scenario.ring import RingScenario, route_id
-from character_rl.sim.session import LaneTable, SumoSession
+from character_rl.sim.session import LaneTable, SumoSession, VehicleStates
 
 BACKSTOP_TOLERANCE_MPS2 = 0.05  # a realised acceleration further than this from the applied one (m/s^2) = backstop
 _NOISY_COLUMNS = [i for i in range(OBS_DIM) if i != I_K]  # what sensor noise touches: all but the lane index
@@ -342,13 +342,18 @@ class RingTraffic:
             raise RuntimeError(f"SUMO did not insert {missing}")
         self._refresh_agents()
 
-    def _observe(self) -> bool:
-        """Read every vehicle and compute all observations; True when the set of vehicles changed."""
+    def _read_vehicles(self) -> tuple[VehicleStates, bool]:
+        """Every vehicle's state from SUMO, and whether the set of vehicles changed (then ids and lengths follow)."""
         state = self.sim.vehicles()
         changed = state.ids != self._vehicle_ids
         if changed:
             self._vehicle_ids, self._index = state.ids, state.index
             self._lengths = self.sim.vehicle_lengths(state.ids)
+        return state, changed
+
+    def _observe(self) -> bool:
+        """Read every vehicle and compute all observations; True when the set of vehicles changed."""
+        state, changed = self._read_vehicles()
         if len(state.lanes.edge) != len(self._code_lane):  # lanes seen for the first time
             self._learn_lanes(state.lanes)
         self._obs_phys_all, self._neighbours_all = kernel.lane_observations(

@@ -160,11 +160,7 @@ class NetworkTraffic(RingTraffic):
     # ---- observation ------------------------------------------------------------------------------------
     def _observe(self) -> bool:
         """Read every vehicle, follow it along its route and run the lane-graph neighbour search."""
-        state = self.sim.vehicles()
-        changed = state.ids != self._vehicle_ids
-        if changed:
-            self._vehicle_ids, self._index = state.ids, state.index
-            self._lengths = self.sim.vehicle_lengths(state.ids)
+        state, changed = self._read_vehicles()
         if changed or self._new_routes:
             self._new_routes = False
             for vid in state.ids:
