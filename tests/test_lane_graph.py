@@ -7,7 +7,6 @@ leaves out). Where the two differ for a reason of definition, the case is classi
 
 from __future__ import annotations
 
-import xml.etree.ElementTree as ET
 from collections import Counter
 from pathlib import Path
 
@@ -22,6 +21,7 @@ from character_rl.scenario.lane_graph import LaneGraph, read_lane_graph
 from character_rl.scenario.ring import RingGeometry
 from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 from character_rl.sim.binaries import run_netconvert, sumo_binary
+from tests.helpers import ROOT, load_script
 
 R = 50.0  # sensing range of the hand cases and the roundabout comparison, m
 NODES = """<nodes>
@@ -153,12 +153,8 @@ def test_the_ring_gives_todays_numbers_on_sumo_states(default_scenario: Path) ->
 
 
 def _minor_lanes(net: Path) -> set[str]:
-    """Lanes before and inside the yielding (minor, state 'm') links: the roundabout's entries."""
-    lanes = set()
-    for conn in ET.parse(net).getroot().iter("connection"):
-        if conn.get("state", "M").islower() and conn.get("via"):
-            lanes.update((f"{conn.get('from')}_{conn.get('fromLane')}", str(conn.get("via"))))
-    return lanes
+    """The roundabout's entry lanes, as the agreement runner finds them (one definition for both)."""
+    return set(load_script(ROOT / "runners" / "neighbour_agreement.py").minor_lanes(net))
 
 
 def _explained(slot: int, ego_lane: str, ours: tuple[str, str, float] | None,
