@@ -6,7 +6,6 @@ import importlib.util
 import json
 import pickle
 import sys
-from collections import Counter
 from pathlib import Path
 
 import gymnasium
@@ -17,10 +16,11 @@ from pettingzoo.test import parallel_api_test, parallel_seed_test
 
 import character_rl  # noqa: F401  (registers character_rl/Roundabout-v0)
 from character_rl.env import EnvConfig, RoundaboutEnv, RoundaboutParallelEnv
-from character_rl.env.core import RingTraffic, StepResult
+from character_rl.env.core import RingTraffic
 from character_rl.env.layout import OBS_NAMES
 from character_rl.env.parallel_env import step_info, step_infos
-from character_rl.env.safety import SafetyConfig
+from character_rl.env.safety import SafetyConfig, lane_change_feasible
+from character_rl.env.step_result import StepResult
 from character_rl.scenario.population import BackgroundGroup
 from character_rl.sim.vtype import VehicleType
 
@@ -121,9 +121,9 @@ def test_safety_layer_on_random_agents_never_crash_and_sumo_rarely_intervenes() 
     # it changed the applied acceleration on 10 of these 63,000 agent-steps; the bound is 0.05 %
     assert t["close"] == t["agent_steps"] - t["backstop_accel"]
     assert t["backstop_accel"] / t["agent_steps"] <= 0.0005
-    # and refused 450 of the 14,941 lane changes the layer approved (3.0 %; issue 33, point 3: 92 % of them a
-    # second agent changing into the same lane within 20 m in the same step, docs/results.md); the bound is 4 %
-    assert t["approved"] > 10_000 and t["overridden"] / t["approved"] <= 0.04
+    # and did not execute 28 of the 11,031 lane changes the layer approved (0.25 %; before the merge rule 450 of
+    # 14,941, 3.0 %, most of them a second agent changing into the same lane); the bound is SPEC §6's 0.5 %
+    assert t["approved"] > 10_000 and t["overridden"] / t["approved"] < 0.005
 
 
 def test_safety_layer_off_collisions_happen_and_end_those_agents() -> None:
@@ -131,54 +131,59 @@ def test_safety_layer_off_collisions_happen_and_end_those_agents() -> None:
     assert t["crashed"] > 0
 
 
-def _collisions_without_sumos_checks(layer: bool, steps: int, one_lane_change_per_step: bool) -> Counter[str]:
-    """Random agents (seed 0) with SUMO's own checks off (speed mode 0, lane-change mode 0): the kinds of their
-    collisions. With ``one_lane_change_per_step`` only one agent a step (in turn) may ask for a lane change."""
+def _collisions_without_sumos_checks(layer: bool, steps: int) -> int:
+    """Collisions of 21 random agents (seed 0, every agent may ask for a lane change every step) with SUMO's own
+    checks off (speed mode 0, lane-change mode 0): what stops them is the safety layer alone."""
     core = RingTraffic(EnvConfig(safety=SafetyConfig(enabled=layer), sumo_checks=False))
     rng = np.random.default_rng(0)
-    kinds: Counter[str] = Counter()
+    collisions = 0
     try:
         core.reset(0, core.config.character_space.sample(rng, 21), np.full(21, 3.5))
         vehicle = core.sim.api.vehicle  # type: ignore[union-attr]
         assert (vehicle.getSpeedMode("agent_0"), vehicle.getLaneChangeMode("agent_0")) == (0, 0)
-        for t in range(steps):
-            ids = list(core._alive_ids)
-            if not ids:
+        for _ in range(steps):
+            n = int(core.alive.sum())
+            if n == 0:
                 break
-            lane = core.observations()[0][:, 13]
-            proto = rng.uniform(-1, 1, size=(len(ids), 2))
-            if one_lane_change_per_step:
-                proto[np.arange(len(ids)) != t % len(ids), 1] = 0.0
-            r = core.step(proto)
-            assert not r.backstop_accel.any()  # nothing of SUMO's acts on the agents
-            row = {a: i for i, a in enumerate(ids)}
-            for c in core.sim.api.simulation.getCollisions() if r.crashed.any() else ():  # type: ignore[union-attr]
-                i, j = row[c.collider], row[c.victim]  # agents only: there is no background traffic
-                di, dj = r.lane_requested[i], r.lane_requested[j]
-                if di and dj and lane[i] + di == lane[j] + dj:
-                    kinds["both into one lane"] += 1
-                else:
-                    kinds["lane change" if di or dj else "no lane change"] += 1
-        return kinds
+            r = core.step(rng.uniform(-1, 1, size=(n, 2)))
+            assert not r.backstop_accel.any() and not r.backstop_lane.any()  # nothing of SUMO's acts on the agents
+            collisions += int(r.crashed.sum())
+        return collisions
     finally:
         core.close()
 
 
-def test_the_safety_layer_alone_keeps_apart_agents_that_change_lanes_one_at_a_time() -> None:
-    """The layer apart from SUMO: with SUMO's checks off and one lane-change request a step, the layer gives no
-    collision in 3000 steps of 21 random agents; without the layer the same driving collides within 300 steps."""
-    assert _collisions_without_sumos_checks(True, 3000, one_lane_change_per_step=True) == Counter()
-    assert _collisions_without_sumos_checks(False, 300, one_lane_change_per_step=True).total() > 0
+def test_the_safety_layer_alone_keeps_random_agents_apart() -> None:
+    """The layer apart from SUMO: with SUMO's checks off, 21 random agents do not collide in 3000 steps with the
+    layer; without it they collide within 300. Two agents changing into one lane in the same step are what the
+    merge rule is for (env/merges.py): without it, seed 0 had 9 such collisions in 1500 steps."""
+    assert _collisions_without_sumos_checks(True, 3000) == 0
+    assert _collisions_without_sumos_checks(False, 300) > 0
 
 
-def test_without_sumos_checks_the_layers_only_collisions_are_two_agents_merging_into_one_lane() -> None:
-    """The layer judges each agent's lane change on the state before the step: two agents that change into the same
-    lane in one step (from both sides of it) are each approved, and only SUMO's lane-change check (mode 512, which
-    changes the vehicles one after the other) stops the second. Every collision under the layer alone is of that
-    kind (seed 0: 9 in 1500 steps); without the layer the others come too (6 of 8 in 300 steps)."""
-    kinds = _collisions_without_sumos_checks(True, 1500, one_lane_change_per_step=False)
-    assert kinds["both into one lane"] > 0 and set(kinds) == {"both into one lane"}
-    assert set(_collisions_without_sumos_checks(False, 300, one_lane_change_per_step=False)) - {"both into one lane"}
+def test_an_approved_change_the_merge_rule_refuses_earns_r_fail_and_keeps_the_lane() -> None:
+    """Random agents: the changes the merge rule refuses are reported as refused, earn r_fail, keep the lane,
+    and merge_blocked reports each of them on its side."""
+    config = EnvConfig()
+    core = RingTraffic(config)
+    rng = np.random.default_rng(1)
+    seen = 0
+    try:
+        core.reset(1, config.character_space.sample(rng, config.n_agents), np.full(config.n_agents, 3.5))
+        for _ in range(400):
+            obs = core.observations()[0]
+            r = core.step(rng.uniform(-1, 1, size=(int(core.alive.sum()), 2)))
+            side = (r.lane_requested > 0).astype(int)
+            by_merge = r.merge_blocked[np.arange(len(side)), side] & (r.lane_requested != 0)
+            feasible = lane_change_feasible(obs, r.lane_requested, core.n_lanes, config.safety,
+                                            sensing_range_m=core.sensing_range_m)
+            merged_out = by_merge & feasible  # approved on the agent's own observation, refused by the rule
+            seen += int(merged_out.sum())
+            assert r.lane_refused[by_merge].all() and (r.lane_executed[by_merge] == 0).all()
+            assert (r.terms[by_merge, 3] == config.reward.r_fail).all()
+    finally:
+        core.close()
+    assert seen > 10
 
 
 def _floor_it_or_brake(agents: list[str]) -> dict[str, np.ndarray]:

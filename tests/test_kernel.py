@@ -10,6 +10,7 @@ from character_rl.env import kernel
 from character_rl.env.action import acceleration_from_proto, post_process
 from character_rl.env.core import BACKSTOP_TOLERANCE_MPS2, EnvConfig, RingTraffic
 from character_rl.env.layout import I_K, I_V
+from character_rl.env.merges import resolve_merges
 from character_rl.env.observation import ring_neighbours, ring_observations, scale_observation
 from character_rl.env.reward import RewardConfig, reward_terms
 from character_rl.env.safety import SafetyConfig, apply_safety
@@ -74,17 +75,25 @@ def test_lane_observations_place_vehicles_by_lane_code_as_ring_position_does(see
     assert all(np.array_equal(a, b) for a, b in zip(got, expected, strict=True))
 
 
-def _reference_command(obs: np.ndarray, proto: np.ndarray, safety: SafetyConfig, n_lanes: int,
-                       sensing_m: float) -> tuple[np.ndarray, ...]:
-    """What RingTraffic.step computed with the numpy functions before SUMO, in kernel.command's order."""
+def _reference_command(obs: np.ndarray, proto: np.ndarray, safety: SafetyConfig, n_lanes: int, sensing_m: float,
+                       merge: tuple[np.ndarray, np.ndarray, float] | None = None) -> tuple[np.ndarray, ...]:
+    """What RingTraffic.step computed with the numpy functions before SUMO, in kernel.command's order; with
+    ``merge`` (ring positions m, lengths m, ring length m) the merge rule too."""
     reward = RewardConfig()
     clipped = (np.abs(proto) > 1.0).any(axis=1)
     proto = np.clip(proto, -1.0, 1.0)
     accel = acceleration_from_proto(proto[:, 0], reward.a_min_mps2, reward.a_max_mps2)
     asked = post_process(proto[:, 1], 1)
     safe = apply_safety(obs, accel, asked, n_lanes, DT, safety, sensing_range_m=sensing_m)
+    refused = safe.lane_refused
+    if merge is not None:  # then the merge rule, and the safety layer again on the changes it refused
+        position, length, period = merge
+        target = np.where(safe.lane_change != 0, obs[:, I_K].astype(np.int64) + safe.lane_change, -1)
+        late = resolve_merges(position, obs[:, I_V], length, target, safety, period)
+        safe = apply_safety(obs, accel, np.where(late, 0, asked), n_lanes, DT, safety, sensing_range_m=sensing_m)
+        refused = safe.lane_refused | late
     v_cmd = np.minimum(np.maximum(obs[:, I_V] + safe.accel_mps2 * DT, 0.0), V_MAX)
-    return (accel, asked, safe.accel_capped, safe.lane_change, safe.lane_refused, clipped, v_cmd,
+    return (accel, asked, safe.accel_capped, safe.lane_change, refused, clipped, v_cmd,
             (v_cmd - obs[:, I_V]) / DT)
 
 
@@ -212,11 +221,21 @@ def test_outcome_equals_the_reference_rewards_and_scaled_observations(seed: int)
             assert np.array_equal(g, e), name
 
 
-def _reference_step(core: RingTraffic, obs_now: np.ndarray, proto: np.ndarray, alive: np.ndarray
-                    ) -> dict[str, np.ndarray]:
-    """The StepResult fields of the step just made, recomputed with the numpy functions from SUMO's state."""
+def _ring_positions(core: RingTraffic, ids: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Ring positions (m) and lengths (m) of the vehicles ``ids``, read from SUMO now."""
+    state = core.sim.poll_vehicles()
+    rows = [state.index[v] for v in ids]
+    position = core.geometry.ring_position(state.edge, state.lane_position_m)[rows]
+    return position, core.sim.vehicle_lengths(state.ids)[rows]
+
+
+def _reference_step(core: RingTraffic, obs_now: np.ndarray, proto: np.ndarray, alive: np.ndarray,
+                    before: tuple[np.ndarray, np.ndarray]) -> dict[str, np.ndarray]:
+    """The StepResult fields of the step just made, recomputed with the numpy functions from SUMO's state
+    (``before``: the agents' :func:`_ring_positions` before the step)."""
     config = core.config
-    command = _reference_command(obs_now, proto, config.safety, core.n_lanes, core.sensing_range_m)
+    command = _reference_command(obs_now, proto, config.safety, core.n_lanes, core.sensing_range_m,
+                                 (*before, core.geometry.length_m))
     state = core.sim.poll_vehicles()
     obs_all = ring_observations(core.geometry.ring_position(state.edge, state.lane_position_m), state.lane_index,
                                 state.speed_mps, core.sim.vehicle_lengths(state.ids), core.geometry.length_m,
@@ -249,8 +268,9 @@ def test_ring_traffic_steps_equal_the_numpy_reference_on_sumo(config: EnvConfig)
             alive = np.flatnonzero(core.alive)
             obs_now, _ = core.observations()
             proto = _random_proto(rng, alive.size)
+            before = _ring_positions(core, [core.agent_ids[a] for a in alive])
             result = core.step(proto)
-            expected = _reference_step(core, obs_now, proto, alive)
+            expected = _reference_step(core, obs_now, proto, alive, before)
             assert np.array_equal(core.all_vehicle_observations()[1], expected.pop("all_obs"))
             np.testing.assert_allclose(result.reward, expected.pop("reward"), rtol=0.0, atol=1e-12)
             for name, value in expected.items():

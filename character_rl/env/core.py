@@ -20,14 +20,17 @@ from character_rl.env import kernel
 from character_rl.env.layout import (
     ACTION_DIM,
     I_K,
+    I_V,
     OBS_DIM,
     POLICY_INPUT_DIM,
     CharacterSpace,
     policy_input,
 )
+from character_rl.env.merges import merge_blocked, resolve_merges
 from character_rl.env.observation import scale_observation
 from character_rl.env.reward import RewardConfig
 from character_rl.env.safety import SafetyConfig
+from character_rl.env.step_result import StepResult
 from character_rl.scenario import load
 from character_rl.scenario.population import (
     AGENT_VTYPE,
@@ -42,6 +45,7 @@ from character_rl.scenario.ring import RingScenario, route_id
 from character_rl.sim.session import LaneTable, SumoSession, VehicleStates
 
 BACKSTOP_TOLERANCE_MPS2 = 0.05  # a realised acceleration further than this from the applied one (m/s^2) = backstop
+Command = tuple[np.ndarray, np.ndarray, np.ndarray, int, int]  # kernel.command's (real, lanes, flags, n_bad, n_clipped)
 _NOISY_COLUMNS = [i for i in range(OBS_DIM) if i != I_K]  # what sensor noise touches: all but the lane index
 
 
@@ -136,102 +140,6 @@ class EnvConfig:
                                  f"({name}: {vt.max_speed_mps:g}), got {self.initial_speed_mps:g}")
 
 
-class StepResult:
-    """What one step produced for the n agents alive before it (arrays indexed like them).
-
-    Holds the kernels' packed arrays (:func:`~character_rl.env.kernel.command` and
-    :func:`~character_rl.env.kernel.outcome`); each field is a view into them, made when read.
-    """
-
-    __slots__ = ("_command_flags", "_command_lanes", "_command_real", "_lane_executed", "_outcome_flags",
-                 "_outcome_real", "inputs", "n_clipped", "n_crashed", "world")
-
-    def __init__(self, inputs: np.ndarray, n_crashed: int, n_clipped: int, command_real: np.ndarray,
-                 command_lanes: np.ndarray, command_flags: np.ndarray, outcome_real: np.ndarray,
-                 lane_executed: np.ndarray, outcome_flags: np.ndarray,
-                 world: dict[str, np.ndarray] | None = None) -> None:
-        self.inputs = inputs  # [n, 18] float32 policy inputs at t+1 (scaled observation, the reset's c and v*)
-        self.n_crashed, self.n_clipped = n_crashed, n_clipped
-        self.world = world  # per-agent [n] arrays of what a world beyond the ring adds (env/network.py)
-        self._command_real, self._command_lanes, self._command_flags = command_real, command_lanes, command_flags
-        self._outcome_real, self._lane_executed, self._outcome_flags = outcome_real, lane_executed, outcome_flags
-
-    @property
-    def obs_scaled(self) -> np.ndarray:
-        """[n, 14] float32 at t+1."""
-        return self.inputs[:, :OBS_DIM]
-
-    @property
-    def obs_phys(self) -> np.ndarray:
-        """[n, 14] at t+1 (m, m/s, lane index)."""
-        return self._outcome_real[:, :OBS_DIM]
-
-    @property
-    def terms(self) -> np.ndarray:
-        """[n, 4] reward terms (R1, R2, R3, r_fail)."""
-        return self._outcome_real[:, OBS_DIM:kernel.REWARD_COLUMN]
-
-    @property
-    def reward(self) -> np.ndarray:
-        """[n] c . (R1, R2, R3) + r_fail."""
-        return self._outcome_real[:, kernel.REWARD_COLUMN]
-
-    @property
-    def accel_realised(self) -> np.ndarray:
-        """[n] m/s^2 measured from the speed change."""
-        return self._outcome_real[:, kernel.ACCEL_REALISED_COLUMN]
-
-    @property
-    def crashed(self) -> np.ndarray:
-        """[n] bool: collided, or left the road."""
-        return self._outcome_flags[0]
-
-    @property
-    def backstop_accel(self) -> np.ndarray:
-        """[n] bool: SUMO changed the applied acceleration."""
-        return self._outcome_flags[1]
-
-    @property
-    def backstop_lane(self) -> np.ndarray:
-        """[n] bool: SUMO refused an approved lane change."""
-        return self._outcome_flags[2]
-
-    @property
-    def lane_executed(self) -> np.ndarray:
-        """[n] the lane change that happened (-1, 0, 1)."""
-        return self._lane_executed
-
-    @property
-    def accel_commanded(self) -> np.ndarray:
-        """[n] m/s^2 before the safety layer."""
-        return self._command_real[0]
-
-    @property
-    def accel_applied(self) -> np.ndarray:
-        """[n] m/s^2 after the safety layer and the speed bounds [0, v_max]."""
-        return self._command_real[2]
-
-    @property
-    def lane_requested(self) -> np.ndarray:
-        """[n] in {-1, 0, 1}."""
-        return self._command_lanes[0]
-
-    @property
-    def accel_capped(self) -> np.ndarray:
-        """[n] bool: the safety layer lowered the acceleration."""
-        return self._command_flags[0]
-
-    @property
-    def lane_refused(self) -> np.ndarray:
-        """[n] bool: the requested lane change was refused, by the safety layer or a missing lane."""
-        return self._command_flags[1]
-
-    @property
-    def clipped(self) -> np.ndarray:
-        """[n] bool: the proto-action was outside [-1, 1] and got clipped."""
-        return self._command_flags[2]
-
-
 class RingTraffic:
     """Learning agents (``agent_0..``) and SUMO background vehicles on a ring scenario, via one SumoSession.
 
@@ -265,6 +173,8 @@ class RingTraffic:
             lane_change_W=config.lane_change_W, n_lanes=self.n_lanes, sensing_range_m=self.sensing_range_m,
             backstop_tolerance_mps2=BACKSTOP_TOLERANCE_MPS2)
         self._obs_phys_all = np.zeros((0, OBS_DIM))
+        self._state: VehicleStates | None = None  # the last read of SUMO
+        self._merge_blocked: np.ndarray | None = None  # of the step being made (StepResult.merge_blocked)
         self._vehicle_ids: list[str] = []
         self._index: dict[str, int] = {}
         self._lengths = np.zeros(0)
@@ -354,6 +264,7 @@ class RingTraffic:
     def _observe(self) -> bool:
         """Read every vehicle and compute all observations; True when the set of vehicles changed."""
         state, changed = self._read_vehicles()
+        self._state = state
         if len(state.lanes.edge) != len(self._code_lane):  # lanes seen for the first time
             self._learn_lanes(state.lanes)
         self._obs_phys_all, self._neighbours_all = kernel.lane_observations(
@@ -445,13 +356,60 @@ class RingTraffic:
             command_flags[1], crashed_now, self._alive_characters, self._alive_v_target, self._constants, inputs)
         self._perceive(inputs)
         result = StepResult(inputs, n_crashed, n_clipped, command_real, command_lanes, command_flags, outcome_real,
-                            lane_executed, outcome_flags)
+                            lane_executed, outcome_flags, merge_blocked=self._merge_blocked)
         self._after_step(result, changed)
         return result
 
-    def _command(self, obs_now: np.ndarray, proto: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
-        """Proto-actions -> the safety layer's commands (:func:`~character_rl.env.kernel.command`)."""
-        return kernel.command(obs_now, proto, self._constants)
+    def _command(self, obs_now: np.ndarray, proto: np.ndarray) -> Command:
+        """Proto-actions -> the safety layer's commands (:func:`~character_rl.env.kernel.command`), merges
+        resolved (:meth:`_resolve_merges`)."""
+        return self._resolve_merges(obs_now, proto, kernel.command(obs_now, proto, self._constants))[0]
+
+    def _command_refusing(self, obs_now: np.ndarray, proto: np.ndarray, refuse: np.ndarray,
+                          asked: np.ndarray) -> Command:
+        """The kernel's commands with the lane requests ``asked`` of the ``refuse`` rows played as "keep" and
+        reported as requested and refused (so they earn r_fail)."""
+        played = proto.copy()
+        played[refuse, 1] = 0.0
+        real, lanes, flags, n_bad, _ = kernel.command(obs_now, played, self._constants)
+        lanes[0][refuse] = asked[refuse]
+        flags[1][refuse] = True
+        flags[2] = (np.abs(proto) > 1.0).any(axis=1)
+        return real, lanes, flags, n_bad, int(flags[2].sum())
+
+    def _resolve_merges(self, obs_now: np.ndarray, proto: np.ndarray, command: Command,
+                        refused_before: np.ndarray | None = None) -> tuple[Command, np.ndarray | None]:
+        """Refuse the approved lane changes that would merge too close behind another agent's change into the
+        same lane (:func:`~character_rl.env.merges.resolve_merges`) and keep what an observer needs to model it
+        (:attr:`StepResult.merge_blocked`). ``refused_before``: rows whose requests ``command`` already played
+        as "keep" (:meth:`_command_refusing`), which a replay must refuse again. Returns the commands and the
+        rows refused by the rule (None: no approved change to judge)."""
+        self._merge_blocked = None
+        lanes = command[1]
+        if command[3] or not lanes[1].any():
+            return command, None
+        rows = self._agent_rows
+        position, sides, period = self._merge_frame(rows)
+        speed, length, safety = obs_now[:, I_V], self._lengths[rows], self.config.safety
+        target = np.where(lanes[1] > 0, sides[:, 1], np.where(lanes[1] < 0, sides[:, 0], -1))
+        late = resolve_merges(position, speed, length, target, safety, period)
+        if late.any():
+            refuse = late if refused_before is None else late | refused_before
+            command = self._command_refusing(obs_now, proto, refuse, lanes[0])
+            target[late] = -1
+        self._merge_blocked = merge_blocked(position, speed, length, sides, target, safety, period)
+        return command, late
+
+    def _merge_frame(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, float | None]:
+        """(position along the lane m [n], keys of the right and left lanes [n, 2] (-1: none), the period of
+        the positions m or None) of the vehicles at ``rows``, for the merge rule: on the ring, ring positions
+        and lane indices."""
+        state, k = self._state, self._obs_phys_all[rows, I_K].astype(np.int64)
+        assert state is not None  # read by the reset
+        position = np.mod(self._code_offset_m[state.lane_code[rows]] + state.lane_position_m[rows],
+                          self.geometry.length_m)
+        sides = np.stack([np.where(k > 0, k - 1, -1), np.where(k < self.n_lanes - 1, k + 1, -1)], axis=1)
+        return position, sides, self.geometry.length_m
 
     def _lane_reference(self, obs_now: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """The observations before the step whose lane index ``k``, subtracted from the new one, is the agent's

@@ -18,9 +18,10 @@ import numpy as np
 
 from character_rl.env import kernel
 from character_rl.env.action import post_process
-from character_rl.env.core import EnvConfig, RingTraffic, StepResult
+from character_rl.env.core import Command, EnvConfig, RingTraffic
 from character_rl.env.layout import I_K, OBS_DIM
 from character_rl.env.neighbours import lane_graph_neighbours
+from character_rl.env.step_result import StepResult
 from character_rl.scenario import kind_of
 from character_rl.scenario.population import AGENT_VTYPE, min_spacing_m
 from character_rl.scenario.roundabout import RoundaboutScenario
@@ -29,9 +30,9 @@ TRIP_END_M = 20.0  # a trip ends this far before the end of its exit arm (m), be
 RIGHT_OF_WAY_ZONE_M = 40.0  # the last metres of an entry arm, where SUMO's yielding may brake an agent (m)
 ROUTE_HORIZON = 12  # route edges ahead given to the neighbour search
 SUMO_DEFAULT_VTYPE = "DEFAULT_VEHTYPE"  # SUMO's built-in Krauss type, the base of the agents' type here
-REFUSED_BY = ("", "safety", "no_lane", "junction", "route")  # codes of StepResult.world["refused_by"]
+REFUSED_BY = ("", "safety", "no_lane", "junction", "route", "merge")  # codes of StepResult.world["refused_by"]
 LIMITED_BY = ("", "right_of_way", "speed_limit", "sumo_safe_speed", "lane_end")  # why SUMO realised less
-_SAFETY, _NO_LANE, _JUNCTION, _ROUTE = 1, 2, 3, 4
+_SAFETY, _NO_LANE, _JUNCTION, _ROUTE, _MERGE = 1, 2, 3, 4, 5
 
 
 def make_traffic(config: EnvConfig, *, gui: bool = False) -> RingTraffic:
@@ -194,10 +195,10 @@ class NetworkTraffic(RingTraffic):
         return hint
 
     # ---- the world's part of a step ---------------------------------------------------------------------
-    def _command(self, obs_now: np.ndarray, proto: np.ndarray
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, int]:
-        """The lane rules, then the safety layer: a refused request keeps the lane (its proto-action is taken
-        as "keep" by the kernel) and is reported as requested and refused, so it earns r_fail."""
+    def _command(self, obs_now: np.ndarray, proto: np.ndarray) -> Command:
+        """The lane rules, then the safety layer and its merge rule: a refused request keeps the lane (its
+        proto-action is taken as "keep" by the kernel) and is reported as requested and refused, so it earns
+        r_fail; ``refused_by`` names the rule."""
         rows = self._agent_rows
         self._lanes_before, self._pos_before = self._lane_all[rows], self._pos_all[rows]
         self._speed_before = obs_now[:, 0]
@@ -207,19 +208,21 @@ class NetworkTraffic(RingTraffic):
         self._hint_before = self._hint[rows, 0]
         rule = self._lane_rule(self._lanes_before, asked, self._hint_before)
         blocked = rule > 0
-        played = proto
-        if blocked.any():
-            played = proto.copy()
-            played[blocked, 1] = 0.0
-        real, lanes, flags, n_bad, n_clipped = kernel.command(obs_now, played, self._constants)
-        if blocked.any():
-            lanes[0][blocked] = asked[blocked]
-            flags[1][blocked] = True
-            flags[2] = (np.abs(proto) > 1.0).any(axis=1)
-            n_clipped = int(flags[2].sum())
-        self._refused_by = np.where(blocked, rule, np.where(flags[1], _SAFETY, 0))
-        self._approved = lanes[1].copy()
-        return real, lanes, flags, n_bad, n_clipped
+        command = (self._command_refusing(obs_now, proto, blocked, asked) if blocked.any()
+                   else kernel.command(obs_now, proto, self._constants))
+        command, late = self._resolve_merges(obs_now, proto, command, blocked)
+        refused = command[2][1]
+        self._refused_by = np.where(blocked, rule, np.where(refused, _SAFETY, 0))
+        if late is not None:
+            self._refused_by[late] = _MERGE
+        self._approved = command[1][1].copy()
+        return command
+
+    def _merge_frame(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, float | None]:
+        """:meth:`RingTraffic._merge_frame` on the lane graph: lane positions (lanes of one edge share them),
+        the graph's right and left lanes as keys, no period."""
+        lane = self._lane_all[rows]
+        return self._pos_all[rows], np.stack([self.graph.right[lane], self.graph.left[lane]], axis=1), None
 
     def _lane_rule(self, lane: np.ndarray, asked: np.ndarray, next_edge: np.ndarray) -> np.ndarray:
         """Per agent, the rule that refuses its lane request (0: none): on a junction's internal lane, no lane

@@ -17,9 +17,10 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from character_rl.env.core import EnvConfig, StepResult
+from character_rl.env.core import EnvConfig
 from character_rl.env.layout import ACTION_DIM, OBS_NAMES, POLICY_INPUT_DIM, REWARD_TERM_NAMES
 from character_rl.env.network import make_traffic, world_info
+from character_rl.env.step_result import StepResult
 
 AgentID = str
 

@@ -23,6 +23,7 @@ from character_rl.inference.estimator import PAPER_WINDOW, EstimatorConfig
 from character_rl.inference.likelihood import InferenceSamples
 from character_rl.trajectories.schema import (
     CHARACTER_COLUMNS,
+    MERGE_BLOCKED_COLUMNS,
     OBS_PHYS_COLUMNS,
     OBS_SCALED_COLUMNS,
     SEGMENT_COLUMNS,
@@ -108,7 +109,8 @@ def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: Estimator
     that stops the car within one step. The lowest plausible upper bound equals the upper one unless the
     rows carry the std of their states (``STATE_STD_COLUMNS``): then it is the upper bound with the
     leaders' gaps and relative speeds ``config.cap_margin_std`` std lower. The own speed (smoothed to a few
-    mm/s) and the lane feasibility are taken as exact.
+    mm/s) and the lane feasibility are taken as exact; a change another agent's merge blocked
+    (``MERGE_BLOCKED_COLUMNS``) is infeasible.
     """
     obs = rows[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64)
     lane_change = rows["lane_change_observed"].to_numpy()
@@ -138,6 +140,8 @@ def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: Estimator
         [lane_change_feasible(obs, d, meta.n_lanes, safety, sensing_range_m=meta.sensing_range_m) for d in (-1, 1)],
         axis=1,
     )
+    if set(MERGE_BLOCKED_COLUMNS) <= set(rows.columns):  # the merge rule, as the rollout recorded it
+        feasible &= ~rows[list(MERGE_BLOCKED_COLUMNS)].to_numpy(dtype=bool)
     return upper, upper_low, lower, feasible
 
 

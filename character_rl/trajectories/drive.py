@@ -22,7 +22,9 @@ from character_rl.rl.policy import ActFn, torch_threads
 class Recording:
     """One episode: vehicles in a fixed order, observations [T+1, V, 14] (m, m/s), proto-actions [T, V, 2];
     ``neighbours`` [T+1, V, 6]: who each vehicle's six neighbours were, as positions in ``vehicle_ids``
-    (-1: a wall or nobody within the sensing range, and for absent vehicles), None when not known."""
+    (-1: a wall or nobody within the sensing range, and for absent vehicles), None when not known;
+    ``merge_blocked`` [T, V, 2]: the agents' :attr:`~character_rl.env.step_result.StepResult.merge_blocked`
+    (False for background vehicles), None when not known."""
 
     vehicle_ids: list[str]
     is_agent: np.ndarray
@@ -32,6 +34,7 @@ class Recording:
     proto: np.ndarray  # NaN for background vehicles and absent agents
     dt_s: float
     neighbours: np.ndarray | None = None
+    merge_blocked: np.ndarray | None = None
 
 
 def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: np.ndarray, seed: int,
@@ -55,6 +58,7 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
             obs = np.full((steps + 1, n_veh, OBS_DIM), np.nan)
             proto = np.full((steps, n_veh, ACTION_DIM), np.nan)
             neighbours = np.full((steps + 1, n_veh, N_NEIGHBOURS), -1, dtype=np.int64)
+            blocked = np.zeros((steps, n_veh, 2), dtype=bool)
             obs[0], neighbours[0] = obs0, core.all_vehicle_neighbours()
             agent_rows = np.array([order[a] for a in core.agent_ids])
             x = core.policy_inputs(core.observations()[1])
@@ -65,6 +69,7 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
                 a = np.asarray(act(x), dtype=np.float64).reshape(-1, 2)
                 r = core.step(a)
                 proto[t, alive_rows] = a
+                blocked[t, alive_rows] = r.merge_blocked
                 now_ids, now_obs = core.all_vehicle_observations()
                 rows = np.array([order[v] for v in now_ids], dtype=np.int64)
                 obs[t + 1, rows] = now_obs
@@ -79,7 +84,7 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
             chars[agent_rows] = core.characters
             vt = np.full(n_veh, config.v_target_mps)
             vt[agent_rows] = core.v_target
-            return Recording(list(ids), is_agent, chars, vt, obs, proto, config.step_length_s, neighbours)
+            return Recording(list(ids), is_agent, chars, vt, obs, proto, config.step_length_s, neighbours, blocked)
     finally:
         if own:
             core.close()

@@ -54,6 +54,10 @@ SEGMENT_COLUMNS: tuple[str, ...] = tuple(f"seg_{name[3:]}" for name in OBS_NAMES
 # within the sensing range; ``nb_<slot>``), as rollouts and the FCD reader record them. The scene smoother
 # (:mod:`character_rl.inference.scene`) pools what every vehicle's row says about the same neighbour.
 NEIGHBOUR_COLUMNS: tuple[str, ...] = tuple(f"nb_{name[3:]}" for name in OBS_NAMES if name.startswith("dp_"))
+# Optional (both or none), written by rollouts: whether a lane change to the right / left at this step would have
+# been refused because another agent changed into that lane just ahead (the safety layer's merge rule,
+# :mod:`character_rl.env.merges`); absent: never.
+MERGE_BLOCKED_COLUMNS: tuple[str, ...] = ("merge_blocked_right", "merge_blocked_left")
 TRAJECTORY_COLUMNS: tuple[str, ...] = (
     *KEY_COLUMNS,
     *OBS_PHYS_COLUMNS,
@@ -198,6 +202,11 @@ def validate_trajectories(df: pd.DataFrame, meta: TrajectoryMeta) -> pd.DataFram
     if neighbours and len(neighbours) < len(NEIGHBOUR_COLUMNS):
         missing_slots = [c for c in NEIGHBOUR_COLUMNS if c not in neighbours]
         raise ValueError(f"trajectories: the neighbour columns come all six or none; missing {missing_slots}")
+    merge = [c for c in MERGE_BLOCKED_COLUMNS if c in out.columns]
+    if merge and len(merge) < len(MERGE_BLOCKED_COLUMNS):
+        raise ValueError(f"trajectories: the columns {list(MERGE_BLOCKED_COLUMNS)} come both or none; got {merge}")
+    for column in merge:
+        out[column] = _booleans(out[column], column)
     extra = [c for c in out.columns if c not in TRAJECTORY_COLUMNS]
     out = out.loc[:, [*TRAJECTORY_COLUMNS, *extra]]
     if neighbours:

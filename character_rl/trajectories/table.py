@@ -4,8 +4,8 @@ Observation noise (``noise_std``, on the scaled observations) models an imperfec
 the 13 continuous observation values the estimator sees (``s_*`` and, consistently, ``o_*``; the lane index is
 observed exactly). The observed actions come from the vehicles' true motion (speed difference / dt, lane
 difference): the noise stands for errors in what the observer knows of the surroundings, as in the paper's
-Table 1, not for a noisy accelerometer. Who the neighbours are (``nb_*``, when the recording knows) is
-observed exactly.
+Table 1, not for a noisy accelerometer. Who the neighbours are (``nb_*``, when the recording knows) and which
+lane changes another agent's merge blocked (``merge_blocked_*``) are observed exactly.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from character_rl.env.core import EnvConfig
 from character_rl.env.layout import OBS_INDEX, OBS_NAMES
 from character_rl.env.observation import scale_observation, unscale_observation
 from character_rl.trajectories.drive import Recording
-from character_rl.trajectories.schema import NEIGHBOUR_COLUMNS, TrajectoryMeta
+from character_rl.trajectories.schema import MERGE_BLOCKED_COLUMNS, NEIGHBOUR_COLUMNS, TrajectoryMeta
 
 
 def trajectory_meta(env: EnvConfig, sensing_range_m: float, n_lanes: int, scenario: str) -> TrajectoryMeta:
@@ -67,6 +67,9 @@ def recording_frame(rec: Recording, episode: int, meta: TrajectoryMeta, noise_st
         who = rec.neighbours[t_idx, v_idx]
         for slot, column in enumerate(NEIGHBOUR_COLUMNS):
             frame[column] = names[who[:, slot]]
+    if rec.merge_blocked is not None:
+        for side, column in enumerate(MERGE_BLOCKED_COLUMNS):
+            frame[column] = rec.merge_blocked[t_idx, v_idx, side]
     return frame
 
 
