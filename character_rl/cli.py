@@ -80,7 +80,7 @@ def _scenario_roundabout(args: argparse.Namespace) -> int:
     from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 
     spec = RoundaboutSpec(lanes=args.lanes, radius_m=args.radius, arms=args.arms, arm_length_m=args.arm_length,
-                          demand_vph=args.demand, seed=args.seed)
+                          arm_lanes=args.arm_lanes, demand_vph=args.demand, seed=args.seed)
     out = build_roundabout(spec, args.out)
     print(f"roundabout scenario written to {out}")
     return 0
@@ -339,13 +339,19 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
     ring.add_argument("--out", required=True, help="output folder")
     ring.set_defaults(func=_scenario_ring)
     rb = kinds.add_parser("roundabout", help="a true roundabout with approach arms and SUMO flows")
+    # The ranges named here are RoundaboutSpec's, which checks them (one error naming the field, before any file).
     rb.add_argument("--lanes", type=int, default=2, help="lanes on the ring, 1..6 (default 2)")
-    rb.add_argument("--radius", type=float, default=30.0, help="ring radius in m (default 30)")
-    rb.add_argument("--arms", type=int, default=4, help="approach arms, 0..8 (default 4)")
-    rb.add_argument("--arm-length", type=float, default=150.0, help="m (default 150)")
-    rb.add_argument("--demand", type=float, default=300.0, help="vehicles/hour entering per arm (default 300)")
+    rb.add_argument("--radius", type=float, default=30.0,
+                    help="ring radius in m, at least 6.4 m per ring lane (default 30)")
+    rb.add_argument("--arms", type=int, default=4,
+                    help="approach arms, 0..8; learning agents' trips need at least 2 (default 4)")
+    rb.add_argument("--arm-length", type=float, default=150.0, help="length of each arm in m, > 0 (default 150)")
+    rb.add_argument("--arm-lanes", type=int, default=1,
+                    help="lanes of each arm's entry and exit road, 1..--lanes (default 1)")
+    rb.add_argument("--demand", type=float, default=300.0,
+                    help="vehicles/hour entering per arm, 0..3600 per arm lane (default 300)")
     rb.add_argument("--seed", type=seed_arg, default=0,
-                    help="SUMO's random seed in the .sumocfg: the flows' random departures (default 0)")
+                    help="SUMO's random seed in the .sumocfg: the flows' random departures, 0..2147483647 (default 0)")
     rb.add_argument("--out", required=True, help="output folder")
     rb.set_defaults(func=_scenario_roundabout)
 

@@ -98,6 +98,7 @@ def test_the_ablation_runner_reads_a_runs_progress_and_prints_its_table(tmp_path
     ("train_step.py", ["--buffer-rows", "10"], "--buffer-rows: need at least 512 (the largest batch), got 10"),
     ("sim_step.py", ["--steps", "-5"], "argument --steps: must be an integer >= 1, got -5"),
     ("env_step.py", ["--steps", "5000"], "--steps: must be in [1, 3000], got 5000"),
+    ("env_step.py", ["--scenario", "roundabout", "--steps", "5000"], "--steps: must be in [1, 3000], got 5000"),
     ("inference.py", ["--policy", "nope.pt"], "policy file not found: nope.pt"),
 ])
 def test_a_benchmark_refuses_bad_input_in_one_line_before_any_work(
@@ -112,18 +113,19 @@ def test_a_benchmark_refuses_bad_input_in_one_line_before_any_work(
     assert captured.err == f"error: {message} (see {script} --help)\n"
 
 
+@pytest.mark.parametrize(("scenario", "goal"), [("ring", 0.5), ("roundabout", 0.4)])
 def test_the_env_benchmark_ends_with_its_verdict_and_none_when_the_replay_did_other_work(
-        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+        scenario: str, goal: float, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
     module = load_script(ROOT / "benchmarks" / "env_step.py")
-    monkeypatch.setattr("sys.argv", ["env_step.py", "--steps", "30", "--repeats", "1"])
+    monkeypatch.setattr("sys.argv", ["env_step.py", "--scenario", scenario, "--steps", "30", "--repeats", "1"])
     module.main()
     out = capsys.readouterr().out.splitlines()
     ratio = float(next(line for line in out if line.startswith("ratio env / raw")).split()[-1])
     assert "raw replay reproduced the env's final states: yes" in out
     head, verdict = out[-1].rsplit(": ", 1)
-    assert head == "goal: env / raw >= 0.5 (median wall-time ratio)" and verdict in ("met", "NOT met")
-    if abs(ratio - 0.5) > 0.005:  # the printed ratio is rounded to 2 decimals
-        assert verdict == ("met" if ratio > 0.5 else "NOT met")
+    assert head == f"goal: env / raw >= {goal:g} (median wall-time ratio)" and verdict in ("met", "NOT met")
+    if abs(ratio - goal) > 0.005:  # the printed ratio is rounded to 2 decimals
+        assert verdict == ("met" if ratio > goal else "NOT met")
     monkeypatch.setattr(module, "same_states", lambda a, b: False)
     module.main()
     assert capsys.readouterr().out.splitlines()[-1].endswith("NOT judged (the replay did other work than the env)")

@@ -424,11 +424,11 @@ def test_benchmark_replay_drives_the_same_trajectories_as_the_env(monkeypatch: p
         log = bench.CommandLog()
         _, logged_final = bench.run_env(env, 60, seed=0, log=log)
         _, env_final = bench.run_env(env, 60, seed=0)
-        _, raw_final = bench.run_raw(env, log)
+        _, raw_final = bench.run_raw(env, log, read=False)
     finally:
         env.close()
     assert len(log.speeds) == 60 and any(movers for movers, _ in log.lane_changes)
-    assert len(env_final) == 21 and bench.same_states(env_final, raw_final)
+    assert len(env_final[0]) == 21 and bench.same_states(env_final, raw_final)
     assert bench.same_states(env_final, logged_final)
 
 

@@ -340,7 +340,7 @@ def test_bad_inputs_give_clear_errors_and_no_csv(trajectories: Path, policy_file
     # a wrong schema version
     wrong = tmp_path / "wrong.csv"
     write_trajectories(df, meta, wrong)
-    wrong.write_text(wrong.read_text().replace('"schema_version": 1', '"schema_version": 99', 1))
+    wrong.write_text(wrong.read_text().replace('"schema_version": 2', '"schema_version": 99', 1))
     _expect_error(capsys, [*base, "--trajectories", str(wrong)], out, "schema_version")
     # NaN values
     nan = tmp_path / "nan.csv"

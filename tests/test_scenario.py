@@ -194,7 +194,10 @@ BAD = [
     (["roundabout", "--radius", "0"], "radius"),
     (["roundabout", "--arm-length", "0"], "arm_length"),
     (["roundabout", "--lanes", "7"], "lanes"),
-]
+    (["roundabout", "--arm-lanes", "3"], "arm_lanes"),  # more than the ring's 2 lanes
+    (["roundabout", "--demand", "-1"], "demand"),
+    (["roundabout", "--seed", "2147483648"], "seed"),  # more than SUMO's int
+]  # the roundabout's bad values with their exact messages: tests/test_roundabout_inputs.py
 
 
 @pytest.mark.parametrize(("args", "field"), BAD)

@@ -158,8 +158,45 @@ def test_wrong_schema_version_is_named(tmp_path: Path, suffix: str) -> None:
     else:
         table = pq.read_table(path)
         pq.write_table(table.replace_schema_metadata({META_KEY: future}), path)
-    with pytest.raises(ValueError, match="schema_version: this reader knows version 1, the file has 99"):
+    with pytest.raises(ValueError, match=r"schema_version: this reader knows versions \[1, 2\], the file has 99"):
         read_trajectories(path)
+
+
+def test_a_version_1_file_still_reads(tmp_path: Path) -> None:
+    """Version 1 (before the world columns) is the same table without them: it reads as it did."""
+    path = write_trajectories(small_table(), META, tmp_path / "traj.csv")
+    old = META.to_json().replace(f'"schema_version": {SCHEMA_VERSION}', '"schema_version": 1')
+    lines = path.read_text().splitlines(keepends=True)
+    path.write_text(f"# {META_KEY} {old}\n" + "".join(lines[1:]))
+    df, meta = read_trajectories(path)
+    assert meta.schema_version == 1 and len(df) == len(small_table())
+
+
+def test_world_columns_are_checked_and_lane_changes_are_checked_within_one_edge(tmp_path: Path) -> None:
+    """On a network the lane index does not carry over edges: with ``lane_id`` the check of
+    ``lane_change_observed`` skips the steps that change edge, and a new trip starts a new vehicle series."""
+    df = small_table()
+    vid = df["vehicle_id"].iloc[0]
+    rows = df.index[(df["vehicle_id"] == vid) & (df["episode"] == df["episode"].iloc[0])][:2]
+    df["lane_id"] = "e_" + df["o_k"].astype(str)
+    df["trip"] = 1
+    df.loc[rows[1], "o_k"] = min(int(df.loc[rows[0], "o_k"]) + 1, META.n_lanes - 1) if df.loc[rows[0], "o_k"] < \
+        META.n_lanes - 1 else 0  # the lane index jumps with no lane change ...
+    df.loc[rows[0], "lane_change_observed"] = 0
+    with pytest.raises(ValueError, match="'lane_change_observed' must be the lane change"):
+        write_trajectories(df, META, tmp_path / "a.csv")
+    df.loc[rows[1], "lane_id"] = "f_" + str(int(df.loc[rows[1], "o_k"]))  # ... because it is on the next edge
+    df = df.assign(lane_closed_right="true", lane_closed_left=0, accel_held=False, lane_by_world="0")
+    back, _ = read_trajectories(write_trajectories(df, META, tmp_path / "b.csv"))
+    assert back["lane_closed_right"].dtype == bool and back["lane_closed_right"].all()
+    assert not back["lane_closed_left"].any() and not back["lane_by_world"].any()
+    assert back["trip"].dtype == np.int64 and back["lane_id"].iloc[0].startswith("e_")
+    with pytest.raises(ValueError, match=r"lane_closed_right', 'lane_closed_left'\] come both or none"):
+        write_trajectories(df.drop(columns="lane_closed_left"), META, tmp_path / "c.csv")
+    with pytest.raises(ValueError, match="column 'accel_held' must hold true/false"):
+        write_trajectories(df.assign(accel_held="maybe"), META, tmp_path / "d.csv")
+    with pytest.raises(ValueError, match="trip"):
+        write_trajectories(df.assign(trip=-1), META, tmp_path / "e.csv")
 
 
 def test_duplicated_rows_are_rejected(tmp_path: Path) -> None:
@@ -246,7 +283,8 @@ def test_written_files_get_the_permissions_of_a_new_file(tmp_path: Path) -> None
 def test_metadata_without_a_schema_version_says_so() -> None:
     raw = json.loads(META.to_json())
     del raw["schema_version"]
-    with pytest.raises(ValueError, match="schema_version: the file's metadata has none; this reader knows version 1"):
+    with pytest.raises(ValueError, match=r"schema_version: the file's metadata has none; this reader knows versions "
+                                         r"\[1, 2\]"):
         TrajectoryMeta.from_json(json.dumps(raw))
 
 

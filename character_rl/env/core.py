@@ -255,6 +255,7 @@ class RingTraffic:
     def _read_vehicles(self) -> tuple[VehicleStates, bool]:
         """Every vehicle's state from SUMO, and whether the set of vehicles changed (then ids and lengths follow)."""
         state = self.sim.vehicles()
+        self._state = state
         changed = state.ids != self._vehicle_ids
         if changed:
             self._vehicle_ids, self._index = state.ids, state.index
@@ -264,7 +265,6 @@ class RingTraffic:
     def _observe(self) -> bool:
         """Read every vehicle and compute all observations; True when the set of vehicles changed."""
         state, changed = self._read_vehicles()
-        self._state = state
         if len(state.lanes.edge) != len(self._code_lane):  # lanes seen for the first time
             self._learn_lanes(state.lanes)
         self._obs_phys_all, self._neighbours_all = kernel.lane_observations(
@@ -332,6 +332,45 @@ class RingTraffic:
         """Who every vehicle's six neighbours are [n, 6]: rows of :meth:`all_vehicle_observations`, -1 for
         a wall or nobody within the sensing range."""
         return self._neighbours_all.copy()
+
+    def all_vehicle_lanes(self) -> tuple[np.ndarray, np.ndarray]:
+        """Every vehicle's lane, a code into :meth:`lane_ids`, and lane position (m, front bumper), in the rows
+        of :meth:`all_vehicle_observations`."""
+        assert self._state is not None  # read by the reset
+        return self._state.lane_code.copy(), self._state.lane_position_m.copy()
+
+    def all_vehicle_walls(self) -> np.ndarray:
+        """[N, 2] bool, rows of :meth:`all_vehicle_observations`: no lane on the vehicle's right / left (the road's
+        edge, which its observation shows as a wall); on the ring the outermost lanes."""
+        k = self._obs_phys_all[:, I_K]
+        return np.stack([k <= 0, k >= self.n_lanes - 1], axis=1)
+
+    def lane_ids(self) -> list[str]:
+        """SUMO's lane id of every lane code seen in this session (code 0: no lane, "")."""
+        assert self._state is not None
+        return list(self._state.lanes)
+
+    def lane_change_between(self, before: str, after: str) -> int:
+        """The lane change (-1, 0, +1) that took a car from lane id ``before`` to ``after`` in one step: on the
+        ring, the difference of the lane indices (the same all around)."""
+        change = int(after.rpartition("_")[2]) - int(before.rpartition("_")[2])
+        return max(-1, min(1, change))
+
+    def lane_closed(self, result: StepResult) -> np.ndarray:
+        """[n, 2] bool for the agents of ``result``: a change to the right / left at that step would have been
+        refused by a rule besides the safety layer's gap check (on the ring: the merge rule)."""
+        return result.merge_blocked
+
+    def world_flags(self, result: StepResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Three [n] bool arrays for the agents of ``result``: SUMO realised less acceleration than the safety
+        layer's command (held), SUMO changed the agent's lane for its route, the agent's trip ended; none
+        happens on the ring."""
+        n = len(result.lane_executed)
+        return np.zeros(n, dtype=bool), np.zeros(n, dtype=bool), np.zeros(n, dtype=bool)
+
+    def agent_trips(self) -> np.ndarray:
+        """[n_agents] the number of each agent's current trip (0 on the ring: no trips)."""
+        return np.zeros(len(self.agent_ids), dtype=np.int64)
 
     # ---- one step ---------------------------------------------------------------------------------------
     def step(self, proto: np.ndarray) -> StepResult:

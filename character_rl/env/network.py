@@ -16,11 +16,10 @@ from typing import Any
 
 import numpy as np
 
-from character_rl.env import kernel
+from character_rl.env import kernel, neighbours_kernel
 from character_rl.env.action import post_process
 from character_rl.env.core import Command, EnvConfig, RingTraffic
 from character_rl.env.layout import I_K, OBS_DIM
-from character_rl.env.neighbours import lane_graph_neighbours
 from character_rl.env.step_result import StepResult
 from character_rl.scenario import kind_of
 from character_rl.scenario.population import AGENT_VTYPE, min_spacing_m
@@ -28,6 +27,7 @@ from character_rl.scenario.roundabout import RoundaboutScenario
 
 TRIP_END_M = 20.0  # a trip ends this far before the end of its exit arm (m), before SUMO would let the car arrive
 RIGHT_OF_WAY_ZONE_M = 40.0  # the last metres of an entry arm, where SUMO's yielding may brake an agent (m)
+HELD_TOLERANCE_MPS2 = 1e-6  # realised below applied by more than this (m/s^2): SUMO held the agent back
 ROUTE_HORIZON = 12  # route edges ahead given to the neighbour search
 SUMO_DEFAULT_VTYPE = "DEFAULT_VEHTYPE"  # SUMO's built-in Krauss type, the base of the agents' type here
 REFUSED_BY = ("", "safety", "no_lane", "junction", "route", "merge")  # codes of StepResult.world["refused_by"]
@@ -176,7 +176,7 @@ class NetworkTraffic(RingTraffic):
             raise RuntimeError(f"vehicles on no lane: {[v for v, ln in zip(state.ids, lane, strict=True) if ln < 0]}")
         self._lane_all, self._pos_all = lane, state.lane_position_m
         self._hint = self._route_hints(state.ids, lane)
-        self._obs_phys_all, self._neighbours_all = lane_graph_neighbours(
+        self._obs_phys_all, self._neighbours_all = neighbours_kernel.lane_graph_neighbours(
             self.graph, lane, state.lane_position_m, state.speed_mps, self._lengths, self.sensing_range_m, self._hint)
         return changed
 
@@ -252,6 +252,37 @@ class NetworkTraffic(RingTraffic):
         if any(g.left[lane] == after for lane in way):
             return 1
         return -1 if any(g.right[lane] == after for lane in way) else 0
+
+    def all_vehicle_walls(self) -> np.ndarray:
+        """:meth:`RingTraffic.all_vehicle_walls` on the lane graph: the lanes without a right / left neighbour
+        (one-lane arms, a junction's internal lanes)."""
+        return np.stack([self.graph.right[self._lane_all] < 0, self.graph.left[self._lane_all] < 0], axis=1)
+
+    def lane_change_between(self, before: str, after: str) -> int:
+        """The lane change (-1, 0, +1) from lane id ``before`` to ``after`` in one step, along the lanes'
+        continuation through junctions and across edges (:meth:`_lane_change_between`)."""
+        return self._lane_change_between(self.graph.lane(before), self.graph.lane(after))
+
+    def lane_closed(self, result: StepResult) -> np.ndarray:
+        """:meth:`RingTraffic.lane_closed`: the merge rule, and the lane rules (a junction, no lane that way, a
+        lane off the route) for the lanes and routes the agents had before the step."""
+        n = len(self._lanes_before)
+        closed = result.merge_blocked.copy()
+        for side, direction in enumerate((-1, 1)):
+            closed[:, side] |= self._lane_rule(self._lanes_before, np.full(n, direction), self._hint_before) > 0
+        return closed
+
+    def world_flags(self, result: StepResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`RingTraffic.world_flags`: held wherever SUMO realised less than the applied acceleration by
+        more than ``HELD_TOLERANCE_MPS2`` (its right of way, a slower lane ahead, its own safe speed: an
+        observer then knows only that the agent asked for at least what it did), ``lane_change_by_sumo``
+        nonzero, ``trip.ended``."""
+        assert result.world is not None
+        held = result.accel_realised < result.accel_applied - HELD_TOLERANCE_MPS2
+        return held & ~result.crashed, result.world["by_sumo"] != 0, result.world["trip_ended"]
+
+    def agent_trips(self) -> np.ndarray:
+        return self._trip.copy()
 
     def _lane_reference(self, obs_now: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """``obs_now`` with ``k`` set so that the kernel's ``k_new - k`` is the agent's own executed lane change:

@@ -23,7 +23,7 @@ from character_rl.inference.estimator import PAPER_WINDOW, EstimatorConfig
 from character_rl.inference.likelihood import InferenceSamples
 from character_rl.trajectories.schema import (
     CHARACTER_COLUMNS,
-    MERGE_BLOCKED_COLUMNS,
+    LANE_CLOSED_COLUMNS,
     OBS_PHYS_COLUMNS,
     OBS_SCALED_COLUMNS,
     SEGMENT_COLUMNS,
@@ -79,6 +79,8 @@ def _choose_rows(
     if unknown := sorted(set(ids) - set(present)):
         raise ValueError(f"vehicle_ids: {unknown} not in the episode")
     rows = rows[rows["vehicle_id"].isin(ids)].sort_values(["vehicle_id", "step"])
+    if "lane_by_world" in rows.columns:  # SUMO chose the lane there: the step says nothing of the policy's lane
+        rows = rows[~rows["lane_by_world"].to_numpy(dtype=bool)]
     counts = rows.groupby("vehicle_id").size().sort_values(kind="stable")  # shortest first, ties by id
     if config.window is not None and (short := counts[counts < config.window]).size > 0:
         raise ValueError(
@@ -109,8 +111,9 @@ def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: Estimator
     that stops the car within one step. The lowest plausible upper bound equals the upper one unless the
     rows carry the std of their states (``STATE_STD_COLUMNS``): then it is the upper bound with the
     leaders' gaps and relative speeds ``config.cap_margin_std`` std lower. The own speed (smoothed to a few
-    mm/s) and the lane feasibility are taken as exact; a change another agent's merge blocked
-    (``MERGE_BLOCKED_COLUMNS``) is infeasible.
+    mm/s) and the lane feasibility are taken as exact; a change a rule of the world closed
+    (``LANE_CLOSED_COLUMNS``) is infeasible, and a step SUMO held (``accel_held``) is capped at the observed
+    acceleration, so censored as a capped one is.
     """
     obs = rows[list(OBS_PHYS_COLUMNS)].to_numpy(dtype=np.float64)
     lane_change = rows["lane_change_observed"].to_numpy()
@@ -124,6 +127,9 @@ def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: Estimator
                                        meta.a_max_mps2)
 
     upper = upper_bound(obs)
+    if "accel_held" in rows.columns:  # held by SUMO: the policy asked for at least what was realised
+        observed = proto_from_acceleration(rows["accel_observed_mps2"].to_numpy(), meta.a_min_mps2, meta.a_max_mps2)
+        upper = np.where(rows["accel_held"].to_numpy(dtype=bool), np.minimum(upper, observed), upper)
     upper_low = upper
     if set(STATE_STD_COLUMNS) <= set(rows.columns) and config.cap_margin_std > 0:
         std = rows[list(STATE_STD_COLUMNS)]
@@ -140,8 +146,8 @@ def _observer_bounds(rows: pd.DataFrame, meta: TrajectoryMeta, config: Estimator
         [lane_change_feasible(obs, d, meta.n_lanes, safety, sensing_range_m=meta.sensing_range_m) for d in (-1, 1)],
         axis=1,
     )
-    if set(MERGE_BLOCKED_COLUMNS) <= set(rows.columns):  # the merge rule, as the rollout recorded it
-        feasible &= ~rows[list(MERGE_BLOCKED_COLUMNS)].to_numpy(dtype=bool)
+    if set(LANE_CLOSED_COLUMNS) <= set(rows.columns):  # the world's lane rules, as the rollout recorded them
+        feasible &= ~rows[list(LANE_CLOSED_COLUMNS)].to_numpy(dtype=bool)
     return upper, upper_low, lower, feasible
 
 

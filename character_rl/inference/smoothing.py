@@ -37,6 +37,7 @@ from character_rl.trajectories.schema import (
     SEGMENT_COLUMNS,
     SPEED_STD_COLUMN,
     STATE_STD_COLUMNS,
+    WALL_COLUMNS,
     TrajectoryMeta,
 )
 from character_rl.trajectories.series import MAD_TO_STD, NOISE_FLOOR, Series, integrated
@@ -417,6 +418,9 @@ def smooth_trajectories(df: pd.DataFrame, meta: TrajectoryMeta, config: Smoother
     segment = np.cumsum(since == 0, axis=0) - 1
     lane = obs[..., I_K, None]
     wall = (_SLOT_LEFT & (lane >= meta.n_lanes - 1)) | (_SLOT_RIGHT & (lane <= 0))
+    if set(WALL_COLUMNS) <= set(df.columns):  # a network's lanes without a neighbour lane, as recorded
+        right, left = (rows.pad(df[c].to_numpy(dtype=bool))[..., None] for c in WALL_COLUMNS)
+        wall = wall | (_SLOT_LEFT & left) | (_SLOT_RIGHT & right)
     if scene is None:
         speed, series_std = _smooth_speed(obs, accel, rows, meta, config)
         speed_std = np.broadcast_to(series_std, speed.shape)

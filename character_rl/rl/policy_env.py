@@ -10,6 +10,7 @@ from typing import Any
 from character_rl.config import from_dict
 from character_rl.env.core import EnvConfig
 from character_rl.rl.policy import Policy
+from character_rl.scenario import kind_of
 from character_rl.scenario import load as load_scenario
 
 
@@ -23,7 +24,8 @@ def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agen
     """The env the policy was trained in (its traffic mix), optionally on another scenario or agent count.
 
     Training-only devices are switched off: sensor noise (the agents perceive the true states; add noise to
-    recordings with ``--noise`` instead).
+    recordings with ``--noise`` instead). On a roundabout the scenario's SUMO flows are the traffic, so the
+    ring's background groups are left out.
     Another ``scenario`` must fit the policy's traffic (its ``check``; the count of learning agents is checked
     where it is final, as a characters file may set it), checked here, before any work or output.
     """
@@ -32,6 +34,8 @@ def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agen
     changes: dict[str, Any] = {"observation_noise_std": 0.0}
     if scenario is not None:
         changes["scenario"] = str(scenario)
+        if kind_of(scenario) == "roundabout":
+            changes["background"] = ()  # its SUMO flows are the traffic there
     if n_agents is not None:
         changes["n_agents"] = n_agents
     if steps is not None:

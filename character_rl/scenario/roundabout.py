@@ -1,7 +1,8 @@
 """A true roundabout with approach arms: SUMO's `<roundabout>` element gives right of way to the ring.
 
 Ring nodes sit on a circle of ``radius``; the circulating edges between them are arcs, driven
-counter-clockwise. Each arm is a two-way road of ``arm_length`` from an outer node to its ring node.
+counter-clockwise. Each arm is a two-way road of ``arm_length`` from an outer node to its ring node, with
+``arm_lanes`` lanes each way (1 to the ring's lanes: a wider arm would end in lanes with no way into the ring).
 Background flows (``demand`` vehicles/hour per arm, Poisson arrivals) enter on every arm and leave on
 every other arm in equal shares. :class:`RoundaboutScenario` is a built one as the env drives it: its files,
 its lane graph and its arms, and ``check(env)``.
@@ -30,6 +31,9 @@ from character_rl.scenario.ring import MAX_LANES
 
 MAX_ARMS = 8
 MAX_LAPS = 5  # extra full circles a trip may make (EnvConfig.laps)
+MAX_DEMAND_VPH_PER_LANE = 3600.0  # one car a second on each entry lane, more than a lane admits at a yield line;
+# beyond it SUMO only piles up cars waiting for insertion (memory and time without bound)
+MAX_SEED = 2**31 - 1  # SUMO reads its --seed as a C int; a larger one makes a .sumocfg it refuses to open
 ENTRY_MARGIN_M = 30.0  # the last metres of an entry arm, kept free of agents at reset (room to queue at the yield)
 LANE_WIDTH_M = 3.2
 NAME = "roundabout"
@@ -37,8 +41,10 @@ NAME = "roundabout"
 
 @dataclass(frozen=True)
 class RoundaboutSpec:
-    """Lanes on the ring, ring radius (m), arm count and length (m), demand per arm (vehicles/hour); ``seed``:
-    SUMO's random seed in the .sumocfg (the flows' random departures)."""
+    """Lanes on the ring (1..MAX_LANES), ring radius (m, at least ``2 * lanes * LANE_WIDTH_M``), arm count
+    (0..MAX_ARMS), arm length (m) and lanes of each arm's entry and exit edge (1..``lanes``), demand per arm
+    (vehicles/hour, up to MAX_DEMAND_VPH_PER_LANE per arm lane); ``seed``: SUMO's random seed in the .sumocfg (the
+    flows' random departures, 0..MAX_SEED). Every bad value is one ValueError naming its field."""
 
     lanes: int = 2
     radius_m: float = 30.0
@@ -53,15 +59,24 @@ class RoundaboutSpec:
 
     def __post_init__(self) -> None:
         check_range("lanes", self.lanes, 1, MAX_LANES, integer=True)
-        check_range("arm_lanes", self.arm_lanes, 1, MAX_LANES, integer=True)
+        if not _whole_in(self.arm_lanes, 1, self.lanes):
+            raise ValueError(f"arm_lanes: must be an integer in [1, {self.lanes}] (an arm has at most the ring's "
+                             f"{self.lanes} lane(s), --lanes), got {self.arm_lanes}")
         check_positive("radius", self.radius_m)
         check_range("arms", self.arms, 0, MAX_ARMS, integer=True)
         check_positive("arm_length", self.arm_length_m)
-        check_range("demand", self.demand_vph, 0, None)
+        top = MAX_DEMAND_VPH_PER_LANE * self.arm_lanes
+        if not (math.isfinite(self.demand_vph) and 0 <= self.demand_vph <= top):
+            raise ValueError(f"demand: must be a number in [0, {top:g}] vehicles/hour per arm "
+                             f"({MAX_DEMAND_VPH_PER_LANE:g} per arm lane, {self.arm_lanes} here), "
+                             f"got {self.demand_vph:g}")
+        if not _whole_in(self.seed, 0, MAX_SEED):
+            raise ValueError(f"seed: must be an integer in [0, {MAX_SEED}] (SUMO's random seed), got {self.seed}")
         check_positive("speed_limit", self.speed_limit_mps)
         check_positive("duration", self.duration_s)
+        check_range("arc_points", self.arc_points, 1, None, integer=True)
         min_radius = 2 * self.lanes * LANE_WIDTH_M
-        if self.radius_m < min_radius:
+        if self.radius_m < min_radius - 1e-9:  # 2 * 3 * 3.2 is 19.200000000000003 in floats
             raise ValueError(
                 f"radius: a {self.lanes}-lane roundabout needs a radius of at least {min_radius:g} m, "
                 f"got {self.radius_m:g}"
@@ -70,6 +85,11 @@ class RoundaboutSpec:
     @property
     def n_ring_nodes(self) -> int:
         return max(self.arms, 3)
+
+
+def _whole_in(value: float, low: int, high: int) -> bool:
+    """Whether ``value`` is a whole number in ``low..high``."""
+    return math.isfinite(value) and int(value) == value and low <= value <= high
 
 
 def _angle(spec: RoundaboutSpec, i: int) -> float:
@@ -127,10 +147,10 @@ def roundabout_command(spec: RoundaboutSpec, out: Path | str) -> str:
     """The command that builds this roundabout: the CLI's, or the library call when the spec sets a field the CLI
     has no option for (:func:`~character_rl.scenario.files.build_command`)."""
     cli = ["character-rl", "scenario", "roundabout", "--lanes", str(spec.lanes), "--radius", f"{spec.radius_m:g}",
-           "--arms", str(spec.arms), "--arm-length", f"{spec.arm_length_m:g}", "--demand", f"{spec.demand_vph:g}",
-           "--seed", str(spec.seed), "--out", str(out)]  # fmt: skip
-    return build_command(cli, spec, {"lanes", "radius_m", "arms", "arm_length_m", "demand_vph", "seed"},
-                         "build_roundabout", out)
+           "--arms", str(spec.arms), "--arm-length", f"{spec.arm_length_m:g}", "--arm-lanes", str(spec.arm_lanes),
+           "--demand", f"{spec.demand_vph:g}", "--seed", str(spec.seed), "--out", str(out)]  # fmt: skip
+    cli_fields = {"lanes", "radius_m", "arms", "arm_length_m", "arm_lanes", "demand_vph", "seed"}
+    return build_command(cli, spec, cli_fields, "build_roundabout", out)
 
 
 def build_roundabout(spec: RoundaboutSpec, out: Path | str, step_length_s: float = 0.1) -> Path:
@@ -177,7 +197,9 @@ class RoundaboutScenario:
 
     @classmethod
     def read(cls, root: Path, files: dict[str, str], params: dict[str, object]) -> RoundaboutScenario:
-        """The roundabout of the scenario folder ``root`` (its scenario.json's ``files`` and ``params``)."""
+        """The roundabout of the scenario folder ``root`` (its scenario.json's ``files`` and ``params``; a field
+        they lack takes its default, so a folder built before ``arm_lanes`` existed has 1-lane arms). ValueError
+        when the net is not this generator's or its lanes disagree with ``params``."""
         fields = {f: params[f] for f in RoundaboutSpec.__dataclass_fields__ if f in params}
         spec = RoundaboutSpec(**fields)  # type: ignore[arg-type]
         if spec.arms < 2:
@@ -187,8 +209,13 @@ class RoundaboutScenario:
         graph = read_lane_graph(net)
         arms = tuple(Arm(f"in{a}", f"out{a}", node) for a, node in enumerate(_arm_nodes(spec)))
         ring = tuple(f"c{i}" for i in range(spec.n_ring_nodes))
-        for edge in (*ring, *(a.entry for a in arms), *(a.exit for a in arms)):
-            graph.edge(edge)  # ValueError when the net is not this generator's
+        for field, lanes, edges in (("lanes", spec.lanes, ring),
+                                    ("arm_lanes", spec.arm_lanes, [e for a in arms for e in (a.entry, a.exit)])):
+            for edge in edges:
+                found = int((graph.lane_edge == graph.edge(edge)).sum())  # ValueError when the net is not ours
+                if found != lanes:
+                    raise ValueError(f"{field}: {root}'s scenario.json says {lanes}, but its net has {found} lane(s) "
+                                     f"on {edge}; rebuild the folder (character-rl scenario roundabout)")
         routes = tuple(root / files[k] for k in ("routes",) if k in files)
         cfg = root / files["sumocfg"] if "sumocfg" in files else None
         return cls(root, net, routes, cfg, spec, graph, arms, ring, spec.speed_limit_mps)
@@ -212,7 +239,8 @@ class RoundaboutScenario:
         return float(self.graph.length_m[self.graph.lane(f"{self.arms[0].entry}_0")])
 
     def agents_per_arm(self, spacing_m: float) -> int:
-        """Agents one entry arm holds at reset, ``spacing_m`` apart, clear of its last ``ENTRY_MARGIN_M``."""
+        """Agents one entry arm holds at reset, ``spacing_m`` (m) apart, clear of its last ``ENTRY_MARGIN_M``: on
+        its lane 0 alone, where the env adds them (SUMO's strategic lane changes take them to the lanes they need)."""
         length = self.entry_length_m()
         return max(int((length - ENTRY_MARGIN_M) // spacing_m), 0)  # on lane 0
 
@@ -248,6 +276,6 @@ class RoundaboutScenario:
         room = self.agents_per_arm(spacing) * len(self.arms)
         if population.n_agents > room:
             raise ValueError(f"n_agents: the {where} has {len(self.arms)} entry arm(s) of {self.spec.arm_length_m:g} m,"
-                             f" which hold at most {room} learning agents at reset ({spacing:g} m each, the last "
-                             f"{ENTRY_MARGIN_M:g} m kept free), got {population.n_agents}; use fewer agents, longer "
-                             "arms (--arm-length) or more arms (--arms)")
+                             f" which hold at most {room} learning agents at reset (on each arm's lane 0, {spacing:g} "
+                             f"m each, the last {ENTRY_MARGIN_M:g} m kept free), got {population.n_agents}; use at "
+                             f"most {room} agents, longer arms (--arm-length) or more arms (--arms)")

@@ -1,9 +1,11 @@
 """Driving a scenario with a policy and recording what every vehicle did, step by step.
 
-`drive` plays one episode: the learning agents act with a deterministic policy (proto-actions from
-[n, 18] inputs), SUMO drives the background. The `Recording` keeps every vehicle's physical observation at
-every step (NaN once a vehicle is gone) and the agents' commanded proto-actions; the behaviour figure and
-the trajectory files are computed from it.
+`drive` plays one episode on either world (the ring or a roundabout with trips): the learning agents act with a
+deterministic policy (proto-actions from [n, 18] inputs), SUMO drives the rest. The `Recording` keeps every
+vehicle's physical observation at every step (NaN while a vehicle is not on the road: before it enters, between
+two trips, after it leaves), where it is, and what an observer needs to model the world's rules; the behaviour
+figure and the trajectory files are computed from it. Vehicles that enter during the episode get their column
+when they first appear.
 """
 
 from __future__ import annotations
@@ -15,26 +17,103 @@ import numpy as np
 
 from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import ACTION_DIM, N_NEIGHBOURS, OBS_DIM
+from character_rl.env.network import make_traffic
 from character_rl.rl.policy import ActFn, torch_threads
 
 
 @dataclass
 class Recording:
-    """One episode: vehicles in a fixed order, observations [T+1, V, 14] (m, m/s), proto-actions [T, V, 2];
-    ``neighbours`` [T+1, V, 6]: who each vehicle's six neighbours were, as positions in ``vehicle_ids``
-    (-1: a wall or nobody within the sensing range, and for absent vehicles), None when not known;
-    ``merge_blocked`` [T, V, 2]: the agents' :attr:`~character_rl.env.step_result.StepResult.merge_blocked`
-    (False for background vehicles), None when not known."""
+    """One episode: vehicles in a fixed order (of first sight), observations [T+1, V, 14] (m, m/s),
+    proto-actions [T, V, 2] (NaN for SUMO's vehicles and absent agents).
+
+    ``neighbours`` [T+1, V, 6]: who each vehicle's six neighbours were, as positions in ``vehicle_ids`` (-1: a
+    wall, nobody within the sensing range, or an absent vehicle). Where the vehicles were: ``lane_code`` [T+1, V]
+    (codes into ``lane_ids``; 0 = absent) and ``lane_position_m`` [T+1, V]; ``trip`` [T+1, V] the agents' trip
+    number (0: no trips, as on the ring, and for SUMO's vehicles); ``walls`` [T+1, V, 2] no lane on the right /
+    left (:meth:`RingTraffic.all_vehicle_walls`); ``lane_change`` [T, V] each vehicle's lane
+    change from t to t + 1 along the lanes' continuation (0 where absent at either). The world's rules, per
+    agent and step (False elsewhere): ``lane_closed`` [T, V, 2] a change to the right / left would have been
+    refused by a rule besides the safety layer's gap check (:meth:`RingTraffic.lane_closed`), ``accel_held``
+    [T, V] SUMO realised less than the layer's command (right of way, a slower lane ahead), ``lane_by_world``
+    [T, V] SUMO changed the agent's lane for its route (:meth:`RingTraffic.world_flags`). A trip's last
+    observation and the next trip's first are of different trips, so no row joins them. Fields after ``dt_s``
+    are None where not known (the FCD reader's: see :mod:`character_rl.trajectories.fcd`).
+    """
 
     vehicle_ids: list[str]
     is_agent: np.ndarray
     characters: np.ndarray  # [V, 3], NaN for background vehicles
     v_target_mps: np.ndarray  # [V]
     obs_phys: np.ndarray
-    proto: np.ndarray  # NaN for background vehicles and absent agents
+    proto: np.ndarray
     dt_s: float
     neighbours: np.ndarray | None = None
-    merge_blocked: np.ndarray | None = None
+    lane_ids: list[str] | None = None
+    lane_code: np.ndarray | None = None
+    lane_position_m: np.ndarray | None = None
+    trip: np.ndarray | None = None
+    walls: np.ndarray | None = None
+    lane_change: np.ndarray | None = None
+    lane_closed: np.ndarray | None = None
+    accel_held: np.ndarray | None = None
+    lane_by_world: np.ndarray | None = None
+
+
+# Per-vehicle arrays of a recording: (time steps beyond T, trailing shape, dtype, fill).
+_FIELDS: dict[str, tuple[int, tuple[int, ...], type, object]] = {
+    "obs_phys": (1, (OBS_DIM,), np.float64, np.nan),
+    "proto": (0, (ACTION_DIM,), np.float64, np.nan),
+    "neighbours": (1, (N_NEIGHBOURS,), np.int64, -1),
+    "lane_code": (1, (), np.int64, 0),
+    "lane_position_m": (1, (), np.float64, np.nan),
+    "trip": (1, (), np.int64, 0),
+    "walls": (1, (2,), np.bool_, False),
+    "lane_closed": (0, (2,), np.bool_, False),
+    "accel_held": (0, (), np.bool_, False),
+    "lane_by_world": (0, (), np.bool_, False),
+}
+
+
+class _Tape:
+    """The per-vehicle arrays of :data:`_FIELDS` for ``steps`` steps, a column per vehicle, grown as vehicles
+    appear (the capacity doubles, so a busy roundabout costs a few copies per episode)."""
+
+    def __init__(self, steps: int) -> None:
+        self.steps = steps
+        self.ids: list[str] = []
+        self.column: dict[str, int] = {}
+        self.arrays = {name: self._new(name, 16) for name in _FIELDS}
+
+    def _new(self, name: str, width: int) -> np.ndarray:
+        extra, shape, dtype, fill = _FIELDS[name]
+        return np.full((self.steps + extra, width, *shape), fill, dtype=dtype)
+
+    def columns(self, ids: list[str]) -> np.ndarray:
+        """The columns of ``ids``, new ones added."""
+        for vid in ids:
+            if vid not in self.column:
+                self.column[vid] = len(self.ids)
+                self.ids.append(vid)
+        width = self.arrays["obs_phys"].shape[1]
+        if len(self.ids) > width:
+            for name, old in self.arrays.items():
+                self.arrays[name] = grown = self._new(name, max(2 * width, len(self.ids)))
+                grown[:, :width] = old
+        return np.array([self.column[v] for v in ids], dtype=np.int64)
+
+    def see(self, t: int, core: RingTraffic) -> None:
+        """Everything the road shows after step ``t`` (t = 0: after the reset)."""
+        ids, obs = core.all_vehicle_observations()
+        cols = self.columns(ids)
+        a = self.arrays
+        a["obs_phys"][t, cols] = obs
+        who = core.all_vehicle_neighbours()
+        a["neighbours"][t, cols] = np.where(who >= 0, cols[who], -1)
+        a["lane_code"][t, cols], a["lane_position_m"][t, cols] = core.all_vehicle_lanes()
+        a["walls"][t, cols] = core.all_vehicle_walls()
+
+    def trimmed(self) -> dict[str, np.ndarray]:
+        return {name: array[:, : len(self.ids)] for name, array in self.arrays.items()}
 
 
 def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: np.ndarray, seed: int,
@@ -48,43 +127,54 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
     """
     steps = config.episode_steps if steps is None else steps
     own = core is None
-    core = core or RingTraffic(config)
+    core = core or make_traffic(config)
     try:
         with torch_threads(1):
             core.reset(seed, characters, v_target_mps)
-            ids, obs0 = core.all_vehicle_observations()
-            order = {vid: i for i, vid in enumerate(ids)}
-            n_veh = len(ids)
-            obs = np.full((steps + 1, n_veh, OBS_DIM), np.nan)
-            proto = np.full((steps, n_veh, ACTION_DIM), np.nan)
-            neighbours = np.full((steps + 1, n_veh, N_NEIGHBOURS), -1, dtype=np.int64)
-            blocked = np.zeros((steps, n_veh, 2), dtype=bool)
-            obs[0], neighbours[0] = obs0, core.all_vehicle_neighbours()
-            agent_rows = np.array([order[a] for a in core.agent_ids])
+            tape = _Tape(steps)
+            tape.see(0, core)
+            agent_cols = tape.columns(core.agent_ids)
+            trip = core.agent_trips()  # of the car each agent has on the road, or will have next
+            tape.arrays["trip"][0, agent_cols] = trip
             x = core.policy_inputs(core.observations()[1])
             for t in range(steps):
                 if not core.alive.any():
                     break
-                alive_rows = agent_rows[core.alive]
-                a = np.asarray(act(x), dtype=np.float64).reshape(-1, 2)
+                acting = tape.columns(core.agent_ids_driving())
+                a = np.asarray(act(x), dtype=np.float64).reshape(-1, ACTION_DIM)
                 r = core.step(a)
-                proto[t, alive_rows] = a
-                blocked[t, alive_rows] = r.merge_blocked
-                now_ids, now_obs = core.all_vehicle_observations()
-                rows = np.array([order[v] for v in now_ids], dtype=np.int64)
-                obs[t + 1, rows] = now_obs
-                now_neighbours = core.all_vehicle_neighbours()
-                neighbours[t + 1, rows] = np.where(now_neighbours >= 0, rows[now_neighbours], -1)
-                x = r.inputs[~r.crashed]
+                tape.arrays["proto"][t, acting] = a
+                tape.arrays["lane_closed"][t, acting] = core.lane_closed(r)
+                held, by_world, ended = core.world_flags(r)
+                tape.arrays["accel_held"][t, acting], tape.arrays["lane_by_world"][t, acting] = held, by_world
+                tape.see(t + 1, core)
+                tape.arrays["trip"][t + 1, agent_cols] = trip  # the ended trips' cars are still seen at t + 1
+                trip[np.isin(agent_cols, acting[ended])] += 1
+                x = core.next_inputs(r)
                 if on_step is not None:
                     on_step(1)
-            is_agent = np.zeros(n_veh, dtype=bool)
-            is_agent[agent_rows] = True
-            chars = np.full((n_veh, 3), np.nan)
-            chars[agent_rows] = core.characters
-            vt = np.full(n_veh, config.v_target_mps)
-            vt[agent_rows] = core.v_target
-            return Recording(list(ids), is_agent, chars, vt, obs, proto, config.step_length_s, neighbours, blocked)
+            return _recording(config, core, tape, agent_cols)
     finally:
         if own:
             core.close()
+
+
+def _recording(config: EnvConfig, core: RingTraffic, tape: _Tape, agent_cols: np.ndarray) -> Recording:
+    """The episode's :class:`Recording`, with every vehicle's lane changes from its lanes."""
+    a = tape.trimmed()
+    n_veh = len(tape.ids)
+    is_agent = np.zeros(n_veh, dtype=bool)
+    is_agent[agent_cols] = True
+    chars = np.full((n_veh, 3), np.nan)
+    chars[agent_cols] = core.characters
+    vt = np.full(n_veh, config.v_target_mps)
+    vt[agent_cols] = core.v_target
+    lane_ids = core.lane_ids()
+    before, after = a["lane_code"][:-1], a["lane_code"][1:]
+    lane_change = np.zeros(before.shape, dtype=np.int64)
+    moved = (before != after) & (before > 0) & (after > 0)
+    for b, c in set(zip(before[moved].tolist(), after[moved].tolist(), strict=True)):
+        lane_change[moved & (before == b) & (after == c)] = core.lane_change_between(lane_ids[b], lane_ids[c])
+    return Recording(list(tape.ids), is_agent, chars, vt, a["obs_phys"], a["proto"], config.step_length_s,
+                     a["neighbours"], lane_ids, a["lane_code"], a["lane_position_m"], a["trip"], a["walls"],
+                     lane_change, a["lane_closed"], a["accel_held"], a["lane_by_world"])

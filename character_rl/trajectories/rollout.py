@@ -11,7 +11,8 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.core import EnvConfig
+from character_rl.env.network import make_traffic
 from character_rl.rl.policy import Policy
 from character_rl.rl.policy_env import policy_env_config
 from character_rl.scenario import load as load_scenario
@@ -94,7 +95,7 @@ def record_recordings(policy: Policy, env: EnvConfig, spec: RolloutSpec,
         names, chars_fixed, v_fixed = read_characters_file(spec.characters_file, env)
         env = replace(env, n_agents=len(names))
     load_scenario(env.scenario).check(env, "--scenario")
-    core = RingTraffic(env)
+    core = make_traffic(env)
     recs: list[Recording] = []
     bar = tqdm(total=spec.episodes * spec.steps, desc="rollout", unit="step", disable=not progress)
     try:

@@ -28,7 +28,7 @@ from character_rl.env.layout import OBS_NAMES, CharacterSpace
 from character_rl.env.safety import SafetyConfig
 from character_rl.paths import check_writable_folder
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 META_KEY = "character-rl-trajectories"
 SOURCES = ("rollout", "fcd")
 SUFFIXES = (".parquet", ".csv")
@@ -54,10 +54,21 @@ SEGMENT_COLUMNS: tuple[str, ...] = tuple(f"seg_{name[3:]}" for name in OBS_NAMES
 # within the sensing range; ``nb_<slot>``), as rollouts and the FCD reader record them. The scene smoother
 # (:mod:`character_rl.inference.scene`) pools what every vehicle's row says about the same neighbour.
 NEIGHBOUR_COLUMNS: tuple[str, ...] = tuple(f"nb_{name[3:]}" for name in OBS_NAMES if name.startswith("dp_"))
-# Optional (both or none), written by rollouts: whether a lane change to the right / left at this step would have
-# been refused because another agent changed into that lane just ahead (the safety layer's merge rule,
-# :mod:`character_rl.env.merges`); absent: never.
-MERGE_BLOCKED_COLUMNS: tuple[str, ...] = ("merge_blocked_right", "merge_blocked_left")
+# Optional, since version 2 (docs/trajectories.md): where the vehicle is and what the world's rules did, as rollouts
+# record them. ``trip``: the agent's trip number (0: no trips), a vehicle id's trips being its rows of different
+# trip numbers; ``lane_id`` (SUMO's, "<edge>_<index>") and ``lane_position_m`` (m, front bumper);
+# ``lane_closed_right`` / ``_left`` (both or none): a change that way at this step would have been refused by a
+# rule besides the safety layer's gap check (another agent's merge just ahead; on a network a junction, no lane,
+# a lane off the route); ``accel_held``: SUMO realised less than the layer's command (right of way, a slower
+# lane ahead); ``lane_by_world``: SUMO changed the agent's lane for its route; ``wall_right`` / ``_left`` (both or
+# none): the lane has no neighbour lane that side (the road's edge, a wall in the observation). Absent: 0,
+# unknown, never, and walls where the lane index is the outermost.
+LANE_CLOSED_COLUMNS: tuple[str, ...] = ("lane_closed_right", "lane_closed_left")
+WALL_COLUMNS: tuple[str, ...] = ("wall_right", "wall_left")
+WORLD_COLUMNS: tuple[str, ...] = ("trip", "lane_id", "lane_position_m", *LANE_CLOSED_COLUMNS, "accel_held",
+                                  "lane_by_world", *WALL_COLUMNS)
+_WORLD_BOOLEANS = (*LANE_CLOSED_COLUMNS, "accel_held", "lane_by_world", *WALL_COLUMNS)
+READABLE_VERSIONS = (1, 2)  # version 1: no WORLD_COLUMNS
 TRAJECTORY_COLUMNS: tuple[str, ...] = (
     *KEY_COLUMNS,
     *OBS_PHYS_COLUMNS,
@@ -112,9 +123,10 @@ class TrajectoryMeta:
             raise ValueError(f"meta.a_min_mps2 < meta.a_max_mps2 needed, got [{self.a_min_mps2}, {self.a_max_mps2}]")
         if self.source not in SOURCES:
             raise ValueError(f"meta.source must be one of {SOURCES}, got {self.source!r}")
-        if self.schema_version != SCHEMA_VERSION:
+        if self.schema_version not in READABLE_VERSIONS:
             raise ValueError(
-                f"schema_version: this reader knows version {SCHEMA_VERSION}, the file has {self.schema_version}"
+                f"schema_version: this reader knows versions {list(READABLE_VERSIONS)}, the file has "
+                f"{self.schema_version}"
             )
 
     def safety_config(self) -> SafetyConfig:
@@ -143,12 +155,11 @@ class TrajectoryMeta:
             raise ValueError("trajectory metadata must be a JSON object")
         # The version before the fields: a newer schema's new fields must not hide that it is another version.
         if "schema_version" not in raw:
-            raise ValueError(f"schema_version: the file's metadata has none; this reader knows version "
-                             f"{SCHEMA_VERSION}")
-        if raw["schema_version"] != SCHEMA_VERSION:
-            raise ValueError(
-                f"schema_version: this reader knows version {SCHEMA_VERSION}, the file has {raw['schema_version']!r}"
-            )
+            raise ValueError(f"schema_version: the file's metadata has none; this reader knows versions "
+                             f"{list(READABLE_VERSIONS)}")
+        if raw["schema_version"] not in READABLE_VERSIONS:
+            raise ValueError(f"schema_version: this reader knows versions {list(READABLE_VERSIONS)}, the file has "
+                             f"{raw['schema_version']!r}")
         known = set(cls.__dataclass_fields__)
         if unknown := sorted(set(raw) - known):
             raise ValueError(f"trajectory metadata: unknown fields {unknown}")
@@ -202,11 +213,7 @@ def validate_trajectories(df: pd.DataFrame, meta: TrajectoryMeta) -> pd.DataFram
     if neighbours and len(neighbours) < len(NEIGHBOUR_COLUMNS):
         missing_slots = [c for c in NEIGHBOUR_COLUMNS if c not in neighbours]
         raise ValueError(f"trajectories: the neighbour columns come all six or none; missing {missing_slots}")
-    merge = [c for c in MERGE_BLOCKED_COLUMNS if c in out.columns]
-    if merge and len(merge) < len(MERGE_BLOCKED_COLUMNS):
-        raise ValueError(f"trajectories: the columns {list(MERGE_BLOCKED_COLUMNS)} come both or none; got {merge}")
-    for column in merge:
-        out[column] = _booleans(out[column], column)
+    _check_world_columns(out)
     extra = [c for c in out.columns if c not in TRAJECTORY_COLUMNS]
     out = out.loc[:, [*TRAJECTORY_COLUMNS, *extra]]
     if neighbours:
@@ -218,14 +225,39 @@ def validate_trajectories(df: pd.DataFrame, meta: TrajectoryMeta) -> pd.DataFram
     return out.reset_index(drop=True)
 
 
+def _check_world_columns(out: pd.DataFrame) -> None:
+    """The optional :data:`WORLD_COLUMNS` present in ``out``, checked and converted in place."""
+    for pair in (LANE_CLOSED_COLUMNS, WALL_COLUMNS):
+        if (given := [c for c in pair if c in out.columns]) and len(given) < len(pair):
+            raise ValueError(f"trajectories: the columns {list(pair)} come both or none; got {given}")
+    for column in (c for c in _WORLD_BOOLEANS if c in out.columns):
+        out[column] = _booleans(out[column], column)
+    if "trip" in out.columns:
+        out["trip"] = numeric_column(out["trip"], "trajectories: column 'trip'")
+        _check_integer_values(out, "trip", 0)
+        out["trip"] = out["trip"].astype(np.int64)
+    if "lane_position_m" in out.columns:
+        out["lane_position_m"] = numeric_column(out["lane_position_m"], "trajectories: column 'lane_position_m'")
+    if "lane_id" in out.columns:
+        out["lane_id"] = out["lane_id"].fillna("").astype(str)
+
+
 def _check_lane_changes_lead(df: pd.DataFrame) -> None:
     """``lane_change_observed`` of step t is the lane change from step t to t + 1: wherever a vehicle also has a
-    row at t + 1, it must be ``o_k(t + 1) - o_k(t)`` (clipped to one lane: the FCD reader reads a jump over two
-    lanes as one). The lane index is exact even in noisy recordings, so an action column one step late (a
-    backward difference) or early is caught here, naming the first row it fails on."""
-    ordered = df.sort_values(["episode", "vehicle_id", "step"])
-    following = ordered.groupby(["episode", "vehicle_id"], sort=False)[["step", "o_k"]].shift(-1)
+    row at t + 1 (of the same trip, on the same edge where ``lane_id`` says), it must be ``o_k(t + 1) - o_k(t)``
+    (clipped to one lane: the FCD reader reads a jump over two lanes as one). The lane index is exact even in
+    noisy recordings, so an action column one step late (a backward difference) or early is caught here, naming
+    the first row it fails on."""
+    keys = ["episode", "vehicle_id", *(["trip"] if "trip" in df.columns else [])]
+    ordered = df.sort_values([*keys, "step"])
+    has_lanes = "lane_id" in df.columns
+    columns = ["step", "o_k", *(["lane_id"] if has_lanes else [])]
+    following = ordered.groupby(keys, sort=False)[columns].shift(-1)
     has_next = (following["step"] == ordered["step"] + 1).to_numpy()
+    if has_lanes:  # on a network the lane index carries over only within one edge
+        edge, edge_next = (lanes.astype(str).str.replace(r"_[^_]*$", "", regex=True)
+                           for lanes in (ordered["lane_id"], following["lane_id"]))
+        has_next = has_next & (edge == edge_next).to_numpy()
     change = np.clip(following["o_k"].to_numpy() - ordered["o_k"].to_numpy(), -1, 1)
     wrong = has_next & (ordered["lane_change_observed"].to_numpy() != change)
     if wrong.any():
@@ -381,7 +413,8 @@ def read_trajectories(path: str | os.PathLike[str]) -> tuple[pd.DataFrame, Traje
             raise ValueError(f"{str(source)!r}: first line must start with {prefix!r}")
         meta = _file_meta(first[len(prefix) :], source)
         try:
-            df = pd.read_csv(source, skiprows=1, dtype={"vehicle_id": str} | dict.fromkeys(NEIGHBOUR_COLUMNS, str))
+            text_columns = {"vehicle_id": str, "lane_id": str} | dict.fromkeys(NEIGHBOUR_COLUMNS, str)
+            df = pd.read_csv(source, skiprows=1, dtype=text_columns)
         # e.g. a row with more fields than the header, or nothing after the metadata line
         except (pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
             raise ValueError(f"{str(source)!r}: not a readable CSV table: {exc}") from None

@@ -14,7 +14,8 @@ NOISE_FLOOR = 1e-6  # least observation noise std (scaled units): keeps covarian
 
 @dataclass(frozen=True)
 class Series:
-    """The table's rows as padded series [T, S] (one column per contiguous run of one vehicle's steps):
+    """The table's rows as padded series [T, S] (one column per contiguous run of one vehicle's steps in one
+    trip):
     row ``order[i]`` sits at step ``pos[i]`` of series ``series[i]``; ``valid`` [T, S] marks real rows,
     ``first`` [T, S] each series' first row and the padding."""
 
@@ -26,6 +27,8 @@ class Series:
     @classmethod
     def of(cls, df: pd.DataFrame) -> Series:
         vehicle = pd.factorize(df["vehicle_id"])[0]
+        if "trip" in df.columns:  # each trip its own series
+            vehicle = pd.factorize(pd.MultiIndex.from_arrays([vehicle, df["trip"].to_numpy()]))[0]
         episode, step = df["episode"].to_numpy(), df["step"].to_numpy()
         order = np.lexsort((step, vehicle, episode))
         episode, vehicle, step = episode[order], vehicle[order], step[order]

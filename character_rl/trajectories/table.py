@@ -5,7 +5,7 @@ the 13 continuous observation values the estimator sees (``s_*`` and, consistent
 observed exactly). The observed actions come from the vehicles' true motion (speed difference / dt, lane
 difference): the noise stands for errors in what the observer knows of the surroundings, as in the paper's
 Table 1, not for a noisy accelerometer. Who the neighbours are (``nb_*``, when the recording knows) and which
-lane changes another agent's merge blocked (``merge_blocked_*``) are observed exactly.
+what the world's rules did (``lane_closed_*``, ``accel_held``, ``lane_by_world``) are observed exactly.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from character_rl.env.core import EnvConfig
 from character_rl.env.layout import OBS_INDEX, OBS_NAMES
 from character_rl.env.observation import scale_observation, unscale_observation
 from character_rl.trajectories.drive import Recording
-from character_rl.trajectories.schema import MERGE_BLOCKED_COLUMNS, NEIGHBOUR_COLUMNS, TrajectoryMeta
+from character_rl.trajectories.schema import LANE_CLOSED_COLUMNS, NEIGHBOUR_COLUMNS, WALL_COLUMNS, TrajectoryMeta
 
 
 def trajectory_meta(env: EnvConfig, sensing_range_m: float, n_lanes: int, scenario: str) -> TrajectoryMeta:
@@ -37,11 +37,17 @@ def recording_frame(rec: Recording, episode: int, meta: TrajectoryMeta, noise_st
     """One episode as trajectory rows: every vehicle at every step t that it is still present at t + 1; with
     ``noise_std`` > 0, ``rng`` draws the observation noise."""
     v_now, v_next = rec.obs_phys[:-1, :, OBS_INDEX["v"]], rec.obs_phys[1:, :, OBS_INDEX["v"]]
-    t_idx, v_idx = np.nonzero(np.isfinite(v_now) & np.isfinite(v_next))
+    present = np.isfinite(v_now) & np.isfinite(v_next)
+    if rec.trip is not None:
+        present &= rec.trip[:-1] == rec.trip[1:]  # no row from one trip's last step to the next trip's first
+    t_idx, v_idx = np.nonzero(present)
     phys = rec.obs_phys[t_idx, v_idx]
     k = phys[:, OBS_INDEX["k"]].copy()
     accel = (v_next[t_idx, v_idx] - v_now[t_idx, v_idx]) / rec.dt_s
-    lane_change = np.rint(rec.obs_phys[t_idx + 1, v_idx, OBS_INDEX["k"]] - k).astype(np.int64)
+    if rec.lane_change is not None:
+        lane_change = rec.lane_change[t_idx, v_idx]
+    else:
+        lane_change = np.rint(rec.obs_phys[t_idx + 1, v_idx, OBS_INDEX["k"]] - k).astype(np.int64)
     scaled = scale_observation(phys, meta.v_max_mps, meta.sensing_range_m, meta.n_lanes).astype(np.float64)
     if noise_std > 0:
         if rng is None:
@@ -67,10 +73,26 @@ def recording_frame(rec: Recording, episode: int, meta: TrajectoryMeta, noise_st
         who = rec.neighbours[t_idx, v_idx]
         for slot, column in enumerate(NEIGHBOUR_COLUMNS):
             frame[column] = names[who[:, slot]]
-    if rec.merge_blocked is not None:
-        for side, column in enumerate(MERGE_BLOCKED_COLUMNS):
-            frame[column] = rec.merge_blocked[t_idx, v_idx, side]
+    _add_world_columns(frame, rec, t_idx, v_idx)
     return frame
+
+
+def _add_world_columns(frame: pd.DataFrame, rec: Recording, t_idx: np.ndarray, v_idx: np.ndarray) -> None:
+    """The schema's optional world columns (``WORLD_COLUMNS``) of the rows (t_idx, v_idx), where ``rec`` has them."""
+    if rec.trip is not None:
+        frame["trip"] = rec.trip[t_idx, v_idx]
+    if rec.lane_code is not None and rec.lane_ids is not None and rec.lane_position_m is not None:
+        frame["lane_id"] = np.asarray(rec.lane_ids, dtype=object)[rec.lane_code[t_idx, v_idx]]
+        frame["lane_position_m"] = rec.lane_position_m[t_idx, v_idx]
+    for name, columns in (("lane_closed", LANE_CLOSED_COLUMNS), ("walls", WALL_COLUMNS)):
+        values = getattr(rec, name)
+        if values is not None:
+            for side, column in enumerate(columns):
+                frame[column] = values[t_idx, v_idx, side]
+    for name in ("accel_held", "lane_by_world"):
+        values = getattr(rec, name)
+        if values is not None:
+            frame[name] = values[t_idx, v_idx]
 
 
 def recordings_frame(recs: Sequence[Recording], meta: TrajectoryMeta, noise_std: float = 0.0,
