@@ -240,19 +240,6 @@ class NetworkTraffic(RingTraffic):
                 rule[i] = _ROUTE
         return rule
 
-    def _lane_change_between(self, before: int, after: int) -> int:
-        """The lane change (-1, 0, +1) that took a car from lane ``before`` to lane ``after`` in one step
-        (following the lanes' continuation; 0 when neither side lane of the way leads there)."""
-        g, way, frontier = self.graph, [before], [before]
-        for _ in range(3):
-            frontier = [int(s) for lane in frontier for s in g.successors(lane)]
-            way += frontier
-        if after in way:
-            return 0
-        if any(g.left[lane] == after for lane in way):
-            return 1
-        return -1 if any(g.right[lane] == after for lane in way) else 0
-
     def all_vehicle_walls(self) -> np.ndarray:
         """:meth:`RingTraffic.all_vehicle_walls` on the lane graph: the lanes without a right / left neighbour
         (one-lane arms, a junction's internal lanes)."""
@@ -260,8 +247,8 @@ class NetworkTraffic(RingTraffic):
 
     def lane_change_between(self, before: str, after: str) -> int:
         """The lane change (-1, 0, +1) from lane id ``before`` to ``after`` in one step, along the lanes'
-        continuation through junctions and across edges (:meth:`_lane_change_between`)."""
-        return self._lane_change_between(self.graph.lane(before), self.graph.lane(after))
+        continuation through junctions and across edges (:meth:`LaneGraph.lane_change_between`)."""
+        return self.graph.lane_change_between(self.graph.lane(before), self.graph.lane(after))
 
     def lane_closed(self, result: StepResult) -> np.ndarray:
         """:meth:`RingTraffic.lane_closed`: the merge rule, and the lane rules (a junction, no lane that way, a
@@ -293,7 +280,7 @@ class NetworkTraffic(RingTraffic):
         for i, row in enumerate(rows.tolist()):
             if row < 0:
                 continue
-            change = self._lane_change_between(int(self._lanes_before[i]), int(self._lane_all[row]))
+            change = self.graph.lane_change_between(int(self._lanes_before[i]), int(self._lane_all[row]))
             own = change if change != 0 and change == self._approved[i] else 0
             self._by_sumo[i] = change - own
             ref[i, I_K] = self._obs_phys_all[row, I_K] - own

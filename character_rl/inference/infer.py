@@ -12,7 +12,7 @@ import pandas as pd
 
 from character_rl.atomic import write_csv
 from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD, EstimatorConfig, estimate_characters
-from character_rl.inference.export import characters_frame, frame_arrays, summary_table, truth_line
+from character_rl.inference.export import characters_frame, frame_arrays, natural_order, summary_table, truth_line
 from character_rl.inference.samples import Smoother, samples_from_trajectories
 from character_rl.inference.smoothing import SmootherConfig, pools_scene, smooth_trajectories
 from character_rl.joblog import JobLog, fingerprint
@@ -48,7 +48,10 @@ def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, con
         target = samples_from_trajectories(rows, meta, config, episode=episode, vehicle_ids=ids, smoother=smoother)
         result = estimate_characters(policy.actor, policy.character_space, target.samples, config, progress)
         truth = target.truth if np.isfinite(target.truth).any() else None
-        frame = characters_frame(result, target.vehicle_ids, truth)
+        frame = _with_world(characters_frame(result, target.vehicle_ids, truth), rows, target.too_short)
+        if target.too_short and progress:
+            print(f"note: {len(target.too_short)} vehicle(s) with fewer than estimator.min_samples = "
+                  f"{config.min_samples} samples get no estimate (NaN): {_named(target.too_short)}")
         if len(episodes) > 1:
             frame.insert(0, "episode", episode)
         frames.append(frame)
@@ -63,6 +66,27 @@ def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, con
         print(f"all {len(episodes)} episodes, {len(table)} vehicle(s): "
               f"{truth_line(c_hat, se, truth, policy.character_space)}")
     return table
+
+
+def _with_world(frame: pd.DataFrame, rows: pd.DataFrame, too_short: dict[str, int]) -> pd.DataFrame:
+    """``frame`` with a row for each vehicle left out for too few samples (NaN estimates, its samples) and, for a
+    table with trips, each vehicle's number of trips (its estimate pools them: one driver, one character)."""
+    if too_short:
+        short = pd.DataFrame({"vehicle_id": list(too_short), "n_samples": list(too_short.values()),
+                              "converged": False})
+        frame = pd.concat([frame, short], ignore_index=True)
+        frame[["iterations", "restarts"]] = frame[["iterations", "restarts"]].astype("Int64")  # blank: none
+        frame = frame.iloc[natural_order(frame["vehicle_id"].tolist())].reset_index(drop=True)
+    if "trip" in rows.columns:
+        trips = rows.groupby("vehicle_id")["trip"].nunique()
+        frame.insert(1, "trips", trips.reindex(frame["vehicle_id"]).fillna(0).astype(int).to_numpy())
+    return frame
+
+
+def _named(counts: dict[str, int], shown: int = 5) -> str:
+    """The first ``shown`` of ``counts`` (vehicle id -> samples) as text, then how many more."""
+    named = ", ".join(f"{v}: {n}" for v, n in list(counts.items())[:shown])
+    return named + (f" and {len(counts) - shown} more" if len(counts) > shown else "")
 
 
 def estimator_for_states(config: EstimatorConfig, per_vehicle_states: bool,

@@ -10,7 +10,7 @@ the table carries them.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
@@ -51,6 +51,7 @@ class TargetSamples:
     vehicle_ids: list[str]
     samples: InferenceSamples
     truth: np.ndarray
+    too_short: dict[str, int] = field(default_factory=dict)  # left out: vehicle id -> its samples
 
 
 
@@ -68,10 +69,12 @@ def _choose_episode(df: pd.DataFrame, episode: int | None) -> int:
 
 def _choose_rows(
     rows: pd.DataFrame, vehicle_ids: Sequence[str] | None, config: EstimatorConfig
-) -> tuple[list[str], pd.DataFrame]:
-    """The last ``window`` rows of each target vehicle (sorted by step), with the target order; a vehicle with
-    fewer than ``min_samples`` rows, or than an explicit ``window``, is an error naming the shortest."""
-    present = list(pd.unique(rows["vehicle_id"]))
+) -> tuple[list[str], pd.DataFrame, dict[str, int]]:
+    """The last ``window`` rows of each target vehicle (sorted by step), with the target order, and the vehicles
+    left out. A vehicle with fewer rows than an explicit ``window`` is an error naming the shortest, and so is
+    one with fewer than ``min_samples`` among ``vehicle_ids`` given; of every vehicle (``vehicle_ids`` None)
+    those are left out (a roundabout's flows pass in seconds), unless that leaves none."""
+    present = [str(v) for v in pd.unique(rows["vehicle_id"])]
     ids = present if vehicle_ids is None else [str(v) for v in vehicle_ids]
     if not ids:
         raise ValueError("vehicle_ids: no target vehicles in the episode (an agents-only estimate of an episode "
@@ -89,12 +92,18 @@ def _choose_rows(
             f"--window {int(short.min())} or less, or leave it out (each vehicle then uses up to {PAPER_WINDOW} "
             "of its samples)"
         )
-    if (short := counts[counts < config.min_samples]).size > 0:
+    short = counts[counts < config.min_samples]
+    if vehicle_ids is None and 0 < short.size < counts.size:
+        keep = [v for v in ids if v not in short.index]
+        rows = rows[rows["vehicle_id"].isin(keep)]
+        left_out = {str(v): int(n) for v, n in short.items()}
+        return keep, rows.groupby("vehicle_id", sort=False).tail(config.samples_per_vehicle), left_out
+    if short.size > 0:
         raise ValueError(
             f"trajectory too short: {short.size} vehicle(s) have fewer than estimator.min_samples = "
             f"{config.min_samples} samples ({_shortest(short)}); record longer trajectories"
         )
-    return ids, rows.groupby("vehicle_id", sort=False).tail(config.samples_per_vehicle)
+    return ids, rows.groupby("vehicle_id", sort=False).tail(config.samples_per_vehicle), {}
 
 
 def _shortest(counts: pd.Series) -> str:
@@ -203,7 +212,7 @@ def samples_from_trajectories(
     if smoother is not None:
         df = smoother(df, meta)
     chosen = _choose_episode(df, episode)
-    ids, rows = _choose_rows(df[df["episode"] == chosen], vehicle_ids, config)
+    ids, rows, too_short = _choose_rows(df[df["episode"] == chosen], vehicle_ids, config)
     vehicle = pd.Categorical(rows["vehicle_id"], categories=ids).codes
     pad = _padder(vehicle, rows.groupby("vehicle_id", sort=False).cumcount().to_numpy(), len(ids))
     upper, upper_low, lower, feasible = _observer_bounds(rows, meta, config)
@@ -222,4 +231,5 @@ def samples_from_trajectories(
         **_state_errors(rows, meta, pad),
     )
     truth = rows.groupby("vehicle_id", sort=False)[list(CHARACTER_COLUMNS)].last().reindex(ids).to_numpy()
-    return TargetSamples(episode=chosen, vehicle_ids=ids, samples=samples, truth=truth.astype(np.float64))
+    return TargetSamples(episode=chosen, vehicle_ids=ids, samples=samples, truth=truth.astype(np.float64),
+                         too_short=too_short)

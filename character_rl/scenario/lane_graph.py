@@ -98,6 +98,20 @@ class LaneGraph:
     def predecessors(self, lane: int) -> np.ndarray:
         return self.pred[self.pred_ptr[lane] : self.pred_ptr[lane + 1]]
 
+    def lane_change_between(self, before: int, after: int) -> int:
+        """The lane change (-1 right, 0, +1 left) that took a car from lane ``before`` to lane ``after`` in one
+        step, following the lanes' continuation up to three lanes on (through a junction's internal lanes, across
+        edges); 0 when ``after`` lies on that way or neither side lane of it leads there."""
+        way, frontier = [before], [before]
+        for _ in range(3):
+            frontier = [int(s) for lane in frontier for s in self.successors(lane)]
+            way += frontier
+        if after in way:
+            return 0
+        if any(self.left[lane] == after for lane in way):
+            return 1
+        return -1 if any(self.right[lane] == after for lane in way) else 0
+
 
 def read_lane_graph(net_file: Path | str) -> LaneGraph:
     """The :class:`LaneGraph` of a ``.net.xml``; one ValueError when the file is missing or not a SUMO net."""

@@ -170,11 +170,19 @@ def _recording(config: EnvConfig, core: RingTraffic, tape: _Tape, agent_cols: np
     vt = np.full(n_veh, config.v_target_mps)
     vt[agent_cols] = core.v_target
     lane_ids = core.lane_ids()
-    before, after = a["lane_code"][:-1], a["lane_code"][1:]
-    lane_change = np.zeros(before.shape, dtype=np.int64)
-    moved = (before != after) & (before > 0) & (after > 0)
-    for b, c in set(zip(before[moved].tolist(), after[moved].tolist(), strict=True)):
-        lane_change[moved & (before == b) & (after == c)] = core.lane_change_between(lane_ids[b], lane_ids[c])
+    lane_change = lane_changes(a["lane_code"], lane_ids, core.lane_change_between)
     return Recording(list(tape.ids), is_agent, chars, vt, a["obs_phys"], a["proto"], config.step_length_s,
                      a["neighbours"], lane_ids, a["lane_code"], a["lane_position_m"], a["trip"], a["walls"],
                      lane_change, a["lane_closed"], a["accel_held"], a["lane_by_world"])
+
+
+def lane_changes(lane_code: np.ndarray, lane_ids: list[str], between: Callable[[str, str], int]) -> np.ndarray:
+    """[T, V] every vehicle's lane change from step t to t + 1, from its lane codes [T+1, V] (into ``lane_ids``;
+    0: absent, then no change) and the world's ``between(lane id before, lane id after)``, asked once per pair."""
+    before, after = lane_code[:-1], lane_code[1:]
+    change = np.zeros(before.shape, dtype=np.int64)
+    moved = (before != after) & (before > 0) & (after > 0)
+    pairs, which = np.unique(before[moved] * len(lane_ids) + after[moved], return_inverse=True)
+    per_pair = [between(lane_ids[p // len(lane_ids)], lane_ids[p % len(lane_ids)]) for p in pairs.tolist()]
+    change[moved] = np.array(per_pair, dtype=np.int64)[which]
+    return change

@@ -1,6 +1,7 @@
 """SUMO FCD output -> the trajectory table, so that characters of SUMO-driven vehicles can be estimated.
 
-Any SUMO run on a ring scenario with ``--fcd-output FILE`` will do (docs/inference.md lists what is checked).
+Any SUMO run on a ring or roundabout scenario with ``--fcd-output FILE`` will do (docs/inference.md lists what is
+checked; a roundabout's net is read with its scenario folder, as ``character-rl scenario roundabout`` writes it).
 From every time step's vehicles (lane, lane position, speed) this rebuilds the ring positions, the six-neighbour
 observations of every vehicle and who its neighbours are (:func:`character_rl.env.observation.ring_neighbours`),
 and the observed actions. SUMO's FCD carries no vehicle lengths: all vehicles are taken to be
@@ -21,9 +22,14 @@ import numpy as np
 import pandas as pd
 
 from character_rl.env.core import EnvConfig
+from character_rl.env.neighbours_kernel import lane_graph_neighbours
+from character_rl.env.network import ROUTE_HORIZON
 from character_rl.env.observation import ring_neighbours
+from character_rl.scenario import Scenario, kind_of, load
+from character_rl.scenario.lane_graph import LaneGraph
 from character_rl.scenario.ring import RingGeometry, RingScenario
-from character_rl.trajectories.drive import Recording
+from character_rl.scenario.roundabout import RoundaboutScenario
+from character_rl.trajectories.drive import Recording, lane_changes
 from character_rl.trajectories.schema import (
     STEP_TOLERANCE_S,
     TrajectoryMeta,
@@ -121,6 +127,8 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
             raise ValueError(f"{field}: file not found: {p}")
     v_target_mps = env.v_target_mps if v_target_mps is None else v_target_mps
     check_target_velocities(v_target_mps, env.v_max_mps, "target velocity (--target-velocity)")
+    if (net.parent / "scenario.json").exists() and kind_of(net.parent) == "roundabout":
+        return _read_network_fcd(path, load(net.parent), env, v_target_mps, vehicle_length_m)
     ring = RingScenario.from_net(net)
     ring.check(env, "fcd", traffic=False)  # the speed scale; the vehicles are the file's
     geometry = ring.geometry
@@ -154,6 +162,11 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
     rec = Recording(vehicle_ids=ids, is_agent=np.zeros(n, dtype=bool), characters=np.full((n, 3), np.nan),
                     v_target_mps=np.full(n, v_target_mps), obs_phys=obs, proto=np.full((len(times) - 1, n, 2), np.nan),
                     dt_s=dt, neighbours=neighbours)
+    return _table(rec, meta, times, path)
+
+
+def _table(rec: Recording, meta: TrajectoryMeta, times: np.ndarray, path: Path) -> tuple[pd.DataFrame, TrajectoryMeta]:
+    """The checked trajectory table of an FCD file's recording, at SUMO's own times."""
     df = recording_frame(rec, 0, meta)
     df["time_s"] = times[df["step"].to_numpy()]  # SUMO's simulation time, which need not start at 0
     if jumps := int((df["lane_change_observed"].abs() > 1).sum()):
@@ -161,3 +174,87 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
                       "per step, so each is read as one lane change that way", stacklevel=2)
     df["lane_change_observed"] = df["lane_change_observed"].clip(-1, 1)
     return validate_trajectories(df, meta), meta
+
+
+def _read_network_fcd(path: Path, scenario: Scenario, env: EnvConfig, v_target_mps: float,
+                      vehicle_length_m: float) -> tuple[pd.DataFrame, TrajectoryMeta]:
+    """:func:`read_fcd` on a roundabout: observations by the lane-graph neighbour search, each vehicle's route
+    (the hint of the search) the normal edges it is seen on, in order; lane changes along the lanes'
+    continuation; walls where a lane has no neighbour lane."""
+    assert isinstance(scenario, RoundaboutScenario)
+    scenario.check(env, "fcd", traffic=False, agents=False)
+    graph = scenario.graph
+    sensing_range_m = env.sensing_range_m or scenario.circumference_m
+    times, steps = _parse(path)
+    dt = _time_step(times, path, env)
+    ids = sorted({v[0] for step in steps for v in step})
+    index = {vid: i for i, vid in enumerate(ids)}
+    lanes = _graph_lanes(steps, graph, Path(scenario.net), env.v_max_mps, times, path)
+    hints = _route_hints(steps, lanes, index, graph)
+    n_t, n_v = len(times), len(ids)
+    obs = np.full((n_t, n_v, 14), np.nan)
+    neighbours = np.full((n_t, n_v, 6), -1, dtype=np.int64)
+    lane_code, walls = np.zeros((n_t, n_v), dtype=np.int64), np.zeros((n_t, n_v, 2), dtype=bool)
+    for t, step in enumerate(steps):
+        if not step:
+            continue
+        rows = np.array([index[v[0]] for v in step], dtype=np.int64)
+        lane = lanes[t]
+        obs[t, rows], who = lane_graph_neighbours(graph, lane, np.array([v[2] for v in step]),
+                                                  np.array([v[3] for v in step]), np.full(len(step), vehicle_length_m),
+                                                  sensing_range_m, hints[t])
+        neighbours[t, rows] = np.where(who >= 0, rows[who], -1)
+        lane_code[t, rows] = lane + 1
+        walls[t, rows] = np.stack([graph.right[lane] < 0, graph.left[lane] < 0], axis=1)
+    meta = replace(trajectory_meta(env, sensing_range_m, scenario.n_lanes, str(scenario.path)), dt_s=dt,
+                   source="fcd")
+    lane_ids = ["", *graph.lane_ids]
+    rec = Recording(vehicle_ids=ids, is_agent=np.zeros(n_v, dtype=bool), characters=np.full((n_v, 3), np.nan),
+                    v_target_mps=np.full(n_v, v_target_mps), obs_phys=obs, proto=np.full((n_t - 1, n_v, 2), np.nan),
+                    dt_s=dt, neighbours=neighbours, lane_ids=lane_ids, lane_code=lane_code, walls=walls,
+                    lane_change=lane_changes(lane_code, lane_ids, lambda a, b: graph.lane_change_between(
+                        graph.lane(a), graph.lane(b))))
+    return _table(rec, meta, times, path)
+
+
+def _graph_lanes(steps: list[list[tuple[str, str, float, float]]], graph: LaneGraph, net: Path, v_max_mps: float,
+                 times: np.ndarray, path: Path) -> list[np.ndarray]:
+    """Per step the lane-graph lanes [n] of its vehicles; a lane the net lacks (an FCD of another net) or a
+    speed outside [0, v_max] (m/s) is one ValueError."""
+    out = []
+    for t, step in enumerate(steps):
+        unknown = sorted({lane for _, lane, _, _ in step if lane not in graph.lane_ids})
+        if unknown:
+            raise ValueError(f"fcd: {path}: vehicles on lane(s) {unknown[:3]} that are not part of {net}: is the FCD "
+                             "of a run on another net?")
+        out.append(graph.lanes([lane for _, lane, _, _ in step]))
+        speeds = np.array([v[3] for v in step])
+        if (bad := (speeds < 0.0) | (speeds > v_max_mps + 1e-6)).any():
+            i = int(np.argmax(bad))
+            raise ValueError(f"fcd: {path}: vehicle {step[i][0]!r} at time {times[t]:g}: speed {speeds[i]:g} m/s must "
+                             f"be in [0, v_max = {v_max_mps:g}]")
+    return out
+
+
+def _route_hints(steps: list[list[tuple[str, str, float, float]]], lanes: list[np.ndarray], index: dict[str, int],
+                 graph: LaneGraph) -> list[np.ndarray]:
+    """Per step [n, ROUTE_HORIZON] the next normal edges of each vehicle's route after the one it is on (-1 past
+    its last): the route is the edges it is seen on, in order."""
+    routes: list[list[int]] = [[] for _ in index]
+    position = []
+    for step, lane in zip(steps, lanes, strict=True):
+        at = np.zeros(len(step), dtype=np.int64)
+        for i, ((vid, _, _, _), ln) in enumerate(zip(step, lane.tolist(), strict=True)):
+            route = routes[index[vid]]
+            if not graph.internal[ln] and (not route or route[-1] != graph.lane_edge[ln]):
+                route.append(int(graph.lane_edge[ln]))
+            at[i] = len(route) - 1
+        position.append(at)
+    hints = []
+    for step, at in zip(steps, position, strict=True):
+        hint = np.full((len(step), ROUTE_HORIZON), -1, dtype=np.int64)
+        for i, (vid, _, _, _) in enumerate(step):
+            ahead = routes[index[vid]][at[i] + 1 : at[i] + 1 + ROUTE_HORIZON]
+            hint[i, : len(ahead)] = ahead
+        hints.append(hint)
+    return hints
