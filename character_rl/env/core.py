@@ -358,8 +358,12 @@ class RingTraffic:
 
     def lane_closed(self, result: StepResult) -> np.ndarray:
         """[n, 2] bool for the agents of ``result``: a change to the right / left at that step would have been
-        refused by a rule besides the safety layer's gap check (on the ring: the merge rule)."""
-        return result.merge_blocked
+        refused by a rule besides the safety layer's gap check: the merge rule, or SUMO, which did not carry out
+        the change the layer approved (its backstop, ``backstop_lane``)."""
+        closed = result.merge_blocked.copy()
+        by_sumo = np.flatnonzero(result.backstop_lane)
+        closed[by_sumo, (result.lane_approved[by_sumo] > 0).astype(np.int64)] = True
+        return closed
 
     def world_flags(self, result: StepResult) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Three [n] bool arrays for the agents of ``result``: SUMO realised less acceleration than the safety

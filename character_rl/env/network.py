@@ -251,10 +251,10 @@ class NetworkTraffic(RingTraffic):
         return self.graph.lane_change_between(self.graph.lane(before), self.graph.lane(after))
 
     def lane_closed(self, result: StepResult) -> np.ndarray:
-        """:meth:`RingTraffic.lane_closed`: the merge rule, and the lane rules (a junction, no lane that way, a
-        lane off the route) for the lanes and routes the agents had before the step."""
+        """:meth:`RingTraffic.lane_closed`, and the lane rules (a junction, no lane that way, a lane off the route)
+        for the lanes and routes the agents had before the step."""
         n = len(self._lanes_before)
-        closed = result.merge_blocked.copy()
+        closed = super().lane_closed(result)
         for side, direction in enumerate((-1, 1)):
             closed[:, side] |= self._lane_rule(self._lanes_before, np.full(n, direction), self._hint_before) > 0
         return closed

@@ -91,6 +91,11 @@ class StepResult:
         return self._command_lanes[0]
 
     @property
+    def lane_approved(self) -> np.ndarray:
+        """[n] in {-1, 0, 1}: the lane change the safety layer let through, sent to SUMO."""
+        return self._command_lanes[1]
+
+    @property
     def accel_capped(self) -> np.ndarray:
         """[n] bool: the safety layer lowered the acceleration."""
         return self._command_flags[0]
