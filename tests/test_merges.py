@@ -9,7 +9,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from character_rl.env import kernel
 from character_rl.env.merges import merge_blocked, resolve_merges
+from character_rl.env.reward import RewardConfig
 from character_rl.env.safety import SafetyConfig
 
 SAFETY = SafetyConfig()
@@ -96,3 +98,23 @@ def test_every_change_the_rule_refuses_is_one_merge_blocked_reports(period: floa
         side = (direction > 0).astype(int)
         moving = target >= 0
         assert (blocked[np.arange(n), side][moving] == refused[moving]).all()
+
+
+@pytest.mark.parametrize("period", [None, 120.0])
+def test_the_compiled_merge_rule_equals_the_reference(period: float | None) -> None:
+    """kernel.merges (what the env steps with) against resolve_merges and merge_blocked on random scenes."""
+    rng = np.random.default_rng(1)
+    c = kernel.pack_constants(RewardConfig(), SAFETY, dt_s=0.1, v_max_mps=10.0, lane_change_W=1, n_lanes=3,
+                              sensing_range_m=100.0, backstop_tolerance_mps2=0.05)
+    for _ in range(300):
+        n = int(rng.integers(1, 14))
+        position = rng.uniform(0.0, 50.0 if period is None else period, n)
+        position[rng.random(n) < 0.2] = position[0]  # some level with another
+        speed, length, lane = rng.uniform(0.0, 12.0, n), rng.uniform(4.0, 8.0, n), rng.integers(0, 3, n)
+        direction = rng.integers(-1, 2, n)
+        sides = np.stack([np.where(lane > 0, lane - 1, -1), np.where(lane < 2, lane + 1, -1)], axis=1)
+        target = np.where(direction > 0, sides[:, 1], np.where(direction < 0, sides[:, 0], -1))
+        refused = resolve_merges(position, speed, length, target, SAFETY, period)
+        blocked = merge_blocked(position, speed, length, sides, np.where(refused, -1, target), SAFETY, period)
+        got_refused, got_blocked = kernel.merges(position, speed, length, sides, direction, c, period)
+        assert np.array_equal(got_refused, refused) and np.array_equal(got_blocked, blocked)

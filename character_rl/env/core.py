@@ -26,7 +26,6 @@ from character_rl.env.layout import (
     CharacterSpace,
     policy_input,
 )
-from character_rl.env.merges import merge_blocked, resolve_merges
 from character_rl.env.observation import scale_observation
 from character_rl.env.reward import RewardConfig
 from character_rl.env.safety import SafetyConfig
@@ -423,8 +422,8 @@ class RingTraffic:
     def _resolve_merges(self, obs_now: np.ndarray, proto: np.ndarray, command: Command,
                         refused_before: np.ndarray | None = None) -> tuple[Command, np.ndarray | None]:
         """Refuse the approved lane changes that would merge too close behind another agent's change into the
-        same lane (:func:`~character_rl.env.merges.resolve_merges`) and keep what an observer needs to model it
-        (:attr:`StepResult.merge_blocked`). ``refused_before``: rows whose requests ``command`` already played
+        same lane (:func:`~character_rl.env.merges.resolve_merges`, compiled) and keep what an observer needs to
+        model it (:attr:`StepResult.merge_blocked`). ``refused_before``: rows whose requests ``command`` already played
         as "keep" (:meth:`_command_refusing`), which a replay must refuse again. Returns the commands and the
         rows refused by the rule (None: no approved change to judge)."""
         self._merge_blocked = None
@@ -433,25 +432,21 @@ class RingTraffic:
             return command, None
         rows = self._agent_rows
         position, sides, period = self._merge_frame(rows)
-        speed, length, safety = obs_now[:, I_V], self._lengths[rows], self.config.safety
-        target = np.where(lanes[1] > 0, sides[:, 1], np.where(lanes[1] < 0, sides[:, 0], -1))
-        late = resolve_merges(position, speed, length, target, safety, period)
+        late, self._merge_blocked = kernel.merges(position, obs_now[:, I_V], self._lengths[rows], sides, lanes[1],
+                                                  self._constants, period)
         if late.any():
             refuse = late if refused_before is None else late | refused_before
             command = self._command_refusing(obs_now, proto, refuse, lanes[0])
-            target[late] = -1
-        self._merge_blocked = merge_blocked(position, speed, length, sides, target, safety, period)
         return command, late
 
     def _merge_frame(self, rows: np.ndarray) -> tuple[np.ndarray, np.ndarray, float | None]:
         """(position along the lane m [n], keys of the right and left lanes [n, 2] (-1: none), the period of
         the positions m or None) of the vehicles at ``rows``, for the merge rule: on the ring, ring positions
         and lane indices."""
-        state, k = self._state, self._obs_phys_all[rows, I_K].astype(np.int64)
+        state = self._state
         assert state is not None  # read by the reset
-        position = np.mod(self._code_offset_m[state.lane_code[rows]] + state.lane_position_m[rows],
-                          self.geometry.length_m)
-        sides = np.stack([np.where(k > 0, k - 1, -1), np.where(k < self.n_lanes - 1, k + 1, -1)], axis=1)
+        position, sides = kernel.ring_merge_frame(state.lane_code, state.lane_position_m, self._code_offset_m,
+                                                  self._code_lane, rows, self.geometry.length_m, self.n_lanes)
         return position, sides, self.geometry.length_m
 
     def _lane_reference(self, obs_now: np.ndarray, rows: np.ndarray) -> np.ndarray:

@@ -3,10 +3,11 @@
 The numpy functions of :mod:`~character_rl.env.observation`, ``safety``, ``reward`` and ``action`` are the
 documented reference; on a few dozen vehicles each numpy call costs its fixed overhead, so these kernels do
 the same math in plain loops, one call per phase: :func:`ring_observations` / :func:`lane_observations`,
-:func:`command` (proto-actions -> safety layer -> the speed sent to SUMO) and :func:`outcome` (what the step
-did, rewards, scaled observations). Each thin wrapper allocates its outputs and passes them to the compiled
-``_..._into`` twin. Same operations in the same order, so bit-identical to the reference (the weighted reward
-sum within 1e-12); ``tests/test_kernel.py`` checks it. Compiled once per machine (``cache=True``); the
+:func:`command` (proto-actions -> safety layer -> the speed sent to SUMO), :func:`merges` (the merge rule of
+:mod:`~character_rl.env.merges`) and :func:`outcome` (what the step did, rewards, scaled observations). Each
+thin wrapper allocates its outputs and passes them to the compiled ``_..._into`` twin. Same operations in the
+same order, so bit-identical to the reference (the weighted reward sum within 1e-12); ``tests/test_kernel.py``
+and ``tests/test_merges.py`` check it. Compiled once per machine (``cache=True``); the
 configuration arrives as one float vector (:func:`pack_constants`).
 """
 
@@ -277,6 +278,134 @@ def _command_into(obs: np.ndarray, proto: np.ndarray, c: np.ndarray, real: np.nd
         v_cmd[i] = min(max(o[I_V] + (cap if capped[i] else accel_cmd[i]) * dt, 0.0), c[V_MAX])
         applied[i] = (v_cmd[i] - o[I_V]) / dt
     return n_bad, n_clipped
+
+
+# ---- merge rule -----------------------------------------------------------------------------------------
+@njit(cache=True)
+def _ahead(front: float, back: float, period: float) -> float:
+    """:func:`character_rl.env.merges._ahead_m` of one pair (``period`` <= 0: none)."""
+    d = front - back
+    return np.mod(d + 0.5 * period, period) - 0.5 * period if period > 0 else d
+
+
+@njit(cache=True)
+def _too_close(ahead: float, v_back: float, v_front: float, length_front: float, c: np.ndarray) -> bool:
+    """:func:`character_rl.env.merges._too_close` of one pair."""
+    braking = (v_back**2 - v_front**2) / c[TWO_B]
+    return ahead - length_front < max(c[LEAD_GAP_MIN_M], c[FOLLOW_GAP_MIN_M]) + max(c[HEADWAY_S] * v_back + braking,
+                                                                                    0.0)
+
+
+def merges(position_m: np.ndarray, speed_mps: np.ndarray, length_m: np.ndarray, sides: np.ndarray,
+           lane_change: np.ndarray, c: np.ndarray, period_m: float | None) -> tuple[np.ndarray, np.ndarray]:
+    """The merge rule of one step with the constants of :func:`pack_constants`: (which approved ``lane_change``
+    [n] the rule refuses, :func:`character_rl.env.merges.resolve_merges`; then, given the changes left,
+    :func:`~character_rl.env.merges.merge_blocked` [n, 2]). ``sides`` [n, 2]: the keys of each vehicle's right
+    and left lanes (-1: none)."""
+    refused, blocked = np.zeros(lane_change.shape[0], dtype=np.bool_), np.zeros(sides.shape, dtype=np.bool_)
+    _merges_into(position_m, speed_mps, length_m, sides, lane_change, c, period_m or 0.0, refused, blocked)
+    return refused, blocked
+
+
+@njit(cache=True)
+def _merges_into(position: np.ndarray, speed: np.ndarray, length: np.ndarray, sides: np.ndarray,
+                 lane_change: np.ndarray, c: np.ndarray, period: float, refused: np.ndarray,
+                 blocked: np.ndarray) -> None:
+    """:func:`merges`, written into ``refused`` and ``blocked``."""
+    target = np.full(lane_change.shape[0], -1, dtype=np.int64)
+    for i in range(lane_change.shape[0]):
+        if lane_change[i] != 0:
+            target[i] = sides[i, 1] if lane_change[i] > 0 else sides[i, 0]
+    _resolve_merges_into(position, speed, length, target, c, period, refused)
+    for i in range(target.shape[0]):
+        if refused[i]:
+            target[i] = -1
+    _merge_blocked_into(position, speed, length, sides, target, c, period, blocked)
+
+
+def ring_merge_frame(lane_code: np.ndarray, lane_position_m: np.ndarray, code_offset_m: np.ndarray,
+                     code_lane: np.ndarray, rows: np.ndarray, ring_length_m: float, n_lanes: int
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """(ring positions m [n], right and left lane indices [n, 2], -1 for none) of the vehicles at ``rows`` of a
+    snapshot (lane codes and lane positions, as :func:`lane_observations` takes them)."""
+    position, sides = np.empty(rows.shape[0]), np.empty((rows.shape[0], 2), dtype=np.int64)
+    _ring_merge_frame_into(lane_code, lane_position_m, code_offset_m, code_lane, rows, ring_length_m, n_lanes,
+                           position, sides)
+    return position, sides
+
+
+@njit(cache=True)
+def _ring_merge_frame_into(lane_code: np.ndarray, lane_position: np.ndarray, code_offset: np.ndarray,
+                           code_lane: np.ndarray, rows: np.ndarray, ring_length: float, n_lanes: int,
+                           position: np.ndarray, sides: np.ndarray) -> None:
+    """:func:`ring_merge_frame`, written into ``position`` and ``sides``."""
+    for i in range(rows.shape[0]):
+        code = lane_code[rows[i]]
+        position[i] = np.mod(code_offset[code] + lane_position[rows[i]], ring_length)
+        k = code_lane[code]
+        sides[i, 0] = k - 1 if k > 0 else -1
+        sides[i, 1] = k + 1 if k < n_lanes - 1 else -1
+
+
+@njit(cache=True)
+def _front_to_back(x: np.ndarray, period: float) -> np.ndarray:
+    """:func:`character_rl.env.merges._front_to_back`: indices front first, ties by index."""
+    if period > 0:
+        up = np.sort(np.mod(x, period))
+        widest, rear = -1.0, up[0]
+        for k in range(up.shape[0]):
+            space = (up[k + 1] if k + 1 < up.shape[0] else up[0] + period) - up[k]
+            if space > widest:
+                widest, rear = space, up[(k + 1) % up.shape[0]]
+        x = np.mod(x - rear, period)
+    return np.argsort(-x, kind="mergesort")
+
+
+@njit(cache=True)
+def _resolve_merges_into(position: np.ndarray, speed: np.ndarray, length: np.ndarray, target: np.ndarray,
+                         c: np.ndarray, period: float, refused: np.ndarray) -> None:
+    """:func:`resolve_merges`, written into ``refused``."""
+    if not c[SAFETY_ON]:
+        return
+    for key in np.unique(target):
+        if key < 0:
+            continue
+        rows = np.flatnonzero(target == key)
+        if rows.shape[0] < 2:
+            continue
+        done = np.empty(rows.shape[0], dtype=np.int64)
+        n_done = 0
+        for j in _front_to_back(position[rows], period):
+            row = int(rows[j])
+            close = False
+            for k in range(n_done):
+                f = int(done[k])
+                ahead = _ahead(position[f], position[row], period)
+                if ahead >= 0 and _too_close(ahead, speed[row], speed[f], length[f], c):
+                    close = True
+                    break
+            if close:
+                refused[row] = True
+            else:
+                done[n_done] = row
+                n_done += 1
+
+
+@njit(cache=True)
+def _merge_blocked_into(position: np.ndarray, speed: np.ndarray, length: np.ndarray, side_lanes: np.ndarray,
+                        merged: np.ndarray, c: np.ndarray, period: float, blocked: np.ndarray) -> None:
+    """:func:`merge_blocked`, written into ``blocked``."""
+    if not c[SAFETY_ON]:
+        return
+    for m in np.flatnonzero(merged >= 0):
+        for i in range(merged.shape[0]):
+            if i == m or not (side_lanes[i, 0] == merged[m] or side_lanes[i, 1] == merged[m]):
+                continue
+            ahead = _ahead(position[m], position[i], period)
+            if ahead >= 0 and _too_close(ahead, speed[i], speed[m], length[m], c):
+                for side in range(2):
+                    if side_lanes[i, side] == merged[m]:
+                        blocked[i, side] = True
 
 
 # ---- outcome --------------------------------------------------------------------------------------------
