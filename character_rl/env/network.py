@@ -87,6 +87,8 @@ class NetworkTraffic(RingTraffic):
         self._code_graph_lane = np.zeros(0, dtype=np.int64)
         self._lane_all, self._pos_all = np.zeros(0, dtype=np.int64), np.zeros(0)
         self._hint = np.zeros((0, ROUTE_HORIZON), dtype=np.int64)
+        self._hint_edge = np.zeros(0, dtype=np.int64)  # the edge of each row when its hint was looked up
+        self._changes: dict[tuple[int, int], int] = {}  # LaneGraph.lane_change_between, as asked
         self._lanes_before = self._approved = np.zeros(0, dtype=np.int64)
         self._pos_before = self._speed_before = np.zeros(0)
         self._hint_before = np.zeros(0, dtype=np.int64)
@@ -162,7 +164,8 @@ class NetworkTraffic(RingTraffic):
     def _observe(self) -> bool:
         """Read every vehicle, follow it along its route and run the lane-graph neighbour search."""
         state, changed = self._read_vehicles()
-        if changed or self._new_routes:
+        fresh = changed or self._new_routes  # rows or routes changed: every route hint anew
+        if fresh:
             self._new_routes = False
             for vid in state.ids:
                 if vid not in self._routes:
@@ -175,16 +178,25 @@ class NetworkTraffic(RingTraffic):
         if (lane < 0).any():
             raise RuntimeError(f"vehicles on no lane: {[v for v, ln in zip(state.ids, lane, strict=True) if ln < 0]}")
         self._lane_all, self._pos_all = lane, state.lane_position_m
-        self._hint = self._route_hints(state.ids, lane)
+        self._hint = self._route_hints(state.ids, lane, fresh)
         self._obs_phys_all, self._neighbours_all = neighbours_kernel.lane_graph_neighbours(
             self.graph, lane, state.lane_position_m, state.speed_mps, self._lengths, self.sensing_range_m, self._hint)
         return changed
 
-    def _route_hints(self, ids: list[str], lane: np.ndarray) -> np.ndarray:
-        """The next ``ROUTE_HORIZON`` route edges of every vehicle after the one it is on ([N, H], -1 past the end)."""
-        hint = np.full((len(ids), ROUTE_HORIZON), -1, dtype=np.int64)
-        edge, internal = self.graph.lane_edge[lane].tolist(), self.graph.internal[lane].tolist()
-        for row, vid in enumerate(ids):
+    def _route_hints(self, ids: list[str], lane: np.ndarray, fresh: bool) -> np.ndarray:
+        """The next ``ROUTE_HORIZON`` route edges of every vehicle after the one it is on ([N, H], -1 past the end);
+        unless ``fresh`` (other rows or routes than the last snapshot's), only the rows whose edge changed are
+        looked up again."""
+        edge_now = self.graph.lane_edge[lane]
+        if fresh or len(self._hint_edge) != len(ids):
+            hint, redo = np.full((len(ids), ROUTE_HORIZON), -1, dtype=np.int64), list(range(len(ids)))
+        else:
+            hint, redo = self._hint.copy(), np.flatnonzero(edge_now != self._hint_edge).tolist()
+        self._hint_edge = edge_now
+        edge, internal = edge_now.tolist(), self.graph.internal[lane].tolist()
+        for row in redo:
+            vid = ids[row]
+            hint[row] = -1
             route, pos = self._routes[vid], self._route_pos[vid]
             if not internal[row] and route[pos] != edge[row]:
                 later = np.flatnonzero(route[pos:] == edge[row])
@@ -248,7 +260,15 @@ class NetworkTraffic(RingTraffic):
     def lane_change_between(self, before: str, after: str) -> int:
         """The lane change (-1, 0, +1) from lane id ``before`` to ``after`` in one step, along the lanes'
         continuation through junctions and across edges (:meth:`LaneGraph.lane_change_between`)."""
-        return self.graph.lane_change_between(self.graph.lane(before), self.graph.lane(after))
+        return self._lane_change(self.graph.lane(before), self.graph.lane(after))
+
+    def _lane_change(self, before: int, after: int) -> int:
+        """:meth:`LaneGraph.lane_change_between` of graph lanes, remembered (a car keeps its lane most steps)."""
+        if before == after:
+            return 0
+        if (key := (before, after)) not in self._changes:
+            self._changes[key] = self.graph.lane_change_between(before, after)
+        return self._changes[key]
 
     def lane_closed(self, result: StepResult) -> np.ndarray:
         """:meth:`RingTraffic.lane_closed`, and the lane rules (a junction, no lane that way, a lane off the route)
@@ -280,7 +300,7 @@ class NetworkTraffic(RingTraffic):
         for i, row in enumerate(rows.tolist()):
             if row < 0:
                 continue
-            change = self.graph.lane_change_between(int(self._lanes_before[i]), int(self._lane_all[row]))
+            change = self._lane_change(int(self._lanes_before[i]), int(self._lane_all[row]))
             own = change if change != 0 and change == self._approved[i] else 0
             self._by_sumo[i] = change - own
             ref[i, I_K] = self._obs_phys_all[row, I_K] - own
@@ -290,16 +310,12 @@ class NetworkTraffic(RingTraffic):
         """Crashes end agents; trips at their exit end (the car is taken off); agents between trips start the next
         one where an arm has room; the result gets the world's per-agent arrays."""
         ids, idx = list(self._alive_ids), self._alive_idx
-        ended = np.zeros(len(ids), dtype=bool)
-        for i, a in enumerate(ids):
-            row = self._index.get(a, -1)
-            if result.crashed[i] or row < 0:
-                continue
-            lane = int(self._lane_all[row])
-            if (self.graph.lane_edge[lane] == self._exit_edge[idx[i]]
-                    and self._pos_all[row] >= self.graph.length_m[lane] - TRIP_END_M):
-                ended[i] = True
-                self.sim.remove_vehicle(a)
+        rows = self._rows_after() if changed else self._agent_rows
+        lane = self._lane_all[rows]
+        ended = ((rows >= 0) & ~result.crashed & (self.graph.lane_edge[lane] == self._exit_edge[idx])
+                 & (self._pos_all[rows] >= self.graph.length_m[lane] - TRIP_END_M))
+        for i in np.flatnonzero(ended).tolist():
+            self.sim.remove_vehicle(ids[i])
         self.alive[idx[result.crashed]] = False
         self.on_road[idx[result.crashed | ended]] = False
         self.trips_ended += int(ended.sum())
@@ -318,7 +334,9 @@ class NetworkTraffic(RingTraffic):
         result.world = {"trip": self._trip[idx], "origin": self._origin[idx], "exit": self._exit[idx],
                         "trip_ended": ended, "refused_by": self._refused_by, "by_sumo": self._by_sumo,
                         "limited_by": reason}
-        arrived = self._pending & np.array([a in self._index for a in self.agent_ids])
+        arrived = self._pending.copy()
+        if arrived.any():
+            arrived &= np.array([a in self._index for a in self.agent_ids])
         self.on_road |= arrived
         self._pending &= ~arrived
         self._respawn()
