@@ -376,12 +376,14 @@ def test_bad_inputs_give_clear_errors_and_no_csv(trajectories: Path, policy_file
     for option in (["--net", "ring.net.xml"], ["--target-velocity", "4"]):
         _expect_error(capsys, [*base, *option, "--trajectories", str(trajectories)], out,
                       f"{option[0]}: only for SUMO FCD input")
-    # an FCD file from a network that is not a ring
+    # an FCD file of a ring run read with a roundabout's net
     roundabout = build_roundabout(RoundaboutSpec(), tmp_path / "rb")
     fcd = tmp_path / "fcd.xml"
-    fcd.write_text('<fcd-export><timestep time="0.0"/><timestep time="0.1"/></fcd-export>\n')
+    car = '<vehicle id="a" lane="e0_0" pos="{}" speed="1.0"/>'
+    fcd.write_text(f'<fcd-export><timestep time="0.0">{car.format(1.0)}</timestep>'
+                   f'<timestep time="0.1">{car.format(1.1)}</timestep></fcd-export>\n')
     _expect_error(capsys, [*base, "--trajectories", str(fcd), "--net", str(roundabout / "roundabout.net.xml")], out,
-                  "not a ring")
+                  "vehicles on lane(s) ['e0_0'] that are not part of")
     # a policy file that is not one
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"not a policy")

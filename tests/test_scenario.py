@@ -123,7 +123,8 @@ def test_the_generated_ring_sumocfg_runs_in_sumo_and_its_fcd_reads_back(tmp_path
 
 
 def test_the_generated_roundabout_sumocfg_runs_in_sumo(tmp_path: Path) -> None:
-    """Its flows insert cars on the arms; the FCD holds every car SUMO inserted, and the ring reader refuses it."""
+    """Its flows insert cars on the arms; the FCD holds every car SUMO inserted, which the FCD reader reads on the
+    roundabout's lane graph (the ring's reader refuses the net)."""
     rb = build_roundabout(RoundaboutSpec(demand_vph=1800.0), tmp_path / "rb")
     _run_sumocfg(rb, tmp_path, "--statistic-output", str(tmp_path / "stats.xml"))
     counts = ET.parse(tmp_path / "stats.xml").getroot().find("vehicles")
@@ -135,7 +136,10 @@ def test_the_generated_roundabout_sumocfg_runs_in_sumo(tmp_path: Path) -> None:
     flows = {f"f{a}_{b}" for a in range(4) for b in range(4) if a != b}
     assert {vid.rsplit(".", 1)[0] for vid in ids} <= flows
     with pytest.raises(ValueError, match="is not a ring"):
-        read_fcd(tmp_path / "f.xml", rb / "roundabout.net.xml")
+        RingScenario.from_net(rb / "roundabout.net.xml")
+    df, meta = read_fcd(tmp_path / "f.xml", rb / "roundabout.net.xml", EnvConfig(scenario=str(rb)))
+    assert meta.source == "fcd" and meta.n_lanes == 2 and set(df["vehicle_id"]) <= ids
+    assert df["lane_id"].str.startswith("in").all()  # 10 s: every car still on its entry arm
 
 
 def test_placement_has_no_overlaps_and_respects_lane_restrictions() -> None:

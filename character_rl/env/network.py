@@ -17,7 +17,6 @@ from typing import Any
 import numpy as np
 
 from character_rl.env import kernel, neighbours_kernel
-from character_rl.env.action import post_process
 from character_rl.env.core import Command, EnvConfig, RingTraffic
 from character_rl.env.layout import I_K, OBS_DIM
 from character_rl.env.step_result import StepResult
@@ -70,6 +69,9 @@ class NetworkTraffic(RingTraffic):
         g = self.graph = self.scenario.graph
         n = self.config.n_agents
         self._next_edges = [self._edges_after(lane) for lane in range(g.n_lanes)]
+        self._leads = np.zeros((g.n_lanes, len(g.edge_ids)), dtype=bool)  # [lane, edge]: in _next_edges
+        for lane, edges in enumerate(self._next_edges):
+            self._leads[lane, list(edges)] = True
         entries = {g.edge(a.entry) for a in self.world.arms}
         self._entry_lane = g.lanes([f"{a.entry}_0" for a in self.world.arms])
         self._on_entry = np.array([int(g.lane_edge[lane]) in entries for lane in range(g.n_lanes)])
@@ -216,12 +218,13 @@ class NetworkTraffic(RingTraffic):
         self._speed_before = obs_now[:, 0]
         if not np.isfinite(proto).all():
             return kernel.command(obs_now, proto, self._constants)  # RingTraffic.step names the bad agents
-        asked = post_process(proto[:, 1], self.config.lane_change_W)
+        command = kernel.command(obs_now, proto, self._constants)
+        asked = command[1][0]  # the requests, post-processed by the kernel
         self._hint_before = self._hint[rows, 0]
         rule = self._lane_rule(self._lanes_before, asked, self._hint_before)
         blocked = rule > 0
-        command = (self._command_refusing(obs_now, proto, blocked, asked) if blocked.any()
-                   else kernel.command(obs_now, proto, self._constants))
+        if blocked.any():
+            command = self._command_refusing(obs_now, proto, blocked, asked)
         command, late = self._resolve_merges(obs_now, proto, command, blocked)
         refused = command[2][1]
         self._refused_by = np.where(blocked, rule, np.where(refused, _SAFETY, 0))
@@ -240,17 +243,10 @@ class NetworkTraffic(RingTraffic):
         """Per agent, the rule that refuses its lane request (0: none): on a junction's internal lane, no lane
         that way, or a target lane that does not lead to the route's next edge (its exit would be unreachable)."""
         g = self.graph
-        rule = np.zeros(len(lane), dtype=np.int64)
-        for i in np.flatnonzero(asked != 0).tolist():
-            here = int(lane[i])
-            target = int(g.left[here] if asked[i] > 0 else g.right[here])
-            if g.internal[here]:
-                rule[i] = _JUNCTION
-            elif target < 0:
-                rule[i] = _NO_LANE
-            elif next_edge[i] >= 0 and int(next_edge[i]) not in self._next_edges[target]:
-                rule[i] = _ROUTE
-        return rule
+        target = np.where(asked > 0, g.left[lane], g.right[lane])
+        off_route = (next_edge >= 0) & ~self._leads[target, next_edge]  # (a -1 index reads a row it then ignores)
+        rule = np.where(g.internal[lane], _JUNCTION, np.where(target < 0, _NO_LANE, np.where(off_route, _ROUTE, 0)))
+        return np.where(asked != 0, rule, 0)
 
     def all_vehicle_walls(self) -> np.ndarray:
         """:meth:`RingTraffic.all_vehicle_walls` on the lane graph: the lanes without a right / left neighbour

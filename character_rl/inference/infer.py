@@ -77,7 +77,7 @@ def _with_world(frame: pd.DataFrame, rows: pd.DataFrame, too_short: dict[str, in
         frame = pd.concat([frame, short], ignore_index=True)
         frame[["iterations", "restarts"]] = frame[["iterations", "restarts"]].astype("Int64")  # blank: none
         frame = frame.iloc[natural_order(frame["vehicle_id"].tolist())].reset_index(drop=True)
-    if "trip" in rows.columns:
+    if "trip" in rows.columns and (rows["trip"] > 0).any():
         trips = rows.groupby("vehicle_id")["trip"].nunique()
         frame.insert(1, "trips", trips.reindex(frame["vehicle_id"]).fillna(0).astype(int).to_numpy())
     return frame

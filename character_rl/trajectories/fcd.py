@@ -195,14 +195,15 @@ def _read_network_fcd(path: Path, scenario: Scenario, env: EnvConfig, v_target_m
     obs = np.full((n_t, n_v, 14), np.nan)
     neighbours = np.full((n_t, n_v, 6), -1, dtype=np.int64)
     lane_code, walls = np.zeros((n_t, n_v), dtype=np.int64), np.zeros((n_t, n_v, 2), dtype=bool)
+    lane_position = np.full((n_t, n_v), np.nan)
     for t, step in enumerate(steps):
         if not step:
             continue
         rows = np.array([index[v[0]] for v in step], dtype=np.int64)
-        lane = lanes[t]
-        obs[t, rows], who = lane_graph_neighbours(graph, lane, np.array([v[2] for v in step]),
-                                                  np.array([v[3] for v in step]), np.full(len(step), vehicle_length_m),
-                                                  sensing_range_m, hints[t])
+        lane, position = lanes[t], np.array([v[2] for v in step])
+        obs[t, rows], who = lane_graph_neighbours(graph, lane, position, np.array([v[3] for v in step]),
+                                                  np.full(len(step), vehicle_length_m), sensing_range_m, hints[t])
+        lane_position[t, rows] = position
         neighbours[t, rows] = np.where(who >= 0, rows[who], -1)
         lane_code[t, rows] = lane + 1
         walls[t, rows] = np.stack([graph.right[lane] < 0, graph.left[lane] < 0], axis=1)
@@ -211,7 +212,8 @@ def _read_network_fcd(path: Path, scenario: Scenario, env: EnvConfig, v_target_m
     lane_ids = ["", *graph.lane_ids]
     rec = Recording(vehicle_ids=ids, is_agent=np.zeros(n_v, dtype=bool), characters=np.full((n_v, 3), np.nan),
                     v_target_mps=np.full(n_v, v_target_mps), obs_phys=obs, proto=np.full((n_t - 1, n_v, 2), np.nan),
-                    dt_s=dt, neighbours=neighbours, lane_ids=lane_ids, lane_code=lane_code, walls=walls,
+                    dt_s=dt, neighbours=neighbours, lane_ids=lane_ids, lane_code=lane_code,
+                    lane_position_m=lane_position, walls=walls,
                     lane_change=lane_changes(lane_code, lane_ids, lambda a, b: graph.lane_change_between(
                         graph.lane(a), graph.lane(b))))
     return _table(rec, meta, times, path)
