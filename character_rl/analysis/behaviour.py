@@ -20,8 +20,9 @@ import pandas as pd
 from tqdm import tqdm
 
 from character_rl.atomic import pyplot, save_figure, write_csv
-from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.core import EnvConfig
 from character_rl.env.layout import OBS_INDEX
+from character_rl.env.network import make_traffic
 from character_rl.joblog import JobLog, fingerprint
 from character_rl.paths import output_folder
 from character_rl.rl.policy import ActFn, Policy
@@ -74,8 +75,7 @@ def summarise_run(rec: Recording, sensing_range_m: float, warmup_steps: int) -> 
     speed = obs[..., OBS_INDEX["v"]]
     gap = obs[..., OBS_INDEX["dp_fS"]]
     has_follower = np.isfinite(gap) & (gap < sensing_range_m)
-    lane = obs[..., OBS_INDEX["k"]]
-    changes = np.abs(np.diff(lane, axis=0))
+    changes = _own_lane_changes(rec, warmup_steps)
     agent_minutes = np.isfinite(changes).sum() * rec.dt_s / 60.0
     v_target = float(np.nanmean(rec.v_target_mps[rec.is_agent]))
     mean_speed = float(np.nanmean(speed))
@@ -85,6 +85,19 @@ def summarise_run(rec: Recording, sensing_range_m: float, warmup_steps: int) -> 
         "follower_gap_m": float(gap[has_follower].mean()) if has_follower.any() else float("nan"),
         "lane_changes_per_min": float(np.nansum(changes) / max(agent_minutes, 1e-9)),
     }
+
+
+def _own_lane_changes(rec: Recording, warmup_steps: int) -> np.ndarray:
+    """|lane change| of the learning agents from each step after the warm-up to the next [T', agents], NaN where an
+    agent is absent at either: the recorded lane changes less SUMO's route changes (a roundabout's), or, in a
+    recording without them, the lane index's difference."""
+    lane = rec.obs_phys[warmup_steps:, rec.is_agent, OBS_INDEX["k"]]
+    if rec.lane_change is None:
+        return np.abs(np.diff(lane, axis=0))
+    own = np.abs(rec.lane_change[warmup_steps:, rec.is_agent]).astype(np.float64)
+    if rec.lane_by_world is not None:
+        own[rec.lane_by_world[warmup_steps:, rec.is_agent]] = 0.0
+    return np.where(np.isfinite(lane[:-1]) & np.isfinite(lane[1:]), own, np.nan)
 
 
 def run_jobs(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[Job], progress: bool = True,
@@ -98,7 +111,7 @@ def run_jobs(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[Job
     keys = [JobLog.key(labels, seed) for labels, _, seed in jobs]
     todo = [(key, job) for key, job in zip(keys, jobs, strict=True) if key not in done]
     if todo:
-        core = RingTraffic(env)
+        core = make_traffic(env)
         summaries: dict[tuple[tuple[float, ...], int], dict[str, float]] = {}
         try:
             for key, (labels, c, seed) in tqdm(todo, desc="behaviour sweep", unit="run", disable=not progress,
