@@ -124,3 +124,24 @@ def test_gymnasium_env_checker_passes_on_the_roundabout(rb: Path) -> None:
         check_env(env, skip_render_check=True)
     finally:
         env.close()
+
+
+def test_a_step_after_which_the_road_is_empty_ends_every_agent(tmp_path: Path) -> None:
+    """No flows and both agents gone from SUMO in one step: the step reports them crashed (taken off the road)
+    instead of failing on the empty snapshot."""
+    empty = build_roundabout(RoundaboutSpec(lanes=2, arms=4, demand_vph=0.0), tmp_path / "empty")
+    core = make_traffic(_config(empty, n_agents=2))
+    try:
+        core.reset(0, np.ones((2, 3)), np.full(2, 3.5))
+        sumo_step = core.sim.step
+
+        def step_without_them() -> list[str]:  # both leave the road within SUMO's step
+            for vid in core.agent_ids:
+                core.sim.remove_vehicle(vid)
+            return sumo_step()
+
+        core.sim.step = step_without_them  # type: ignore[method-assign]
+        result = core.step(np.zeros((2, 2)))
+        assert result.crashed.all() and not core.alive.any()
+    finally:
+        core.close()

@@ -307,9 +307,12 @@ class NetworkTraffic(RingTraffic):
         one where an arm has room; the result gets the world's per-agent arrays."""
         ids, idx = list(self._alive_ids), self._alive_idx
         rows = self._rows_after() if changed else self._agent_rows
-        lane = self._lane_all[rows]
-        ended = ((rows >= 0) & ~result.crashed & (self.graph.lane_edge[lane] == self._exit_edge[idx])
-                 & (self._pos_all[rows] >= self.graph.length_m[lane] - TRIP_END_M))
+        ended = (rows >= 0) & ~result.crashed  # on the road after the step: those at their exit's end are done
+        if ended.any():
+            row = rows[ended]
+            lane = self._lane_all[row]
+            ended[ended] = ((self.graph.lane_edge[lane] == self._exit_edge[idx[ended]])
+                            & (self._pos_all[row] >= self.graph.length_m[lane] - TRIP_END_M))
         for i in np.flatnonzero(ended).tolist():
             self.sim.remove_vehicle(ids[i])
         self.alive[idx[result.crashed]] = False

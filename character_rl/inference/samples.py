@@ -84,7 +84,8 @@ def _choose_rows(
     rows = rows[rows["vehicle_id"].isin(ids)].sort_values(["vehicle_id", "step"])
     if "lane_by_world" in rows.columns:  # SUMO chose the lane there: the step says nothing of the policy's lane
         rows = rows[~rows["lane_by_world"].to_numpy(dtype=bool)]
-    counts = rows.groupby("vehicle_id").size().sort_values(kind="stable")  # shortest first, ties by id
+    counts = rows.groupby("vehicle_id").size().reindex(sorted(set(ids)), fill_value=0)  # none left: 0
+    counts = counts.sort_values(kind="stable")  # shortest first, ties by id
     if config.window is not None and (short := counts[counts < config.window]).size > 0:
         raise ValueError(
             f"trajectory shorter than the window: estimator.window (--window) = {config.window} samples per "

@@ -11,6 +11,7 @@ trained in (``env``, from the policy's metadata; without it :class:`~character_r
 
 from __future__ import annotations
 
+import functools
 import gzip
 import math
 import warnings
@@ -214,9 +215,18 @@ def _read_network_fcd(path: Path, scenario: Scenario, env: EnvConfig, v_target_m
                     v_target_mps=np.full(n_v, v_target_mps), obs_phys=obs, proto=np.full((n_t - 1, n_v, 2), np.nan),
                     dt_s=dt, neighbours=neighbours, lane_ids=lane_ids, lane_code=lane_code,
                     lane_position_m=lane_position, walls=walls,
-                    lane_change=lane_changes(lane_code, lane_ids, lambda a, b: graph.lane_change_between(
-                        graph.lane(a), graph.lane(b))))
+                    lane_change=lane_changes(lane_code, lane_ids, functools.partial(_lane_change, graph)))
     return _table(rec, meta, times, path)
+
+
+def _lane_change(graph: LaneGraph, before: str, after: str) -> int:
+    """The lane change from lane id ``before`` to ``after`` in one FCD step: on one edge the difference of the lane
+    indices (a jump over two lanes is then warned about and read as one, as on the ring), across edges along the
+    lanes' continuation."""
+    (edge, _, index), (edge_after, _, index_after) = before.rpartition("_"), after.rpartition("_")
+    if edge == edge_after:
+        return int(index_after) - int(index)
+    return graph.lane_change_between(graph.lane(before), graph.lane(after))
 
 
 def _graph_lanes(steps: list[list[tuple[str, str, float, float]]], graph: LaneGraph, net: Path, v_max_mps: float,
