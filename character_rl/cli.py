@@ -315,6 +315,36 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     a.set_defaults(func=_accuracy)
 
 
+def _render(args: argparse.Namespace) -> int:
+    from character_rl.analysis.render import RenderConfig, run_render
+
+    config = RenderConfig(trajectories=args.trajectories, out=args.out,
+                          **_given(args, "net", "characters", "episode", "start", "steps", "every", "fps"))
+    print(f"animation written to {run_render(config)}")
+    return 0
+
+
+def _add_render(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("render", help="a top-down animation of a trajectory or FCD file, every vehicle coloured by "
+                                      "its character (GIF; MP4 where ffmpeg is installed)")
+    # Options left out (default None) take RenderConfig's defaults, which the help texts name (tests/test_render.py).
+    p.add_argument("--trajectories", required=True, help="trajectory file (.parquet/.csv) or SUMO FCD output (.xml, "
+                                                         ".xml.gz)")
+    p.add_argument("--net", default=None, help="the .net.xml whose lanes are drawn (default: a table's own scenario, "
+                                               "from its metadata; FCD input without it is drawn without lanes)")
+    p.add_argument("--characters", default=None,
+                   help="an infer CSV (vehicle_id, c1, c2, c3): colour by these estimates (default: the true "
+                        "characters of the table; SUMO's cars have none)")
+    p.add_argument("--episode", type=integer_at_least(0), default=None, help="episode to draw (default: the first)")
+    p.add_argument("--start", type=integer_at_least(0), default=None, help="first step to draw (default 0)")
+    p.add_argument("--steps", type=count_arg, default=None, help="steps from --start (default: to the episode's end)")
+    p.add_argument("--every", type=count_arg, default=None,
+                   help="draw every K-th step (default: at most 300 frames, every 10th step of a 3000-step episode)")
+    p.add_argument("--fps", type=count_arg, default=None, help="frames per second of the animation (default 10)")
+    p.add_argument("--out", required=True, help="animation file, .gif (or .mp4, with ffmpeg)")
+    p.set_defaults(func=_render)
+
+
 _NO_SMOOTH = "off"  # args.smooth after --no-smooth (None: neither option given, which smooths as 'scene')
 
 
@@ -378,6 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_demo(sub)
     _add_train(sub)
     _add_policy_commands(sub)
+    _add_render(sub)
     return parser
 
 
