@@ -24,3 +24,12 @@ settings.load_profile("character-rl-ci" if _ON_CI else "character-rl")
 def default_scenario() -> Path:
     assert (DEFAULT_SCENARIO / "scenario.json").exists(), "the shipped default scenario is missing"
     return DEFAULT_SCENARIO
+
+
+@pytest.fixture(scope="session")
+def roundabout(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """``character-rl scenario roundabout --lanes 2 --arms 4 --demand 300``, built once per session."""
+    from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
+
+    return build_roundabout(RoundaboutSpec(lanes=2, arms=4, demand_vph=300.0), tmp_path_factory.mktemp("rb") / "rb")
+

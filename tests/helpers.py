@@ -111,3 +111,12 @@ def ring_recording(steps: int = 400, seed: int = 0) -> Recording:
 
     # after step 80 car 0 moves from lane 0 to 1, after 150 car 4 from 1 to 0, car 8 from 2 to 1, car 1 from 0 to 1
     return drive_ring(position, lane, speed, 3, steps, accel, {80: (0, 1), 150: (4, 0), 230: (8, 1), 300: (1, 1)})
+
+
+def record_rollout(scenario: Path, out: Path, agents: int, steps: int, seed: int = 0) -> Path:
+    """``character-rl rollout`` of the shipped policy on ``scenario`` into ``out``."""
+    from character_rl.cli import main
+
+    assert main(["rollout", "--scenario", str(scenario), "--agents", str(agents), "--steps", str(steps), "--seed",
+                 str(seed), "--out", str(out)]) == 0
+    return out

@@ -32,21 +32,19 @@ from character_rl.atomic import pyplot
 from character_rl.cli import build_parser, main
 from character_rl.env.layout import CharacterSpace
 from character_rl.paths import DEFAULT_SCENARIO
-from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 from character_rl.sim.binaries import sumo_binary
 from character_rl.trajectories.schema import WORLD_COLUMNS, read_trajectories, write_trajectories
+from tests.helpers import record_rollout
 
 
 @pytest.fixture(scope="module")
-def rb(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return build_roundabout(RoundaboutSpec(lanes=2, arms=4, demand_vph=600.0), tmp_path_factory.mktemp("rb") / "rb")
+def rb(roundabout: Path) -> Path:
+    return roundabout
 
 
 @pytest.fixture(scope="module")
-def table(rb: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("traj") / "rb.parquet"
-    assert main(["rollout", "--scenario", str(rb), "--agents", "4", "--steps", "60", "--out", str(out)]) == 0
-    return out
+def table(roundabout: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return record_rollout(roundabout, tmp_path_factory.mktemp("traj") / "rb.parquet", 4, 60)
 
 
 @pytest.fixture(scope="module")

@@ -21,25 +21,22 @@ from character_rl.inference.estimator import EstimatorConfig
 from character_rl.inference.likelihood import continuous_nll, discrete_nll, proto_actions
 from character_rl.inference.samples import samples_from_trajectories
 from character_rl.rl.policy import Policy
-from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 from character_rl.sim.binaries import sumo_binary
 from character_rl.trajectories.schema import WORLD_COLUMNS, read_trajectories
+from tests.helpers import record_rollout
 
 STEPS = 700
 FAST = ["--iterations", "40", "--restarts", "1", "--start-grid", "0"]
 
 
 @pytest.fixture(scope="module")
-def rb(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return build_roundabout(RoundaboutSpec(lanes=2, arms=4, demand_vph=300.0), tmp_path_factory.mktemp("rb") / "rb")
+def rb(roundabout: Path) -> Path:
+    return roundabout
 
 
 @pytest.fixture(scope="module")
-def recorded(rb: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("traj") / "rb.parquet"
-    assert main(["rollout", "--scenario", str(rb), "--agents", "6", "--steps", str(STEPS), "--seed", "2",
-                 "--out", str(out)]) == 0
-    return out
+def recorded(roundabout: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return record_rollout(roundabout, tmp_path_factory.mktemp("traj") / "rb.parquet", 6, STEPS, 2)
 
 
 def test_a_roundabout_rollout_records_trips_lanes_and_the_worlds_rules(recorded: Path) -> None:
