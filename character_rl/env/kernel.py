@@ -81,8 +81,9 @@ def pack_constants(
 
 # ---- observation ----------------------------------------------------------------------------------------
 @njit(cache=True)
-def _by_lane(lane: np.ndarray, n_lanes: int) -> tuple[np.ndarray, np.ndarray]:
-    """(rows grouped by lane, each group in ascending row order; start [n_lanes + 1] of each group)."""
+def group_rows(lane: np.ndarray, n_lanes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(rows grouped by lane (any key 0..n_lanes-1), each group in ascending row order; start [n_lanes + 1] of
+    each group). Compiled: for the other kernels."""
     start = np.zeros(n_lanes + 1, dtype=np.int64)
     for k in lane:
         start[k + 1] += 1
@@ -120,7 +121,7 @@ def _ring_observations_into(position_m: np.ndarray, lane: np.ndarray, speed_mps:
     p = np.empty(n)
     for i in range(n):
         p[i] = np.mod(position_m[i], ring)
-    rows, start = _by_lane(lane, n_lanes)
+    rows, start = group_rows(lane, n_lanes)
     for i in range(n):
         obs[i, I_V] = speed_mps[i]
         obs[i, I_K] = lane[i]

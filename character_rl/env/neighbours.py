@@ -135,6 +135,20 @@ def _rear_copies(graph: LaneGraph, lane: np.ndarray, p: np.ndarray, length: np.n
     return np.array(of, dtype=np.int64), np.array(on, dtype=np.int64), np.array(at, dtype=np.float64)
 
 
+def search_inputs(graph: LaneGraph, lane: np.ndarray, position_m: np.ndarray, speed_mps: np.ndarray,
+                  length_m: np.ndarray, sensing_range_m: float, route: np.ndarray | None
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The search's inputs as arrays (lane and route int64, the rest float64), checked: one ValueError naming
+    what is wrong."""
+    lane = np.asarray(lane).astype(np.int64, copy=False)
+    p = np.asarray(position_m, dtype=np.float64)
+    v = np.asarray(speed_mps, dtype=np.float64)
+    length = np.asarray(length_m, dtype=np.float64)
+    hint = None if route is None else np.asarray(route).astype(np.int64, copy=False)
+    _check(graph, (lane, p, v, length), lane, sensing_range_m, hint)
+    return lane, p, v, length, hint
+
+
 def _check(graph: LaneGraph, arrays: tuple[np.ndarray, ...], lane: np.ndarray, sensing_range_m: float,
            route: np.ndarray | None) -> None:
     if not 0 < sensing_range_m < math.inf:
@@ -172,12 +186,7 @@ def lane_graph_neighbours(graph: LaneGraph, lane: np.ndarray, position_m: np.nda
     vehicles whose own route leads them onto the ego's lane (as in SUMO's ``getFollower``); the nearest
     is the follower (SUMO picks the most critical one of several upstream lanes instead).
     """
-    lane = np.asarray(lane).astype(np.int64, copy=False)
-    p = np.asarray(position_m, dtype=np.float64)
-    v = np.asarray(speed_mps, dtype=np.float64)
-    length = np.asarray(length_m, dtype=np.float64)
-    hint = None if route is None else np.asarray(route).astype(np.int64, copy=False)
-    _check(graph, (lane, p, v, length), lane, sensing_range_m, hint)
+    lane, p, v, length, hint = search_inputs(graph, lane, position_m, speed_mps, length_m, sensing_range_m, route)
     n = lane.shape[0]
     if n == 0:
         return np.empty((0, OBS_DIM), dtype=np.float64), np.empty((0, 6), dtype=np.int64)

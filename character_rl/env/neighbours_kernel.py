@@ -18,8 +18,9 @@ import functools
 import numpy as np
 from numba import njit
 
+from character_rl.env.kernel import group_rows
 from character_rl.env.layout import I_DP, I_DV, I_K, I_V, OBS_DIM
-from character_rl.env.neighbours import _check, _merging, _paths, _reach
+from character_rl.env.neighbours import _merging, _paths, _reach, search_inputs
 from character_rl.scenario.lane_graph import LaneGraph
 
 _DV = I_DV.start
@@ -58,12 +59,7 @@ def lane_graph_neighbours(graph: LaneGraph, lane: np.ndarray, position_m: np.nda
                           ) -> tuple[np.ndarray, np.ndarray]:
     """:func:`character_rl.env.neighbours.lane_graph_neighbours`, compiled: the observations [N, 14] (m, m/s)
     and the six neighbours' rows [N, 6] (-1: a wall or nobody in range), with the same inputs and checks."""
-    lane = np.asarray(lane).astype(np.int64, copy=False)
-    p = np.asarray(position_m, dtype=np.float64)
-    v = np.asarray(speed_mps, dtype=np.float64)
-    length = np.asarray(length_m, dtype=np.float64)
-    hint = None if route is None else np.asarray(route).astype(np.int64, copy=False)
-    _check(graph, (lane, p, v, length), lane, sensing_range_m, hint)
+    lane, p, v, length, hint = search_inputs(graph, lane, position_m, speed_mps, length_m, sensing_range_m, route)
     n = lane.shape[0]
     obs, neighbours = np.empty((n, OBS_DIM)), np.empty((n, 6), dtype=np.int64)
     if n:  # contiguous inputs: one compiled version serves every call
@@ -73,21 +69,6 @@ def lane_graph_neighbours(graph: LaneGraph, lane: np.ndarray, position_m: np.nda
                          _NO_ROUTE if hint is None else np.ascontiguousarray(hint), *_graph_arrays(graph), *tables,
                          obs, neighbours)
     return obs, neighbours
-
-
-@njit(cache=True)
-def _group(key: np.ndarray, n_keys: int) -> tuple[np.ndarray, np.ndarray]:
-    """(rows grouped by key, each group in ascending row order; start [n_keys + 1] of each group)."""
-    start = np.zeros(n_keys + 1, dtype=np.int64)
-    for k in key:
-        start[k + 1] += 1
-    for k in range(n_keys):
-        start[k + 1] += start[k]
-    rows, filled = np.empty(key.shape[0], dtype=np.int64), start[:-1].copy()
-    for j, k in enumerate(key):
-        rows[filled[k]] = j
-        filled[k] += 1
-    return rows, start
 
 
 @njit(cache=True)
@@ -213,8 +194,8 @@ def _neighbours_into(lane: np.ndarray, p: np.ndarray, v: np.ndarray, length: np.
     ``route`` [N, H] or [0, 0] for none."""
     n_lanes = left.shape[0]
     of, on, at = _candidates(lane, p, length, length_m, pred_ptr, pred, merge_ptr, merge)
-    cand = (of, at, *_group(on, n_lanes))
-    veh = _group(lane, n_lanes)
+    cand = (of, at, *group_rows(on, n_lanes))
+    veh = group_rows(lane, n_lanes)
     down = (down_lane, down_offset, down_edges, down_count)
     up = (up_lane, up_offset, up_edges, up_count)
     for i in range(lane.shape[0]):
