@@ -19,6 +19,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from character_rl.analysis.trips import TRIP_METRICS, RoundaboutEdges, trip_metrics
 from character_rl.atomic import pyplot, save_figure, write_csv
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import OBS_INDEX
@@ -27,6 +28,7 @@ from character_rl.joblog import JobLog, fingerprint
 from character_rl.paths import output_folder
 from character_rl.rl.policy import ActFn, Policy
 from character_rl.scenario import load as load_scenario
+from character_rl.scenario.roundabout import RoundaboutScenario
 from character_rl.trajectories.drive import Recording, drive
 
 Job = tuple[dict[str, float], np.ndarray, int]
@@ -112,6 +114,7 @@ def run_jobs(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[Job
     todo = [(key, job) for key, job in zip(keys, jobs, strict=True) if key not in done]
     if todo:
         core = make_traffic(env)
+        edges = RoundaboutEdges.of(core.scenario) if isinstance(core.scenario, RoundaboutScenario) else None
         summaries: dict[tuple[tuple[float, ...], int], dict[str, float]] = {}
         try:
             for key, (labels, c, seed) in tqdm(todo, desc="behaviour sweep", unit="run", disable=not progress,
@@ -122,6 +125,8 @@ def run_jobs(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[Job
                     rec = drive(env, act, chars, np.full(env.n_agents, env.v_target_mps), seed, config.steps,
                                 core=core)
                     summaries[episode] = summarise_run(rec, core.sensing_range_m, config.warmup_steps)
+                    if edges is not None:  # and the roundabout's own two
+                        summaries[episode] |= trip_metrics(rec, edges, core.sensing_range_m, config.warmup_steps)
                 row = {**labels, "seed": seed, **summaries[episode]}
                 done[key] = row
                 if log is not None:
@@ -200,7 +205,7 @@ def run_behaviour(policy: Policy, env: EnvConfig, config: BehaviourConfig, along
         write_csv(runs, files["runs"])
         plot(runs, files["figure"], env.v_target_mps, direction=along)
         log.remove()
-        return BehaviourResult(runs, runs.groupby("value")[list(METRICS)].agg(["mean", "std"]).round(3).to_string(),
+        return BehaviourResult(runs, runs.groupby("value")[_shown(runs)].agg(["mean", "std"]).round(3).to_string(),
                                files)
     files = {"runs": folder / "behaviour_runs.csv", "trends": folder / "behaviour_trends.csv",
              "figure": folder / "behaviour.png"}
@@ -211,11 +216,16 @@ def run_behaviour(policy: Policy, env: EnvConfig, config: BehaviourConfig, along
     log.remove()
     where = f"the other two weights at {config.others:g}" + (", as in Figure 7" if config.others == 0 else "")
     text = "\n".join([
-        runs.groupby(["component", "value"])[list(METRICS)].mean().round(3).to_string(),
+        runs.groupby(["component", "value"])[_shown(runs)].mean().round(3).to_string(),
         table.to_string(index=False),
         f"{int(table['holds'].sum())} of 3 trends hold (Spearman |rho| >= {RHO_NEEDED:g}, the paper's sign; {where})",
     ])
     return BehaviourResult(runs, text, files)
+
+
+def _shown(runs: pd.DataFrame) -> list[str]:
+    """The metrics the printed tables show: Figure 7's three, and on a roundabout :data:`TRIP_METRICS`."""
+    return [*METRICS, *(m for m in TRIP_METRICS if m in runs.columns)]
 
 
 def _rank_correlations(x: Sequence[float], ys: np.ndarray) -> np.ndarray:
