@@ -287,7 +287,8 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     i = sub.add_parser("infer", help="estimate every vehicle's character from its trajectory; write a CSV")
     _add_policy_options(i, scenario=False)
     i.add_argument("--trajectories", required=True, help="trajectory file (.parquet/.csv) or SUMO FCD output (.xml)")
-    i.add_argument("--net", default=None, help="the ring's .net.xml (FCD input only)")
+    i.add_argument("--net", default=None, help="the .net.xml of the FCD's run (FCD input only): a ring's, or a "
+                                               "roundabout's in its scenario folder")
     i.add_argument("--target-velocity", type=float, default=None,
                    help="v* assumed for every FCD vehicle, m/s (FCD input only; default: the policy's training v*, "
                         "3.5 for the shipped policy)")

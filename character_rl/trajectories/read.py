@@ -29,7 +29,8 @@ def read_any_trajectories(path: str | Path, net: str | Path | None = None, v_tar
         raise ValueError(f"trajectories: file not found: {path}")
     if path.suffix.lower() == ".xml" or path.name.lower().endswith(".xml.gz"):
         if net is None:
-            raise ValueError("net: FCD input needs --net, the ring's .net.xml")
+            raise ValueError("net: FCD input needs --net, the .net.xml of the run (a ring's, or a roundabout's in its "
+                             "scenario folder)")
         env = EnvConfig() if policy is None else replace(policy_env_config(policy),
                                                          character_space=policy.character_space)
         return read_fcd(path, net, env, v_target_mps=v_target_mps)
