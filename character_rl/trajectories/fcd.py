@@ -18,6 +18,7 @@ import warnings
 import xml.etree.ElementTree as ET
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -76,6 +77,11 @@ def _check_step(step: list[tuple[str, str, float, float]], lanes: np.ndarray, ti
         i = int(np.argmax(off_ring))
         raise ValueError(f"fcd: {path}: vehicle {step[i][0]!r} at time {time:g}: lane {step[i][1]!r}: the index "
                          f"must be in 0..{geometry.n_lanes - 1} (the ring has {geometry.n_lanes} lanes)")
+    _check_speeds(step, time, path, v_max_mps)
+
+
+def _check_speeds(step: list[tuple[str, str, float, float]], time: float, path: Path, v_max_mps: float) -> None:
+    """Every vehicle of one time step at a speed in [0, v_max] (m/s)."""
     speeds = np.array([v[3] for v in step])
     if (out_of_range := (speeds < 0.0) | (speeds > v_max_mps + 1e-6)).any():
         i = int(np.argmax(out_of_range))
@@ -159,11 +165,17 @@ def read_fcd(path: str | Path, net: str | Path, env: EnvConfig | None = None, v_
         neighbours[t, rows] = np.where(who >= 0, rows[who], -1)
     # the env's facts, with the file's own measured step
     meta = replace(trajectory_meta(env, sensing_range_m, geometry.n_lanes, str(net)), dt_s=dt, source="fcd")
+    return _table(_recording(ids, v_target_mps, obs, neighbours, dt), meta, times, path)
+
+
+def _recording(ids: list[str], v_target_mps: float, obs: np.ndarray, neighbours: np.ndarray, dt_s: float,
+               **world: Any) -> Recording:
+    """The recording of an FCD file's vehicles, all SUMO-driven (no character, no commands), each given v*
+    ``v_target_mps``; ``world``: the further :class:`Recording` fields a network's reader knows."""
     n = len(ids)
-    rec = Recording(vehicle_ids=ids, is_agent=np.zeros(n, dtype=bool), characters=np.full((n, 3), np.nan),
-                    v_target_mps=np.full(n, v_target_mps), obs_phys=obs, proto=np.full((len(times) - 1, n, 2), np.nan),
-                    dt_s=dt, neighbours=neighbours)
-    return _table(rec, meta, times, path)
+    return Recording(vehicle_ids=ids, is_agent=np.zeros(n, dtype=bool), characters=np.full((n, 3), np.nan),
+                     v_target_mps=np.full(n, v_target_mps), obs_phys=obs,
+                     proto=np.full((obs.shape[0] - 1, n, 2), np.nan), dt_s=dt_s, neighbours=neighbours, **world)
 
 
 def _table(rec: Recording, meta: TrajectoryMeta, times: np.ndarray, path: Path) -> tuple[pd.DataFrame, TrajectoryMeta]:
@@ -211,11 +223,9 @@ def _read_network_fcd(path: Path, scenario: Scenario, env: EnvConfig, v_target_m
     meta = replace(trajectory_meta(env, sensing_range_m, scenario.n_lanes, str(scenario.path)), dt_s=dt,
                    source="fcd")
     lane_ids = ["", *graph.lane_ids]
-    rec = Recording(vehicle_ids=ids, is_agent=np.zeros(n_v, dtype=bool), characters=np.full((n_v, 3), np.nan),
-                    v_target_mps=np.full(n_v, v_target_mps), obs_phys=obs, proto=np.full((n_t - 1, n_v, 2), np.nan),
-                    dt_s=dt, neighbours=neighbours, lane_ids=lane_ids, lane_code=lane_code,
-                    lane_position_m=lane_position, walls=walls,
-                    lane_change=lane_changes(lane_code, lane_ids, functools.partial(_lane_change, graph)))
+    rec = _recording(ids, v_target_mps, obs, neighbours, dt, lane_ids=lane_ids, lane_code=lane_code,
+                     lane_position_m=lane_position, walls=walls,
+                     lane_change=lane_changes(lane_code, lane_ids, functools.partial(_lane_change, graph)))
     return _table(rec, meta, times, path)
 
 
@@ -240,11 +250,7 @@ def _graph_lanes(steps: list[list[tuple[str, str, float, float]]], graph: LaneGr
             raise ValueError(f"fcd: {path}: vehicles on lane(s) {unknown[:3]} that are not part of {net}: is the FCD "
                              "of a run on another net?")
         out.append(graph.lanes([lane for _, lane, _, _ in step]))
-        speeds = np.array([v[3] for v in step])
-        if (bad := (speeds < 0.0) | (speeds > v_max_mps + 1e-6)).any():
-            i = int(np.argmax(bad))
-            raise ValueError(f"fcd: {path}: vehicle {step[i][0]!r} at time {times[t]:g}: speed {speeds[i]:g} m/s must "
-                             f"be in [0, v_max = {v_max_mps:g}]")
+        _check_speeds(step, float(times[t]), path, v_max_mps)
     return out
 
 
