@@ -7,12 +7,14 @@ import shlex
 import sys
 import warnings
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn, TextIO
 
 if TYPE_CHECKING:
     from character_rl.analysis.accuracy import AccuracyResult
     from character_rl.analysis.behaviour import BehaviourResult
+    from character_rl.analysis.figure7 import Figure7Result
     from character_rl.inference.estimator import EstimatorConfig
     from character_rl.inference.smoothing import SmootherConfig
 
@@ -127,6 +129,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 def _behaviour(args: argparse.Namespace) -> int:
     from character_rl.analysis.behaviour import BehaviourConfig, run_behaviour
+    from character_rl.analysis.figure7 import FIGURE7_CONFIG, run_figure7, shipped_axis_policies
+    from character_rl.rl.policy import Policy
     from character_rl.rl.policy_env import load_policy, policy_env_config
 
     given = _given(args, "steps", "others")
@@ -135,10 +139,17 @@ def _behaviour(args: argparse.Namespace) -> int:
     if args.seeds is not None:
         given["seeds"] = tuple(range(args.seeds))
     try:
-        config = BehaviourConfig(**given)
+        config = replace(FIGURE7_CONFIG, **given) if args.figure7 else BehaviourConfig(**given)
     except ValueError as exc:  # it names its field, and each of the fields set here is the flag of that name
         raise ValueError(f"--{exc}") from None
     policy = load_policy(args.policy)
+    if args.figure7:
+        if args.along is not None or args.scenario is not None or args.others is not None:
+            raise ValueError("--figure7: sweeps each policy on its own axis and training scenario (the other two "
+                             "weights 0); leave out --along, --scenario and --others")
+        axis = shipped_axis_policies() if args.policies is None else [Policy.load(p) for p in args.policies]
+        _print_result(run_figure7(axis, policy, args.out, config))
+        return 0
     env = policy_env_config(policy, scenario=args.scenario)
     _print_result(run_behaviour(policy, env, config, args.along, args.out))
     return 0
@@ -152,7 +163,7 @@ def _given(args: argparse.Namespace, *names: str, **renamed: str) -> dict[str, A
     return {field: getattr(args, option) for field, option in fields.items() if getattr(args, option) is not None}
 
 
-def _print_result(result: BehaviourResult | AccuracyResult) -> None:
+def _print_result(result: BehaviourResult | AccuracyResult | Figure7Result) -> None:
     """A job's text, then the files it wrote."""
     print(result.text)
     print("wrote " + ", ".join(str(p) for p in result.files.values()))
@@ -266,6 +277,11 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--others", type=float, default=None,
                    help="the other two weights while one is swept (default 0, Figure 7's: an edge of C; a positive "
                         "value probes the learnt trade-off inside C)")
+    b.add_argument("--figure7", action="store_true",
+                   help="Figure 7 as a reward ablation: the three axis policies (shipped, or --policies), each on its "
+                        "own axis, beside --policy's axis sweep; 10 seeds unless --seeds")
+    b.add_argument("--policies", nargs=3, default=None, metavar=("C1", "C2", "C3"),
+                   help="with --figure7: the policies trained on the axes C_1, C_2, C_3 (default: the shipped ones)")
     b.add_argument("--out", required=True, help="output folder")
     b.set_defaults(func=_behaviour)
 

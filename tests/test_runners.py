@@ -35,7 +35,7 @@ def _one_error(script: ModuleType, argv: list[str], capsys: pytest.CaptureFixtur
 
 
 def test_every_runner_is_covered_here() -> None:
-    assert [p.name for p in RUNNERS] == ["ablation.py", "learner_hash.py", "neighbour_agreement.py",
+    assert [p.name for p in RUNNERS] == ["ablation.py", "figure7.py", "learner_hash.py", "neighbour_agreement.py",
                                          "roundabout_check.py", "safety_counts.py", "shipped_provenance.py",
                                          "state_offsets.py"]
 
@@ -48,7 +48,8 @@ def test_a_runner_run_as_a_script_prints_one_error_line_and_no_traceback(tmp_pat
            "safety_counts.py": ["--steps", "0"], "roundabout_check.py": ["--laps", "9"],
            "neighbour_agreement.py": ["--scenario", str(tmp_path / "nope")],
            "shipped_provenance.py": ["--policy", str(tmp_path / "nope.pt")],
-           "state_offsets.py": [str(tmp_path / "nope.parquet")]}
+           "state_offsets.py": [str(tmp_path / "nope.parquet")],
+           "figure7.py": ["--out", str(tmp_path / "f7"), "--policies", *(str(tmp_path / "nope.pt") for _ in range(3))]}
     done = subprocess.run([sys.executable, str(script), *bad[script.name]], capture_output=True, text=True,
                           cwd=tmp_path, timeout=60)
     assert done.returncode == 2 and done.stdout == ""

@@ -145,13 +145,14 @@ def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[floa
     best behaviour changes only as much as the weight of r_fail relative to the rest does (SPEC §8).
     """
     space = env.character_space
-    c_range = f"C = [{list(space.low)}, {list(space.high)}]"
+    c_range = space.describe()
     if direction is None:
         def character(k: int, v: float) -> np.ndarray:
             return np.where(np.arange(1, 4) == k, v, config.others)
 
         def inside(v: float) -> bool:
-            return bool(space.contains(np.array([character(k, v) for k in (1, 2, 3)])).all())
+            ks = (1, 2, 3) if space.axis is None else (space.axis,)
+            return bool(space.contains(np.array([character(k, v) for k in ks])).all())
 
         if not inside(config.others):
             raise ValueError(f"others: the other two components' value must lie inside {c_range}, got "
@@ -159,8 +160,9 @@ def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[floa
         if bad := [v for v in config.values if not inside(v)]:
             raise ValueError(f"values: c_k = value (the other two at {config.others:g}) must lie inside {c_range} "
                              f"for k = 1, 2, 3; these do not: {bad}")
+        components = (1, 2, 3) if space.axis is None else (space.axis,)  # a policy on an axis knows only it
         return [({"component": k, "value": v}, character(k, v), s)
-                for k in (1, 2, 3) for v in config.values for s in config.seeds]
+                for k in components for v in config.values for s in config.seeds]
     if config.others != 0.0:
         raise ValueError(f"others: a sweep along a direction sets every component; got others = {config.others}")
     d = np.asarray(direction, dtype=np.float64)
@@ -218,7 +220,8 @@ def run_behaviour(policy: Policy, env: EnvConfig, config: BehaviourConfig, along
     text = "\n".join([
         runs.groupby(["component", "value"])[_shown(runs)].mean().round(3).to_string(),
         table.to_string(index=False),
-        f"{int(table['holds'].sum())} of 3 trends hold (Spearman |rho| >= {RHO_NEEDED:g}, the paper's sign; {where})",
+        f"{int(table['holds'].sum())} of {len(table)} {'trends hold' if len(table) > 1 else 'trend holds'} "
+        f"(Spearman |rho| >= {RHO_NEEDED:g}, the paper's sign; {where})",
     ])
     return BehaviourResult(runs, text, files)
 
@@ -266,11 +269,15 @@ def trends(runs: pd.DataFrame, draws: int = 2000, seed: int = 0) -> pd.DataFrame
     in what share of ``draws`` resamplings of the seeds (:func:`resampled_rhos`) it would hold: how far the
     verdict rests on the seeds drawn (near 50 % when rho sits near the threshold either side). That share is
     over the resamplings with a result at every value (``resamples_defined``, their share of all ``draws``; 1
-    unless some runs gave none, e.g. no follower), NaN when none has."""
+    unless some runs gave none, e.g. no follower), NaN when none has. ``bands_apart``: the end points' bands of
+    two standard deviations over seeds (at the smallest and largest c_k) do not overlap. Only the components the
+    runs sweep get a row (a policy trained on an axis sweeps that one)."""
     rng = np.random.default_rng(seed)
     out = []
     for k, (metric, sign) in TRENDS.items():
         sweep_k = runs[runs.component == k]
+        if sweep_k.empty:
+            continue
         means = sweep_k.groupby("value")[metric].mean()
         rho = spearman(means.index.to_list(), means.to_list())
         table = sweep_k.pivot_table(index="value", columns="seed", values=metric, aggfunc="mean", dropna=False)
@@ -281,17 +288,26 @@ def trends(runs: pd.DataFrame, draws: int = 2000, seed: int = 0) -> pd.DataFrame
                     "holds": bool(np.isfinite(rho) and sign * rho >= RHO_NEEDED - 1e-9),
                     "holds_in_resamples": float((sign * defined >= RHO_NEEDED - 1e-9).mean()) if len(defined)
                     else float("nan"),
-                    "resamples_defined": len(defined) / draws})
+                    "resamples_defined": len(defined) / draws,
+                    "bands_apart": _bands_apart(sweep_k.groupby("value")[metric])})
     return pd.DataFrame(out)
 
 
-def _panel(ax: Any, runs: pd.DataFrame, metric: str, label: str, xlabel: str) -> None:
+def _bands_apart(by_value: Any) -> bool:
+    """Whether the mean +- 2 std bands over seeds at the first and the last value are disjoint."""
+    mean, std = by_value.mean(), by_value.std().fillna(0.0)
+    low, high = mean.iloc[[0, -1]] - 2 * std.iloc[[0, -1]], mean.iloc[[0, -1]] + 2 * std.iloc[[0, -1]]
+    return bool(low.iloc[1] > high.iloc[0] or low.iloc[0] > high.iloc[1])
+
+
+def panel(ax: Any, runs: pd.DataFrame, metric: str, label: str, xlabel: str, color: str = "tab:blue",
+          name: str | None = None) -> None:
     """Mean of ``metric`` over seeds against ``value``, with a band of two standard deviations (cut at 0: every
-    metric is >= 0)."""
+    metric is >= 0); ``name`` labels the line in a legend."""
     g = runs.groupby("value")[metric]
     mean, std = g.mean(), g.std().fillna(0.0)
-    ax.plot(mean.index, mean.values, "o-", color="tab:blue")
-    ax.fill_between(mean.index, (mean - 2 * std).clip(lower=0.0), mean + 2 * std, color="tab:blue", alpha=0.2)
+    ax.plot(mean.index, mean.values, "o-", color=color, label=name)
+    ax.fill_between(mean.index, (mean - 2 * std).clip(lower=0.0), mean + 2 * std, color=color, alpha=0.2)
     ax.set_xlabel(xlabel)
     ax.set_ylabel(label)
     ax.grid(alpha=0.3)
@@ -308,9 +324,9 @@ def plot(runs: pd.DataFrame, path: Path, v_target_mps: float, direction: Sequenc
     for k, (ax, (metric, label)) in enumerate(zip(axes, LABELS.items(), strict=True), start=1):
         if direction is None:
             names = [f"c{j}" for j in (1, 2, 3) if j != k]
-            _panel(ax, runs[runs.component == k], metric, label, f"c{k} ({names[0]} = {names[1]} = {others:g})")
+            panel(ax, runs[runs.component == k], metric, label, f"c{k} ({names[0]} = {names[1]} = {others:g})")
         else:
-            _panel(ax, runs, metric, label, f"alpha (c = alpha * ({', '.join(f'{d:g}' for d in direction)}))")
+            panel(ax, runs, metric, label, f"alpha (c = alpha * ({', '.join(f'{d:g}' for d in direction)}))")
         if k == 1:
             ax.axhline(v_target_mps, color="tab:orange", ls="--", label="v*")
             ax.legend()

@@ -164,8 +164,8 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         chars = space.sample(self._np_random, len(self.possible_agents))
         for agent, c in _parse_per_agent(options, "characters", self.possible_agents, 3).items():
             if not space.contains(c):
-                raise ValueError(f"options['characters'][{agent!r}]: {c.tolist()} is outside C = "
-                                 f"[{list(space.low)}, {list(space.high)}]")
+                raise ValueError(f"options['characters'][{agent!r}]: {c.tolist()} is outside "
+                                 f"{space.describe()}")
             chars[self.possible_agents.index(agent)] = c
         v_target = np.full(len(self.possible_agents), self.config.v_target_mps)
         for agent, v in _parse_per_agent(options, "target_velocity", self.possible_agents, 1).items():

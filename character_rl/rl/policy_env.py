@@ -23,7 +23,8 @@ def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agen
                       steps: int | None = None) -> EnvConfig:
     """The env the policy was trained in (its traffic mix), optionally on another scenario or agent count.
 
-    Training-only devices are switched off: sensor noise (the agents perceive the true states; add noise to
+    Its characters come from the policy's own C (an axis policy's runs stay on its axis). Training-only devices are
+    switched off: sensor noise (the agents perceive the true states; add noise to
     recordings with ``--noise`` instead). On a roundabout the scenario's SUMO flows are the traffic, so the
     ring's background groups are left out.
     Another ``scenario`` must fit the policy's traffic (its ``check``; the count of learning agents is checked
@@ -31,7 +32,7 @@ def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agen
     """
     raw = policy.metadata.get("config", {}).get("env")
     env = from_dict(EnvConfig, raw, "policy.env") if raw else EnvConfig()
-    changes: dict[str, Any] = {"observation_noise_std": 0.0}
+    changes: dict[str, Any] = {"observation_noise_std": 0.0, "character_space": policy.character_space}
     if scenario is not None:
         changes["scenario"] = str(scenario)
         if kind_of(scenario) == "roundabout":

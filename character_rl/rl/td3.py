@@ -14,6 +14,7 @@ import copy
 import dataclasses
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -181,6 +182,8 @@ class TD3:
         low, high = character_space.low_array[None], character_space.high_array[None]
         self._c_mid = torch.tensor((low + high) / 2, dtype=torch.float32)  # [1, 3]
         self._c_half = torch.tensor((high - low) / 2, dtype=torch.float32)
+        fixed = list(character_space.fixed_components)  # held at 0 on an axis: relabelling keeps them there
+        self._c_fixed = fixed, torch.tensor(character_space.scale(np.zeros(3))[fixed], dtype=torch.float32)
         self._passes: dict[int, _Passes] = {}
         self.n_updates = 0
 
@@ -199,13 +202,16 @@ class TD3:
         """A copy of ``batch`` whose first round(relabel_fraction * B) rows have fresh characters c'.
 
         c' is drawn like :meth:`CharacterSpace.sample` draws (uniform in C is uniform in [-1, 1] after
-        scaling) and replaces the scaled character in both x and x'; the reward follows, since it is always
-        recomputed from the terms. Rows are in random order already.
+        scaling; on an axis the other two weights stay at 0) and replaces the scaled character in both x and x';
+        the reward follows, since it is always recomputed from the terms. Rows are in random order already.
         """
         n = round(self.config.relabel_fraction * len(batch))
         if n == 0:
             return batch
         c_scaled = torch.rand(n, 3, generator=self._update_generator).mul_(2.0).sub_(1.0)
+        fixed, value = self._c_fixed
+        if fixed:
+            c_scaled[:, fixed] = value
         obs, next_obs = batch.obs.clone(), batch.next_obs.clone()
         obs[:n, _CHARACTER_SLICE] = c_scaled
         next_obs[:n, _CHARACTER_SLICE] = c_scaled
@@ -349,14 +355,18 @@ def check_same_config(state: dict[str, object], config: TD3Config) -> None:
                          "use the checkpoint's values")
 
 
-def character_space_state(space: CharacterSpace) -> dict[str, list[float]]:
-    """The bounds of C as plain data, ``{"low": [...], "high": [...]}`` (for checkpoints and policy files)."""
-    return {"low": [float(v) for v in space.low], "high": [float(v) for v in space.high]}
+def character_space_state(space: CharacterSpace) -> dict[str, Any]:
+    """The bounds of C as plain data, ``{"low": [...], "high": [...]}`` and ``"axis"`` when it has one (for
+    checkpoints and policy files)."""
+    state: dict[str, Any] = {"low": [float(v) for v in space.low], "high": [float(v) for v in space.high]}
+    if space.axis is not None:
+        state["axis"] = space.axis
+    return state
 
 
-def character_space_from_state(state: dict[str, list[float]]) -> CharacterSpace:
+def character_space_from_state(state: dict[str, Any]) -> CharacterSpace:
     """Inverse of :func:`character_space_state`."""
-    return CharacterSpace(low=tuple(state["low"]), high=tuple(state["high"]))  # type: ignore[arg-type]
+    return CharacterSpace(low=tuple(state["low"]), high=tuple(state["high"]), axis=state.get("axis"))
 
 
 def _weighted_sum(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:

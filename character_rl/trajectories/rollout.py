@@ -62,7 +62,7 @@ def read_characters_file(path: str | Path, env: EnvConfig) -> tuple[list[str], n
     v = df["v_target"].to_numpy(dtype=np.float64)
     space = env.character_space
     if (bad := ~(np.isfinite(chars).all(axis=1) & space.contains(chars))).any():
-        raise ValueError(f"characters: c1..c3 must lie in C = [{list(space.low)}, {list(space.high)}]; vehicle "
+        raise ValueError(f"characters: c1..c3 must lie in {space.describe()}; vehicle "
                          f"{ids.iloc[int(np.argmax(bad))]!r} has {chars[bad][0].tolist()}")
     check_target_velocities(v, env.v_max_mps, "characters", ids.tolist())
     return df["vehicle_id"].tolist(), chars, v
