@@ -91,8 +91,7 @@ def _scenario_roundabout(args: argparse.Namespace) -> int:
 def _demo(args: argparse.Namespace) -> int:
     from character_rl.demo import run_demo
 
-    run_demo(out=Path(args.out), scenario=Path(args.scenario) if args.scenario else None,
-             **_given(args, "seed", "steps"))
+    run_demo(out=Path(args.out), scenario=args.scenario, **_given(args, "seed", "steps"))
     return 0
 
 
@@ -142,7 +141,7 @@ def _behaviour(args: argparse.Namespace) -> int:
         config = replace(FIGURE7_CONFIG, **given) if args.figure7 else BehaviourConfig(**given)
     except ValueError as exc:  # it names its field, and each of the fields set here is the flag of that name
         raise ValueError(f"--{exc}") from None
-    policy = load_policy(args.policy)
+    policy = load_policy(args.policy, args.scenario)
     if args.figure7:
         if args.along is not None or args.scenario is not None or args.others is not None:
             raise ValueError("--figure7: sweeps each policy on its own axis and training scenario (the other two "
@@ -175,7 +174,8 @@ def _rollout(args: argparse.Namespace) -> int:
 
     spec = RolloutSpec(**_given(args, "episodes", "steps", "seed", noise_std="noise"),
                        characters_file=None if args.characters == "random" else args.characters)
-    path = run_rollout(load_policy(args.policy), spec, args.out, scenario=args.scenario, agents=args.agents)
+    path = run_rollout(load_policy(args.policy, args.scenario), spec, args.out, scenario=args.scenario,
+                       agents=args.agents)
     print(f"trajectories written to {path}")
     return 0
 
@@ -190,12 +190,14 @@ def _estimator_config(args: argparse.Namespace) -> EstimatorConfig:
 
 def _infer(args: argparse.Namespace) -> int:
     from character_rl.inference.infer import InferConfig, run_infer
-    from character_rl.rl.policy_env import load_policy
+    from character_rl.rl.policy import Policy
+    from character_rl.trajectories.read import world_of
 
     config = InferConfig(trajectories=args.trajectories, out=args.out, net=args.net,
                          target_velocity=args.target_velocity, estimator=_estimator_config(args),
                          smoother=_smoother_config(args), auto_cap_margin=args.cap_margin_std is None)
-    result = run_infer(load_policy(args.policy), config)
+    policy = Policy.load(args.policy) if args.policy else Policy.default(world_of(args.trajectories, args.net))
+    result = run_infer(policy, config)
     print(f"characters of {len(result.table)} vehicle(s) written to {result.path}")
     return 0
 
@@ -215,7 +217,7 @@ def _accuracy(args: argparse.Namespace) -> int:
     from character_rl.analysis.accuracy import AccuracyConfig, run_accuracy
     from character_rl.rl.policy_env import load_policy, policy_env_config
 
-    policy = load_policy(args.policy)
+    policy = load_policy(args.policy, args.scenario)
     env = policy_env_config(policy, scenario=args.scenario)
     given = _given(args, "episodes", "noise_episodes", "steps", "seed")
     if args.noise is not None:
@@ -257,9 +259,11 @@ def _add_estimator_options(p: argparse.ArgumentParser) -> None:
 
 def _add_policy_options(p: argparse.ArgumentParser, scenario: bool) -> None:
     """``--policy`` (and, for commands that drive, ``--scenario``), defaulting to the shipped ones."""
-    p.add_argument("--policy", default=None, help="policy file (default: the shipped policy)")
+    p.add_argument("--policy", default=None, help="policy file (default: the shipped policy of the scenario's world, "
+                                                  "the ring's or the roundabout's)")
     if scenario:
-        p.add_argument("--scenario", default=None, help="scenario folder (default: the policy's)")
+        p.add_argument("--scenario", default=None, help="scenario folder, or 'ring' / 'roundabout' for the shipped "
+                                                         "ones (default: the policy's)")
 
 
 def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
@@ -404,8 +408,10 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
 
 
 def _add_demo(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="run the pipeline on the shipped default scenario")
-    p.add_argument("--scenario", default=None, help="scenario folder (default: the shipped ring)")
+    p = sub.add_parser("demo", help="run the pipeline on a shipped default scenario")
+    p.add_argument("--scenario", default=None,
+                   help="'ring' (default) or 'roundabout', the shipped ones with their policies, or a scenario folder "
+                        "(driven by its world's shipped policy)")
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     p.add_argument("--seed", type=seed_arg, default=None, help="seed of placement and characters (default 0)")
     p.add_argument("--steps", type=count_arg, default=None, help="steps of 0.1 s (default 3000)")

@@ -10,7 +10,11 @@ PACKAGE_DIR = Path(__file__).resolve().parent
 REPO_DIR = PACKAGE_DIR.parent
 DEFAULT_SCENARIO_NAME = "ring_3lane_300m"
 DEFAULT_SCENARIO = REPO_DIR / "sumo_nets" / DEFAULT_SCENARIO_NAME
+DEFAULT_ROUNDABOUT_NAME = "roundabout_2lane_4arm"
+DEFAULT_ROUNDABOUT = REPO_DIR / "sumo_nets" / DEFAULT_ROUNDABOUT_NAME
 DEFAULT_POLICY = PACKAGE_DIR / "assets" / "policy.pt"
+DEFAULT_POLICIES = {"ring": DEFAULT_POLICY, "roundabout": PACKAGE_DIR / "assets" / "roundabout" / "policy.pt"}
+"""The shipped policy of each world: the ring's (``Policy.default()``) and the roundabout's."""
 
 
 def user_cache() -> Path:

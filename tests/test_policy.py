@@ -198,9 +198,14 @@ def test_metadata_must_be_plain_data() -> None:
 
 
 def test_default_without_a_shipped_policy_says_how_to_train_one(tmp_path, monkeypatch) -> None:
-    monkeypatch.setattr(policy_module, "DEFAULT_POLICY", tmp_path / "policy.pt")
+    monkeypatch.setattr(policy_module, "DEFAULT_POLICIES", {"ring": tmp_path / "policy.pt",
+                                                            "roundabout": tmp_path / "roundabout" / "policy.pt"})
     with pytest.raises(FileNotFoundError, match="character-rl train --preset quick --out runs/quick"):
         Policy.default()
+    with pytest.raises(FileNotFoundError, match=r"--config runners/configs/roundabout\.toml --out runs/roundabout"):
+        Policy.default("roundabout")
+    with pytest.raises(ValueError, match="world: the shipped policies are ring, roundabout's; got 'highway'"):
+        Policy.default("highway")
 
 
 def test_the_shipped_default_loads_through_the_public_import() -> None:

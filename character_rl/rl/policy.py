@@ -28,7 +28,7 @@ import torch
 from character_rl import __version__
 from character_rl.atomic import atomic_output
 from character_rl.env.layout import CharacterSpace
-from character_rl.paths import DEFAULT_POLICY
+from character_rl.paths import DEFAULT_POLICIES
 from character_rl.rl.networks import Actor, StackedMLP, as_policy_input
 from character_rl.rl.td3 import character_space_from_state, character_space_state
 
@@ -37,7 +37,10 @@ if TYPE_CHECKING:
 
 FORMAT_NAME = "character-rl-policy"
 FORMAT_VERSION = 1
-TRAIN_HINT = "character-rl train --preset quick --out runs/quick"
+TRAIN_HINTS = {"ring": "character-rl train --preset quick --out runs/quick",
+               "roundabout": "character-rl train --preset quick --config runners/configs/roundabout.toml --out "
+                             "runs/roundabout"}
+"""How to train each world's shipped policy again (from the checkout's root)."""
 RUN_POLICY = "policy.pt"  # the policy file in a training run's folder
 RUN_CHECKPOINT = "checkpoint.pt"  # and its checkpoint, until the run ends
 ActFn = Callable[[np.ndarray], np.ndarray]  # a policy's act: inputs [n, 18] -> proto-actions [n, 2]
@@ -147,14 +150,17 @@ class Policy:
         return cls(actor, td3.character_space, {**provenance, **extra})
 
     @classmethod
-    def default(cls) -> Policy:
-        """The pretrained policy shipped with the package (``character_rl/assets/policy.pt``)."""
-        if not DEFAULT_POLICY.is_file():
+    def default(cls, world: str = "ring") -> Policy:
+        """The pretrained policy shipped with the package for ``world``: the ring's (``character_rl/assets/
+        policy.pt``) or the roundabout's (``character_rl/assets/roundabout/policy.pt``)."""
+        if (path := DEFAULT_POLICIES.get(world)) is None:
+            raise ValueError(f"world: the shipped policies are {', '.join(DEFAULT_POLICIES)}'s; got {world!r}")
+        if not path.is_file():
             raise FileNotFoundError(
-                f"no pretrained policy is shipped at {DEFAULT_POLICY}; train one with `{TRAIN_HINT}` "
+                f"no pretrained policy is shipped at {path}; train one with `{TRAIN_HINTS[world]}` "
                 "and load the policy file it writes with Policy.load(path)"
             )
-        return cls.load(DEFAULT_POLICY)
+        return cls.load(path)
 
 
 def _read_policy_file(path: Path) -> dict[str, Any]:

@@ -14,9 +14,11 @@ from character_rl.scenario import kind_of
 from character_rl.scenario import load as load_scenario
 
 
-def load_policy(path: str | Path | None) -> Policy:
-    """The policy at ``path``, or the shipped default."""
-    return Policy.default() if path is None else Policy.load(path)
+def load_policy(path: str | Path | None, scenario: str | Path | None = None) -> Policy:
+    """The policy at ``path``, or the shipped default of the world of ``scenario`` (None: the ring's)."""
+    if path is not None:
+        return Policy.load(path)
+    return Policy.default(kind_of(scenario) if scenario is not None else "ring")
 
 
 def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agents: int | None = None,

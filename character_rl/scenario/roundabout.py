@@ -92,6 +92,10 @@ def _whole_in(value: float, low: int, high: int) -> bool:
     return math.isfinite(value) and int(value) == value and low <= value <= high
 
 
+DEFAULT_ROUNDABOUT_SPEC = RoundaboutSpec()
+"""The shipped default roundabout (``sumo_nets/roundabout_2lane_4arm``, the scenario name "roundabout")."""
+
+
 def _angle(spec: RoundaboutSpec, i: int) -> float:
     return 2 * math.pi * i / spec.n_ring_nodes
 

@@ -11,8 +11,28 @@ import pandas as pd
 from character_rl.env.core import EnvConfig
 from character_rl.rl.policy import Policy
 from character_rl.rl.policy_env import policy_env_config
+from character_rl.scenario import kind_of
 from character_rl.trajectories.fcd import read_fcd
 from character_rl.trajectories.schema import SUFFIXES, TrajectoryMeta, check_step_length, read_trajectories
+
+
+def world_of(path: str | Path, net: str | Path | None = None) -> str:
+    """The world ("ring" or "roundabout") trajectories come from, without reading them: SUMO FCD output is the
+    world of its ``net``'s scenario folder (a ring's net may stand alone); a table is a roundabout's when it has
+    trips (the ``trip`` column). Names the shipped policy that explains them by default."""
+    path = Path(path)
+    if net is not None:
+        folder = Path(net).parent
+        return kind_of(folder) if (folder / "scenario.json").exists() else "ring"
+    if not path.is_file() or path.suffix.lower() not in SUFFIXES:
+        return "ring"  # read_any_trajectories names what is wrong with it
+    if path.suffix.lower() == ".parquet":
+        import pyarrow.parquet as pq
+
+        columns = pq.read_schema(path).names
+    else:
+        columns = list(pd.read_csv(path, nrows=0).columns)
+    return "roundabout" if "trip" in columns else "ring"
 
 
 def read_any_trajectories(path: str | Path, net: str | Path | None = None, v_target_mps: float | None = None,
