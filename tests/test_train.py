@@ -713,3 +713,20 @@ def test_ctrl_c_and_resume_with_two_worker_processes_end_with_the_uninterrupted_
     rows = csv.DictReader((run / "metrics.csv").open())
     episodes = [(int(float(r["env_step"])), int(float(r["episode"]))) for r in rows]
     assert episodes == [(80, 0), (80, 0), (160, 1), (160, 1)]  # each worker's episodes 0 and 1, none replayed
+
+
+def test_episodes_on_a_roundabout_count_the_trips_that_reached_their_exit(roundabout: Path) -> None:
+    """metrics.csv's ``trips_completed``: trips ended at their exit (a trip that ends otherwise is a crash); the ring
+    has none."""
+    runner = EpisodeRunner(EnvConfig(scenario=str(roundabout), n_agents=4, episode_steps=900, background=()), seed=0)
+    try:
+        tr = runner.run(lambda x: np.tile([1.0, 0.0], (len(x), 1)), 900)  # full throttle, lanes kept
+    finally:
+        runner.close()
+    (episode,) = tr.episodes
+    assert episode["crashes"] == 0 and episode["trips_completed"] >= 4  # every agent reached its exit at least once
+    ring = EpisodeRunner(EnvConfig(n_agents=3, episode_steps=5), seed=0)
+    try:
+        assert ring.run(lambda x: np.zeros((len(x), 2)), 5).episodes[0]["trips_completed"] == 0
+    finally:
+        ring.close()

@@ -103,7 +103,8 @@ class Transitions:
 
 class EpisodeStats:
     """Running sums over one episode; `summary` gives per-agent-step means, the return per agent (a sum over
-    the episode) and the crash count."""
+    the episode), the crash count and, on a roundabout, the trips that ended at their exit (``trips_completed``;
+    a trip that ends otherwise is a crash)."""
 
     # per agent-step: the reward, its terms, lane requests, refused requests, capped accelerations, speed (m/s)
     _MEANS = ("reward_mean", *(f"{t}_mean" for t in REWARD_TERM_NAMES), "lane_request_rate", "lane_refused_rate",
@@ -113,11 +114,14 @@ class EpisodeStats:
         self.n = 0
         self.sums = np.zeros(len(self._MEANS))
         self.crashes = 0
+        self.trips_completed = 0
 
     def add(self, reward: np.ndarray, terms: np.ndarray, requested: np.ndarray, refused: np.ndarray,
-            capped: np.ndarray, crashed: np.ndarray, speed_mps: np.ndarray) -> None:
+            capped: np.ndarray, crashed: np.ndarray, speed_mps: np.ndarray, trip_ended: np.ndarray | None) -> None:
         self.n += len(reward)
         self.crashes += int(crashed.sum())
+        if trip_ended is not None:
+            self.trips_completed += int((trip_ended & ~crashed).sum())
         self.sums += np.concatenate([[reward.sum()], terms.sum(axis=0),
                                      [(requested != 0).sum(), (refused & (requested != 0)).sum(), capped.sum(),
                                       speed_mps.sum()]])
@@ -125,7 +129,8 @@ class EpisodeStats:
     def summary(self, episode: int, steps: int, n_agents: int) -> dict[str, float]:
         means = self.sums / max(self.n, 1)
         return {"episode": episode, "episode_steps": steps, "return_per_agent": float(self.sums[0] / max(n_agents, 1)),
-                **{k: float(v) for k, v in zip(self._MEANS, means, strict=True)}, "crashes": float(self.crashes)}
+                **{k: float(v) for k, v in zip(self._MEANS, means, strict=True)}, "crashes": float(self.crashes),
+                "trips_completed": float(self.trips_completed)}
 
 
 class EpisodeRunner:
@@ -179,7 +184,7 @@ class EpisodeRunner:
             parts.append((x, proto.astype(np.float32), r.terms.astype(np.float32), r.inputs,
                           r.crashed.astype(np.float32)))
             self._stats.add(r.reward, r.terms, r.lane_requested, r.lane_refused, r.accel_capped, r.crashed,
-                            r.obs_phys[:, 0])
+                            r.obs_phys[:, 0], None if r.world is None else r.world["trip_ended"])
             self._inputs = self.core.next_inputs(r)  # who drives next (module docstring)
             if self.core.step_count >= self.config.episode_steps or not self.core.alive.any():
                 finished.append(self._stats.summary(self.episode, self.core.step_count, self.config.n_agents))
