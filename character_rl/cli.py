@@ -82,7 +82,8 @@ def _scenario_roundabout(args: argparse.Namespace) -> int:
     from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 
     spec = RoundaboutSpec(lanes=args.lanes, radius_m=args.radius, arms=args.arms, arm_length_m=args.arm_length,
-                          arm_lanes=args.arm_lanes, demand_vph=args.demand, seed=args.seed)
+                          arm_lanes=args.arm_lanes, demand_vph=args.demand, flow_tau_s=args.flow_tau,
+                          flow_min_gap_m=args.flow_min_gap, seed=args.seed)
     out = build_roundabout(spec, args.out)
     print(f"roundabout scenario written to {out}")
     return 0
@@ -401,6 +402,10 @@ def _add_scenario(sub: argparse._SubParsersAction) -> None:
                     help="lanes of each arm's entry and exit road, 1..--lanes (default 1)")
     rb.add_argument("--demand", type=float, default=300.0,
                     help="vehicles/hour entering per arm, 0..3600 per arm lane (default 300)")
+    rb.add_argument("--flow-tau", type=float, default=1.0,
+                    help="the flows' desired time headway (SUMO's tau) in s, > 0 (default 1)")
+    rb.add_argument("--flow-min-gap", type=float, default=2.5,
+                    help="the flows' standstill gap (SUMO's minGap) in m, >= 0 (default 2.5)")
     rb.add_argument("--seed", type=seed_arg, default=0,
                     help="SUMO's random seed in the .sumocfg: the flows' random departures, 0..2147483647 (default 0)")
     rb.add_argument("--out", required=True, help="output folder")

@@ -11,6 +11,7 @@ import json
 import re
 import shlex
 import shutil
+import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
@@ -173,6 +174,8 @@ OF_THE_COMMAND = [
     (["--arm-lanes", "2", "--demand", "7201"], "demand: must be a number in [0, 7200] vehicles/hour per arm (3600 per "
                                                "arm lane, 2 here), got 7201"),
     (["--seed", "2147483648"], "seed: must be an integer in [0, 2147483647] (SUMO's random seed), got 2147483648"),
+    (["--flow-tau", "0"], "flow_tau: must be a finite number > 0, got 0"),
+    (["--flow-min-gap", "-1"], "flow_min_gap: must be a number >= 0 m, got -1"),
 ]
 
 
@@ -279,3 +282,13 @@ def test_a_roundabout_with_fewer_than_two_arms_is_refused_by_the_env(tmp_path: P
         load(one)
     assert str(info.value) == (f"scenario: {one} is a roundabout with 1 arm(s); learning agents' trips need at least 2 "
                                "(character-rl scenario roundabout --arms 2..8)")
+
+
+def test_the_flows_headway_and_gap_go_into_their_vtype_and_the_recorded_command(tmp_path: Path) -> None:
+    assert main(["scenario", "roundabout", "--arms", "3", "--flow-tau", "0.8", "--flow-min-gap", "1.5",
+                 "--out", str(tmp_path / "rb")]) == 0
+    (vtype,) = ET.parse(tmp_path / "rb" / "roundabout.rou.xml").getroot().iter("vType")
+    assert (vtype.get("tau"), vtype.get("minGap")) == ("0.8", "1.5")
+    record = json.loads((tmp_path / "rb" / "scenario.json").read_text())
+    assert "--flow-tau 0.8 --flow-min-gap 1.5" in record["command"]
+    assert (record["params"]["flow_tau_s"], record["params"]["flow_min_gap_m"]) == (0.8, 1.5)

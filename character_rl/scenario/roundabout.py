@@ -11,7 +11,7 @@ its lane graph and its arms, and ``check(env)``.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from character_rl.scenario.files import (
@@ -43,8 +43,10 @@ NAME = "roundabout"
 class RoundaboutSpec:
     """Lanes on the ring (1..MAX_LANES), ring radius (m, at least ``2 * lanes * LANE_WIDTH_M``), arm count
     (0..MAX_ARMS), arm length (m) and lanes of each arm's entry and exit edge (1..``lanes``), demand per arm
-    (vehicles/hour, up to MAX_DEMAND_VPH_PER_LANE per arm lane); ``seed``: SUMO's random seed in the .sumocfg (the
-    flows' random departures, 0..MAX_SEED). Every bad value is one ValueError naming its field."""
+    (vehicles/hour, up to MAX_DEMAND_VPH_PER_LANE per arm lane); the flows' IDM desired time headway ``flow_tau_s``
+    (s) and standstill gap ``flow_min_gap_m`` (m), SUMO's tau and minGap (shorter ones make followers that come
+    close, which the reward's R2 weighs); ``seed``: SUMO's random seed in the .sumocfg (the flows' random departures,
+    0..MAX_SEED). Every bad value is one ValueError naming its field."""
 
     lanes: int = 2
     radius_m: float = 30.0
@@ -52,6 +54,8 @@ class RoundaboutSpec:
     arm_length_m: float = 150.0
     arm_lanes: int = 1
     demand_vph: float = 300.0
+    flow_tau_s: float = BACKGROUND_VTYPE.tau_s
+    flow_min_gap_m: float = BACKGROUND_VTYPE.min_gap_m
     speed_limit_mps: float = 10.0
     duration_s: float = 3600.0
     arc_points: int = 16
@@ -72,6 +76,9 @@ class RoundaboutSpec:
                              f"got {self.demand_vph:g}")
         if not _whole_in(self.seed, 0, MAX_SEED):
             raise ValueError(f"seed: must be an integer in [0, {MAX_SEED}] (SUMO's random seed), got {self.seed}")
+        check_positive("flow_tau", self.flow_tau_s)
+        if not (math.isfinite(self.flow_min_gap_m) and self.flow_min_gap_m >= 0):
+            raise ValueError(f"flow_min_gap: must be a number >= 0 m, got {self.flow_min_gap_m:g}")
         check_positive("speed_limit", self.speed_limit_mps)
         check_positive("duration", self.duration_s)
         check_range("arc_points", self.arc_points, 1, None, integer=True)
@@ -132,7 +139,8 @@ def _plain_xml(spec: RoundaboutSpec) -> tuple[str, str]:
 
 
 def _routes_xml(spec: RoundaboutSpec) -> str:
-    lines = ["<routes>", f"    {BACKGROUND_VTYPE.to_xml()}"]
+    vtype = replace(BACKGROUND_VTYPE, tau_s=spec.flow_tau_s, min_gap_m=spec.flow_min_gap_m)
+    lines = ["<routes>", f"    {vtype.to_xml()}"]
     if spec.arms >= 2:
         per_pair = spec.demand_vph / (spec.arms - 1)
         for a in range(spec.arms):
@@ -152,8 +160,10 @@ def roundabout_command(spec: RoundaboutSpec, out: Path | str) -> str:
     has no option for (:func:`~character_rl.scenario.files.build_command`)."""
     cli = ["character-rl", "scenario", "roundabout", "--lanes", str(spec.lanes), "--radius", f"{spec.radius_m:g}",
            "--arms", str(spec.arms), "--arm-length", f"{spec.arm_length_m:g}", "--arm-lanes", str(spec.arm_lanes),
-           "--demand", f"{spec.demand_vph:g}", "--seed", str(spec.seed), "--out", str(out)]  # fmt: skip
-    cli_fields = {"lanes", "radius_m", "arms", "arm_length_m", "arm_lanes", "demand_vph", "seed"}
+           "--demand", f"{spec.demand_vph:g}", "--flow-tau", f"{spec.flow_tau_s:g}", "--flow-min-gap",
+           f"{spec.flow_min_gap_m:g}", "--seed", str(spec.seed), "--out", str(out)]  # fmt: skip
+    cli_fields = {"lanes", "radius_m", "arms", "arm_length_m", "arm_lanes", "demand_vph", "flow_tau_s",
+                  "flow_min_gap_m", "seed"}
     return build_command(cli, spec, cli_fields, "build_roundabout", out)
 
 
