@@ -99,8 +99,10 @@ def _whole_in(value: float, low: int, high: int) -> bool:
     return math.isfinite(value) and int(value) == value and low <= value <= high
 
 
-DEFAULT_ROUNDABOUT_SPEC = RoundaboutSpec()
-"""The shipped default roundabout (``sumo_nets/roundabout_2lane_4arm``, the scenario name "roundabout")."""
+DEFAULT_ROUNDABOUT_SPEC = RoundaboutSpec(arm_lanes=2)
+"""The shipped default roundabout (``sumo_nets/roundabout_2lane_4arm``, the scenario name "roundabout"): 2 ring lanes,
+4 arms of 2 lanes each way, 300 veh/h per arm. Arms as wide as the ring let the agents' lane actions act from the
+entry on (with 1-lane arms most requests met no lane, and the c3 trend did not show: docs/results.md)."""
 
 
 def _angle(spec: RoundaboutSpec, i: int) -> float:

@@ -3,13 +3,13 @@
     <edge id="c1" from="r1" to="r2" numLanes="2" speed="10" shape="0.000,30.000 -2.941,29.856 -5.853,29.424 -8.709,28.708 -11.481,27.716 -14.142,26.458 -16.667,24.944 -19.032,23.190 -21.213,21.213 -23.190,19.032 -24.944,16.667 -26.458,14.142 -27.716,11.481 -28.708,8.709 -29.424,5.853 -29.856,2.941 -30.000,0.000"/>
     <edge id="c2" from="r2" to="r3" numLanes="2" speed="10" shape="-30.000,0.000 -29.856,-2.941 -29.424,-5.853 -28.708,-8.709 -27.716,-11.481 -26.458,-14.142 -24.944,-16.667 -23.190,-19.032 -21.213,-21.213 -19.032,-23.190 -16.667,-24.944 -14.142,-26.458 -11.481,-27.716 -8.709,-28.708 -5.853,-29.424 -2.941,-29.856 -0.000,-30.000"/>
     <edge id="c3" from="r3" to="r0" numLanes="2" speed="10" shape="-0.000,-30.000 2.941,-29.856 5.853,-29.424 8.709,-28.708 11.481,-27.716 14.142,-26.458 16.667,-24.944 19.032,-23.190 21.213,-21.213 23.190,-19.032 24.944,-16.667 26.458,-14.142 27.716,-11.481 28.708,-8.709 29.424,-5.853 29.856,-2.941 30.000,-0.000"/>
-    <edge id="in0" from="o0" to="r0" numLanes="1" speed="10"/>
-    <edge id="out0" from="r0" to="o0" numLanes="1" speed="10"/>
-    <edge id="in1" from="o1" to="r1" numLanes="1" speed="10"/>
-    <edge id="out1" from="r1" to="o1" numLanes="1" speed="10"/>
-    <edge id="in2" from="o2" to="r2" numLanes="1" speed="10"/>
-    <edge id="out2" from="r2" to="o2" numLanes="1" speed="10"/>
-    <edge id="in3" from="o3" to="r3" numLanes="1" speed="10"/>
-    <edge id="out3" from="r3" to="o3" numLanes="1" speed="10"/>
+    <edge id="in0" from="o0" to="r0" numLanes="2" speed="10"/>
+    <edge id="out0" from="r0" to="o0" numLanes="2" speed="10"/>
+    <edge id="in1" from="o1" to="r1" numLanes="2" speed="10"/>
+    <edge id="out1" from="r1" to="o1" numLanes="2" speed="10"/>
+    <edge id="in2" from="o2" to="r2" numLanes="2" speed="10"/>
+    <edge id="out2" from="r2" to="o2" numLanes="2" speed="10"/>
+    <edge id="in3" from="o3" to="r3" numLanes="2" speed="10"/>
+    <edge id="out3" from="r3" to="o3" numLanes="2" speed="10"/>
     <roundabout nodes="r0 r1 r2 r3" edges="c0 c1 c2 c3"/>
 </edges>
