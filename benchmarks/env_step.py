@@ -30,13 +30,23 @@ with the raw run right after it, and the medians are reported. Before the runs, 
 are timed apart: the compiled kernels of ``character_rl.env.kernel`` (and, on the roundabout,
 ``character_rl.env.neighbours_kernel``) are loaded from numba's cache there, or compiled on the first run after
 an install or an edit of those files.
-It ends with the verdict on the goal (met / NOT met). Run: .venv/bin/python benchmarks/env_step.py
-[--scenario ring|roundabout] [--steps 1000] [--repeats 5]
+It ends with the verdict on the goal (met / NOT met).
+
+``--backend subprocess`` measures instead what running the env's engine in a child process costs: the same env
+with ``backend="subprocess"`` against ``backend="libsumo"`` in this process, the same seeds and random actions,
+the two taking turns step by step (so that a shared machine's drifting speed hits both alike), ``--repeats`` runs,
+``env.step`` timed alone; it prints the median per-step times, the median ratio subprocess / in-process (goal: at
+most 1.5), the same ratio in CPU time (this thread's and the child process's, which waiting for a busy machine's
+cores does not count: the work added) and whether the two gave the same observations at every step.
+Run: .venv/bin/python benchmarks/env_step.py [--scenario ring|roundabout] [--backend libsumo|subprocess]
+[--steps 1000] [--repeats 5]
 """
 
 from __future__ import annotations
 
 import argparse
+import math
+import os
 import statistics
 import tempfile
 import time
@@ -53,6 +63,7 @@ from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
 from character_rl.sim.session import SumoSession
 
 GOAL_RATIO = {"ring": 0.5, "roundabout": 0.4}  # the env at least this fast relative to raw libsumo's same work
+GOAL_SUBPROCESS_RATIO = 1.5  # a subprocess env's step at most this many times the in-process env's
 ROUNDABOUT = RoundaboutSpec(lanes=2, arms=4, demand_vph=300.0)  # character-rl scenario roundabout --lanes 2 --arms 4
 ROUNDABOUT_AGENTS = 12
 TRIP_CALLS = ("remove_vehicle", "add_route", "add_vehicle", "control")  # a trip's end and start, after a step
@@ -192,12 +203,83 @@ def same_states(a: FinalStates, b: FinalStates) -> bool:
     return a == b
 
 
-def make_env(scenario: str, folder: Path) -> RoundaboutParallelEnv:
-    """The env of ``--scenario``: the default ring, or 12 agents on the roundabout built into ``folder``."""
+def make_env(scenario: str, folder: Path, backend: str = "libsumo") -> RoundaboutParallelEnv:
+    """The env of ``--scenario`` on ``backend``: the default ring, or 12 agents on the roundabout built into
+    ``folder`` (once)."""
     if scenario == "ring":
-        return RoundaboutParallelEnv()
-    path = build_roundabout(ROUNDABOUT, folder / "roundabout")
-    return RoundaboutParallelEnv(EnvConfig(scenario=str(path), n_agents=ROUNDABOUT_AGENTS))
+        return RoundaboutParallelEnv(backend=backend)
+    path = folder / "roundabout"
+    if not path.exists():
+        build_roundabout(ROUNDABOUT, path)
+    return RoundaboutParallelEnv(EnvConfig(scenario=str(path), n_agents=ROUNDABOUT_AGENTS, backend=backend))
+
+
+def child_cpu_s(env: RoundaboutParallelEnv) -> float:
+    """CPU seconds the env's child process has used (Linux's /proc; NaN elsewhere or in-process)."""
+    pid = getattr(env.core, "pid", None)
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return math.nan
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")  # utime + stime, in clock ticks
+
+
+def lockstep(envs: list[RoundaboutParallelEnv], steps: int, seed: int) -> tuple[list[Seconds], bool]:
+    """Time inside each env's ``step`` over ``steps`` steps of the same random actions from ``reset(seed)``, the
+    envs taking turns step by step (the first to go alternating), so that both see the same load of the machine:
+    wall time, and CPU time of this thread plus the env's child process; and whether the envs gave the same
+    observations at every step."""
+    rng = np.random.default_rng(seed)
+    for env in envs:
+        env.reset(seed=seed)
+    elapsed, identical = [Seconds() for _ in envs], True
+    child_before = [child_cpu_s(env) for env in envs]
+    for step in range(steps):
+        actions = random_actions(envs[0], rng)
+        out = []
+        for i in np.roll(np.arange(len(envs)), step).tolist():
+            wall, cpu = time.perf_counter(), time.thread_time()
+            out.append(envs[i].step(actions)[0])
+            elapsed[i].cpu += time.thread_time() - cpu
+            elapsed[i].wall += time.perf_counter() - wall
+        identical &= all(o.keys() == out[0].keys() and all(np.array_equal(o[a], out[0][a]) for a in o) for o in out)
+    for env, seconds, before in zip(envs, elapsed, child_before, strict=True):
+        if not math.isnan(before):
+            seconds.cpu += child_cpu_s(env) - before
+    return elapsed, identical
+
+
+def subprocess_overhead(scenario: str, steps: int, repeats: int) -> None:
+    """Print the step time of the subprocess backend against in-process libsumo, and the verdict on the goal."""
+    with tempfile.TemporaryDirectory(prefix="env_step_") as folder:
+        envs = [make_env(scenario, Path(folder), backend) for backend in ("libsumo", "subprocess")]
+        try:
+            first_s = [first_calls(env) for env in envs]
+            runs, identical = [], True
+            for seed in range(repeats):
+                (here, child), same = lockstep(envs, steps, seed)
+                runs.append((here, child))
+                identical &= same
+                print(f"run {seed}: in-process {1e6 * here.wall / steps:5.0f} us/step   subprocess "
+                      f"{1e6 * child.wall / steps:5.0f} us/step   ratio {child.wall / here.wall:.2f}   (CPU time: "
+                      f"{child.cpu / here.cpu:.2f})")
+        finally:
+            for env in envs:
+                env.close()
+    ratio = statistics.median(c.wall / h.wall for h, c in runs)
+    cpu_ratio = statistics.median(c.cpu / h.cpu for h, c in runs)
+    here_us, child_us = (statistics.median(1e6 * r[k].wall / steps for r in runs) for k in (0, 1))
+    print(f"first reset + step: in-process {first_s[0]:.2f} s, subprocess {first_s[1]:.2f} s")
+    agents = len(envs[0].possible_agents)
+    print(f"env  {scenario}, {agents} agents, backend libsumo (in-process)  {here_us:5.0f} us/step")
+    print(f"env  {scenario}, {agents} agents, backend subprocess            {child_us:5.0f} us/step  "
+          f"(+{child_us - here_us:.0f} us)")
+    print(f"ratio subprocess / in-process (median of the runs)  {ratio:5.2f}")
+    print(f"ratio in CPU time, this thread and the child (median of the runs)  {cpu_ratio:5.2f}")
+    print(f"the two gave the same observations at every step: {'yes' if identical else 'NO'}")
+    verdict = "met" if ratio <= GOAL_SUBPROCESS_RATIO else "NOT met"
+    print(f"goal: subprocess / in-process <= {GOAL_SUBPROCESS_RATIO:g} (median wall-time ratio): "
+          f"{verdict if identical else 'NOT judged (the two did different work)'}")
 
 
 def report(scenario: str, env: RoundaboutParallelEnv, steps: int, first_s: float, env_runs: list[Seconds],
@@ -234,15 +316,21 @@ def main() -> None:
     parser.add_argument("--scenario", choices=tuple(GOAL_RATIO), default="ring",
                         help="the shipped ring (default) or the 2-lane, 4-arm roundabout with 12 agents")
     parser.add_argument("--steps", type=count_arg, default=1000, help="steps per run, at most one episode (3000)")
+    parser.add_argument("--backend", choices=("libsumo", "subprocess"), default="libsumo",
+                        help="libsumo (default): the env against raw libsumo; subprocess: the subprocess backend's "
+                             "env step against the in-process env's")
     parser.add_argument("--repeats", type=count_arg, default=5, help="alternating env / raw runs")
     args = parser.parse_args()
     if args.steps > EnvConfig().episode_steps:
         parser.error(f"--steps: must be in [1, {EnvConfig().episode_steps}], got {args.steps}")
+    if args.backend == "subprocess":
+        subprocess_overhead(args.scenario, args.steps, args.repeats)
+        return
     env_runs: list[Seconds] = []
     raw_runs: list[Seconds] = []
     identical = True
     with tempfile.TemporaryDirectory(prefix="env_step_") as folder:
-        env = make_env(args.scenario, Path(folder))
+        env = make_env(args.scenario, Path(folder))  # libsumo here: the raw replay drives its SUMO
         try:
             first_s = first_calls(env)
             for seed in range(args.repeats):

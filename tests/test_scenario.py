@@ -227,7 +227,8 @@ def test_config_values_sumo_would_reject_late_are_named_early() -> None:
 
     with pytest.raises(ValueError, match=r"vtype slow: color must be three numbers in \[0, 1\] as 'r,g,b'.*'red'"):
         VehicleType(id="slow", color="red")
-    with pytest.raises(ValueError, match=r"backend: must be 'libsumo' or 'traci', got 'foo'"):
+    with pytest.raises(ValueError, match=r"backend: must be one of 'auto', 'libsumo', 'traci', 'subprocess', "
+                                         r"got 'foo'"):
         EnvConfig(backend="foo")
     with pytest.raises(ValueError, match=r"length: must be a finite number > 0, got inf"):
         RingSpec(length_m=float("inf"))

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from character_rl.env import kernel
+from character_rl.env.backend import BACKENDS, in_process_backend, release_libsumo
 from character_rl.env.layout import (
     ACTION_DIM,
     I_K,
@@ -71,7 +72,7 @@ class EnvConfig:
     sumo_checks: bool | None = None
     initial_speed_mps: float = 0.0
     observation_noise_std: float = 0.0  # sensor noise on the agents' scaled observations (see RingTraffic)
-    backend: str = "libsumo"  # or "traci": slower, but several may run in one process
+    backend: str = "auto"  # where SUMO runs: env/backend.py's BACKENDS (auto: libsumo here if free, else a child)
     seed: int = 0  # the envs' first reset without a seed; training seeds every episode from its run seed
 
     def __post_init__(self) -> None:
@@ -96,8 +97,8 @@ class EnvConfig:
             raise ValueError(f"v_target_mps: must be <= v_max_mps ({self.v_max_mps}), got {self.v_target_mps}")
         if isinstance(self.laps, bool) or not isinstance(self.laps, int) or self.laps < 0:
             raise ValueError(f"laps: must be an integer >= 0 (extra circles per roundabout trip), got {self.laps!r}")
-        if self.backend not in ("libsumo", "traci"):
-            raise ValueError(f"backend: must be 'libsumo' or 'traci', got {self.backend!r}")
+        if self.backend not in BACKENDS:
+            raise ValueError(f"backend: must be one of {', '.join(map(repr, BACKENDS))}, got {self.backend!r}")
         self._check_background()
         self.population()  # one vType per id
         if self.lane_change_W != 1:
@@ -161,7 +162,8 @@ class RingTraffic:
         self.population = config.population()
         self.agent_ids = [f"agent_{i}" for i in range(config.n_agents)]
         self.sim = SumoSession(self.scenario.net, self.scenario.route_files, seed=config.seed,
-                               step_length_s=config.step_length_s, gui=gui, backend="traci" if gui else config.backend)
+                               step_length_s=config.step_length_s, gui=gui,
+                               backend=in_process_backend(config.backend, gui, claimant=self))
         self.characters = np.zeros((config.n_agents, 3))
         self._perception_rng = np.random.default_rng(config.seed)  # re-seeded by every reset
         self.v_target = np.full(config.n_agents, config.v_target_mps)
@@ -494,3 +496,4 @@ class RingTraffic:
 
     def close(self) -> None:
         self.sim.close()
+        release_libsumo(self)

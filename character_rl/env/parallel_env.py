@@ -19,7 +19,8 @@ from pettingzoo import ParallelEnv
 
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import ACTION_DIM, OBS_NAMES, POLICY_INPUT_DIM, REWARD_TERM_NAMES
-from character_rl.env.network import make_traffic, world_info
+from character_rl.env.network import world_info
+from character_rl.env.remote import RemoteTraffic, make_core
 from character_rl.env.step_result import StepResult
 
 AgentID = str
@@ -133,7 +134,7 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
             raise ValueError(f"render_mode: one of None, 'human'; got {render_mode!r}")
         self.config = replace(config or EnvConfig(), **overrides)
         self.render_mode = render_mode
-        self.core = make_traffic(self.config, gui=render_mode == "human")
+        self.core = make_core(self.config, gui=render_mode == "human")  # this process's, or a child's (remote.py)
         self.possible_agents = list(self.core.agent_ids)
         self.agents: list[str] = []
         self._agent_set: frozenset[str] = frozenset()  # of agents, to check an action dict's keys quickly
@@ -142,6 +143,11 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         self._np_random = np.random.default_rng(self.config.seed)
         self._next_seed: int | None = None
         self._last_obs: dict[str, np.ndarray] = {}
+
+    @property
+    def backend(self) -> str:
+        """Where this env's SUMO runs: ``config.backend`` resolved ("libsumo", "traci" or "subprocess")."""
+        return "subprocess" if isinstance(self.core, RemoteTraffic) else self.core.sim.backend.value
 
     def observation_space(self, agent: AgentID) -> spaces.Box:
         return self._obs_space

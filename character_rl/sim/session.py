@@ -41,6 +41,11 @@ _read_subscription = operator.itemgetter(*_SUBSCRIBED)  # one vehicle's results 
 _libsumo_owner: SumoSession | None = None
 
 
+def libsumo_in_use() -> bool:
+    """Whether a libsumo simulation runs in this process now (a second one would be refused)."""
+    return _libsumo_owner is not None
+
+
 class LaneTable(dict[str, int]):
     """Lane id -> a small integer code, numbered in order of first sight and never renumbered; ``edge[code]``
     and ``index[code]`` are that lane's edge id and lane index (SUMO names lane k of edge e ``e_k``). Code 0
