@@ -8,9 +8,10 @@ from pathlib import Path
 from tests.helpers import ROOT
 
 PACKAGE = ROOT / "character_rl"
-LAYERS = ("sim", "scenario", "env", "rl", "trajectories", "inference", "analysis")
+LAYERS = ("sim", "scenario", "env", "rl", "trajectories", "inference", "analysis", "eft")
 """The data flow, upstream first: a package imports only from itself and the packages before it."""
-UTILITIES = {"config", "atomic", "joblog", "provenance", "paths"}  # every layer may use them; they use no layer
+# every layer may use them; they use no layer
+UTILITIES = {"config", "atomic", "joblog", "provenance", "paths", "cluster"}
 
 
 def _imports(path: Path) -> list[str]:

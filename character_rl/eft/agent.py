@@ -1,0 +1,218 @@
+"""Agents that think ahead (SPEC §10), driving a :class:`~character_rl.env.core.RingTraffic`.
+
+:class:`EftDriver` gives every learning agent a mode (:data:`~character_rl.eft.config.MODES`): ``none`` acts with
+the policy on its observation; the others foresee (:func:`~character_rl.eft.foresight.foresee`) the world after
+``EftConfig.horizon`` steps with their neighbours' characters taken as the true ones (``oracle``), the online
+estimates (``inferred``, :mod:`~character_rl.eft.online`) or their own (``fce``), and act with their own character
+on the predicted observation. Any subset of agents may think ahead; an agent predicts the others with the plain
+policy (one level of thinking: nobody models the others' foresight). The state is read through the env's
+recording accessors, and checked at every reset against the env's own observations.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from character_rl.eft.config import EftConfig, check_modes
+from character_rl.eft.foresight import Foresight, Ring, RingState, check_state, foresee, state_of
+from character_rl.eft.online import OnlineInference
+from character_rl.env import kernel
+from character_rl.env.core import BACKSTOP_TOLERANCE_MPS2, RingTraffic
+from character_rl.env.layout import policy_input
+from character_rl.env.step_result import StepResult
+from character_rl.rl.policy import Policy
+from character_rl.scenario.population import Population
+from character_rl.scenario.ring import RingScenario
+from character_rl.trajectories.table import trajectory_meta
+
+
+def vehicle_lengths(population: Population, ids: Sequence[str]) -> np.ndarray:
+    """Length (m) of each vehicle of ``ids``, by the ids :func:`~character_rl.scenario.population.place_on_ring`
+    gives: ``agent_i`` of the agents' vType, ``bg_k`` of the k-th background car's group's."""
+    background = [g.vtype.length_m for g in population.background for _ in range(g.count)]
+    lengths = []
+    for vid in ids:
+        if vid.startswith("agent_"):
+            lengths.append(population.agent_vtype.length_m)
+        elif vid.startswith("bg_") and vid[3:].isdigit() and int(vid[3:]) < len(background):
+            lengths.append(background[int(vid[3:])])
+        else:
+            raise RuntimeError(f"eft: vehicle {vid!r} is none of the population's (agent_i, bg_k)")
+    return np.array(lengths, dtype=np.float64)
+
+
+def ring_of(core: RingTraffic, safety: bool = False) -> Ring:
+    """The ring and constants of ``core``'s world (with ``safety``, its safety layer's); a ValueError for a world
+    that is not a ring."""
+    if not isinstance(core.scenario, RingScenario) or type(core) is not RingTraffic:
+        raise ValueError(f"scenario: episodic future thinking drives rings only (its D wraps positions on the ring); "
+                         f"{core.scenario.path} is not one")
+    c = core.config
+    constants = kernel.pack_constants(c.reward, c.safety, dt_s=c.step_length_s, v_max_mps=c.v_max_mps,
+                                      lane_change_W=c.lane_change_W, n_lanes=core.n_lanes,
+                                      sensing_range_m=core.sensing_range_m,
+                                      backstop_tolerance_mps2=BACKSTOP_TOLERANCE_MPS2) if safety else None
+    return Ring(length_m=core.geometry.length_m, n_lanes=core.n_lanes, sensing_range_m=core.sensing_range_m,
+                v_max_mps=c.v_max_mps, dt_s=c.step_length_s, a_min_mps2=c.reward.a_min_mps2,
+                a_max_mps2=c.reward.a_max_mps2, safety=constants)
+
+
+class EftDriver:
+    """The agents of ``core`` acting in their ``modes`` (one per agent, :data:`~character_rl.eft.config.MODES`):
+    :meth:`reset`, then per step :meth:`act` and :meth:`step`."""
+
+    def __init__(self, core: RingTraffic, policy: Policy, modes: Sequence[str], config: EftConfig | None = None
+                 ) -> None:
+        self.config = config or EftConfig()
+        self.ring = ring_of(core, self.config.safety)
+        modes = list(modes)
+        check_modes(modes)
+        if len(modes) != len(core.agent_ids):
+            raise ValueError(f"modes: one per learning agent ({len(core.agent_ids)}), got {len(modes)}")
+        self.core, self.policy, self.modes = core, policy, np.array(modes)
+        meta = trajectory_meta(core.config, core.sensing_range_m, core.n_lanes, str(core.scenario.path))
+        self.online = OnlineInference(policy, meta, self.config) if "inferred" in modes else None
+        self.last: Foresight | None = None  # the last step's foresight (None: nobody thought ahead)
+        self._acting: list[str] = []
+
+    def reset(self, seed: int, characters: np.ndarray, v_target_mps: np.ndarray) -> np.ndarray:
+        """Start an episode (:meth:`RingTraffic.reset`); returns the agents' policy inputs [n, 18]."""
+        core = self.core
+        core.reset(seed, characters, v_target_mps)
+        ids, obs = core.all_vehicle_observations()
+        self._lengths = vehicle_lengths(core.population, ids)
+        check_state(self._state(obs), obs, self.ring)
+        agent = {a: i for i, a in enumerate(core.agent_ids)}
+        self.truth = {v: core.characters[agent[v]] if v in agent else np.full(3, np.nan) for v in ids}  # NaN: SUMO's
+        self.v_target = {v: float(core.v_target[agent[v]]) if v in agent else core.config.v_target_mps for v in ids}
+        self._rows_of: list[str] = []  # the ids whose truth and v* rows are cached (_by_row)
+        truth, v_target = self._by_row(ids)
+        if self.online is not None:
+            self.online.reset(ids, np.array([v in agent for v in ids]), truth, v_target)
+            self.online.record(ids, obs)
+            self._see()
+        return core.policy_inputs(core.observations()[1])
+
+    def _by_row(self, ids: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        """The true characters [N, 3] and target speeds [N] (m/s) of the vehicles ``ids`` (a snapshot's rows)."""
+        if ids != self._rows_of:
+            self._rows_of = list(ids)
+            self._truth_rows = np.array([self.truth[v] for v in ids], dtype=np.float64).reshape(len(ids), 3)
+            self._v_target_rows = np.array([self.v_target[v] for v in ids], dtype=np.float64)
+        return self._truth_rows, self._v_target_rows
+
+    def state(self) -> tuple[list[str], np.ndarray, RingState]:
+        """Every vehicle now: ids, physical observations [N, 14] and the ring state, in the rows of
+        :meth:`RingTraffic.all_vehicle_observations`."""
+        ids, obs = self.core.all_vehicle_observations()
+        return ids, obs, self._state(obs)
+
+    def _state(self, obs: np.ndarray) -> RingState:
+        """The ring state of the vehicles of ``obs`` (:meth:`RingTraffic.all_vehicle_observations`, now)."""
+        codes, lane_position = self.core.all_vehicle_lanes()
+        lane_ids = self.core.lane_ids()
+        edges = [lane_ids[c].rpartition("_")[0] for c in codes]
+        return state_of(obs, self.core.geometry.ring_position(edges, lane_position), self._lengths)
+
+    def act(self, inputs: np.ndarray) -> np.ndarray:
+        """Proto-actions [n, 2] of the driving agents (:meth:`RingTraffic.agent_ids_driving`) for their policy
+        inputs ``inputs`` [n, 18]: the policy's for mode ``none``, on the foreseen observation for the others."""
+        core = self.core
+        self._acting = core.agent_ids_driving()
+        index = np.array([core.agent_ids.index(a) for a in self._acting], dtype=np.int64)
+        thinking = self.modes[index] != "none"
+        proto = np.empty((len(index), 2))
+        if (~thinking).any():
+            proto[~thinking] = self.policy.act(inputs[~thinking])
+        self.last = None
+        if not thinking.any():
+            return proto
+        thinking = np.flatnonzero(thinking)
+        ids, obs, state = self.state()
+        egos = core.agent_rows()[thinking]
+        ego_index = index[thinking]
+        self.last = foresee(state, obs, egos, self._assumed(ids, ego_index), self._by_row(ids)[1], self.policy.act,
+                            self.ring, self.policy.character_space, self.config.horizon)
+        x = policy_input(self.ring.scale(self.last.observation), core.characters[ego_index], core.v_target[ego_index],
+                         self.ring.v_max_mps, self.policy.character_space)
+        proto[thinking] = self.policy.act(x)
+        return proto
+
+    def _assumed(self, ids: list[str], ego_index: np.ndarray) -> np.ndarray:
+        """[E, N, 3]: the character each thinking agent assumes for each vehicle (NaN: none)."""
+        inferred = self.online.characters(ids) if self.online is not None else None
+        out = np.empty((len(ego_index), len(ids), 3))
+        for e, i in enumerate(ego_index):
+            mode = self.modes[i]
+            if mode == "oracle":
+                out[e] = self._by_row(ids)[0]
+            elif mode == "inferred":
+                assert inferred is not None
+                out[e] = inferred
+            else:  # fce: everyone like me
+                out[e] = self.core.characters[i]
+        return out
+
+    def step(self, proto: np.ndarray) -> StepResult:
+        """One env step with the proto-actions of :meth:`act`; the online observer records it and re-estimates
+        when due."""
+        result = self.core.step(proto)
+        if self.online is not None:
+            ids, obs = self.core.all_vehicle_observations()
+            closed = np.zeros((len(ids), 2), dtype=bool)
+            index = {v: r for r, v in enumerate(ids)}
+            for agent, row in zip(self._acting, self.core.lane_closed(result), strict=True):
+                if agent in index:
+                    closed[index[agent]] = row
+            self.online.record(ids, obs, closed)
+            self._see()
+            if self.online.due:
+                self.online.update()
+        return result
+
+    def inferred_error(self) -> float:
+        """Mean |estimate - truth| (C's units) over the agents' latest online estimates; NaN without any."""
+        found = {} if self.online is None else self.online.estimates
+        errors = [np.abs(c - self.truth[v]) for v, c in found.items() if np.isfinite(self.truth[v]).all()]
+        return float(np.mean(errors)) if errors else float("nan")
+
+    def _see(self) -> None:
+        """Tell the online observer whom the inferring agents see in their six neighbour slots now."""
+        assert self.online is not None
+        core = self.core
+        driving = [core.agent_ids.index(a) for a in core.agent_ids_driving()]
+        rows = core.agent_rows()[self.modes[driving] == "inferred"]
+        ids = core.all_vehicle_observations()[0]
+        who = core.all_vehicle_neighbours()[rows]
+        self.online.see(ids[r] for r in np.unique(who[who >= 0]))
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One episode of :func:`drive_episode`: each agent's summed reward [n_agents], the steps driven, and for
+    ``inferred`` the mean |estimate - truth| over the agents' last estimates (NaN: none)."""
+
+    reward: np.ndarray
+    steps: int
+    inferred_mae: float
+
+
+def drive_episode(driver: EftDriver, seed: int, characters: np.ndarray, v_target_mps: np.ndarray, steps: int,
+                  on_step: Callable[[int], object] | None = None) -> Episode:
+    """Drive one episode of ``steps`` with ``driver``'s agents; ``on_step(1)`` after every step."""
+    core = driver.core
+    x = driver.reset(seed, characters, v_target_mps)
+    total = np.zeros(len(core.agent_ids))
+    done = 0
+    while done < steps and core.alive.any():
+        acting = [core.agent_ids.index(a) for a in core.agent_ids_driving()]
+        result = driver.step(driver.act(x))
+        total[acting] += result.reward
+        x = core.next_inputs(result)
+        done += 1
+        if on_step is not None:
+            on_step(1)
+    return Episode(total, done, driver.inferred_error())
