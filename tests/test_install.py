@@ -19,7 +19,8 @@ from character_rl import __version__
 from tests.helpers import ROOT
 
 SOURCES = ("pyproject.toml", "README.md", "character_rl")  # what the sdist is made of
-PACKAGE_DATA = ("assets/policy.pt", "assets/provenance.json", "presets/quick.toml", "presets/paper.toml", "py.typed",
+PACKAGE_DATA = ("assets/policy.pt", "assets/provenance.json", "assets/roundabout/policy.pt",
+                "assets/roundabout/provenance.json", "presets/quick.toml", "presets/paper.toml", "py.typed",
                 "__main__.py")
 TINY_TRAIN = """\
 total_env_steps = 40
@@ -113,3 +114,7 @@ def test_the_wheel_alone_runs_the_commands_outside_the_checkout(dist: Path, tmp_
     assert len(pd.read_csv(work / "characters.csv")) >= 4
     run("character-rl", "scenario", "ring", "--lanes", "2", "--length", "200", "--out", "my_ring")
     assert (work / "my_ring" / "ring.sumocfg").is_file()
+    # the shipped roundabout by name: built once into the cache, driven by its own shipped policy
+    run("character-rl", "rollout", "--scenario", "roundabout", "--steps", "60", "--agents", "4", "--out", "rb.parquet")
+    assert (cache / "character-rl" / __version__ / "roundabout_2lane_4arm" / "scenario.json").is_file()
+    assert "trip" in pd.read_parquet(work / "rb.parquet").columns

@@ -3,12 +3,20 @@ as the default of the commands that drive it, and the shipped roundabout as its 
 
 from __future__ import annotations
 
+import hashlib
+import json
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from character_rl import paths
 from character_rl import scenario as scenarios
+from character_rl.demo import run_demo
+from character_rl.env.layout import CharacterSpace
+from character_rl.inference.export import accuracy_percent
+from character_rl.rl.policy import Policy
+from character_rl.rl.policy_env import load_policy
 from character_rl.scenario import SHIPPED, default_scenario, kind_of, resolve
 from character_rl.scenario.roundabout import DEFAULT_ROUNDABOUT_SPEC, build_roundabout
 from character_rl.trajectories.read import world_of
@@ -51,3 +59,32 @@ def test_trajectories_name_their_world_without_being_read(roundabout: Path, tmp_
     assert world_of(tmp_path / "fcd.xml", roundabout / "roundabout.net.xml") == "roundabout"
     assert world_of(tmp_path / "fcd.xml", paths.DEFAULT_SCENARIO / "ring.net.xml") == "ring"
     assert world_of(tmp_path / "fcd.xml", tmp_path / "alone.net.xml") == "ring"  # a ring's net may stand alone
+
+
+def test_the_roundabout_demo_runs_the_pipeline_with_its_own_policy_and_draws_it(tmp_path: Path) -> None:
+    """`character-rl demo --scenario roundabout`: the shipped roundabout, its shipped policy (12 agents), every agent's
+    estimate beside its truth, and a GIF."""
+    out = tmp_path / "demo"
+    table = pd.read_csv(run_demo(out, scenario="roundabout", steps=400))
+    assert set(table["vehicle_id"]) == {f"agent_{i}" for i in range(12)}
+    assert sorted(p.name for p in out.iterdir()) == ["characters.csv", "roundabout.gif", "trajectories.parquet"]
+    estimated = table.dropna(subset=["c1"])
+    assert len(estimated) >= 10  # an agent seen for fewer than 50 samples gets no estimate
+    accuracy = accuracy_percent(estimated[["c1", "c2", "c3"]].to_numpy(),
+                                estimated[["true_c1", "true_c2", "true_c3"]].to_numpy(), CharacterSpace())
+    assert accuracy > 85.0
+
+
+def test_the_shipped_roundabout_policy_is_small_recorded_and_names_its_roads() -> None:
+    path = paths.DEFAULT_POLICIES["roundabout"]
+    record = json.loads((path.parent / "provenance.json").read_text())
+    data = path.read_bytes()
+    assert len(data) < 5 * 2**20 and record["policy_file"] == {"bytes": len(data),
+                                                               "sha256": hashlib.sha256(data).hexdigest()}
+    policy = Policy.default("roundabout")
+    env = policy.metadata["config"]["env"]
+    assert env["scenario"] == "roundabout" and env["background"] == []  # the shipped roundabout by name, its flows
+    assert record["command"].startswith("character-rl train --preset quick --config runners/configs/roundabout.toml")
+    assert record["config"]["env"] == env
+    assert load_policy(None, "roundabout").metadata == policy.metadata  # the default of a roundabout's commands
+    assert load_policy(None, None).metadata == Policy.default().metadata  # the ring's stays the default
