@@ -25,7 +25,7 @@ from character_rl.sim.binaries import sumo_binary
 from character_rl.trajectories.schema import WORLD_COLUMNS, read_trajectories
 from tests.helpers import record_rollout
 
-STEPS = 700
+STEPS = 1200  # the shipped roundabout policy ends its agents' first trips after ~900 steps
 FAST = ["--iterations", "40", "--restarts", "1", "--start-grid", "0"]
 
 
@@ -62,7 +62,7 @@ def test_the_observer_model_explains_every_agent_step_at_the_true_character(reco
     characters, no agent sample is missed by more than 2.5 sigma and every lane change is consistent (a step held
     by SUMO's right of way is censored, a change closed by a lane rule counts as refused)."""
     df, meta = read_trajectories(recorded)
-    policy = Policy.default()
+    policy = Policy.default("roundabout")  # the policy the rollout drove with, its world's
     agents = sorted(df.loc[df["is_agent"], "vehicle_id"].unique())
     target = samples_from_trajectories(df, meta, EstimatorConfig(), vehicle_ids=agents)
     s = target.samples
