@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from character_rl.env.core import EnvConfig
 from character_rl.env.layout import I_DP, I_DV
 from character_rl.env.neighbours import lane_graph_neighbours, lane_graph_observations
 from character_rl.env.observation import ring_observations
@@ -110,9 +111,10 @@ def test_the_route_picks_the_branch_ahead(fork: LaneGraph) -> None:
     to_bc[0, 0] = fork.edge("bc")
     obs, who = lane_graph_neighbours(*args, route=to_bc)
     assert who[0, 1] == 1 and obs[0, I_DP][1] == pytest.approx(20.0)
-    # left of the left lane: a wall; car 0 follows the bc car 20 m back, and the bd car only without a route
+    # left of the left lane: a wall; car 0 follows the bc car 20 m back, and the bd car 10 m back whatever its
+    # route (SUMO's getFollower looks back over every branch, whatever the follower's route)
     assert obs[0, I_DP][0] == 0.0 and who[0, 0] == -1 and who[1, 4] == 0 and obs[1, I_DP][4] == pytest.approx(20.0)
-    assert who[2, 4] == -1 and lane_graph_neighbours(*args)[1][2, 4] == 0
+    assert who[2, 4] == 0 and obs[2, I_DP][4] == pytest.approx(10.0) and lane_graph_neighbours(*args)[1][2, 4] == 0
     # a car just turned onto bd whose rear is still on ab_1 leads car 0 on its way to bc (by its rear, as in SUMO)
     pos = np.array([end - 5.0, 20.0, 2.0])
     obs, who = lane_graph_neighbours(fork, lane, pos, np.zeros(3), np.full(3, 5.0), R, route=to_bc)
@@ -243,3 +245,23 @@ def _compare_step(api: object, graph: LaneGraph, minor: set[str], counts: Counte
             same = (ours is None and sumo is None) or (
                 ours is not None and sumo is not None and ours[0] == sumo[0] and abs(ours[2] - sumo[2]) <= 0.1)
             counts["agree" if same else _explained(slot, lane_id[i], ours, sumo, minor)] += 1
+
+
+def test_the_agents_neighbours_equal_sumos_reference_on_a_live_roundabout(tmp_path: Path) -> None:
+    """The acceptance run's setup (2-lane, 4-arm roundabout, 300 veh/h per arm, 12 agents, the env's sensing range),
+    short: agents accelerating with random lane requests reach the ring and its junctions within a few hundred
+    steps. Every agent-step is held against SUMO's reference of ``runners/neighbour_agreement.py`` (SUMO's
+    queries, looked on beyond where they stop looking): at least 99 % agree in all six slots, and every slot that
+    does not falls in a named category."""
+    runner = load_script(ROOT / "runners" / "neighbour_agreement.py")
+    scenario = build_roundabout(RoundaboutSpec(lanes=2, arms=4, demand_vph=300.0), tmp_path / "rb")
+
+    def act(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        return np.stack([np.ones(len(x)), rng.uniform(-1.0, 1.0, len(x))], axis=1)
+
+    counts, _ = runner.measure(EnvConfig(scenario=str(scenario), n_agents=12), 400, 0, act)
+    assert counts.agent_steps > 4500
+    assert counts.agent_steps_agree >= 0.99 * counts.agent_steps
+    assert not [k for k in counts.categories if k.endswith("unexplained")], dict(counts.categories)
+    # SUMO's own answers decide most agreeing agent-steps; the look beyond them the rest
+    assert 0 < counts.agent_steps_beyond < 0.5 * counts.agent_steps_agree

@@ -18,6 +18,7 @@ import numpy as np
 
 from character_rl.env import kernel, neighbours_kernel
 from character_rl.env.core import Command, EnvConfig, RingTraffic
+from character_rl.env.lane_history import LaneHistory
 from character_rl.env.layout import I_K, OBS_DIM
 from character_rl.env.step_result import StepResult
 from character_rl.scenario import kind_of
@@ -85,6 +86,7 @@ class NetworkTraffic(RingTraffic):
         self._trip_rng = np.random.default_rng(0)
         self._routes: dict[str, np.ndarray] = {}  # each vehicle's route (edge indices) and where on it it is
         self._route_pos: dict[str, int] = {}
+        self._history = LaneHistory(g)  # rear lanes and junction entry times of every vehicle, for the search
         self._new_routes = False
         self._code_graph_lane = np.zeros(0, dtype=np.int64)
         self._lane_all, self._pos_all = np.zeros(0, dtype=np.int64), np.zeros(0)
@@ -119,6 +121,7 @@ class NetworkTraffic(RingTraffic):
         self._trip_rng = np.random.default_rng([seed, 17])
         self._routes.clear()
         self._route_pos.clear()
+        self._history.reset()
         self._trip[:] = 0
         self.trips_started = self.trips_ended = 0
         n, arms = self.config.n_agents, len(self.world.arms)
@@ -164,7 +167,8 @@ class NetworkTraffic(RingTraffic):
 
     # ---- observation ------------------------------------------------------------------------------------
     def _observe(self) -> bool:
-        """Read every vehicle, follow it along its route and run the lane-graph neighbour search."""
+        """Read every vehicle, follow it along its route and its lanes (:class:`LaneHistory`: where its rear is,
+        when it entered its junction) and run the lane-graph neighbour search."""
         state, changed = self._read_vehicles()
         fresh = changed or self._new_routes  # rows or routes changed: every route hint anew
         if fresh:
@@ -181,8 +185,10 @@ class NetworkTraffic(RingTraffic):
             raise RuntimeError(f"vehicles on no lane: {[v for v, ln in zip(state.ids, lane, strict=True) if ln < 0]}")
         self._lane_all, self._pos_all = lane, state.lane_position_m
         self._hint = self._route_hints(state.ids, lane, fresh)
+        rear, entered = self._history.update(state.ids, lane, state.lane_position_m, self._lengths, self.sim.time_s)
         self._obs_phys_all, self._neighbours_all = neighbours_kernel.lane_graph_neighbours(
-            self.graph, lane, state.lane_position_m, state.speed_mps, self._lengths, self.sensing_range_m, self._hint)
+            self.graph, lane, state.lane_position_m, state.speed_mps, self._lengths, self.sensing_range_m, self._hint,
+            rear, entered)
         return changed
 
     def _route_hints(self, ids: list[str], lane: np.ndarray, fresh: bool) -> np.ndarray:

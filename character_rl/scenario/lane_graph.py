@@ -10,7 +10,8 @@ an internal lane (``via``) links the incoming lane to that internal lane and the
 outgoing lane (or the next internal lane); without internal links (``--no-internal-links``, the ring) it
 links the two normal lanes directly. Pedestrian crossings and walking areas are left out. ``yields`` marks the
 internal lanes of the links that must yield (a connection whose state is lower case, e.g. 'm': a roundabout's
-entries).
+entries); ``junction`` numbers the junction an internal lane belongs to (SUMO names an internal edge
+``:<junction>_<n>``), -1 for a normal lane.
 """
 
 from __future__ import annotations
@@ -37,10 +38,10 @@ def _csr(pairs: list[tuple[int, int]], n: int) -> tuple[np.ndarray, np.ndarray]:
 @dataclass(frozen=True, eq=False)
 class LaneGraph:
     """Every lane of a network (index 0..L-1): id, length (m), speed limit (m/s), edge, index within the edge
-    (0 = rightmost), whether it is a junction's internal lane, whether it is on a yielding link (``yields``, see
-    the module), its left and right lanes (-1: none) and its successors and predecessors by connection (CSR:
-    ``succ[succ_ptr[l]:succ_ptr[l + 1]]``). Compared and hashed by identity, so that searches can cache what they
-    derive from one graph."""
+    (0 = rightmost), whether it is a junction's internal lane and of which junction (``junction``, -1: none),
+    whether it is on a yielding link (``yields``, see the module), its left and right lanes (-1: none) and its
+    successors and predecessors by connection (CSR: ``succ[succ_ptr[l]:succ_ptr[l + 1]]``). Compared and hashed by
+    identity, so that searches can cache what they derive from one graph."""
 
     lane_ids: tuple[str, ...]
     edge_ids: tuple[str, ...]
@@ -56,6 +57,7 @@ class LaneGraph:
     pred_ptr: np.ndarray
     pred: np.ndarray
     yields: np.ndarray
+    junction: np.ndarray
     _lane_of: dict[str, int] = field(init=False, repr=False)
     _edge_of: dict[str, int] = field(init=False, repr=False)
 
@@ -63,7 +65,7 @@ class LaneGraph:
         object.__setattr__(self, "_lane_of", {lane: i for i, lane in enumerate(self.lane_ids)})
         object.__setattr__(self, "_edge_of", {edge: i for i, edge in enumerate(self.edge_ids)})
         for name in ("lane_edge", "lane_index", "length_m", "speed_mps", "internal", "left", "right", "succ_ptr",
-                     "succ", "pred_ptr", "pred", "yields"):
+                     "succ", "pred_ptr", "pred", "yields", "junction"):
             getattr(self, name).flags.writeable = False
 
     @property
@@ -168,6 +170,9 @@ def read_lane_graph(net_file: Path | str) -> LaneGraph:
         raise ValueError(f"net: {path} has no lanes")
 
     n = len(lane_ids)
+    junctions: dict[str, int] = {}
+    junction = np.array([junctions.setdefault(edge_ids[e][1:].rsplit("_", 1)[0], len(junctions)) if inside else -1
+                         for e, inside in zip(lane_edge, internal, strict=True)], dtype=np.int64)
     left = np.full(n, -1, dtype=np.int64)
     right = np.full(n, -1, dtype=np.int64)
     for side_by_side in by_edge.values():
@@ -181,4 +186,4 @@ def read_lane_graph(net_file: Path | str) -> LaneGraph:
                      length_m=np.array(length, dtype=np.float64), speed_mps=np.array(speed, dtype=np.float64),
                      internal=np.array(internal, dtype=bool),
                      left=left, right=right, succ_ptr=succ_ptr, succ=succ, pred_ptr=pred_ptr, pred=pred,
-                     yields=np.isin(np.arange(n), sorted(yielding)))
+                     yields=np.isin(np.arange(n), sorted(yielding)), junction=junction)

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from character_rl.env.core import EnvConfig
+from character_rl.env.lane_history import LaneHistory
 from character_rl.env.neighbours_kernel import lane_graph_neighbours
 from character_rl.env.network import ROUTE_HORIZON
 from character_rl.env.observation import ring_neighbours
@@ -192,8 +193,10 @@ def _table(rec: Recording, meta: TrajectoryMeta, times: np.ndarray, path: Path) 
 def _read_network_fcd(path: Path, scenario: Scenario, env: EnvConfig, v_target_mps: float,
                       vehicle_length_m: float) -> tuple[pd.DataFrame, TrajectoryMeta]:
     """:func:`read_fcd` on a roundabout: observations by the lane-graph neighbour search, each vehicle's route
-    (the hint of the search) the normal edges it is seen on, in order; lane changes along the lanes'
-    continuation; walls where a lane has no neighbour lane."""
+    (the hint of the search) the normal edges it is seen on, in order, and what SUMO kept of its way (the lanes
+    its rear covers, when it entered its junction) followed step by step as the env does
+    (:class:`~character_rl.env.lane_history.LaneHistory`); lane changes along the lanes' continuation; walls
+    where a lane has no neighbour lane."""
     assert isinstance(scenario, RoundaboutScenario)
     scenario.check(env, "fcd", traffic=False, agents=False)
     graph = scenario.graph
@@ -209,13 +212,17 @@ def _read_network_fcd(path: Path, scenario: Scenario, env: EnvConfig, v_target_m
     neighbours = np.full((n_t, n_v, 6), -1, dtype=np.int64)
     lane_code, walls = np.zeros((n_t, n_v), dtype=np.int64), np.zeros((n_t, n_v, 2), dtype=bool)
     lane_position = np.full((n_t, n_v), np.nan)
+    history = LaneHistory(graph)  # where each car's rear is and when it entered its junction, as SUMO keeps them
     for t, step in enumerate(steps):
         if not step:
+            history.reset()
             continue
         rows = np.array([index[v[0]] for v in step], dtype=np.int64)
         lane, position = lanes[t], np.array([v[2] for v in step])
-        obs[t, rows], who = lane_graph_neighbours(graph, lane, position, np.array([v[3] for v in step]),
-                                                  np.full(len(step), vehicle_length_m), sensing_range_m, hints[t])
+        length = np.full(len(step), vehicle_length_m)
+        rear, entered = history.update([v[0] for v in step], lane, position, length, float(times[t]))
+        obs[t, rows], who = lane_graph_neighbours(graph, lane, position, np.array([v[3] for v in step]), length,
+                                                  sensing_range_m, hints[t], rear, entered)
         lane_position[t, rows] = position
         neighbours[t, rows] = np.where(who >= 0, rows[who], -1)
         lane_code[t, rows] = lane + 1
