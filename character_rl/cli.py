@@ -11,6 +11,8 @@ from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn, TextIO
 
+from character_rl.cli_backend import LostWorkerError, add_backend_options, backend_options
+
 if TYPE_CHECKING:
     from character_rl.analysis.accuracy import AccuracyResult
     from character_rl.analysis.behaviour import BehaviourResult
@@ -101,7 +103,7 @@ def _train(args: argparse.Namespace) -> int:
     from character_rl.rl.train import run_train, train_config
 
     config = train_config(args.preset, args.config, args.out, args.resume, seed=args.seed, workers=args.workers)
-    outcome = run_train(config, args.out, resume=args.resume, command=args.command, config_file=args.config)
+    outcome = run_train(config, args.out, args.resume, args.command, args.config, **backend_options(args))
     plot_run_curve(args.out)
     print(f"run folder: {args.out}")
     if outcome.stop_signal is not None and not outcome.finished:
@@ -122,7 +124,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=seed_arg, default=None,
                    help="overrides the config's seed (default: its own, 0 in the presets)")
     p.add_argument("--workers", type=integer_at_least(0), default=None,
-                   help="SUMO worker processes (0 = in-process; default: the config's, 0 in the presets)")
+                   help="SUMO worker processes (0 = in-process; default: the config's, 0 in the presets; 2 with ray)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     p.set_defaults(func=_train)
 
@@ -148,10 +150,10 @@ def _behaviour(args: argparse.Namespace) -> int:
             raise ValueError("--figure7: sweeps each policy on its own axis and training scenario (the other two "
                              "weights 0); leave out --along, --scenario and --others")
         axis = shipped_axis_policies() if args.policies is None else [Policy.load(p) for p in args.policies]
-        _print_result(run_figure7(axis, policy, args.out, config))
+        _print_result(run_figure7(axis, policy, args.out, config, **backend_options(args)))
         return 0
     env = policy_env_config(policy, scenario=args.scenario)
-    _print_result(run_behaviour(policy, env, config, args.along, args.out))
+    _print_result(run_behaviour(policy, env, config, args.along, args.out, **backend_options(args)))
     return 0
 
 
@@ -192,13 +194,10 @@ def _estimator_config(args: argparse.Namespace) -> EstimatorConfig:
 def _infer(args: argparse.Namespace) -> int:
     from character_rl.inference.infer import InferConfig, run_infer
     from character_rl.rl.policy import Policy
-    from character_rl.trajectories.read import world_of
 
-    config = InferConfig(trajectories=args.trajectories, out=args.out, net=args.net,
-                         target_velocity=args.target_velocity, estimator=_estimator_config(args),
-                         smoother=_smoother_config(args), auto_cap_margin=args.cap_margin_std is None)
-    policy = Policy.load(args.policy) if args.policy else Policy.default(world_of(args.trajectories, args.net))
-    result = run_infer(policy, config)
+    config = InferConfig(args.trajectories, args.out, args.net, args.target_velocity, _estimator_config(args),
+                         _smoother_config(args), auto_cap_margin=args.cap_margin_std is None)
+    result = run_infer(Policy.load(args.policy) if args.policy else None, config, **backend_options(args))
     print(f"characters of {len(result.table)} vehicle(s) written to {result.path}")
     return 0
 
@@ -225,7 +224,7 @@ def _accuracy(args: argparse.Namespace) -> int:
         given["noise_levels"] = tuple(args.noise)
     config = AccuracyConfig(**given, estimator=_estimator_config(args), smoother=_smoother_config(args),
                             auto_cap_margin=args.cap_margin_std is None)
-    _print_result(run_accuracy(policy, env, config, out=args.out))
+    _print_result(run_accuracy(policy, env, config, out=args.out, **backend_options(args)))
     return 0
 
 
@@ -307,7 +306,7 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
 
     i = sub.add_parser("infer", help="estimate every vehicle's character from its trajectory; write a CSV")
     _add_policy_options(i, scenario=False)
-    i.add_argument("--trajectories", required=True, help="trajectory file (.parquet/.csv) or SUMO FCD output (.xml)")
+    i.add_argument("--trajectories", required=True, help="a file, folder or glob: .parquet/.csv tables, SUMO FCD .xml")
     i.add_argument("--net", default=None, help="the .net.xml of the FCD's run (FCD input only): a ring's, or a "
                                                "roundabout's in its scenario folder")
     i.add_argument("--target-velocity", type=float, default=None,
@@ -423,6 +422,34 @@ def _add_demo(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_demo)
 
 
+def _eft(args: argparse.Namespace) -> int:
+    from character_rl.eft.config import EftConfig
+    from character_rl.eft.protocol import ProtocolConfig, run_protocol
+    from character_rl.rl.policy_env import load_policy, policy_env_config
+    policy = load_policy(args.policy, args.scenario)
+    lists: dict[str, Any] = {name: tuple(values) for name, values in _given(args, "groups", "modes").items()}
+    config = ProtocolConfig(**_given(args, "runs", "steps", "seed"), **lists,
+                            eft=EftConfig(**_given(args, "horizon", "window", "every")))
+    result = run_protocol(policy, policy_env_config(policy, scenario=args.scenario), config, args.out)
+    print(result.text + "wrote " + ", ".join(str(p) for p in result.files.values()))
+    return 0
+
+
+def _add_eft(sub: argparse._SubParsersAction) -> None:  # the defaults named: ProtocolConfig's, EftConfig's
+    p = sub.add_parser("eft", help="episodic future thinking: the paper's protocol (Table 2), each mode against none")
+    _add_policy_options(p, scenario=True)
+    p.add_argument("--groups", type=count_arg, nargs="+", default=None, help="numbers n of groups (default 1 2 3 4 5)")
+    p.add_argument("--modes", nargs="+", default=None, help="of none oracle inferred fce (default: all four)")
+    p.add_argument("--runs", type=count_arg, default=None, help="runs per n, new characters each (default 10)")
+    p.add_argument("--steps", type=count_arg, default=None, help="steps T per episode (default 3000)")
+    p.add_argument("--seed", type=seed_arg, default=None, help="seed of the characters and SUMO seeds (default 0)")
+    p.add_argument("--horizon", type=count_arg, default=None, help="steps of D foreseen (default 1)")
+    p.add_argument("--window", type=count_arg, default=None, help="inferred: pairs per vehicle (default 3000)")
+    p.add_argument("--every", type=count_arg, default=None, help="inferred: steps between estimates (default 100)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.set_defaults(func=_eft)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser."""
     parser = Parser(
@@ -437,6 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_train(sub)
     _add_policy_commands(sub)
     _add_render(sub)
+    _add_eft(sub)
+    add_backend_options(sub)
     return parser
 
 
@@ -448,7 +477,7 @@ def _show_warning(message: Warning | str, category: type[Warning], filename: str
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; bad input (a bad value, a missing or unreadable file) prints one line
-    ``error: ...`` and returns 2."""
+    ``error: ...`` and returns 2; a worker lost under the command (``LostWorkerError``) the same, returning 1."""
     args = build_parser().parse_args(argv)
     name = args.subcommand
     args.command = shlex.join(["character-rl", *(sys.argv[1:] if argv is None else argv)])
@@ -456,9 +485,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         with warnings.catch_warnings():  # restores the warnings machinery on the way out
             warnings.showwarning = _show_warning
             return int(args.func(args))
-    except (ValueError, OSError) as exc:
+    except (ValueError, OSError, LostWorkerError) as exc:
         print(f"error: {exc}", file=sys.stderr)
-        return 2
+        return 1 if isinstance(exc, LostWorkerError) else 2
     except KeyboardInterrupt:
         resumable = {"behaviour": "the finished runs are kept", "accuracy": "the finished episodes are kept",
                      "infer": "the estimated episodes are kept"}

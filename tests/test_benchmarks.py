@@ -100,6 +100,8 @@ def test_the_ablation_runner_reads_a_runs_progress_and_prints_its_table(tmp_path
     ("env_step.py", ["--steps", "5000"], "--steps: must be in [1, 3000], got 5000"),
     ("env_step.py", ["--scenario", "roundabout", "--steps", "5000"], "--steps: must be in [1, 3000], got 5000"),
     ("inference.py", ["--policy", "nope.pt"], "policy file not found: nope.pt"),
+    ("collect_scaling.py", ["--rounds", "0"], "argument --rounds: must be an integer >= 1, got 0"),
+    ("collect_scaling.py", ["--env-steps", "5000"], "--env-steps: must be in [1, 3000], got 5000"),
 ])
 def test_a_benchmark_refuses_bad_input_in_one_line_before_any_work(
         script: str, argv: list[str], message: str, monkeypatch: pytest.MonkeyPatch,
@@ -129,3 +131,23 @@ def test_the_env_benchmark_ends_with_its_verdict_and_none_when_the_replay_did_ot
     monkeypatch.setattr(module, "same_states", lambda a, b: False)
     module.main()
     assert capsys.readouterr().out.splitlines()[-1].endswith("NOT judged (the replay did other work than the env)")
+
+
+def test_collection_rates_are_the_agent_steps_of_every_worker_over_the_rounds_wall_time() -> None:
+    """Two workers whose env steps give 6 and 4 agent-steps (transitions), on a clock that reads 0 s and 3 s."""
+    module = load_script(ROOT / "benchmarks" / "collect_scaling.py")
+
+    class CountingWorker:
+        def __init__(self, agents: int) -> None:
+            self.agents, self.steps = agents, 0
+
+        def submit(self, actor_state: object, n_steps: int, random_actions: bool = False) -> None:
+            self.steps = n_steps
+
+        def result(self) -> list[int]:  # as long as Transitions of that many agent-steps
+            return [0] * (self.agents * self.steps)
+
+    ticks = iter([0.0, 3.0])
+    rate = module.rate([CountingWorker(6), CountingWorker(4)], {}, steps=5, rounds=3, clock=lambda: next(ticks))
+    assert rate == pytest.approx(3 * 5 * (6 + 4) / 3.0)  # 150 agent-steps in 3 s
+    assert module.efficiency(100.0, 150.0) == pytest.approx(0.75) and module.efficiency(100.0, 200.0) == 1.0

@@ -12,6 +12,7 @@ C the metrics per level (:mod:`~character_rl.analysis.metrics`); :data:`FILES` a
 
 from __future__ import annotations
 
+import contextlib
 import warnings
 from collections.abc import Hashable, Sequence
 from dataclasses import dataclass, field, replace
@@ -27,6 +28,7 @@ from character_rl.analysis.landscape import Landscape, check_contour_agent, like
 from character_rl.analysis.metrics import binned_vs_truth, estimate_and_truth, format_table, metrics_of, noise_table
 from character_rl.analysis.plots import plot_landscape, plot_vs_noise, plot_vs_truth
 from character_rl.atomic import write_csv
+from character_rl.cluster import check_backend, completed, session
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig
@@ -155,35 +157,50 @@ def _estimate_episode(policy: Policy, frame: pd.DataFrame, meta: TrajectoryMeta,
 
 
 def estimate_noise_levels(policy: Policy, recs: Sequence[Recording], meta: TrajectoryMeta, config: AccuracyConfig,
-                          progress: bool = True, log: JobLog | None = None) -> pd.DataFrame:
+                          progress: bool = True, log: JobLog | None = None, backend: str = "local") -> pd.DataFrame:
     """One row per (noise level, episode, agent): estimate, se, truth, abs error, direction error (deg). With
     ``log``, the (level, episode) estimates finished before an interrupt are taken from it and each new one is
-    added as it ends."""
+    added as it ends. ``backend`` "ray" (inside a :func:`character_rl.cluster.session`): each (level, episode)
+    estimate a Ray task, on as many torch threads (and CPUs reserved) as this process runs them, so the very same
+    estimates (``AccuracyConfig.torch_threads`` 1: tasks of one CPU)."""
     levels = config.levels
     counts = [len(recs) if i == 0 else config.noise_count for i in range(len(levels))]
     done = {} if log is None else log.done
-    frames = []
+    threads = torch.get_num_threads()  # each estimate's, here or in its Ray task, which reserves as many CPUs
+    shared = (policy, meta, config.estimator, threads)
+    frames: list[pd.DataFrame] = []
     with tqdm(total=sum(counts), desc="character inference", unit="episode", disable=not progress) as bar:
         for noise_std, count in zip(levels, counts, strict=True):
             keys = [JobLog.key(noise_std, episode) for episode in range(count)]
-            if any(key not in done for key in keys):
+            todo = [episode for episode, key in enumerate(keys) if key not in done]
+            bar.update(count - len(todo))
+            if todo:
                 table = recordings_frame(recs[:count], meta, noise_std, config.seed)
                 if config.smoother is not None:
                     table = smooth_trajectories(table, meta, config.smoother)
-            for episode, key in enumerate(keys):
-                if key not in done:
-                    bar.set_postfix(noise=noise_std, episode=episode, refresh=False)
-                    est = _estimate_episode(policy, table, meta, episode, config.estimator)
-                    est.insert(0, "episode", episode)
-                    est.insert(0, "noise_std", noise_std)
-                    done[key] = {"rows": est.to_dict(orient="records")}
-                    if log is not None:
-                        log.add(key, done[key])
-                frames.append(pd.DataFrame(done[key]["rows"]))
-                bar.update()
+                cells = [(noise_std, table[table["episode"] == episode], episode) for episode in todo]
+                bar.set_postfix(noise=noise_std, refresh=False)
+                with contextlib.closing(completed(estimate_cell, cells, shared, backend, threads)) as results:
+                    for i, rows in results:
+                        done[keys[todo[i]]] = {"rows": rows}
+                        if log is not None:
+                            log.add(keys[todo[i]], done[keys[todo[i]]])
+                        bar.update()
+            frames.extend(pd.DataFrame(done[key]["rows"]) for key in keys)
     estimates = pd.concat(frames, ignore_index=True)
     estimates["direction_error_deg"] = direction_error_deg(*estimate_and_truth(estimates))
     return estimates
+
+
+def estimate_cell(policy: Policy, meta: TrajectoryMeta, estimator: EstimatorConfig, threads: int, noise_std: float,
+                  frame: pd.DataFrame, episode: int) -> list[dict[Hashable, Any]]:
+    """The agents' estimates of one episode's ``frame`` at noise level ``noise_std`` on ``threads`` torch threads,
+    as rows (dicts) with the level and the episode in front: one cell of :func:`estimate_noise_levels`."""
+    with torch_threads(threads):
+        est = _estimate_episode(policy, frame, meta, episode, estimator)
+    est.insert(0, "episode", episode)
+    est.insert(0, "noise_std", noise_std)
+    return est.to_dict(orient="records")
 
 
 def _write_outputs(out: Path, estimates: pd.DataFrame, table: pd.DataFrame, binned: pd.DataFrame,
@@ -213,12 +230,15 @@ class AccuracyResult:
 
 
 def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None = None,
-                 out: str | Path = "accuracy", progress: bool = True) -> AccuracyResult:
-    """Record, estimate and write figure A, figure B and table C (module docstring) into ``out``."""
+                 out: str | Path = "accuracy", progress: bool = True, backend: str = "local",
+                 address: str | None = None) -> AccuracyResult:
+    """Record, estimate and write figure A, figure B and table C (module docstring) into ``out``; ``backend``
+    "ray": each (noise level, episode) estimate a Ray task on the cluster at ``address`` (the same estimates)."""
     config = config or AccuracyConfig()
     config = replace(config, estimator=config.states_estimator)  # the cap margin the states take, as infer's
     check_contour_agent(config, env.n_agents)
     load_scenario(env.scenario).check(env, "--scenario")  # before the output folder is made
+    check_backend(backend, address)
     out = output_folder(out)
     space = policy.character_space
     # Every finished (level, episode) estimate is kept here: run again with the same settings, an interrupted
@@ -226,9 +246,9 @@ def run_accuracy(policy: Policy, env: EnvConfig, config: AccuracyConfig | None =
     log = JobLog(out / ".accuracy_progress.jsonl", fingerprint(policy.actor.mlp.flat, config=config, env=env))
     if log.done and progress:
         print(f"resuming: {len(log.done)} (noise level, episode) estimate(s) already done in {out}")
-    with torch_threads(config.torch_threads or torch.get_num_threads()):
+    with torch_threads(config.torch_threads or torch.get_num_threads()), session(backend, address):
         recs, meta = record_episodes(policy, env, config, progress)
-        estimates = estimate_noise_levels(policy, recs, meta, config, progress, log)
+        estimates = estimate_noise_levels(policy, recs, meta, config, progress, log, backend)
         land = likelihood_landscape(policy, recs[0], meta, config, progress)
     figure_b = estimates[estimates["noise_std"] == config.levels[0]]
     own = figure_b[(figure_b["episode"] == 0) & (figure_b["vehicle_id"] == land.vehicle_id)]

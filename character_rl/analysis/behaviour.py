@@ -9,6 +9,8 @@ per vehicle-minute. The figure shows the mean over seeds with a band of two stan
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
@@ -21,7 +23,8 @@ from tqdm import tqdm
 
 from character_rl.analysis.trips import TRIP_METRICS, RoundaboutEdges, trip_metrics
 from character_rl.atomic import pyplot, save_figure, write_csv
-from character_rl.env.core import EnvConfig
+from character_rl.cluster import check_backend, completed, session
+from character_rl.env.core import EnvConfig, RingTraffic
 from character_rl.env.layout import OBS_INDEX
 from character_rl.env.network import make_traffic
 from character_rl.joblog import JobLog, fingerprint
@@ -103,37 +106,59 @@ def _own_lane_changes(rec: Recording, warmup_steps: int) -> np.ndarray:
 
 
 def run_jobs(act: ActFn, env: EnvConfig, config: BehaviourConfig, jobs: list[Job], progress: bool = True,
-             log: JobLog | None = None) -> pd.DataFrame:
+             log: JobLog | None = None, backend: str = "local", address: str | None = None) -> pd.DataFrame:
     """One row per job ``(labels, c [3], seed)``: the labels and the summary of one episode in which every
-    learning agent has the character c. Jobs already in ``log`` are taken from it, new ones added to it; a job
-    with the character and seed of one driven before in this call (the axis sweeps' common c = 0) reuses its
-    episode, which would come out the same."""
+    learning agent has the character c. Jobs already in ``log`` are taken from it, new ones added to it as their
+    episode ends; jobs with the same character and seed (the axis sweeps' common c = 0) share one episode, which
+    would come out the same. ``backend``: the episodes one after another on one SUMO in this process ("local"),
+    or each a Ray task on the cluster at ``address`` ("ray", :mod:`character_rl.cluster`): the same rows."""
     env = replace(env, episode_steps=config.steps)
     done = {} if log is None else log.done
     keys = [JobLog.key(labels, seed) for labels, _, seed in jobs]
-    todo = [(key, job) for key, job in zip(keys, jobs, strict=True) if key not in done]
-    if todo:
-        core = make_traffic(env)
-        edges = RoundaboutEdges.of(core.scenario) if isinstance(core.scenario, RoundaboutScenario) else None
-        summaries: dict[tuple[tuple[float, ...], int], dict[str, float]] = {}
-        try:
-            for key, (labels, c, seed) in tqdm(todo, desc="behaviour sweep", unit="run", disable=not progress,
-                                               initial=len(jobs) - len(todo), total=len(jobs)):
-                episode = (tuple(float(x) for x in c), seed)
-                if episode not in summaries:
-                    chars = np.tile(c, (env.n_agents, 1))
-                    rec = drive(env, act, chars, np.full(env.n_agents, env.v_target_mps), seed, config.steps,
-                                core=core)
-                    summaries[episode] = summarise_run(rec, core.sensing_range_m, config.warmup_steps)
-                    if edges is not None:  # and the roundabout's own two
-                        summaries[episode] |= trip_metrics(rec, edges, core.sensing_range_m, config.warmup_steps)
-                row = {**labels, "seed": seed, **summaries[episode]}
-                done[key] = row
-                if log is not None:
-                    log.add(key, row)
-        finally:
-            core.close()
+    episodes: dict[tuple[tuple[float, ...], int], list[int]] = {}  # (c, seed) -> the jobs to do it serves
+    for i, (key, (_, c, seed)) in enumerate(zip(keys, jobs, strict=True)):
+        if key not in done:
+            episodes.setdefault((tuple(float(x) for x in c), seed), []).append(i)
+    if episodes:
+        cells, served = [(np.asarray(c), seed) for c, seed in episodes], list(episodes.values())
+        with session(backend, address), tqdm(desc="behaviour sweep", unit="run", disable=not progress,
+                                              initial=len(jobs) - sum(map(len, episodes.values())),
+                                              total=len(jobs)) as bar:
+            core = make_traffic(env) if backend == "local" else None  # one SUMO for every episode, reset each
+            try:
+                summary = drive_summary if core is None else functools.partial(drive_summary, core=core)
+                with contextlib.closing(completed(summary, cells, (act, env, config), backend)) as results:
+                    for cell, row in results:
+                        for i in served[cell]:
+                            labels, _, seed = jobs[i]
+                            done[keys[i]] = {**labels, "seed": seed, **row}
+                            if log is not None:
+                                log.add(keys[i], done[keys[i]])
+                            bar.update()
+            finally:
+                if core is not None:
+                    core.close()
     return pd.DataFrame([done[key] for key in keys])
+
+
+def drive_summary(act: ActFn, env: EnvConfig, config: BehaviourConfig, c: np.ndarray, seed: int,
+                  core: RingTraffic | None = None) -> dict[str, float]:
+    """One run of a sweep: every learning agent with the character ``c`` [3] drives one episode of
+    ``env.episode_steps`` from ``seed``, summarised by :func:`summarise_run` (and, on a roundabout, the trip
+    metrics). ``core``: an open engine of ``env`` to drive (else one is made and closed: a Ray task's)."""
+    own = core is None
+    core = core or make_traffic(env)
+    try:
+        rec = drive(env, act, np.tile(c, (env.n_agents, 1)), np.full(env.n_agents, env.v_target_mps), seed,
+                    config.steps, core=core)
+        summary = summarise_run(rec, core.sensing_range_m, config.warmup_steps)
+        if isinstance(core.scenario, RoundaboutScenario):  # and the roundabout's own two
+            edges = RoundaboutEdges.of(core.scenario)
+            summary |= trip_metrics(rec, edges, core.sensing_range_m, config.warmup_steps)
+        return summary
+    finally:
+        if own:
+            core.close()
 
 
 def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[float] | None = None) -> list[Job]:
@@ -187,21 +212,25 @@ class BehaviourResult:
 
 
 def run_behaviour(policy: Policy, env: EnvConfig, config: BehaviourConfig, along: Sequence[float] | None,
-                  out: str | Path, progress: bool = True) -> BehaviourResult:
+                  out: str | Path, progress: bool = True, backend: str = "local",
+                  address: str | None = None) -> BehaviourResult:
     """The ``behaviour`` job: drive the sweep of :func:`sweep_jobs` (each c_k, or along the ray ``along``) with
-    ``policy`` in ``env`` and write the runs, the trends (axis sweeps) and the figure into the folder ``out``.
+    ``policy`` in ``env`` and write the runs, the trends (axis sweeps) and the figure into the folder ``out``;
+    ``backend`` "ray" drives each run as a Ray task (:func:`run_jobs`).
 
     The sweep and the scenario are checked before anything is written. Every finished run is kept in a log in
-    ``out`` until the outputs are written: an interrupted sweep, run again with the same arguments, goes on after it.
+    ``out`` until the outputs are written: an interrupted sweep, run again with the same arguments (on either
+    backend), goes on after it.
     """
     jobs = sweep_jobs(env, config, along)  # checked against C before anything is written
     load_scenario(env.scenario).check(env, "--scenario")
+    check_backend(backend, address)
     folder = output_folder(out)
     log = JobLog(folder / ".behaviour_progress.jsonl",
                  fingerprint(policy.actor.mlp.flat, config=config, env=env, along=along))
     if log.done and progress:
         print(f"resuming: {len(log.done)} run(s) already done in {folder}")
-    runs = run_jobs(policy.act, env, config, jobs, progress=progress, log=log)
+    runs = run_jobs(policy.act, env, config, jobs, progress=progress, log=log, backend=backend, address=address)
     if along is not None:
         files = {"runs": folder / "behaviour_along_runs.csv", "figure": folder / "behaviour_along.png"}
         write_csv(runs, files["runs"])

@@ -25,6 +25,7 @@ from character_rl.analysis.behaviour import (
     trends,
 )
 from character_rl.atomic import pyplot, save_figure, write_csv
+from character_rl.cluster import check_backend, session
 from character_rl.joblog import JobLog, fingerprint
 from character_rl.paths import PACKAGE_DIR, output_folder
 from character_rl.rl.policy import Policy
@@ -58,10 +59,13 @@ class Figure7Result:
 
 
 def run_figure7(axis_policies: Sequence[Policy], multi: Policy | None, out: str | Path,
-                config: BehaviourConfig = FIGURE7_CONFIG, progress: bool = True) -> Figure7Result:
+                config: BehaviourConfig = FIGURE7_CONFIG, progress: bool = True, backend: str = "local",
+                address: str | None = None) -> Figure7Result:
     """Sweep the k-th of ``axis_policies`` along c_k on its own training scenario and traffic, and ``multi`` (when
     given) along each axis with the other two weights at 0; write the runs, the trends and the three-panel figure
-    into the folder ``out``. The policies are checked before anything is written."""
+    into the folder ``out``. The policies are checked before anything is written. ``backend`` "ray": each run a
+    Ray task (:func:`~character_rl.analysis.behaviour.run_jobs`), the four sweeps on one Ray session."""
+    check_backend(backend, address)
     if len(axis_policies) != 3:
         raise ValueError(f"policies: need three axis policies (c1, c2, c3 in that order), got {len(axis_policies)}")
     for k, policy in enumerate(axis_policies, start=1):
@@ -78,14 +82,16 @@ def run_figure7(axis_policies: Sequence[Policy], multi: Policy | None, out: str 
     jobs = [sweep_jobs(env, config) for _, _, env in planned]  # checked before anything is written
     folder = output_folder(out)
     parts, tables = [], []
-    for (name, policy, env), todo in zip(planned, jobs, strict=True):
-        log = JobLog(folder / f".figure7_{name}.jsonl", fingerprint(policy.actor.mlp.flat, config=config, env=env))
-        if progress:
-            print(f"{name}: {policy.character_space.describe()}" + (f", resuming after {len(log.done)} run(s)"
-                                                                    if log.done else ""))
-        runs = run_jobs(policy.act, env, config, todo, progress=progress, log=log)
-        parts.append(runs.assign(policy=name))
-        tables.append(trends(runs).assign(policy=name))
+    with session(backend, address):
+        for (name, policy, env), todo in zip(planned, jobs, strict=True):
+            log = JobLog(folder / f".figure7_{name}.jsonl", fingerprint(policy.actor.mlp.flat, config=config,
+                                                                         env=env))
+            if progress:
+                print(f"{name}: {policy.character_space.describe()}" + (f", resuming after {len(log.done)} run(s)"
+                                                                        if log.done else ""))
+            runs = run_jobs(policy.act, env, config, todo, progress=progress, log=log, backend=backend)
+            parts.append(runs.assign(policy=name))
+            tables.append(trends(runs).assign(policy=name))
     runs, table = pd.concat(parts, ignore_index=True), pd.concat(tables, ignore_index=True)
     files = {"runs": folder / "figure7_runs.csv", "trends": folder / "figure7_trends.csv",
              "figure": folder / "figure7.png"}

@@ -11,13 +11,14 @@ import numpy as np
 import pandas as pd
 
 from character_rl.atomic import write_csv
+from character_rl.cluster import check_backend
 from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD, EstimatorConfig, estimate_characters
 from character_rl.inference.export import characters_frame, frame_arrays, natural_order, summary_table, truth_line
 from character_rl.inference.samples import Smoother, samples_from_trajectories
 from character_rl.inference.smoothing import SmootherConfig, pools_scene, smooth_trajectories
 from character_rl.joblog import JobLog, fingerprint
 from character_rl.rl.policy import Policy
-from character_rl.trajectories.read import read_any_trajectories
+from character_rl.trajectories.read import read_any_trajectories, world_of
 from character_rl.trajectories.schema import TrajectoryMeta, check_output_path
 
 
@@ -101,7 +102,8 @@ def estimator_for_states(config: EstimatorConfig, per_vehicle_states: bool,
 @dataclass(frozen=True)
 class InferConfig:
     """An ``infer`` job: the trajectory file (a table, .parquet/.csv, or SUMO FCD output, .xml, with its ``net`` and
-    the v* assumed for every vehicle, ``target_velocity``; None: the policy's), the output CSV, the estimator's
+    the v* assumed for every vehicle, ``target_velocity``; None: the policy's) or a folder or a glob of such files
+    (:mod:`~character_rl.inference.many`), the output CSV, the estimator's
     settings and the state smoother (None: the observations as they are). ``auto_cap_margin``: the estimator's
     ``cap_margin_std`` is left to the job (:func:`estimator_for_states`)."""
 
@@ -122,21 +124,24 @@ class InferResult:
     path: Path
 
 
-def run_infer(policy: Policy, config: InferConfig, progress: bool = True) -> InferResult:
-    """The ``infer`` job: read ``config.trajectories``, estimate every vehicle's character with ``policy`` and write
-    the table to ``config.out`` (checked before any work). Every finished episode is kept in a log beside ``out``
-    until the table is written: an interrupted run, started again the same way, goes on after them."""
+def run_infer(policy: Policy | None, config: InferConfig, progress: bool = True, backend: str = "local",
+              address: str | None = None) -> InferResult:
+    """The ``infer`` job: read ``config.trajectories``, estimate every vehicle's character with ``policy`` (None:
+    the shipped policy of the trajectories' world) and write the table to ``config.out`` (checked before any
+    work). Every finished episode is kept in a log beside ``out`` until the table is written: an interrupted run,
+    started again the same way, goes on after them.
+
+    ``config.trajectories`` may also be a folder or a glob of trajectory files: then each file is one cell, run
+    one after another or, with ``backend`` "ray", each a Ray task on the cluster at ``address``, and the table
+    has a ``source`` column (:mod:`~character_rl.inference.many`)."""
+    from character_rl.inference.many import is_many, run_infer_many
+
     check_output_path(config.out, suffixes=(".csv",))
-    df, meta = read_any_trajectories(config.trajectories, net=config.net, v_target_mps=config.target_velocity,
-                                     policy=policy)
-    smoother, per_vehicle = None, False
-    if config.smoother is not None:
-        per_vehicle = not pools_scene(df, config.smoother)
-        if config.smoother.scene and per_vehicle and progress:
-            print("note: the trajectories do not name the neighbours (nb_* columns): each vehicle is smoothed alone, "
-                  "and its capped accelerations get the per-vehicle cap margin (docs/inference.md)")
-        smoother = functools.partial(smooth_trajectories, config=config.smoother)
-    estimator = estimator_for_states(config.estimator, per_vehicle, config.auto_cap_margin)
+    check_backend(backend, address)
+    if is_many(config.trajectories):
+        return run_infer_many(policy, config, progress, backend, address)
+    policy = policy or Policy.default(world_of(config.trajectories, config.net))
+    df, meta, smoother, estimator = read_for_inference(policy, config, config.trajectories, progress)
     out, source = Path(config.out), Path(config.trajectories)
     stat = source.stat()
     log = JobLog(out.with_name(f".{out.name}.progress.jsonl"),
@@ -155,3 +160,18 @@ def run_infer(policy: Policy, config: InferConfig, progress: bool = True) -> Inf
     path = write_csv(table, out)
     log.remove()
     return InferResult(table, path)
+
+
+def read_for_inference(policy: Policy, config: InferConfig, path: str | Path, progress: bool = False
+                       ) -> tuple[pd.DataFrame, TrajectoryMeta, Smoother | None, EstimatorConfig]:
+    """The trajectory file ``path`` read for ``policy`` (with ``config.net`` and ``config.target_velocity``), the
+    state smoother ``config`` asks for and the estimator settings its states take (:func:`estimator_for_states`)."""
+    df, meta = read_any_trajectories(path, net=config.net, v_target_mps=config.target_velocity, policy=policy)
+    smoother, per_vehicle = None, False
+    if config.smoother is not None:
+        per_vehicle = not pools_scene(df, config.smoother)
+        if config.smoother.scene and per_vehicle and progress:
+            print("note: the trajectories do not name the neighbours (nb_* columns): each vehicle is smoothed alone, "
+                  "and its capped accelerations get the per-vehicle cap margin (docs/inference.md)")
+        smoother = functools.partial(smooth_trajectories, config=config.smoother)
+    return df, meta, smoother, estimator_for_states(config.estimator, per_vehicle, config.auto_cap_margin)

@@ -7,7 +7,7 @@ learner bootstraps from its final observation) and the agent's next trip starts 
 `LocalWorker` plays an `EpisodeRunner` in this process, `ProcessWorker` a `LocalWorker` in its own process
 (libsumo allows one SUMO per process); their whole interface (`Worker`) is `submit(actor_state, n_steps,
 random_actions)` / `result()`, `state()` / `restore(state)` for checkpoints and `close()`, small enough for a Ray
-actor to stand in for it: the trainer takes any `WorkerFactory`.
+actor to stand in for it (`RayWorker`, :mod:`~character_rl.rl.ray_workers`): the trainer takes any `WorkerFactory`.
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from typing import Any, Protocol
 import numpy as np
 import torch
 
+from character_rl.cluster import LostWorkerError
 from character_rl.env.core import EnvConfig
 from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM, REWARD_TERM_NAMES
 from character_rl.env.network import make_traffic
@@ -336,7 +337,7 @@ class ProcessWorker:
 
     def _died(self) -> RuntimeError:
         self._proc.join(timeout=5)
-        return RuntimeError(f"a worker process died (exit code {self._proc.exitcode})")
+        return LostWorkerError(f"a worker process died (exit code {self._proc.exitcode})")
 
     def _receive(self) -> Any:
         """The worker's next answer; its failure, or its death, as one error."""

@@ -3,7 +3,8 @@
 :meth:`Trainer.run` is the whole algorithm in one loop: the collectors play a round with the current actor, the
 transitions go into the replay buffer, the learner makes its updates, and a checkpoint is written when due. The
 collectors are `Worker`s: one `LocalWorker` in this process (``workers = 0``, one env step a round) or
-``workers`` processes (``worker_chunk_steps`` each a round). The run's files are :class:`RunFolder`'s.
+``workers`` processes (``worker_chunk_steps`` each a round), or as many Ray actors (``run_train(backend="ray")``,
+:mod:`~character_rl.rl.ray_workers`: the same run). The run's files are :class:`RunFolder`'s.
 
 Checkpoints are due every ``checkpoint_every`` env steps, at the end, on SIGINT/SIGTERM and when the simulation
 fails (what was learnt up to the failed round is kept). A checkpoint, like a stop, waits until every collector is
@@ -31,6 +32,7 @@ from character_rl.config import load_config, to_dict
 from character_rl.env.core import EnvConfig
 from character_rl.rl.collect import Exploration, LocalWorker, ProcessWorker, Transitions, Worker, WorkerFactory
 from character_rl.rl.policy import RUN_POLICY, Policy
+from character_rl.rl.ray_workers import RAY_DEFAULT_WORKERS, worker_factory
 from character_rl.rl.replay import ReplayBuffer
 from character_rl.rl.run_folder import METRICS, MetricsLog, RunFolder, config_changes, run_config
 from character_rl.rl.td3 import TD3, TD3Config, check_same_config
@@ -354,9 +356,22 @@ class TrainOutcome:
 
 
 def run_train(config: TrainConfig, out: str | Path, resume: bool = False, command: str | None = None,
-              config_file: str | None = None, progress: bool = True) -> TrainOutcome:
-    """The ``train`` command: train (or resume) the run in ``out`` to its end, an interrupt or its time limit."""
-    trainer = Trainer(config, out, resume=resume, progress=progress, command=command, config_file=config_file)
+              config_file: str | None = None, progress: bool = True, backend: str = "local",
+              address: str | None = None) -> TrainOutcome:
+    """The ``train`` command: train (or resume) the run in ``out`` to its end, an interrupt or its time limit.
+    ``backend``: where the ``config.workers`` workers run, "local" (processes of this machine) or "ray" (Ray actors
+    of the cluster at ``address``, a local one without it: :mod:`~character_rl.rl.ray_workers`; a config that
+    collects in this process, ``workers = 0``, gets ``RAY_DEFAULT_WORKERS`` there)."""
+    if backend == "ray" and config.workers == 0:
+        config = replace(config, workers=RAY_DEFAULT_WORKERS)
+    with worker_factory(backend, address, config.workers) as factory:
+        trainer = Trainer(config, out, resume=resume, progress=progress, worker_factory=factory, command=command,
+                          config_file=config_file)
+        return _train_to_the_end(trainer, config)
+
+
+def _train_to_the_end(trainer: Trainer, config: TrainConfig) -> TrainOutcome:
+    """Run ``trainer`` unless its run is already done (then say how it trains on); close it."""
     try:
         if not trainer.finished:
             trainer.run()
