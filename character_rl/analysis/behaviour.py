@@ -172,12 +172,13 @@ def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[floa
     space = env.character_space
     c_range = space.describe()
     if direction is None:
+        components = (1, 2, 3) if space.axis is None else (space.axis,)  # a policy on an axis knows only it
+
         def character(k: int, v: float) -> np.ndarray:
             return np.where(np.arange(1, 4) == k, v, config.others)
 
         def inside(v: float) -> bool:
-            ks = (1, 2, 3) if space.axis is None else (space.axis,)
-            return bool(space.contains(np.array([character(k, v) for k in ks])).all())
+            return bool(space.contains(np.array([character(k, v) for k in components])).all())
 
         if not inside(config.others):
             raise ValueError(f"others: the other two components' value must lie inside {c_range}, got "
@@ -185,7 +186,6 @@ def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[floa
         if bad := [v for v in config.values if not inside(v)]:
             raise ValueError(f"values: c_k = value (the other two at {config.others:g}) must lie inside {c_range} "
                              f"for k = 1, 2, 3; these do not: {bad}")
-        components = (1, 2, 3) if space.axis is None else (space.axis,)  # a policy on an axis knows only it
         return [({"component": k, "value": v}, character(k, v), s)
                 for k in components for v in config.values for s in config.seeds]
     if config.others != 0.0:

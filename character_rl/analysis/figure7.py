@@ -81,11 +81,12 @@ def run_figure7(axis_policies: Sequence[Policy], multi: Policy | None, out: str 
     planned = [(name, policy, policy_env_config(policy)) for name, policy in sweeps]
     jobs = [sweep_jobs(env, config) for _, _, env in planned]  # checked before anything is written
     folder = output_folder(out)
-    parts, tables = [], []
+    parts, tables, logs = [], [], []
     with session(backend, address):
         for (name, policy, env), todo in zip(planned, jobs, strict=True):
             log = JobLog(folder / f".figure7_{name}.jsonl", fingerprint(policy.actor.mlp.flat, config=config,
                                                                          env=env))
+            logs.append(log)
             if progress:
                 print(f"{name}: {policy.character_space.describe()}" + (f", resuming after {len(log.done)} run(s)"
                                                                         if log.done else ""))
@@ -98,8 +99,8 @@ def run_figure7(axis_policies: Sequence[Policy], multi: Policy | None, out: str 
     write_csv(runs, files["runs"])
     write_csv(table, files["trends"])
     plot_figure7(runs, files["figure"], planned[0][2].v_target_mps)
-    for name, _, _ in planned:
-        (folder / f".figure7_{name}.jsonl").unlink(missing_ok=True)
+    for log in logs:
+        log.remove()
     own = table[table.policy != MULTI]
     text = "\n".join([
         table[["policy", "component", "metric", "spearman_rho", "holds", "bands_apart", "holds_in_resamples"]]

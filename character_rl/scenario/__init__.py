@@ -34,18 +34,19 @@ def default_scenario(name: str = "ring") -> Path:
     """The shipped default scenario ``name`` (``sumo_nets/`` of the repo); built once into
     :func:`~character_rl.paths.user_cache` when the package runs outside its repo (a wheel ships no scenario:
     netconvert makes it in a second)."""
-    if name not in SHIPPED:
+    shipped: dict[str, tuple[Path, str, Callable[[Path], Path]]] = {  # folder, cache name, how to build it
+        "ring": (DEFAULT_SCENARIO, DEFAULT_SCENARIO_NAME, lambda out: build_ring(RingSpec(), out)),
+        "roundabout": (DEFAULT_ROUNDABOUT, DEFAULT_ROUNDABOUT_NAME,
+                       lambda out: build_roundabout(DEFAULT_ROUNDABOUT_SPEC, out)),
+    }
+    if (entry := shipped.get(name)) is None:
         raise ValueError(f"scenario: the shipped scenarios are {', '.join(SHIPPED)}; got {name!r}")
-    folder, cached = ((DEFAULT_SCENARIO, DEFAULT_SCENARIO_NAME) if name == "ring"
-                      else (DEFAULT_ROUNDABOUT, DEFAULT_ROUNDABOUT_NAME))
+    folder, cached, build = entry
     if (folder / "scenario.json").exists():
         return folder
     cache = user_cache() / cached
     if not (cache / "scenario.json").exists():
-        if name == "ring":
-            build_ring(RingSpec(), cache)
-        else:
-            build_roundabout(DEFAULT_ROUNDABOUT_SPEC, cache)
+        build(cache)
     return cache
 
 

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import pandas as pd
@@ -51,8 +50,7 @@ def read_any_trajectories(path: str | Path, net: str | Path | None = None, v_tar
         if net is None:
             raise ValueError("net: FCD input needs --net, the .net.xml of the run (a ring's, or a roundabout's in its "
                              "scenario folder)")
-        env = EnvConfig() if policy is None else replace(policy_env_config(policy),
-                                                         character_space=policy.character_space)
+        env = EnvConfig() if policy is None else policy_env_config(policy)  # with the policy's C
         return read_fcd(path, net, env, v_target_mps=v_target_mps)
     if path.suffix.lower() not in SUFFIXES:
         raise ValueError(f"trajectories: {path} must be a trajectory table ({', '.join(SUFFIXES)}) or SUMO FCD "
