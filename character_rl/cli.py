@@ -148,7 +148,7 @@ def _behaviour(args: argparse.Namespace) -> int:
     if args.figure7:
         if args.along is not None or args.scenario is not None or args.others is not None:
             raise ValueError("--figure7: sweeps each policy on its own axis and training scenario (the other two "
-                             "weights 0); leave out --along, --scenario and --others")
+                             "weights at the policies' own value); leave out --along, --scenario and --others")
         axis = shipped_axis_policies() if args.policies is None else [Policy.load(p) for p in args.policies]
         _print_result(run_figure7(axis, policy, args.out, config, **backend_options(args)))
         return 0

@@ -1,6 +1,7 @@
 """Figure 7 as the paper ran it, a reward ablation (appendix H, SPEC §9): three policies, the k-th trained on the
-axis C_k = {c : c_k in [0, 2], the other two weights 0}, each swept along its own axis, beside the multi-character
-policy's sweep of the same axis (trained on all of C, the other two weights at 0: an edge of its space).
+axis C_k = {c : c_k in [0, 2], the other two weights held at one small value (``others``, 0 on C's edge)}, each swept
+along its own axis, beside the multi-character policy's sweep of the same axis (trained on all of C, the other two
+weights at the same value).
 
 Panel k shows the metric of the paper's k-th trend (mean speed against c1, gap to the follower against c2, lane
 changes per vehicle-minute against c3), the mean over seeds with a band of two standard deviations. Every finished
@@ -10,7 +11,7 @@ run is kept in a job log per policy in the output folder, so an interrupted comm
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import pandas as pd
@@ -61,10 +62,11 @@ class Figure7Result:
 def run_figure7(axis_policies: Sequence[Policy], multi: Policy | None, out: str | Path,
                 config: BehaviourConfig = FIGURE7_CONFIG, progress: bool = True, backend: str = "local",
                 address: str | None = None) -> Figure7Result:
-    """Sweep the k-th of ``axis_policies`` along c_k on its own training scenario and traffic, and ``multi`` (when
-    given) along each axis with the other two weights at 0; write the runs, the trends and the three-panel figure
-    into the folder ``out``. The policies are checked before anything is written. ``backend`` "ray": each run a
-    Ray task (:func:`~character_rl.analysis.behaviour.run_jobs`), the four sweeps on one Ray session."""
+    """Sweep the k-th of ``axis_policies`` along c_k on its own training scenario and traffic (the other two weights
+    at the axis policies' common ``others``), and ``multi`` (when given) along each axis at the same; write the
+    runs, the trends and the three-panel figure into the folder ``out``. The policies are checked before anything
+    is written. ``backend`` "ray": each run a Ray task (:func:`~character_rl.analysis.behaviour.run_jobs`), the
+    four sweeps on one Ray session."""
     check_backend(backend, address)
     if len(axis_policies) != 3:
         raise ValueError(f"policies: need three axis policies (c1, c2, c3 in that order), got {len(axis_policies)}")
@@ -72,6 +74,10 @@ def run_figure7(axis_policies: Sequence[Policy], multi: Policy | None, out: str 
         if policy.character_space.axis != k:
             raise ValueError(f"policies: the policy for c{k} must be trained on the axis C_{k} (character_space.axis"
                              f" = {k}), got {policy.character_space.describe()}")
+    if len(held := {policy.character_space.others for policy in axis_policies}) > 1:
+        raise ValueError(f"policies: the three axis policies must hold the other two weights at one value, got "
+                         f"{sorted(held)}")
+    config = replace(config, others=held.pop())
     sweeps = [(f"C_{k}", policy) for k, policy in enumerate(axis_policies, start=1)]
     if multi is not None:
         if multi.character_space.axis is not None:
@@ -98,7 +104,7 @@ def run_figure7(axis_policies: Sequence[Policy], multi: Policy | None, out: str 
              "figure": folder / "figure7.png"}
     write_csv(runs, files["runs"])
     write_csv(table, files["trends"])
-    plot_figure7(runs, files["figure"], planned[0][2].v_target_mps)
+    plot_figure7(runs, files["figure"], planned[0][2].v_target_mps, config.others)
     for log in logs:
         log.remove()
     own = table[table.policy != MULTI]
@@ -111,17 +117,17 @@ def run_figure7(axis_policies: Sequence[Policy], multi: Policy | None, out: str 
     return Figure7Result(runs, table, text, files)
 
 
-def plot_figure7(runs: pd.DataFrame, path: Path, v_target_mps: float) -> None:
+def plot_figure7(runs: pd.DataFrame, path: Path, v_target_mps: float, others: float = 0.0) -> None:
     """The three panels in the paper's layout: each axis policy on its own axis, the multi-character policy's
-    sweep of that axis (others at 0) beside it."""
+    sweep of that axis (the other two weights at ``others``) beside it."""
     plt = pyplot()
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.8))
     for k, (ax, (metric, label)) in enumerate(zip(axes, LABELS.items(), strict=True), start=1):
         on_axis = runs[runs.component == k]
-        panel(ax, on_axis[on_axis.policy == f"C_{k}"], metric, label, f"c{k} (the other two 0)",
+        panel(ax, on_axis[on_axis.policy == f"C_{k}"], metric, label, f"c{k} (the other two {others:g})",
               color="tab:blue", name=f"trained on C_{k}")
         if (multi := on_axis[on_axis.policy == MULTI]).size:
-            panel(ax, multi, metric, label, f"c{k} (the other two 0)", color="tab:gray", name="trained on C")
+            panel(ax, multi, metric, label, f"c{k} (the other two {others:g})", color="tab:gray", name="trained on C")
         if k == 1:
             ax.axhline(v_target_mps, color="tab:orange", ls="--", label="v*")
         ax.legend(fontsize=8)

@@ -46,14 +46,17 @@ class CharacterSpace:
     """The box C of characters: c_k in [low_k, high_k] for k = 1..3 (dimensionless weights); training and
     random episodes draw characters uniformly in it.
 
-    ``axis = k`` (1..3) makes the space one edge of the box, C_k = {c : c_k in [low_k, high_k], the other two 0}:
-    draws vary c_k alone (Figure 7 read as a reward ablation, SPEC §9). The network still sees all three weights,
-    scaled by the box's bounds, so the other two must have 0 inside their bounds.
+    ``axis = k`` (1..3) makes the space a line through the box, C_k = {c : c_k in [low_k, high_k], the other two
+    = ``others``}: draws vary c_k alone (Figure 7 read as a reward ablation, SPEC §9). ``others`` (default 0, an
+    edge of the box) is the small fixed weight that keeps the other terms from leaving behaviour free. The
+    network still sees all three weights, scaled by the box's bounds, so ``others`` must lie inside the other
+    two's bounds.
     """
 
     low: tuple[float, float, float] = (0.0, 0.0, 0.0)
     high: tuple[float, float, float] = (2.0, 2.0, 2.0)
     axis: int | None = None
+    others: float = 0.0
 
     def __post_init__(self) -> None:
         if len(self.low) != 3 or len(self.high) != 3:
@@ -62,14 +65,18 @@ class CharacterSpace:
             if not lo < hi:
                 raise ValueError(f"character_space: c{k} needs low < high, got [{lo}, {hi}]")
         if self.axis is None:
+            if self.others != 0.0:
+                raise ValueError(f"character_space.others: holds the weights off an axis, so it needs axis = 1, 2 "
+                                 f"or 3; got others = {self.others} without one")
             return
         if self.axis not in (1, 2, 3) or isinstance(self.axis, bool):
             raise ValueError(f"character_space.axis: must be 1, 2 or 3 (the weight that varies) or absent, "
                              f"got {self.axis!r}")
         for k in self.fixed_components:
-            if not self.low[k] <= 0.0 <= self.high[k]:
-                raise ValueError(f"character_space: with axis = {self.axis}, c{k + 1} is held at 0, which needs "
-                                 f"low <= 0 <= high, got [{self.low[k]}, {self.high[k]}]")
+            if not self.low[k] <= self.others <= self.high[k]:
+                raise ValueError(f"character_space.others: with axis = {self.axis}, c{k + 1} is held at "
+                                 f"{self.others:g}, which needs low <= others <= high, got [{self.low[k]}, "
+                                 f"{self.high[k]}]")
 
     def describe(self) -> str:
         """The space in words for messages: "C = [[0, 0, 0], [2, 2, 2]]", or on an axis "C_1 = {c1 in [0, 2], c2 = c3
@@ -78,11 +85,11 @@ class CharacterSpace:
             return f"C = [{list(self.low)}, {list(self.high)}]"
         k = self.axis - 1
         others = " = ".join(f"c{j + 1}" for j in self.fixed_components)
-        return f"C_{self.axis} = {{c{self.axis} in [{self.low[k]:g}, {self.high[k]:g}], {others} = 0}}"
+        return f"C_{self.axis} = {{c{self.axis} in [{self.low[k]:g}, {self.high[k]:g}], {others} = {self.others:g}}}"
 
     @property
     def fixed_components(self) -> tuple[int, ...]:
-        """Indices (0-based) of the weights held at 0: the two off the axis, none without one."""
+        """Indices (0-based) of the weights held at ``others``: the two off the axis, none without one."""
         return () if self.axis is None else tuple(k for k in range(3) if k != self.axis - 1)
 
     @property
@@ -98,12 +105,12 @@ class CharacterSpace:
         c = np.asarray(c, dtype=np.float64)
         inside = np.all((c >= self.low_array - atol) & (c <= self.high_array + atol), axis=-1)
         fixed = list(self.fixed_components)
-        return inside & np.all(np.abs(c[..., fixed]) <= atol, axis=-1) if fixed else inside
+        return inside & np.all(np.abs(c[..., fixed] - self.others) <= atol, axis=-1) if fixed else inside
 
     def sample(self, rng: np.random.Generator, n: int) -> np.ndarray:
-        """``n`` characters drawn uniformly from C, shape [n, 3] (on an axis, the other weights 0)."""
+        """``n`` characters drawn uniformly from C, shape [n, 3] (on an axis, the other weights ``others``)."""
         c = rng.uniform(self.low_array, self.high_array, size=(n, 3))
-        c[:, list(self.fixed_components)] = 0.0
+        c[:, list(self.fixed_components)] = self.others
         return c
 
     def scale(self, c: np.ndarray) -> np.ndarray:

@@ -182,8 +182,9 @@ class TD3:
         low, high = character_space.low_array[None], character_space.high_array[None]
         self._c_mid = torch.tensor((low + high) / 2, dtype=torch.float32)  # [1, 3]
         self._c_half = torch.tensor((high - low) / 2, dtype=torch.float32)
-        fixed = list(character_space.fixed_components)  # held at 0 on an axis: relabelling keeps them there
-        self._c_fixed = fixed, torch.tensor(character_space.scale(np.zeros(3))[fixed], dtype=torch.float32)
+        fixed = list(character_space.fixed_components)  # held at `others` on an axis: relabelling keeps them there
+        held = character_space.scale(np.full(3, character_space.others))[fixed]
+        self._c_fixed = fixed, torch.tensor(held, dtype=torch.float32)
         self._passes: dict[int, _Passes] = {}
         self.n_updates = 0
 
@@ -356,17 +357,18 @@ def check_same_config(state: dict[str, object], config: TD3Config) -> None:
 
 
 def character_space_state(space: CharacterSpace) -> dict[str, Any]:
-    """The bounds of C as plain data, ``{"low": [...], "high": [...]}`` and ``"axis"`` when it has one (for
-    checkpoints and policy files)."""
+    """The bounds of C as plain data, ``{"low": [...], "high": [...]}``, with ``"axis"`` and ``"others"`` when it
+    has an axis (for checkpoints and policy files)."""
     state: dict[str, Any] = {"low": [float(v) for v in space.low], "high": [float(v) for v in space.high]}
     if space.axis is not None:
-        state["axis"] = space.axis
+        state |= {"axis": space.axis, "others": float(space.others)}
     return state
 
 
 def character_space_from_state(state: dict[str, Any]) -> CharacterSpace:
     """Inverse of :func:`character_space_state`."""
-    return CharacterSpace(low=tuple(state["low"]), high=tuple(state["high"]), axis=state.get("axis"))
+    return CharacterSpace(low=tuple(state["low"]), high=tuple(state["high"]), axis=state.get("axis"),
+                          others=state.get("others", 0.0))
 
 
 def _weighted_sum(values: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
