@@ -23,6 +23,7 @@ import contextlib
 import pickle
 import select
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -30,8 +31,6 @@ import traceback
 import weakref
 from collections.abc import Sequence
 from dataclasses import replace
-from multiprocessing import Pipe
-from multiprocessing.connection import Connection
 from typing import Any
 
 import numpy as np
@@ -66,15 +65,17 @@ class RemoteTraffic:
 
     def __init__(self, config: EnvConfig) -> None:
         self.config = config
-        self._conn, child = Pipe()
+        here, child = socket.socketpair()
+        self._conn = wire.Channel(here)
         self._proc = _start_child(child)
         child.close()
         self._finalizer = weakref.finalize(self, _stop, self._proc, self._conn)
-        self._readable = select.poll()  # one system call per wait (Connection.poll builds a selector each time)
+        self._readable = select.poll()  # one system call per wait
         self._readable.register(self._conn.fileno(), select.POLLIN)
         with contextlib.suppress(OSError):  # a child that died at once is found by the wait below
             self._conn.send_bytes(wire.pickled(replace(config, backend="libsumo")))  # libsumo is free there
         self._seq = 0
+        self._out, self._in = wire.StepCodec(), wire.StepCodec()  # the step frames sent, and those answered
         self._dead: str | None = None  # why the child can no longer answer
         self.step_count = 0
         self._driving: list[str] = []
@@ -144,11 +145,14 @@ class RemoteTraffic:
         if self._dead is not None:
             raise RuntimeError(self._dead)
         self._seq += 1
-        frame = wire.step_frame(self._seq, args) if kind == "step" else wire.pickled((self._seq, kind, args))
+        frame = self._out.encode(self._seq, args) if kind == "step" else wire.pickled((self._seq, kind, args))
         try:
             self._conn.send_bytes(frame)
         except OSError:  # BrokenPipeError: the child is gone
             raise self._died() from None
+        except BaseException:  # e.g. Ctrl-C: the frame may not have gone, so the next one carries its layout again
+            self._out = wire.StepCodec()
+            raise
         return self._await(self._seq)
 
     def _await(self, seq: int) -> Any:
@@ -165,7 +169,7 @@ class RemoteTraffic:
                     self._finalizer()
                     raise RuntimeError(self._dead)
             try:
-                answer_seq, ok, payload = wire.read(self._conn.recv_bytes(), True)
+                answer_seq, ok, payload = wire.read(self._conn.recv_bytes(), True, self._in)
             except (EOFError, OSError):
                 raise self._died() from None
             if answer_seq == seq:
@@ -191,15 +195,15 @@ class RemoteTraffic:
         return RuntimeError(self._dead)
 
 
-def _start_child(conn: Connection) -> subprocess.Popen[bytes]:
-    """A fresh interpreter serving an engine on ``conn``'s socket (:func:`serve`), importing from this process's
+def _start_child(sock: socket.socket) -> subprocess.Popen[bytes]:
+    """A fresh interpreter serving an engine on the socket ``sock`` (:func:`serve`), importing from this process's
     ``sys.path`` (so the same ``character_rl``)."""
-    fd = conn.fileno()
+    fd = sock.fileno()
     code = f"import sys; sys.path[:] = {sys.path!r}; from character_rl.env.remote import serve; serve({fd})"
     return subprocess.Popen([sys.executable, "-c", code], pass_fds=(fd,), stdin=subprocess.DEVNULL)
 
 
-def _stop(proc: subprocess.Popen[bytes], conn: Connection) -> None:
+def _stop(proc: subprocess.Popen[bytes], conn: wire.Channel) -> None:
     """Ask the child to close its engine and end; kill it if it does not within ``CLOSE_TIMEOUT_S``."""
     with contextlib.suppress(OSError):
         conn.send_bytes(wire.pickled(None))
@@ -216,18 +220,19 @@ def serve(fd: int) -> None:
     sensing range m, lane count), then answer every ``(seq, kind, args)`` with ``(seq, True, result)`` or
     ``(seq, False, (error, traceback))`` until None or the socket's end."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    conn = Connection(fd)
+    conn = wire.Channel(socket.socket(fileno=fd))
+    steps_in, steps_out = wire.StepCodec(), wire.StepCodec()
     try:
-        engine = make_traffic(wire.read(conn.recv_bytes(), None))
+        engine = make_traffic(wire.read(conn.recv_bytes(), None, steps_in))
         conn.send_bytes(wire.pickled((0, True, (list(engine.agent_ids), engine.sensing_range_m, engine.n_lanes))))
     except Exception as exc:
         _send_error(conn, 0, exc)
         return
     try:
-        while (message := wire.read(conn.recv_bytes(), "step")) is not None:
+        while (message := wire.read(conn.recv_bytes(), "step", steps_in)) is not None:
             seq, kind, args = message
             try:
-                conn.send_bytes(_answer(engine, seq, kind, args))
+                conn.send_bytes(_answer(engine, seq, kind, args, steps_out))
             except Exception as exc:
                 _send_error(conn, seq, exc)
     except (EOFError, OSError):  # this process's parent ended
@@ -237,14 +242,14 @@ def serve(fd: int) -> None:
         conn.close()
 
 
-def _answer(engine: RingTraffic, seq: int, kind: str, args: Sequence[Any]) -> bytes:
+def _answer(engine: RingTraffic, seq: int, kind: str, args: Sequence[Any], steps: wire.StepCodec) -> bytes:
     """The frame the child sends back for message ``seq``: a step's result field by field, and after it the step
-    count, the agents driving next and their inputs (:meth:`RemoteTraffic.step`), else the pickled answer."""
+    count, the agents driving next and their inputs (:meth:`RemoteTraffic.step`; encoded by ``steps``), else the
+    pickled answer."""
     if kind == "step":
         result = engine.step(args[0])
         fields = [getattr(result, name) for name in StepResult.__slots__]
-        return wire.step_frame(seq, [*fields, engine.step_count, engine.agent_ids_driving(),
-                                     engine.next_inputs(result)])
+        return steps.encode(seq, [*fields, engine.step_count, engine.agent_ids_driving(), engine.next_inputs(result)])
     if kind == "reset":
         engine.reset(*args)
         answer: Any = engine.step_count, engine.agent_ids_driving()
@@ -255,7 +260,7 @@ def _answer(engine: RingTraffic, seq: int, kind: str, args: Sequence[Any]) -> by
     return wire.pickled((seq, True, answer))
 
 
-def _send_error(conn: Connection, seq: int, exc: Exception) -> None:
+def _send_error(conn: wire.Channel, seq: int, exc: Exception) -> None:
     """Send ``exc`` and its traceback; an error that does not pickle goes as a RuntimeError of its text."""
     text = traceback.format_exc()
     try:
