@@ -319,19 +319,19 @@ def test_a_step_frame_carries_arrays_bit_for_bit_and_writable() -> None:
               {"trip": np.array([1, 2], np.int64), "ended": np.array([False, True])}, None, 7, ["agent_0"],
               np.array(["a", None], dtype=object), np.arange(6.0).reshape(2, 3)[:, ::2]]
     sending, receiving = wire.StepCodec(), wire.StepCodec()
-    first = sending.encode(5, values)
+    first = b"".join(sending.encode(5, values))
     seq, tag, out = wire.read(first, "step", receiving)
     assert (seq, tag) == (5, "step")
     _assert_same(values, out)
     out[0][0, 0] = 9.0  # a writable array of its own
     assert values[0][0, 0] == 0.0
-    assert wire.read(wire.pickled(("x", 1)), "step", receiving) == ("x", 1)  # a pickled frame between steps
+    assert wire.read(b"".join(wire.pickled(("x", 1))), "step", receiving) == ("x", 1)  # a pickled frame between steps
     values[5], values[6] = 8, ["agent_1"]  # the same layout: the next frame goes without it
-    again = sending.encode(6, values)
+    again = b"".join(sending.encode(6, values))
     assert len(again) < len(first) and wire.read(again, "step", receiving)[0] == 6
     _assert_same(values, wire.read(again, "step", receiving)[2])
     values[0] = np.ones((3, 3), np.float64)  # a new shape and dtype: the layout goes again
-    _assert_same(values, wire.read(sending.encode(7, values), "step", receiving)[2])
+    _assert_same(values, wire.read(b"".join(sending.encode(7, values)), "step", receiving)[2])
     with pytest.raises(ValueError, match="a step frame without its layout"):
         wire.StepCodec().decode(again)
 

@@ -73,7 +73,7 @@ class RemoteTraffic:
         self._readable = select.poll()  # one system call per wait
         self._readable.register(self._conn.fileno(), select.POLLIN)
         with contextlib.suppress(OSError):  # a child that died at once is found by the wait below
-            self._conn.send_bytes(wire.pickled(replace(config, backend="libsumo")))  # libsumo is free there
+            self._conn.send(wire.pickled(replace(config, backend="libsumo")))  # libsumo is free there
         self._seq = 0
         self._out, self._in = wire.StepCodec(), wire.StepCodec()  # the step frames sent, and those answered
         self._dead: str | None = None  # why the child can no longer answer
@@ -107,7 +107,9 @@ class RemoteTraffic:
 
     def step(self, proto: np.ndarray) -> StepResult:
         """:meth:`RingTraffic.step` with proto-actions [n_alive, 2]: one message each way."""
-        *fields, self.step_count, self._driving, self._next = self._request("step", proto)
+        *fields, self.step_count, driving, self._next = self._request("step", proto)
+        if driving is not None:  # None: the same agents drive on
+            self._driving = driving
         result = StepResult.__new__(StepResult)  # the engine's result, field by field (as unpickling would)
         for name, value in zip(StepResult.__slots__, fields, strict=True):
             setattr(result, name, value)
@@ -147,7 +149,7 @@ class RemoteTraffic:
         self._seq += 1
         frame = self._out.encode(self._seq, args) if kind == "step" else wire.pickled((self._seq, kind, args))
         try:
-            self._conn.send_bytes(frame)
+            self._conn.send(frame)
         except OSError:  # BrokenPipeError: the child is gone
             raise self._died() from None
         except BaseException:  # e.g. Ctrl-C: the frame may not have gone, so the next one carries its layout again
@@ -169,7 +171,7 @@ class RemoteTraffic:
                     self._finalizer()
                     raise RuntimeError(self._dead)
             try:
-                answer_seq, ok, payload = wire.read(self._conn.recv_bytes(), True, self._in)
+                answer_seq, ok, payload = wire.read(self._conn.recv(), True, self._in)
             except (EOFError, OSError):
                 raise self._died() from None
             if answer_seq == seq:
@@ -206,7 +208,7 @@ def _start_child(sock: socket.socket) -> subprocess.Popen[bytes]:
 def _stop(proc: subprocess.Popen[bytes], conn: wire.Channel) -> None:
     """Ask the child to close its engine and end; kill it if it does not within ``CLOSE_TIMEOUT_S``."""
     with contextlib.suppress(OSError):
-        conn.send_bytes(wire.pickled(None))
+        conn.send(wire.pickled(None))
     try:
         proc.wait(timeout=CLOSE_TIMEOUT_S)
     except subprocess.TimeoutExpired:
@@ -223,16 +225,16 @@ def serve(fd: int) -> None:
     conn = wire.Channel(socket.socket(fileno=fd))
     steps_in, steps_out = wire.StepCodec(), wire.StepCodec()
     try:
-        engine = make_traffic(wire.read(conn.recv_bytes(), None, steps_in))
-        conn.send_bytes(wire.pickled((0, True, (list(engine.agent_ids), engine.sensing_range_m, engine.n_lanes))))
+        engine = make_traffic(wire.read(conn.recv(), None, steps_in))
+        conn.send(wire.pickled((0, True, (list(engine.agent_ids), engine.sensing_range_m, engine.n_lanes))))
     except Exception as exc:
         _send_error(conn, 0, exc)
         return
     try:
-        while (message := wire.read(conn.recv_bytes(), "step", steps_in)) is not None:
+        while (message := wire.read(conn.recv(), "step", steps_in)) is not None:
             seq, kind, args = message
             try:
-                conn.send_bytes(_answer(engine, seq, kind, args, steps_out))
+                conn.send(_answer(engine, seq, kind, args, steps_out))
             except Exception as exc:
                 _send_error(conn, seq, exc)
     except (EOFError, OSError):  # this process's parent ended
@@ -242,14 +244,17 @@ def serve(fd: int) -> None:
         conn.close()
 
 
-def _answer(engine: RingTraffic, seq: int, kind: str, args: Sequence[Any], steps: wire.StepCodec) -> bytes:
+def _answer(engine: RingTraffic, seq: int, kind: str, args: Sequence[Any], steps: wire.StepCodec) -> wire.Frame:
     """The frame the child sends back for message ``seq``: a step's result field by field, and after it the step
-    count, the agents driving next and their inputs (:meth:`RemoteTraffic.step`; encoded by ``steps``), else the
-    pickled answer."""
+    count, the agents driving next (None when they are those that drove) and their inputs
+    (:meth:`RemoteTraffic.step`; encoded by ``steps``), else the pickled answer."""
     if kind == "step":
+        before = engine.agent_ids_driving()
         result = engine.step(args[0])
         fields = [getattr(result, name) for name in StepResult.__slots__]
-        return steps.encode(seq, [*fields, engine.step_count, engine.agent_ids_driving(), engine.next_inputs(result)])
+        driving = engine.agent_ids_driving()
+        return steps.encode(seq, [*fields, engine.step_count, None if driving == before else driving,
+                                  engine.next_inputs(result)])
     if kind == "reset":
         engine.reset(*args)
         answer: Any = engine.step_count, engine.agent_ids_driving()
@@ -268,4 +273,4 @@ def _send_error(conn: wire.Channel, seq: int, exc: Exception) -> None:
     except Exception:
         exc = RuntimeError(f"{type(exc).__name__}: {exc}")
     with contextlib.suppress(OSError):
-        conn.send_bytes(wire.pickled((seq, False, (exc, text))))
+        conn.send(wire.pickled((seq, False, (exc, text))))

@@ -27,15 +27,16 @@ _LENGTH = struct.Struct("<Q")  # a frame's length (bytes), in front of it on the
 _READ_BYTES = 1 << 16  # bytes asked for per read: a step's frame in one read
 _STEP_HEAD = struct.Struct("<qII")  # sequence number, bytes of the layout (0: the last one), bytes of the others
 
+Frame = list[Any]  # a frame as the buffers (bytes, C-ordered arrays) that make it up, one after another
 _Layout = tuple[Any, ...]  # per value: (dtype str, shape) of an array, a tuple of (key, dtype str, shape) of a dict
 # of arrays, or None for a value pickled with the others
 _Plan = list[Any]  # per value: (dtype, shape, offset) of an array, [(key, dtype, shape, offset), ...] of a dict, None
 
 
 class Channel:
-    """Frames over one end of a connected stream socket: each sent in one write (its length in front), most read
-    in one read. A multiprocessing ``Connection`` spends two reads and a buffer object per message; on the path
-    of every step that is a good part of what the child process costs (docs/vector_envs.md)."""
+    """Frames over one end of a connected stream socket: each sent in one write of its parts (its length in
+    front), most read in one read. A multiprocessing ``Connection`` copies a message twice and spends two reads on
+    it; on the path of every step that is a good part of what the child process costs (docs/vector_envs.md)."""
 
     def __init__(self, sock: socket.socket) -> None:
         self._socket = sock
@@ -45,14 +46,25 @@ class Channel:
     def fileno(self) -> int:
         return self._fd
 
-    def send_bytes(self, frame: bytes) -> None:
-        """Send one frame (blocking until the socket took all of it)."""
-        data = memoryview(_LENGTH.pack(len(frame)) + frame)
-        while data:
-            data = data[os.write(self._fd, data):]
+    def send(self, frame: Frame) -> None:
+        """Send one frame, given as its parts (blocking until the socket took all of it)."""
+        total = sum(memoryview(part).nbytes for part in frame)
+        buffers = [_LENGTH.pack(total), *frame]
+        written = os.writev(self._fd, buffers)
+        if written < _LENGTH.size + total:  # the socket took a part: the rest in plain writes
+            rest = memoryview(b"".join(buffers))[written:]
+            while rest:
+                rest = rest[os.write(self._fd, rest):]
 
-    def recv_bytes(self) -> bytes:
-        """The next frame (blocking until it is whole); EOFError when the other end closed."""
+    def recv(self) -> bytes | memoryview:
+        """The next frame's bytes (blocking until it is whole); EOFError when the other end closed."""
+        if not self._pending:  # most frames: one read, which holds the whole frame
+            chunk = os.read(self._fd, _READ_BYTES)
+            if len(chunk) >= _LENGTH.size and len(chunk) == _LENGTH.size + _LENGTH.unpack_from(chunk)[0]:
+                return memoryview(chunk)[_LENGTH.size:]
+            if not chunk:
+                raise EOFError("the other end of the channel closed")
+            self._pending += chunk
         while True:
             if len(self._pending) >= _LENGTH.size:
                 end = _LENGTH.size + _LENGTH.unpack_from(self._pending)[0]
@@ -69,9 +81,9 @@ class Channel:
         self._socket.close()
 
 
-def pickled(obj: Any) -> bytes:
+def pickled(obj: Any) -> Frame:
     """A ``P`` frame of ``obj``."""
-    return bytes((PICKLED,)) + pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
+    return [bytes((PICKLED,)), pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)]
 
 
 class StepCodec:
@@ -83,9 +95,10 @@ class StepCodec:
         self._layout: _Layout | None = None  # the last layout sent (encoding side)
         self._plan: _Plan | None = None  # where the last layout read puts each value (decoding side)
 
-    def encode(self, seq: int, values: Sequence[Any]) -> bytes:
+    def encode(self, seq: int, values: Sequence[Any]) -> Frame:
         """An ``S`` frame of message ``seq`` with ``values``: arrays and dicts of arrays as raw bytes, the rest
-        pickled together; the layout only when it differs from the last frame's."""
+        pickled together; the layout only when it differs from the last frame's. The arrays themselves are parts
+        of the frame (no copy), so they must not change before it is sent."""
         layout: list[Any] = []
         chunks: list[Any] = []
         others: list[Any] = []
@@ -103,9 +116,9 @@ class StepCodec:
         head = b"" if frozen == self._layout else pickle.dumps(frozen, protocol=pickle.HIGHEST_PROTOCOL)
         self._layout = frozen
         rest = pickle.dumps(others, protocol=pickle.HIGHEST_PROTOCOL)
-        return b"".join((bytes((STEP,)), _STEP_HEAD.pack(seq, len(head), len(rest)), head, rest, *chunks))
+        return [bytes((STEP,)), _STEP_HEAD.pack(seq, len(head), len(rest)), head, rest, *chunks]
 
-    def decode(self, frame: bytes) -> tuple[int, list[Any]]:
+    def decode(self, frame: bytes | memoryview) -> tuple[int, list[Any]]:
         """The sequence number and the values of an ``S`` frame."""
         seq, head_length, rest_length = _STEP_HEAD.unpack_from(frame, 1)
         view = memoryview(frame)
@@ -128,7 +141,7 @@ class StepCodec:
         return seq, values
 
 
-def read(frame: bytes, step_tag: Any, codec: StepCodec) -> Any:
+def read(frame: bytes | memoryview, step_tag: Any, codec: StepCodec) -> Any:
     """What a frame holds: a ``P`` frame's object, an ``S`` frame's ``(seq, step_tag, values)`` (the tag standing
     where a pickled message has its kind or its success flag), decoded by ``codec``."""
     if frame[0] == PICKLED:
