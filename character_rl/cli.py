@@ -279,8 +279,8 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     b.add_argument("--along", type=float, nargs=3, default=None, metavar=("D1", "D2", "D3"),
                    help="sweep c = value * (D1, D2, D3) instead of each axis (a ray through C)")
     b.add_argument("--others", type=float, default=None,
-                   help="the other two weights while one is swept (default 0, Figure 7's: an edge of C; a positive "
-                        "value probes the learnt trade-off inside C)")
+                   help="the other two weights while one is swept (default: 0 for a policy of all of C, Figure 7's "
+                        "edge; an axis policy's own held value); a positive value probes the trade-off inside C")
     b.add_argument("--figure7", action="store_true",
                    help="Figure 7 as a reward ablation: the three axis policies (shipped, or --policies), each on its "
                         "own axis, beside --policy's axis sweep; 10 seeds unless --seeds")

@@ -109,6 +109,16 @@ def test_a_sweep_on_an_axis_sweeps_that_axis_only(tmp_path: Path) -> None:
         sweep_jobs(env, BehaviourConfig(values=(0.0, 0.5, 1.0, 1.5, 2.0), seeds=(0, 1, 2), others=1.0))
 
 
+def test_a_sweep_of_an_axis_policy_holds_the_other_two_where_it_trained_by_default() -> None:
+    env = EnvConfig(character_space=CharacterSpace(axis=3, others=0.25))
+    jobs = sweep_jobs(env, BehaviourConfig(seeds=(0, 1, 2)))
+    assert all(c[0] == 0.25 and c[1] == 0.25 for _, c, _ in jobs) and {c[2] for _, c, _ in jobs} >= {0.0, 2.0}
+    box = sweep_jobs(EnvConfig(), BehaviourConfig(seeds=(0, 1, 2)))  # all of C: the others at 0, Figure 7's edge
+    assert all(np.delete(c, labels["component"] - 1).tolist() == [0, 0] for labels, c, _ in box)
+    with pytest.raises(ValueError, match=r"others: the other two components' value must lie inside C_3"):
+        sweep_jobs(env, BehaviourConfig(seeds=(0, 1, 2), others=0.0))
+
+
 def _axis_policy(axis: int | None, others: float = 0.0) -> Policy:
     torch.manual_seed(axis or 0)
     return Policy(Actor((8,)), CharacterSpace(axis=axis, others=others), {"config": {"env": {"n_agents": 3}}})

@@ -25,7 +25,7 @@ from character_rl.analysis.trips import TRIP_METRICS, RoundaboutEdges, trip_metr
 from character_rl.atomic import pyplot, save_figure, write_csv
 from character_rl.cluster import check_backend, completed, session
 from character_rl.env.core import EnvConfig, RingTraffic
-from character_rl.env.layout import OBS_INDEX
+from character_rl.env.layout import OBS_INDEX, CharacterSpace
 from character_rl.env.network import make_traffic
 from character_rl.joblog import JobLog, fingerprint
 from character_rl.paths import output_folder
@@ -50,14 +50,19 @@ MIN_SEEDS = 3  # seeds per sweep value, at least: a spread needs several (Figure
 @dataclass(frozen=True)
 class BehaviourConfig:
     """The sweep: values of c_k, seeds, episode length and warm-up (env steps), and the value ``others``
-    of the other two components while c_k is swept (Figure 7's: 0, an edge of C where the reward leaves much
-    undetermined; a positive value probes the learnt trade-off inside C)."""
+    of the other two components while c_k is swept (None: the policy's own, :meth:`held`; Figure 7's 0 is an edge
+    of C where the reward leaves much undetermined; a positive value probes the learnt trade-off inside C)."""
 
     values: tuple[float, ...] = (0.0, 1 / 3, 2 / 3, 1.0, 4 / 3, 5 / 3, 2.0)
     seeds: tuple[int, ...] = (0, 1, 2)
     steps: int = 3000
     warmup_steps: int = 300
-    others: float = 0.0
+    others: float | None = None
+
+    def held(self, space: CharacterSpace) -> float:
+        """The other two components' value in a sweep of a policy trained on ``space``: ``others``, or by default
+        the value an axis space holds them at (0 on the full box)."""
+        return space.others if self.others is None else self.others
 
     def __post_init__(self) -> None:
         if len(set(self.values)) < 5:
@@ -170,25 +175,24 @@ def sweep_jobs(env: EnvConfig, config: BehaviourConfig, direction: Sequence[floa
     best behaviour changes only as much as the weight of r_fail relative to the rest does (SPEC §8).
     """
     space = env.character_space
-    c_range = space.describe()
+    c_range, others = space.describe(), config.held(space)
     if direction is None:
         components = (1, 2, 3) if space.axis is None else (space.axis,)  # a policy on an axis knows only it
 
         def character(k: int, v: float) -> np.ndarray:
-            return np.where(np.arange(1, 4) == k, v, config.others)
+            return np.where(np.arange(1, 4) == k, v, others)
 
         def inside(v: float) -> bool:
             return bool(space.contains(np.array([character(k, v) for k in components])).all())
 
-        if not inside(config.others):
-            raise ValueError(f"others: the other two components' value must lie inside {c_range}, got "
-                             f"{config.others}")
+        if not inside(others):
+            raise ValueError(f"others: the other two components' value must lie inside {c_range}, got {others}")
         if bad := [v for v in config.values if not inside(v)]:
-            raise ValueError(f"values: c_k = value (the other two at {config.others:g}) must lie inside {c_range} "
+            raise ValueError(f"values: c_k = value (the other two at {others:g}) must lie inside {c_range} "
                              f"for k = 1, 2, 3; these do not: {bad}")
         return [({"component": k, "value": v}, character(k, v), s)
                 for k in components for v in config.values for s in config.seeds]
-    if config.others != 0.0:
+    if config.others not in (None, 0.0):
         raise ValueError(f"others: a sweep along a direction sets every component; got others = {config.others}")
     d = np.asarray(direction, dtype=np.float64)
     if d.shape != (3,) or not np.all(np.isfinite(d)) or not d.any():
@@ -243,9 +247,10 @@ def run_behaviour(policy: Policy, env: EnvConfig, config: BehaviourConfig, along
     write_csv(runs, files["runs"])
     table = trends(runs)
     write_csv(table, files["trends"])
-    plot(runs, files["figure"], env.v_target_mps, others=config.others)
+    others = config.held(env.character_space)
+    plot(runs, files["figure"], env.v_target_mps, others=others)
     log.remove()
-    where = f"the other two weights at {config.others:g}" + (", as in Figure 7" if config.others == 0 else "")
+    where = f"the other two weights at {others:g}" + (", as in Figure 7" if others == 0 else "")
     text = "\n".join([
         runs.groupby(["component", "value"])[_shown(runs)].mean().round(3).to_string(),
         table.to_string(index=False),

@@ -77,7 +77,8 @@ def run_figure7(axis_policies: Sequence[Policy], multi: Policy | None, out: str 
     if len(held := {policy.character_space.others for policy in axis_policies}) > 1:
         raise ValueError(f"policies: the three axis policies must hold the other two weights at one value, got "
                          f"{sorted(held)}")
-    config = replace(config, others=held.pop())
+    others = held.pop()
+    config = replace(config, others=others)
     sweeps = [(f"C_{k}", policy) for k, policy in enumerate(axis_policies, start=1)]
     if multi is not None:
         if multi.character_space.axis is not None:
@@ -104,7 +105,7 @@ def run_figure7(axis_policies: Sequence[Policy], multi: Policy | None, out: str 
              "figure": folder / "figure7.png"}
     write_csv(runs, files["runs"])
     write_csv(table, files["trends"])
-    plot_figure7(runs, files["figure"], planned[0][2].v_target_mps, config.others)
+    plot_figure7(runs, files["figure"], planned[0][2].v_target_mps, others)
     for log in logs:
         log.remove()
     own = table[table.policy != MULTI]
