@@ -8,7 +8,6 @@ import sys
 import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import replace
-from pathlib import Path
 from typing import TYPE_CHECKING, Any, NoReturn, TextIO
 
 from character_rl.cli_backend import LostWorkerError, add_backend_options, backend_options
@@ -70,34 +69,6 @@ seed_arg = integer_at_least(0)  # argparse type of a seed (numpy's seed sequence
 count_arg = integer_at_least(1)  # argparse type of a count (steps, episodes, processes)
 
 
-def _scenario_ring(args: argparse.Namespace) -> int:
-    from character_rl.scenario.ring import RingSpec, build_ring
-
-    spec = RingSpec(lanes=args.lanes, length_m=args.length, speed_limit_mps=args.speed_limit,
-                    vehicles=args.vehicles, seed=args.seed)
-    out = build_ring(spec, args.out)
-    print(f"ring scenario written to {out}")
-    return 0
-
-
-def _scenario_roundabout(args: argparse.Namespace) -> int:
-    from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout
-
-    spec = RoundaboutSpec(lanes=args.lanes, radius_m=args.radius, arms=args.arms, arm_length_m=args.arm_length,
-                          arm_lanes=args.arm_lanes, demand_vph=args.demand, flow_tau_s=args.flow_tau,
-                          flow_min_gap_m=args.flow_min_gap, seed=args.seed)
-    out = build_roundabout(spec, args.out)
-    print(f"roundabout scenario written to {out}")
-    return 0
-
-
-def _demo(args: argparse.Namespace) -> int:
-    from character_rl.demo import run_demo
-
-    run_demo(out=Path(args.out), scenario=args.scenario, **_given(args, "seed", "steps"))
-    return 0
-
-
 def _train(args: argparse.Namespace) -> int:
     from character_rl.analysis.training_curve import plot_run_curve
     from character_rl.rl.train import run_train, train_config
@@ -135,7 +106,7 @@ def _behaviour(args: argparse.Namespace) -> int:
     from character_rl.rl.policy import Policy
     from character_rl.rl.policy_env import load_policy, policy_env_config
 
-    given = _given(args, "steps", "others")
+    given = options_given(args, "steps", "others")
     if args.values is not None:
         given["values"] = tuple(args.values)
     if args.seeds is not None:
@@ -157,7 +128,7 @@ def _behaviour(args: argparse.Namespace) -> int:
     return 0
 
 
-def _given(args: argparse.Namespace, *names: str, **renamed: str) -> dict[str, Any]:
+def options_given(args: argparse.Namespace, *names: str, **renamed: str) -> dict[str, Any]:
     """The options given on the command line, by the config field of the same name (``renamed``: field=option);
     an option left out (None) is left to the config's own default (--help names it; tests/test_pipeline.py checks
     that the two agree)."""
@@ -175,7 +146,7 @@ def _rollout(args: argparse.Namespace) -> int:
     from character_rl.rl.policy_env import load_policy
     from character_rl.trajectories.rollout import RolloutSpec, run_rollout
 
-    spec = RolloutSpec(**_given(args, "episodes", "steps", "seed", noise_std="noise"),
+    spec = RolloutSpec(**options_given(args, "episodes", "steps", "seed", noise_std="noise"),
                        characters_file=None if args.characters == "random" else args.characters)
     path = run_rollout(load_policy(args.policy, args.scenario), spec, args.out, scenario=args.scenario,
                        agents=args.agents)
@@ -188,7 +159,7 @@ def _estimator_config(args: argparse.Namespace) -> EstimatorConfig:
     their cap margin unless ``--cap-margin-std`` is given: ``auto_cap_margin``)."""
     from character_rl.inference.estimator import EstimatorConfig
 
-    return EstimatorConfig(**_given(args, *(name for name, _ in _ESTIMATOR_OPTIONS)))
+    return EstimatorConfig(**options_given(args, *(name for name, _ in _ESTIMATOR_OPTIONS)))
 
 
 def _infer(args: argparse.Namespace) -> int:
@@ -219,7 +190,7 @@ def _accuracy(args: argparse.Namespace) -> int:
 
     policy = load_policy(args.policy, args.scenario)
     env = policy_env_config(policy, scenario=args.scenario)
-    given = _given(args, "episodes", "noise_episodes", "steps", "seed")
+    given = options_given(args, "episodes", "noise_episodes", "steps", "seed")
     if args.noise is not None:
         given["noise_levels"] = tuple(args.noise)
     config = AccuracyConfig(**given, estimator=_estimator_config(args), smoother=_smoother_config(args),
@@ -336,36 +307,6 @@ def _add_policy_commands(sub: argparse._SubParsersAction) -> None:
     a.set_defaults(func=_accuracy)
 
 
-def _render(args: argparse.Namespace) -> int:
-    from character_rl.analysis.render import RenderConfig, run_render
-
-    config = RenderConfig(trajectories=args.trajectories, out=args.out,
-                          **_given(args, "net", "characters", "episode", "start", "steps", "every", "fps"))
-    print(f"animation written to {run_render(config)}")
-    return 0
-
-
-def _add_render(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("render", help="a top-down animation of a trajectory or FCD file, every vehicle coloured by "
-                                      "its character (GIF; MP4 where ffmpeg is installed)")
-    # Options left out (default None) take RenderConfig's defaults, which the help texts name (tests/test_render.py).
-    p.add_argument("--trajectories", required=True, help="trajectory file (.parquet/.csv) or SUMO FCD output (.xml, "
-                                                         ".xml.gz)")
-    p.add_argument("--net", default=None, help="the .net.xml whose lanes are drawn (default: a table's own scenario, "
-                                               "from its metadata; FCD input without it is drawn without lanes)")
-    p.add_argument("--characters", default=None,
-                   help="an infer CSV (vehicle_id, c1, c2, c3): colour by these estimates (default: the true "
-                        "characters of the table; SUMO's cars have none)")
-    p.add_argument("--episode", type=integer_at_least(0), default=None, help="episode to draw (default: the first)")
-    p.add_argument("--start", type=integer_at_least(0), default=None, help="first step to draw (default 0)")
-    p.add_argument("--steps", type=count_arg, default=None, help="steps from --start (default: to the episode's end)")
-    p.add_argument("--every", type=count_arg, default=None,
-                   help="draw every K-th step (default: at most 300 frames, every 10th step of a 3000-step episode)")
-    p.add_argument("--fps", type=count_arg, default=None, help="frames per second of the animation (default 10)")
-    p.add_argument("--out", required=True, help="animation file, .gif (or .mp4, with ffmpeg)")
-    p.set_defaults(func=_render)
-
-
 _NO_SMOOTH = "off"  # args.smooth after --no-smooth (None: neither option given, which smooths as 'scene')
 
 
@@ -378,58 +319,14 @@ def _add_smooth_option(parser: argparse.ArgumentParser, text: str) -> None:
                             "much without it: docs/inference.md)")
 
 
-def _add_scenario(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("scenario", help="generate a SUMO scenario with netconvert")
-    kinds = p.add_subparsers(dest="kind", required=True)
-    ring = kinds.add_parser("ring", help="the paper's closed multi-lane ring")
-    ring.add_argument("--lanes", type=int, default=3, help="lanes, 1..6 (default 3)")
-    ring.add_argument("--length", type=float, default=300.0, help="circumference in m (default 300)")
-    ring.add_argument("--vehicles", type=count_arg, default=21, help="vehicles in the shipped population (default 21)")
-    ring.add_argument("--speed-limit", type=float, default=10.0, help="m/s (default 10)")
-    ring.add_argument("--seed", type=seed_arg, default=0, help="seed of the shipped placement (default 0)")
-    ring.add_argument("--out", required=True, help="output folder")
-    ring.set_defaults(func=_scenario_ring)
-    rb = kinds.add_parser("roundabout", help="a true roundabout with approach arms and SUMO flows")
-    # The ranges named here are RoundaboutSpec's, which checks them (one error naming the field, before any file).
-    rb.add_argument("--lanes", type=int, default=2, help="lanes on the ring, 1..6 (default 2)")
-    rb.add_argument("--radius", type=float, default=30.0,
-                    help="ring radius in m, at least 6.4 m per ring lane (default 30)")
-    rb.add_argument("--arms", type=int, default=4,
-                    help="approach arms, 0..8; learning agents' trips need at least 2 (default 4)")
-    rb.add_argument("--arm-length", type=float, default=150.0, help="length of each arm in m, > 0 (default 150)")
-    rb.add_argument("--arm-lanes", type=int, default=1,
-                    help="lanes of each arm's entry and exit road, 1..--lanes (default 1)")
-    rb.add_argument("--demand", type=float, default=300.0,
-                    help="vehicles/hour entering per arm, 0..3600 per arm lane (default 300)")
-    rb.add_argument("--flow-tau", type=float, default=1.0,
-                    help="the flows' desired time headway (SUMO's tau) in s, > 0 (default 1)")
-    rb.add_argument("--flow-min-gap", type=float, default=2.5,
-                    help="the flows' standstill gap (SUMO's minGap) in m, >= 0 (default 2.5)")
-    rb.add_argument("--seed", type=seed_arg, default=0,
-                    help="SUMO's random seed in the .sumocfg: the flows' random departures, 0..2147483647 (default 0)")
-    rb.add_argument("--out", required=True, help="output folder")
-    rb.set_defaults(func=_scenario_roundabout)
-
-
-def _add_demo(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("demo", help="run the pipeline on a shipped default scenario")
-    p.add_argument("--scenario", default=None,
-                   help="'ring' (default) or 'roundabout', the shipped ones with their policies, or a scenario folder "
-                        "(driven by its world's shipped policy)")
-    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
-    p.add_argument("--seed", type=seed_arg, default=None, help="seed of placement and characters (default 0)")
-    p.add_argument("--steps", type=count_arg, default=None, help="steps of 0.1 s (default 3000)")
-    p.set_defaults(func=_demo)
-
-
 def _eft(args: argparse.Namespace) -> int:
     from character_rl.eft.config import EftConfig
     from character_rl.eft.protocol import ProtocolConfig, run_protocol
     from character_rl.rl.policy_env import load_policy, policy_env_config
     policy = load_policy(args.policy, args.scenario)
-    lists: dict[str, Any] = {name: tuple(values) for name, values in _given(args, "groups", "modes").items()}
-    config = ProtocolConfig(**_given(args, "runs", "steps", "seed"), **lists,
-                            eft=EftConfig(**_given(args, "horizon", "window", "every")))
+    lists: dict[str, Any] = {name: tuple(values) for name, values in options_given(args, "groups", "modes").items()}
+    config = ProtocolConfig(**options_given(args, "runs", "steps", "seed"), **lists,
+                            eft=EftConfig(**options_given(args, "horizon", "window", "every")))
     result = run_protocol(policy, policy_env_config(policy, scenario=args.scenario), config, args.out)
     print(result.text + "wrote " + ", ".join(str(p) for p in result.files.values()))
     return 0
@@ -459,11 +356,11 @@ def build_parser() -> argparse.ArgumentParser:
                     "trajectory. 'character-rl demo' runs the whole pipeline on the shipped defaults.")
     parser.add_argument("--version", action=_VersionAction, help="print the versions of character-rl, SUMO and torch")
     sub = parser.add_subparsers(dest="subcommand", required=True)
-    _add_scenario(sub)
-    _add_demo(sub)
+    from character_rl.cli_world import add_world_commands  # here: it takes this module's argument types
+
+    add_world_commands(sub)
     _add_train(sub)
     _add_policy_commands(sub)
-    _add_render(sub)
     _add_eft(sub)
     add_backend_options(sub)
     return parser
@@ -490,7 +387,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1 if isinstance(exc, LostWorkerError) else 2
     except KeyboardInterrupt:
         resumable = {"behaviour": "the finished runs are kept", "accuracy": "the finished episodes are kept",
-                     "infer": "the estimated episodes are kept"}
+                     "infer": "the estimated episodes are kept", "eft": "the finished episodes are kept"}
         hint = f"; {resumable[name]}: run the same command again to go on" if name in resumable else ""
         print(f"interrupted{hint}", file=sys.stderr)
         return 130

@@ -472,12 +472,13 @@ def test_the_commands_help_names_their_configs_defaults() -> None:
         return " ".join(str(Fraction(v).limit_denominator(10)) for v in values)
 
     assert behaviour.seeds == tuple(range(len(behaviour.seeds)))  # what --seeds N gives
+    assert behaviour.others is None  # the policy's own: CharacterSpace.others of its space
     expected = {
         ("behaviour", "--values"): f"(default {fractions(behaviour.values)})",
         ("behaviour", "--seeds"): f"(default {len(behaviour.seeds)})",
         ("behaviour", "--steps"): f"the {behaviour.warmup_steps} warm-up steps left out of the measures "
                                   f"(default {behaviour.steps})",
-        ("behaviour", "--others"): f"(default {behaviour.others:g},",
+        ("behaviour", "--others"): f"(default: {CharacterSpace().others:g} for a policy of all of C",
         ("rollout", "--episodes"): f"(default {rollout.episodes})",
         ("rollout", "--steps"): f"(default {rollout.steps})",
         ("rollout", "--noise"): f"(default {rollout.noise_std:g})",
