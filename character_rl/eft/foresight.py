@@ -1,4 +1,5 @@
-"""Foresight on the ring (SPEC §10): the kinematic model D, and an ego's observation one or more steps ahead.
+"""Foresight (SPEC §10): the kinematic model D on the ring, what a world offers foresight, and an ego's observation
+one or more steps ahead.
 
 Pure math on arrays, apart from SUMO. A state is every vehicle's front-bumper position along the ring (m), lane
 index, speed (m/s) and length (m). The kinematic model D advances it one step of ``dt`` with accelerations
@@ -20,11 +21,16 @@ everyone, and the ego's observation is rebuilt from the predicted state by the e
 (:func:`character_rl.env.kernel.ring_observations`, the compiled twin of
 :func:`character_rl.env.observation.ring_neighbours`). Each ego has a world of its own, because its own null
 action, and in ``fce`` its assumed characters, differ from the other egos'.
+
+The ring is one :class:`World`; the lane graph of a roundabout with arms is the other
+(:class:`~character_rl.eft.network_world.LaneGraphWorld`): :func:`foresee` and the agents see a world only
+through its ``observe``, ``step`` (D) and ``scale``, and a state only through ``copies``.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Protocol, TypeVar
 
 import numpy as np
 
@@ -33,6 +39,44 @@ from character_rl.env.action import acceleration_from_proto, post_process
 from character_rl.env.layout import ACTION_DIM, I_K, I_V, OBS_DIM, CharacterSpace, policy_input
 from character_rl.env.observation import scale_observation
 from character_rl.rl.policy import ActFn
+
+S = TypeVar("S", bound="WorldState")
+
+
+class WorldState(Protocol):
+    """A state of every vehicle, in one world ([N] arrays) or several (leading axes)."""
+
+    def copies(self: S, n_worlds: int) -> S:
+        """``n_worlds`` copies of a single world as [n_worlds, ...]."""
+        ...
+
+
+class World(Protocol[S]):
+    """What foresight needs of a world: its observation of a state, its D, its scaling, and the constants of the
+    proto-action's map (m/s, s, m/s^2) and of the safety layer (``safety``: the env's packed constants, or None)."""
+
+    @property
+    def v_max_mps(self) -> float: ...
+    @property
+    def dt_s(self) -> float: ...
+    @property
+    def a_min_mps2(self) -> float: ...
+    @property
+    def a_max_mps2(self) -> float: ...
+    @property
+    def safety(self) -> np.ndarray | None: ...
+
+    def observe(self, state: S) -> np.ndarray:
+        """Physical observations [..., N, 14] of every vehicle of every world of ``state``."""
+        ...
+
+    def step(self, state: S, accel_mps2: np.ndarray, lane_change: np.ndarray) -> S:
+        """D: the state one step later, for accelerations (m/s^2) and lane changes (-1, 0, +1) [..., N]."""
+        ...
+
+    def scale(self, obs_phys: np.ndarray) -> np.ndarray:
+        """The policy's [-1, 1] view (float32) of physical observations [..., 14]."""
+        ...
 
 
 @dataclass(frozen=True)
@@ -63,6 +107,10 @@ class Ring:
     def scale(self, obs_phys: np.ndarray) -> np.ndarray:
         """The policy's [-1, 1] view (float32) of physical observations [..., 14], as the env scales them."""
         return scale_observation(obs_phys, self.v_max_mps, self.sensing_range_m, self.n_lanes)
+
+    def step(self, state: RingState, accel_mps2: np.ndarray, lane_change: np.ndarray) -> RingState:
+        """D on the ring: :func:`kinematic_step`."""
+        return kinematic_step(state, accel_mps2, lane_change, self)
 
 
 @dataclass(frozen=True)
@@ -103,8 +151,8 @@ class Foresight:
     proto: np.ndarray
 
 
-def predicted_actions(obs_phys: np.ndarray, assumed: np.ndarray, v_target_mps: np.ndarray, act: ActFn, ring: Ring,
-                      space: CharacterSpace) -> np.ndarray:
+def predicted_actions(obs_phys: np.ndarray, assumed: np.ndarray, v_target_mps: np.ndarray, act: ActFn,
+                      world: World[S], space: CharacterSpace) -> np.ndarray:
     """Proto-actions [E, N, 2] of every vehicle of E worlds: the actor's output for its observation ``obs_phys``
     ([E, N, 14] physical, or [N, 14] shared by all worlds), the character ``assumed`` [E, N, 3] and its target
     speed ``v_target_mps`` [N] (m/s); NaN where a row of ``assumed`` has a NaN (no character: the null action).
@@ -112,36 +160,37 @@ def predicted_actions(obs_phys: np.ndarray, assumed: np.ndarray, v_target_mps: n
     evaluated once."""
     n_worlds, n = assumed.shape[:2]
     if obs_phys.ndim == 2 and np.array_equal(assumed, np.broadcast_to(assumed[:1], assumed.shape), equal_nan=True):
-        return np.repeat(predicted_actions(obs_phys[None], assumed[:1], v_target_mps, act, ring, space), n_worlds, 0)
+        return np.repeat(predicted_actions(obs_phys[None], assumed[:1], v_target_mps, act, world, space), n_worlds, 0)
     obs = np.broadcast_to(obs_phys, (n_worlds, n, OBS_DIM)).reshape(-1, OBS_DIM)
     chars = assumed.reshape(-1, 3)
     modelled = np.isfinite(chars).all(axis=1)
     proto = np.full((n_worlds * n, ACTION_DIM), np.nan)
     if modelled.any():
-        x = policy_input(ring.scale(obs[modelled]), chars[modelled], np.tile(v_target_mps, n_worlds)[modelled],
-                         ring.v_max_mps, space)
+        x = policy_input(world.scale(obs[modelled]), chars[modelled], np.tile(v_target_mps, n_worlds)[modelled],
+                         world.v_max_mps, space)
         proto[modelled] = act(x)
     return proto.reshape(n_worlds, n, ACTION_DIM)
 
 
-def actions_of(proto: np.ndarray, ring: Ring, obs_phys: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def actions_of(proto: np.ndarray, world: World[S], obs_phys: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
     """(accelerations m/s^2, lane changes) of proto-actions [..., 2]; a NaN row is the null action (0, keep).
-    With ``ring.safety`` and the vehicles' physical observations ``obs_phys`` [..., 14] (broadcast to the
+    With ``world.safety`` and the vehicles' physical observations ``obs_phys`` [..., 14] (broadcast to the
     proto-actions' shape), the env's safety layer caps the accelerations and refuses infeasible lane changes."""
     null = ~np.isfinite(proto).all(axis=-1)
     clean = np.where(null[..., None], 0.0, proto)
-    if ring.safety is not None and obs_phys is not None:
+    if world.safety is not None and obs_phys is not None:
         obs = np.ascontiguousarray(np.broadcast_to(obs_phys, (*proto.shape[:-1], OBS_DIM)).reshape(-1, OBS_DIM))
-        real, lanes = kernel.command(obs, np.ascontiguousarray(clean.reshape(-1, ACTION_DIM)), ring.safety)[:2]
+        real, lanes = kernel.command(obs, np.ascontiguousarray(clean.reshape(-1, ACTION_DIM)), world.safety)[:2]
         accel, lane = real[2].reshape(null.shape), lanes[1].reshape(null.shape)
     else:
-        accel = acceleration_from_proto(clean[..., 0], ring.a_min_mps2, ring.a_max_mps2)
+        accel = acceleration_from_proto(clean[..., 0], world.a_min_mps2, world.a_max_mps2)
         lane = post_process(clean[..., 1])
     return np.where(null, 0.0, accel), np.where(null, 0, lane)
 
 
-def foresee(state: RingState, obs_phys: np.ndarray, egos: np.ndarray, assumed: np.ndarray, v_target_mps: np.ndarray,
-            act: ActFn, ring: Ring, space: CharacterSpace, horizon: int = 1) -> Foresight:
+def foresee(state: S, obs_phys: np.ndarray, egos: np.ndarray, assumed: np.ndarray, v_target_mps: np.ndarray,
+            act: ActFn, world: World[S], space: CharacterSpace, horizon: int = 1) -> Foresight:
     """Each ego's observation ``horizon`` steps ahead (module docstring).
 
     ``state`` [N] and ``obs_phys`` [N, 14]: every vehicle now (physical units); ``egos`` [E]: the egos' rows;
@@ -155,25 +204,25 @@ def foresee(state: RingState, obs_phys: np.ndarray, egos: np.ndarray, assumed: n
     assumed = np.asarray(assumed, dtype=np.float64)
     worlds, seen, first = state.copies(n_worlds), obs_phys, None
     for _ in range(horizon):
-        proto = predicted_actions(seen, assumed, v_target_mps, act, ring, space)
+        proto = predicted_actions(seen, assumed, v_target_mps, act, world, space)
         proto[np.arange(n_worlds), egos] = np.nan  # the ego itself: the null action
         first = proto if first is None else first
-        accel, lane = actions_of(proto, ring, seen)
-        worlds = kinematic_step(worlds, accel, lane, ring)
-        seen = ring.observe(worlds)
+        accel, lane = actions_of(proto, world, seen)
+        worlds = world.step(worlds, accel, lane)
+        seen = world.observe(worlds)
     assert first is not None
     return Foresight(seen[np.arange(n_worlds), egos], first)
 
 
-def check_state(state: RingState, obs_phys: np.ndarray, ring: Ring) -> None:
+def check_state(state: S, obs_phys: np.ndarray, world: World[S]) -> None:
     """A RuntimeError unless the observations rebuilt from ``state`` are the env's own ``obs_phys`` [N, 14] (within
-    1e-9): the state read from the env (positions, lengths) is the one its neighbour search saw."""
-    rebuilt = ring.observe(state)
+    1e-9): the state read from the env (lanes, positions, lengths, routes) is the one its neighbour search saw."""
+    rebuilt = world.observe(state)
     if rebuilt.shape != obs_phys.shape or not np.allclose(rebuilt, obs_phys, rtol=0.0, atol=1e-9):
         worst = np.unravel_index(np.nanargmax(np.abs(rebuilt - obs_phys)), obs_phys.shape)
-        raise RuntimeError(f"eft: the ring state read from the env does not give back its observations (vehicle row "
+        raise RuntimeError(f"eft: the state read from the env does not give back its observations (vehicle row "
                            f"{worst[0]}, index {worst[1]}: {rebuilt[worst]:g} against {obs_phys[worst]:g}); the "
-                           "env's lanes, positions or vehicle lengths are not what foresight assumes")
+                           "env's lanes, positions, routes or vehicle lengths are not what foresight assumes")
 
 
 def state_of(obs_phys: np.ndarray, position_m: np.ndarray, length_m: np.ndarray) -> RingState:

@@ -1,9 +1,11 @@
 """The paper's protocol (section 5, appendix J; SPEC §10): EFT against the plain policy with n groups of characters.
 
-For every number of groups n and run r: the agents (21, the paper's |E|) are split into n groups as equal as the
+For every number of groups n and run r: the agents (on a ring 21, the paper's |E|; on a roundabout as many as the
+policy trained with, who make trips among the scenario's SUMO flows) are split into n groups as equal as the
 count allows, each group's character is drawn uniformly from C, and one episode of T steps is driven in each mode,
 every agent in that mode, with the same draws and the same SUMO seed for every mode (paired). A run's score is
-the episode reward per agent (each agent's summed reward, averaged over the agents); :mod:`~character_rl.eft.report`
+the episode reward per agent (each agent's summed reward over the episode, all its trips on a roundabout,
+averaged over the agents); :mod:`~character_rl.eft.report`
 summarises them over runs and beside the paper's Table 2. Every finished episode is kept in a job log in the
 output folder: an interrupted protocol, run again with the same arguments, goes on after it.
 """
@@ -19,7 +21,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from character_rl.atomic import atomic_output, write_csv
-from character_rl.eft.agent import EftDriver, drive_episode
+from character_rl.eft.agent import INFERRED_ON_RINGS_ONLY, EftDriver, drive_episode
 from character_rl.eft.config import MODES, EftConfig, check_modes
 from character_rl.eft.report import markdown, plot, summarise
 from character_rl.env.core import EnvConfig
@@ -33,18 +35,23 @@ from character_rl.scenario import load as load_scenario
 
 FILES = {"runs": "eft_runs.csv", "table": "eft_table.csv", "markdown": "eft_table.md", "figure": "eft.png"}
 PROGRESS_LOG = ".eft_progress.jsonl"
+PAPER_AGENTS = 21  # the paper's |E|, the learning agents alone on the ring
+RING_MODES = MODES  # every mode drives a ring
+NETWORK_MODES = tuple(m for m in MODES if m != "inferred")  # a roundabout: no online inference (EftDriver)
 
 
 @dataclass(frozen=True)
 class ProtocolConfig:
     """The protocol: numbers of groups, runs per number, modes, steps T per episode (0.1 s each), learning agents,
-    seed of the draws, the EFT settings. ``background``: keep the env's SUMO cars (the paper has none)."""
+    seed of the draws, the EFT settings; ``modes`` and ``agents`` left None are the world's (:func:`for_world`).
+    ``background``: keep the env's SUMO cars on a ring (the paper has none); a roundabout's traffic is its
+    scenario's SUMO flows, always kept."""
 
     groups: tuple[int, ...] = (1, 2, 3, 4, 5)
     runs: int = 10
-    modes: tuple[str, ...] = MODES
+    modes: tuple[str, ...] | None = None
     steps: int = 3000
-    agents: int = 21
+    agents: int | None = None
     seed: int = 0
     background: bool = False
     eft: EftConfig = field(default_factory=EftConfig)
@@ -52,15 +59,39 @@ class ProtocolConfig:
     def __post_init__(self) -> None:
         for name, low in (("runs", 1), ("steps", 1), ("agents", 1), ("seed", 0)):
             value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < low:
+            if (name != "agents" or value is not None) and (
+                    isinstance(value, bool) or not isinstance(value, int) or value < low):
                 raise ValueError(f"eft.{name}: must be an integer >= {low}, got {value!r}")
-        groups = self.groups
+        groups, agents = self.groups, self.n_agents
         if (not groups or len(set(groups)) != len(groups)
-                or not all(isinstance(n, int) and 1 <= n <= self.agents for n in groups)):
-            raise ValueError(f"eft.groups: distinct integers in 1..{self.agents} (the agents), got {list(groups)}")
-        if not self.modes or len(set(self.modes)) != len(self.modes):
-            raise ValueError(f"eft.modes: distinct modes of {', '.join(MODES)}, got {list(self.modes)}")
-        check_modes(self.modes, "eft.modes")
+                or not all(isinstance(n, int) and 1 <= n <= agents for n in groups)):
+            raise ValueError(f"eft.groups: distinct integers in 1..{agents} (the agents), got {list(groups)}")
+        if self.modes is not None:
+            if not self.modes or len(set(self.modes)) != len(self.modes):
+                raise ValueError(f"eft.modes: distinct modes of {', '.join(MODES)}, got {list(self.modes)}")
+            check_modes(self.modes, "eft.modes")
+
+    @property
+    def n_agents(self) -> int:
+        """The learning agents: ``agents``, or the paper's :data:`PAPER_AGENTS` where no world has set them."""
+        return PAPER_AGENTS if self.agents is None else self.agents
+
+    @property
+    def mode_list(self) -> tuple[str, ...]:
+        """The modes: ``modes``, or all of :data:`MODES` where no world has set them."""
+        return MODES if self.modes is None else self.modes
+
+
+def for_world(config: ProtocolConfig, env: EnvConfig) -> ProtocolConfig:
+    """``config`` with what it leaves to the world of ``env`` set: on a ring the paper's :data:`PAPER_AGENTS` and
+    every mode (:data:`RING_MODES`); on a roundabout ``env``'s agents (the policy's training count: as many as its
+    entry arms hold) and :data:`NETWORK_MODES`. One ValueError for a mode the world does not drive."""
+    ring = kind_of(env.scenario) == "ring"
+    modes = config.modes or (RING_MODES if ring else NETWORK_MODES)
+    if not ring and "inferred" in modes:
+        raise ValueError(f"--{INFERRED_ON_RINGS_ONLY}")
+    agents = config.agents or (PAPER_AGENTS if ring else env.n_agents)
+    return replace(config, modes=modes, agents=agents)
 
 
 def group_sizes(agents: int, groups: int) -> np.ndarray:
@@ -73,13 +104,13 @@ def draw(config: ProtocolConfig, space: CharacterSpace, groups: int, run: int) -
     run ``run`` with ``groups`` groups; the same for every mode."""
     rng = np.random.default_rng([config.seed, groups, run])
     chars = space.sample(rng, groups)
-    members = np.repeat(np.arange(groups), group_sizes(config.agents, groups))
+    members = np.repeat(np.arange(groups), group_sizes(config.n_agents, groups))
     return chars[members], int(rng.integers(2**31 - 1))
 
 
 def protocol_env(env: EnvConfig, config: ProtocolConfig) -> EnvConfig:
     """``env`` with the protocol's agents and episode length (and without SUMO cars unless ``background``)."""
-    return replace(env, n_agents=config.agents, episode_steps=config.steps,
+    return replace(env, n_agents=config.n_agents, episode_steps=config.steps,
                    background=env.background if config.background else ())
 
 
@@ -88,14 +119,15 @@ Job = tuple[int, int, str]  # (groups, run, mode)
 
 def jobs_of(config: ProtocolConfig) -> list[Job]:
     """Every episode, run by run so that an interrupted protocol leaves whole pairs."""
-    return [(n, r, m) for n in config.groups for r in range(config.runs) for m in config.modes]
+    return [(n, r, m) for n in config.groups for r in range(config.runs) for m in config.mode_list]
 
 
 def run_jobs(policy: Policy, env: EnvConfig, config: ProtocolConfig, log: JobLog | None = None,
              progress: bool = True) -> pd.DataFrame:
     """One row per episode of :func:`jobs_of` (those in ``log`` taken from it, new ones added to it as they end):
     groups, run, mode, the SUMO seed, the episode reward per agent (mean and std over the agents), the steps
-    driven, the online estimates' mean error (``inferred``), and the episode's wall time (s)."""
+    driven, the trips ended at their exits (0 on a ring), the online estimates' mean error (``inferred``), and the
+    episode's wall time (s)."""
     jobs = jobs_of(config)
     done = {} if log is None else log.done
     keys = [JobLog.key(*job) for job in jobs]
@@ -109,14 +141,15 @@ def run_jobs(policy: Policy, env: EnvConfig, config: ProtocolConfig, log: JobLog
                 for key, (n, run, mode) in todo:
                     bar.set_postfix(groups=n, run=run, mode=mode, refresh=False)
                     chars, seed = draw(config, policy.character_space, n, run)
-                    driver = EftDriver(core, policy, [mode] * config.agents, config.eft)
+                    driver = EftDriver(core, policy, [mode] * config.n_agents, config.eft)
                     start = time.perf_counter()
-                    episode = drive_episode(driver, seed, chars, np.full(config.agents, env.v_target_mps), config.steps,
-                                            bar.update)
+                    episode = drive_episode(driver, seed, chars, np.full(config.n_agents, env.v_target_mps),
+                                            config.steps, bar.update)
                     row = {"groups": n, "run": run, "mode": mode, "seed": seed,
                            "reward_per_agent": float(episode.reward.mean()),
                            "reward_std_agents": float(episode.reward.std()), "steps": episode.steps,
-                           "inferred_mae": episode.inferred_mae, "wall_s": time.perf_counter() - start}
+                           "trips": episode.trips, "inferred_mae": episode.inferred_mae,
+                           "wall_s": time.perf_counter() - start}
                     done[key] = row
                     if log is not None:
                         log.add(key, row)
@@ -141,11 +174,8 @@ def run_protocol(policy: Policy, env: EnvConfig, config: ProtocolConfig | None =
                  progress: bool = True) -> ProtocolResult:
     """The ``eft`` job: drive the protocol (module docstring) with ``policy`` in ``env`` (its agent count and
     episode length set by ``config``) and write :data:`FILES` into the folder ``out``."""
-    config = config or ProtocolConfig()
+    config = for_world(config or ProtocolConfig(), env)  # the world's modes and agents, before any output
     env = protocol_env(env, config)
-    if kind_of(env.scenario) != "ring":  # before the output folder is made
-        raise ValueError(f"--scenario: episodic future thinking drives rings only, {env.scenario} is a "
-                         f"{kind_of(env.scenario)}")
     load_scenario(env.scenario).check(env, "--scenario")
     folder = output_folder(out)
     log = JobLog(folder / PROGRESS_LOG, fingerprint(policy.actor.mlp.flat, config=config, env=env))
@@ -153,7 +183,7 @@ def run_protocol(policy: Policy, env: EnvConfig, config: ProtocolConfig | None =
         print(f"resuming: {len(log.done)} episode(s) already done in {folder}")
     runs = run_jobs(policy, env, config, log, progress)
     summary = summarise(runs)
-    text = markdown(summary, config.modes, config.steps)
+    text = markdown(summary, config.mode_list, config.steps)
     files = {name: folder / file for name, file in FILES.items()}
     write_csv(runs, files["runs"])
     write_csv(summary, files["table"])

@@ -293,6 +293,12 @@ class NetworkTraffic(RingTraffic):
     def agent_trips(self) -> np.ndarray:
         return self._trip.copy()
 
+    def lane_graph_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, LaneHistory]:
+        """What the neighbour search read, in the rows of :meth:`all_vehicle_observations`: every vehicle's graph
+        lane, lane position (m, front bumper), length (m) and route hint ([N, ROUTE_HORIZON] edges, -1 past the
+        route's end), and the lane history it was given (the env's own: copy it before updating it)."""
+        return self._lane_all.copy(), self._pos_all.copy(), self._lengths.copy(), self._hint.copy(), self._history
+
     def _lane_reference(self, obs_now: np.ndarray, rows: np.ndarray) -> np.ndarray:
         """``obs_now`` with ``k`` set so that the kernel's ``k_new - k`` is the agent's own executed lane change:
         lane indices change along a route without any lane change, and a change SUMO made for the route
