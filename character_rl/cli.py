@@ -336,7 +336,7 @@ def _add_eft(sub: argparse._SubParsersAction) -> None:  # the defaults named: Pr
     p = sub.add_parser("eft", help="episodic future thinking: the paper's protocol (Table 2), each mode against none")
     _add_policy_options(p, scenario=True)
     p.add_argument("--groups", type=count_arg, nargs="+", default=None, help="numbers n of groups (default 1 2 3 4 5)")
-    p.add_argument("--modes", nargs="+", default=None, help="of none oracle inferred fce (default: all four on a ring)")
+    p.add_argument("--modes", nargs="+", default=None, help="of none oracle inferred fce (default: all four)")
     p.add_argument("--runs", type=count_arg, default=None, help="runs per n, new characters each (default 10)")
     p.add_argument("--steps", type=count_arg, default=None, help="steps T per episode (default 3000)")
     p.add_argument("--seed", type=seed_arg, default=None, help="seed of the characters and SUMO seeds (default 0)")

@@ -17,7 +17,7 @@ from character_rl.eft import protocol as protocol_module
 from character_rl.eft.agent import EftDriver, drive_episode
 from character_rl.eft.config import EftConfig
 from character_rl.eft.foresight import Ring, RingState, actions_of, foresee, kinematic_step, predicted_actions
-from character_rl.eft.online import OnlineInference
+from character_rl.eft.online import OnlineInference, WorldRules
 from character_rl.eft.protocol import FILES, PROGRESS_LOG, ProtocolConfig, draw, group_sizes, run_protocol
 from character_rl.eft.report import mean_interval, t_quantile
 from character_rl.env import kernel
@@ -240,13 +240,47 @@ def test_inferred_characters_converge_to_the_truth_on_a_recorded_window() -> Non
                       [1.2, 0.2, 0.6], [0.2, 1.2, 1.4], [1.6, 1.4, 0.3], [0.8, 0.5, 1.0]])
     ids = [f"car{i}" for i in range(len(truth))]
     online = OnlineInference(policy, META, EftConfig(window=300, every=100, warm_iterations=40))
-    online.reset(ids, np.ones(len(ids), dtype=bool), truth, np.full(len(ids), 3.5))
+    online.reset(ids, truth, np.full(len(ids), 3.5), 3.5)
     online.see(ids)
     errors = _record_window(online, policy, truth, 310, seed=2)
     assert len(errors) == 3 and max(errors) < 0.1, errors
     online.estimates = {v: np.clip(c + 0.3 * np.sign(1.0 - c), 0.0, 2.0) for v, c in online.estimates.items()}
     assert online.update() == ids
     assert np.abs(online.characters(ids) - truth).max() < 0.1
+
+
+def test_the_observer_follows_vehicles_that_come_and_go() -> None:
+    """Lane changes as the world reads them between two lanes (not the lane index's difference), SUMO's holds and
+    route lane changes as the world's rules say, a SUMO car dropped when it leaves (its column taken by the next
+    newcomer, with nothing of it left), an agent kept between its trips, no pair across them."""
+    def between(before: str, after: str) -> int:  # the edge "x" continues lane 1 of "e" as its lane 0
+        return 0 if after.startswith("x") else int(after[-1]) - int(before[-1])
+
+    online = OnlineInference(_sensitive_policy(), META, EftConfig(window=50), lane_change_between=between)
+    online.reset(["a"], np.array([[0.5, 1.0, 1.5]]), np.array([3.0]), 3.5)
+    obs = np.zeros((2, 14))
+    obs[:, I_V], obs[:, I_K] = 2.0, 1.0
+    moved = obs.copy()
+    moved[:, I_K] = 0.0
+    online.record(["a", "f1"], obs, ["e_1", "e_1"], np.array([1, 0]))
+    online.record(["a", "f1"], moved, ["x_0", "e_0"], np.array([1, 0]),
+                  WorldRules(["a"], np.array([[True, False]]), np.array([True]), np.array([False])))
+    online.record(["a"], moved[:1], ["x_0"], np.array([1]))  # f1 has left: dropped
+    assert online.tracked == ["a"]
+    online.record(["f2"], obs[:1], ["e_1"], np.array([0]))  # a's trip has ended, f2 takes f1's column
+    assert online.tracked == ["a", "f2"]
+    online.record(["a", "f2"], obs, ["e_1", "e_1"], np.array([2, 0]))  # a's next trip, straight away
+    online.record(["a", "f2"], obs, ["e_1", "e_1"], np.array([2, 0]),
+                  WorldRules(["a"], np.zeros((1, 2), bool), np.array([False]), np.array([True])))
+    frame = online.frame().set_index(["vehicle_id", "step"])
+    assert sorted(frame.index) == [("a", 0), ("a", 1), ("a", 4), ("f2", 3), ("f2", 4)]  # none from trip 1 to 2
+    assert frame.loc[("a", 0), "lane_change_observed"] == 0  # "e_1" -> "x_0": along the road, no change
+    assert frame.loc[("a", 0), "accel_held"] and frame.loc[("a", 0), "lane_closed_right"]
+    assert frame.loc[("a", 4), "lane_by_world"] and not frame.loc[("f2", 4), "lane_by_world"]
+    assert np.isnan(frame.loc[("f2", 3), "c1"]) and frame.loc[("f2", 3), "v_target_mps"] == 3.5
+    assert frame.loc[("a", 4), "c3"] == 1.5 and frame.loc[("a", 4), "v_target_mps"] == 3.0
+    with pytest.raises(ValueError, match=r"^lanes: "):
+        online.record(["a"], obs[:1])
 
 
 # ---- the protocol -------------------------------------------------------------------------------------------

@@ -1,6 +1,7 @@
 """Episodic future thinking on a roundabout with arms (character_rl/eft/network_world.py, docs/eft.md): D on the
 lane graph by hand and against SUMO's next step, the rebuilt observations against the env's, oracle predictions,
-and the protocol's files, on the shipped roundabout."""
+online inference among the flows and trips (its window against the recorded inference's samples, its estimates
+against the truth), and the protocol's files, on the shipped roundabout."""
 
 from __future__ import annotations
 
@@ -12,18 +13,22 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from character_rl.eft.agent import EftDriver, drive_episode, lane_graph_world_of
-from character_rl.eft.config import EftConfig
+from character_rl.eft.config import MODES, EftConfig
 from character_rl.eft.network_world import LaneGraphWorld, NetworkState, continuations
-from character_rl.eft.protocol import FILES, NETWORK_MODES, ProtocolConfig, for_world, run_protocol
+from character_rl.eft.protocol import FILES, ProtocolConfig, for_world, run_protocol
 from character_rl.env.core import EnvConfig
 from character_rl.env.lane_history import MAX_REAR_LANES, LaneHistory
 from character_rl.env.network import NetworkTraffic, make_traffic
-from character_rl.rl.policy import Policy
+from character_rl.inference.samples import policy_rows, samples_from_trajectories
+from character_rl.rl.policy import Policy, torch_threads
 from character_rl.rl.policy_env import policy_env_config
 from character_rl.scenario import load
 from character_rl.scenario.roundabout import RoundaboutScenario
+from character_rl.trajectories.drive import drive
+from character_rl.trajectories.table import recording_frame
 
 SPEED_MPS = 3.0  # every agent starts at this speed and is commanded to keep it
 
@@ -214,30 +219,114 @@ def test_oracle_predicts_the_neighbours_own_actor_outputs(core: NetworkTraffic, 
 
 
 def test_fce_and_a_longer_horizon_drive_trips(core: NetworkTraffic, policy: Policy) -> None:
-    """Every mode but ``inferred`` drives the roundabout, also two steps ahead through the safety layer; ``inferred``
-    stops with one error."""
+    """``fce`` drives the roundabout, also two steps ahead through the safety layer."""
     n = len(core.agent_ids)
     driver = EftDriver(core, policy, ["fce"] * (n // 2) + ["none"] * (n - n // 2), EftConfig(horizon=2, safety=True))
     episode = drive_episode(driver, 4, _characters(policy, 4), np.full(n, 3.5), 60)
     assert episode.steps == 60 and np.isfinite(episode.reward).all()
     assert isinstance(lane_graph_world_of(core), LaneGraphWorld)
-    with pytest.raises(ValueError, match=r"^modes: 'inferred' drives rings only"):
-        EftDriver(core, policy, ["inferred"] * n)
+
+
+# ---- online inference ---------------------------------------------------------------------------------------
+WINDOW_STEPS = 1100  # seed 1: six agents end their first trip at steps 907-1089 and start the next one at once
+
+
+def test_the_online_window_is_what_the_recorded_inference_builds(core: NetworkTraffic, env: EnvConfig,
+                                                                 policy: Policy) -> None:
+    """One agent infers (no estimate: only the window is compared), the others drive plainly, for 1100 steps; the
+    same episode is then recorded (the same seed, the proto-actions replayed) and turned into samples the way
+    ``character-rl infer`` does. For every vehicle with a window the online samples of its last 1000 pairs are the
+    recorded path's of the same steps, to 1e-9: the same steps SUMO held (censored), the same lane changes (the
+    env's reading between two lanes), no pair across two trips of an agent, SUMO's route lane changes left out.
+    The vehicles the observer dropped are those that left the road; the agents whose trip ended keep theirs."""
+    n = len(core.agent_ids)
+    config = EftConfig(window=1000, every=10**6)
+    driver = EftDriver(core, policy, ["inferred"] + ["none"] * (n - 1), config)
+    characters, v_target = _characters(policy, 1), np.full(n, 3.5)
+    x = driver.reset(1, characters, v_target)
+    applied = []
+    for _ in range(WINDOW_STEPS):
+        applied.append(driver.act(x))
+        x = core.next_inputs(driver.step(applied[-1]))
+    online = driver.online
+    assert online is not None and not online.estimates
+    window = online.frame()
+    counts = policy_rows(window)["vehicle_id"].value_counts()
+    ids = [v for v in online.tracked if counts.get(v, 0) >= config.estimator.min_samples]
+    got = online.samples(ids, window)
+    on_road = set(core.all_vehicle_observations()[0])
+    replay = iter(applied)
+    recorded = recording_frame(drive(env, lambda _: next(replay), characters, v_target, 1, WINDOW_STEPS, core=core),
+                               0, online.meta)
+    recorded = recorded[recorded["step"] >= WINDOW_STEPS - config.window]
+    want = samples_from_trajectories(recorded, online.meta, config.estimator, vehicle_ids=ids)
+    for name in ("obs_scaled", "v_target_scaled", "accel_observed", "accel_upper", "accel_upper_low", "accel_lower",
+                 "lane_observed", "lane_feasible", "mask"):
+        a, b = getattr(got.samples, name), getattr(want.samples, name)
+        assert a.shape == b.shape, name
+        if a.dtype == torch.bool:
+            assert torch.equal(a, b), name
+        else:
+            np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=0, atol=1e-9, err_msg=name)
+    np.testing.assert_array_equal(got.truth, want.truth)
+    # what the window holds: SUMO's holds, lane changes, agents' second trips, SUMO's route lane changes; and whom
+    # the observer dropped: the flows that left, never an agent (on this net a lane change along the lane graph is
+    # the lane index's difference in every row: tests/test_eft.py holds the observer to the world's reading)
+    assert len(ids) >= 30 and window["accel_held"].sum() >= 500 and window["lane_by_world"].sum() >= 1
+    assert (window["lane_change_observed"] != 0).sum() >= 20
+    assert (window.groupby("vehicle_id")["trip"].nunique() >= 2).sum() >= 3
+    assert set(online.tracked) == on_road | set(core.agent_ids)
+    left = set(recorded["vehicle_id"]) - on_road - set(core.agent_ids)  # flows that drove in the window and left
+    assert left and not left & set(online.tracked)
+
+
+def test_inferred_estimates_converge_to_the_truth(core: NetworkTraffic, policy: Policy) -> None:
+    """Six agents infer, six drive plainly, for 300 steps (three re-estimations, the protocol's settings): every
+    plain agent estimated comes within 0.1 of the truth (the ring's tolerance, tests/test_eft.py), and the mean error
+    does not grow from the first estimate to the last. The inferring agents' own estimates are looser, for a stated
+    reason: their actions are EFT actions, pi(o_foreseen; c), which the observer's likelihood takes as pi(o; c), and
+    on the roundabout a one-step foresight moves the acceleration proto-action by 0.18 on average (p90 0.78;
+    0.0001 on the ring; `oracle`, docs/eft.md): measured mean |estimate - truth| 0.175-0.214 at step 300 over seeds
+    1, 3, 4, 5 (the plain agents' 0.006 / 0.31 / 0.19 / 0.021: seeds 3 and 4 still converging from 0.7), so 0.25
+    here."""
+    n = len(core.agent_ids)
+    driver = EftDriver(core, policy, ["inferred"] * 6 + ["none"] * (n - 6), EftConfig())
+    x = driver.reset(1, _characters(policy, 1), np.full(n, 3.5))
+    plain_errors, thinking_errors = [], []
+    with torch_threads(1):  # as the protocol runs (a second thread only spins against the machine's other jobs)
+        for _ in range(300):
+            x = core.next_inputs(driver.step(driver.act(x)))
+            online = driver.online
+            assert online is not None
+            if online.due:
+                plain = {a: driver.truth[a] - online.estimates[a] for a in core.agent_ids[6:] if a in online.estimates}
+                thinking = [driver.truth[a] - online.estimates[a] for a in core.agent_ids[:6] if a in online.estimates]
+                plain_errors.append(plain)
+                thinking_errors.append(np.abs(thinking).mean())
+    assert len(plain_errors) == 3 and len(plain_errors[-1]) >= 5
+    worst = {a: float(np.abs(e).max()) for a, e in plain_errors[-1].items()}
+    assert max(worst.values()) < 0.1, worst
+    first, last = (np.mean([np.abs(e).mean() for e in errors.values()]) for errors in plain_errors[::2])
+    assert last <= first, (first, last)
+    assert thinking_errors[-1] < 0.25, thinking_errors
+    assert driver.online is not None and policy.character_space.contains(np.array(list(
+        driver.online.estimates.values()))).all()
 
 
 # ---- the protocol -------------------------------------------------------------------------------------------
-def test_the_protocol_runs_on_the_roundabout(policy: Policy, env: EnvConfig, tmp_path: Path) -> None:
+def test_the_protocol_runs_on_the_roundabout(policy: Policy, tmp_path: Path) -> None:
+    """All four modes by default, as on the ring; ``inferred`` re-estimates at step 100 and reports its error."""
     base = policy_env_config(policy, scenario="roundabout")
     resolved = for_world(ProtocolConfig(), base)
-    assert resolved.agents == base.n_agents == 12 and resolved.modes == NETWORK_MODES
-    with pytest.raises(ValueError, match=r"^--modes: 'inferred' drives rings only"):
-        run_protocol(policy, base, ProtocolConfig(modes=("none", "inferred")), tmp_path / "refused", progress=False)
-    assert not (tmp_path / "refused").exists()
-    config = ProtocolConfig(groups=(1, 2), runs=1, modes=("none", "oracle"), steps=150)
+    assert resolved.agents == base.n_agents == 12 and resolved.modes == MODES
+    config = ProtocolConfig(groups=(1, 2), runs=1, steps=150)
     result = run_protocol(policy, base, config, tmp_path / "rb", progress=False)
     assert all(p.is_file() for p in result.files.values()) and {p.name for p in result.files.values()} == set(
         FILES.values())
     runs = result.runs
-    assert len(runs) == 4 and (runs["steps"] == 150).all() and np.isfinite(runs["reward_per_agent"]).all()
-    assert set(runs["mode"]) == {"none", "oracle"} and "trips" in runs.columns
+    assert len(runs) == 8 and (runs["steps"] == 150).all() and np.isfinite(runs["reward_per_agent"]).all()
+    assert set(runs["mode"]) == set(MODES) and "trips" in runs.columns
     assert (runs.groupby("groups")["seed"].nunique() == 1).all()  # paired: one SUMO seed per (n, run)
+    mae = runs.set_index("mode")["inferred_mae"]
+    assert np.isfinite(mae["inferred"]).all() and mae.drop("inferred").isna().all()
+    assert "inferred" in result.text

@@ -23,7 +23,7 @@ from character_rl.eft.config import EftConfig, check_modes
 from character_rl.eft.foresight import Foresight, Ring, RingState, World, WorldState, check_state, foresee, state_of
 from character_rl.eft.network_world import LaneGraphWorld, NetworkState
 from character_rl.eft.network_world import state_of as network_state_of
-from character_rl.eft.online import OnlineInference
+from character_rl.eft.online import OnlineInference, WorldRules
 from character_rl.env import kernel
 from character_rl.env.core import BACKSTOP_TOLERANCE_MPS2, RingTraffic
 from character_rl.env.layout import policy_input
@@ -32,6 +32,7 @@ from character_rl.env.step_result import StepResult
 from character_rl.rl.policy import Policy
 from character_rl.scenario.population import Population
 from character_rl.scenario.ring import RingScenario
+from character_rl.trajectories.drive import TripNumbers
 from character_rl.trajectories.table import trajectory_meta
 
 
@@ -48,11 +49,6 @@ def vehicle_lengths(population: Population, ids: Sequence[str]) -> np.ndarray:
         else:
             raise RuntimeError(f"eft: vehicle {vid!r} is none of the population's (agent_i, bg_k)")
     return np.array(lengths, dtype=np.float64)
-
-
-INFERRED_ON_RINGS_ONLY = ("modes: 'inferred' drives rings only: its online observer knows the vehicles of the reset "
-                          "and reads lane changes from lane indices, while a roundabout's vehicles come and go (flows, "
-                          "trips) and its lanes change index along the lane graph; use none, oracle or fce there")
 
 
 def _safety_constants(core: RingTraffic) -> np.ndarray:
@@ -148,13 +144,11 @@ class EftDriver:
         check_modes(modes)
         if len(modes) != len(core.agent_ids):
             raise ValueError(f"modes: one per learning agent ({len(core.agent_ids)}), got {len(modes)}")
-        if "inferred" in modes and isinstance(core, NetworkTraffic):
-            raise ValueError(INFERRED_ON_RINGS_ONLY)
         self.core, self.policy, self.modes = core, policy, np.array(modes)
         meta = trajectory_meta(core.config, core.sensing_range_m, core.n_lanes, str(core.scenario.path))
-        self.online = OnlineInference(policy, meta, self.config) if "inferred" in modes else None
+        self.online = (OnlineInference(policy, meta, self.config, core.lane_change_between) if "inferred" in modes
+                       else None)
         self.last: Foresight | None = None  # the last step's foresight (None: nobody thought ahead)
-        self._acting: list[str] = []
 
     @property
     def ring(self) -> Ring:
@@ -176,10 +170,10 @@ class EftDriver:
         self.truth = {a: core.characters[i] for a, i in agent.items()}
         self.v_target = {a: float(core.v_target[i]) for a, i in agent.items()}
         self._rows_of: list[str] = []  # the ids whose truth and v* rows are cached (_by_row)
-        truth, v_target = self._by_row(ids)
         if self.online is not None:
-            self.online.reset(ids, np.array([v in agent for v in ids]), truth, v_target)
-            self.online.record(ids, obs)
+            self._trips = TripNumbers(core)
+            self.online.reset(core.agent_ids, core.characters, core.v_target, core.config.v_target_mps)
+            self.online.record(ids, obs, *self._where(ids, self._trips.now))
             self._see()
         return core.policy_inputs(core.observations()[1])
 
@@ -203,8 +197,7 @@ class EftDriver:
         """Proto-actions [n, 2] of the driving agents (:meth:`RingTraffic.agent_ids_driving`) for their policy
         inputs ``inputs`` [n, 18]: the policy's for mode ``none``, on the foreseen observation for the others."""
         core = self.core
-        self._acting = core.agent_ids_driving()
-        index = np.array([core.agent_ids.index(a) for a in self._acting], dtype=np.int64)
+        index = np.array([core.agent_ids.index(a) for a in core.agent_ids_driving()], dtype=np.int64)
         thinking = self.modes[index] != "none"
         proto = np.empty((len(index), 2))
         if (~thinking).any():
@@ -239,21 +232,32 @@ class EftDriver:
         return out
 
     def step(self, proto: np.ndarray) -> StepResult:
-        """One env step with the proto-actions of :meth:`act`; the online observer records it and re-estimates
-        when due."""
-        result = self.core.step(proto)
+        """One env step with the proto-actions of :meth:`act`; the online observer records it (with what the
+        world's rules did to the agents that drove in it, and the trip each vehicle is on) and re-estimates when
+        due."""
+        core = self.core
+        acting = core.agent_ids_driving()
+        result = core.step(proto)
         if self.online is not None:
-            ids, obs = self.core.all_vehicle_observations()
-            closed = np.zeros((len(ids), 2), dtype=bool)
-            index = {v: r for r, v in enumerate(ids)}
-            for agent, row in zip(self._acting, self.core.lane_closed(result), strict=True):
-                if agent in index:
-                    closed[index[agent]] = row
-            self.online.record(ids, obs, closed)
+            held, by_world, ended = core.world_flags(result)
+            rules = WorldRules(acting, core.lane_closed(result), held, by_world)
+            trips = self._trips.after_step(acting, ended)
+            ids, obs = core.all_vehicle_observations()
+            self.online.record(ids, obs, *self._where(ids, trips), rules)
             self._see()
             if self.online.due:
                 self.online.update()
         return result
+
+    def _where(self, ids: list[str], agent_trips: np.ndarray) -> tuple[list[str], np.ndarray]:
+        """The lane id of every vehicle of ``ids`` (a snapshot's rows) and its trip number (an agent's of
+        ``agent_trips`` [n_agents], 0 for SUMO's cars)."""
+        core = self.core
+        lane_ids = core.lane_ids()
+        lanes = [lane_ids[code] for code in core.all_vehicle_lanes()[0].tolist()]
+        agent = {a: i for i, a in enumerate(core.agent_ids)}
+        trips = np.array([agent_trips[agent[v]] if v in agent else 0 for v in ids], dtype=np.int64)
+        return lanes, trips
 
     def inferred_error(self) -> float:
         """Mean |estimate - truth| (C's units) over the agents' latest online estimates; NaN without any."""

@@ -21,7 +21,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from character_rl.atomic import atomic_output, write_csv
-from character_rl.eft.agent import INFERRED_ON_RINGS_ONLY, EftDriver, drive_episode
+from character_rl.eft.agent import EftDriver, drive_episode
 from character_rl.eft.config import MODES, EftConfig, check_modes
 from character_rl.eft.report import markdown, plot, summarise
 from character_rl.env.core import EnvConfig
@@ -36,8 +36,6 @@ from character_rl.scenario import load as load_scenario
 FILES = {"runs": "eft_runs.csv", "table": "eft_table.csv", "markdown": "eft_table.md", "figure": "eft.png"}
 PROGRESS_LOG = ".eft_progress.jsonl"
 PAPER_AGENTS = 21  # the paper's |E|, the learning agents alone on the ring
-RING_MODES = MODES  # every mode drives a ring
-NETWORK_MODES = tuple(m for m in MODES if m != "inferred")  # a roundabout: no online inference (EftDriver)
 
 
 @dataclass(frozen=True)
@@ -83,15 +81,12 @@ class ProtocolConfig:
 
 
 def for_world(config: ProtocolConfig, env: EnvConfig) -> ProtocolConfig:
-    """``config`` with what it leaves to the world of ``env`` set: on a ring the paper's :data:`PAPER_AGENTS` and
-    every mode (:data:`RING_MODES`); on a roundabout ``env``'s agents (the policy's training count: as many as its
-    entry arms hold) and :data:`NETWORK_MODES`. One ValueError for a mode the world does not drive."""
+    """``config`` with what it leaves to the world of ``env`` set: the agents (on a ring the paper's
+    :data:`PAPER_AGENTS`, on a roundabout ``env``'s: the policy's training count, as many as its entry arms hold)
+    and the modes (every one of :data:`MODES`, on either world)."""
     ring = kind_of(env.scenario) == "ring"
-    modes = config.modes or (RING_MODES if ring else NETWORK_MODES)
-    if not ring and "inferred" in modes:
-        raise ValueError(f"--{INFERRED_ON_RINGS_ONLY}")
     agents = config.agents or (PAPER_AGENTS if ring else env.n_agents)
-    return replace(config, modes=modes, agents=agents)
+    return replace(config, modes=config.modes or MODES, agents=agents)
 
 
 def group_sizes(agents: int, groups: int) -> np.ndarray:

@@ -67,6 +67,14 @@ def _choose_episode(df: pd.DataFrame, episode: int | None) -> int:
     return episode
 
 
+def policy_rows(rows: pd.DataFrame) -> pd.DataFrame:
+    """The rows of a trajectory table that the estimator takes: all but the steps where SUMO chose the agent's lane
+    for its route (``lane_by_world``), which say nothing of the policy's lane choice."""
+    if "lane_by_world" in rows.columns:
+        return rows[~rows["lane_by_world"].to_numpy(dtype=bool)]
+    return rows
+
+
 def _choose_rows(
     rows: pd.DataFrame, vehicle_ids: Sequence[str] | None, config: EstimatorConfig
 ) -> tuple[list[str], pd.DataFrame, dict[str, int]]:
@@ -81,9 +89,7 @@ def _choose_rows(
                          "without learning agents?)")
     if unknown := sorted(set(ids) - set(present)):
         raise ValueError(f"vehicle_ids: {unknown} not in the episode")
-    rows = rows[rows["vehicle_id"].isin(ids)].sort_values(["vehicle_id", "step"])
-    if "lane_by_world" in rows.columns:  # SUMO chose the lane there: the step says nothing of the policy's lane
-        rows = rows[~rows["lane_by_world"].to_numpy(dtype=bool)]
+    rows = policy_rows(rows[rows["vehicle_id"].isin(ids)].sort_values(["vehicle_id", "step"]))
     counts = rows.groupby("vehicle_id").size().reindex(sorted(set(ids)), fill_value=0)  # none left: 0
     counts = counts.sort_values(kind="stable")  # shortest first, ties by id
     if config.window is not None and (short := counts[counts < config.window]).size > 0:

@@ -10,7 +10,7 @@ when they first appear.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -116,6 +116,23 @@ class _Tape:
         return {name: array[:, : len(self.ids)] for name, array in self.arrays.items()}
 
 
+class TripNumbers:
+    """Each learning agent's trip number as a recording numbers its snapshots (``Recording.trip``; 0 on the ring: no
+    trips): the reset's (:meth:`RingTraffic.agent_trips`); after a step, the snapshot shows the trip each agent drove
+    in it (the car of a trip that ended in the step is still seen), and the next snapshots the next trip's."""
+
+    def __init__(self, core: RingTraffic) -> None:
+        self._index = {a: i for i, a in enumerate(core.agent_ids)}
+        self.now = core.agent_trips()  # [n_agents]: of the car each agent has on the road, or will have next
+
+    def after_step(self, acting: Sequence[str], ended: np.ndarray) -> np.ndarray:
+        """[n_agents] the trip numbers of the snapshot after a step driven by the agents ``acting`` (in the step's
+        rows), of whom those whose trip ``ended`` [len(acting)] go on to their next trip."""
+        shown = self.now.copy()
+        self.now[[self._index[a] for a, done in zip(acting, ended.tolist(), strict=True) if done]] += 1
+        return shown
+
+
 def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: np.ndarray, seed: int,
           steps: int | None = None, core: RingTraffic | None = None,
           on_step: Callable[[int], object] | None = None) -> Recording:
@@ -134,13 +151,14 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
             tape = _Tape(steps)
             tape.see(0, core)
             agent_cols = tape.columns(core.agent_ids)
-            trip = core.agent_trips()  # of the car each agent has on the road, or will have next
-            tape.arrays["trip"][0, agent_cols] = trip
+            trips = TripNumbers(core)
+            tape.arrays["trip"][0, agent_cols] = trips.now
             x = core.policy_inputs(core.observations()[1])
             for t in range(steps):
                 if not core.alive.any():
                     break
-                acting = tape.columns(core.agent_ids_driving())
+                driving = core.agent_ids_driving()
+                acting = tape.columns(driving)
                 a = np.asarray(act(x), dtype=np.float64).reshape(-1, ACTION_DIM)
                 r = core.step(a)
                 tape.arrays["proto"][t, acting] = a
@@ -148,8 +166,7 @@ def drive(config: EnvConfig, act: ActFn, characters: np.ndarray, v_target_mps: n
                 held, by_world, ended = core.world_flags(r)
                 tape.arrays["accel_held"][t, acting], tape.arrays["lane_by_world"][t, acting] = held, by_world
                 tape.see(t + 1, core)
-                tape.arrays["trip"][t + 1, agent_cols] = trip  # the ended trips' cars are still seen at t + 1
-                trip[np.isin(agent_cols, acting[ended])] += 1
+                tape.arrays["trip"][t + 1, agent_cols] = trips.after_step(driving, ended)
                 x = core.next_inputs(r)
                 if on_step is not None:
                     on_step(1)
