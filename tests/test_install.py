@@ -20,8 +20,9 @@ from tests.helpers import ROOT
 
 SOURCES = ("pyproject.toml", "README.md", "character_rl")  # what the sdist is made of
 PACKAGE_DATA = ("assets/policy.pt", "assets/provenance.json", "assets/roundabout/policy.pt",
-                "assets/roundabout/provenance.json", "presets/quick.toml", "presets/paper.toml", "py.typed",
-                "__main__.py")
+                "assets/roundabout/provenance.json", *(f"assets/figure7/c{k}/{f}" for k in (1, 2, 3)
+                                                       for f in ("policy.pt", "provenance.json")),
+                "presets/quick.toml", "presets/paper.toml", "py.typed", "__main__.py")
 TINY_TRAIN = """\
 total_env_steps = 40
 buffer_capacity = 5_000
