@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from character_rl.rl.replay import ROW_WIDTH, ReplayBuffer
+from character_rl.rl.replay import ReplayBuffer, row_width
 
 
 def transitions(ids: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -98,8 +98,23 @@ def test_load_state_dict_rejects_another_capacity() -> None:
 
 
 def test_memory_bytes_of_the_paper_preset() -> None:
-    assert ROW_WIDTH == 18 + 2 + 4 + 18 + 1
+    assert row_width() == 18 + 2 + 4 + 18 + 1
     assert ReplayBuffer.memory_bytes(4_000_000) == 4_000_000 * 43 * 4  # 688 MB
+    assert ReplayBuffer.memory_bytes(10, input_dim=20) == 10 * (20 + 2 + 4 + 20 + 1) * 4
+
+
+def test_a_buffer_of_route_input_transitions_gives_back_what_it_stored() -> None:
+    rng = np.random.default_rng(0)
+    obs, next_obs = rng.uniform(-1, 1, (5, 20)), rng.uniform(-1, 1, (5, 20))
+    action, terms = rng.uniform(-1, 1, (5, 2)), rng.normal(size=(5, 4))
+    buffer = ReplayBuffer(5, input_dim=20)
+    buffer.add_batch(obs, action, terms, next_obs, np.zeros(5))
+    batch = buffer.sample(64)
+    rows = {tuple(np.round(r, 5)) for r in obs.astype(np.float32)}
+    assert batch.obs.shape == (64, 20) and batch.next_obs.shape == (64, 20) and batch.action.shape == (64, 2)
+    assert {tuple(np.round(r, 5)) for r in batch.obs.numpy()} <= rows
+    with pytest.raises(ValueError, match=r"obs: expected shape \[n, 20\]"):
+        buffer.add_batch(obs[:, :18], action, terms, next_obs, np.zeros(5))
 
 
 @pytest.mark.parametrize(

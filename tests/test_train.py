@@ -28,7 +28,7 @@ from character_rl.rl.collect import (
 )
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import RUN_CHECKPOINT, Policy
-from character_rl.rl.replay import _ACTION as ACTION_COLUMNS
+from character_rl.rl.policy_env import policy_env_config
 from character_rl.rl.run_folder import (
     RunFolder,
     config_changes,
@@ -42,6 +42,7 @@ from character_rl.scenario.population import BackgroundGroup
 from tests.helpers import flat
 
 PNG = b"\x89PNG\r\n\x1a\n"
+ACTION_COLUMNS = slice(18, 20)  # of a stored transition: x (18 numbers), then the proto-action
 
 
 def tiny_config(**changes: object) -> TrainConfig:
@@ -730,3 +731,21 @@ def test_episodes_on_a_roundabout_count_the_trips_that_reached_their_exit(rounda
         assert ring.run(lambda x: np.zeros((len(x), 2)), 5).episodes[0]["trips_completed"] == 0
     finally:
         ring.close()
+
+
+def test_a_training_with_route_inputs_writes_a_policy_of_20_inputs_that_drives_there(roundabout: Path,
+                                                                                     tmp_path: Path) -> None:
+    """``env.route_inputs``: the learner, its buffer and the policy file take 20 numbers; the policy's env is the
+    route-input env, whose observations it acts on."""
+    env = EnvConfig(scenario=str(roundabout), n_agents=4, episode_steps=40, background=(), route_inputs=True)
+    trainer = Trainer(tiny_config(env=env), tmp_path / "run", progress=False)
+    try:
+        trainer.run()
+        assert trainer.buffer.state_dict()["rows"].shape[1] == 20 + 2 + 4 + 20 + 1
+    finally:
+        trainer.close()
+    policy = Policy.load(tmp_path / "run" / "policy.pt")
+    assert policy.route_inputs and policy.act(np.zeros((3, 20), dtype=np.float32)).shape == (3, 2)
+    with pytest.raises(ValueError, match=r"\[B, 20\].*route inputs"):
+        policy.act(np.zeros((3, 18), dtype=np.float32))
+    assert policy_env_config(policy).route_inputs and not policy_env_config(Policy.default()).route_inputs

@@ -23,12 +23,14 @@ from character_rl.env.layout import (
     I_K,
     I_V,
     OBS_DIM,
-    POLICY_INPUT_DIM,
+    ROUTE_COLUMNS,
     CharacterSpace,
     policy_input,
+    policy_input_dim,
 )
 from character_rl.env.observation import scale_observation
 from character_rl.env.reward import RewardConfig
+from character_rl.env.route import RING_ROUTE_INPUTS
 from character_rl.env.safety import SafetyConfig
 from character_rl.env.step_result import StepResult
 from character_rl.scenario import load
@@ -72,6 +74,7 @@ class EnvConfig:
     sumo_checks: bool | None = None
     initial_speed_mps: float = 0.0
     observation_noise_std: float = 0.0  # sensor noise on the agents' scaled observations (see RingTraffic)
+    route_inputs: bool = False  # the policy input gains the two route inputs (env/route.py): 20 numbers, not 18
     backend: str = "auto"  # where SUMO runs: env/backend.py's BACKENDS (auto: libsumo here if free, else a child)
     seed: int = 0  # the envs' first reset without a seed; training seeds every episode from its run seed
 
@@ -95,6 +98,8 @@ class EnvConfig:
                              f"got {self.initial_speed_mps}")
         if self.v_target_mps > self.v_max_mps:
             raise ValueError(f"v_target_mps: must be <= v_max_mps ({self.v_max_mps}), got {self.v_target_mps}")
+        if not isinstance(self.route_inputs, bool):
+            raise ValueError(f"route_inputs: must be true or false, got {self.route_inputs!r}")
         if isinstance(self.laps, bool) or not isinstance(self.laps, int) or self.laps < 0:
             raise ValueError(f"laps: must be an integer >= 0 (extra circles per roundabout trip), got {self.laps!r}")
         if self.backend not in BACKENDS:
@@ -105,6 +110,11 @@ class EnvConfig:
             # the actor's tanh lane output spans [-1, 1], whose bins for W >= 2 are still only -1, 0, +1
             raise ValueError(f"lane_change_W: only 1 is supported (one lane per step, the paper's setting), got "
                              f"{self.lane_change_W}")
+
+    @property
+    def policy_input_dim(self) -> int:
+        """The numbers in the agents' policy input: 18, or 20 with ``route_inputs``."""
+        return policy_input_dim(self.route_inputs)
 
     @property
     def sumo_checks_on(self) -> bool:
@@ -184,7 +194,7 @@ class RingTraffic:
         self._alive_idx = np.arange(config.n_agents)  # indices into agent_ids of the alive agents
         self._alive_ids = list(self.agent_ids)
         self._agent_rows = np.zeros(0, dtype=np.int64)  # their rows in the vehicle snapshot
-        self._inputs = np.zeros((config.n_agents, POLICY_INPUT_DIM), dtype=np.float32)  # c and v* columns
+        self._inputs = np.zeros((config.n_agents, config.policy_input_dim), dtype=np.float32)  # c, v* (and route)
         self._alive_characters = self.characters
         self._alive_v_target = self.v_target
         self._alive_inputs = self._inputs
@@ -244,7 +254,8 @@ class RingTraffic:
         self.alive[:] = True
         self.step_count = 0
         self._inputs = policy_input(np.zeros((len(self.agent_ids), OBS_DIM)), self.characters, self.v_target,
-                                    self.config.v_max_mps, self.config.character_space)
+                                    self.config.v_max_mps, self.config.character_space,
+                                    RING_ROUTE_INPUTS if self.config.route_inputs else None)
         self._perception_rng = np.random.default_rng([seed, 31])
         self._vehicle_ids, self._index = [], {}  # a new episode's snapshot: nothing carried over
         self._observe()
@@ -290,6 +301,8 @@ class RingTraffic:
         self._alive_characters = self.characters[self._alive_idx]
         self._alive_v_target = self.v_target[self._alive_idx]
         self._alive_inputs = self._inputs[self._alive_idx]
+        if self.config.route_inputs:
+            self._alive_inputs[:, ROUTE_COLUMNS] = self._route_inputs(self._agent_rows)
         self._nobody = np.zeros(len(self._alive_idx), dtype=bool)  # collided, in a step without collisions
 
     def _driving(self) -> np.ndarray:
@@ -309,16 +322,24 @@ class RingTraffic:
         return scale_observation(obs_phys, self.config.v_max_mps, self.sensing_range_m, self.n_lanes)
 
     def policy_inputs(self, obs_scaled: np.ndarray) -> np.ndarray:
-        """The 18-number policy inputs [n, 18] (float32) of the alive agents for their scaled observations
-        [n, 14]; c and v* are the reset's. (After a step, :attr:`StepResult.inputs` holds them.)"""
+        """The policy inputs [n, 18] (float32; [n, 20] with route inputs) of the alive agents for their scaled
+        observations [n, 14]; c and v* are the reset's. (After a step, :attr:`StepResult.inputs` holds them.)"""
         x = self._alive_inputs.copy()
         x[:, :OBS_DIM] = obs_scaled
+        if self.config.route_inputs:
+            x[:, ROUTE_COLUMNS] = self._route_inputs(self._agent_rows)
         self._perceive(x)
         return x
 
+    def _route_inputs(self, rows: np.ndarray) -> np.ndarray:
+        """The scaled route inputs [n, 2] of the vehicles at snapshot ``rows`` (env/route.py): on the ring, with no
+        exits, +1 and +1."""
+        return np.broadcast_to(RING_ROUTE_INPUTS, (len(rows), len(RING_ROUTE_INPUTS)))
+
     def _perceive(self, inputs: np.ndarray) -> None:
         """Add the configured sensor noise to the 13 continuous observation columns of ``inputs`` [n, 18], in
-        place, clipped to [-1, 1] (the lane index stays exact, as in the recorder's noise model)."""
+        place, clipped to [-1, 1] (the lane index and the route inputs stay exact, as in the recorder's noise
+        model)."""
         std = self.config.observation_noise_std
         if std > 0:
             obs = inputs[:, _NOISY_COLUMNS]
@@ -398,6 +419,9 @@ class RingTraffic:
         outcome_real, lane_executed, outcome_flags, n_crashed = kernel.outcome(
             self._obs_phys_all, rows, self._lane_reference(obs_now, rows), command_real[2], lane_change,
             command_flags[1], crashed_now, self._alive_characters, self._alive_v_target, self._constants, inputs)
+        if self.config.route_inputs:
+            on_road = rows >= 0
+            inputs[on_road, ROUTE_COLUMNS] = self._route_inputs(rows[on_road])
         self._perceive(inputs)
         result = StepResult(inputs, n_crashed, n_clipped, command_real, command_lanes, command_flags, outcome_real,
                             lane_executed, outcome_flags, merge_blocked=self._merge_blocked)

@@ -3,7 +3,8 @@
 Observation (SPEC §3, appendix G.2): own speed, the relative speeds ``v_x - v`` of the leaders and followers
 in the left, same and right lanes, the six bumper-to-bumper gaps in the same order, then the lane index
 (0 = rightmost); :data:`OBS_NAMES` names them, ``docs/math.md`` tabulates units and scales. Policy input:
-``[o (14, scaled), c scaled to [-1, 1] (3), v*/v_max (1)]``. Action: ``[acceleration, lane]`` proto-actions in
+``[o (14, scaled), c scaled to [-1, 1] (3), v*/v_max (1)]``, and with route inputs (``EnvConfig.route_inputs``)
+two more, :data:`ROUTE_INPUT_NAMES` (:mod:`character_rl.env.route`). Action: ``[acceleration, lane]`` proto-actions in
 [-1, 1]. Reward terms, in this order everywhere: ``(R1, R2, R3, r_fail)``.
 """
 
@@ -29,10 +30,18 @@ I_K = 13
 N_NEIGHBOURS = I_DP.stop - I_DP.start  # the six neighbour slots, in this order:
 LEADER_LEFT, LEADER_SAME, LEADER_RIGHT, FOLLOWER_LEFT, FOLLOWER_SAME, FOLLOWER_RIGHT = range(N_NEIGHBOURS)
 
-POLICY_INPUT_DIM = OBS_DIM + 3 + 1
+POLICY_INPUT_DIM = OBS_DIM + 3 + 1  # without route inputs
+ROUTE_INPUT_NAMES: tuple[str, ...] = ("exit_distance", "exit_lane")  # after v*/v_max, with route inputs
+ROUTE_INPUT_DIM = len(ROUTE_INPUT_NAMES)
+ROUTE_COLUMNS = slice(POLICY_INPUT_DIM, POLICY_INPUT_DIM + ROUTE_INPUT_DIM)  # of a policy input with route inputs
 ACTION_DIM = 2
 REWARD_TERM_NAMES: tuple[str, ...] = ("R1", "R2", "R3", "r_fail")
 N_REWARD_TERMS = len(REWARD_TERM_NAMES)
+
+
+def policy_input_dim(route_inputs: bool) -> int:
+    """The numbers in a policy input: 18, or 20 with route inputs."""
+    return POLICY_INPUT_DIM + (ROUTE_INPUT_DIM if route_inputs else 0)
 
 
 def check_lanes(n_lanes: int) -> None:
@@ -125,16 +134,21 @@ class CharacterSpace:
 
 
 def policy_input(
-    obs_scaled: np.ndarray, c: np.ndarray, v_target_mps: np.ndarray, v_max_mps: float, space: CharacterSpace
+    obs_scaled: np.ndarray, c: np.ndarray, v_target_mps: np.ndarray, v_max_mps: float, space: CharacterSpace,
+    route: np.ndarray | None = None,
 ) -> np.ndarray:
-    """The 18-number policy input ``[o, scaled c, v*/v_max]`` for a batch ([n, 14], [n, 3], [n]) as float32."""
+    """The 18-number policy input ``[o, scaled c, v*/v_max]`` for a batch ([n, 14], [n, 3], [n]) as float32;
+    with ``route`` ([n, 2] scaled route inputs, :func:`character_rl.env.route.scale_route_inputs`) the 20-number
+    one, the route inputs last."""
     obs_scaled = np.atleast_2d(obs_scaled)
     if obs_scaled.ndim != 2 or obs_scaled.shape[1] != OBS_DIM:
         raise ValueError(f"obs_scaled: expected [n, {OBS_DIM}] scaled observations (an env's observations are "
                          f"already the [n, {POLICY_INPUT_DIM}] policy input), got shape {obs_scaled.shape}")
     n = obs_scaled.shape[0]
-    out = np.empty((n, POLICY_INPUT_DIM), dtype=np.float32)
+    out = np.empty((n, policy_input_dim(route is not None)), dtype=np.float32)
     out[:, :OBS_DIM] = obs_scaled
     out[:, OBS_DIM : OBS_DIM + 3] = space.scale(np.broadcast_to(c, (n, 3)))
-    out[:, -1] = np.broadcast_to(np.asarray(v_target_mps, dtype=np.float64), (n,)) / v_max_mps
+    out[:, POLICY_INPUT_DIM - 1] = np.broadcast_to(np.asarray(v_target_mps, dtype=np.float64), (n,)) / v_max_mps
+    if route is not None:
+        out[:, ROUTE_COLUMNS] = np.broadcast_to(route, (n, ROUTE_INPUT_DIM))
     return out

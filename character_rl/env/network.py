@@ -20,6 +20,7 @@ from character_rl.env import kernel, neighbours_kernel
 from character_rl.env.core import Command, EnvConfig, RingTraffic
 from character_rl.env.lane_history import LaneHistory
 from character_rl.env.layout import I_K, OBS_DIM
+from character_rl.env.route import RouteMeter, scale_route_inputs
 from character_rl.env.step_result import StepResult
 from character_rl.scenario import kind_of
 from character_rl.scenario.population import AGENT_VTYPE, min_spacing_m
@@ -69,10 +70,9 @@ class NetworkTraffic(RingTraffic):
         self.world = self.scenario
         g = self.graph = self.scenario.graph
         n = self.config.n_agents
-        self._next_edges = [self._edges_after(lane) for lane in range(g.n_lanes)]
-        self._leads = np.zeros((g.n_lanes, len(g.edge_ids)), dtype=bool)  # [lane, edge]: in _next_edges
-        for lane, edges in enumerate(self._next_edges):
-            self._leads[lane, list(edges)] = True
+        self.meter = RouteMeter(g)
+        self._next_edges = self.meter.edges_after  # per lane, the normal edges it leads to
+        self._leads = self.meter.leads  # [lane, edge]: in _next_edges
         entries = {g.edge(a.entry) for a in self.world.arms}
         self._entry_lane = g.lanes([f"{a.entry}_0" for a in self.world.arms])
         self._on_entry = np.array([int(g.lane_edge[lane]) in entries for lane in range(g.n_lanes)])
@@ -86,6 +86,8 @@ class NetworkTraffic(RingTraffic):
         self._trip_rng = np.random.default_rng(0)
         self._routes: dict[str, np.ndarray] = {}  # each vehicle's route (edge indices) and where on it it is
         self._route_pos: dict[str, int] = {}
+        self._to_exit: dict[str, tuple[np.ndarray, np.ndarray]] = {}  # RouteMeter.to_exit of each route
+        self._exit_base = np.zeros(0)  # RouteMeter.base_m of each row (with route inputs)
         self._history = LaneHistory(g)  # rear lanes and junction entry times of every vehicle, for the search
         self._new_routes = False
         self._code_graph_lane = np.zeros(0, dtype=np.int64)
@@ -101,17 +103,6 @@ class NetworkTraffic(RingTraffic):
         self.trips_started = self.trips_ended = 0
         return self.world.n_lanes, self.world.circumference_m
 
-    def _edges_after(self, lane: int) -> frozenset[int]:
-        """The normal edges a car on ``lane`` reaches without a lane change (through a junction's internal lanes)."""
-        g, out, todo = self.graph, set(), [int(s) for s in self.graph.successors(lane)]
-        while todo:
-            nxt = todo.pop()
-            if g.internal[nxt]:
-                todo.extend(int(s) for s in g.successors(nxt))
-            else:
-                out.add(int(g.lane_edge[nxt]))
-        return frozenset(out)
-
     # ---- episode ----------------------------------------------------------------------------------------
     def reset(self, seed: int, characters: np.ndarray, v_target: np.ndarray) -> None:
         """Start an episode: SUMO reloaded with ``seed`` (its flows start empty), every agent on an entry arm at
@@ -121,6 +112,7 @@ class NetworkTraffic(RingTraffic):
         self._trip_rng = np.random.default_rng([seed, 17])
         self._routes.clear()
         self._route_pos.clear()
+        self._to_exit.clear()
         self._history.reset()
         self._trip[:] = 0
         self.trips_started = self.trips_ended = 0
@@ -155,6 +147,7 @@ class NetworkTraffic(RingTraffic):
         self.sim.add_vehicle(vid, route, AGENT_VTYPE.id, 0, position_m, self.config.initial_speed_mps)
         self.sim.control(vid, backstop=self.config.sumo_checks_on, strategic=True)
         self._routes.pop(vid, None)
+        self._to_exit.pop(vid, None)
         self._new_routes = True  # the same id may be back on the road with the same set of ids
         self._trip[i] += 1
         self._origin[i], self._exit[i] = origin, exit_arm
@@ -177,6 +170,8 @@ class NetworkTraffic(RingTraffic):
                 if vid not in self._routes:
                     self._routes[vid] = self.graph.edges(list(self.sim.route_of(vid)))
                     self._route_pos[vid] = 0
+                    if self.config.route_inputs:
+                        self._to_exit[vid] = self.meter.to_exit(self._routes[vid])
         if len(state.lanes.edge) != len(self._code_graph_lane):
             self._code_graph_lane = np.array([-1] + [self.graph.lane(lane) for lane in list(state.lanes)[1:]],
                                              dtype=np.int64)
@@ -198,8 +193,10 @@ class NetworkTraffic(RingTraffic):
         edge_now = self.graph.lane_edge[lane]
         if fresh or len(self._hint_edge) != len(ids):
             hint, redo = np.full((len(ids), ROUTE_HORIZON), -1, dtype=np.int64), list(range(len(ids)))
+            base = np.zeros(len(ids))
         else:
             hint, redo = self._hint.copy(), np.flatnonzero(edge_now != self._hint_edge).tolist()
+            base = self._exit_base.copy() if redo else self._exit_base
         self._hint_edge = edge_now
         edge, internal = edge_now.tolist(), self.graph.internal[lane].tolist()
         for row in redo:
@@ -212,7 +209,17 @@ class NetworkTraffic(RingTraffic):
                 self._route_pos[vid] = pos
             ahead = route[pos + 1 : pos + 1 + ROUTE_HORIZON]
             hint[row, : len(ahead)] = ahead
+            if self.config.route_inputs:
+                base[row] = self.meter.base_m(int(lane[row]), pos, *self._to_exit[vid])
+        self._exit_base = base
         return hint
+
+    def _route_inputs(self, rows: np.ndarray) -> np.ndarray:
+        """The scaled route inputs [n, 2] of the vehicles at snapshot ``rows`` (env/route.py): the distance along
+        the route to its last edge and whether the lane leads on to the route's next edge, by SUMO's routes."""
+        lane = self._lane_all[rows]
+        distance = self.meter.exit_distance_m(lane, self._pos_all[rows], self._exit_base[rows])
+        return scale_route_inputs(distance, self.meter.lane_leads_on(lane, self._hint[rows, 0]), self.sensing_range_m)
 
     # ---- the world's part of a step ---------------------------------------------------------------------
     def _command(self, obs_now: np.ndarray, proto: np.ndarray) -> Command:

@@ -1,7 +1,8 @@
 """`RoundaboutParallelEnv`: every learning agent at once, as a PettingZoo ParallelEnv.
 
 Observation per agent: Box(18) = [six-neighbour observation (14, scaled to [-1, 1]), c scaled to [-1, 1],
-v*/v_max]. Action per agent: Box(2) in [-1, 1] = (acceleration proto-action, lane proto-action).
+v*/v_max]; Box(20) with ``route_inputs``, the two route inputs last (env/route.py). Action per agent: Box(2) in
+[-1, 1] = (acceleration proto-action, lane proto-action).
 Characters and target velocities come from ``reset(options={"characters": {...}, "target_velocity": {...}})``
 or are drawn from C with the reset seed.
 """
@@ -18,7 +19,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from character_rl.env.core import EnvConfig
-from character_rl.env.layout import ACTION_DIM, OBS_NAMES, POLICY_INPUT_DIM, REWARD_TERM_NAMES
+from character_rl.env.layout import ACTION_DIM, OBS_NAMES, REWARD_TERM_NAMES
 from character_rl.env.network import world_info
 from character_rl.env.remote import RemoteTraffic, make_core
 from character_rl.env.step_result import StepResult
@@ -138,7 +139,7 @@ class RoundaboutParallelEnv(ParallelEnv[AgentID, np.ndarray, np.ndarray]):
         self.possible_agents = list(self.core.agent_ids)
         self.agents: list[str] = []
         self._agent_set: frozenset[str] = frozenset()  # of agents, to check an action dict's keys quickly
-        self._obs_space = spaces.Box(-1.0, 1.0, shape=(POLICY_INPUT_DIM,), dtype=np.float32)
+        self._obs_space = spaces.Box(-1.0, 1.0, shape=(self.config.policy_input_dim,), dtype=np.float32)
         self._act_space = spaces.Box(-1.0, 1.0, shape=(ACTION_DIM,), dtype=np.float32)
         self._np_random = np.random.default_rng(self.config.seed)
         self._next_seed: int | None = None

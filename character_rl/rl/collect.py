@@ -26,7 +26,7 @@ import torch
 
 from character_rl.cluster import LostWorkerError
 from character_rl.env.core import EnvConfig
-from character_rl.env.layout import ACTION_DIM, POLICY_INPUT_DIM, REWARD_TERM_NAMES
+from character_rl.env.layout import ACTION_DIM, REWARD_TERM_NAMES
 from character_rl.env.network import make_traffic
 from character_rl.rl.policy import ActFn
 from character_rl.rl.td3 import TD3Config
@@ -145,7 +145,7 @@ class EpisodeRunner:
         self.episode = 0
         self._in_episode = False
         self._stats = EpisodeStats()
-        self._inputs = np.zeros((0, POLICY_INPUT_DIM), dtype=np.float32)  # the alive agents' policy inputs
+        self._inputs = np.zeros((0, config.policy_input_dim), dtype=np.float32)  # the alive agents' policy inputs
 
     def start_episode(self) -> None:
         """Reset SUMO with this episode's seed and draw every agent's character from C."""
@@ -236,7 +236,7 @@ class LocalWorker:
         from character_rl.rl.networks import Actor
 
         self.runner = EpisodeRunner(config, seed, worker)
-        self.actor = Actor(hidden)
+        self.actor = Actor(hidden, input_dim=config.policy_input_dim)
         self.exploration = exploration
         self.rng = np.random.default_rng(noise_stream_key(seed, worker))
         self._job: tuple[int, bool] | None = None

@@ -186,10 +186,12 @@ class Actor(nn.Module):
         self,
         hidden: Sequence[int] = (64, 64),
         generator: torch.Generator | None = None,
+        input_dim: int = POLICY_INPUT_DIM,
     ) -> None:
         super().__init__()
-        sizes = _validated_sizes(POLICY_INPUT_DIM, hidden, ACTION_DIM)
+        sizes = _validated_sizes(input_dim, hidden, ACTION_DIM)
         self.hidden = sizes[1:-1]
+        self.input_dim = input_dim  # 18, or 20 with route inputs (layout.policy_input_dim)
         self.mlp = StackedMLP(1, sizes, generator)
 
     def preactivation(self, x: torch.Tensor) -> torch.Tensor:
@@ -213,19 +215,21 @@ class TwinCritic(nn.Module):
         hidden: Sequence[int] = (64, 64),
         output_dim: int = 1,
         generator: torch.Generator | None = None,
+        input_dim: int = POLICY_INPUT_DIM,
     ) -> None:
         super().__init__()
-        self.mlp = StackedMLP(N_CRITICS, _validated_sizes(POLICY_INPUT_DIM + ACTION_DIM, hidden, output_dim), generator)
+        self.mlp = StackedMLP(N_CRITICS, _validated_sizes(input_dim + ACTION_DIM, hidden, output_dim), generator)
 
     def forward(self, x: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         """Both critics' outputs, [2, B, m]."""
         return self.mlp(torch.cat((x, a), dim=1))
 
 
-def as_policy_input(x: np.ndarray | torch.Tensor) -> tuple[torch.Tensor, bool]:
-    """``x`` ([B, 18] or [18]) as a float32 tensor [B, 18]; the flag says whether it was one row."""
+def as_policy_input(x: np.ndarray | torch.Tensor, dim: int = POLICY_INPUT_DIM) -> tuple[torch.Tensor, bool]:
+    """``x`` ([B, dim] or [dim]; dim 18, or 20 with route inputs) as a float32 tensor [B, dim]; the flag says
+    whether it was one row."""
     t = x if isinstance(x, torch.Tensor) else torch.from_numpy(np.asarray(x, dtype=np.float32))
-    if t.ndim not in (1, 2) or t.shape[-1] != POLICY_INPUT_DIM:
-        dim = POLICY_INPUT_DIM
-        raise ValueError(f"obs: expected shape [B, {dim}] or [{dim}], got {tuple(t.shape)}")
-    return t.to(torch.float32).reshape(-1, POLICY_INPUT_DIM), t.ndim == 1
+    if t.ndim not in (1, 2) or t.shape[-1] != dim:
+        route = " (a policy with route inputs)" if dim > POLICY_INPUT_DIM else ""
+        raise ValueError(f"obs: expected shape [B, {dim}] or [{dim}]{route}, got {tuple(t.shape)}")
+    return t.to(torch.float32).reshape(-1, dim), t.ndim == 1

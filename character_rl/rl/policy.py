@@ -6,6 +6,7 @@ A policy file is a ``torch.save``-d dict of tensors and plain data, read back wi
     format          "character-rl-policy"
     format_version  1
     hidden          hidden layer widths of the actor, e.g. [64, 64]
+    inputs          numbers in its policy input: 18, or 20 with route inputs (absent: 18)
     actor           the Actor's state dict (one flat float32 tensor)
     character_space {"low": [c1, c2, c3], "high": [c1, c2, c3]}
     metadata        JSON-like provenance: TD3 config, seed, versions, v_max, ...
@@ -27,7 +28,7 @@ import torch
 
 from character_rl import __version__
 from character_rl.atomic import atomic_output
-from character_rl.env.layout import CharacterSpace
+from character_rl.env.layout import POLICY_INPUT_DIM, CharacterSpace
 from character_rl.paths import DEFAULT_POLICIES
 from character_rl.rl.networks import Actor, StackedMLP, as_policy_input
 from character_rl.rl.td3 import character_space_from_state, character_space_state
@@ -91,11 +92,16 @@ class Policy:
     def act(self, obs: np.ndarray) -> np.ndarray:
         """Proto-actions (acceleration, lane) for policy inputs ``obs`` [B, 18] -> [B, 2] (or [18] -> [2]); the
         same numbers as ``actor(obs)``, to the bit."""
-        x, single = as_policy_input(obs)
+        x, single = as_policy_input(obs, self.actor.input_dim)
         if self._operands_of != self.actor.mlp.flat.data_ptr():
             self._operands, self._operands_of = self.actor.mlp.operands(), self.actor.mlp.flat.data_ptr()
         out = torch.tanh(StackedMLP.evaluate(self._operands, x)[0]).numpy()
         return out[0] if single else out
+
+    @property
+    def route_inputs(self) -> bool:
+        """Whether the actor takes the two route inputs (a 20-number policy input, env/route.py)."""
+        return self.actor.input_dim > POLICY_INPUT_DIM
 
     def save(self, path: str | os.PathLike[str]) -> None:
         """Write the policy file atomically (see the module docstring for its contents)."""
@@ -104,6 +110,7 @@ class Policy:
                 "format": FORMAT_NAME,
                 "format_version": FORMAT_VERSION,
                 "hidden": list(self.actor.hidden),
+                "inputs": self.actor.input_dim,
                 "actor": self.actor.state_dict(),
                 "character_space": character_space_state(self.character_space),
                 "metadata": self.metadata,
@@ -121,7 +128,7 @@ class Policy:
             raise FileNotFoundError(f"policy file not found: {path}")
         state = _read_policy_file(path)
         try:
-            actor = Actor(tuple(state["hidden"]))
+            actor = Actor(tuple(state["hidden"]), input_dim=int(state.get("inputs", POLICY_INPUT_DIM)))
             actor.load_state_dict(state["actor"])
             space = character_space_from_state(state["character_space"])
         except (KeyError, TypeError, RuntimeError, ValueError) as exc:
@@ -138,7 +145,7 @@ class Policy:
         """A frozen copy of a learner's actor. ``metadata`` is added to the provenance recorded here (TD3 config,
         number of updates, package versions); its keys win, except ``versions``, which is merged into the package
         versions."""
-        actor = Actor(td3.config.hidden)
+        actor = Actor(td3.config.hidden, input_dim=td3.actor.input_dim)
         actor.load_state_dict(td3.actor.state_dict())
         provenance = {
             "td3_config": dataclasses.asdict(td3.config),

@@ -35,6 +35,7 @@ def policy_env_config(policy: Policy, scenario: str | Path | None = None, n_agen
     raw = policy.metadata.get("config", {}).get("env")
     env = from_dict(EnvConfig, raw, "policy.env") if raw else EnvConfig()
     changes: dict[str, Any] = {"observation_noise_std": 0.0, "character_space": policy.character_space,
+                               "route_inputs": policy.route_inputs,  # what its actor takes
                                "backend": EnvConfig().backend}  # where SUMO runs is this machine's, not the policy's
     if scenario is not None:
         changes["scenario"] = str(scenario)

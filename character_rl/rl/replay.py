@@ -1,9 +1,10 @@
 """The replay buffer of multi-character TD3: transitions with their reward *terms* (SPEC §7).
 
 Every row holds one agent's transition ``(x, a, (R1, R2, R3, r_fail), x', terminated)`` with x the 18-number
-policy input (its character c scaled to [-1, 1] at columns 14:17, v*/v_max at 17). The terms are stored
-instead of the weighted reward so that the learner can recompute R = c . (R1, R2, R3) + r_fail for any c
-(character relabelling). Rows live in one preallocated float32 table, so a batch is a single gather.
+policy input (its character c scaled to [-1, 1] at columns 14:17, v*/v_max at 17; 20 numbers with route inputs,
+those two last). The terms are stored instead of the weighted reward so that the learner can recompute
+R = c . (R1, R2, R3) + r_fail for any c (character relabelling). Rows live in one preallocated float32 table, so a
+batch is a single gather.
 """
 
 from __future__ import annotations
@@ -15,13 +16,12 @@ import torch
 
 from character_rl.env.layout import ACTION_DIM, N_REWARD_TERMS, POLICY_INPUT_DIM
 
-_OBS = slice(0, POLICY_INPUT_DIM)
-_ACTION = slice(_OBS.stop, _OBS.stop + ACTION_DIM)
-_TERMS = slice(_ACTION.stop, _ACTION.stop + N_REWARD_TERMS)
-_NEXT_OBS = slice(_TERMS.stop, _TERMS.stop + POLICY_INPUT_DIM)
-_TERMINATED = slice(_NEXT_OBS.stop, _NEXT_OBS.stop + 1)
-ROW_WIDTH = _TERMINATED.stop
-"""float32 numbers per stored transition (43)."""
+
+def row_width(input_dim: int = POLICY_INPUT_DIM) -> int:
+    """float32 numbers per stored transition: 43, or 47 with route inputs (x and x' of ``input_dim`` each)."""
+    return 2 * input_dim + ACTION_DIM + N_REWARD_TERMS + 1
+
+
 
 
 @dataclass(frozen=True)
@@ -51,19 +51,26 @@ def _rows(value: np.ndarray, name: str, width: int, n: int | None) -> np.ndarray
 class ReplayBuffer:
     """A ring buffer of ``capacity`` transitions, sampled uniformly with its own seeded generator."""
 
-    def __init__(self, capacity: int, seed: int = 0) -> None:
+    def __init__(self, capacity: int, seed: int = 0, input_dim: int = POLICY_INPUT_DIM) -> None:
         if int(capacity) != capacity or capacity < 1:
             raise ValueError(f"capacity: expected an integer >= 1, got {capacity!r}")
         self.capacity = int(capacity)
-        self._table = torch.empty(self.capacity, ROW_WIDTH)
+        self.input_dim = input_dim  # numbers in a policy input x (18, or 20 with route inputs)
+        d = input_dim
+        self._obs, self._action = slice(0, d), slice(d, d + ACTION_DIM)
+        self._terms = slice(d + ACTION_DIM, d + ACTION_DIM + N_REWARD_TERMS)
+        self._next_obs = slice(self._terms.stop, self._terms.stop + d)
+        self._terminated = slice(self._next_obs.stop, self._next_obs.stop + 1)
+        self._table = torch.empty(self.capacity, row_width(d))
         self._position = 0  # next row to write
         self._size = 0
         self._generator = torch.Generator().manual_seed(seed)
 
     @staticmethod
-    def memory_bytes(capacity: int) -> int:
-        """Bytes the table of a buffer of ``capacity`` transitions takes (172 per transition)."""
-        return int(capacity) * ROW_WIDTH * 4
+    def memory_bytes(capacity: int, input_dim: int = POLICY_INPUT_DIM) -> int:
+        """Bytes the table of a buffer of ``capacity`` transitions takes (172 per transition; 188 with route
+        inputs)."""
+        return int(capacity) * row_width(input_dim) * 4
 
     def __len__(self) -> int:
         return self._size
@@ -78,13 +85,13 @@ class ReplayBuffer:
     ) -> None:
         """Store n transitions at once: obs [n, 18], action [n, 2], reward_terms [n, 4], next_obs [n, 18],
         terminated [n] or [n, 1] (bool or 0/1). Once full, the oldest rows are overwritten."""
-        obs = _rows(obs, "obs", POLICY_INPUT_DIM, None)
+        obs = _rows(obs, "obs", self.input_dim, None)
         n = obs.shape[0]
         pieces = (
             obs,
             _rows(action, "action", ACTION_DIM, n),
             _rows(reward_terms, "reward_terms", N_REWARD_TERMS, n),
-            _rows(next_obs, "next_obs", POLICY_INPUT_DIM, n),
+            _rows(next_obs, "next_obs", self.input_dim, n),
             _rows(terminated, "terminated", 1, n),
         )
         rows = np.concatenate(pieces, axis=1)[-self.capacity :]  # of more than capacity, the newest survive
@@ -99,7 +106,8 @@ class ReplayBuffer:
             raise ValueError("sample: the replay buffer is empty; add transitions first")
         index = torch.randint(self._size, (batch_size,), generator=self._generator)
         rows = self._table.index_select(0, index)
-        return Batch(rows[:, _OBS], rows[:, _ACTION], rows[:, _TERMS], rows[:, _NEXT_OBS], rows[:, _TERMINATED])
+        return Batch(rows[:, self._obs], rows[:, self._action], rows[:, self._terms], rows[:, self._next_obs],
+                     rows[:, self._terminated])
 
     @staticmethod
     def check_capacity(state: dict[str, np.ndarray], capacity: int, field: str = "capacity") -> None:
@@ -123,8 +131,9 @@ class ReplayBuffer:
         """Restore what :meth:`state_dict` returned (the capacity must match)."""
         self.check_capacity(state, self.capacity)
         rows = np.asarray(state["rows"], dtype=np.float32)
-        if rows.ndim != 2 or rows.shape[1] != ROW_WIDTH or rows.shape[0] > self.capacity:
-            raise ValueError(f"rows: expected shape [<= {self.capacity}, {ROW_WIDTH}], got {rows.shape}")
+        width = self._table.shape[1]
+        if rows.ndim != 2 or rows.shape[1] != width or rows.shape[0] > self.capacity:
+            raise ValueError(f"rows: expected shape [<= {self.capacity}, {width}], got {rows.shape}")
         self._table[: rows.shape[0]] = torch.from_numpy(rows)
         self._size = rows.shape[0]
         self._position = int(state["position"])

@@ -33,7 +33,6 @@ from character_rl.rl.networks import (
 from character_rl.rl.replay import Batch
 
 _CHARACTER_SLICE = slice(OBS_DIM, OBS_DIM + 3)  # columns of the scaled character c in the policy input
-_ACTION_COLUMNS = slice(POLICY_INPUT_DIM, POLICY_INPUT_DIM + ACTION_DIM)  # of the critic's input [x, a]
 _ACTION_LOW = torch.full((1, ACTION_DIM), -1.0)  # per-dimension proto-action bounds (acceleration, lane)
 _ACTION_HIGH = torch.full((1, ACTION_DIM), 1.0)
 
@@ -151,14 +150,14 @@ class _Passes:
     """The traced passes of one batch size, sharing buffers wherever they do not overlap in time.
 
     All passes read one input matrix [B, 21]: column 0 ones, then the policy input x (18 columns, the
-    actor's whole input), then the proto-action a (2 columns, the critics' last inputs).
+    actor's whole input; 20 with route inputs), then the proto-action a (2 columns, the critics' last inputs).
     """
 
-    def __init__(self, actor: _Learned, critic: _Learned, batch: int) -> None:
+    def __init__(self, actor: _Learned, critic: _Learned, batch: int, input_dim: int) -> None:
         critic_trace = Trace(critic.layers, batch)
         x = critic_trace.x
-        self.policy_input, self.action = x[:, 1 : 1 + POLICY_INPUT_DIM], x[:, 1 + POLICY_INPUT_DIM :]
-        actor_trace = Trace(actor.layers, batch, x[:, : 1 + POLICY_INPUT_DIM], critic_trace.scratch)
+        self.policy_input, self.action = x[:, 1 : 1 + input_dim], x[:, 1 + input_dim :]
+        actor_trace = Trace(actor.layers, batch, x[:, : 1 + input_dim], critic_trace.scratch)
         self.actor_target = TracedPass(actor.target_layers, actor_trace)  # on x'
         self.critic_target = TracedPass(critic.target_layers, critic_trace)  # on (x', a')
         self.critic = TracedPass(critic.layers, critic_trace)  # on (x, a)
@@ -175,15 +174,19 @@ class TD3:
     """The multi-character TD3 learner: ``actor`` (collection plays it with :func:`~character_rl.rl.collect.explore`'s
     noise), ``update`` for one gradient update."""
 
-    def __init__(self, config: TD3Config, character_space: CharacterSpace, seed: int = 0) -> None:
+    def __init__(self, config: TD3Config, character_space: CharacterSpace, seed: int = 0,
+                 input_dim: int = POLICY_INPUT_DIM) -> None:
+        """``input_dim``: the numbers in a policy input, 18, or 20 with route inputs
+        (``EnvConfig.policy_input_dim``)."""
         self.config = config
         self.character_space = character_space
         # Three states, so that a seed gives the networks and updates it always gave; the third is unused.
         init_seed, update_seed, _ = np.random.SeedSequence(seed).generate_state(3)
         init = _generator(init_seed)
         n_outputs = N_REWARD_TERMS if config.decomposed_critic else 1
-        self.actor = Actor(config.hidden, init)
-        self.critic = TwinCritic(config.hidden, n_outputs, init)
+        self.actor = Actor(config.hidden, init, input_dim)
+        self.critic = TwinCritic(config.hidden, n_outputs, init, input_dim)
+        self._action_columns = slice(input_dim, input_dim + ACTION_DIM)  # of the critic's input [x, a]
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self._actor = _Learned(self.actor.mlp, self.actor_target.mlp, config.actor_lr)
@@ -263,7 +266,7 @@ class TD3:
 
     def _passes_for(self, batch_size: int) -> _Passes:
         if batch_size not in self._passes:
-            self._passes[batch_size] = _Passes(self._actor, self._critic, batch_size)
+            self._passes[batch_size] = _Passes(self._actor, self._critic, batch_size, self.actor.input_dim)
         return self._passes[batch_size]
 
     def _td_target(self, batch: Batch, weights: torch.Tensor, passes: _Passes) -> torch.Tensor:
@@ -314,7 +317,7 @@ class TD3:
             q1_value, grad_q1 = _weighted_sum(q1, weights), weights.mul(-1.0 / n).unsqueeze(0)
         else:
             q1_value, grad_q1 = q1, torch.full_like(q1, -1.0 / n)
-        grad_action = passes.critic1.backward(grad_q1, input_columns=_ACTION_COLUMNS)[0]  # type: ignore[index]
+        grad_action = passes.critic1.backward(grad_q1, input_columns=self._action_columns)[0]  # type: ignore[index]
         loss = -float(q1_value.mean())
         grad_pre = grad_action.mul_(1.0 - action.square())
         penalty = self.config.actor_preactivation_penalty

@@ -101,7 +101,7 @@ class Trainer:
         self.config, self.progress = config, progress
         self.folder = RunFolder(out, config, resume, command, config_file)
         self.out = self.folder.path
-        self.td3 = TD3(config.td3, config.env.character_space, seed=config.seed)
+        self.td3 = TD3(config.td3, config.env.character_space, seed=config.seed, input_dim=config.env.policy_input_dim)
         self.env_step = self.episodes_done = 0
         self.wall_s = 0.0
         self.next_checkpoint = config.checkpoint_every
@@ -121,9 +121,10 @@ class Trainer:
             # the simulations' set-up before the buffer: a scenario the env cannot drive fails before hundreds of
             # MiB are taken (SUMO itself starts with the first episode)
             self._start_collectors(worker_factory)
+            dim = config.env.policy_input_dim
             print(f"replay buffer: {config.buffer_capacity:,} transitions, "
-                  f"{ReplayBuffer.memory_bytes(config.buffer_capacity) / 2**20:,.0f} MiB")
-            self.buffer = ReplayBuffer(config.buffer_capacity, seed=config.seed)
+                  f"{ReplayBuffer.memory_bytes(config.buffer_capacity, dim) / 2**20:,.0f} MiB")
+            self.buffer = ReplayBuffer(config.buffer_capacity, seed=config.seed, input_dim=dim)
             if ckpt is not None:
                 self._restore(ckpt)
         except BaseException:
