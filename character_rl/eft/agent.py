@@ -64,18 +64,20 @@ def ring_of(core: RingTraffic, safety: bool = False) -> Ring:
     that is not a ring."""
     if not isinstance(core.scenario, RingScenario) or type(core) is not RingTraffic:
         raise ValueError(f"scenario: {core.scenario.path} is not a ring (its engine is {type(core).__name__})")
-    c = core.config
-    return Ring(length_m=core.geometry.length_m, n_lanes=core.n_lanes, sensing_range_m=core.sensing_range_m,
-                v_max_mps=c.v_max_mps, dt_s=c.step_length_s, a_min_mps2=c.reward.a_min_mps2,
-                a_max_mps2=c.reward.a_max_mps2, safety=_safety_constants(core) if safety else None)
+    return Ring(length_m=core.geometry.length_m, **_world_constants(core, safety))
 
 
 def lane_graph_world_of(core: NetworkTraffic, safety: bool = False) -> LaneGraphWorld:
     """The lane graph and constants of ``core``'s roundabout (with ``safety``, its safety layer's)."""
+    return LaneGraphWorld(graph=core.graph, **_world_constants(core, safety))
+
+
+def _world_constants(core: RingTraffic, safety: bool) -> dict[str, Any]:
+    """The :class:`~character_rl.eft.foresight.WorldConstants` of ``core``'s world, as keyword arguments."""
     c = core.config
-    return LaneGraphWorld(graph=core.graph, n_lanes=core.n_lanes, sensing_range_m=core.sensing_range_m,
-                          v_max_mps=c.v_max_mps, dt_s=c.step_length_s, a_min_mps2=c.reward.a_min_mps2,
-                          a_max_mps2=c.reward.a_max_mps2, safety=_safety_constants(core) if safety else None)
+    return {"n_lanes": core.n_lanes, "sensing_range_m": core.sensing_range_m, "v_max_mps": c.v_max_mps,
+            "dt_s": c.step_length_s, "a_min_mps2": c.reward.a_min_mps2, "a_max_mps2": c.reward.a_max_mps2,
+            "safety": _safety_constants(core) if safety else None}
 
 
 class WorldReader(Protocol):

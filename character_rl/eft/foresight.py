@@ -79,20 +79,31 @@ class World(Protocol[S]):
         ...
 
 
-@dataclass(frozen=True)
-class Ring:
-    """The ring and the constants of D and of the observation: circumference (m), lanes, sensing range (m),
-    speed limit (m/s), step (s), acceleration bounds (m/s^2) of the proto-action's map; ``safety``: the env's
-    constants (:func:`character_rl.env.kernel.pack_constants`) to predict through its safety layer, or None."""
+@dataclass(frozen=True, kw_only=True)
+class WorldConstants:
+    """The constants of D and of the observation every world of foresight has: the lane count that scales ``k``,
+    sensing range (m), speed limit (m/s), step (s), acceleration bounds (m/s^2) of the proto-action's map;
+    ``safety``: the env's constants (:func:`character_rl.env.kernel.pack_constants`) to predict through its safety
+    layer, or None."""
 
-    length_m: float
     n_lanes: int
     sensing_range_m: float
     v_max_mps: float
     dt_s: float
     a_min_mps2: float
     a_max_mps2: float
-    safety: np.ndarray | None = None  # kernel.pack_constants of the env: predict through its safety layer
+    safety: np.ndarray | None = None
+
+    def scale(self, obs_phys: np.ndarray) -> np.ndarray:
+        """The policy's [-1, 1] view (float32) of physical observations [..., 14], as the env scales them."""
+        return scale_observation(obs_phys, self.v_max_mps, self.sensing_range_m, self.n_lanes)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Ring(WorldConstants):
+    """The ring of circumference ``length_m`` (m) and the constants of D and of the observation."""
+
+    length_m: float
 
     def observe(self, state: RingState) -> np.ndarray:
         """Physical observations [..., N, 14] of every vehicle of every world of ``state`` ([..., N])."""
@@ -103,10 +114,6 @@ class Ring:
             out[w] = kernel.ring_observations(x[w], lane[w], v[w], state.length_m, self.length_m, self.n_lanes,
                                               self.sensing_range_m)[0]
         return out.reshape(*state.position_m.shape, OBS_DIM)
-
-    def scale(self, obs_phys: np.ndarray) -> np.ndarray:
-        """The policy's [-1, 1] view (float32) of physical observations [..., 14], as the env scales them."""
-        return scale_observation(obs_phys, self.v_max_mps, self.sensing_range_m, self.n_lanes)
 
     def step(self, state: RingState, accel_mps2: np.ndarray, lane_change: np.ndarray) -> RingState:
         """D on the ring: :func:`kinematic_step`."""

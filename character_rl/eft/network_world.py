@@ -35,10 +35,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from character_rl.eft.foresight import WorldConstants
 from character_rl.env import neighbours_kernel
 from character_rl.env.lane_history import MAX_REAR_LANES, LaneHistory
 from character_rl.env.layout import I_V, OBS_DIM
-from character_rl.env.observation import scale_observation
 from character_rl.scenario.lane_graph import LaneGraph
 
 POSITION_EPS_M = 0.1  # SUMO's POSITION_EPS (m): a car arrives once its front is this close to its route's end
@@ -116,21 +116,11 @@ class NetworkState:
                             self.ids, self.history * n_worlds, self.time_s)
 
 
-@dataclass(frozen=True, eq=False)
-class LaneGraphWorld:
-    """A lane graph and the constants of D and of the observation: the graph, the lane count that scales ``k``,
-    sensing range (m), speed limit (m/s), step (s), acceleration bounds (m/s^2) of the proto-action's map;
-    ``safety``: the env's constants (:func:`character_rl.env.kernel.pack_constants`) to predict through its safety
-    layer, or None."""
+@dataclass(frozen=True, eq=False, kw_only=True)
+class LaneGraphWorld(WorldConstants):
+    """A lane graph ``graph`` and the constants of D and of the observation."""
 
     graph: LaneGraph
-    n_lanes: int
-    sensing_range_m: float
-    v_max_mps: float
-    dt_s: float
-    a_min_mps2: float
-    a_max_mps2: float
-    safety: np.ndarray | None = None
 
     def observe(self, state: NetworkState) -> np.ndarray:
         """Physical observations [..., N, 14] of every vehicle of every world of ``state``, by the env's search on
@@ -146,10 +136,6 @@ class LaneGraphWorld:
                 self.graph, flat[0][w, rows], flat[1][w, rows], flat[2][w, rows], state.length_m[rows],
                 self.sensing_range_m, route[w, rows], rear[w, rows], flat[3][w, rows])[0]
         return out.reshape(*state.lane.shape, OBS_DIM)
-
-    def scale(self, obs_phys: np.ndarray) -> np.ndarray:
-        """The policy's [-1, 1] view (float32) of physical observations [..., 14], as the env scales them."""
-        return scale_observation(obs_phys, self.v_max_mps, self.sensing_range_m, self.n_lanes)
 
     def step(self, state: NetworkState, accel_mps2: np.ndarray, lane_change: np.ndarray) -> NetworkState:
         """D (module docstring): the state one step of ``dt_s`` later, for accelerations ``accel_mps2`` (m/s^2) and
