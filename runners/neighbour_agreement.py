@@ -16,7 +16,10 @@ look, the reference goes on along SUMO's lanes (the net's connections in SUMO's 
 vehicles on them) by the query's own rules (ahead along the ego's route; behind through every link, on the ego's
 own lane not past a yielding one), so that both look the same distance; the output says how many slots and
 agent-steps that decided. SUMO's gap < 0 (a car overlapping the ego) is read as the gap 0 the observation has by
-SPEC §3 (gaps >= 0); the output counts those slots too. ``getNeighbors``' leaders of a car held at a lane's end
+SPEC §3 (gaps >= 0); the output counts those slots too. A side leader ``getNeighbors`` lists that is turning off
+at the fork ahead (:func:`turning_off`: a link leader from the same source lane, which ``getLeader`` on that lane
+never lists) is set aside, and the reference looks along the side lane by ``getLeader``'s rule instead (counted):
+the side slots are the leader the ego would have on that lane. ``getNeighbors``' leaders of a car held at a lane's end
 make a later ``simulationStep`` crash (SUMO 1.28, seen with the shipped policy, seed 1): that query is not asked
 then, and the look beyond answers from the side lane itself (counted). Disagreements are printed by category
 (:func:`category`), each a fact of the step a reader can check; ``--dump`` writes every one as a JSON line.
@@ -113,6 +116,21 @@ class SumoLanes:
         return x
 
 
+def turning_off(x: str, way: dict[str, float], lanes: SumoLanes) -> bool:
+    """Whether a car on lane ``x`` turns off the slot's way at the junction ahead: ``x`` is a junction's internal
+    lane off the way out of a lane of it (or of the lane before its first lane), or a normal lane after one. Such a
+    car is what SUMO calls a link leader from the same source lane: ``getNeighbors`` lists it as a side leader until
+    its rear clears the point where the two lanes part, ``getLeader`` never does (it follows the lanes of the
+    route), and neither does the search."""
+    if not x.startswith(":"):
+        return any(turning_off(i, way, lanes) for i, _ in lanes.incoming[x] if i.startswith(":"))
+    if x in way or not way:
+        return False
+    target = min(way, key=way.__getitem__)  # the lane looked along: its start is the nearest
+    source = set(way) | {i for i, _ in lanes.incoming[target]}
+    return any(i in source for i, _ in lanes.incoming[x])
+
+
 def brake_gap(speed: float, decel: float, tau: float, dt: float) -> float:
     """SUMO's brake gap (m) under its default (semi-implicit Euler) update: ``MSCFModel::brakeGapEuler``."""
     reduction = decel * dt
@@ -167,6 +185,7 @@ class Reference:
         self.dt = float(api.simulation.getDeltaT())
         self._fleet: dict[str, tuple[float, float, float]] = {}
         self.skipped = 0  # getNeighbors leader queries not asked (see slots)
+        self.turned_off = 0  # getNeighbors side leaders set aside as turning off (see slots)
         self.scene = self.read()
 
     def read(self) -> Scene:
@@ -220,6 +239,13 @@ class Reference:
             elif slot < 3:
                 dist = -1.0 if at_end else max(brake_gap(speed, decel, tau, self.dt), 10.0) + g
                 beyond, looked, way = self._ahead(ego, target, route, dist, True, speed, decel, tau)
+                hit = sumo[slot]
+                if hit is not None and turning_off(s.lane[hit[0]], way, lanes):
+                    # a car turning off at the fork ahead, which getLeader on that lane skips: look along the side
+                    # lane by getLeader's rule instead, from the side lane itself (as where the query is not asked)
+                    self.turned_off += 1
+                    sumo[slot] = None
+                    beyond, looked, way = self._ahead(ego, target, route, -1.0, True, speed, decel, tau)
             else:
                 beyond, looked, way = self._behind(ego, target, minor=slot != 4)
             best, by_beyond = sumo[slot], False
@@ -344,17 +370,6 @@ def category(slot: int, ego: str, ours: tuple[str, str, float] | None, ref: Slot
         return x.startswith(":") and x not in ref.way and any(
             w.startswith(":") and lanes.out[w] == lanes.out[x] for w in ref.way)
 
-    target = min(ref.way, key=ref.way.__getitem__)  # the lane looked along: its start is the nearest
-    source = set(ref.way) | {i for i, _ in lanes.incoming[target]}  # the way and, on a junction, its lane before
-
-    def turning_off(x: str) -> bool:  # an internal lane off the way out of a lane of it (or the lane after)
-        if not x.startswith(":"):
-            return any(turning_off(i) for i, _ in lanes.incoming[x] if i.startswith(":"))
-        return x not in ref.way and any(i in source for i, _ in lanes.incoming[x])
-
-    if theirs is not None and not ref.beyond and slot != 1 and turning_off(theirs[1]):
-        return "getNeighbors lists a car turning off at the junction ahead (a link leader from the same lane; " \
-               "getLeader skips it as no real leader, and so do we)"
     if ego_lane.startswith(":") and any(x is not None and merging(x[1]) and x[1].split("_")[0] ==
                                         ego_lane.split("_")[0] for x in (ours, theirs)):
         return "merging at the junction the ego is on: SUMO's right of way differs from ours (who entered first)"
@@ -408,9 +423,10 @@ def compare(ref: Reference, graph: LaneGraph, ids: list[str], rows: list[int], l
 
 
 def measure(config: EnvConfig, steps: int, seed: int, act: Callable[[np.ndarray, np.random.Generator], np.ndarray],
-            dump: IO[str] | None = None) -> tuple[Agreement, int]:
-    """Every observation the driving agents get in ``steps`` steps (and at the reset), held against SUMO's; and
-    how many getNeighbors leader queries were not asked (see the module)."""
+            dump: IO[str] | None = None) -> tuple[Agreement, int, int]:
+    """Every observation the driving agents get in ``steps`` steps (and at the reset), held against SUMO's; how
+    many getNeighbors leader queries were not asked, and how many of its side leaders were set aside as turning
+    off (see the module)."""
     core = NetworkTraffic(config)
     rng = np.random.default_rng(seed)
     counts = Agreement()
@@ -440,7 +456,7 @@ def measure(config: EnvConfig, steps: int, seed: int, act: Callable[[np.ndarray,
             if not core.alive.any():
                 break
             x = core.next_inputs(core.step(np.asarray(act(x, rng), dtype=np.float64)))
-        return counts, sum(r.skipped for r in refs.values())
+        return counts, sum(r.skipped for r in refs.values()), sum(r.turned_off for r in refs.values())
     finally:
         core.close()
 
@@ -475,7 +491,7 @@ def main(argv: Sequence[str] | None = None) -> None:
                                                          Path(tmp) / "rb")
             config = EnvConfig(scenario=str(scenario), n_agents=args.agents, sensing_range_m=args.sensing_range)
             with open(args.dump, "w") if args.dump else contextlib.nullcontext() as dump:
-                c, skipped = measure(config, args.steps, args.seed, act, dump)
+                c, skipped, turned_off = measure(config, args.steps, args.seed, act, dump)
         except ValueError as exc:
             parser.error(str(exc))
     n = max(c.agent_steps, 1)
@@ -487,7 +503,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     print(f"agreeing slots decided by the look beyond SUMO's query: {c.beyond_query:,}; with SUMO's gap < 0 read "
           f"as 0: {c.overlap_read_as_0:,} (of {total:,} slots); agreeing agent-steps that needed the look beyond: "
           f"{c.agent_steps_beyond:,}; getNeighbors leader queries not asked (a car held at its lane's end): "
-          f"{skipped:,}")
+          f"{skipped:,}; getNeighbors side leaders set aside as turning off: {turned_off:,}")
     for kind, k in c.categories.most_common():
         print(f"  {kind}: {k} slots ({100 * k / total:.3f} % of slots, {100 * k / n:.3f} % of agent-steps)")
 

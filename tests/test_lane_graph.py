@@ -259,7 +259,7 @@ def test_the_agents_neighbours_equal_sumos_reference_on_a_live_roundabout(tmp_pa
     def act(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         return np.stack([np.ones(len(x)), rng.uniform(-1.0, 1.0, len(x))], axis=1)
 
-    counts, _ = runner.measure(EnvConfig(scenario=str(scenario), n_agents=12), 400, 0, act)
+    counts, *_ = runner.measure(EnvConfig(scenario=str(scenario), n_agents=12), 400, 0, act)
     assert counts.agent_steps > 4500
     assert counts.agent_steps_agree >= 0.99 * counts.agent_steps
     assert not [k for k in counts.categories if k.endswith("unexplained")], dict(counts.categories)
