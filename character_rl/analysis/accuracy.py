@@ -33,7 +33,7 @@ from character_rl.env.core import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig
 from character_rl.inference.export import direction_error_deg
-from character_rl.inference.infer import estimator_for_states, infer_characters
+from character_rl.inference.infer import NO_ESTIMATE_COLUMN, estimator_for_states, infer_characters
 from character_rl.inference.smoothing import SmootherConfig, smooth_trajectories
 from character_rl.joblog import JobLog, fingerprint
 from character_rl.paths import output_folder
@@ -149,11 +149,15 @@ def record_episodes(policy: Policy, env: EnvConfig, config: AccuracyConfig,
 
 def _estimate_episode(policy: Policy, frame: pd.DataFrame, meta: TrajectoryMeta, episode: int,
                       estimator: EstimatorConfig) -> pd.DataFrame:
-    """The agents' estimates of one episode (flat-curvature warnings are left to the se columns)."""
+    """The agents' estimates of one episode (flat-curvature warnings are left to the se columns); an agent without
+    one (a route-input policy's agent none of whose trips ended in the episode) is left out of the metrics."""
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message=_CURVATURE_WARNING)
-        return infer_characters(policy, frame[frame["episode"] == episode], meta, estimator, agents_only=True,
-                                progress=False)
+        table = infer_characters(policy, frame[frame["episode"] == episode], meta, estimator, agents_only=True,
+                                 progress=False)
+    if NO_ESTIMATE_COLUMN not in table:
+        return table
+    return table[table[NO_ESTIMATE_COLUMN] == ""].drop(columns=NO_ESTIMATE_COLUMN).reset_index(drop=True)
 
 
 def estimate_noise_levels(policy: Policy, recs: Sequence[Recording], meta: TrajectoryMeta, config: AccuracyConfig,

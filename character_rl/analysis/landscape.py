@@ -175,6 +175,6 @@ def likelihood_landscape(policy: Policy, rec: Recording, meta: TrajectoryMeta, c
     check_contour_agent(config, len(agents))
     vehicle = agents[config.contour_agent]
     target = samples_from_trajectories(recordings_frame([rec], meta), meta, config.estimator, episode=0,
-                                       vehicle_ids=[vehicle])
+                                       vehicle_ids=[vehicle], route_inputs=policy.route_inputs)
     return Landscape(vehicle, target.truth[0], likelihood_grid(policy, target, config),
                      optimisation_paths(policy, target, config, progress), ridge_profile(policy, target, config))

@@ -26,7 +26,7 @@ from character_rl.eft.network_world import state_of as network_state_of
 from character_rl.eft.online import OnlineInference, WorldRules
 from character_rl.env import kernel
 from character_rl.env.core import BACKSTOP_TOLERANCE_MPS2, RingTraffic
-from character_rl.env.layout import policy_input
+from character_rl.env.layout import policy_input, policy_input_dim
 from character_rl.env.network import NetworkTraffic
 from character_rl.env.step_result import StepResult
 from character_rl.rl.policy import Policy
@@ -78,6 +78,15 @@ def _world_constants(core: RingTraffic, safety: bool) -> dict[str, Any]:
     return {"n_lanes": core.n_lanes, "sensing_range_m": core.sensing_range_m, "v_max_mps": c.v_max_mps,
             "dt_s": c.step_length_s, "a_min_mps2": c.reward.a_min_mps2, "a_max_mps2": c.reward.a_max_mps2,
             "safety": _safety_constants(core) if safety else None}
+
+
+def check_policy(policy: Policy) -> None:
+    """One ValueError unless EFT can think ahead with ``policy``: its kinematic model D predicts the observations of
+    the next step, not a route-input policy's route inputs (``Policy.route_inputs``), so such a policy is refused."""
+    if policy.route_inputs:
+        raise ValueError(f"policy: EFT takes a policy of {policy_input_dim(False)} inputs; this one takes "
+                         f"{policy.actor.input_dim}, with route inputs (env.route_inputs), which EFT's kinematic model "
+                         "does not predict: give a policy trained without route inputs")
 
 
 class WorldReader(Protocol):
@@ -146,6 +155,7 @@ class EftDriver:
         check_modes(modes)
         if len(modes) != len(core.agent_ids):
             raise ValueError(f"modes: one per learning agent ({len(core.agent_ids)}), got {len(modes)}")
+        check_policy(policy)
         self.core, self.policy, self.modes = core, policy, np.array(modes)
         meta = trajectory_meta(core.config, core.sensing_range_m, core.n_lanes, str(core.scenario.path))
         self.online = (OnlineInference(policy, meta, self.config, core.lane_change_between) if "inferred" in modes

@@ -21,7 +21,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from character_rl.atomic import atomic_output, write_csv
-from character_rl.eft.agent import EftDriver, drive_episode
+from character_rl.eft.agent import EftDriver, check_policy, drive_episode
 from character_rl.eft.config import MODES, EftConfig, check_modes
 from character_rl.eft.report import markdown, plot, summarise
 from character_rl.env.core import EnvConfig
@@ -123,6 +123,7 @@ def run_jobs(policy: Policy, env: EnvConfig, config: ProtocolConfig, log: JobLog
     groups, run, mode, the SUMO seed, the episode reward per agent (mean and std over the agents), the steps
     driven, the trips ended at their exits (0 on a ring), the online estimates' mean error (``inferred``), and the
     episode's wall time (s)."""
+    check_policy(policy)
     jobs = jobs_of(config)
     done = {} if log is None else log.done
     keys = [JobLog.key(*job) for job in jobs]
@@ -169,6 +170,7 @@ def run_protocol(policy: Policy, env: EnvConfig, config: ProtocolConfig | None =
                  progress: bool = True) -> ProtocolResult:
     """The ``eft`` job: drive the protocol (module docstring) with ``policy`` in ``env`` (its agent count and
     episode length set by ``config``) and write :data:`FILES` into the folder ``out``."""
+    check_policy(policy)
     config = for_world(config or ProtocolConfig(), env)  # the world's modes and agents, before any output
     env = protocol_env(env, config)
     load_scenario(env.scenario).check(env, "--scenario")

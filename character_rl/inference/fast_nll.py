@@ -19,12 +19,14 @@ import torch
 from numba import njit, prange
 
 from character_rl.env.action import EDGE_TOLERANCE, lane_bin_constants
-from character_rl.env.layout import OBS_DIM
-from character_rl.inference.likelihood import InferenceSamples, ambiguous, censoring
+from character_rl.env.layout import OBS_DIM, ROUTE_COLUMNS, ROUTE_INPUT_DIM
+from character_rl.inference.likelihood import InferenceSamples, ambiguous, censoring, check_inputs
 from character_rl.rl.networks import Actor
 
-# Columns of a first-layer weight [H, 1 + 18]: bias, observation, scaled c, v*/v_max (layout.policy_input).
+# Columns of a first-layer weight [H, 1 + 18] (or [H, 1 + 20] with route inputs): bias, observation, scaled c,
+# v*/v_max, then the route inputs (layout.policy_input).
 _BIAS, _OBS, _C, _V = 0, slice(1, 1 + OBS_DIM), slice(1 + OBS_DIM, 4 + OBS_DIM), 4 + OBS_DIM
+_ROUTE = slice(1 + ROUTE_COLUMNS.start, 1 + ROUTE_COLUMNS.stop)
 _BIN_SCALE, _BIN_SHIFT = lane_bin_constants(1)  # post_process's, W = 1
 _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 _SQRT_HALF = math.sqrt(0.5)
@@ -176,6 +178,18 @@ def _head(z: np.ndarray, bias: np.ndarray, vehicle: np.ndarray, w_out: np.ndarra
         nll_out[k] = total
 
 
+def _fixed_part(first: torch.Tensor, samples: InferenceSamples) -> np.ndarray:
+    """The first layer's pre-activation [V, N, H] less its response to c: its bias and its response to the inputs
+    fixed per sample (the observation, v*/v_max and, with route inputs, those), from its weight ``first``."""
+    obs, v = samples.obs_scaled.float(), samples.v_target_scaled.float()
+    fixed_in, weight = obs.reshape(-1, OBS_DIM), first[:, _OBS]
+    if samples.route is not None:
+        fixed_in = torch.cat((fixed_in, samples.route.float().reshape(-1, ROUTE_INPUT_DIM)), dim=1)
+        weight = torch.cat((weight, first[:, _ROUTE]), dim=1)
+    return torch.addmm(first[:, _BIAS], fixed_in, weight.T).view(*obs.shape[:2], -1).addcmul_(
+        v.unsqueeze(-1), first[:, _V]).numpy()
+
+
 def _product(a: torch.Tensor, b: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
     """``out = a @ b`` for a tall ``a`` [M, K]: with P torch threads and M a multiple of P, one batched product
     of P blocks of rows, each on its own thread; else one product."""
@@ -193,11 +207,10 @@ class ActorNLL:
 
     def __init__(self, actor: Actor, samples: InferenceSamples, sigma: float, tol: float,
                  max_buffer_rows: int = MAX_BUFFER_ROWS) -> None:
+        check_inputs(actor.input_dim, samples)
         layers = [layer[0].float() for layer in actor.mlp.layers(actor.mlp.flat.detach())]  # each [out, 1 + in]
         first = layers[0]
-        obs, v = samples.obs_scaled.float(), samples.v_target_scaled.float()
-        self.fixed = torch.addmm(first[:, _BIAS], obs.reshape(-1, OBS_DIM), first[:, _OBS].T).view(
-            *obs.shape[:2], -1).addcmul_(v.unsqueeze(-1), first[:, _V]).numpy()  # [V, N, H]
+        self.fixed = _fixed_part(first, samples)
         self.w_c = first[:, _C].contiguous()  # [H, 3]
         self.w_obs = first[:, _OBS].contiguous()  # [H, 14]
         # Hidden layers after the first: (W^T for the forward product, W for the backward one, bias).

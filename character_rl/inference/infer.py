@@ -14,7 +14,7 @@ from character_rl.atomic import write_csv
 from character_rl.cluster import check_backend
 from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD, EstimatorConfig, estimate_characters
 from character_rl.inference.export import characters_frame, frame_arrays, natural_order, summary_table, truth_line
-from character_rl.inference.samples import Smoother, samples_from_trajectories
+from character_rl.inference.samples import Smoother, TargetSamples, samples_from_trajectories
 from character_rl.inference.smoothing import SmootherConfig, pools_scene, smooth_trajectories
 from character_rl.joblog import JobLog, fingerprint
 from character_rl.rl.policy import Policy
@@ -46,13 +46,13 @@ def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, con
         ids = list(pd.unique(rows.loc[rows["is_agent"], "vehicle_id"])) if agents_only else None
         if progress:
             print(f"{label}: {'smoothing the states, then ' if smoother else ''}estimating the characters")
-        target = samples_from_trajectories(rows, meta, config, episode=episode, vehicle_ids=ids, smoother=smoother)
+        target = samples_from_trajectories(rows, meta, config, episode=episode, vehicle_ids=ids, smoother=smoother,
+                                           route_inputs=policy.route_inputs)
         result = estimate_characters(policy.actor, policy.character_space, target.samples, config, progress)
         truth = target.truth if np.isfinite(target.truth).any() else None
-        frame = _with_world(characters_frame(result, target.vehicle_ids, truth), rows, target.too_short)
-        if target.too_short and progress:
-            print(f"note: {len(target.too_short)} vehicle(s) with fewer than estimator.min_samples = "
-                  f"{config.min_samples} samples get no estimate (NaN): {_named(target.too_short)}")
+        frame = _with_world(characters_frame(result, target.vehicle_ids, truth), rows, target)
+        if progress:
+            _print_left_out(target, config)
         if len(episodes) > 1:
             frame.insert(0, "episode", episode)
         frames.append(frame)
@@ -69,13 +69,25 @@ def infer_characters(policy: Policy, df: pd.DataFrame, meta: TrajectoryMeta, con
     return table
 
 
-def _with_world(frame: pd.DataFrame, rows: pd.DataFrame, too_short: dict[str, int]) -> pd.DataFrame:
-    """``frame`` with a row for each vehicle left out for too few samples (NaN estimates, its samples) and, for a
-    table with trips, each vehicle's number of trips (its estimate pools them: one driver, one character)."""
-    if too_short:
-        short = pd.DataFrame({"vehicle_id": list(too_short), "n_samples": list(too_short.values()),
+NO_ESTIMATE_COLUMN = "no_estimate"
+"""Why a vehicle of a characters table has no estimate (its c and se NaN); the column is there only when one has
+none, and empty for the others."""
+_TOO_SHORT = "fewer than estimator.min_samples samples"
+_NO_ROUTE = "no path seen to its exit: route inputs unknown"
+
+
+def _with_world(frame: pd.DataFrame, rows: pd.DataFrame, target: TargetSamples) -> pd.DataFrame:
+    """``frame`` with a row for each vehicle left out (NaN estimates, its samples, the reason in
+    :data:`NO_ESTIMATE_COLUMN`) and, for a table with trips, each vehicle's number of trips (its estimate pools
+    them: one driver, one character)."""
+    left_out = {v: (n, _TOO_SHORT) for v, n in target.too_short.items()}
+    left_out.update(dict.fromkeys(target.no_route, (0, _NO_ROUTE)))
+    if left_out:
+        short = pd.DataFrame({"vehicle_id": list(left_out), "n_samples": [n for n, _ in left_out.values()],
                               "converged": False})
-        frame = pd.concat([frame, short], ignore_index=True)
+        frame = pd.concat([frame.assign(**{NO_ESTIMATE_COLUMN: ""}),
+                           short.assign(**{NO_ESTIMATE_COLUMN: [why for _, why in left_out.values()]})],
+                          ignore_index=True)
         frame[["iterations", "restarts"]] = frame[["iterations", "restarts"]].astype("Int64")  # blank: none
         frame = frame.iloc[natural_order(frame["vehicle_id"].tolist())].reset_index(drop=True)
     if "trip" in rows.columns and (rows["trip"] > 0).any():
@@ -84,10 +96,21 @@ def _with_world(frame: pd.DataFrame, rows: pd.DataFrame, too_short: dict[str, in
     return frame
 
 
-def _named(counts: dict[str, int], shown: int = 5) -> str:
-    """The first ``shown`` of ``counts`` (vehicle id -> samples) as text, then how many more."""
-    named = ", ".join(f"{v}: {n}" for v, n in list(counts.items())[:shown])
-    return named + (f" and {len(counts) - shown} more" if len(counts) > shown else "")
+def _print_left_out(target: TargetSamples, config: EstimatorConfig) -> None:
+    """A note on each kind of vehicle left without an estimate, naming the first of them."""
+    if target.too_short:
+        print(f"note: {len(target.too_short)} vehicle(s) with fewer than estimator.min_samples = "
+              f"{config.min_samples} samples get no estimate (NaN): "
+              f"{_named([f'{v}: {n}' for v, n in target.too_short.items()])}")
+    if target.no_route:
+        print(f"note: {len(target.no_route)} vehicle(s) not seen to the exit of any of their paths (still driving "
+              "when the recording ended) get no estimate (NaN): the policy's route inputs are unknown for them: "
+              f"{_named(target.no_route)}")
+
+
+def _named(items: list[str], shown: int = 5) -> str:
+    """The first ``shown`` of ``items`` (vehicles, as text), then how many more."""
+    return ", ".join(items[:shown]) + (f" and {len(items) - shown} more" if len(items) > shown else "")
 
 
 def estimator_for_states(config: EstimatorConfig, per_vehicle_states: bool,

@@ -17,10 +17,11 @@ from dataclasses import dataclass
 import torch
 
 from character_rl.env.action import EDGE_TOLERANCE, lane_bin_constants
-from character_rl.env.layout import OBS_DIM, POLICY_INPUT_DIM, CharacterSpace
+from character_rl.env.layout import OBS_DIM, ROUTE_INPUT_DIM, CharacterSpace, policy_input_dim
 
 ActorFn = Callable[[torch.Tensor], torch.Tensor]
-"""A frozen actor: policy inputs [B, 18] -> tanh proto-actions [B, 2] (acceleration, lane)."""
+"""A frozen actor: policy inputs [B, 18] (or [B, 20] with route inputs) -> tanh proto-actions [B, 2]
+(acceleration, lane)."""
 
 _BIN_SCALE, _BIN_SHIFT = lane_bin_constants(1)  # post_process's, W = 1
 
@@ -29,7 +30,9 @@ _BIN_SCALE, _BIN_SHIFT = lane_bin_constants(1)  # post_process's, W = 1
 class InferenceSamples:
     """Per-vehicle samples, padded to [V, N]; accelerations in scaled action units ([-1, 1] = [a_min, a_max]).
 
-    ``lane_feasible[..., 0]`` is the right change (-1), ``[..., 1]`` the left one (+1).
+    ``lane_feasible[..., 0]`` is the right change (-1), ``[..., 1]`` the left one (+1). ``route``: the two
+    scaled route inputs of a route-input policy (``env/route.py``), fixed inputs like the observation; None for a
+    policy of 18 inputs.
     """
 
     obs_scaled: torch.Tensor  # [V, N, 14] the policy's view of the observation
@@ -45,6 +48,7 @@ class InferenceSamples:
     # number of the stretch [V, N, 14] over which its error is one shared offset (the smoother's segments).
     obs_std: torch.Tensor | None = None
     obs_segment: torch.Tensor | None = None
+    route: torch.Tensor | None = None  # [V, N, 2] exit_distance, exit_lane (scaled)
 
     def __post_init__(self) -> None:
         if self.accel_upper_low is None:
@@ -55,6 +59,8 @@ class InferenceSamples:
         if (self.obs_std is None) != (self.obs_segment is None):
             raise ValueError("samples.obs_std and samples.obs_segment come together: give both or neither")
         optional = {} if self.obs_std is None else {"obs_std": (*shape, OBS_DIM), "obs_segment": (*shape, OBS_DIM)}
+        if self.route is not None:
+            optional["route"] = (*shape, ROUTE_INPUT_DIM)
         expected = {
             **optional,
             "obs_scaled": (*shape, OBS_DIM),
@@ -99,19 +105,33 @@ def unscale_character(u: torch.Tensor, space: CharacterSpace) -> torch.Tensor:
     return low + (u + 1.0) * 0.5 * (high - low)
 
 
+def check_inputs(input_dim: int | None, samples: InferenceSamples) -> None:
+    """One ValueError unless an actor of ``input_dim`` inputs (None: unknown, not checked) takes what the samples
+    give: 18 numbers, or 20 where they carry route inputs."""
+    has_route = samples.route is not None
+    if input_dim is not None and input_dim != policy_input_dim(has_route):
+        built = "with" if has_route else "without"
+        raise ValueError(
+            f"samples: the actor takes {input_dim} inputs ({policy_input_dim(False)}, or {policy_input_dim(True)} with "
+            f"route inputs), but the samples are built {built} route inputs; build them with "
+            "samples_from_trajectories(..., route_inputs=policy.route_inputs)")
+
+
 def proto_actions(
     actor: ActorFn, c: torch.Tensor, samples: InferenceSamples, space: CharacterSpace
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The actor's (acceleration, lane) proto-actions [..., V, N] for characters c [..., V, 3]."""
+    """The actor's (acceleration, lane) proto-actions [..., V, N] for characters c [..., V, 3]: its inputs
+    ``[o, scaled c, v*/v_max]`` and, where the samples carry them, the route inputs last (layout.policy_input)."""
     obs = samples.obs_scaled
     lead = c.shape[:-2]
     n = obs.shape[1]
     c_in = scale_character(c, space).unsqueeze(-2).expand(*lead, -1, n, -1)
-    x = torch.cat(
-        (obs.expand(*lead, -1, -1, -1), c_in, samples.v_target_scaled.unsqueeze(-1).expand(*lead, -1, -1, 1)),
-        dim=-1,
-    )
-    out = actor(x.reshape(-1, POLICY_INPUT_DIM)).reshape(*x.shape[:-1], 2)
+    check_inputs(getattr(actor, "input_dim", None), samples)
+    parts = [obs.expand(*lead, -1, -1, -1), c_in, samples.v_target_scaled.unsqueeze(-1).expand(*lead, -1, -1, 1)]
+    if samples.route is not None:
+        parts.append(samples.route.expand(*lead, -1, -1, -1))
+    x = torch.cat(parts, dim=-1)
+    out = actor(x.reshape(-1, x.shape[-1])).reshape(*x.shape[:-1], 2)
     return out[..., 0], out[..., 1]
 
 

@@ -4,7 +4,7 @@
 the :class:`~character_rl.inference.likelihood.InferenceSamples` the estimator optimises over: the scaled
 observations and observed actions, and the observer model's bounds on the executed acceleration and the lane
 changes' feasibility (the safety layer applied to the observed states), with the smoothed states' errors where
-the table carries them.
+the table carries them; for a policy with route inputs also those (:mod:`~character_rl.inference.routes`).
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ from character_rl.env.layout import I_DP, I_DV, I_V, LEADER_LEFT, LEADER_RIGHT, 
 from character_rl.env.safety import acceleration_cap, lane_change_feasible
 from character_rl.inference.estimator import PAPER_WINDOW, EstimatorConfig
 from character_rl.inference.likelihood import InferenceSamples
+from character_rl.inference.routes import ROUTE_INPUT_COLUMNS, with_route_inputs
 from character_rl.trajectories.schema import (
     CHARACTER_COLUMNS,
     LANE_CLOSED_COLUMNS,
@@ -45,15 +46,15 @@ _SHORT_NAMED = 3  # the shortest vehicles a too-short-for-the-window error names
 @dataclass(frozen=True)
 class TargetSamples:
     """The samples of the target vehicles of one episode, in ``vehicle_ids`` order; ``truth`` [V, 3] (NaN
-    where unknown)."""
+    where unknown). Left out: ``too_short``, with fewer than ``min_samples`` samples, and ``no_route``, for a
+    route-input policy the vehicles none of whose paths is seen to its exit (their route inputs are unknown)."""
 
     episode: int
     vehicle_ids: list[str]
     samples: InferenceSamples
     truth: np.ndarray
     too_short: dict[str, int] = field(default_factory=dict)  # left out: vehicle id -> its samples
-
-
+    no_route: list[str] = field(default_factory=list)  # left out: vehicle ids
 
 
 def _choose_episode(df: pd.DataFrame, episode: int | None) -> int:
@@ -209,17 +210,24 @@ def samples_from_trajectories(
     episode: int | None = None,
     vehicle_ids: Sequence[str] | None = None,
     smoother: Smoother | None = None,
+    route_inputs: bool = False,
 ) -> TargetSamples:
     """Per-vehicle samples of one episode's target vehicles (default: every vehicle in it), float32.
 
     ``episode`` is required when the table holds more than one. The observer model (cap, feasibility) is
-    the safety layer of ``meta.safety`` applied to the physical observations.
+    the safety layer of ``meta.safety`` applied to the physical observations. ``route_inputs``: for a policy
+    that takes them (``Policy.route_inputs``), the samples carry them, and only the rows whose route inputs are
+    known enter (:func:`~character_rl.inference.routes.with_route_inputs`).
     """
     config = config or EstimatorConfig()
     if smoother is not None:
         df = smoother(df, meta)
     chosen = _choose_episode(df, episode)
-    ids, rows, too_short = _choose_rows(df[df["episode"] == chosen], vehicle_ids, config)
+    rows = df[df["episode"] == chosen]
+    no_route: list[str] = []
+    if route_inputs:
+        rows, vehicle_ids, no_route = with_route_inputs(rows, meta, vehicle_ids)
+    ids, rows, too_short = _choose_rows(rows, vehicle_ids, config)
     vehicle = pd.Categorical(rows["vehicle_id"], categories=ids).codes
     pad = _padder(vehicle, rows.groupby("vehicle_id", sort=False).cumcount().to_numpy(), len(ids))
     upper, upper_low, lower, feasible = _observer_bounds(rows, meta, config)
@@ -236,7 +244,8 @@ def samples_from_trajectories(
         lane_feasible=pad(feasible, False),
         mask=pad(np.ones(len(rows), dtype=bool), False),
         **_state_errors(rows, meta, pad),
+        route=pad(rows[list(ROUTE_INPUT_COLUMNS)].to_numpy(dtype=f32), 0.0) if route_inputs else None,
     )
     truth = rows.groupby("vehicle_id", sort=False)[list(CHARACTER_COLUMNS)].last().reindex(ids).to_numpy()
     return TargetSamples(episode=chosen, vehicle_ids=ids, samples=samples, truth=truth.astype(np.float64),
-                         too_short=too_short)
+                         too_short=too_short, no_route=no_route)
