@@ -288,14 +288,14 @@ def test_an_interrupted_wait_does_not_mix_up_the_answers(made: list[Any]) -> Non
     env.reset(seed=0)
     core = env.core
     assert isinstance(core, RemoteTraffic)
-    readable = core._readable
+    channel = core._conn
+    recv = channel.recv
 
-    class CtrlC:
-        def poll(self, timeout_ms: float) -> list[tuple[int, int]]:
-            core._readable = readable
-            raise KeyboardInterrupt
+    def ctrl_c() -> bytes:  # Ctrl-C while waiting for the answer, before reading it
+        channel.recv = recv  # type: ignore[method-assign]
+        raise KeyboardInterrupt
 
-    core._readable = CtrlC()  # type: ignore[assignment]
+    channel.recv = ctrl_c  # type: ignore[method-assign]
     with pytest.raises(KeyboardInterrupt):
         core.get("step_count")
     assert core.get("characters").shape == (3, 3)  # the answer to this call, not the interrupted one's

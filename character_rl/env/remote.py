@@ -21,9 +21,9 @@ from __future__ import annotations
 
 import contextlib
 import pickle
-import select
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -70,8 +70,8 @@ class RemoteTraffic:
         self._proc = _start_child(child)
         child.close()
         self._finalizer = weakref.finalize(self, _stop, self._proc, self._conn)
-        self._readable = select.poll()  # one system call per wait
-        self._readable.register(self._conn.fileno(), select.POLLIN)
+        seconds, micro = divmod(round(POLL_S * 1e6), 1_000_000)  # a struct timeval
+        here.setsockopt(socket.SOL_SOCKET, socket.SO_RCVTIMEO, struct.pack("ll", seconds, micro))
         with contextlib.suppress(OSError):  # a child that died at once is found by the wait below
             self._conn.send(wire.pickled(replace(config, backend="libsumo")))  # libsumo is free there
         self._seq = 0
@@ -162,16 +162,17 @@ class RemoteTraffic:
         its error raised here, its death or silence as one RuntimeError."""
         deadline = time.monotonic() + REPLY_TIMEOUT_S
         while True:
-            while not self._readable.poll(POLL_S * 1000):  # an answer, or the socket's end (then recv fails)
+            try:  # the socket's receive timeout (POLL_S) ends a read that waits longer: no poll before each read
+                answer_seq, ok, payload = wire.read(self._conn.recv(), True, self._in)
+            except BlockingIOError:  # no answer within POLL_S: is the child alive, and within its time?
                 if self._proc.poll() is not None:
-                    raise self._died()
+                    raise self._died() from None
                 if time.monotonic() > deadline:
                     self._dead = (f"the env's engine process (pid {self.pid}) gave no answer within "
                                   f"{REPLY_TIMEOUT_S:g} s and was killed; make a new env")
                     self._finalizer()
-                    raise RuntimeError(self._dead)
-            try:
-                answer_seq, ok, payload = wire.read(self._conn.recv(), True, self._in)
+                    raise RuntimeError(self._dead) from None
+                continue
             except (EOFError, OSError):
                 raise self._died() from None
             if answer_seq == seq:
