@@ -83,10 +83,9 @@ def test_actor_and_twin_critic_shapes() -> None:
     "options",
     [{}, {"decomposed_critic": True, "actor_preactivation_penalty": 0.1}, {"actor_preactivation_penalty": 0.5},
      {"target_noise": 0.5, "target_noise_clip": 0.2}, {"target_noise": 0.3, "decomposed_critic": True},
-     {"relabel_fraction": 0.5, "target_noise": 0.2}, {"relabel_fraction": 0.7, "decomposed_critic": True},
-     {"relabel_fraction": 0.7, "decomposed_critic": True, "term_scale": (0.66, 0.07, 0.62)}],
+     {"relabel_fraction": 0.5, "target_noise": 0.2}, {"relabel_fraction": 0.7, "decomposed_critic": True}],
     ids=["plain", "decomposed+penalty", "penalty", "target-smoothing", "target-smoothing+decomposed",
-         "relabelled+smoothing", "relabelled+decomposed", "relabelled+decomposed+term-scale"],
+         "relabelled+smoothing", "relabelled+decomposed"],
 )
 def test_update_equals_the_autograd_reference(options: dict) -> None:
     config = TD3Config(**{"hidden": (16, 16), "target_noise": 0.0, "tau": 0.05, **options})
@@ -156,24 +155,6 @@ def test_rewards_are_the_character_weighted_terms_hand_computed() -> None:
     r = td3.rewards(Batch(obs, batch.action, terms, batch.next_obs, batch.terminated))
     # 1.5 * 1 + 0 * -2 + 1 * 0.5 - 0.1 = 1.9;  1 * 1 + 0.5 * -2 + 1 * 0.5 - 0.1 = 0.4
     torch.testing.assert_close(r, torch.tensor([[1.9], [0.4]]))
-
-
-def test_term_scale_divides_each_weight_hand_computed() -> None:
-    config = TD3Config(**TINY, term_scale=(0.5, 0.25, 2.0))
-    td3 = TD3(config, CharacterSpace(low=(0.5, 0.0, 0.0), high=(1.5, 1.0, 2.0)), seed=0)
-    batch = random_batch(1)
-    obs = batch.obs.clone()
-    obs[:, 14:17] = torch.tensor([[1.0, -1.0, 0.0]])  # c = (1.5, 0, 1)
-    terms = torch.tensor([[1.0, -2.0, 0.5, -0.1]])
-    r = td3.rewards(Batch(obs, batch.action, terms, batch.next_obs, batch.terminated))
-    # 1.5 / 0.5 * 1 + 0 + 1 / 2 * 0.5 - 0.1 = 3.15
-    torch.testing.assert_close(r, torch.tensor([[3.15]]))
-
-
-@pytest.mark.parametrize("scale", [(1.0, 0.0, 1.0), (1.0, 1.0), "big"])
-def test_term_scale_must_be_three_positive_numbers(scale: object) -> None:
-    with pytest.raises(ValueError, match="term_scale"):
-        TD3Config(term_scale=scale)  # type: ignore[arg-type]
 
 
 def test_relabelling_gives_a_fraction_new_characters_and_recomputes_their_rewards() -> None:

@@ -60,11 +60,6 @@ class TD3Config:
     relabel_fraction: float = 0.0  # share of each batch given fresh characters c' (drawn like C.sample)
     decomposed_critic: bool = False  # critic predicts one value per reward term
     actor_preactivation_penalty: float = 0.0  # weight of mean(pre-tanh actor output^2) in the actor loss
-    # Divisors of (R1, R2, R3) in the reward the learner maximises, R = sum_k c_k R_k / term_scale_k + r_fail:
-    # reward-term normalisation, so that a weight of 1 gives each term about the same pull (e.g. each term's mean
-    # magnitude per agent-step). The env's reward and every report stay SPEC's; a policy trained so reads c as
-    # the weights of the scaled terms.
-    term_scale: tuple[float, float, float] = (1.0, 1.0, 1.0)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "hidden", tuple(self.hidden))
@@ -82,11 +77,6 @@ class TD3Config:
         _require(isinstance(self.decomposed_critic, bool), "decomposed_critic", "true or false", self.decomposed_critic)
         penalty = self.actor_preactivation_penalty
         _require(penalty >= 0.0, "actor_preactivation_penalty", "a number >= 0", penalty)
-        scale = self.term_scale
-        ok = isinstance(scale, (tuple, list)) and len(scale) == 3 and all(
-            isinstance(x, (int, float)) and not isinstance(x, bool) and x > 0 for x in scale)
-        _require(ok, "term_scale", "three numbers > 0 (the divisors of R1, R2, R3)", scale)
-        object.__setattr__(self, "term_scale", tuple(float(x) for x in scale))
 
 
 class FlatAdam:
@@ -193,9 +183,8 @@ class TD3:
         self._critic = _Learned(self.critic.mlp, self.critic_target.mlp, config.critic_lr)
         self._update_generator = _generator(update_seed)
         low, high = character_space.low_array[None], character_space.high_array[None]
-        scale = np.asarray(config.term_scale)[None]
-        self._c_mid = torch.tensor((low + high) / 2 / scale, dtype=torch.float32)  # [1, 3], weights of the terms
-        self._c_half = torch.tensor((high - low) / 2 / scale, dtype=torch.float32)
+        self._c_mid = torch.tensor((low + high) / 2, dtype=torch.float32)  # [1, 3]
+        self._c_half = torch.tensor((high - low) / 2, dtype=torch.float32)
         fixed = list(character_space.fixed_components)  # held at `others` on an axis: relabelling keeps them there
         held = character_space.scale(np.full(3, character_space.others))[fixed]
         self._c_fixed = fixed, torch.tensor(held, dtype=torch.float32)
@@ -204,8 +193,7 @@ class TD3:
 
     # ----- rewards and characters ---------------------------------------------------------------------
     def term_weights(self, obs: torch.Tensor) -> torch.Tensor:
-        """Weights (c1, c2, c3, 1) of the reward terms, [B, 4], with c unscaled from ``obs[:, 14:17]`` (each
-        divided by its ``term_scale``)."""
+        """Weights (c1, c2, c3, 1) of the reward terms, [B, 4], with c unscaled from ``obs[:, 14:17]``."""
         weights = torch.ones(obs.shape[0], N_REWARD_TERMS)
         torch.addcmul(self._c_mid, obs[:, _CHARACTER_SLICE], self._c_half, out=weights[:, :3])
         return weights

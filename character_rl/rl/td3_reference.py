@@ -35,7 +35,6 @@ class ReferenceTD3:
         self.critic_optimizer = torch.optim.Adam(critic.parameters(), lr=config.critic_lr)
         self.c_low = torch.tensor(space.low, dtype=torch.float32)
         self.c_high = torch.tensor(space.high, dtype=torch.float32)
-        self.term_scale = torch.tensor(config.term_scale, dtype=torch.float32)
         self.n_updates = 0
 
     @classmethod
@@ -56,10 +55,9 @@ class ReferenceTD3:
         return cls.from_learner(TD3(config, space, seed))
 
     def weights(self, obs: torch.Tensor) -> torch.Tensor:
-        """(c1, c2, c3, 1) per row, [B, 4]: the character read from x, unscaled from [-1, 1] to C, each weight
-        divided by its term's scale."""
+        """(c1, c2, c3, 1) per row, [B, 4]: the character read from x, unscaled from [-1, 1] to C."""
         c = self.c_low + (obs[:, _C] + 1.0) / 2.0 * (self.c_high - self.c_low)
-        return torch.cat([c / self.term_scale, torch.ones(len(obs), 1)], dim=1)
+        return torch.cat([c, torch.ones(len(obs), 1)], dim=1)
 
     def q(self, critic_out: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
         """Q from a critic's output, [..., B, 1]."""
