@@ -48,7 +48,7 @@ import torch
 from character_rl.cli import Parser, count_arg
 from character_rl.cluster import ray_session
 from character_rl.config import load_config
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.remote import RemoteTraffic
 from character_rl.rl.collect import Exploration, LocalWorker, ProcessWorker, Transitions, Worker, WorkerFactory
 from character_rl.rl.networks import Actor

@@ -43,7 +43,7 @@ from typing import IO, Any
 import numpy as np
 
 from character_rl.cli import Parser, count_arg
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import I_DP
 from character_rl.env.network import NetworkTraffic
 from character_rl.scenario.lane_graph import LaneGraph

@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from character_rl.cli import Parser, count_arg
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.network import LIMITED_BY, REFUSED_BY, NetworkTraffic
 from character_rl.env.safety import SafetyConfig
 from character_rl.scenario.roundabout import RoundaboutSpec, build_roundabout

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from character_rl.cli import Parser, count_arg
-from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.config import EnvConfig
+from character_rl.env.core import RingTraffic
 from character_rl.env.safety import SafetyConfig
 
 SETTINGS = {

@@ -31,7 +31,7 @@ from character_rl.analysis.metrics import (
     format_table,
     noise_table,
 )
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig
 from character_rl.inference.export import coverage_percent

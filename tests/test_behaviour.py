@@ -22,7 +22,7 @@ from character_rl.analysis.behaviour import (
     sweep_jobs,
     trends,
 )
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import OBS_DIM, OBS_INDEX
 from character_rl.joblog import JobLog
 from character_rl.rl.policy import torch_threads

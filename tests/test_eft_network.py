@@ -19,7 +19,7 @@ from character_rl.eft.agent import EftDriver, drive_episode, lane_graph_world_of
 from character_rl.eft.config import MODES, EftConfig
 from character_rl.eft.network_world import LaneGraphWorld, NetworkState, continuations
 from character_rl.eft.protocol import FILES, ProtocolConfig, for_world, run_protocol
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.lane_history import MAX_REAR_LANES, LaneHistory
 from character_rl.env.network import NetworkTraffic, make_traffic
 from character_rl.inference.samples import policy_rows, samples_from_trajectories

@@ -14,7 +14,7 @@ import torch
 from character_rl.analysis.behaviour import BehaviourConfig, sweep_jobs
 from character_rl.analysis.figure7 import run_figure7
 from character_rl.config import load_config
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.rl.networks import Actor
 from character_rl.rl.policy import Policy

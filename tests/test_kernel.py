@@ -8,7 +8,8 @@ import pytest
 
 from character_rl.env import kernel
 from character_rl.env.action import acceleration_from_proto, post_process
-from character_rl.env.core import BACKSTOP_TOLERANCE_MPS2, EnvConfig, RingTraffic
+from character_rl.env.config import EnvConfig
+from character_rl.env.core import BACKSTOP_TOLERANCE_MPS2, RingTraffic
 from character_rl.env.layout import I_K, I_V
 from character_rl.env.merges import resolve_merges
 from character_rl.env.observation import ring_neighbours, ring_observations, scale_observation

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import I_DP, I_DV
 from character_rl.env.neighbours import lane_graph_neighbours, lane_graph_observations
 from character_rl.env.observation import ring_observations

@@ -20,7 +20,7 @@ from character_rl.analysis.accuracy import DEFAULT_NOISE_EPISODES, AccuracyConfi
 from character_rl.analysis.behaviour import BehaviourConfig
 from character_rl.cli import _estimator_config, _smoother_config, build_parser, main
 from character_rl.demo import run_demo
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import CharacterSpace, policy_input
 from character_rl.env.safety import SafetyConfig
 from character_rl.inference.estimator import PER_VEHICLE_CAP_MARGIN_STD, EstimatorConfig

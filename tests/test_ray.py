@@ -21,7 +21,7 @@ from character_rl.analysis.accuracy import AccuracyConfig, estimate_noise_levels
 from character_rl.analysis.behaviour import BehaviourConfig, run_jobs, sweep_jobs
 from character_rl.cli import main
 from character_rl.cluster import check_reachable
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.inference.estimator import EstimatorConfig
 from character_rl.joblog import JobLog
 from character_rl.rl.collect import Exploration, Transitions

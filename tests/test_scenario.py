@@ -15,7 +15,8 @@ import pytest
 import sumolib
 
 from character_rl.cli import main
-from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.config import EnvConfig
+from character_rl.env.core import RingTraffic
 from character_rl.scenario import load
 from character_rl.scenario.population import (
     AgentGroup,

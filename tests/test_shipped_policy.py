@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from character_rl.analysis.behaviour import summarise_run
-from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.config import EnvConfig
+from character_rl.env.core import RingTraffic
 from character_rl.paths import DEFAULT_POLICY
 from character_rl.rl.policy import Policy, torch_threads
 from character_rl.rl.policy_env import policy_env_config

@@ -65,7 +65,8 @@ def test_traci_backend_runs_beside_libsumo(default_scenario: Path) -> None:
 
 
 def test_both_backends_drive_the_same_episode_bit_for_bit() -> None:
-    from character_rl.env.core import EnvConfig, RingTraffic
+    from character_rl.env.config import EnvConfig
+    from character_rl.env.core import RingTraffic
 
     observed = []
     for backend in ("libsumo", "traci"):

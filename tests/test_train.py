@@ -16,7 +16,7 @@ import torch
 from character_rl.analysis.training_curve import TRAINING_CURVE
 from character_rl.cli import main
 from character_rl.config import load_config
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.rl.collect import (
     CHARACTER_STREAM,
     EpisodeRunner,

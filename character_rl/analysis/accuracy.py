@@ -29,7 +29,7 @@ from character_rl.analysis.metrics import binned_vs_truth, estimate_and_truth, f
 from character_rl.analysis.plots import plot_landscape, plot_vs_noise, plot_vs_truth
 from character_rl.atomic import write_csv
 from character_rl.cluster import check_backend, completed, session
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.inference.estimator import EstimatorConfig
 from character_rl.inference.export import direction_error_deg

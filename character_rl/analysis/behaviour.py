@@ -24,7 +24,8 @@ from tqdm import tqdm
 from character_rl.analysis.trips import TRIP_METRICS, RoundaboutEdges, trip_metrics
 from character_rl.atomic import pyplot, save_figure, write_csv
 from character_rl.cluster import check_backend, completed, session
-from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.config import EnvConfig
+from character_rl.env.core import RingTraffic
 from character_rl.env.layout import OBS_INDEX, CharacterSpace
 from character_rl.env.network import make_traffic
 from character_rl.joblog import JobLog, fingerprint

@@ -24,7 +24,7 @@ from character_rl.atomic import atomic_output, write_csv
 from character_rl.eft.agent import EftDriver, check_policy, drive_episode
 from character_rl.eft.config import MODES, EftConfig, check_modes
 from character_rl.eft.report import markdown, plot, summarise
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import CharacterSpace
 from character_rl.env.network import make_traffic
 from character_rl.joblog import JobLog, fingerprint

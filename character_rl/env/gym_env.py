@@ -17,7 +17,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import ACTION_DIM
 from character_rl.env.parallel_env import RoundaboutParallelEnv
 from character_rl.scenario import kind_of

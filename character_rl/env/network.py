@@ -17,7 +17,8 @@ from typing import Any
 import numpy as np
 
 from character_rl.env import kernel, neighbours_kernel
-from character_rl.env.core import Command, EnvConfig, RingTraffic
+from character_rl.env.config import EnvConfig
+from character_rl.env.core import Command, RingTraffic
 from character_rl.env.lane_history import LaneHistory
 from character_rl.env.layout import I_K, OBS_DIM
 from character_rl.env.route import RouteMeter, scale_route_inputs

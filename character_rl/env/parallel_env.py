@@ -18,7 +18,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import ACTION_DIM, OBS_NAMES, REWARD_TERM_NAMES
 from character_rl.env.network import world_info
 from character_rl.env.remote import RemoteTraffic, make_core

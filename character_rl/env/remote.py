@@ -37,7 +37,8 @@ import numpy as np
 
 from character_rl.env import wire
 from character_rl.env.backend import libsumo_free
-from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.config import EnvConfig
+from character_rl.env.core import RingTraffic
 from character_rl.env.network import make_traffic
 from character_rl.env.step_result import StepResult
 

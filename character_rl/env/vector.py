@@ -15,7 +15,7 @@ from typing import Any
 
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.gym_env import OtherPolicy, RoundaboutEnv
 
 

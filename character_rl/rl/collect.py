@@ -25,7 +25,7 @@ import numpy as np
 import torch
 
 from character_rl.cluster import LostWorkerError
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import ACTION_DIM, REWARD_TERM_NAMES
 from character_rl.env.network import make_traffic
 from character_rl.rl.policy import ActFn

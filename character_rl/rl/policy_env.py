@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from character_rl.config import from_dict
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.rl.policy import Policy
 from character_rl.scenario import kind_of
 from character_rl.scenario import load as load_scenario

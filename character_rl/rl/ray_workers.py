@@ -21,7 +21,7 @@ from typing import Any
 import torch
 
 from character_rl.cluster import LostWorkerError, check_backend, first_line, import_ray, ray_session
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.rl.collect import Exploration, LocalWorker, ProcessWorker, Transitions, WorkerFactory
 
 WORKER_CPUS = 1  # CPUs Ray reserves for each worker actor: one SUMO, one torch thread

@@ -29,7 +29,7 @@ import torch
 from tqdm import tqdm
 
 from character_rl.config import load_config, to_dict
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.rl.collect import Exploration, LocalWorker, ProcessWorker, Transitions, Worker, WorkerFactory
 from character_rl.rl.policy import RUN_POLICY, Policy
 from character_rl.rl.ray_workers import RAY_DEFAULT_WORKERS, worker_factory

@@ -15,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from character_rl.env.core import EnvConfig, RingTraffic
+from character_rl.env.config import EnvConfig
+from character_rl.env.core import RingTraffic
 from character_rl.env.layout import ACTION_DIM, N_NEIGHBOURS, OBS_DIM
 from character_rl.env.network import make_traffic
 from character_rl.rl.policy import ActFn, torch_threads

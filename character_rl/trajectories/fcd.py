@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.lane_history import LaneHistory
 from character_rl.env.neighbours_kernel import lane_graph_neighbours
 from character_rl.env.network import ROUTE_HORIZON

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.rl.policy import Policy
 from character_rl.rl.policy_env import policy_env_config
 from character_rl.scenario import kind_of

@@ -11,7 +11,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.network import make_traffic
 from character_rl.rl.policy import Policy
 from character_rl.rl.policy_env import policy_env_config

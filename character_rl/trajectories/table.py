@@ -16,7 +16,7 @@ from dataclasses import asdict
 import numpy as np
 import pandas as pd
 
-from character_rl.env.core import EnvConfig
+from character_rl.env.config import EnvConfig
 from character_rl.env.layout import OBS_INDEX, OBS_NAMES
 from character_rl.env.observation import scale_observation, unscale_observation
 from character_rl.trajectories.drive import Recording
