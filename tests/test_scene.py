@@ -197,7 +197,7 @@ def test_the_safety_cap_bounds_every_agent_leader_gap_and_pins_the_capped_ones(
     rows = _Rows.of(clean, meta.dt_s)
     gaps = _Gaps.of(rows, clean[list(OBS_PHYS_COLUMNS)].to_numpy())
     speeds = _Speeds.of(rows, gaps, clean[list(OBS_PHYS_COLUMNS)].to_numpy())
-    fit, gaps, state = _fitted(speeds, gaps, meta, None)
+    fit, gaps, state = _fitted(speeds, gaps, meta, None, reject=False)
     caps = _CapRows.of(clean, gaps, meta)
     implied, bounded = caps.implied(fit, speeds, gaps, state.keep_gap, meta)
     true_gap = gaps.observed

@@ -33,6 +33,10 @@ from character_rl.trajectories.schema import NEIGHBOUR_COLUMNS, OBS_PHYS_COLUMNS
 from character_rl.trajectories.series import MAD_TO_STD, NOISE_FLOOR, Series, integrated
 
 _MAX_PASSES = 12  # least-squares passes at most (:func:`_fitted`)
+# On a lane graph a gap row further from the fit than this many noise stds is left out of the next pass: there some
+# observed gaps do not move with the two cars' positions (SUMO's merge rules at a junction, side gaps across lanes
+# and edges of other lengths), and kept they would bend the offsets of the block's cars. On a ring they all do.
+_REJECT_STD = 4.0
 _FOLLOWER = np.isin(np.arange(6), (FOLLOWER_LEFT, FOLLOWER_SAME, FOLLOWER_RIGHT))
 _BESIDE = np.array([True, False, True])  # the L/S/R sides: the lanes beside the observer's
 # Gaps the safety cap pins (:func:`_pinned`): a block whose agent rows sit above the gap their acceleration implies
@@ -69,7 +73,8 @@ def has_neighbours(df: pd.DataFrame) -> bool:
 @dataclass(frozen=True)
 class _Rows:
     """One episode's rows: series index, step, integrated acceleration ``I`` (m/s) and its integral ``Q``
-    (m), and per slot [n, 6] the neighbour's row in the episode (-1: none there) and whether it names nobody."""
+    (m), per slot [n, 6] the neighbour's row in the episode (-1: none there) and whether it names nobody, and
+    whether the row is on a junction's internal lane (a lane graph's table)."""
 
     series: np.ndarray
     step: np.ndarray
@@ -77,6 +82,7 @@ class _Rows:
     position: np.ndarray
     neighbour: np.ndarray
     nobody: np.ndarray
+    junction: np.ndarray  # [n] bool: on a junction's internal lane (a lane id ":..."; never on the ring)
 
     @classmethod
     def of(cls, episode: pd.DataFrame, dt: float) -> _Rows:
@@ -90,8 +96,10 @@ class _Rows:
         who = episode[list(NEIGHBOUR_COLUMNS)].to_numpy(dtype=object).astype(str)
         code = pd.Index(names).get_indexer(who.ravel()).reshape(who.shape)
         neighbour = np.where(code >= 0, grid[step[:, None], np.maximum(code, 0)], -1)
+        junction = (episode["lane_id"].astype(str).str.startswith(":").to_numpy() if "lane_id" in episode.columns
+                    else np.zeros(len(step), dtype=bool))
         return cls(series.row_series(), step, series.per_row(integral), series.per_row(position), neighbour,
-                   who == "")
+                   who == "", junction)
 
 
 def _mad_std(residual: np.ndarray, floor: float) -> float:
@@ -262,12 +270,12 @@ class _State:
     sigma: tuple[float, float]
 
 
-def _passes(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, state: _State, estimate_noise: bool
-            ) -> tuple[_Fit, _State]:
+def _passes(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, state: _State, estimate_noise: bool,
+            reject: bool) -> tuple[_Fit, _State]:
     """Passes of :func:`_least_squares` from ``state`` until the kept gap rows settle. After each, the noise
     std from the residuals of the unclipped rows (if ``estimate_noise``), the clipped observations replaced
     by their expectation beyond the clip bound given the fit (EM for censored observations), and the gap
-    rows the fit puts above 0."""
+    rows the fit puts above 0 (with ``reject``, those within ``_REJECT_STD`` noise stds of it)."""
     v_max, sensing = meta.v_max_mps, meta.sensing_range_m
     floors = (NOISE_FLOOR * v_max, NOISE_FLOOR * sensing)
     raw, bounds = (speeds.observed, speeds.observed_rate, gaps.observed), (v_max, v_max, sensing)
@@ -282,25 +290,29 @@ def _passes(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, state: _State, e
             sigma = (_mad_std(np.concatenate(speed_residual), floors[0]), _mad_std(gap_residual, floors[1]))
         per_kind = (sigma[0], sigma[0], sigma[1])
         values = tuple(_imputed(r, f, s, b) for r, f, s, b in zip(raw, fitted, per_kind, bounds, strict=True))
-        settled = attempt >= 2 and np.array_equal(state.keep_gap, fitted[2] > 0.0)
-        state = _State(values, fitted[2] > 0.0, sigma)
+        keep = fitted[2] > 0.0
+        if reject:
+            keep &= ~(inside[2] & (np.abs(raw[2] - fitted[2]) > _REJECT_STD * sigma[1]))
+        settled = attempt >= 2 and np.array_equal(state.keep_gap, keep)
+        state = _State(values, keep, sigma)
         if settled:
             break
     return fit, state
 
 
-def _fitted(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, noise_std: float | None
+def _fitted(speeds: _Speeds, gaps: _Gaps, meta: TrajectoryMeta, noise_std: float | None, reject: bool
             ) -> tuple[_Fit, _Gaps, _State]:
     """:func:`_passes` from unit weights (or the given noise std, scaled units), then again with the blocks
-    merged (:func:`_merged`); returns the last fit, the gap rows with their merged blocks and the last state."""
+    merged (:func:`_merged`); returns the last fit, the gap rows with their merged blocks and the last state.
+    ``reject``: leave out the gap rows far from the fit (a lane graph's, :data:`_REJECT_STD`)."""
     floors = (NOISE_FLOOR * meta.v_max_mps, NOISE_FLOOR * meta.sensing_range_m)
     sigma = (1.0, 1.0) if noise_std is None else (max(noise_std * meta.v_max_mps, floors[0]),
                                                   max(noise_std * meta.sensing_range_m, floors[1]))
     state = _State((speeds.observed, speeds.observed_rate, gaps.observed), np.ones(len(gaps.observed), dtype=bool),
                    sigma)
-    fit, state = _passes(speeds, gaps, meta, state, noise_std is None)
+    fit, state = _passes(speeds, gaps, meta, state, noise_std is None, reject)
     gaps = _merged(gaps, fit, meta.dt_s, meta.sensing_range_m)
-    fit, state = _passes(speeds, gaps, meta, state, noise_std is None)
+    fit, state = _passes(speeds, gaps, meta, state, noise_std is None, reject)
     return fit, gaps, state
 
 
@@ -388,7 +400,7 @@ def _episode_states(episode: pd.DataFrame, meta: TrajectoryMeta, noise_std: floa
     rows = _Rows.of(episode, meta.dt_s)
     gaps = _Gaps.of(rows, obs)
     speeds = _Speeds.of(rows, gaps, obs)
-    fit, gaps, state = _fitted(speeds, gaps, meta, noise_std)
+    fit, gaps, state = _fitted(speeds, gaps, meta, noise_std, reject=bool(rows.junction.any()))
     caps = _CapRows.of(episode, gaps, meta)
     if caps is not None:
         fit = _cap_pinned(fit, speeds, gaps, state, caps, meta)
